@@ -1,0 +1,630 @@
+/* fbg_runtime.c -- the CVODE integration loop behind fbg_simulate().
+ *
+ * See fbg_runtime.h for the contract.  Design notes:
+ *
+ *  - Solver: CVODE, BDF, default Newton nonlinear solver, dense direct linear
+ *    solver, CVODE's own difference-quotient Jacobian (no Jacobian function
+ *    yet).  Bond-graph models are frequently stiff, hence BDF.
+ *
+ *  - No global or static mutable state.  Every call owns its SUNContext,
+ *    vectors, matrix, linear solver and CVODE memory, and everything the
+ *    callbacks need (model, parameters, diagnostics, the last error message)
+ *    lives in a struct fbg_run on the caller's stack that is handed to CVODE
+ *    as user data / error-handler data.  Two threads can therefore simulate
+ *    at the same time.
+ *
+ *  - SUNDIALS 6 vs 7 (selected by SUNDIALS_VERSION_MAJOR):
+ *      * SUNContext_Create takes a NULL communicator in 6 and SUN_COMM_NULL
+ *        in 7;
+ *      * error messages are captured with CVodeSetErrHandlerFn in 6 (the
+ *        handler belongs to the CVODE memory) and with
+ *        SUNContext_PushErrHandler in 7 (the handler belongs to the context;
+ *        the default stderr logger is cleared first so that the library stays
+ *        quiet, as installing a handler does in 6).
+ *    Only the sunrealtype / sunbooleantype spellings are used; both versions
+ *    have them.
+ */
+#include "fbg_runtime.h"
+
+#include <float.h>
+#include <math.h>
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <sundials/sundials_config.h>
+#include <sundials/sundials_types.h>
+#include <sundials/sundials_context.h>
+#include <cvode/cvode.h>
+#include <nvector/nvector_serial.h>
+#include <sunmatrix/sunmatrix_dense.h>
+#include <sunlinsol/sunlinsol_dense.h>
+
+#if !defined(SUNDIALS_VERSION_MAJOR) || SUNDIALS_VERSION_MAJOR < 6
+#error "fbg_runtime needs SUNDIALS 6 or newer (the SUNContext API)"
+#endif
+
+/* The model functions take double arrays and we hand them CVODE's vector data
+ * directly, so sunrealtype must be double. */
+#if !defined(SUNDIALS_DOUBLE_PRECISION)
+#error "fbg_runtime needs SUNDIALS built with double precision (sunrealtype == double)"
+#endif
+
+#if SUNDIALS_VERSION_MAJOR >= 7
+#include <sundials/sundials_errors.h>
+#define FBG_SUN_COMM_NULL SUN_COMM_NULL
+#else
+#define FBG_SUN_COMM_NULL NULL
+#endif
+
+#if defined(__GNUC__)
+#define FBG_PRINTF(fmt_idx, arg_idx) \
+    __attribute__((format(printf, fmt_idx, arg_idx)))
+#else
+#define FBG_PRINTF(fmt_idx, arg_idx)
+#endif
+
+/* CVODE's default maximum number of internal steps per output interval. */
+#define FBG_DEFAULT_MAX_STEPS 500L
+
+/* Per-call state shared with the CVODE callbacks (user data).  It lives on
+ * fbg_simulate's stack; nothing here is shared between calls. */
+typedef struct fbg_run {
+    const fbg_model *model;
+    const double *params;
+
+    /* Non-finite derivatives seen during the current CVode() call (reset
+     * before each call, so a failure is only blamed on values produced while
+     * integrating the failing interval).  The last occurrence is kept: it is
+     * the one closest to where the model stops being evaluable. */
+    long nonfinite_count;
+    double nonfinite_t;
+    int nonfinite_index;
+    double nonfinite_value;
+
+    /* Nonzero returns of model->rhs during the current CVode() call. */
+    long rhs_fail_count;
+    int rhs_fail_code;
+    double rhs_fail_t;
+
+    /* Last error message reported by SUNDIALS (bounded, NUL-terminated). */
+    int have_cv_msg;
+    char cv_msg[320];
+} fbg_run;
+
+/* ------------------------------------------------------------------ */
+/* Small helpers                                                        */
+/* ------------------------------------------------------------------ */
+
+static void set_message(fbg_stats *st, const char *fmt, ...) FBG_PRINTF(2, 3);
+
+static void set_message(fbg_stats *st, const char *fmt, ...)
+{
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(st->message, sizeof st->message, fmt, ap);
+    va_end(ap);
+}
+
+static void set_flag(fbg_stats *st, int flag, const char *name)
+{
+    st->flag = flag;
+    snprintf(st->flag_name, sizeof st->flag_name, "%s", name);
+}
+
+/* Record a CVODE flag together with CVODE's name for it.  The name string is
+ * malloc'ed by SUNDIALS, so it is copied and freed here. */
+static void set_cvode_flag(fbg_stats *st, int flag)
+{
+    char *name = CVodeGetReturnFlagName((long int)flag);
+    set_flag(st, flag, name != NULL ? name : "CV_UNKNOWN_FLAG");
+    free(name);
+}
+
+static void reset_interval_diagnostics(fbg_run *run)
+{
+    run->nonfinite_count = 0;
+    run->rhs_fail_count = 0;
+}
+
+/* ------------------------------------------------------------------ */
+/* CVODE callbacks                                                      */
+/* ------------------------------------------------------------------ */
+
+/* RHS wrapper: forwards to the model, passes its return code through
+ * (positive = recoverable, negative = fatal), and turns non-finite
+ * derivatives into a recoverable failure so CVODE retries with a smaller
+ * step instead of propagating NaN into the solution history. */
+static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
+                         void *user_data)
+{
+    fbg_run *run = (fbg_run *)user_data;
+    const double *x = N_VGetArrayPointer(y);
+    double *xdot = N_VGetArrayPointer(ydot);
+    int n = run->model->n_states;
+    int rc = run->model->rhs(t, x, run->params, xdot);
+    int i;
+
+    if (rc != 0) {
+        run->rhs_fail_count++;
+        run->rhs_fail_code = rc;
+        run->rhs_fail_t = t;
+        return rc;
+    }
+    for (i = 0; i < n; i++) {
+        if (!isfinite(xdot[i])) {
+            run->nonfinite_count++;
+            run->nonfinite_t = t;
+            run->nonfinite_index = i;
+            run->nonfinite_value = xdot[i];
+            return 1;
+        }
+    }
+    return 0;
+}
+
+static void capture_error(fbg_run *run, const char *function, const char *msg)
+{
+    snprintf(run->cv_msg, sizeof run->cv_msg, "%s: %s",
+             function != NULL ? function : "CVODE",
+             msg != NULL ? msg : "(no message)");
+    run->have_cv_msg = 1;
+}
+
+#if SUNDIALS_VERSION_MAJOR >= 7
+/* SUNDIALS 7: context-level error handler (errors only; warnings go to the
+ * logger). */
+static void fbg_err_handler(int line, const char *func, const char *file,
+                            const char *msg, SUNErrCode err_code,
+                            void *err_user_data, SUNContext sunctx)
+{
+    (void)line;
+    (void)file;
+    (void)err_code;
+    (void)sunctx;
+    capture_error((fbg_run *)err_user_data, func, msg);
+}
+#else
+/* SUNDIALS 6: CVODE-level error handler.  It also receives warnings
+ * (error_code == CV_WARNING > 0); those are not failures and must not
+ * overwrite the message of a real error, so they are dropped.  Installing
+ * the handler also keeps CVODE from printing to stderr. */
+static void fbg_err_handler(int error_code, const char *module,
+                            const char *function, char *msg, void *user_data)
+{
+    (void)module;
+    if (error_code >= 0)
+        return;
+    capture_error((fbg_run *)user_data, function, msg);
+}
+#endif
+
+/* ------------------------------------------------------------------ */
+/* Input validation                                                     */
+/* ------------------------------------------------------------------ */
+
+#define FBG_BAD(...)                     \
+    do {                                 \
+        set_message(st, __VA_ARGS__);    \
+        return FBG_ERR_BAD_INPUT;        \
+    } while (0)
+
+static int validate_inputs(const fbg_model *model, const double *params,
+                           const double *x0, double t0, const double *t_out,
+                           int n_out, const fbg_options *opt,
+                           const double *x_out, const double *y_out,
+                           fbg_stats *st)
+{
+    int i, n;
+
+    if (model == NULL)
+        FBG_BAD("model is NULL");
+    n = model->n_states;
+    if (n < 0)
+        FBG_BAD("model->n_states = %d is negative", n);
+    if (model->n_params < 0)
+        FBG_BAD("model->n_params = %d is negative", model->n_params);
+    if (model->n_outputs < 0)
+        FBG_BAD("model->n_outputs = %d is negative", model->n_outputs);
+    if (n > 0 && model->rhs == NULL)
+        FBG_BAD("model->rhs is NULL (model has %d states)", n);
+    if (model->n_outputs > 0 && model->outputs == NULL)
+        FBG_BAD("model->outputs is NULL but model->n_outputs = %d",
+                model->n_outputs);
+
+    if (model->n_params > 0 && params == NULL)
+        FBG_BAD("params is NULL but model->n_params = %d", model->n_params);
+    for (i = 0; i < model->n_params; i++)
+        if (!isfinite(params[i]))
+            FBG_BAD("params[%d] = %g is not finite", i, params[i]);
+
+    if (!isfinite(t0))
+        FBG_BAD("t0 = %g is not finite", t0);
+    if (n > 0 && x0 == NULL)
+        FBG_BAD("x0 is NULL but model->n_states = %d", n);
+    for (i = 0; i < n; i++)
+        if (!isfinite(x0[i]))
+            FBG_BAD("x0[%d] = %g is not finite", i, x0[i]);
+
+    if (n_out < 0)
+        FBG_BAD("n_out = %d is negative", n_out);
+    if (n_out > 0 && t_out == NULL)
+        FBG_BAD("t_out is NULL but n_out = %d", n_out);
+    for (i = 0; i < n_out; i++) {
+        if (!isfinite(t_out[i]))
+            FBG_BAD("t_out[%d] = %g is not finite", i, t_out[i]);
+        if (i == 0 && t_out[0] < t0)
+            FBG_BAD("t_out[0] = %.17g is before t0 = %.17g", t_out[0], t0);
+        if (i > 0 && t_out[i] < t_out[i - 1])
+            FBG_BAD("t_out[%d] = %.17g is less than t_out[%d] = %.17g "
+                    "(t_out must be non-decreasing)",
+                    i, t_out[i], i - 1, t_out[i - 1]);
+    }
+    if (n_out > 0 && n > 0 && x_out == NULL)
+        FBG_BAD("x_out is NULL but %d rows of %d states are requested",
+                n_out, n);
+    if (n_out > 0 && model->n_outputs > 0 && y_out == NULL)
+        FBG_BAD("y_out is NULL but %d rows of %d outputs are requested",
+                n_out, model->n_outputs);
+
+    if (opt == NULL)
+        FBG_BAD("options is NULL");
+    if (!isfinite(opt->rtol) || opt->rtol < 0.0)
+        FBG_BAD("options->rtol = %g must be finite and >= 0", opt->rtol);
+    if (opt->n_atol != 1 && opt->n_atol != n)
+        FBG_BAD("options->n_atol = %d must be 1 (scalar) or n_states = %d",
+                opt->n_atol, n);
+    if (opt->n_atol > 0 && opt->atol == NULL)
+        FBG_BAD("options->atol is NULL but options->n_atol = %d", opt->n_atol);
+    for (i = 0; i < opt->n_atol; i++) {
+        if (!isfinite(opt->atol[i]) || opt->atol[i] < 0.0)
+            FBG_BAD("options->atol[%d] = %g must be finite and >= 0",
+                    i, opt->atol[i]);
+        /* With rtol == 0 the error weight is 1/atol: a zero atol would make
+         * CVODE fail later with a much less specific message. */
+        if (n > 0 && opt->rtol == 0.0 && opt->atol[i] == 0.0)
+            FBG_BAD("options->atol[%d] = 0 together with options->rtol = 0 "
+                    "gives an infinite error weight", i);
+    }
+    if (!isfinite(opt->h_init) || opt->h_init < 0.0)
+        FBG_BAD("options->h_init = %g must be finite and >= 0 (0 = automatic)",
+                opt->h_init);
+    if (!isfinite(opt->h_max) || opt->h_max < 0.0)
+        FBG_BAD("options->h_max = %g must be finite and >= 0 (0 = unlimited)",
+                opt->h_max);
+    if (opt->max_order < 0 || opt->max_order > 5)
+        FBG_BAD("options->max_order = %d must be in 0..5 (0 = default 5)",
+                opt->max_order);
+    return FBG_OK;
+}
+
+#undef FBG_BAD
+
+/* ------------------------------------------------------------------ */
+/* Reporting                                                            */
+/* ------------------------------------------------------------------ */
+
+/* Statistics are collected whenever CVODE memory exists, also after a
+ * failure, because they are what tells a user *why* it failed (e.g. many
+ * error-test failures vs. many convergence failures). */
+static void collect_stats(void *mem, fbg_stats *st)
+{
+    long int v = 0, nfe = 0, nfe_ls = 0;
+    int q = 0;
+    sunrealtype h = 0.0;
+
+    if (CVodeGetNumSteps(mem, &v) == CV_SUCCESS)
+        st->steps = v;
+    if (CVodeGetNumRhsEvals(mem, &nfe) != CV_SUCCESS)
+        nfe = 0;
+    if (CVodeGetNumLinRhsEvals(mem, &nfe_ls) != CVLS_SUCCESS)
+        nfe_ls = 0;
+    /* The header documents rhs_evals as including the difference-quotient
+     * Jacobian evaluations, which CVODE counts separately. */
+    st->rhs_evals = nfe + nfe_ls;
+    st->lin_rhs_evals = nfe_ls;
+    if (CVodeGetNumJacEvals(mem, &v) == CVLS_SUCCESS)
+        st->jac_evals = v;
+    if (CVodeGetNumErrTestFails(mem, &v) == CV_SUCCESS)
+        st->err_test_fails = v;
+    if (CVodeGetNumNonlinSolvIters(mem, &v) == CV_SUCCESS)
+        st->nonlin_iters = v;
+    if (CVodeGetNumNonlinSolvConvFails(mem, &v) == CV_SUCCESS)
+        st->nonlin_conv_fails = v;
+    if (CVodeGetLastOrder(mem, &q) == CV_SUCCESS)
+        st->last_order = q;
+    if (CVodeGetLastStep(mem, &h) == CV_SUCCESS)
+        st->last_step = h;
+}
+
+/* Build the message for a failed CVode() call towards t_target.  The
+ * model-level cause (non-finite derivative, failing RHS) comes first because
+ * it is what the user can act on; CVODE's own text and the time reached
+ * follow. */
+static void report_cvode_failure(fbg_stats *st, const fbg_run *run,
+                                 void *mem, int flag, double t_target)
+{
+    sunrealtype tcur = NAN;
+    const char *cvmsg = run->have_cv_msg ? run->cv_msg
+                                         : "no message from CVODE";
+
+    set_cvode_flag(st, flag);
+    if (CVodeGetCurrentTime(mem, &tcur) != CV_SUCCESS)
+        tcur = NAN;
+
+    if (run->nonfinite_count > 0)
+        set_message(st,
+                    "right-hand side produced a non-finite value (NaN or Inf) "
+                    "at t = %.17g (xdot[%d] = %g); %s "
+                    "[integrating towards t = %.15g, reached t = %.15g]",
+                    run->nonfinite_t, run->nonfinite_index,
+                    run->nonfinite_value, cvmsg, t_target, (double)tcur);
+    else if (run->rhs_fail_count > 0)
+        set_message(st,
+                    "right-hand side function returned %d at t = %.17g; %s "
+                    "[integrating towards t = %.15g, reached t = %.15g]",
+                    run->rhs_fail_code, run->rhs_fail_t, cvmsg, t_target,
+                    (double)tcur);
+    else
+        set_message(st,
+                    "%s [integrating towards t = %.15g, reached t = %.15g]",
+                    cvmsg, t_target, (double)tcur);
+}
+
+/* A failing CVODE setup call (CVodeInit, CVodeSetXxx, ...). */
+static void report_setup_failure(fbg_stats *st, const fbg_run *run,
+                                 const char *call, int flag)
+{
+    set_cvode_flag(st, flag);
+    set_message(st, "%s failed: %s", call,
+                run->have_cv_msg ? run->cv_msg : "no message from CVODE");
+}
+
+/* CVode refuses an output time within a few roundoffs of t0 (CV_TOO_CLOSE);
+ * such a row is, to working precision, the initial state. */
+static int is_initial_time(double t, double t0)
+{
+    return t == t0 ||
+           (t - t0) <= 4.0 * DBL_EPSILON * fmax(fabs(t0), fabs(t));
+}
+
+/* Outputs of row `row` into y_out (which may be NULL when there are no
+ * outputs, so the row pointer is only formed when it is needed). */
+static int write_outputs(const fbg_model *model, const double *params,
+                         double t, const double *x, double *y_out, int row,
+                         fbg_stats *st)
+{
+    int rc;
+    if (model->n_outputs <= 0)
+        return FBG_OK;
+    rc = model->outputs(t, x, params,
+                        y_out + (size_t)row * (size_t)model->n_outputs);
+    if (rc != 0) {
+        set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+        set_message(st, "outputs function returned %d at t_out[%d] = %.15g",
+                    rc, row, t);
+        return FBG_ERR_OUTPUTS;
+    }
+    return FBG_OK;
+}
+
+/* ------------------------------------------------------------------ */
+/* fbg_simulate                                                         */
+/* ------------------------------------------------------------------ */
+
+int fbg_simulate(const fbg_model *model, const double *params,
+                 const double *x0, double t0,
+                 const double *t_out, int n_out,
+                 const fbg_options *options,
+                 double *x_out, double *y_out, fbg_stats *stats)
+{
+    fbg_stats local_stats;
+    fbg_stats *st = stats != NULL ? stats : &local_stats;
+    fbg_run run;
+    SUNContext ctx = NULL;
+    N_Vector y = NULL, abstol = NULL;
+    SUNMatrix A = NULL;
+    SUNLinearSolver LS = NULL;
+    void *mem = NULL;
+    double *xdot0 = NULL;
+    int n, i, rc, flag, started;
+    size_t row_bytes;
+
+    memset(st, 0, sizeof *st);
+    st->t_reached = t0;
+    set_flag(st, FBG_OK, "FBG_OK");
+
+    rc = validate_inputs(model, params, x0, t0, t_out, n_out, options, x_out,
+                         y_out, st);
+    if (rc != FBG_OK) {
+        set_flag(st, rc, "FBG_ERR_BAD_INPUT");
+        return st->flag;
+    }
+
+    n = model->n_states;
+    row_bytes = (size_t)n * sizeof(double);
+
+    memset(&run, 0, sizeof run);
+    run.model = model;
+    run.params = params;
+
+    /* A model without storage elements has nothing to integrate: its outputs
+     * are algebraic functions of t and the parameters. */
+    if (n == 0) {
+        for (i = 0; i < n_out; i++) {
+            if (write_outputs(model, params, t_out[i], x0, y_out, i, st)
+                != FBG_OK)
+                return st->flag;
+            st->n_written = i + 1;
+            st->t_reached = t_out[i];
+        }
+        set_message(st, "ok (model has no states)");
+        return st->flag;
+    }
+
+    /* Evaluate the RHS once at the initial point: a model that cannot be
+     * evaluated there deserves a precise message, not CVODE's generic
+     * CV_FIRST_RHSFUNC_ERR. */
+    xdot0 = (double *)malloc(row_bytes);
+    if (xdot0 == NULL) {
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "could not allocate %d doubles", n);
+        return st->flag;
+    }
+    rc = model->rhs(t0, x0, params, xdot0);
+    if (rc != 0) {
+        set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+        set_message(st, "right-hand side returned %d at t0 = %.15g", rc, t0);
+        goto cleanup;
+    }
+    for (i = 0; i < n; i++) {
+        if (!isfinite(xdot0[i])) {
+            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+            set_message(st,
+                        "right-hand side is non-finite at t0 = %.15g: "
+                        "xdot[%d] = %g is the first non-finite derivative",
+                        t0, i, xdot0[i]);
+            goto cleanup;
+        }
+    }
+
+    /* --- SUNDIALS objects ------------------------------------------ */
+    if (SUNContext_Create(FBG_SUN_COMM_NULL, &ctx) != 0 || ctx == NULL) {
+        ctx = NULL;
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "SUNContext_Create failed");
+        goto cleanup;
+    }
+#if SUNDIALS_VERSION_MAJOR >= 7
+    /* Replace the default handler (which logs to stderr) by ours. */
+    if (SUNContext_ClearErrHandlers(ctx) != SUN_SUCCESS ||
+        SUNContext_PushErrHandler(ctx, fbg_err_handler, &run) != SUN_SUCCESS) {
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "could not install the SUNDIALS error handler");
+        goto cleanup;
+    }
+#endif
+
+    y = N_VNew_Serial((sunindextype)n, ctx);
+    if (y == NULL) {
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "N_VNew_Serial(%d) failed", n);
+        goto cleanup;
+    }
+    memcpy(N_VGetArrayPointer(y), x0, row_bytes);
+
+    A = SUNDenseMatrix((sunindextype)n, (sunindextype)n, ctx);
+    if (A == NULL) {
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "SUNDenseMatrix(%d, %d) failed", n, n);
+        goto cleanup;
+    }
+    LS = SUNLinSol_Dense(y, A, ctx);
+    if (LS == NULL) {
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "SUNLinSol_Dense failed");
+        goto cleanup;
+    }
+    mem = CVodeCreate(CV_BDF, ctx);
+    if (mem == NULL) {
+        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+        set_message(st, "CVodeCreate(CV_BDF) failed");
+        goto cleanup;
+    }
+#if SUNDIALS_VERSION_MAJOR < 7
+    flag = CVodeSetErrHandlerFn(mem, fbg_err_handler, &run);
+    if (flag < 0) {
+        report_setup_failure(st, &run, "CVodeSetErrHandlerFn", flag);
+        goto cleanup;
+    }
+#endif
+
+/* Each setup call either succeeds or ends the simulation with its flag. */
+#define FBG_SETUP(call_name, expr)                          \
+    do {                                                    \
+        flag = (expr);                                      \
+        if (flag < 0) {                                     \
+            report_setup_failure(st, &run, call_name, flag); \
+            goto cleanup;                                   \
+        }                                                   \
+    } while (0)
+
+    FBG_SETUP("CVodeInit", CVodeInit(mem, fbg_cvode_rhs, t0, y));
+    FBG_SETUP("CVodeSetUserData", CVodeSetUserData(mem, &run));
+    if (options->n_atol == n && n != 1) {
+        abstol = N_VNew_Serial((sunindextype)n, ctx);
+        if (abstol == NULL) {
+            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+            set_message(st, "N_VNew_Serial(%d) failed", n);
+            goto cleanup;
+        }
+        memcpy(N_VGetArrayPointer(abstol), options->atol, row_bytes);
+        /* CVODE keeps its own copy, so abstol can be freed at the end. */
+        FBG_SETUP("CVodeSVtolerances",
+                  CVodeSVtolerances(mem, options->rtol, abstol));
+    } else {
+        FBG_SETUP("CVodeSStolerances",
+                  CVodeSStolerances(mem, options->rtol, options->atol[0]));
+    }
+    FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(mem, LS, A));
+    /* A negative value would disable CVODE's work limit altogether; keep a
+     * limit so a runaway model cannot hang the caller. */
+    FBG_SETUP("CVodeSetMaxNumSteps",
+              CVodeSetMaxNumSteps(mem, options->max_steps > 0
+                                           ? (long int)options->max_steps
+                                           : FBG_DEFAULT_MAX_STEPS));
+    if (options->h_init > 0.0)
+        FBG_SETUP("CVodeSetInitStep", CVodeSetInitStep(mem, options->h_init));
+    if (options->h_max > 0.0)
+        FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(mem, options->h_max));
+    if (options->max_order > 0)
+        FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(mem, options->max_order));
+#undef FBG_SETUP
+
+    /* --- integration loop ------------------------------------------ */
+    started = 0;
+    for (i = 0; i < n_out; i++) {
+        double *xrow = x_out + (size_t)i * (size_t)n;
+        double ti = t_out[i];
+
+        if (!started && is_initial_time(ti, t0)) {
+            memcpy(xrow, x0, row_bytes);
+        } else {
+            sunrealtype tret = t0;
+            reset_interval_diagnostics(&run);
+            run.have_cv_msg = 0;
+            flag = CVode(mem, ti, y, &tret, CV_NORMAL);
+            started = 1;
+            if (flag < 0) {
+                report_cvode_failure(st, &run, mem, flag, ti);
+                goto cleanup;
+            }
+            memcpy(xrow, N_VGetArrayPointer(y), row_bytes);
+        }
+        if (write_outputs(model, params, ti, xrow, y_out, i, st) != FBG_OK)
+            goto cleanup;
+        st->n_written = i + 1;
+        st->t_reached = ti;
+    }
+    set_message(st, "ok");
+
+cleanup:
+    if (mem != NULL) {
+        collect_stats(mem, st);
+        CVodeFree(&mem);
+    }
+    if (LS != NULL)
+        SUNLinSolFree(LS);
+    if (A != NULL)
+        SUNMatDestroy(A);
+    if (abstol != NULL)
+        N_VDestroy(abstol);
+    if (y != NULL)
+        N_VDestroy(y);
+    if (ctx != NULL)
+        SUNContext_Free(&ctx);
+    free(xdot0);
+    return st->flag;
+}

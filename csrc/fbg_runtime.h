@@ -1,0 +1,76 @@
+/* fbg_runtime.h -- the hand-written C runtime of fingerbg_compiler.
+ *
+ * A generated model supplies an fbg_model descriptor (sizes and function
+ * pointers); fbg_simulate() runs the whole CVODE integration loop in C and
+ * writes the states and outputs at the requested times into caller-owned
+ * arrays.  There is no global or static mutable state: every call creates its
+ * own SUNContext, vectors, matrix and solver, so several models and several
+ * threads can simulate at once.
+ *
+ * Builds against SUNDIALS 6.x and 7.x (see the version macros in the .c).
+ */
+#ifndef FBG_RUNTIME_H
+#define FBG_RUNTIME_H
+
+/* Right-hand side: xdot = f(t, x, p).  Returns 0 on success, a positive
+ * value for a recoverable failure (e.g. a non-finite value; CVODE retries
+ * with a smaller step) and a negative value for an unrecoverable one. */
+typedef int (*fbg_rhs_fn)(double t, const double *x, const double *p,
+                          double *xdot);
+/* Outputs: y = g(t, x, p).  Same return convention. */
+typedef int (*fbg_outputs_fn)(double t, const double *x, const double *p,
+                              double *y);
+
+typedef struct fbg_model {
+    int n_states;
+    int n_params;
+    int n_outputs;
+    fbg_rhs_fn rhs;
+    fbg_outputs_fn outputs;
+} fbg_model;
+
+typedef struct fbg_options {
+    double rtol;          /* scalar relative tolerance */
+    const double *atol;   /* absolute tolerance: n_atol == 1 (scalar) or n_states */
+    int n_atol;
+    long max_steps;       /* maximum internal steps between two output times */
+    double h_init;        /* first step size, 0 = CVODE's choice */
+    double h_max;         /* maximum step size, 0 = unlimited */
+    int max_order;        /* BDF order limit 1..5, 0 = default (5) */
+} fbg_options;
+
+typedef struct fbg_stats {
+    long steps;
+    long rhs_evals;          /* by the integrator, including finite-difference Jacobians */
+    long jac_evals;
+    long err_test_fails;
+    long nonlin_iters;
+    long nonlin_conv_fails;
+    long lin_rhs_evals;      /* RHS evaluations spent on difference-quotient Jacobians */
+    int last_order;
+    double last_step;
+    double t_reached;        /* last time for which output was written */
+    int n_written;           /* number of output rows written */
+    int flag;                /* 0 on success, else an FBG_ERR_* or CVODE flag */
+    char flag_name[64];      /* e.g. "CV_TOO_MUCH_WORK" */
+    char message[512];       /* human-readable cause */
+} fbg_stats;
+
+/* Runtime errors that are not CVODE flags (CVODE's own flags are negative
+ * numbers in -1..-99; these sit below them). */
+#define FBG_OK 0
+#define FBG_ERR_BAD_INPUT    -1001  /* non-finite or inconsistent argument */
+#define FBG_ERR_ALLOC        -1002  /* a SUNDIALS object could not be created */
+#define FBG_ERR_OUTPUTS      -1003  /* the outputs function failed */
+#define FBG_ERR_INITIAL_RHS  -1004  /* the RHS failed or was non-finite at t0 */
+
+/* Integrate from t0 (state x0) and write, for each t_out[i] (increasing,
+ * >= t0), the states into x_out[i*n_states ...] and the outputs into
+ * y_out[i*n_outputs ...].  Returns stats->flag. */
+int fbg_simulate(const fbg_model *model, const double *params,
+                 const double *x0, double t0,
+                 const double *t_out, int n_out,
+                 const fbg_options *options,
+                 double *x_out, double *y_out, fbg_stats *stats);
+
+#endif

@@ -1,0 +1,22 @@
+"""fingerbg_compiler: bond-graph model files -> native C simulators on SUNDIALS CVODE.
+
+The compiler is a pipeline, one module per stage::
+
+    text --syntax.parse_model--> ModelFile
+         --bondgraph.build_bond_graph--> BondGraph
+         --causality.assign_causality--> CausalBondGraph
+         --equations.derive_equations--> StateEquations
+         --codegen.generate_c--> CSource
+         --build.build_library--> Library
+         --model.Model.simulate--> Result
+
+`compile()` runs all of it; `Model.reference()` gives the pure-Python simulator
+of the same equations.
+"""
+__version__ = "0.1.0"
+
+from .errors import BuildError, FingerbgError, ModelError, SimulationError  # noqa: E402
+from .model import Model, Result, compile, load_equations  # noqa: E402
+
+__all__ = ["compile", "load_equations", "Model", "Result", "ModelError", "SimulationError", "BuildError",
+           "FingerbgError", "__version__"]

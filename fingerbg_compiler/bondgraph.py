@@ -1,0 +1,435 @@
+"""Stage 2: syntax tree -> flat bond graph.
+
+`build_bond_graph` checks names, element kinds, arguments and bond counts,
+turns every law into a sympy expression of the element's own variables
+(`EFFORT`, `FLOW`, `DISPLACEMENT`, `MOMENTUM`), parameters and time, and
+returns an immutable `BondGraph`.  All errors of a file are reported together.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import sympy as sp
+
+from . import syntax as ast
+from .errors import ErrorCollector, Location, ModelError
+from .expressions import CONSTANTS, to_sympy
+
+TIME = sp.Symbol("t", real=True)
+
+# Placeholders for an element's own port variables inside its law.
+EFFORT = sp.Symbol("<e>", real=True)
+FLOW = sp.Symbol("<f>", real=True)
+DISPLACEMENT = sp.Symbol("<q>", real=True)
+MOMENTUM = sp.Symbol("<p>", real=True)
+_LOCAL = {"e": EFFORT, "f": FLOW, "q": DISPLACEMENT, "p": MOMENTUM}
+
+RESERVED = {"t", *CONSTANTS}
+
+
+def parameter_symbol(name: str) -> sp.Symbol:
+    return sp.Symbol(name, real=True)
+
+
+def port_symbol(element: str, variable: str) -> sp.Symbol:
+    """A variable of an element seen from outside (`spring.e`, `gear.f2`, `mass.p`)."""
+    return sp.Symbol(f"{element}.{variable}", real=True)
+
+
+def output_symbol(name: str) -> sp.Symbol:
+    return sp.Symbol(f"{name}@output", real=True)
+
+
+@dataclass(frozen=True)
+class ElementKind:
+    """What the language knows about one kind of element."""
+
+    name: str
+    description: str
+    ports: int | None  # None: any number >= 2 (junctions)
+    # argument -> (law variable it defines, local names it may use, builder)
+    laws: dict
+    initial: str | None = None  # name of the initial-value argument (q0, p0)
+    state: str | None = None  # "q" or "p"
+    port_variables: tuple[str, ...] = ("e", "f")
+
+
+def _linear(var_in, factor_is_inverse=False):
+    def build(value):
+        return var_in / value if factor_is_inverse else value * var_in
+    return build
+
+
+def _identity(value):
+    return value
+
+
+KINDS: dict[str, ElementKind] = {
+    k.name: k
+    for k in [
+        ElementKind("Se", "effort source", 1, {"e": ("e", (), _identity)}),
+        ElementKind("Sf", "flow source", 1, {"f": ("f", (), _identity)}),
+        ElementKind(
+            "C", "capacitor (spring, compliance)", 1,
+            {
+                "stiffness": ("e", (), _linear(DISPLACEMENT)),
+                "compliance": ("e", (), _linear(DISPLACEMENT, True)),
+                "capacitance": ("e", (), _linear(DISPLACEMENT, True)),
+                "e": ("e", ("q",), _identity),
+            },
+            initial="q0", state="q", port_variables=("e", "f", "q"),
+        ),
+        ElementKind(
+            "I", "inertia (mass, inductance)", 1,
+            {
+                "mass": ("f", (), _linear(MOMENTUM, True)),
+                "inertia": ("f", (), _linear(MOMENTUM, True)),
+                "inductance": ("f", (), _linear(MOMENTUM, True)),
+                "f": ("f", ("p",), _identity),
+            },
+            initial="p0", state="p", port_variables=("e", "f", "p"),
+        ),
+        ElementKind(
+            "R", "resistor (damper)", 1,
+            {
+                "resistance": ("e", (), _linear(FLOW)),
+                "damping": ("e", (), _linear(FLOW)),
+                "conductance": ("f", (), _linear(EFFORT)),
+                "e": ("e", ("f",), _identity),
+                "f": ("f", ("e",), _identity),
+            },
+        ),
+        ElementKind("TF", "transformer: e1 = ratio*e2, f2 = ratio*f1", 2,
+                    {"ratio": ("ratio", (), _identity)}, port_variables=("e1", "f1", "e2", "f2")),
+        ElementKind("GY", "gyrator: e1 = modulus*f2, e2 = modulus*f1", 2,
+                    {"modulus": ("modulus", (), _identity)}, port_variables=("e1", "f1", "e2", "f2")),
+        ElementKind("0", "0-junction (common effort)", None, {}, port_variables=("e",)),
+        ElementKind("1", "1-junction (common flow)", None, {}, port_variables=("f",)),
+    ]
+}
+
+
+@dataclass(frozen=True)
+class Parameter:
+    name: str
+    default: sp.Expr  # a number or an expression of earlier parameters
+    unit: str | None
+    location: Location
+
+    @property
+    def symbol(self) -> sp.Symbol:
+        return parameter_symbol(self.name)
+
+
+@dataclass(frozen=True)
+class Element:
+    name: str
+    kind: str
+    law_variable: str | None  # which variable the law gives: e, f, ratio, modulus
+    law: sp.Expr | None  # in EFFORT/FLOW/DISPLACEMENT/MOMENTUM, parameters and TIME
+    law_text: str  # the law as written, for comments and reports
+    initial: sp.Expr | None  # initial q or p, in parameters
+    location: Location
+
+    @property
+    def spec(self) -> ElementKind:
+        return KINDS[self.kind]
+
+
+@dataclass(frozen=True)
+class Bond:
+    index: int  # 1-based, in order of declaration
+    label: str | None
+    source: str  # power flows from source to target
+    target: str
+    stroke: str | None  # preferred causal stroke end: "source", "target" or None
+    location: Location
+
+    @property
+    def name(self) -> str:
+        return self.label or f"b{self.index}"
+
+
+@dataclass(frozen=True)
+class Output:
+    name: str
+    expr: sp.Expr  # in port symbols, parameters, TIME and earlier output symbols
+    location: Location
+
+
+@dataclass(frozen=True)
+class BondGraph:
+    path: str
+    parameters: tuple[Parameter, ...]
+    elements: tuple[Element, ...]
+    bonds: tuple[Bond, ...]
+    outputs: tuple[Output, ...]
+
+    def element(self, name: str) -> Element:
+        for e in self.elements:
+            if e.name == name:
+                return e
+        raise KeyError(name)
+
+    def bonds_of(self, name: str) -> tuple[Bond, ...]:
+        return tuple(b for b in self.bonds if name in (b.source, b.target))
+
+
+def _unparse(node: ast.Expr) -> str:
+    """Readable text of an expression (for comments and reports)."""
+    if isinstance(node, ast.Number):
+        return node.text
+    if isinstance(node, ast.Name):
+        return node.dotted
+    if isinstance(node, ast.Call):
+        return f"{node.function}({', '.join(_unparse(a) for a in node.args)})"
+    if isinstance(node, ast.Unary):
+        return f"{'not ' if node.op == 'not' else node.op}{_unparse(node.operand)}"
+    if isinstance(node, ast.Binary):
+        left, right = _unparse(node.left), _unparse(node.right)
+        if isinstance(node.left, ast.Binary):
+            left = f"({left})"
+        if isinstance(node.right, ast.Binary):
+            right = f"({right})"
+        sep = f" {node.op} " if node.op in ("+", "-", "and", "or", "<", "<=", ">", ">=", "==", "!=") else node.op
+        return f"{left}{sep}{right}"
+    return "?"
+
+
+class _Resolver:
+    """Name lookup for expressions, with the context's allowed names."""
+
+    def __init__(self, params: dict[str, Parameter], errors: ErrorCollector) -> None:
+        self.params = params
+        self.errors = errors
+
+    def convert(self, node: ast.Expr, lookup, context: str) -> sp.Expr | None:
+        def scope(name: ast.Name):
+            value = lookup(name)
+            if value is None:
+                raise ModelError(f"unknown name '{name.dotted}' in {context}", name.location)
+            return value
+        try:
+            value = to_sympy(node, scope)
+        except ModelError as exc:
+            self.errors.diagnostics.extend(exc.diagnostics)
+            return None
+        return value
+
+    def parameter(self, name: ast.Name):
+        if len(name.parts) == 1 and name.parts[0] in self.params:
+            return self.params[name.parts[0]].symbol
+        if name.parts == ("t",):
+            return TIME
+        return None
+
+
+def build_bond_graph(model: ast.ModelFile) -> BondGraph:
+    errors = ErrorCollector()
+    declared: dict[str, Location] = {}
+
+    def declare(name: str, loc: Location, what: str) -> bool:
+        if name in RESERVED:
+            errors.error(f"'{name}' is reserved and cannot name a {what}", loc)
+            return False
+        if name in declared:
+            errors.error(f"duplicate name '{name}'", loc, notes=[("first declared here", declared[name])])
+            return False
+        declared[name] = loc
+        return True
+
+    # --- parameters, in order: a default may use earlier parameters
+    params: dict[str, Parameter] = {}
+    resolver = _Resolver(params, errors)
+    for decl in model.params:
+        if not declare(decl.name, decl.location, "parameter"):
+            continue
+        value = resolver.convert(
+            decl.default,
+            lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
+            f"the default of parameter '{decl.name}' (it may use earlier parameters only)",
+        )
+        if value is not None:
+            _check_finite_constant(value, decl.default.location, errors)
+            params[decl.name] = Parameter(decl.name, value, decl.unit, decl.location)
+
+    # --- elements
+    elements: list[Element] = []
+    for decl in model.elements:
+        spec = KINDS.get(decl.kind)
+        if spec is None:
+            known = ", ".join(KINDS)
+            errors.error(f"unknown element kind '{decl.kind}' (known kinds: {known})", decl.kind_location)
+            declare(decl.name, decl.location, "element")
+            continue
+        if not declare(decl.name, decl.location, "element"):
+            continue
+        element = _build_element(decl, spec, resolver, errors)
+        if element is not None:
+            elements.append(element)
+    by_name = {e.name: e for e in elements}
+
+    # --- bonds
+    bonds: list[Bond] = []
+    for i, decl in enumerate(model.bonds, start=1):
+        if decl.label is not None and not declare(decl.label, decl.location, "bond"):
+            continue
+        ok = True
+        for end, loc in ((decl.source, decl.source_location), (decl.target, decl.target_location)):
+            if end not in by_name:
+                ok = False
+                if end in params:
+                    errors.error(f"'{end}' is a parameter, not an element; a bond joins two elements", loc)
+                elif end not in declared:
+                    errors.error(f"bond to undeclared element '{end}'", loc)
+        if ok and decl.source == decl.target:
+            errors.error(f"bond from element '{decl.source}' to itself", decl.location)
+            ok = False
+        if ok:
+            bonds.append(Bond(i, decl.label, decl.source, decl.target, decl.stroke, decl.location))
+
+    _check_bond_counts(elements, bonds, errors)
+
+    # --- outputs: expressions of element variables, parameters, time and earlier outputs
+    outputs: list[Output] = []
+    earlier: dict[str, sp.Symbol] = {}
+    labelled = {b.label: b for b in bonds if b.label}
+
+    def output_lookup(name: ast.Name):
+        if len(name.parts) == 1:
+            if name.parts[0] in earlier:
+                return earlier[name.parts[0]]
+            return resolver.parameter(name)
+        if len(name.parts) == 2:
+            owner, var = name.parts
+            if owner in by_name:
+                allowed = by_name[owner].spec.port_variables
+                if var in allowed:
+                    return port_symbol(owner, var)
+                raise ModelError(
+                    f"{by_name[owner].kind} '{owner}' has no variable '{var}' (it has {', '.join(allowed)})",
+                    name.location,
+                )
+            if owner in labelled:
+                if var in ("e", "f"):
+                    return port_symbol(owner, var)
+                raise ModelError(f"bond '{owner}' has variables e and f, not '{var}'", name.location)
+        return None
+
+    for decl in model.outputs:
+        if not declare(decl.name, decl.location, "output"):
+            continue
+        value = resolver.convert(decl.value, output_lookup, f"output '{decl.name}'")
+        if value is not None:
+            outputs.append(Output(decl.name, value, decl.location))
+            earlier[decl.name] = output_symbol(decl.name)
+
+    errors.raise_if_any()
+    if not elements:
+        raise ModelError("the model has no elements", Location(model.path, 1, 1))
+    return BondGraph(model.path, tuple(params.values()), tuple(elements), tuple(bonds), tuple(outputs))
+
+
+def _check_finite_constant(value: sp.Expr, loc: Location, errors: ErrorCollector) -> None:
+    if value.free_symbols:
+        return
+    try:
+        number = float(value)
+    except TypeError:
+        errors.error("a parameter default must be a real number", loc)
+        return
+    if not math.isfinite(number):
+        errors.error(f"a parameter default must be finite, got {number}", loc)
+
+
+def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver, errors: ErrorCollector):
+    law_args = [a for a in decl.arguments if a.name in spec.laws]
+    initial_args = [a for a in decl.arguments if spec.initial and a.name == spec.initial]
+    seen: set[str] = set()
+    for a in decl.arguments:
+        if a.name in seen:
+            errors.error(f"argument '{a.name}' given twice", a.location)
+        seen.add(a.name)
+        if a.name not in spec.laws and a.name != spec.initial:
+            allowed = list(spec.laws) + ([spec.initial] if spec.initial else [])
+            hint = f" (it takes {', '.join(allowed)})" if allowed else " (it takes no arguments)"
+            errors.error(f"{spec.description} '{decl.name}' has no argument '{a.name}'{hint}", a.location)
+    if spec.laws and len(law_args) != 1:
+        options = " or ".join(spec.laws)
+        if not law_args:
+            errors.error(f"{spec.name} '{decl.name}' needs its law: give {options}", decl.location)
+        else:
+            errors.error(
+                f"{spec.name} '{decl.name}' has {len(law_args)} laws; give exactly one of {options}",
+                law_args[1].location,
+            )
+        return None
+
+    law_variable = law = None
+    law_text = ""
+    if law_args:
+        arg = law_args[0]
+        law_variable, local_names, build = spec.laws[arg.name]
+
+        def lookup(name: ast.Name):
+            if len(name.parts) == 1 and name.parts[0] in local_names:
+                return _LOCAL[name.parts[0]]
+            if len(name.parts) == 1 and name.parts[0] in _LOCAL and name.parts[0] not in local_names:
+                usable = ", ".join(local_names) or "no element variable"
+                raise ModelError(
+                    f"the law '{arg.name} = ...' of {spec.name} '{decl.name}' cannot use '{name.parts[0]}'"
+                    f" (it may use {usable}, parameters and t)",
+                    name.location,
+                )
+            return resolver.parameter(name)
+
+        value = resolver.convert(arg.value, lookup, f"the law of {spec.name} '{decl.name}'")
+        if value is None:
+            return None
+        law = build(value)
+        law_text = f"{arg.name} = {_unparse(arg.value)}"
+
+    initial = sp.Integer(0) if spec.initial else None
+    if initial_args:
+        arg = initial_args[0]
+        initial = resolver.convert(
+            arg.value,
+            lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
+            f"the initial value of {spec.name} '{decl.name}' (it may use parameters only)",
+        )
+        if initial is None:
+            return None
+    return Element(decl.name, spec.name, law_variable, law, law_text, initial, decl.location)
+
+
+def _check_bond_counts(elements: list[Element], bonds: list[Bond], errors: ErrorCollector) -> None:
+    for element in elements:
+        spec = element.spec
+        attached = [b for b in bonds if element.name in (b.source, b.target)]
+        n = len(attached)
+        if spec.ports is None:
+            if n < 2:
+                errors.error(
+                    f"{spec.description} '{element.name}' has {n} bond{'s' if n != 1 else ''}; a junction needs at least 2",
+                    element.location,
+                )
+            continue
+        if n != spec.ports:
+            where = [(f"bond {b.name} here", b.location) for b in attached]
+            errors.error(
+                f"{spec.name} '{element.name}' has {n} bond{'s' if n != 1 else ''}; it needs exactly {spec.ports}",
+                element.location,
+                notes=where,
+            )
+            continue
+        if spec.ports == 2:
+            into = [b for b in attached if b.target == element.name]
+            if len(into) != 1:
+                direction = "into" if len(into) == 2 else "out of"
+                errors.error(
+                    f"{spec.name} '{element.name}' needs one bond pointing in (port 1) and one pointing out (port 2);"
+                    f" both point {direction} it",
+                    element.location,
+                    notes=[(f"bond {b.name} here", b.location) for b in attached],
+                )

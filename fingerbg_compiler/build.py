@@ -1,0 +1,210 @@
+"""Stage 6: C source -> loaded shared library.
+
+Each model becomes one CPython extension module built by cffi in API mode,
+with the runtime `csrc/fbg_runtime.c` compiled in and SUNDIALS linked.  The
+library is cached in a folder keyed by a hash of everything that affects the
+binary (generated code, runtime, flags, cffi, Python ABI, SUNDIALS version),
+so compiling the same model again loads it without running the C compiler.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import re
+import shutil
+import sys
+import sysconfig
+import tempfile
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cffi
+
+from .codegen import CSource
+from .errors import BuildError
+from .resources import resource_dir
+
+SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixdense", "sundials_sunlinsoldense"]
+COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
+
+_loaded: dict[str, object] = {}  # key -> extension module, so one process loads a library once
+_lock = threading.Lock()
+
+
+@dataclass(frozen=True)
+class Library:
+    key: str
+    path: Path
+    from_cache: bool
+    build_seconds: float
+    module: object = field(repr=False, compare=False)
+
+    @property
+    def ffi(self):
+        return self.module.ffi
+
+    @property
+    def lib(self):
+        return self.module.lib
+
+
+def cache_root() -> Path:
+    env = os.environ.get("FINGERBG_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "fingerbg"
+
+
+def _sundials_dirs() -> tuple[list[str], list[str]]:
+    """Include and library folders: $SUNDIALS_DIR if set (e.g. a SUNDIALS 7 build), else the system's."""
+    prefix = os.environ.get("SUNDIALS_DIR")
+    if not prefix:
+        return [], []
+    lib = [str(Path(prefix) / d) for d in ("lib", "lib64") if (Path(prefix) / d).is_dir()]
+    return [str(Path(prefix) / "include")], lib
+
+
+def sundials_version() -> str:
+    includes, _ = _sundials_dirs()
+    for folder in includes + ["/usr/local/include", "/usr/include"]:
+        config = Path(folder) / "sundials" / "sundials_config.h"
+        if config.is_file():
+            m = re.search(r'#define SUNDIALS_VERSION "([^"]+)"', config.read_text(errors="replace"))
+            if m:
+                return m.group(1)
+    raise BuildError(
+        "SUNDIALS headers not found: install them with 'apt-get install -y libsundials-dev' "
+        "(or set SUNDIALS_DIR to a SUNDIALS installation prefix)"
+    )
+
+
+def runtime_cdef() -> str:
+    """The runtime header as cffi declarations: types and integer constants, no preprocessor logic."""
+    header = (resource_dir("csrc") / "fbg_runtime.h").read_text()
+    lines = []
+    for line in header.splitlines():
+        if line.lstrip().startswith("#"):
+            if re.match(r"\s*#define\s+[A-Z_][A-Z0-9_]*\s+-?\d+\b", line):
+                lines.append(re.sub(r"/\*.*?\*/", "", line))
+            continue
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def _key(source: CSource) -> str:
+    csrc = resource_dir("csrc")
+    parts = {
+        "code": source.code,
+        "cdef": source.cdef,
+        "runtime": (csrc / "fbg_runtime.c").read_text(),
+        "header": (csrc / "fbg_runtime.h").read_text(),
+        "flags": COMPILE_FLAGS,
+        "libraries": SUNDIALS_LIBRARIES,
+        "sundials": sundials_version(),
+        "sundials_dir": os.environ.get("SUNDIALS_DIR", ""),
+        "cffi": cffi.__version__,
+        "python": sys.version,
+        "abi": sysconfig.get_config_var("EXT_SUFFIX"),
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+@contextmanager
+def _captured_output(path: Path):
+    """Send this process's stdout and stderr (file descriptors 1 and 2) to a file, for the compiler's chatter."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(path, "wb") as sink:
+        os.dup2(sink.fileno(), 1)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+
+
+def _load(key: str, path: Path):
+    module_name = path.name.split(".")[0]
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    if spec is None or spec.loader is None:
+        raise BuildError(f"cannot load the model library {path}")
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except ImportError as exc:
+        raise BuildError(f"cannot load the model library {path}: {exc}") from None
+    return module
+
+
+def _compile(source: CSource, module_name: str, work: Path) -> Path:
+    csrc = resource_dir("csrc")
+    includes, libdirs = _sundials_dirs()
+    ffi = cffi.FFI()
+    ffi.cdef(runtime_cdef() + "\n" + source.cdef)
+    (work / "model.c").write_text(source.code)
+    ffi.set_source(
+        module_name,
+        source.code,
+        sources=[str(csrc / "fbg_runtime.c")],
+        include_dirs=[str(csrc)] + includes,
+        library_dirs=libdirs,
+        runtime_library_dirs=libdirs,
+        libraries=SUNDIALS_LIBRARIES + ["m"],
+        extra_compile_args=COMPILE_FLAGS,
+    )
+    log = work / "compiler.log"
+    try:
+        with _captured_output(log):
+            built = ffi.compile(tmpdir=str(work / "build"), verbose=False)
+    except Exception as exc:  # cffi raises VerificationError, setuptools CompileError/LinkError
+        text = log.read_text(errors="replace") if log.exists() else ""
+        tail = "\n".join(text.strip().splitlines()[-30:])
+        raise BuildError(f"the C compiler failed on the generated model ({type(exc).__name__}: {exc})\n{tail}") from None
+    return Path(built)
+
+
+def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
+    key = _key(source)
+    module_name = f"_fbg_{key[:24]}"
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    root = Path(cache_dir) if cache_dir else cache_root()
+    folder = root / key[:2] / key
+    target = folder / (module_name + suffix)
+    with _lock:
+        if key in _loaded:
+            return Library(key, target, True, 0.0, _loaded[key])
+        start = time.perf_counter()
+        from_cache = target.is_file()
+        if not from_cache:
+            root.mkdir(parents=True, exist_ok=True)
+            work = Path(tempfile.mkdtemp(prefix="build-", dir=root))
+            try:
+                built = _compile(source, module_name, work)
+                staged = work / "staged"
+                staged.mkdir()
+                shutil.copy2(built, staged / target.name)
+                shutil.copy2(work / "model.c", staged / "model.c")
+                (staged / "model.h").write_text(runtime_cdef() + "\n" + source.cdef)
+                folder.parent.mkdir(parents=True, exist_ok=True)
+                try:
+                    os.replace(staged, folder)  # atomic: a concurrent build of the same key may win
+                except OSError:
+                    if not target.is_file():
+                        raise
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
+        module = _load(key, target)
+        _loaded[key] = module
+        return Library(key, target, from_cache, time.perf_counter() - start, module)

@@ -1,0 +1,128 @@
+"""Stage 5: state equations -> C source.
+
+The C text comes from the Jinja2 templates in `templates/`; this module only
+decides C names and prints sympy expressions.  Every C identifier is
+generated (x[i], p[i], v<n>); names from the model appear only inside
+comments, and comments are sanitised so no text can end them early.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import groupby
+
+import jinja2
+import sympy as sp
+from sympy.printing.c import C99CodePrinter
+
+from . import __version__
+from .equations import Assignment, StateEquations
+from .errors import BuildError
+from .resources import resource_dir
+
+
+@dataclass(frozen=True)
+class CSource:
+    """The generated translation unit of one model and its cffi declarations."""
+
+    code: str
+    cdef: str
+    n_states: int
+    n_params: int
+    n_outputs: int
+
+
+class _Printer(C99CodePrinter):
+    """C99 printer whose symbols are looked up in a table of generated C names."""
+
+    def __init__(self, names: dict[sp.Symbol, str]) -> None:
+        super().__init__()
+        self.names = names
+
+    def _print_Symbol(self, expr):
+        try:
+            return self.names[expr]
+        except KeyError:
+            raise BuildError(f"internal error: no C name for symbol {expr.name!r}") from None
+
+    def _print_Pow(self, expr):
+        base, exp = expr.args
+        # Small integer powers as products: exact and cheaper than pow().
+        if exp.is_Integer and 2 <= int(exp) <= 4:
+            b = self.parenthesize(base, 100)
+            return "(" + "*".join([b] * int(exp)) + ")"
+        if exp.is_Integer and -4 <= int(exp) <= -2:
+            b = self.parenthesize(base, 100)
+            return "(1.0/(" + "*".join([b] * -int(exp)) + "))"
+        return super()._print_Pow(expr)
+
+
+def c_comment(text: object) -> str:
+    """Text safe inside /* ... */: no comment terminator, printable ASCII only."""
+    s = re.sub(r"[^\x20-\x7e]", "?", str(text))
+    return s.replace("*/", "* /").replace("/*", "/ *")
+
+
+@lru_cache(maxsize=1)
+def _environment() -> jinja2.Environment:
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(resource_dir("templates"))),
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+        trim_blocks=False,
+        autoescape=False,
+    )
+    env.filters["c_comment"] = c_comment
+    return env
+
+
+def _blocks(assignments, names, printer, prefix):
+    """Group consecutive assignments of the same origin under one comment."""
+    blocks = []
+    for origin, group in groupby(assignments, key=lambda a: a.origin):
+        lines = []
+        for a in group:
+            lines.append(f"const double {names[a.target]} = {printer.doprint(a.expr)};  /* {c_comment(a.target)} */")
+        blocks.append({"origin": origin, "lines": lines})
+    return blocks
+
+
+def _local_names(assignments: tuple[Assignment, ...], base: dict, prefix: str) -> dict:
+    names = dict(base)
+    for i, a in enumerate(assignments):
+        names[a.target] = f"{prefix}{i}"
+    return names
+
+
+def generate_c(equations: StateEquations) -> CSource:
+    base = {equations.time: "t"}
+    base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
+    base.update({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
+
+    rhs_names = _local_names(equations.assignments, base, "v")
+    rhs_printer = _Printer(rhs_names)
+    out_names = _local_names(equations.output_assignments, base, "v")
+    out_printer = _Printer(out_names)
+    init_printer = _Printer({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
+
+    context = {
+        "compiler_version": __version__,
+        "source": equations.source.rsplit("/", 1)[-1],
+        "states": equations.states,
+        "parameters": equations.parameters,
+        "outputs": equations.outputs,
+        "rhs_blocks": _blocks(equations.assignments, rhs_names, rhs_printer, "v"),
+        "derivatives": [
+            {"name": s.name, "code": rhs_printer.doprint(d)} for s, d in zip(equations.states, equations.derivatives)
+        ],
+        "output_blocks": _blocks(equations.output_assignments, out_names, out_printer, "v"),
+        "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
+        "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
+    }
+    env = _environment()
+    code = env.get_template("model.c.j2").render(context)
+    sizes = {"n_states": len(equations.states), "n_params": len(equations.parameters),
+             "n_outputs": len(equations.outputs)}
+    cdef = env.get_template("cdef.h.j2").render(sizes)
+    return CSource(code, cdef, **sizes)

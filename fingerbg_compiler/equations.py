@@ -1,0 +1,306 @@
+"""Stage 4: causal bond graph -> state equations.
+
+The causal order of `CausalBondGraph.equations` becomes a straight-line
+sequence of assignments `v = expr(earlier v, x, p, t)`: nothing is
+substituted into one big expression, which is what makes symbolic compilers
+blow up on large models.  Trivial copies (junction equalities, sign flips)
+are folded away, common subexpressions are shared once over the whole
+sequence, and assignments that no derivative (or output) needs are dropped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, Element, Parameter,
+                        output_symbol, port_symbol)
+from .causality import CausalBondGraph, CausalEquation, Var
+from .errors import Diagnostic, Location, ModelError
+
+
+@dataclass(frozen=True)
+class Assignment:
+    target: sp.Symbol
+    expr: sp.Expr
+    origin: str  # which element and model line this comes from, for comments
+
+
+@dataclass(frozen=True)
+class StateVariable:
+    symbol: sp.Symbol
+    element: str
+    kind: str  # "q" (displacement of a C) or "p" (momentum of an I)
+    initial: sp.Expr  # in parameters
+    origin: str
+
+    @property
+    def name(self) -> str:
+        return self.symbol.name
+
+
+@dataclass(frozen=True)
+class OutputVariable:
+    name: str
+    expr: sp.Expr
+    origin: str
+
+
+@dataclass(frozen=True)
+class StateEquations:
+    """dx/dt = f(x, p, t) as assignments, and outputs y = g(x, p, t)."""
+
+    source: str
+    time: sp.Symbol
+    states: tuple[StateVariable, ...]
+    parameters: tuple[Parameter, ...]
+    assignments: tuple[Assignment, ...]  # evaluated in order before the derivatives
+    derivatives: tuple[sp.Expr, ...]  # aligned with states
+    output_assignments: tuple[Assignment, ...]
+    outputs: tuple[OutputVariable, ...]
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.states)
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(o.name for o in self.outputs)
+
+
+def _origin(element: Element, what: str = "") -> str:
+    loc = element.location
+    text = f"{element.kind} {element.name} ({loc.file.rsplit('/', 1)[-1]}:{loc.line})"
+    law = what or element.law_text
+    return f"{text}: {law}" if law else text
+
+
+def bond_symbol(graph: BondGraph, var: Var) -> sp.Symbol:
+    index, kind = var
+    return sp.Symbol(f"{graph.bonds[index - 1].name}.{kind}", real=True)
+
+
+def _orientation(graph: BondGraph, element: Element, index: int) -> int:
+    """+1 if the bond's half-arrow has the element's standard direction (into C, I, R; out of sources)."""
+    bond = graph.bonds[index - 1]
+    points_in = bond.target == element.name
+    standard_in = element.kind in ("C", "I", "R")
+    return 1 if points_in == standard_in else -1
+
+
+def _solve_law(element: Element, law: sp.Expr, have: sp.Symbol, want: sp.Symbol, value: sp.Expr) -> sp.Expr:
+    """Invert a resistor law `have = law(want)` for `want`, only when it is linear in `want`."""
+    slope = sp.diff(law, want)
+    if want in slope.free_symbols or slope == 0 or isinstance(law, sp.Piecewise):
+        raise ModelError(
+            f"R '{element.name}' is in {'conductance' if have == FLOW else 'resistance'} causality, but its law "
+            f"'{element.law_text}' cannot be inverted (it is not linear)",
+            element.location,
+            notes=[(f"hint: write the law as '{'f' if have == FLOW else 'e'} = ...' , or set a causal preference "
+                    "on its bond so that it receives the other variable", None)],
+        )
+    return (value - law.subs(want, 0)) / slope
+
+
+def _element_equation(graph: BondGraph, eq: CausalEquation, state_of: dict) -> tuple[sp.Expr, str]:
+    element = graph.element(eq.element)
+    sym = lambda v: bond_symbol(graph, v)  # noqa: E731
+    bonds = graph.bonds_of(element.name)
+    target_index, target_kind = eq.target
+    kind = element.kind
+    if kind in ("Se", "Sf", "C", "I", "R"):
+        s = _orientation(graph, element, target_index)
+        e_b, f_b = sym((target_index, "e")), sym((target_index, "f"))
+        if kind == "Se":
+            return element.law, _origin(element)
+        if kind == "Sf":
+            return s * element.law, _origin(element)
+        if kind == "C":
+            return element.law.xreplace({DISPLACEMENT: state_of[element.name]}), _origin(element)
+        if kind == "I":
+            return s * element.law.xreplace({MOMENTUM: state_of[element.name]}), _origin(element)
+        # R: element variables are e = e_b, f = s*f_b
+        if target_kind == "e":
+            if element.law_variable == "e":
+                return element.law.xreplace({FLOW: s * f_b}), _origin(element)
+            return _solve_law(element, element.law, FLOW, EFFORT, s * f_b), _origin(element)
+        if element.law_variable == "f":
+            return s * element.law.xreplace({EFFORT: e_b}), _origin(element)
+        return s * _solve_law(element, element.law, EFFORT, FLOW, e_b), _origin(element)
+    if kind in ("0", "1"):
+        common = "e" if kind == "0" else "f"
+        if target_kind == common:
+            (src,) = eq.inputs
+            return sym(src), _origin(element, f"common {'effort' if kind == '0' else 'flow'}")
+        sign = {b.index: (1 if b.target == element.name else -1) for b in bonds}
+        total = sp.Add(*[sign[i] * sym((i, k)) for i, k in eq.inputs])
+        law = "flows sum to zero" if kind == "0" else "efforts sum to zero"
+        return -total / sign[target_index], _origin(element, law)
+    # two-ports: port 1 points in, port 2 points out
+    (src,) = eq.inputs
+    port1 = next(b for b in bonds if b.target == element.name).index
+    m = element.law
+    if kind == "TF":  # e1 = m e2, f2 = m f1
+        if target_index == port1:
+            value = m * sym(src) if target_kind == "e" else sym(src) / m
+        else:
+            value = sym(src) / m if target_kind == "e" else m * sym(src)
+        return value, _origin(element, f"e1 = {element.law_text.split('=', 1)[1].strip()}*e2, f2 = ratio*f1")
+    # GY: e1 = m f2, e2 = m f1
+    value = m * sym(src) if target_kind == "e" else sym(src) / m
+    return value, _origin(element, f"e1 = {element.law_text.split('=', 1)[1].strip()}*f2, e2 = modulus*f1")
+
+
+def _is_trivial(expr: sp.Expr) -> bool:
+    if expr.is_Symbol or expr.is_Number:
+        return True
+    return expr.is_Mul and len(expr.args) == 2 and expr.args[0] == -1 and expr.args[1].is_Symbol
+
+
+def _prune(assignments: list[Assignment], results) -> list[Assignment]:
+    """Keep only the assignments that `results` depend on (reverse sweep)."""
+    needed = set().union(*(sp.sympify(r).free_symbols for r in results)) if results else set()
+    kept = []
+    for a in reversed(assignments):
+        if a.target in needed:
+            kept.append(a)
+            needed |= a.expr.free_symbols
+    return kept[::-1]
+
+
+def _share_subexpressions(assignments: list[Assignment], results: list[sp.Expr], prefix: str):
+    """Common-subexpression elimination over a whole sequence, keeping it a valid sequence."""
+    if not assignments and not results:
+        return [], []
+    exprs = [a.expr for a in assignments] + list(results)
+    symbols = sp.numbered_symbols(prefix, real=True)
+    replacements, reduced = sp.cse(exprs, symbols=symbols, order="none")
+    out = [Assignment(s, e, "shared subexpression") for s, e in replacements]
+    out += [Assignment(a.target, r, a.origin) for a, r in zip(assignments, reduced)]
+    return _topological(out), reduced[len(assignments):]
+
+
+def _topological(assignments: list[Assignment]) -> list[Assignment]:
+    """Stable topological order: each assignment after everything it reads."""
+    defined_by = {a.target: i for i, a in enumerate(assignments)}
+    done, order = set(), []
+    for i in range(len(assignments)):
+        stack = [(i, False)]
+        while stack:
+            j, expanded = stack.pop()
+            if j in done:
+                continue
+            if expanded:
+                done.add(j)
+                order.append(assignments[j])
+                continue
+            stack.append((j, True))
+            deps = sorted(defined_by[s] for s in assignments[j].expr.free_symbols if s in defined_by)
+            stack.extend((d, False) for d in reversed(deps) if d not in done)
+    return order
+
+
+def derive_equations(causal: CausalBondGraph) -> StateEquations:
+    graph = causal.graph
+    states: list[StateVariable] = []
+    state_of: dict[str, sp.Symbol] = {}
+    for element in graph.elements:
+        if element.kind in ("C", "I"):
+            var = "q" if element.kind == "C" else "p"
+            symbol = port_symbol(element.name, var)
+            state_of[element.name] = symbol
+            states.append(StateVariable(symbol, element.name, var, element.initial, _origin(element)))
+
+    # The causal sequence, with copies folded into their uses.
+    alias: dict[sp.Symbol, sp.Expr] = {}
+    sequence: list[Assignment] = []
+    for eq in causal.equations:
+        expr, origin = _element_equation(graph, eq, state_of)
+        expr = expr.xreplace(alias)
+        target = bond_symbol(graph, eq.target)
+        if _is_trivial(expr):
+            alias[target] = expr
+        else:
+            sequence.append(Assignment(target, expr, origin))
+
+    def resolved(symbol: sp.Symbol) -> sp.Expr:
+        return alias.get(symbol, symbol)
+
+    derivatives = []
+    for st in states:
+        element = graph.element(st.element)
+        (bond,) = graph.bonds_of(element.name)
+        s = _orientation(graph, element, bond.index)
+        if st.kind == "q":
+            derivatives.append(s * resolved(bond_symbol(graph, (bond.index, "f"))))
+        else:
+            derivatives.append(resolved(bond_symbol(graph, (bond.index, "e"))))
+
+    rhs_sequence = _prune(sequence, derivatives)
+    rhs, derivatives = _share_subexpressions(rhs_sequence, derivatives, "w")
+
+    # Outputs: element variables in terms of bond variables, then the needed assignments.
+    ports = _port_definitions(graph, state_of, resolved)
+    out_assign: list[Assignment] = list(sequence)
+    outputs: list[OutputVariable] = []
+    for out in graph.outputs:
+        expr = out.expr.xreplace(ports)
+        origin = f"output {out.name} ({out.location.file.rsplit('/', 1)[-1]}:{out.location.line})"
+        out_assign.append(Assignment(output_symbol(out.name), expr, origin))
+        outputs.append(OutputVariable(out.name, output_symbol(out.name), origin))
+    results = [o.expr for o in outputs]
+    out_assign = _prune(out_assign, results)
+    out_assign, _ = _share_subexpressions(out_assign, [], "u")
+    _check_finite(rhs, graph)
+
+    return StateEquations(
+        source=graph.path,
+        time=TIME,
+        states=tuple(states),
+        parameters=graph.parameters,
+        assignments=tuple(rhs),
+        derivatives=tuple(derivatives),
+        output_assignments=tuple(out_assign),
+        outputs=tuple(outputs),
+    )
+
+
+def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
+    ports: dict[sp.Symbol, sp.Expr] = {}
+    for element in graph.elements:
+        bonds = graph.bonds_of(element.name)
+        n = element.name
+        e = lambda b: resolved(bond_symbol(graph, (b.index, "e")))  # noqa: E731
+        f = lambda b: resolved(bond_symbol(graph, (b.index, "f")))  # noqa: E731
+        if element.kind in ("Se", "Sf", "C", "I", "R"):
+            (b,) = bonds
+            s = _orientation(graph, element, b.index)
+            ports[port_symbol(n, "e")] = e(b)
+            ports[port_symbol(n, "f")] = s * f(b)
+            if n in state_of:
+                ports[state_of[n]] = state_of[n]
+        elif element.kind == "0":
+            ports[port_symbol(n, "e")] = e(bonds[0])
+        elif element.kind == "1":
+            ports[port_symbol(n, "f")] = f(bonds[0])
+        else:
+            p1 = next(b for b in bonds if b.target == n)
+            p2 = next(b for b in bonds if b.source == n)
+            ports.update({port_symbol(n, "e1"): e(p1), port_symbol(n, "f1"): f(p1),
+                          port_symbol(n, "e2"): e(p2), port_symbol(n, "f2"): f(p2)})
+    for b in graph.bonds:
+        if b.label:
+            ports[port_symbol(b.label, "e")] = resolved(bond_symbol(graph, (b.index, "e")))
+            ports[port_symbol(b.label, "f")] = resolved(bond_symbol(graph, (b.index, "f")))
+    return ports
+
+
+def _check_finite(assignments, graph: BondGraph) -> None:
+    for a in assignments:
+        if a.expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
+            raise ModelError([Diagnostic(f"the equation '{a.target} = {a.expr}' from {a.origin} is not finite",
+                                         Location(graph.path, 1, 1))])

@@ -1,0 +1,104 @@
+"""Diagnostics: every user-facing error names a place in a model file.
+
+A `Location` is a span in a source file; a `ModelError` carries one or more
+`Diagnostic`s and formats them the way compilers do::
+
+    models/x.bg:12:5: error: unknown element kind 'Cx'
+        Cx spring(stiffness = k)
+        ^~
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Location:
+    file: str
+    line: int
+    column: int
+    end_column: int | None = None
+    source_line: str = field(default="", repr=False, compare=False)
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.line}:{self.column}"
+
+    def excerpt(self) -> str:
+        """The source line with a caret under the offending text."""
+        if not self.source_line:
+            return ""
+        text = self.source_line.rstrip("\r\n").expandtabs(1)
+        width = 1
+        if self.end_column is not None and self.end_column > self.column:
+            width = self.end_column - self.column
+        return f"    {text}\n    {' ' * (self.column - 1)}^{'~' * (width - 1)}"
+
+
+@dataclass(frozen=True)
+class Diagnostic:
+    message: str
+    location: Location | None = None
+    severity: str = "error"
+    notes: tuple[tuple[str, Location | None], ...] = ()
+
+    def format(self) -> str:
+        head = f"{self.location}: " if self.location else ""
+        lines = [f"{head}{self.severity}: {self.message}"]
+        if self.location and self.location.excerpt():
+            lines.append(self.location.excerpt())
+        for note, loc in self.notes:
+            where = f"{loc}: " if loc else ""
+            lines.append(f"{where}note: {note}")
+            if loc and loc.excerpt():
+                lines.append(loc.excerpt())
+        return "\n".join(lines)
+
+
+class FingerbgError(Exception):
+    """Base of every error this package raises on purpose."""
+
+
+@dataclass
+class ModelError(FingerbgError):
+    """One or more errors in a model file."""
+
+    diagnostics: list[Diagnostic] = field(default_factory=list)
+
+    def __init__(self, message_or_diagnostics, location: Location | None = None, notes=()):
+        if isinstance(message_or_diagnostics, str):
+            self.diagnostics = [Diagnostic(message_or_diagnostics, location, notes=tuple(notes))]
+        else:
+            self.diagnostics = list(message_or_diagnostics)
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        return "\n".join(d.format() for d in self.diagnostics)
+
+
+class ErrorCollector:
+    """Gathers diagnostics of one stage so the user sees all of them at once."""
+
+    def __init__(self) -> None:
+        self.diagnostics: list[Diagnostic] = []
+
+    def error(self, message: str, location: Location | None = None, notes=()) -> None:
+        self.diagnostics.append(Diagnostic(message, location, notes=tuple(notes)))
+
+    def raise_if_any(self) -> None:
+        if self.diagnostics:
+            raise ModelError(self.diagnostics)
+
+
+class SimulationError(FingerbgError):
+    """The integrator failed; carries the solver flag, the time reached and the partial result."""
+
+    def __init__(self, message: str, flag: int, flag_name: str, t_reached: float, result=None):
+        self.flag = flag
+        self.flag_name = flag_name
+        self.t_reached = t_reached
+        self.result = result
+        super().__init__(f"simulation failed at t = {t_reached:.9g}: {flag_name}: {message}")
+
+
+class BuildError(FingerbgError):
+    """The C compiler or the loader failed on generated code (a bug or a broken toolchain)."""

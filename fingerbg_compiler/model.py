@@ -1,0 +1,128 @@
+"""Stage 7: the loaded library driven from Python.
+
+`compile(path_or_text)` runs the whole pipeline and returns a `Model`; its
+`simulate()` makes exactly one call into C per simulation: the integration
+loop, the outputs and the statistics all stay in C, and the results land
+directly in numpy arrays.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bondgraph import build_bond_graph
+from .build import Library, build_library
+from .causality import CausalBondGraph, assign_causality
+from .codegen import CSource, generate_c
+from .equations import StateEquations, derive_equations
+from .errors import SimulationError
+from .simulation import Result, Simulator, SolverOptions
+from .syntax import parse_model, read_model_text
+
+
+@dataclass(frozen=True)
+class Frontend:
+    """The front half of the pipeline, kept for reports (`fingerbg check`, `equations`)."""
+
+    causal: CausalBondGraph
+    equations: StateEquations
+
+
+def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
+    text = str(path_or_text) if not isinstance(path_or_text, os.PathLike) else None
+    if text is not None and "\n" in text:
+        return text, "<string>"
+    path = Path(path_or_text)
+    return read_model_text(path), str(path)
+
+
+def analyse(path_or_text: str | os.PathLike) -> Frontend:
+    """Model file (or text) -> causal bond graph and state equations."""
+    text, name = _read(path_or_text)
+    causal = assign_causality(build_bond_graph(parse_model(text, name)))
+    return Frontend(causal, derive_equations(causal))
+
+
+def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
+    return analyse(path_or_text).equations
+
+
+def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> "Model":  # noqa: A001
+    """Compile a model file (a path, or model text containing a newline) to a loaded `Model`."""
+    front = analyse(path_or_text)
+    source = generate_c(front.equations)
+    library = build_library(source, Path(cache_dir) if cache_dir else None)
+    return Model(front, source, library)
+
+
+_STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
+                "lin_rhs_evals", "last_order", "last_step")
+
+
+class Model(Simulator):
+    """A compiled model: `simulate()` runs CVODE in C; `reference()` gives the pure-Python twin."""
+
+    def __init__(self, front: Frontend, source: CSource, library: Library) -> None:
+        super().__init__(front.equations)
+        self.causal = front.causal
+        self.source = source
+        self.library = library
+        self._ffi, self._lib = library.ffi, library.lib
+
+    @property
+    def warnings(self):
+        return self.causal.warnings
+
+    def reference(self, method: str = "cvode"):
+        """The pure-Python simulator of the same equations (`method` "cvode" or "scipy")."""
+        from .reference import ReferenceModel
+
+        return ReferenceModel(self.equations, method=method)
+
+    def initial_state(self, p: np.ndarray) -> np.ndarray:
+        x0 = np.zeros(len(self.state_names))
+        self._lib.fbgm_initial(self._ffi.from_buffer("double[]", p), self._ffi.from_buffer("double[]", x0))
+        return x0
+
+    def rhs(self, t: float, x, params: dict | None = None) -> np.ndarray:
+        """One evaluation of dx/dt in C (for checks and profiling)."""
+        p = self.parameter_vector(params)
+        x = np.ascontiguousarray(x, dtype=float)
+        xdot = np.zeros(len(self.state_names))
+        ffi = self._ffi
+        self._lib.fbgm_rhs(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", p),
+                           ffi.from_buffer("double[]", xdot))
+        return xdot
+
+    def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
+        ffi, lib = self._ffi, self._lib
+        n = len(times)
+        states = np.zeros((n, len(self.state_names)))
+        outputs = np.zeros((n, len(self.output_names)))
+        atol = np.ascontiguousarray(options.atol)
+        opts = ffi.new("fbg_options *")
+        opts.rtol = options.rtol
+        opts.atol = ffi.from_buffer("double[]", atol)
+        opts.n_atol = atol.size
+        opts.max_steps = options.max_steps
+        opts.h_init = options.h_init
+        opts.h_max = options.h_max
+        opts.max_order = options.max_order
+        stats = ffi.new("fbg_stats *")
+        times = np.ascontiguousarray(times)
+        flag = lib.fbgm_simulate(
+            ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
+            ffi.from_buffer("double[]", times), n, opts,
+            ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
+        info = {name: getattr(stats, name) for name in _STAT_FIELDS}
+        info["solver"] = "CVODE BDF, Newton, dense (C)"
+        if flag != 0:
+            written = stats.n_written
+            partial = Result(times[:written], self.state_names, self.output_names, states[:written],
+                             outputs[:written], info)
+            raise SimulationError(ffi.string(stats.message).decode(errors="replace"), flag,
+                                  ffi.string(stats.flag_name).decode(errors="replace"), stats.t_reached, partial)
+        return states, outputs, info

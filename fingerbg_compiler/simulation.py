@@ -1,0 +1,193 @@
+"""What every simulator of a model shares: arguments, parameter values, results.
+
+The compiled C path (`model.Model`) and the pure-Python reference
+(`reference.ReferenceModel`) differ only in `_integrate`; everything a user
+passes in is checked here once, with errors that name the offending argument.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import sympy as sp
+
+from .equations import StateEquations
+from .errors import FingerbgError
+
+
+class ArgumentError(FingerbgError, ValueError):
+    """A bad argument to simulate(): unknown name, NaN value, bad time grid."""
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    rtol: float
+    atol: np.ndarray  # one value or one per state
+    max_steps: int
+    h_init: float
+    h_max: float
+    max_order: int
+
+
+@dataclass
+class Result:
+    """Time series of one simulation: `result.t`, `result["spring.q"]`, `result.stats`."""
+
+    t: np.ndarray
+    state_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    states: np.ndarray  # (len(t), n_states)
+    outputs: np.ndarray  # (len(t), n_outputs)
+    stats: dict = field(default_factory=dict)
+    parameters: dict = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name == "t":
+            return self.t
+        if name in self.state_names:
+            return self.states[:, self.state_names.index(name)]
+        if name in self.output_names:
+            return self.outputs[:, self.output_names.index(name)]
+        raise KeyError(f"no state or output named {name!r}; have {', '.join(self.names)}")
+
+    def __contains__(self, name: str) -> bool:
+        return name == "t" or name in self.state_names or name in self.output_names
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.state_names + self.output_names
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {"t": self.t, **{n: self[n] for n in self.names}}
+
+    def write_csv(self, file) -> None:
+        """CSV with header t,<states>,<outputs>; `file` is a path or an open text file."""
+        if isinstance(file, (str, bytes)) or hasattr(file, "__fspath__"):
+            with open(file, "w", newline="") as fh:
+                self.write_csv(fh)
+            return
+        writer = csv.writer(file, lineterminator="\n")
+        writer.writerow(("t",) + self.names)
+        table = np.column_stack([self.t, self.states, self.outputs])
+        for row in table:
+            writer.writerow([repr(float(v)) for v in row])
+
+
+def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
+    if t_eval is not None:
+        if t_end is not None or dt is not None:
+            raise ArgumentError("give either t_eval or t_end (with dt), not both")
+        times = np.asarray(t_eval, dtype=float).ravel()
+        if times.size == 0:
+            raise ArgumentError("t_eval is empty")
+        if not np.all(np.isfinite(times)):
+            raise ArgumentError("t_eval contains NaN or infinite times")
+        if np.any(np.diff(times) < 0):
+            raise ArgumentError("t_eval must be non-decreasing")
+        if times[0] < t0:
+            raise ArgumentError(f"t_eval starts at {times[0]} before t0 = {t0}")
+        return times
+    if t_end is None:
+        raise ArgumentError("give t_end (and optionally dt) or t_eval")
+    t_end = float(t_end)
+    if not math.isfinite(t_end) or t_end <= t0:
+        raise ArgumentError(f"t_end must be a finite time after t0 = {t0}, got {t_end}")
+    if dt is None:
+        dt = (t_end - t0) / 100
+    dt = float(dt)
+    if not math.isfinite(dt) or dt <= 0:
+        raise ArgumentError(f"dt must be positive and finite, got {dt}")
+    n = int(math.floor((t_end - t0) / dt + 1e-9)) + 1
+    times = t0 + dt * np.arange(n)
+    if times[-1] < t_end - 1e-12 * max(1.0, abs(t_end)):
+        times = np.append(times, t_end)
+    return times
+
+
+class Simulator:
+    """Argument handling common to the C path and the reference."""
+
+    def __init__(self, equations: StateEquations) -> None:
+        self.equations = equations
+        self.state_names = equations.state_names
+        self.parameter_names = equations.parameter_names
+        self.output_names = equations.output_names
+        symbols = [p.symbol for p in equations.parameters]
+        # Defaults are numbers or expressions of earlier parameters.
+        self._defaults = []
+        for i, p in enumerate(equations.parameters):
+            if p.default.free_symbols:
+                self._defaults.append(sp.lambdify([symbols[:i]], p.default, modules="math"))
+            else:
+                self._defaults.append(float(p.default))
+
+    @property
+    def defaults(self) -> dict[str, float]:
+        return dict(zip(self.parameter_names, self.parameter_vector(None)))
+
+    def parameter_vector(self, params: dict | None) -> np.ndarray:
+        params = dict(params or {})
+        unknown = [k for k in params if k not in self.parameter_names]
+        if unknown:
+            raise ArgumentError(
+                f"unknown parameter {unknown[0]!r}; the model's parameters are: {', '.join(self.parameter_names) or 'none'}")
+        values = np.empty(len(self.parameter_names))
+        for i, name in enumerate(self.parameter_names):
+            if name in params:
+                try:
+                    v = float(params[name])
+                except (TypeError, ValueError):
+                    raise ArgumentError(f"parameter {name!r} must be a number, got {params[name]!r}") from None
+            else:
+                d = self._defaults[i]
+                v = d(list(values[:i])) if callable(d) else d
+            if not math.isfinite(v):
+                raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite numbers")
+            values[i] = v
+        return values
+
+    def apply_initial(self, x0: np.ndarray, initial: dict | None) -> np.ndarray:
+        for name, value in (initial or {}).items():
+            if name not in self.state_names:
+                raise ArgumentError(f"unknown state {name!r}; the model's states are: {', '.join(self.state_names)}")
+            try:
+                x0[self.state_names.index(name)] = float(value)
+            except (TypeError, ValueError):
+                raise ArgumentError(f"initial value of {name!r} must be a number, got {value!r}") from None
+        bad = [n for n, v in zip(self.state_names, x0) if not math.isfinite(v)]
+        if bad:
+            raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
+        return x0
+
+    def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0) -> SolverOptions:
+        rtol = float(rtol)
+        if not (math.isfinite(rtol) and rtol >= 0):
+            raise ArgumentError(f"rtol must be a non-negative number, got {rtol}")
+        a = np.atleast_1d(np.asarray(atol, dtype=float)).ravel().copy()
+        if a.size not in (1, len(self.state_names)):
+            raise ArgumentError(f"atol must be one number or one per state ({len(self.state_names)}), got {a.size}")
+        if not np.all(np.isfinite(a)) or np.any(a < 0):
+            raise ArgumentError("atol must be non-negative and finite")
+        if int(max_steps) <= 0:
+            raise ArgumentError(f"max_steps must be positive, got {max_steps}")
+        return SolverOptions(rtol, a, int(max_steps), float(h_init), float(h_max), int(max_order))
+
+    def initial_state(self, p: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _integrate(self, times, x0, p, options: SolverOptions):
+        """Return (states, outputs, stats) at `times`; raise SimulationError on failure."""
+        raise NotImplementedError
+
+    def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
+                 initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
+                 h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0) -> Result:
+        times = time_grid(t_end, dt, t_eval, float(t0))
+        p = self.parameter_vector(params)
+        x0 = self.apply_initial(self.initial_state(p), initial)
+        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order)
+        states, outputs, stats = self._integrate(times, x0, p, options, float(t0))
+        return Result(times, self.state_names, self.output_names, states, outputs, stats,
+                      dict(zip(self.parameter_names, p.tolist())))

@@ -1,0 +1,374 @@
+"""Stage 1: model text -> syntax tree.
+
+`parse_model` reads a `.bg` file with the lark grammar in `grammar.lark` and
+returns a `ModelFile`: plain frozen dataclasses that keep every name and
+expression with its `Location`.  Nothing is resolved here; names are checked
+by the next stage (`bondgraph.build_bond_graph`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import lark
+
+from .errors import Location, ModelError
+
+LANGUAGE_VERSION = 1
+_GRAMMAR = Path(__file__).with_name("grammar.lark")
+
+# ---------------------------------------------------------------- expressions
+
+
+@dataclass(frozen=True)
+class Number:
+    text: str
+    location: Location
+
+
+@dataclass(frozen=True)
+class Name:
+    parts: tuple[str, ...]  # ("spring", "q") for spring.q
+    location: Location
+
+    @property
+    def dotted(self) -> str:
+        return ".".join(self.parts)
+
+
+@dataclass(frozen=True)
+class Call:
+    function: str
+    args: tuple["Expr", ...]
+    location: Location
+
+
+@dataclass(frozen=True)
+class Unary:
+    op: str  # "+", "-", "not"
+    operand: "Expr"
+    location: Location
+
+
+@dataclass(frozen=True)
+class Binary:
+    op: str  # + - * / ^ < <= > >= == != and or
+    left: "Expr"
+    right: "Expr"
+    location: Location
+
+
+Expr = Number | Name | Call | Unary | Binary
+
+# ---------------------------------------------------------------- statements
+
+
+@dataclass(frozen=True)
+class Argument:
+    name: str
+    value: Expr
+    location: Location
+
+
+@dataclass(frozen=True)
+class ParamDecl:
+    name: str
+    default: Expr
+    unit: str | None
+    location: Location
+
+
+@dataclass(frozen=True)
+class OutputDecl:
+    name: str
+    value: Expr
+    location: Location
+
+
+@dataclass(frozen=True)
+class ElementDecl:
+    kind: str
+    name: str
+    arguments: tuple[Argument, ...]
+    location: Location
+    kind_location: Location
+
+
+@dataclass(frozen=True)
+class BondDecl:
+    """One bond; power flows from `source` to `target` (the half-arrow's side).
+
+    `stroke` is the preferred causal stroke: "target" (`a ->| b`, a sets the
+    effort on b), "source" (`a |-> b`) or None.
+    """
+
+    label: str | None
+    source: str
+    target: str
+    stroke: str | None
+    location: Location
+    source_location: Location
+    target_location: Location
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    path: str
+    version: int
+    params: tuple[ParamDecl, ...]
+    elements: tuple[ElementDecl, ...]
+    bonds: tuple[BondDecl, ...]
+    outputs: tuple[OutputDecl, ...]
+
+
+# ---------------------------------------------------------------- parsing
+
+
+class ParenthesisNewlines:
+    """Post-lexer that drops newlines inside (...), so arguments may span lines."""
+
+    always_accept = ("_NL",)
+
+    def process(self, stream):
+        depth = 0
+        for token in stream:
+            if token.type == "LPAR":
+                depth += 1
+            elif token.type == "RPAR":
+                depth = max(depth - 1, 0)
+            elif token.type == "_NL" and depth > 0:
+                continue
+            yield token
+
+
+@lru_cache(maxsize=1)
+def _parser() -> lark.Lark:
+    return lark.Lark(
+        _GRAMMAR.read_text(),
+        parser="lalr",
+        lexer="contextual",
+        propagate_positions=True,
+        postlex=ParenthesisNewlines(),
+        maybe_placeholders=True,
+    )
+
+
+_TOKEN_DESCRIPTIONS = {
+    "NAME": "a name",
+    "NUMBER": "a number",
+    "INT": "an integer",
+    "_NL": "end of line",
+    "$END": "end of file",
+    "ARROW": "a bond arrow (->, ->|, |->)",
+    "LPAR": "'('",
+    "RPAR": "')'",
+    "EQUAL": "'='",
+    "COMMA": "','",
+    "COLON": "':'",
+    "UNIT": "a unit in brackets",
+    "COMPARE": "a comparison",
+    "ADD_OP": "'+' or '-'",
+    "MUL_OP": "'*' or '/'",
+    "POW_OP": "'^'",
+    "DOT": "'.'",
+}
+
+
+def _describe(token_type: str) -> str:
+    if token_type in _TOKEN_DESCRIPTIONS:
+        return _TOKEN_DESCRIPTIONS[token_type]
+    return token_type.lower().replace("_", " ")
+
+
+class _Source:
+    def __init__(self, path: str, text: str) -> None:
+        self.path = path
+        self.lines = text.splitlines()
+
+    def line(self, n: int) -> str:
+        return self.lines[n - 1] if 0 < n <= len(self.lines) else ""
+
+    def at(self, line: int, column: int, end_column: int | None = None) -> Location:
+        return Location(self.path, line, column, end_column, self.line(line))
+
+    def of_token(self, token: lark.Token) -> Location:
+        end = token.end_column if token.end_line == token.line else None
+        return self.at(token.line, token.column, end)
+
+    def of_meta(self, meta) -> Location:
+        end = meta.end_column if getattr(meta, "end_line", None) == meta.line else None
+        return self.at(meta.line, meta.column, end)
+
+
+def _syntax_error(source: _Source, exc: lark.exceptions.UnexpectedInput) -> ModelError:
+    line = getattr(exc, "line", 1) or 1
+    column = getattr(exc, "column", 1) or 1
+    if line < 1 or column < 1:  # unexpected end of input
+        line = max(len(source.lines), 1)
+        column = len(source.line(line)) + 1
+    if isinstance(exc, lark.exceptions.UnexpectedCharacters):
+        char = source.line(line)[column - 1 : column] or "end of line"
+        msg = f"unexpected character {char!r}"
+    elif isinstance(exc, lark.exceptions.UnexpectedToken):
+        token = exc.token
+        found = "end of file" if token.type == "$END" else (
+            "end of line" if token.type == "_NL" else f"{str(token)!r}")
+        expected = sorted({_describe(t) for t in exc.accepts or exc.expected if not t.startswith("__")})
+        msg = f"unexpected {found}"
+        if expected and len(expected) <= 6:
+            msg += "; expected " + " or ".join(expected)
+        if token.type == "$END":
+            line = max(len(source.lines), 1)
+            column = len(source.line(line)) + 1
+    else:
+        msg = "unexpected end of file"
+    return ModelError(f"syntax error: {msg}", source.at(line, column))
+
+
+def read_model_text(path: str | Path) -> str:
+    """Read a model file as UTF-8 text; binary or unreadable files are model errors."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise ModelError(f"no such model file: {p}") from None
+    except IsADirectoryError:
+        raise ModelError(f"{p} is a directory, not a model file") from None
+    except OSError as exc:
+        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    if b"\x00" in data:
+        raise ModelError("not a text file (contains NUL bytes)", Location(str(p), 1, 1))
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise ModelError(
+            f"not a UTF-8 text file (invalid byte 0x{data[exc.start]:02x})", Location(str(p), line, 1)
+        ) from None
+
+
+def parse_model(text: str, path: str = "<string>") -> ModelFile:
+    """Parse model text into a `ModelFile`; raises `ModelError` on bad input."""
+    source = _Source(path, text)
+    if not text.strip() or all(not l.strip() or l.lstrip().startswith("#") for l in source.lines):
+        raise ModelError("empty model file: expected a version line 'fingerbg 1'", source.at(1, 1))
+    try:
+        tree = _parser().parse(text)
+    except lark.exceptions.UnexpectedInput as exc:
+        raise _syntax_error(source, exc) from None
+    return _Builder(source).model(tree)
+
+
+class _Builder:
+    """Turns the lark tree into our dataclasses, attaching locations."""
+
+    def __init__(self, source: _Source) -> None:
+        self.src = source
+
+    def model(self, tree: lark.Tree) -> ModelFile:
+        version_tree = tree.children[0]
+        version_token = version_tree.children[0]
+        version = int(version_token)
+        if version != LANGUAGE_VERSION:
+            raise ModelError(
+                f"unsupported language version {version}; this compiler reads version {LANGUAGE_VERSION}",
+                self.src.of_token(version_token),
+            )
+        params, elements, bonds, outputs = [], [], [], []
+        for st in tree.children[1:]:
+            if st.data == "param":
+                params.append(self.param(st))
+            elif st.data == "output":
+                name, value = st.children
+                outputs.append(OutputDecl(str(name), self.expr(value), self.src.of_token(name)))
+            elif st.data == "element":
+                elements.append(self.element(st))
+            elif st.data == "bonds":
+                bonds.extend(self.bonds(st))
+        return ModelFile(self.src.path, version, tuple(params), tuple(elements), tuple(bonds), tuple(outputs))
+
+    def param(self, st: lark.Tree) -> ParamDecl:
+        name, value, unit = st.children
+        unit_text = str(unit.children[0])[1:-1].strip() if unit is not None else None
+        return ParamDecl(str(name), self.expr(value), unit_text, self.src.of_token(name))
+
+    def element(self, st: lark.Tree) -> ElementDecl:
+        kind, name, args = st.children
+        arguments = ()
+        if args is not None:
+            arguments = tuple(
+                Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
+                for a in args.children
+                if a is not None
+            )
+        return ElementDecl(str(kind), str(name), arguments, self.src.of_token(name), self.src.of_token(kind))
+
+    def bonds(self, st: lark.Tree) -> list[BondDecl]:
+        children = list(st.children)
+        label = None
+        if len(children) >= 2 and isinstance(children[1], lark.Token) and children[1].type == "NAME":
+            label = children.pop(0)
+        current = children.pop(0)
+        links = children
+        out: list[BondDecl] = []
+        for i, link in enumerate(links):
+            arrow, *targets = link.children
+            if len(targets) > 1 and i < len(links) - 1:
+                raise ModelError(
+                    "a fan-out 'a -> b, c' must be the last link of a bond chain", self.src.of_token(targets[1])
+                )
+            if label is not None and (len(links) > 1 or len(targets) > 1):
+                raise ModelError("a bond label names a single bond, not a chain", self.src.of_token(label))
+            stroke = {"->|": "target", "|->": "source", "->": None}[str(arrow)]
+            for target in targets:
+                out.append(
+                    BondDecl(
+                        str(label) if label is not None else None,
+                        str(current),
+                        str(target),
+                        stroke,
+                        self.src.of_token(arrow),
+                        self.src.of_token(current),
+                        self.src.of_token(target),
+                    )
+                )
+            current = targets[0]
+        return out
+
+    # expressions
+    def expr(self, node) -> Expr:
+        src = self.src
+        if isinstance(node, lark.Token):  # should not happen with the grammar's aliases
+            raise ModelError(f"unexpected {node!s}", src.of_token(node))
+        kind = node.data
+        if kind == "number":
+            tok = node.children[0]
+            return Number(str(tok), src.of_token(tok))
+        if kind == "qualified":
+            toks = node.children
+            loc = src.of_meta(node.meta)
+            return Name(tuple(str(t) for t in toks), loc)
+        if kind == "call":
+            fname, *args = node.children
+            return Call(str(fname), tuple(self.expr(a) for a in args if a is not None), src.of_token(fname))
+        if kind == "unary":
+            op, operand = node.children
+            return Unary(str(op), self.expr(operand), src.of_token(op))
+        if kind == "not_":
+            return Unary("not", self.expr(node.children[0]), src.of_meta(node.meta))
+        if kind in ("or_", "and_"):
+            op = "or" if kind == "or_" else "and"
+            items = [self.expr(c) for c in node.children]
+            result = items[0]
+            for item in items[1:]:
+                result = Binary(op, result, item, src.of_meta(node.meta))
+            return result
+        if kind in ("sum", "product", "power", "comparison"):
+            children = node.children
+            result = self.expr(children[0])
+            for op, rhs in zip(children[1::2], children[2::2]):
+                opname = "^" if str(op) in ("^", "**") else str(op)
+                result = Binary(opname, result, self.expr(rhs), src.of_token(op))
+            return result
+        raise ModelError(f"unsupported expression {kind}", src.of_meta(node.meta))
