@@ -1,0 +1,104 @@
+"""Human-readable views of the pipeline's data: causality tables, DOT drawings, equations."""
+from __future__ import annotations
+
+import re
+
+import sympy as sp
+
+from .causality import CausalBondGraph
+from .equations import StateEquations
+
+
+def causality_table(causal: CausalBondGraph) -> str:
+    rows = [("bond", "from", "to", "effort set by", "flow set by", "why")]
+    for bc in causal.bonds:
+        b = bc.bond
+        rows.append((b.name, b.source, b.target, bc.effort_setter, bc.flow_setter,
+                     bc.cause.describe(causal.graph)))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    storages = [e for e in causal.graph.elements if e.kind in ("C", "I")]
+    summary = f"{len(causal.bonds)} bonds, {len(storages)} storage elements in integral causality"
+    out = "\n".join(lines) + "\n" + summary + "\n"
+    for w in causal.warnings:
+        out += w.format() + "\n"
+    return out
+
+
+def _dot_id(name: str) -> str:
+    return '"' + re.sub(r'["\\]', "_", name) + '"'
+
+
+def causal_dot(causal: CausalBondGraph) -> str:
+    """Graphviz DOT of the causally augmented graph.
+
+    The half-arrow is drawn as an open arrowhead at the power target; the causal stroke is a bar
+    ('tee') at the end whose element has the effort imposed on it.  Strokes that came from a
+    choice (integral causality, a source, a preference) are solid; propagated ones are dashed.
+    """
+    lines = ["digraph bondgraph {", "  rankdir=LR;", '  node [shape=plaintext, fontname="Helvetica"];']
+    for e in causal.graph.elements:
+        lines.append(f'  {_dot_id(e.name)} [label="{e.kind}: {e.name}"];')
+    for bc in causal.bonds:
+        b = bc.bond
+        stroke_at_target = bc.effort_setter == b.source
+        head = "teelnormal" if stroke_at_target else "lnormal"
+        tail = "none" if stroke_at_target else "tee"
+        style = "dashed" if bc.cause.kind == "propagated" else "solid"
+        lines.append(f'  {_dot_id(b.source)} -> {_dot_id(b.target)} [label="{b.name}", dir=both, '
+                     f'arrowhead={head}, arrowtail={tail}, style={style}];')
+    lines.append("}")
+    return "\n".join(lines) + "\n"
+
+
+def _display_names(equations: StateEquations) -> dict:
+    """LaTeX names: spring.q -> q_{spring}, b3.e -> e_{b3}."""
+    names = {}
+    symbols = set()
+    for a in equations.assignments + equations.output_assignments:
+        symbols |= a.expr.free_symbols | {a.target}
+    for d in equations.derivatives:
+        symbols |= d.free_symbols
+    escape = lambda text: text.replace("_", r"\_")  # noqa: E731
+    for s in symbols:
+        if "." in s.name:
+            owner, var = s.name.rsplit(".", 1)
+            names[s] = f"{var}_{{\\mathrm{{{escape(owner)}}}}}"
+        elif s.name.endswith("@output"):
+            names[s] = f"\\mathrm{{{escape(s.name[:-7])}}}"
+    return names
+
+
+def equations_text(equations: StateEquations) -> str:
+    out = [f"# state equations of {equations.source}",
+           f"# {len(equations.states)} states, {len(equations.parameters)} parameters, "
+           f"{len(equations.outputs)} outputs", "", "parameters:"]
+    for p in equations.parameters:
+        unit = f" [{p.unit}]" if p.unit else ""
+        default = f"{float(p.default):.10g}" if p.default.is_Number else str(p.default)
+        out.append(f"  {p.name} = {default}{unit}")
+    out += ["", "states (initial value):"]
+    for s in equations.states:
+        out.append(f"  {s.name}(0) = {s.initial}    # {s.origin}")
+    out += ["", "assignments, in causal order:"]
+    for a in equations.assignments:
+        out.append(f"  {a.target} = {a.expr}    # {a.origin}")
+    out += ["", "state derivatives:"]
+    for s, d in zip(equations.states, equations.derivatives):
+        out.append(f"  d{s.name}/dt = {d}")
+    if equations.outputs:
+        out += ["", "outputs:"]
+        for a in equations.output_assignments:
+            name = a.target.name.replace("@output", "")
+            out.append(f"  {name} = {a.expr}")
+    return "\n".join(out) + "\n"
+
+
+def equations_latex(equations: StateEquations) -> str:
+    names = _display_names(equations)
+    tex = lambda e: sp.latex(e, symbol_names=names)  # noqa: E731
+    rows = [f"{tex(a.target)} &= {tex(a.expr)}" for a in equations.assignments]
+    rows += [f"\\dot{{{tex(s.symbol)}}} &= {tex(d)}" for s, d in zip(equations.states, equations.derivatives)]
+    rows += [f"{tex(a.target)} &= {tex(a.expr)}" for a in equations.output_assignments]
+    return "\\begin{align*}\n" + " \\\\\n".join(rows) + "\n\\end{align*}\n"
