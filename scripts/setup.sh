@@ -27,6 +27,10 @@ stamp=.venv/.fingerbg-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
     # scikits.odes 2.7.x builds against SUNDIALS 6.x (Debian 12's libsundials-dev 6.4).
-    SUNDIALS_INST=/usr .venv/bin/python -m pip install -q -e ".[dev]"
+    echo "setup: installing fingerbg_compiler and its dependencies into .venv"
+    if ! SUNDIALS_INST=/usr .venv/bin/python -m pip install -e ".[dev]" > .venv/pip.log 2>&1; then
+        cat .venv/pip.log
+        exit 1
+    fi
     touch "$stamp"
 fi
