@@ -97,10 +97,10 @@ def _solve_law(element: Element, law: sp.Expr, have: sp.Symbol, want: sp.Symbol,
     slope = sp.diff(law, want)
     if want in slope.free_symbols or slope == 0 or isinstance(law, sp.Piecewise):
         raise ModelError(
-            f"R '{element.name}' is in {'conductance' if have == FLOW else 'resistance'} causality, but its law "
+            f"R '{element.name}' is in {'resistance' if want == EFFORT else 'conductance'} causality, but its law "
             f"'{element.law_text}' cannot be inverted (it is not linear)",
             element.location,
-            notes=[(f"hint: write the law as '{'f' if have == FLOW else 'e'} = ...' , or set a causal preference "
+            notes=[(f"hint: write the law as '{'e' if want == EFFORT else 'f'} = ...', or set a causal preference "
                     "on its bond so that it receives the other variable", None)],
         )
     return (value - law.subs(want, 0)) / slope
@@ -161,7 +161,7 @@ def _is_trivial(expr: sp.Expr) -> bool:
     return expr.is_Mul and len(expr.args) == 2 and expr.args[0] == -1 and expr.args[1].is_Symbol
 
 
-def _prune(assignments: list[Assignment], results) -> list[Assignment]:
+def prune(assignments: list[Assignment], results) -> list[Assignment]:
     """Keep only the assignments that `results` depend on (reverse sweep)."""
     needed = set().union(*(sp.sympify(r).free_symbols for r in results)) if results else set()
     kept = []
@@ -172,7 +172,7 @@ def _prune(assignments: list[Assignment], results) -> list[Assignment]:
     return kept[::-1]
 
 
-def _share_subexpressions(assignments: list[Assignment], results: list[sp.Expr], prefix: str):
+def share_subexpressions(assignments: list[Assignment], results: list[sp.Expr], prefix: str):
     """Common-subexpression elimination over a whole sequence, keeping it a valid sequence."""
     if not assignments and not results:
         return [], []
@@ -240,8 +240,8 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         else:
             derivatives.append(resolved(bond_symbol(graph, (bond.index, "e"))))
 
-    rhs_sequence = _prune(sequence, derivatives)
-    rhs, derivatives = _share_subexpressions(rhs_sequence, derivatives, "w")
+    rhs_sequence = prune(sequence, derivatives)
+    rhs, derivatives = share_subexpressions(rhs_sequence, derivatives, "w")
 
     # Outputs: element variables in terms of bond variables, then the needed assignments.
     ports = _port_definitions(graph, state_of, resolved)
@@ -253,8 +253,8 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         out_assign.append(Assignment(output_symbol(out.name), expr, origin))
         outputs.append(OutputVariable(out.name, output_symbol(out.name), origin))
     results = [o.expr for o in outputs]
-    out_assign = _prune(out_assign, results)
-    out_assign, _ = _share_subexpressions(out_assign, [], "u")
+    out_assign = prune(out_assign, results)
+    out_assign, _ = share_subexpressions(out_assign, [], "u")
     _check_finite(rhs, graph)
 
     return StateEquations(

@@ -328,7 +328,8 @@ class _Builder:
                         str(current),
                         str(target),
                         stroke,
-                        self.src.of_token(arrow),
+                        # In a fan-out the target names tell the bonds apart.
+                        self.src.of_token(arrow if len(targets) == 1 else target),
                         self.src.of_token(current),
                         self.src.of_token(target),
                     )

@@ -1,0 +1,89 @@
+"""The analytic Jacobian of the state equations, derived through the assignment sequence.
+
+Forward differentiation over the straight-line program: each assignment
+`v = g(args)` gets a sparse gradient `dv/dx_j = sum_a dg/da * da/dx_j`, and every
+non-trivial gradient entry becomes an assignment of its own.  The work and the code
+grow with the program and its sparsity, never with a substituted expression, and the
+nonzero pattern of df/dx comes out exactly (structurally).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .equations import Assignment, StateVariable, prune, share_subexpressions
+
+
+@dataclass(frozen=True)
+class Jacobian:
+    """df/dx as assignments and nonzero entries, the entries in compressed-column order."""
+
+    assignments: tuple[Assignment, ...]
+    entries: tuple[tuple[int, int, sp.Expr], ...]  # (row, column, value), sorted by column then row
+    n: int
+
+    @property
+    def nnz(self) -> int:
+        return len(self.entries)
+
+    def column_pointers(self) -> list[int]:
+        pointers = [0] * (self.n + 1)
+        for _, col, _ in self.entries:
+            pointers[col + 1] += 1
+        for j in range(self.n):
+            pointers[j + 1] += pointers[j]
+        return pointers
+
+    def row_indices(self) -> list[int]:
+        return [row for row, _, _ in self.entries]
+
+
+def _printable(expr: sp.Expr) -> sp.Expr:
+    """Derivatives of min, max, abs bring Heaviside and sign; write them as piecewise."""
+    if expr.has(sp.Heaviside):
+        expr = expr.replace(sp.Heaviside, lambda x, *h: sp.Piecewise((1, x > 0), (0, True)))
+    if expr.has(sp.sign):
+        expr = expr.replace(sp.sign, lambda x: sp.Piecewise((1, x > 0), (-1, x < 0), (0, True)))
+    if expr.has(sp.DiracDelta):
+        expr = expr.replace(sp.DiracDelta, lambda *a: sp.Integer(0))  # zero almost everywhere
+    return expr
+
+
+def derive_jacobian(states: tuple[StateVariable, ...], assignments: tuple[Assignment, ...],
+                    derivatives: tuple[sp.Expr, ...]) -> Jacobian:
+    index = {s.symbol: j for j, s in enumerate(states)}
+    gradient_of: dict[sp.Symbol, dict[int, sp.Expr]] = {}
+    program: list[Assignment] = list(assignments)
+
+    def gradient(expr: sp.Expr) -> dict[int, sp.Expr]:
+        g: dict[int, sp.Expr] = {}
+        for a in expr.free_symbols:
+            if a in index:
+                g[index[a]] = g.get(index[a], 0) + expr.diff(a)
+            elif a in gradient_of and gradient_of[a]:
+                da = expr.diff(a)
+                for j, ga in gradient_of[a].items():
+                    g[j] = g.get(j, 0) + da * ga
+        return {j: _printable(e) for j, e in g.items() if e != 0}
+
+    for a in assignments:
+        named = {}
+        for j, e in sorted(gradient(a.expr).items()):
+            if e.is_Symbol or e.is_Number:
+                named[j] = e
+            else:
+                symbol = sp.Symbol(f"d({a.target.name})/d({states[j].name})", real=True)
+                program.append(Assignment(symbol, e, a.origin))
+                named[j] = symbol
+        gradient_of[a.target] = named
+
+    entries = []
+    for row, d in enumerate(derivatives):
+        for col, e in gradient(d).items():
+            entries.append((row, col, e))
+    entries.sort(key=lambda rce: (rce[1], rce[0]))
+    values = [e for _, _, e in entries]
+    needed = prune(program, values)
+    needed, values = share_subexpressions(needed, values, "z")
+    return Jacobian(tuple(needed), tuple((r, c, v) for (r, c, _), v in zip(entries, values)), len(states))
