@@ -41,6 +41,8 @@
 #include <nvector/nvector_serial.h>
 #include <sunmatrix/sunmatrix_dense.h>
 #include <sunlinsol/sunlinsol_dense.h>
+#include <sunmatrix/sunmatrix_sparse.h>
+#include <sunlinsol/sunlinsol_klu.h>
 
 #if !defined(SUNDIALS_VERSION_MAJOR) || SUNDIALS_VERSION_MAJOR < 6
 #error "fbg_runtime needs SUNDIALS 6 or newer (the SUNContext API)"
@@ -74,6 +76,8 @@
 typedef struct fbg_run {
     const fbg_model *model;
     const double *params;
+    int linear_solver;   /* FBG_LINSOL_* in use */
+    double *jx;          /* nonzeros of the analytic Jacobian (dense path) */
 
     /* Non-finite derivatives seen during the current CVode() call (reset
      * before each call, so a failure is only blamed on values produced while
@@ -163,6 +167,60 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
         }
     }
     return 0;
+}
+
+/* CVODE Jacobian callback: the generated function writes the nonzeros in
+ * CSC order; for KLU they go straight into the sparse matrix, for the dense
+ * solver they are scattered into the column-major array. */
+static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
+                         void *user_data, N_Vector tmp1, N_Vector tmp2,
+                         N_Vector tmp3)
+{
+    fbg_run *run = (fbg_run *)user_data;
+    const fbg_model *m = run->model;
+    const double *x = N_VGetArrayPointer(y);
+    int n = m->n_states, nnz = m->jac_nnz, j, k, rc;
+    double *values;
+    (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
+
+    if (run->linear_solver == FBG_LINSOL_KLU) {
+        sunindextype *colptr = SUNSparseMatrix_IndexPointers(J);
+        sunindextype *rowind = SUNSparseMatrix_IndexValues(J);
+        values = SUNSparseMatrix_Data(J);
+        for (j = 0; j <= n; j++)
+            colptr[j] = (sunindextype)m->jac_colptr[j];
+        for (k = 0; k < nnz; k++)
+            rowind[k] = (sunindextype)m->jac_rowind[k];
+        rc = m->jacobian(t, x, run->params, values);
+    } else {
+        double *dense = SUNDenseMatrix_Data(J);
+        values = run->jx;
+        rc = m->jacobian(t, x, run->params, values);
+        memset(dense, 0, (size_t)n * (size_t)n * sizeof(double));
+        for (j = 0; j < n; j++)
+            for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++)
+                dense[(size_t)j * (size_t)n + (size_t)m->jac_rowind[k]] = values[k];
+    }
+    if (rc != 0)
+        return rc;
+    for (k = 0; k < nnz; k++)
+        if (!isfinite(values[k]))
+            return 1; /* recoverable: CVODE retries with a smaller step */
+    return 0;
+}
+
+/* The solver to use: the caller's choice, or by size and density. */
+static int choose_linear_solver(const fbg_model *m, int requested)
+{
+    int n = m->n_states;
+    if (m->jacobian == NULL)
+        return FBG_LINSOL_DENSE_FD;
+    if (requested != FBG_LINSOL_AUTO)
+        return requested;
+    /* KLU pays off once the matrix is large and mostly zero. */
+    if (n >= 40 && (double)m->jac_nnz <= 0.2 * (double)n * (double)n)
+        return FBG_LINSOL_KLU;
+    return FBG_LINSOL_DENSE;
 }
 
 static void capture_error(fbg_run *run, const char *function, const char *msg)
@@ -294,6 +352,13 @@ static int validate_inputs(const fbg_model *model, const double *params,
     if (!isfinite(opt->h_max) || opt->h_max < 0.0)
         FBG_BAD("options->h_max = %g must be finite and >= 0 (0 = unlimited)",
                 opt->h_max);
+    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_KLU)
+        FBG_BAD("options->linear_solver = %d is not one of FBG_LINSOL_*",
+                opt->linear_solver);
+    if (model->jacobian != NULL &&
+        (model->jac_nnz < 0 || model->jac_colptr == NULL ||
+         (model->jac_nnz > 0 && model->jac_rowind == NULL)))
+        FBG_BAD("model->jacobian is set but its sparsity pattern is missing");
     if (opt->max_order < 0 || opt->max_order > 5)
         FBG_BAD("options->max_order = %d must be in 0..5 (0 = default 5)",
                 opt->max_order);
@@ -515,16 +580,25 @@ int fbg_simulate(const fbg_model *model, const double *params,
     }
     memcpy(N_VGetArrayPointer(y), x0, row_bytes);
 
-    A = SUNDenseMatrix((sunindextype)n, (sunindextype)n, ctx);
-    if (A == NULL) {
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "SUNDenseMatrix(%d, %d) failed", n, n);
-        goto cleanup;
+    run.linear_solver = choose_linear_solver(model, options->linear_solver);
+    st->linear_solver = run.linear_solver;
+    if (run.linear_solver == FBG_LINSOL_KLU) {
+        A = SUNSparseMatrix((sunindextype)n, (sunindextype)n,
+                            (sunindextype)model->jac_nnz, CSC_MAT, ctx);
+        LS = A != NULL ? SUNLinSol_KLU(y, A, ctx) : NULL;
+    } else {
+        A = SUNDenseMatrix((sunindextype)n, (sunindextype)n, ctx);
+        LS = A != NULL ? SUNLinSol_Dense(y, A, ctx) : NULL;
+        if (run.linear_solver == FBG_LINSOL_DENSE) {
+            run.jx = (double *)malloc((size_t)(model->jac_nnz > 0 ? model->jac_nnz : 1) * sizeof(double));
+            if (run.jx == NULL)
+                LS = NULL;
+        }
     }
-    LS = SUNLinSol_Dense(y, A, ctx);
-    if (LS == NULL) {
+    if (A == NULL || LS == NULL) {
         set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "SUNLinSol_Dense failed");
+        set_message(st, "could not create the %s linear solver for %d states",
+                    run.linear_solver == FBG_LINSOL_KLU ? "KLU" : "dense", n);
         goto cleanup;
     }
     mem = CVodeCreate(CV_BDF, ctx);
@@ -569,6 +643,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
                   CVodeSStolerances(mem, options->rtol, options->atol[0]));
     }
     FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(mem, LS, A));
+    if (run.linear_solver != FBG_LINSOL_DENSE_FD)
+        FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(mem, fbg_cvode_jac));
     /* A negative value would disable CVODE's work limit altogether; keep a
      * limit so a runaway model cannot hang the caller. */
     FBG_SETUP("CVodeSetMaxNumSteps",
@@ -626,5 +702,6 @@ cleanup:
     if (ctx != NULL)
         SUNContext_Free(&ctx);
     free(xdot0);
+    free(run.jx);
     return st->flag;
 }

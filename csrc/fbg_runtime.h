@@ -21,13 +21,28 @@ typedef int (*fbg_rhs_fn)(double t, const double *x, const double *p,
 typedef int (*fbg_outputs_fn)(double t, const double *x, const double *p,
                               double *y);
 
+/* Analytic Jacobian df/dx: writes its nonzeros, in compressed-column (CSC)
+ * order given by jac_colptr / jac_rowind, into jx[0 .. jac_nnz-1]. */
+typedef int (*fbg_jacobian_fn)(double t, const double *x, const double *p,
+                               double *jx);
+
 typedef struct fbg_model {
     int n_states;
     int n_params;
     int n_outputs;
     fbg_rhs_fn rhs;
     fbg_outputs_fn outputs;
+    fbg_jacobian_fn jacobian;   /* NULL: no analytic Jacobian */
+    int jac_nnz;
+    const int *jac_colptr;      /* n_states + 1 column pointers */
+    const int *jac_rowind;      /* jac_nnz row indices */
 } fbg_model;
+
+/* Linear solvers (fbg_options.linear_solver). */
+#define FBG_LINSOL_AUTO 0      /* KLU for large sparse Jacobians, else dense analytic */
+#define FBG_LINSOL_DENSE_FD 1  /* dense, CVODE's difference-quotient Jacobian */
+#define FBG_LINSOL_DENSE 2     /* dense, analytic Jacobian */
+#define FBG_LINSOL_KLU 3       /* sparse KLU, analytic Jacobian */
 
 typedef struct fbg_options {
     double rtol;          /* scalar relative tolerance */
@@ -37,6 +52,7 @@ typedef struct fbg_options {
     double h_init;        /* first step size, 0 = CVODE's choice */
     double h_max;         /* maximum step size, 0 = unlimited */
     int max_order;        /* BDF order limit 1..5, 0 = default (5) */
+    int linear_solver;    /* FBG_LINSOL_*; the one used is reported in stats */
 } fbg_options;
 
 typedef struct fbg_stats {
@@ -47,6 +63,7 @@ typedef struct fbg_stats {
     long nonlin_iters;
     long nonlin_conv_fails;
     long lin_rhs_evals;      /* RHS evaluations spent on difference-quotient Jacobians */
+    int linear_solver;       /* FBG_LINSOL_* actually used */
     int last_order;
     double last_step;
     double t_reached;        /* last time for which output was written */

@@ -2,7 +2,7 @@
  * model descriptors.
  *
  * Build (from the repository root):
- *   gcc -O2 -Wall -Wextra -Icsrc csrc/test_runtime.c csrc/fbg_runtime.c -lsundials_cvode -lsundials_nvecserial -lsundials_sunmatrixdense -lsundials_sunlinsoldense -lm -lpthread -o test_runtime
+ *   gcc -O2 -Wall -Wextra -Icsrc -I/usr/include/suitesparse csrc/test_runtime.c csrc/fbg_runtime.c -lsundials_cvode -lsundials_nvecserial -lsundials_sunmatrixdense -lsundials_sunlinsoldense -lsundials_sunmatrixsparse -lsundials_sunlinsolklu -lklu -lm -lpthread -o test_runtime
  *
  * Run:  ./test_runtime              (all tests)
  *       ./test_runtime --no-threads (skip the pthread test, e.g. under valgrind)
@@ -73,7 +73,7 @@ static int decay_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * x[0];
     return 0;
 }
-static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out};
+static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL};
 
 /* Harmonic oscillator q' = v, v' = -w^2 q, p = {w}; output = energy. */
 static int osc_rhs(double t, const double *x, const double *p, double *xdot)
@@ -89,7 +89,7 @@ static int osc_out(double t, const double *x, const double *p, double *y)
     y[0] = 0.5 * (x[1] * x[1] + p[0] * p[0] * x[0] * x[0]);
     return 0;
 }
-static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out};
+static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL};
 
 /* x' = -x, but the derivative is NaN for t > 1. */
 static int nan_after_1_rhs(double t, const double *x, const double *p,
@@ -99,7 +99,7 @@ static int nan_after_1_rhs(double t, const double *x, const double *p,
     xdot[0] = t > 1.0 ? NAN : -x[0];
     return 0;
 }
-static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL};
+static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL};
 
 /* Second derivative is infinite everywhere: must fail before integrating. */
 static int inf_rhs(double t, const double *x, const double *p, double *xdot)
@@ -111,7 +111,7 @@ static int inf_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[2] = NAN;
     return 0;
 }
-static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL};
+static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL};
 
 /* The RHS reports an unrecoverable failure for t > 0.5. */
 static int fail_rhs(double t, const double *x, const double *p, double *xdot)
@@ -122,7 +122,7 @@ static int fail_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[0] = -x[0];
     return 0;
 }
-static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL};
+static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL};
 
 /* Outputs function that fails from t >= 1 on. */
 static int failing_out(double t, const double *x, const double *p, double *y)
@@ -133,7 +133,7 @@ static int failing_out(double t, const double *x, const double *p, double *y)
     y[0] = x[0];
     return 0;
 }
-static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out};
+static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL};
 
 /* Robertson's stiff chemical kinetics: the classic BDF test problem. */
 static int robertson_rhs(double t, const double *x, const double *p,
@@ -146,7 +146,22 @@ static int robertson_rhs(double t, const double *x, const double *p,
     xdot[1] = -xdot[0] - xdot[2];
     return 0;
 }
-static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL};
+static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL};
+
+/* The analytic Jacobian of Robertson's problem in CSC order (the diagonal
+ * entry (2,2) is stored as an explicit zero, as the generated code does). */
+static const int robertson_colptr[4] = {0, 2, 5, 8};
+static const int robertson_rowind[8] = {0, 1, 0, 1, 2, 0, 1, 2};
+static int robertson_jac(double t, const double *x, const double *p, double *jx)
+{
+    (void)t; (void)p;
+    jx[0] = -0.04;            jx[1] = 0.04;
+    jx[2] = 1.0e4 * x[2];     jx[3] = -1.0e4 * x[2] - 6.0e7 * x[1];  jx[4] = 6.0e7 * x[1];
+    jx[5] = 1.0e4 * x[1];     jx[6] = -1.0e4 * x[1];                 jx[7] = 0.0;
+    return 0;
+}
+static const fbg_model robertson_jac_model = {3, 0, 0, robertson_rhs, NULL, robertson_jac, 8,
+                                              robertson_colptr, robertson_rowind};
 
 /* No states at all: y = a sin(t). */
 static int stateless_out(double t, const double *x, const double *p, double *y)
@@ -155,7 +170,7 @@ static int stateless_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * sin(t);
     return 0;
 }
-static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out};
+static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL};
 
 /* ------------------------------------------------------------------ */
 /* Tests                                                                */
@@ -227,7 +242,7 @@ static void test_oscillator(suite *s)
           st.jac_evals, st.lin_rhs_evals);
 }
 
-static void test_robertson(suite *s)
+static void test_robertson_solver(suite *s, const fbg_model *model, int linear_solver, const char *label)
 {
     const double x0[3] = {1.0, 0.0, 0.0}, atol[3] = {1e-8, 1e-14, 1e-6};
     const double t_out[] = {0.4, 4.0, 40.0, 400.0, 4e3, 4e4, 4e5};
@@ -239,10 +254,17 @@ static void test_robertson(suite *s)
 
     o.rtol = 1e-6;
     o.h_init = 1e-6;
-    rc = fbg_simulate(&robertson_model, NULL, x0, 0.0, t_out, N, &o, x, NULL,
+    o.linear_solver = linear_solver;
+    rc = fbg_simulate(model, NULL, x0, 0.0, t_out, N, &o, x, NULL,
                       &st);
-    CHECK(s, rc == FBG_OK, "robertson rc = %d (%s: %s)", rc, st.flag_name,
+    CHECK(s, rc == FBG_OK, "robertson (%s) rc = %d (%s: %s)", label, rc, st.flag_name,
           st.message);
+    CHECK(s, st.linear_solver == (linear_solver == FBG_LINSOL_AUTO ? FBG_LINSOL_DENSE : linear_solver),
+          "robertson (%s): linear solver used %d", label, st.linear_solver);
+    if (model->jacobian != NULL)
+        CHECK(s, st.lin_rhs_evals == 0 && st.jac_evals > 0,
+              "robertson (%s): analytic Jacobian used (jac %ld, lin rhs %ld)", label, st.jac_evals,
+              st.lin_rhs_evals);
     /* Reference values at t = 0.4 from the CVODE example cvRoberts_dns. */
     CHECK(s, fabs(x[0] - 9.851712e-01) < 1e-5 && fabs(x[1] - 3.386380e-05) < 1e-8 &&
                  fabs(x[2] - 1.479493e-02) < 1e-5,
@@ -253,6 +275,14 @@ static void test_robertson(suite *s)
     /* A stiff problem over 6 decades with BDF takes a few hundred steps;
      * an explicit method would need millions. */
     CHECK(s, st.steps < 2000, "robertson took %ld steps", st.steps);
+}
+
+static void test_robertson(suite *s)
+{
+    test_robertson_solver(s, &robertson_model, FBG_LINSOL_DENSE_FD, "dense, difference quotients");
+    test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_DENSE, "dense, analytic");
+    test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_KLU, "KLU, analytic");
+    test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_AUTO, "auto");
 }
 
 static void test_nan_after_1(suite *s)

@@ -29,7 +29,9 @@ from .codegen import CSource
 from .errors import BuildError
 from .resources import resource_dir
 
-SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixdense", "sundials_sunlinsoldense"]
+SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixdense", "sundials_sunlinsoldense",
+                      "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"]
+SUITESPARSE_INCLUDE = ["/usr/include/suitesparse"]  # Debian's klu.h, included by sunlinsol_klu.h
 COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
 
 _loaded: dict[str, object] = {}  # key -> extension module, so one process loads a library once
@@ -158,7 +160,7 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
         module_name,
         source.code,
         sources=[str(csrc / "fbg_runtime.c")],
-        include_dirs=[str(csrc)] + includes,
+        include_dirs=[str(csrc)] + includes + [d for d in SUITESPARSE_INCLUDE if Path(d).is_dir()],
         library_dirs=libdirs,
         runtime_library_dirs=libdirs,
         libraries=SUNDIALS_LIBRARIES + ["m"],

@@ -17,7 +17,8 @@ import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
 from . import __version__
-from .equations import Assignment, StateEquations
+from .equations import StateEquations
+from .sequence import Assignment
 from .errors import BuildError
 from .resources import resource_dir
 
@@ -77,7 +78,7 @@ def _environment() -> jinja2.Environment:
     return env
 
 
-def _blocks(assignments, names, printer, prefix):
+def _blocks(assignments, names, printer):
     """Group consecutive assignments of the same origin under one comment."""
     blocks = []
     for origin, group in groupby(assignments, key=lambda a: a.origin):
@@ -105,6 +106,9 @@ def generate_c(equations: StateEquations) -> CSource:
     out_names = _local_names(equations.output_assignments, base, "v")
     out_printer = _Printer(out_names)
     init_printer = _Printer({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
+    jacobian = equations.jacobian
+    jac_names = _local_names(jacobian.assignments, base, "v")
+    jac_printer = _Printer(jac_names)
 
     context = {
         "compiler_version": __version__,
@@ -112,13 +116,17 @@ def generate_c(equations: StateEquations) -> CSource:
         "states": equations.states,
         "parameters": equations.parameters,
         "outputs": equations.outputs,
-        "rhs_blocks": _blocks(equations.assignments, rhs_names, rhs_printer, "v"),
+        "rhs_blocks": _blocks(equations.assignments, rhs_names, rhs_printer),
         "derivatives": [
             {"name": s.name, "code": rhs_printer.doprint(d)} for s, d in zip(equations.states, equations.derivatives)
         ],
-        "output_blocks": _blocks(equations.output_assignments, out_names, out_printer, "v"),
+        "output_blocks": _blocks(equations.output_assignments, out_names, out_printer),
         "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
+        "jac_blocks": _blocks(jacobian.assignments, jac_names, jac_printer),
+        "jac_entries": [{"row": r, "col": c, "code": jac_printer.doprint(e)} for r, c, e in jacobian.entries],
+        "jac_colptr": jacobian.column_pointers(),
+        "jac_rowind": jacobian.row_indices(),
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)

@@ -17,13 +17,8 @@ from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, E
                         output_symbol, port_symbol)
 from .causality import CausalBondGraph, CausalEquation, Var
 from .errors import Diagnostic, Location, ModelError
-
-
-@dataclass(frozen=True)
-class Assignment:
-    target: sp.Symbol
-    expr: sp.Expr
-    origin: str  # which element and model line this comes from, for comments
+from .jacobian import Jacobian, derive_jacobian
+from .sequence import Assignment, prune, share_subexpressions
 
 
 @dataclass(frozen=True)
@@ -58,6 +53,7 @@ class StateEquations:
     derivatives: tuple[sp.Expr, ...]  # aligned with states
     output_assignments: tuple[Assignment, ...]
     outputs: tuple[OutputVariable, ...]
+    jacobian: Jacobian  # df/dx, analytic and sparse
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -161,49 +157,6 @@ def _is_trivial(expr: sp.Expr) -> bool:
     return expr.is_Mul and len(expr.args) == 2 and expr.args[0] == -1 and expr.args[1].is_Symbol
 
 
-def prune(assignments: list[Assignment], results) -> list[Assignment]:
-    """Keep only the assignments that `results` depend on (reverse sweep)."""
-    needed = set().union(*(sp.sympify(r).free_symbols for r in results)) if results else set()
-    kept = []
-    for a in reversed(assignments):
-        if a.target in needed:
-            kept.append(a)
-            needed |= a.expr.free_symbols
-    return kept[::-1]
-
-
-def share_subexpressions(assignments: list[Assignment], results: list[sp.Expr], prefix: str):
-    """Common-subexpression elimination over a whole sequence, keeping it a valid sequence."""
-    if not assignments and not results:
-        return [], []
-    exprs = [a.expr for a in assignments] + list(results)
-    symbols = sp.numbered_symbols(prefix, real=True)
-    replacements, reduced = sp.cse(exprs, symbols=symbols, order="none")
-    out = [Assignment(s, e, "shared subexpression") for s, e in replacements]
-    out += [Assignment(a.target, r, a.origin) for a, r in zip(assignments, reduced)]
-    return _topological(out), reduced[len(assignments):]
-
-
-def _topological(assignments: list[Assignment]) -> list[Assignment]:
-    """Stable topological order: each assignment after everything it reads."""
-    defined_by = {a.target: i for i, a in enumerate(assignments)}
-    done, order = set(), []
-    for i in range(len(assignments)):
-        stack = [(i, False)]
-        while stack:
-            j, expanded = stack.pop()
-            if j in done:
-                continue
-            if expanded:
-                done.add(j)
-                order.append(assignments[j])
-                continue
-            stack.append((j, True))
-            deps = sorted(defined_by[s] for s in assignments[j].expr.free_symbols if s in defined_by)
-            stack.extend((d, False) for d in reversed(deps) if d not in done)
-    return order
-
-
 def derive_equations(causal: CausalBondGraph) -> StateEquations:
     graph = causal.graph
     states: list[StateVariable] = []
@@ -266,6 +219,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         derivatives=tuple(derivatives),
         output_assignments=tuple(out_assign),
         outputs=tuple(outputs),
+        jacobian=derive_jacobian(tuple(states), tuple(rhs), tuple(derivatives)),
     )
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .equations import Assignment, StateVariable, prune, share_subexpressions
+from .sequence import Assignment, prune, share_subexpressions
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ def _printable(expr: sp.Expr) -> sp.Expr:
     return expr
 
 
-def derive_jacobian(states: tuple[StateVariable, ...], assignments: tuple[Assignment, ...],
+def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
                     derivatives: tuple[sp.Expr, ...]) -> Jacobian:
     index = {s.symbol: j for j, s in enumerate(states)}
     gradient_of: dict[sp.Symbol, dict[int, sp.Expr]] = {}
@@ -78,10 +78,15 @@ def derive_jacobian(states: tuple[StateVariable, ...], assignments: tuple[Assign
                 named[j] = symbol
         gradient_of[a.target] = named
 
-    entries = []
+    entries = {}
     for row, d in enumerate(derivatives):
         for col, e in gradient(d).items():
-            entries.append((row, col, e))
+            entries[(row, col)] = e
+    # The diagonal is always stored (as an explicit zero if need be): CVODE forms I - gamma*J
+    # in place, so a sparse matrix then keeps its pattern.
+    for j in range(len(states)):
+        entries.setdefault((j, j), sp.Integer(0))
+    entries = [(r, c, e) for (r, c), e in entries.items()]
     entries.sort(key=lambda rce: (rce[1], rce[0]))
     values = [e for _, _, e in entries]
     needed = prune(program, values)

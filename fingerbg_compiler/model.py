@@ -19,7 +19,7 @@ from .causality import CausalBondGraph, assign_causality
 from .codegen import CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .errors import SimulationError
-from .simulation import Result, Simulator, SolverOptions
+from .simulation import LINEAR_SOLVERS, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
 
 
@@ -97,6 +97,20 @@ class Model(Simulator):
                            ffi.from_buffer("double[]", xdot))
         return xdot
 
+    def jacobian(self, t: float, x, params: dict | None = None) -> np.ndarray:
+        """The analytic Jacobian df/dx at (t, x), evaluated in C, as a dense array."""
+        p = self.parameter_vector(params)
+        x = np.ascontiguousarray(x, dtype=float)
+        jac = self.equations.jacobian
+        values = np.zeros(max(jac.nnz, 1))
+        ffi = self._ffi
+        self._lib.fbgm_jacobian(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", p),
+                                ffi.from_buffer("double[]", values))
+        dense = np.zeros((jac.n, jac.n))
+        for k, (row, col, _) in enumerate(jac.entries):
+            dense[row, col] = values[k]
+        return dense
+
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
         ffi, lib = self._ffi, self._lib
         n = len(times)
@@ -111,6 +125,7 @@ class Model(Simulator):
         opts.h_init = options.h_init
         opts.h_max = options.h_max
         opts.max_order = options.max_order
+        opts.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
         flag = lib.fbgm_simulate(
@@ -118,7 +133,8 @@ class Model(Simulator):
             ffi.from_buffer("double[]", times), n, opts,
             ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
-        info["solver"] = "CVODE BDF, Newton, dense (C)"
+        info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
+        info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
         if flag != 0:
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],

@@ -29,6 +29,12 @@ class SolverOptions:
     h_init: float
     h_max: float
     max_order: int
+    linear_solver: str  # one of LINEAR_SOLVERS
+
+
+# "auto": KLU for large sparse Jacobians, else dense with the analytic Jacobian;
+# "dense-fd": dense with CVODE's difference-quotient Jacobian.
+LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu")
 
 
 @dataclass
@@ -161,7 +167,10 @@ class Simulator:
             raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
         return x0
 
-    def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0) -> SolverOptions:
+    def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0,
+                       linear_solver="auto") -> SolverOptions:
+        if linear_solver not in LINEAR_SOLVERS:
+            raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {linear_solver!r}")
         rtol = float(rtol)
         if not (math.isfinite(rtol) and rtol >= 0):
             raise ArgumentError(f"rtol must be a non-negative number, got {rtol}")
@@ -172,7 +181,9 @@ class Simulator:
             raise ArgumentError("atol must be non-negative and finite")
         if int(max_steps) <= 0:
             raise ArgumentError(f"max_steps must be positive, got {max_steps}")
-        return SolverOptions(rtol, a, int(max_steps), float(h_init), float(h_max), int(max_order))
+        if not 0 <= int(max_order) <= 5:
+            raise ArgumentError(f"max_order must be in 0..5 (0: the default 5), got {max_order}")
+        return SolverOptions(rtol, a, int(max_steps), float(h_init), float(h_max), int(max_order), linear_solver)
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -183,11 +194,12 @@ class Simulator:
 
     def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
                  initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
-                 h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0) -> Result:
+                 h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
+                 linear_solver: str = "auto") -> Result:
         times = time_grid(t_end, dt, t_eval, float(t0))
         p = self.parameter_vector(params)
         x0 = self.apply_initial(self.initial_state(p), initial)
-        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order)
+        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver)
         states, outputs, stats = self._integrate(times, x0, p, options, float(t0))
         return Result(times, self.state_names, self.output_names, states, outputs, stats,
                       dict(zip(self.parameter_names, p.tolist())))
