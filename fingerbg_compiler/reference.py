@@ -47,6 +47,20 @@ class ReferenceModel(Simulator):
         self._rhs = _function(args, equations.assignments, equations.derivatives, table, "v")
         self._outputs = _function(args, equations.output_assignments, [o.expr for o in equations.outputs], table, "u")
         self._initial = sp.lambdify([ps], [s.initial.xreplace(table) for s in equations.states], modules="math")
+        jac = equations.jacobian
+        self._jac_values = _function(args, jac.assignments, [e for _, _, e in jac.entries], table, "z")
+        self._jac_rows = np.array([r for r, _, _ in jac.entries], dtype=int)
+        self._jac_cols = np.array([c for _, c, _ in jac.entries], dtype=int)
+
+    def jacobian(self, t: float, x, params: dict | None = None) -> np.ndarray:
+        """The analytic Jacobian df/dx, evaluated in Python, as a dense array."""
+        return self._dense_jacobian(float(t), list(x), list(self.parameter_vector(params)))
+
+    def _dense_jacobian(self, t, x, plist) -> np.ndarray:
+        n = len(self.state_names)
+        dense = np.zeros((n, n))
+        dense[self._jac_rows, self._jac_cols] = self._jac_values(t, x, plist)
+        return dense
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         return np.array(self._initial(list(p)), dtype=float).reshape(len(self.state_names))
@@ -115,9 +129,12 @@ class ReferenceModel(Simulator):
         t_end = float(times[-1])
         if t_end == t0:
             return np.tile(x0, (len(times), 1)), {"solver": "scipy solve_ivp BDF"}
+        if options.linear_solver != "dense-fd":  # the analytic Jacobian, unless asked for differences
+            extra["jac"] = lambda t, x: self._dense_jacobian(t, list(x), plist)
         sol = solve_ivp(lambda t, x: f(t, list(x), plist), (t0, t_end), np.array(x0, dtype=float), method="BDF",
                         t_eval=times, rtol=options.rtol, atol=atol, **extra)
-        info = {"solver": "scipy solve_ivp BDF (Python RHS)", "rhs_evals": int(sol.nfev), "jac_evals": int(sol.njev)}
+        info = {"solver": "scipy solve_ivp BDF (Python RHS" + (", analytic Jacobian)" if "jac" in extra else ")"),
+                "rhs_evals": int(sol.nfev), "jac_evals": int(sol.njev)}
         if not sol.success:
             raise SimulationError(str(sol.message), int(sol.status), "solve_ivp",
                                   float(sol.t[-1]) if len(sol.t) else t0)

@@ -79,3 +79,10 @@ def test_linear_solvers_agree(source):
         assert runs[ls].stats["linear_solver"] == ls
         assert runs[ls].stats["lin_rhs_evals"] == 0  # no difference quotients: the analytic Jacobian is used
         assert np.max(np.abs(runs[ls].states - runs["dense-fd"].states) / scale) < 1e-6
+
+
+def test_reference_jacobian_equals_compiled():
+    model = fb.compile(NONLINEAR)
+    reference = model.reference("scipy")
+    x = np.array([0.3, -0.4])
+    assert np.allclose(reference.jacobian(0.5, x), model.jacobian(0.5, x), rtol=1e-13, atol=1e-13)
