@@ -418,6 +418,7 @@ static void report_cvode_failure(fbg_stats *st, const fbg_run *run,
     set_cvode_flag(st, flag);
     if (CVodeGetCurrentTime(mem, &tcur) != CV_SUCCESS)
         tcur = NAN;
+    st->t_solver = (double)tcur;
 
     if (run->nonfinite_count > 0)
         set_message(st,
@@ -499,6 +500,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
 
     memset(st, 0, sizeof *st);
     st->t_reached = t0;
+    st->t_solver = t0;
     set_flag(st, FBG_OK, "FBG_OK");
 
     rc = validate_inputs(model, params, x0, t0, t_out, n_out, options, x_out,
@@ -683,6 +685,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
             goto cleanup;
         st->n_written = i + 1;
         st->t_reached = ti;
+        st->t_solver = ti;
     }
     set_message(st, "ok");
 

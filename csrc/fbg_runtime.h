@@ -67,6 +67,7 @@ typedef struct fbg_stats {
     int last_order;
     double last_step;
     double t_reached;        /* last time for which output was written */
+    double t_solver;         /* time the integrator itself reached (on failure: where it stopped) */
     int n_written;           /* number of output rows written */
     int flag;                /* 0 on success, else an FBG_ERR_* or CVODE flag */
     char flag_name[64];      /* e.g. "CV_TOO_MUCH_WORK" */

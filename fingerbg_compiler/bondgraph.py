@@ -8,6 +8,7 @@ returns an immutable `BondGraph`.  All errors of a file are reported together.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 import sympy as sp
@@ -26,6 +27,9 @@ MOMENTUM = sp.Symbol("<p>", real=True)
 _LOCAL = {"e": EFFORT, "f": FLOW, "q": DISPLACEMENT, "p": MOMENTUM}
 
 RESERVED = {"t", *CONSTANTS}
+# A parameter may not take the name of a law variable: `C c(e = k*q)` must mean the state.
+RESERVED_FOR_PARAMETERS = set(_LOCAL)
+AUTOMATIC_BOND_NAME = re.compile(r"b[1-9][0-9]*")
 
 
 def parameter_symbol(name: str) -> sp.Symbol:
@@ -200,9 +204,10 @@ def _unparse(node: ast.Expr) -> str:
 class _Resolver:
     """Name lookup for expressions, with the context's allowed names."""
 
-    def __init__(self, params: dict[str, Parameter], errors: ErrorCollector) -> None:
+    def __init__(self, params: dict[str, Parameter], errors: ErrorCollector, broken: set[str]) -> None:
         self.params = params
         self.errors = errors
+        self.broken = broken  # declared, but in error: stand-ins keep later errors from cascading
 
     def convert(self, node: ast.Expr, lookup, context: str) -> sp.Expr | None:
         def scope(name: ast.Name):
@@ -222,6 +227,8 @@ class _Resolver:
             return self.params[name.parts[0]].symbol
         if name.parts == ("t",):
             return TIME
+        if name.parts[0] in self.broken:
+            return sp.Symbol(name.dotted, real=True)
         return None
 
 
@@ -229,9 +236,15 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
     errors = ErrorCollector()
     declared: dict[str, Location] = {}
 
-    def declare(name: str, loc: Location, what: str) -> bool:
-        if name in RESERVED:
-            errors.error(f"'{name}' is reserved and cannot name a {what}", loc)
+    def declare(name: str, loc: Location, what: str, bond_index: int | None = None) -> bool:
+        article = "an" if what[0] in "aeiou" else "a"
+        if name in RESERVED or (what == "parameter" and name in RESERVED_FOR_PARAMETERS):
+            errors.error(f"'{name}' is reserved and cannot name {article} {what}", loc)
+            return False
+        if (what == "bond" and AUTOMATIC_BOND_NAME.fullmatch(name) and name != f"b{bond_index}"
+                and 1 <= int(name[1:]) <= len(model.bonds)):
+            errors.error(f"bond label '{name}' is the automatic name of bond {name[1:]} (unlabelled bonds "
+                         "are b1, b2, ... in order); choose another label", loc)
             return False
         if name in declared:
             errors.error(f"duplicate name '{name}'", loc, notes=[("first declared here", declared[name])])
@@ -239,9 +252,11 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         declared[name] = loc
         return True
 
-    # --- parameters, in order: a default may use earlier parameters
+    # --- parameters, in order: a default may use earlier parameters.  Names whose declaration
+    # failed are remembered, so that their uses are not reported again as unknown.
     params: dict[str, Parameter] = {}
-    resolver = _Resolver(params, errors)
+    broken: set[str] = set()
+    resolver = _Resolver(params, errors, broken)
     for decl in model.params:
         if not declare(decl.name, decl.location, "parameter"):
             continue
@@ -253,6 +268,8 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         if value is not None:
             _check_finite_constant(value, decl.default.location, errors)
             params[decl.name] = Parameter(decl.name, value, decl.unit, decl.location)
+        else:
+            broken.add(decl.name)
 
     # --- elements
     elements: list[Element] = []
@@ -262,24 +279,29 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
             known = ", ".join(KINDS)
             errors.error(f"unknown element kind '{decl.kind}' (known kinds: {known})", decl.kind_location)
             declare(decl.name, decl.location, "element")
+            broken.add(decl.name)
             continue
         if not declare(decl.name, decl.location, "element"):
             continue
         element = _build_element(decl, spec, resolver, errors)
         if element is not None:
             elements.append(element)
+        else:
+            broken.add(decl.name)
     by_name = {e.name: e for e in elements}
 
     # --- bonds
     bonds: list[Bond] = []
     for i, decl in enumerate(model.bonds, start=1):
-        if decl.label is not None and not declare(decl.label, decl.location, "bond"):
+        if decl.label is not None and not declare(decl.label, decl.label_location or decl.location, "bond", i):
             continue
         ok = True
         for end, loc in ((decl.source, decl.source_location), (decl.target, decl.target_location)):
             if end not in by_name:
                 ok = False
-                if end in params:
+                if end in broken:
+                    pass  # already reported at its declaration
+                elif end in params:
                     errors.error(f"'{end}' is a parameter, not an element; a bond joins two elements", loc)
                 elif end not in declared:
                     errors.error(f"bond to undeclared element '{end}'", loc)
@@ -289,7 +311,10 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         if ok:
             bonds.append(Bond(i, decl.label, decl.source, decl.target, decl.stroke, decl.location))
 
-    _check_bond_counts(elements, bonds, errors)
+    # Count every bond written, even one whose other end is in error, so that one mistake
+    # does not also make its neighbour look unconnected.
+    written = [Bond(i, d.label, d.source, d.target, d.stroke, d.location) for i, d in enumerate(model.bonds, 1)]
+    _check_bond_counts(elements, written, errors)
 
     # --- outputs: expressions of element variables, parameters, time and earlier outputs
     outputs: list[Output] = []
@@ -347,6 +372,7 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
     law_args = [a for a in decl.arguments if a.name in spec.laws]
     initial_args = [a for a in decl.arguments if spec.initial and a.name == spec.initial]
     seen: set[str] = set()
+    unknown_arguments = False
     for a in decl.arguments:
         if a.name in seen:
             errors.error(f"argument '{a.name}' given twice", a.location)
@@ -355,6 +381,9 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
             allowed = list(spec.laws) + ([spec.initial] if spec.initial else [])
             hint = f" (it takes {', '.join(allowed)})" if allowed else " (it takes no arguments)"
             errors.error(f"{spec.description} '{decl.name}' has no argument '{a.name}'{hint}", a.location)
+            unknown_arguments = True
+    if spec.laws and not law_args and unknown_arguments:
+        return None  # the misspelt argument was most likely its law: one error is enough
     if spec.laws and len(law_args) != 1:
         options = " or ".join(spec.laws)
         if not law_args:
@@ -376,10 +405,10 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
             if len(name.parts) == 1 and name.parts[0] in local_names:
                 return _LOCAL[name.parts[0]]
             if len(name.parts) == 1 and name.parts[0] in _LOCAL and name.parts[0] not in local_names:
-                usable = ", ".join(local_names) or "no element variable"
+                usable = f"{', '.join(local_names)}, parameters and t" if local_names else "only parameters and t"
                 raise ModelError(
                     f"the law '{arg.name} = ...' of {spec.name} '{decl.name}' cannot use '{name.parts[0]}'"
-                    f" (it may use {usable}, parameters and t)",
+                    f" (it may use {usable})",
                     name.location,
                 )
             return resolver.parameter(name)

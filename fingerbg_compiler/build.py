@@ -34,7 +34,7 @@ SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatr
 SUITESPARSE_INCLUDE = ["/usr/include/suitesparse"]  # Debian's klu.h, included by sunlinsol_klu.h
 COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
 
-_loaded: dict[str, object] = {}  # key -> extension module, so one process loads a library once
+_loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
 _lock = threading.Lock()
 
 
@@ -186,7 +186,8 @@ def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
     target = folder / (module_name + suffix)
     with _lock:
         if key in _loaded:
-            return Library(key, target, True, 0.0, _loaded[key])
+            known = _loaded[key]
+            return Library(key, known.path, True, 0.0, known.module)
         start = time.perf_counter()
         from_cache = target.is_file()
         if not from_cache:
@@ -207,6 +208,6 @@ def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
                         raise
             finally:
                 shutil.rmtree(work, ignore_errors=True)
-        module = _load(key, target)
-        _loaded[key] = module
-        return Library(key, target, from_cache, time.perf_counter() - start, module)
+        library = Library(key, target, from_cache, time.perf_counter() - start, _load(key, target))
+        _loaded[key] = library
+        return library

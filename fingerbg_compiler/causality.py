@@ -39,7 +39,7 @@ class Cause:
             "preference": "the causal preference written on the bond",
             "resistor": f"resistance causality chosen for {label}",
             "free": "an arbitrary choice (no constraint fixed it)",
-        }.get(self.kind, f"propagated through {label}")
+        }.get(self.kind, f"propagation through {label}")
 
 
 @dataclass(frozen=True)
@@ -296,7 +296,7 @@ def _derivative_error(a: _Assigner, derivative) -> ModelError:
             "hint: this storage is not independent (it is rigidly tied to another storage or to a source); "
             "put a compliance (C) or a small mass (I) or a resistor (R) between them, or merge the two into "
             "one element; this version needs every storage in integral causality", None))
-        what = "flow" if e.kind == "C" else "effort"
+        what = "effort" if e.kind == "C" else "flow"  # integral causality would have it *set* this
         diagnostics.append(Diagnostic(
             f"derivative causality: {e.kind} '{e.name}' has its {what} imposed through bond {b.name}",
             e.location, notes=tuple(notes)))

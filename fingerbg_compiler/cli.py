@@ -22,6 +22,11 @@ def _parse_sets(items: list[str]) -> dict[str, float]:
     return values
 
 
+def _print_warnings(model) -> None:
+    for warning in model.warnings:
+        print(warning.format(), file=sys.stderr)
+
+
 def _check(args) -> int:
     from .model import analyse
     from .report import causal_dot, causality_table
@@ -52,6 +57,7 @@ def _compile(args) -> int:
     from .model import compile as compile_model
 
     model = compile_model(args.model)
+    _print_warnings(model)
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "model.c").write_text(model.source.code)
@@ -73,6 +79,7 @@ def _simulate(args) -> int:
         sim = ReferenceModel(load_equations(args.model), method=args.reference)
     else:
         sim = compile_model(args.model)
+        _print_warnings(sim)
     result = sim.simulate(t_end=args.t_end, dt=args.dt, params=_parse_sets(args.set), rtol=args.rtol,
                           atol=args.atol, max_steps=args.max_steps)
     if args.output and args.output != "-":
@@ -122,7 +129,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.run(args)
     except FingerbgError as exc:
-        print(str(exc), file=sys.stderr)
+        message = str(exc)
+        if not message.startswith("error:") and ": error:" not in message.split("\n", 1)[0]:
+            message = f"error: {message}"
+        print(message, file=sys.stderr)
+        return 1
+    except OSError as exc:  # an output file or folder that cannot be written
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"error: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     except BrokenPipeError:
         return 0

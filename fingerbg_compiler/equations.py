@@ -16,7 +16,7 @@ import sympy as sp
 from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, Element, Parameter,
                         output_symbol, port_symbol)
 from .causality import CausalBondGraph, CausalEquation, Var
-from .errors import Diagnostic, Location, ModelError
+from .errors import ModelError
 from .jacobian import Jacobian, derive_jacobian
 from .sequence import Assignment, prune, share_subexpressions
 
@@ -173,6 +173,11 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     sequence: list[Assignment] = []
     for eq in causal.equations:
         expr, origin = _element_equation(graph, eq, state_of)
+        if expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
+            element = graph.element(eq.element)
+            cause = f"its {element.law_variable} is zero" if element.kind in ("TF", "GY") else "it divides by zero"
+            raise ModelError(f"{element.kind} '{element.name}' gives a non-finite value for "
+                             f"{bond_symbol(graph, eq.target)}: {cause} ({element.law_text})", element.location)
         expr = expr.xreplace(alias)
         target = bond_symbol(graph, eq.target)
         if _is_trivial(expr):
@@ -208,7 +213,6 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     results = [o.expr for o in outputs]
     out_assign = prune(out_assign, results)
     out_assign, _ = share_subexpressions(out_assign, [], "u")
-    _check_finite(rhs, graph)
 
     return StateEquations(
         source=graph.path,
@@ -251,10 +255,3 @@ def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
             ports[port_symbol(b.label, "e")] = resolved(bond_symbol(graph, (b.index, "e")))
             ports[port_symbol(b.label, "f")] = resolved(bond_symbol(graph, (b.index, "f")))
     return ports
-
-
-def _check_finite(assignments, graph: BondGraph) -> None:
-    for a in assignments:
-        if a.expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
-            raise ModelError([Diagnostic(f"the equation '{a.target} = {a.expr}' from {a.origin} is not finite",
-                                         Location(graph.path, 1, 1))])

@@ -95,9 +95,9 @@ class SimulationError(FingerbgError):
     def __init__(self, message: str, flag: int, flag_name: str, t_reached: float, result=None):
         self.flag = flag
         self.flag_name = flag_name
-        self.t_reached = t_reached
+        self.t_reached = t_reached  # where the integrator stopped; `result` holds the rows written before
         self.result = result
-        super().__init__(f"simulation failed at t = {t_reached:.9g}: {flag_name}: {message}")
+        super().__init__(f"error: simulation failed at t = {t_reached:.9g}: {flag_name}: {message}")
 
 
 class BuildError(FingerbgError):

@@ -8,6 +8,7 @@ directly in numpy arrays.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,10 @@ from .equations import StateEquations, derive_equations
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
+
+
+class CausalityWarning(UserWarning):
+    """A causal preference written in the model could not be honoured."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,8 @@ def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
 def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> "Model":  # noqa: A001
     """Compile a model file (a path, or model text containing a newline) to a loaded `Model`."""
     front = analyse(path_or_text)
+    for diagnostic in front.causal.warnings:
+        warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
     source = generate_c(front.equations)
     library = build_library(source, Path(cache_dir) if cache_dir else None)
     return Model(front, source, library)
@@ -140,5 +147,5 @@ class Model(Simulator):
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
             raise SimulationError(ffi.string(stats.message).decode(errors="replace"), flag,
-                                  ffi.string(stats.flag_name).decode(errors="replace"), stats.t_reached, partial)
+                                  ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info

@@ -88,10 +88,15 @@ def equations_text(equations: StateEquations) -> str:
     for s, d in zip(equations.states, equations.derivatives):
         out.append(f"  d{s.name}/dt = {d}")
     if equations.outputs:
+        shown = lambda e: e.xreplace({o.expr: sp.Symbol(o.name) for o in equations.outputs})  # noqa: E731
         out += ["", "outputs:"]
         for a in equations.output_assignments:
-            name = a.target.name.replace("@output", "")
-            out.append(f"  {name} = {a.expr}")
+            if a.target.name.endswith("@output"):
+                out.append(f"  {a.target.name[:-7]} = {shown(a.expr)}")
+        helpers = [a for a in equations.output_assignments if not a.target.name.endswith("@output")]
+        if helpers:
+            out.append("  where")
+            out += [f"    {a.target} = {shown(a.expr)}" for a in helpers]
     return "\n".join(out) + "\n"
 
 

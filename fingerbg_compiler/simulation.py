@@ -81,6 +81,9 @@ class Result:
             writer.writerow([repr(float(v)) for v in row])
 
 
+MAX_OUTPUT_TIMES = 10_000_000  # rows of results kept in memory by one simulation
+
+
 def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
     if t_eval is not None:
         if t_end is not None or dt is not None:
@@ -106,6 +109,9 @@ def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
     if not math.isfinite(dt) or dt <= 0:
         raise ArgumentError(f"dt must be positive and finite, got {dt}")
     n = int(math.floor((t_end - t0) / dt + 1e-9)) + 1
+    if n > MAX_OUTPUT_TIMES:
+        raise ArgumentError(f"dt = {dt:g} gives {n} output times from {t0:g} to {t_end:g}, more than "
+                            f"{MAX_OUTPUT_TIMES}; choose a larger dt (the solver's own steps do not depend on it)")
     times = t0 + dt * np.arange(n)
     if times[-1] < t_end - 1e-12 * max(1.0, abs(t_end)):
         times = np.append(times, t_end)

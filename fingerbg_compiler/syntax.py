@@ -110,6 +110,7 @@ class BondDecl:
     location: Location
     source_location: Location
     target_location: Location
+    label_location: Location | None = None
 
 
 @dataclass(frozen=True)
@@ -237,15 +238,17 @@ def read_model_text(path: str | Path) -> str:
         raise ModelError(f"{p} is a directory, not a model file") from None
     except OSError as exc:
         raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    def place(offset: int) -> Location:
+        line_start = data.rfind(b"\n", 0, offset) + 1
+        return Location(str(p), data.count(b"\n", 0, offset) + 1, offset - line_start + 1)
+
     if b"\x00" in data:
-        raise ModelError("not a text file (contains NUL bytes)", Location(str(p), 1, 1))
+        raise ModelError("not a text file (contains NUL bytes)", place(data.index(b"\x00")))
     try:
-        return data.decode("utf-8")
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise ModelError(
-            f"not a UTF-8 text file (invalid byte 0x{data[exc.start]:02x})", Location(str(p), line, 1)
-        ) from None
+        raise ModelError(f"not a UTF-8 text file (invalid byte 0x{data[exc.start]:02x})", place(exc.start)) from None
+    return text.removeprefix("\ufeff")  # a byte-order mark some editors write
 
 
 def parse_model(text: str, path: str = "<string>") -> ModelFile:
@@ -253,6 +256,11 @@ def parse_model(text: str, path: str = "<string>") -> ModelFile:
     source = _Source(path, text)
     if not text.strip() or all(not l.strip() or l.lstrip().startswith("#") for l in source.lines):
         raise ModelError("empty model file: expected a version line 'fingerbg 1'", source.at(1, 1))
+    first = next(i for i, l in enumerate(source.lines, 1) if l.strip() and not l.lstrip().startswith("#"))
+    if not source.line(first).lstrip().startswith("fingerbg"):
+        column = len(source.line(first)) - len(source.line(first).lstrip()) + 1
+        raise ModelError(f"missing version line: a model file starts with 'fingerbg {LANGUAGE_VERSION}'",
+                         source.at(first, column))
     try:
         tree = _parser().parse(text)
     except lark.exceptions.UnexpectedInput as exc:
@@ -332,6 +340,7 @@ class _Builder:
                         self.src.of_token(arrow if len(targets) == 1 else target),
                         self.src.of_token(current),
                         self.src.of_token(target),
+                        self.src.of_token(label) if label is not None else None,
                     )
                 )
             current = targets[0]

@@ -1,0 +1,320 @@
+"""Stages 5-6 (codegen.py, build.py): generated C, the library cache, concurrency.
+
+The cache claims are checked from outside: a second process with a broken C
+compiler (CC=/bin/false) must still load the model, and the same broken
+compiler with an empty cache must fail -- which proves the variable really
+reaches the compiler.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fingerbg_compiler as fb
+from fingerbg_compiler.errors import BuildError
+
+REPO = Path(__file__).resolve().parent.parent
+
+MSD = """\
+fingerbg 1
+# mass, spring, damper driven by a sine force
+param m     = 1.0   [kg]
+param k     = 40.0  [N/m]
+param b     = 0.8   [N*s/m]
+param F0    = 2.0   [N]
+param omega = 3.0   [rad/s]
+param x0    = 0.05  [m]
+
+Se drive(e = F0*sin(omega*t))
+I  mass(mass = m)
+C  spring(stiffness = k, q0 = x0)
+R  damper(resistance = b)
+1  v
+
+drive -> v -> mass, spring, damper
+
+output x = spring.q
+output P = damper.e*damper.f
+"""
+
+# The same model with every name chosen to collide with C: libc functions, C
+# keywords, and the identifiers of the generated code and the runtime itself.
+# Units try to end the C comment they are printed in.
+HOSTILE = """\
+fingerbg 1
+# mass, spring, damper driven by a sine force
+param x     = 1.0   [*/ int evil; /*]
+param xdot  = 40.0  [N/m]
+param v0    = 0.8   [N*s/m]
+param MODEL = 2.0   [N]
+param sin   = 3.0   [rad/s]
+param y     = 0.05  [m]
+
+Se main(e = MODEL*sin(sin*t))
+I  printf(mass = x)
+C  return(stiffness = xdot, q0 = y)
+R  double(resistance = v0)
+1  exit
+
+main -> exit -> printf, return, double
+
+output abort = return.q
+output fbgm_simulate = double.e*double.f
+"""
+
+TF_GY = """\
+fingerbg 1
+param ratio = 2
+Se a(e = 1)
+TF n(ratio = ratio)
+GY g(modulus = 3)
+C  c(stiffness = 1)
+R  r(resistance = 0.5)
+0  j
+a -> n -> g -> j -> c, r
+output q = c.q
+"""
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    path = tmp_path_factory.mktemp("build_cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FINGERBG_CACHE", str(path))
+        yield path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("build_models")
+    out = {}
+    for name, text in {"msd": MSD, "hostile": HOSTILE, "tfgy": TF_GY}.items():
+        (folder / f"{name}.bg").write_text(text)
+        out[name] = folder / f"{name}.bg"
+    return out
+
+
+@pytest.fixture(scope="module")
+def msd(cache, files):
+    return fb.compile(files["msd"])
+
+
+@pytest.fixture(scope="module")
+def tfgy(cache, files):
+    return fb.compile(files["tfgy"])
+
+
+def strip_comments(code: str) -> str:
+    return re.sub(r"/\*.*?\*/", "", code, flags=re.S)
+
+
+# --------------------------------------------------------------------------- cache, seen from outside
+
+SCRIPT = r"""
+import json, sys
+import fingerbg_compiler as fb
+try:
+    m = fb.compile(sys.argv[1])
+except fb.BuildError as exc:
+    print(json.dumps({"error": type(exc).__name__, "message": str(exc)}))
+    sys.exit(3)
+r = m.simulate(t_end=1.0, dt=0.25)
+print(json.dumps({"from_cache": m.library.from_cache, "key": m.library.key,
+                  "path": str(m.library.path), "q": r["spring.q"].tolist()}))
+"""
+
+
+def run_compile(model: Path, cache: Path, broken_compiler: bool) -> subprocess.CompletedProcess:
+    env = dict(os.environ, FINGERBG_CACHE=str(cache))
+    if broken_compiler:
+        env.update(CC="/bin/false", LDSHARED="/bin/false", CXX="/bin/false")
+    return subprocess.run([sys.executable, "-c", SCRIPT, str(model)], env=env, capture_output=True,
+                          text=True, timeout=120, cwd=str(model.parent))
+
+
+def test_second_compile_in_another_process_does_not_run_the_compiler(tmp_path, files):
+    cache = tmp_path / "cache"
+    first = run_compile(files["msd"], cache, broken_compiler=False)
+    assert first.returncode == 0, first.stderr
+    a = json.loads(first.stdout.strip().splitlines()[-1])
+    assert a["from_cache"] is False
+    assert Path(a["path"]).is_file() and Path(a["path"]).is_relative_to(cache)
+
+    second = run_compile(files["msd"], cache, broken_compiler=True)
+    assert second.returncode == 0, second.stdout + second.stderr
+    b = json.loads(second.stdout.strip().splitlines()[-1])
+    assert b["from_cache"] is True
+    assert b["key"] == a["key"] and b["path"] == a["path"]
+    assert b["q"] == a["q"]
+
+
+def test_broken_compiler_with_empty_cache_fails(tmp_path, files):
+    # Proves that CC=/bin/false reaches the compiler, so the test above is meaningful.
+    proc = run_compile(files["msd"], tmp_path / "empty_cache", broken_compiler=True)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["error"] == "BuildError"
+    assert "C compiler failed" in info["message"]
+    # a failed build leaves no library behind
+    assert not list((tmp_path / "empty_cache").rglob("*.so"))
+
+
+def test_build_error_in_process(tmp_path, monkeypatch):
+    monkeypatch.setenv("CC", "/bin/false")
+    monkeypatch.setenv("LDSHARED", "/bin/false")
+    # a model no other test compiles, so neither the cache nor this process has it
+    text = MSD.replace("output P", "output unique_to_this_test = 3*spring.q\noutput P")
+    with pytest.raises(BuildError, match="C compiler failed"):
+        fb.compile(text, cache_dir=tmp_path)
+
+
+# --------------------------------------------------------------------------- the cache in one process
+
+
+def test_library_lives_in_the_cache(msd, cache):
+    lib = msd.library
+    assert lib.path.is_file() and lib.path.is_relative_to(cache)
+    assert (lib.path.parent / "model.c").read_text() == msd.source.code
+    assert lib.path.parent.name == lib.key
+
+
+def test_changing_a_parameter_default_does_not_recompile(msd, cache, files, tmp_path):
+    changed = tmp_path / "msd.bg"  # same file name: the name is printed in a C comment
+    changed.write_text(MSD.replace("param k     = 40.0", "param k     = 55.0"))
+    before = sorted(cache.rglob("*.so"))
+    other = fb.compile(changed)
+    assert other.library.key == msd.library.key
+    assert other.source.code == msd.source.code
+    assert other.library.from_cache is True
+    assert sorted(cache.rglob("*.so")) == before
+    # ... and the new default is used
+    assert other.defaults["k"] == 55.0 and msd.defaults["k"] == 40.0
+    a = msd.simulate(t_end=2.0, dt=0.5)["spring.q"]
+    b = other.simulate(t_end=2.0, dt=0.5)["spring.q"]
+    c = msd.simulate(t_end=2.0, dt=0.5, params={"k": 55.0})["spring.q"]
+    assert not np.allclose(a, b)
+    np.testing.assert_array_equal(b, c)
+
+
+def test_same_model_twice_in_one_process_is_the_same_library(msd, files):
+    again = fb.compile(files["msd"])
+    assert again.library.from_cache is True
+    assert again.library.key == msd.library.key
+    assert again.library.module is msd.library.module
+
+
+# --------------------------------------------------------------------------- generated C
+
+
+def test_c_comments_name_every_element_and_its_line(msd, files):
+    code = msd.source.code
+    graph = msd.causal.graph
+    for element in graph.elements:
+        tag = f"{element.kind} {element.name} (msd.bg:{element.location.line})"
+        assert f"/* {tag}" in code, f"no comment for {tag}"
+    assert "/* Se drive (msd.bg:10): e = F0*sin(omega*t) */" in code
+    assert "/* C spring (msd.bg:12): stiffness = k */" in code
+    assert "Generated by fingerbg_compiler" in code and "msd.bg" in code
+    # the state and parameter tables in the header comment
+    assert "x[0]  mass.p" in code and "x[1]  spring.q" in code
+    assert "p[1]  k [N/m]" in code
+
+
+def test_no_model_identifier_in_c_code(cache, files, msd):
+    hostile = fb.compile(files["hostile"])
+    code = strip_comments(hostile.source.code)
+    identifiers = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", code))
+    for name in ("main", "printf", "exit", "abort", "evil"):
+        assert name not in identifiers, f"model name {name!r} leaked into C code"
+    # Outside comments, the C code uses exactly the identifiers of the same model with plain
+    # names (sympy may order the factors of a product differently, so compare the sets).
+    plain = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", strip_comments(msd.source.code)))
+    assert identifiers == plain
+    assert "int evil" not in code
+    # ... and it works, with the same answer
+    a = hostile.simulate(t_end=3.0, dt=0.1)
+    b = msd.simulate(t_end=3.0, dt=0.1)
+    assert hostile.state_names == ("printf.p", "return.q")
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a["abort"], b["x"])
+    np.testing.assert_array_equal(a["fbgm_simulate"], b["P"])
+
+
+# --------------------------------------------------------------------------- several models, threads
+
+
+def test_two_models_in_one_process(msd, tfgy):
+    assert msd.library.key != tfgy.library.key
+    a1 = msd.simulate(t_end=2.0, dt=0.5)
+    q = tfgy.simulate(t_end=30.0, dt=10.0)["q"]
+    a2 = msd.simulate(t_end=2.0, dt=0.5)
+    np.testing.assert_array_equal(a1.states, a2.states)
+    # TF: e2 = e1/2 = 0.5; GY: f2 = e1/3 -> 1/6; steady state of the RC: q = (1/6)*0.5 = 1/12
+    assert q[-1] == pytest.approx(1 / 12, rel=1e-4)
+    assert tfgy.state_names == ("c.q",) and msd.state_names == ("mass.p", "spring.q")
+
+
+def test_threads_simulate_at_once(msd, tfgy):
+    jobs = [
+        (msd, dict(t_end=40.0, dt=0.01)),
+        (tfgy, dict(t_end=40.0, dt=0.01)),
+        (msd, dict(t_end=40.0, dt=0.01, params={"k": 10.0, "b": 0.1})),
+        (tfgy, dict(t_end=40.0, dt=0.01, params={"ratio": 5.0})),
+    ]
+    serial = [model.simulate(**kw) for model, kw in jobs]
+    repeats = 3
+    results: dict[tuple[int, int], object] = {}
+    failures = []
+    barrier = threading.Barrier(len(jobs))
+
+    def work(i):
+        model, kw = jobs[i]
+        try:
+            barrier.wait(timeout=30)
+            for r in range(repeats):
+                results[(i, r)] = model.simulate(**kw)
+        except BaseException as exc:  # noqa: BLE001
+            failures.append((i, exc))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(jobs))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    assert not failures, failures
+    assert len(results) == len(jobs) * repeats
+    for (i, r), res in results.items():
+        np.testing.assert_array_equal(res.states, serial[i].states, err_msg=f"job {i}, repeat {r}")
+        np.testing.assert_array_equal(res.outputs, serial[i].outputs, err_msg=f"job {i}, repeat {r}")
+    # the jobs really are different
+    assert not np.allclose(serial[0].states, serial[2].states)
+    assert not np.allclose(serial[1].states, serial[3].states)
+
+
+def test_two_processes_building_the_same_model_at_once(tmp_path, files):
+    # Both race to publish the same cache entry; both must succeed with the same library.
+    cache = tmp_path / "race"
+    env = dict(os.environ, FINGERBG_CACHE=str(cache))
+    for var in ("CC", "LDSHARED", "CXX"):
+        env.pop(var, None)
+    procs = [subprocess.Popen([sys.executable, "-c", SCRIPT, str(files["msd"])], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    a, b = (json.loads(o.strip().splitlines()[-1]) for o, _ in outs)
+    assert a["key"] == b["key"] and a["path"] == b["path"] and a["q"] == b["q"]
+    assert len(list(cache.rglob("*.so"))) == 1
+    assert not [p for p in cache.iterdir() if p.name.startswith("build-")]  # no leftover work folders
+
+
+def test_library_path_exists_for_a_second_cache_folder(msd, files, tmp_path):
+    other = fb.compile(files["msd"], cache_dir=tmp_path / "second")
+    assert other.library.path.is_file()
