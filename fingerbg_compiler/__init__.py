@@ -2,7 +2,8 @@
 
 The compiler is a pipeline, one module per stage::
 
-    text --syntax.parse_model--> ModelFile
+    text --syntax.parse_model--> ModelFile (with submodels)
+         --flatten.flatten--> ModelFile (flat, hierarchical names)
          --bondgraph.build_bond_graph--> BondGraph
          --causality.assign_causality--> CausalBondGraph
          --equations.derive_equations--> StateEquations

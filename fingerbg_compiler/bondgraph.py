@@ -223,11 +223,11 @@ class _Resolver:
         return value
 
     def parameter(self, name: ast.Name):
-        if len(name.parts) == 1 and name.parts[0] in self.params:
-            return self.params[name.parts[0]].symbol
+        if name.dotted in self.params:  # hierarchical names (s1.k) from submodels included
+            return self.params[name.dotted].symbol
         if name.parts == ("t",):
             return TIME
-        if name.parts[0] in self.broken:
+        if name.dotted in self.broken or name.parts[0] in self.broken:
             return sp.Symbol(name.dotted, real=True)
         return None
 
@@ -322,24 +322,24 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
     labelled = {b.label: b for b in bonds if b.label}
 
     def output_lookup(name: ast.Name):
-        if len(name.parts) == 1:
-            if name.parts[0] in earlier:
-                return earlier[name.parts[0]]
-            return resolver.parameter(name)
-        if len(name.parts) == 2:
-            owner, var = name.parts
-            if owner in by_name:
-                allowed = by_name[owner].spec.port_variables
-                if var in allowed:
-                    return port_symbol(owner, var)
-                raise ModelError(
-                    f"{by_name[owner].kind} '{owner}' has no variable '{var}' (it has {', '.join(allowed)})",
-                    name.location,
-                )
-            if owner in labelled:
-                if var in ("e", "f"):
-                    return port_symbol(owner, var)
-                raise ModelError(f"bond '{owner}' has variables e and f, not '{var}'", name.location)
+        if name.dotted in earlier:
+            return earlier[name.dotted]
+        value = resolver.parameter(name)
+        if value is not None or len(name.parts) == 1:
+            return value
+        owner, var = ".".join(name.parts[:-1]), name.parts[-1]
+        if owner in by_name:
+            allowed = by_name[owner].spec.port_variables
+            if var in allowed:
+                return port_symbol(owner, var)
+            raise ModelError(
+                f"{by_name[owner].kind} '{owner}' has no variable '{var}' (it has {', '.join(allowed)})",
+                name.location,
+            )
+        if owner in labelled:
+            if var in ("e", "f"):
+                return port_symbol(owner, var)
+            raise ModelError(f"bond '{owner}' has variables e and f, not '{var}'", name.location)
         return None
 
     for decl in model.outputs:

@@ -19,6 +19,9 @@ class Location:
     column: int
     end_column: int | None = None
     source_line: str = field(default="", repr=False, compare=False)
+    # The chain of submodel instances this text was instantiated through, innermost first:
+    # ((instance name, definition name, where the instance is declared), ...).
+    instances: tuple = field(default=(), repr=False, compare=False)
 
     def __str__(self) -> str:
         return f"{self.file}:{self.line}:{self.column}"
@@ -46,6 +49,10 @@ class Diagnostic:
         lines = [f"{head}{self.severity}: {self.message}"]
         if self.location and self.location.excerpt():
             lines.append(self.location.excerpt())
+        for name, definition, loc in (self.location.instances if self.location else ()):
+            lines.append(f"{loc}: note: in instance '{name}' of {definition}")
+            if loc.excerpt():
+                lines.append(loc.excerpt())
         for note, loc in self.notes:
             where = f"{loc}: " if loc else ""
             lines.append(f"{where}note: {note}")

@@ -19,6 +19,7 @@ from .build import Library, build_library
 from .causality import CausalBondGraph, assign_causality
 from .codegen import CSource, generate_c
 from .equations import StateEquations, derive_equations
+from .flatten import flatten
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
@@ -47,7 +48,7 @@ def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
 def analyse(path_or_text: str | os.PathLike) -> Frontend:
     """Model file (or text) -> causal bond graph and state equations."""
     text, name = _read(path_or_text)
-    causal = assign_causality(build_bond_graph(parse_model(text, name)))
+    causal = assign_causality(build_bond_graph(flatten(parse_model(text, name))))
     return Frontend(causal, derive_equations(causal))
 
 

@@ -114,6 +114,31 @@ class BondDecl:
 
 
 @dataclass(frozen=True)
+class Port:
+    name: str
+    location: Location
+
+
+@dataclass(frozen=True)
+class Definition:
+    """A word bond graph object: `model Name(port, ...) ... end`."""
+
+    name: str
+    ports: tuple[Port, ...]
+    params: tuple[ParamDecl, ...]
+    elements: tuple[ElementDecl, ...]  # elements and instances of other definitions
+    bonds: tuple[BondDecl, ...]
+    outputs: tuple[OutputDecl, ...]
+    location: Location
+
+
+@dataclass(frozen=True)
+class ImportDecl:
+    path: str  # as written, relative to the importing file
+    location: Location
+
+
+@dataclass(frozen=True)
 class ModelFile:
     path: str
     version: int
@@ -121,6 +146,8 @@ class ModelFile:
     elements: tuple[ElementDecl, ...]
     bonds: tuple[BondDecl, ...]
     outputs: tuple[OutputDecl, ...]
+    definitions: tuple[Definition, ...] = ()
+    imports: tuple[ImportDecl, ...] = ()
 
 
 # ---------------------------------------------------------------- parsing
@@ -283,8 +310,22 @@ class _Builder:
                 f"unsupported language version {version}; this compiler reads version {LANGUAGE_VERSION}",
                 self.src.of_token(version_token),
             )
-        params, elements, bonds, outputs = [], [], [], []
+        definitions, imports, statements = [], [], []
         for st in tree.children[1:]:
+            if st.data == "definition":
+                definitions.append(self.definition(st))
+            elif st.data == "import_":
+                token = st.children[0]
+                imports.append(ImportDecl(str(token)[1:-1], self.src.of_token(token)))
+            else:
+                statements.append(st)
+        params, elements, bonds, outputs = self.statements(statements)
+        return ModelFile(self.src.path, version, params, elements, bonds, outputs, tuple(definitions),
+                         tuple(imports))
+
+    def statements(self, statements):
+        params, elements, bonds, outputs = [], [], [], []
+        for st in statements:
             if st.data == "param":
                 params.append(self.param(st))
             elif st.data == "output":
@@ -294,7 +335,15 @@ class _Builder:
                 elements.append(self.element(st))
             elif st.data == "bonds":
                 bonds.extend(self.bonds(st))
-        return ModelFile(self.src.path, version, tuple(params), tuple(elements), tuple(bonds), tuple(outputs))
+        return tuple(params), tuple(elements), tuple(bonds), tuple(outputs)
+
+    def definition(self, st: lark.Tree) -> Definition:
+        name, *rest = st.children
+        ports = [c for c in rest if isinstance(c, lark.Token)]
+        body = [c for c in rest if isinstance(c, lark.Tree)]
+        params, elements, bonds, outputs = self.statements(body)
+        return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
+                          params, elements, bonds, outputs, self.src.of_token(name))
 
     def param(self, st: lark.Tree) -> ParamDecl:
         name, value, unit = st.children
@@ -315,13 +364,14 @@ class _Builder:
     def bonds(self, st: lark.Tree) -> list[BondDecl]:
         children = list(st.children)
         label = None
-        if len(children) >= 2 and isinstance(children[1], lark.Token) and children[1].type == "NAME":
+        if isinstance(children[0], lark.Token):  # the optional `label:`
             label = children.pop(0)
-        current = children.pop(0)
+        current = self.endpoint(children.pop(0))
         links = children
         out: list[BondDecl] = []
         for i, link in enumerate(links):
             arrow, *targets = link.children
+            targets = [self.endpoint(t) for t in targets]
             if len(targets) > 1 and i < len(links) - 1:
                 raise ModelError(
                     "a fan-out 'a -> b, c' must be the last link of a bond chain", self.src.of_token(targets[1])
@@ -345,6 +395,15 @@ class _Builder:
                 )
             current = targets[0]
         return out
+
+    @staticmethod
+    def endpoint(tree: lark.Tree) -> lark.Token:
+        """A bond end `name` or `instance.port`, as one token carrying the first part's position."""
+        first = tree.children[0]
+        text = ".".join(str(t) for t in tree.children)
+        last = tree.children[-1]
+        return lark.Token("NAME", text, first.start_pos, first.line, first.column, last.end_line,
+                          last.end_column, last.end_pos)
 
     # expressions
     def expr(self, node) -> Expr:
