@@ -114,6 +114,40 @@ KINDS: dict[str, ElementKind] = {
 }
 
 
+# Modulated elements are the same elements with laws that use other variables of the model;
+# the M-names are accepted for readers used to them.
+KIND_ALIASES = {"MTF": "TF", "MGY": "GY", "MR": "R", "MSe": "Se", "MSf": "Sf"}
+
+
+def signal_symbol(name: str) -> sp.Symbol:
+    return sp.Symbol(f"{name}@signal", real=True)
+
+
+def state_symbol(name: str) -> sp.Symbol:
+    """An auxiliary state (declared with `state`), named as in the model."""
+    return sp.Symbol(name, real=True)
+
+
+@dataclass(frozen=True)
+class Signal:
+    name: str
+    expr: sp.Expr  # in parameters, TIME, states, element variables, other signals
+    location: Location
+
+
+@dataclass(frozen=True)
+class AuxState:
+    name: str
+    initial: sp.Expr  # in parameters
+    derivative: sp.Expr  # like a signal's expression
+    unit: str | None
+    location: Location
+
+    @property
+    def symbol(self) -> sp.Symbol:
+        return state_symbol(self.name)
+
+
 @dataclass(frozen=True)
 class Parameter:
     name: str
@@ -169,6 +203,8 @@ class BondGraph:
     elements: tuple[Element, ...]
     bonds: tuple[Bond, ...]
     outputs: tuple[Output, ...]
+    signals: tuple[Signal, ...] = ()
+    aux_states: tuple[AuxState, ...] = ()
 
     def element(self, name: str) -> Element:
         for e in self.elements:
@@ -208,6 +244,10 @@ class _Resolver:
         self.params = params
         self.errors = errors
         self.broken = broken  # declared, but in error: stand-ins keep later errors from cascading
+        self.element_kinds: dict[str, ElementKind] = {}
+        self.labels: set[str] = set()
+        self.signals: set[str] = set()
+        self.aux_states: set[str] = set()
 
     def convert(self, node: ast.Expr, lookup, context: str) -> sp.Expr | None:
         def scope(name: ast.Name):
@@ -221,6 +261,33 @@ class _Resolver:
             self.errors.diagnostics.extend(exc.diagnostics)
             return None
         return value
+
+    def variable(self, name: ast.Name):
+        """Anything a law, signal, derivative or output may read: parameters, t, signals, auxiliary
+        states, and the variables of elements and labelled bonds (modulation)."""
+        value = self.parameter(name)
+        if value is not None:
+            return value
+        if name.dotted in self.signals:
+            return signal_symbol(name.dotted)
+        if name.dotted in self.aux_states:
+            return state_symbol(name.dotted)
+        if len(name.parts) < 2:
+            return None
+        owner, var = ".".join(name.parts[:-1]), name.parts[-1]
+        if owner in self.element_kinds:
+            spec = self.element_kinds[owner]
+            if var in spec.port_variables:
+                return port_symbol(owner, var)
+            raise ModelError(f"{spec.name} '{owner}' has no variable '{var}' (it has {', '.join(spec.port_variables)})",
+                             name.location)
+        if owner in self.labels:
+            if var in ("e", "f"):
+                return port_symbol(owner, var)
+            raise ModelError(f"bond '{owner}' has variables e and f, not '{var}'", name.location)
+        if owner in self.broken:
+            return sp.Symbol(name.dotted, real=True)
+        return None
 
     def parameter(self, name: ast.Name):
         if name.dotted in self.params:  # hierarchical names (s1.k) from submodels included
@@ -271,10 +338,17 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         else:
             broken.add(decl.name)
 
+    # --- what laws may refer to, wherever it is declared (a law may read an element declared later)
+    resolver.element_kinds = {d.name: KINDS[KIND_ALIASES.get(d.kind, d.kind)] for d in model.elements
+                              if KIND_ALIASES.get(d.kind, d.kind) in KINDS}
+    resolver.labels = {d.label for d in model.bonds if d.label}
+    resolver.signals = {d.name for d in model.signals}
+    resolver.aux_states = {d.name for d in model.states}
+
     # --- elements
     elements: list[Element] = []
     for decl in model.elements:
-        spec = KINDS.get(decl.kind)
+        spec = KINDS.get(KIND_ALIASES.get(decl.kind, decl.kind))
         if spec is None:
             known = ", ".join(KINDS)
             errors.error(f"unknown element kind '{decl.kind}' (known kinds: {known})", decl.kind_location)
@@ -319,28 +393,11 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
     # --- outputs: expressions of element variables, parameters, time and earlier outputs
     outputs: list[Output] = []
     earlier: dict[str, sp.Symbol] = {}
-    labelled = {b.label: b for b in bonds if b.label}
 
     def output_lookup(name: ast.Name):
         if name.dotted in earlier:
             return earlier[name.dotted]
-        value = resolver.parameter(name)
-        if value is not None or len(name.parts) == 1:
-            return value
-        owner, var = ".".join(name.parts[:-1]), name.parts[-1]
-        if owner in by_name:
-            allowed = by_name[owner].spec.port_variables
-            if var in allowed:
-                return port_symbol(owner, var)
-            raise ModelError(
-                f"{by_name[owner].kind} '{owner}' has no variable '{var}' (it has {', '.join(allowed)})",
-                name.location,
-            )
-        if owner in labelled:
-            if var in ("e", "f"):
-                return port_symbol(owner, var)
-            raise ModelError(f"bond '{owner}' has variables e and f, not '{var}'", name.location)
-        return None
+        return resolver.variable(name)
 
     for decl in model.outputs:
         if not declare(decl.name, decl.location, "output"):
@@ -350,10 +407,42 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
             outputs.append(Output(decl.name, value, decl.location))
             earlier[decl.name] = output_symbol(decl.name)
 
+    # --- signals and auxiliary states
+    signals = []
+    for decl in model.signals:
+        if declare(decl.name, decl.location, "signal"):
+            value = resolver.convert(decl.value, resolver.variable, f"signal '{decl.name}'")
+            if value is not None:
+                signals.append(Signal(decl.name, value, decl.location))
+    ders = {}
+    for decl in model.ders:
+        if decl.name not in resolver.aux_states:
+            errors.error(f"der({decl.name}): '{decl.name}' is not declared as an auxiliary state "
+                         f"(declare it with 'state {decl.name} = <initial value>')", decl.location)
+        elif decl.name in ders:
+            errors.error(f"der({decl.name}) given twice", decl.location,
+                         notes=[("first given here", ders[decl.name].location)])
+        else:
+            ders[decl.name] = decl
+    aux_states = []
+    for decl in model.states:
+        if not declare(decl.name, decl.location, "state"):
+            continue
+        initial = resolver.convert(decl.initial, lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
+                                   f"the initial value of state '{decl.name}' (it may use parameters only)")
+        if decl.name not in ders:
+            errors.error(f"auxiliary state '{decl.name}' has no differential equation; add 'der({decl.name}) = ...'",
+                         decl.location)
+            continue
+        derivative = resolver.convert(ders[decl.name].value, resolver.variable, f"der({decl.name})")
+        if initial is not None and derivative is not None:
+            aux_states.append(AuxState(decl.name, initial, derivative, decl.unit, decl.location))
+
     errors.raise_if_any()
     if not elements:
         raise ModelError("the model has no elements", Location(model.path, 1, 1))
-    return BondGraph(model.path, tuple(params.values()), tuple(elements), tuple(bonds), tuple(outputs))
+    return BondGraph(model.path, tuple(params.values()), tuple(elements), tuple(bonds), tuple(outputs),
+                     tuple(signals), tuple(aux_states))
 
 
 def _check_finite_constant(value: sp.Expr, loc: Location, errors: ErrorCollector) -> None:
@@ -411,7 +500,7 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
                     f" (it may use {usable})",
                     name.location,
                 )
-            return resolver.parameter(name)
+            return resolver.variable(name)
 
         value = resolver.convert(arg.value, lookup, f"the law of {spec.name} '{decl.name}'")
         if value is None:

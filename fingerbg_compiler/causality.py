@@ -346,7 +346,45 @@ def _causal_equations(graph: BondGraph, a: _Assigner) -> list[CausalEquation]:
                 else:
                     eqs += [CausalEquation(n, (p2.index, "f"), ((p1.index, "e"),)),
                             CausalEquation(n, (p1.index, "f"), ((p2.index, "e"),))]
+    # Modulation: a law that reads another element's effort or flow, or a signal, must be
+    # evaluated after them.  Signals are equations of their own.
+    reads = lambda expr: modulation_inputs(graph, a, expr)  # noqa: E731
+    eqs = [CausalEquation(eq.element, eq.target, eq.inputs + reads(graph.element(eq.element).law))
+           if graph.element(eq.element).law is not None else eq for eq in eqs]
+    for sig in graph.signals:
+        eqs.append(CausalEquation(sig.name, (sig.name, SIGNAL), reads(sig.expr)))
     return eqs
+
+
+SIGNAL = "signal"  # the kind of a signal's Var: (signal name, SIGNAL)
+
+
+def modulation_inputs(graph: BondGraph, a: "_Assigner", expr) -> tuple[Var, ...]:
+    """The bond variables and signals an expression reads (states and parameters need no ordering)."""
+    if expr is None:
+        return ()
+    signals = {s.name for s in graph.signals}
+    labels = {b.label: b for b in graph.bonds if b.label}
+    found: list[Var] = []
+    for symbol in sorted(expr.free_symbols, key=lambda x: x.name):
+        name = symbol.name
+        if name.endswith("@signal") and name[:-7] in signals:
+            found.append((name[:-7], SIGNAL))
+            continue
+        if "." not in name:
+            continue
+        owner, var = name.rsplit(".", 1)
+        if owner in labels:
+            found.append((labels[owner].index, var))
+        elif owner in a.ports and var in ("e", "f", "e1", "f1", "e2", "f2"):
+            bonds = a.ports[owner]
+            if var in ("e", "f"):
+                found.append((bonds[0].index, var))
+            else:
+                port1 = next(b for b in bonds if b.target == owner)
+                port2 = next(b for b in bonds if b.source == owner)
+                found.append(((port1 if var[1] == "1" else port2).index, var[0]))
+    return tuple(found)
 
 
 def _order(graph: BondGraph, a: _Assigner, eqs: list[CausalEquation]) -> tuple[CausalEquation, ...]:
@@ -397,12 +435,15 @@ def _order(graph: BondGraph, a: _Assigner, eqs: list[CausalEquation]) -> tuple[C
 
 def _loop_error(graph: BondGraph, a: _Assigner, loops) -> ModelError:
     diagnostics = []
+    element_names = [e.name for e in graph.elements]
     for loop in loops:
-        elements = sorted({eq.element for eq in loop}, key=[e.name for e in graph.elements].index)
-        bonds = sorted({eq.target[0] for eq in loop})
-        names = ", ".join(f"{graph.element(n).kind} '{n}'" for n in elements)
+        signals = sorted({eq.element for eq in loop if eq.target[1] == SIGNAL})
+        elements = sorted({eq.element for eq in loop if eq.target[1] != SIGNAL}, key=element_names.index)
+        bonds = sorted({eq.target[0] for eq in loop if eq.target[1] != SIGNAL})
+        names = ", ".join([f"{graph.element(n).kind} '{n}'" for n in elements] + [f"signal '{n}'" for n in signals])
         bond_names = ", ".join(a.bond[i].name for i in bonds)
-        first = graph.element(elements[0])
+        where = (graph.element(elements[0]).location if elements
+                 else next(x.location for x in graph.signals if x.name == signals[0]))
         free = [a.bond[i] for i in bonds if a.cause[i].kind in ("resistor", "free", "preference")]
         notes = [(f"bond {a.bond[i].name}: effort set by '{a.setter[i]}' ({a.cause[i].describe(graph)})",
                   a.bond[i].location) for i in bonds]
@@ -412,5 +453,5 @@ def _loop_error(graph: BondGraph, a: _Assigner, loops) -> ModelError:
                 + "; solving loops in the generated code is not available in this version")
         notes.append((hint, None))
         diagnostics.append(Diagnostic(f"algebraic loop through {names} (bonds {bond_names})",
-                                      first.location, notes=tuple(notes)))
+                                      where, notes=tuple(notes)))
     return ModelError(diagnostics)

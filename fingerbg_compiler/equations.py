@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import sympy as sp
 
 from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, Element, Parameter,
-                        output_symbol, port_symbol)
-from .causality import CausalBondGraph, CausalEquation, Var
+                        output_symbol, port_symbol, signal_symbol)
+from .causality import SIGNAL, CausalBondGraph, CausalEquation, Var
 from .errors import ModelError
 from .jacobian import Jacobian, derive_jacobian
 from .sequence import Assignment, prune, share_subexpressions
@@ -25,7 +25,7 @@ from .sequence import Assignment, prune, share_subexpressions
 class StateVariable:
     symbol: sp.Symbol
     element: str
-    kind: str  # "q" (displacement of a C) or "p" (momentum of an I)
+    kind: str  # "q" (displacement of a C), "p" (momentum of an I) or "aux" (a `state`)
     initial: sp.Expr  # in parameters
     origin: str
 
@@ -167,12 +167,27 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
             symbol = port_symbol(element.name, var)
             state_of[element.name] = symbol
             states.append(StateVariable(symbol, element.name, var, element.initial, _origin(element)))
+    for aux in graph.aux_states:
+        states.append(StateVariable(aux.symbol, aux.name, "aux", aux.initial, f"state {aux.name} ({_where(aux)})"))
+    # Laws of modulated elements and signals read other elements' variables: as bond variables.
+    raw_ports = _port_definitions(graph, state_of, lambda symbol: symbol)
+    signals = {x.name: x for x in graph.signals}
 
     # The causal sequence, with copies folded into their uses.
     alias: dict[sp.Symbol, sp.Expr] = {}
     sequence: list[Assignment] = []
     for eq in causal.equations:
+        if eq.target[1] == SIGNAL:
+            signal = signals[eq.element]
+            expr = signal.expr.xreplace(raw_ports).xreplace(alias)
+            target = signal_symbol(signal.name)
+            if _is_trivial(expr):
+                alias[target] = expr
+            else:
+                sequence.append(Assignment(target, expr, f"signal {signal.name} ({_where(signal)})"))
+            continue
         expr, origin = _element_equation(graph, eq, state_of)
+        expr = expr.xreplace(raw_ports)
         if expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
             element = graph.element(eq.element)
             cause = f"its {element.law_variable} is zero" if element.kind in ("TF", "GY") else "it divides by zero"
@@ -189,7 +204,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         return alias.get(symbol, symbol)
 
     derivatives = []
-    for st in states:
+    for st in states[: len(states) - len(graph.aux_states)]:
         element = graph.element(st.element)
         (bond,) = graph.bonds_of(element.name)
         s = _orientation(graph, element, bond.index)
@@ -197,6 +212,8 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
             derivatives.append(s * resolved(bond_symbol(graph, (bond.index, "f"))))
         else:
             derivatives.append(resolved(bond_symbol(graph, (bond.index, "e"))))
+    for aux in graph.aux_states:
+        derivatives.append(aux.derivative.xreplace(raw_ports).xreplace(alias))
 
     rhs_sequence = prune(sequence, derivatives)
     rhs, derivatives = share_subexpressions(rhs_sequence, derivatives, "w")
@@ -254,4 +271,10 @@ def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
         if b.label:
             ports[port_symbol(b.label, "e")] = resolved(bond_symbol(graph, (b.index, "e")))
             ports[port_symbol(b.label, "f")] = resolved(bond_symbol(graph, (b.index, "f")))
+    for x in graph.signals:
+        ports[signal_symbol(x.name)] = resolved(signal_symbol(x.name))
     return ports
+
+
+def _where(declaration) -> str:
+    return f"{declaration.location.file.rsplit('/', 1)[-1]}:{declaration.location.line}"

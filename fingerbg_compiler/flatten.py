@@ -60,6 +60,9 @@ class _Output:
     elements: list = field(default_factory=list)
     bonds: list = field(default_factory=list)
     outputs: list = field(default_factory=list)
+    signals: list = field(default_factory=list)
+    states: list = field(default_factory=list)
+    ders: list = field(default_factory=list)
     ports: dict = field(default_factory=dict)  # flat port name -> (scope prefix, Port, instance location)
 
 
@@ -117,18 +120,20 @@ def flatten(model: ast.ModelFile) -> ast.ModelFile:
         return model
     out = _Output()
     top = ast.Definition("<top>", (), model.params, model.elements, model.bonds, model.outputs,
-                         Location(model.path, 1, 1))
+                         Location(model.path, 1, 1), model.signals, model.states, model.ders)
     _expand(top, "", {}, (), definitions, out, errors, stack=())
     bonds = _join_ports(out, errors)
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(out.params), tuple(out.elements), tuple(bonds),
-                         tuple(out.outputs))
+                         tuple(out.outputs), signals=tuple(out.signals), states=tuple(out.states),
+                         ders=tuple(out.ders))
 
 
 def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple, definitions, out: _Output,
             errors: ErrorCollector, stack: tuple) -> None:
     local = ({p.name for p in scope.params} | {e.name for e in scope.elements} | {p.name for p in scope.ports}
-             | {b.label for b in scope.bonds if b.label} | {o.name for o in scope.outputs})
+             | {b.label for b in scope.bonds if b.label} | {o.name for o in scope.outputs}
+             | {x.name for x in scope.signals} | {x.name for x in scope.states})
     inside = bool(prefix)
 
     def rename(name: ast.Name) -> ast.Name:
@@ -180,6 +185,12 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
 
     for o in scope.outputs:
         out.outputs.append(here(dataclasses.replace(o, name=prefix + o.name, value=_rename(o.value, rename))))
+    for x in scope.signals:
+        out.signals.append(here(dataclasses.replace(x, name=prefix + x.name, value=_rename(x.value, rename))))
+    for x in scope.states:
+        out.states.append(here(dataclasses.replace(x, name=prefix + x.name, initial=_rename(x.initial, rename))))
+    for x in scope.ders:
+        out.ders.append(here(dataclasses.replace(x, name=prefix + x.name, value=_rename(x.value, rename))))
 
 
 def _join_ports(out: _Output, errors: ErrorCollector) -> list[ast.BondDecl]:

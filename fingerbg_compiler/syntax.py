@@ -87,6 +87,32 @@ class OutputDecl:
 
 
 @dataclass(frozen=True)
+class SignalDecl:
+    name: str
+    value: Expr
+    location: Location
+
+
+@dataclass(frozen=True)
+class StateDecl:
+    """An auxiliary state (not an energy variable): `state theta = 0 [rad]`."""
+
+    name: str
+    initial: Expr
+    unit: str | None
+    location: Location
+
+
+@dataclass(frozen=True)
+class DerDecl:
+    """The differential equation of an auxiliary state: `der(theta) = omega.f`."""
+
+    name: str
+    value: Expr
+    location: Location
+
+
+@dataclass(frozen=True)
 class ElementDecl:
     kind: str
     name: str
@@ -130,6 +156,9 @@ class Definition:
     bonds: tuple[BondDecl, ...]
     outputs: tuple[OutputDecl, ...]
     location: Location
+    signals: tuple[SignalDecl, ...] = ()
+    states: tuple[StateDecl, ...] = ()
+    ders: tuple[DerDecl, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -148,6 +177,9 @@ class ModelFile:
     outputs: tuple[OutputDecl, ...]
     definitions: tuple[Definition, ...] = ()
     imports: tuple[ImportDecl, ...] = ()
+    signals: tuple[SignalDecl, ...] = ()
+    states: tuple[StateDecl, ...] = ()
+    ders: tuple[DerDecl, ...] = ()
 
 
 # ---------------------------------------------------------------- parsing
@@ -319,31 +351,36 @@ class _Builder:
                 imports.append(ImportDecl(str(token)[1:-1], self.src.of_token(token)))
             else:
                 statements.append(st)
-        params, elements, bonds, outputs = self.statements(statements)
-        return ModelFile(self.src.path, version, params, elements, bonds, outputs, tuple(definitions),
-                         tuple(imports))
+        body = self.statements(statements)
+        return ModelFile(self.src.path, version, body["params"], body["elements"], body["bonds"], body["outputs"],
+                         tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"])
 
-    def statements(self, statements):
-        params, elements, bonds, outputs = [], [], [], []
+    def statements(self, statements) -> dict[str, tuple]:
+        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders")}
         for st in statements:
             if st.data == "param":
-                params.append(self.param(st))
-            elif st.data == "output":
+                out["params"].append(self.param(st))
+            elif st.data in ("output", "signal", "der"):
                 name, value = st.children
-                outputs.append(OutputDecl(str(name), self.expr(value), self.src.of_token(name)))
+                kind = {"output": OutputDecl, "signal": SignalDecl, "der": DerDecl}[st.data]
+                out[st.data + "s"].append(kind(str(name), self.expr(value), self.src.of_token(name)))
+            elif st.data == "state":
+                name, value, unit = st.children
+                unit_text = str(unit.children[0])[1:-1].strip() if unit is not None else None
+                out["states"].append(StateDecl(str(name), self.expr(value), unit_text, self.src.of_token(name)))
             elif st.data == "element":
-                elements.append(self.element(st))
+                out["elements"].append(self.element(st))
             elif st.data == "bonds":
-                bonds.extend(self.bonds(st))
-        return tuple(params), tuple(elements), tuple(bonds), tuple(outputs)
+                out["bonds"].extend(self.bonds(st))
+        return {k: tuple(v) for k, v in out.items()}
 
     def definition(self, st: lark.Tree) -> Definition:
         name, *rest = st.children
         ports = [c for c in rest if isinstance(c, lark.Token)]
-        body = [c for c in rest if isinstance(c, lark.Tree)]
-        params, elements, bonds, outputs = self.statements(body)
+        body = self.statements([c for c in rest if isinstance(c, lark.Tree)])
         return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
-                          params, elements, bonds, outputs, self.src.of_token(name))
+                          body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
+                          body["signals"], body["states"], body["ders"])
 
     def param(self, st: lark.Tree) -> ParamDecl:
         name, value, unit = st.children
