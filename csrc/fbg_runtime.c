@@ -78,6 +78,7 @@ typedef struct fbg_run {
     const double *params;
     int linear_solver;   /* FBG_LINSOL_* in use */
     double *jx;          /* nonzeros of the analytic Jacobian (dense path) */
+    double *pbuf;        /* parameters followed by the modes (models with switching) */
 
     /* Non-finite derivatives seen during the current CVode() call (reset
      * before each call, so a failure is only blamed on values produced while
@@ -207,6 +208,23 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
         if (!isfinite(values[k]))
             return 1; /* recoverable: CVODE retries with a smaller step */
     return 0;
+}
+
+/* CVODE root callback: the switching surfaces with the current modes. */
+static int fbg_cvode_roots(sunrealtype t, N_Vector y, sunrealtype *g, void *user_data)
+{
+    fbg_run *run = (fbg_run *)user_data;
+    return run->model->roots(t, N_VGetArrayPointer(y), run->params, g);
+}
+
+/* Store one event (if there is room) and count it. */
+static void record_event(fbg_stats *st, const fbg_options *o, double t, int code)
+{
+    if (o->event_times != NULL && o->event_surfaces != NULL && st->n_events < o->max_events) {
+        o->event_times[st->n_events] = t;
+        o->event_surfaces[st->n_events] = code;
+    }
+    st->n_events++;
 }
 
 /* The solver to use: the caller's choice, or by size and density. */
@@ -359,6 +377,10 @@ static int validate_inputs(const fbg_model *model, const double *params,
         (model->jac_nnz < 0 || model->jac_colptr == NULL ||
          (model->jac_nnz > 0 && model->jac_rowind == NULL)))
         FBG_BAD("model->jacobian is set but its sparsity pattern is missing");
+    if (model->n_modes < 0 || (model->n_modes > 0 && (model->roots == NULL || model->init_modes == NULL)))
+        FBG_BAD("model->n_modes = %d but its root or mode function is missing", model->n_modes);
+    if (opt->max_events < 0)
+        FBG_BAD("options->max_events = %d is negative", opt->max_events);
     if (opt->max_order < 0 || opt->max_order > 5)
         FBG_BAD("options->max_order = %d must be in 0..5 (0 = default 5)",
                 opt->max_order);
@@ -495,7 +517,9 @@ int fbg_simulate(const fbg_model *model, const double *params,
     SUNLinearSolver LS = NULL;
     void *mem = NULL;
     double *xdot0 = NULL;
-    int n, i, rc, flag, started;
+    int *rootsfound = NULL;
+    long max_interval_events;
+    int n, i, k, rc, flag, started;
     size_t row_bytes;
 
     memset(st, 0, sizeof *st);
@@ -540,7 +564,26 @@ int fbg_simulate(const fbg_model *model, const double *params,
         set_message(st, "could not allocate %d doubles", n);
         return st->flag;
     }
-    rc = model->rhs(t0, x0, params, xdot0);
+    /* Models with switching: the modes live behind the parameters, frozen while CVODE steps
+     * and set here from the live conditions at t0. */
+    if (model->n_modes > 0) {
+        run.pbuf = (double *)malloc((size_t)(model->n_params + model->n_modes) * sizeof(double));
+        if (run.pbuf == NULL) {
+            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+            set_message(st, "could not allocate the mode buffer");
+            goto cleanup;
+        }
+        if (model->n_params > 0)
+            memcpy(run.pbuf, params, (size_t)model->n_params * sizeof(double));
+        rc = model->init_modes(t0, x0, run.pbuf, run.pbuf + model->n_params);
+        if (rc != 0) {
+            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+            set_message(st, "the switching conditions could not be evaluated at t0 = %.15g", t0);
+            goto cleanup;
+        }
+        run.params = run.pbuf;
+    }
+    rc = model->rhs(t0, x0, run.params, xdot0);
     if (rc != 0) {
         set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
         set_message(st, "right-hand side returned %d at t0 = %.15g", rc, t0);
@@ -647,6 +690,15 @@ int fbg_simulate(const fbg_model *model, const double *params,
     FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(mem, LS, A));
     if (run.linear_solver != FBG_LINSOL_DENSE_FD)
         FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(mem, fbg_cvode_jac));
+    if (model->n_modes > 0) {
+        FBG_SETUP("CVodeRootInit", CVodeRootInit(mem, model->n_modes, fbg_cvode_roots));
+        rootsfound = (int *)calloc((size_t)model->n_modes, sizeof(int));
+        if (rootsfound == NULL) {
+            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+            set_message(st, "could not allocate the root buffer");
+            goto cleanup;
+        }
+    }
     /* A negative value would disable CVODE's work limit altogether; keep a
      * limit so a runaway model cannot hang the caller. */
     FBG_SETUP("CVodeSetMaxNumSteps",
@@ -662,6 +714,15 @@ int fbg_simulate(const fbg_model *model, const double *params,
 #undef FBG_SETUP
 
     /* --- integration loop ------------------------------------------ */
+#define FBG_SETUP_LOOP(call_name, expr)                     \
+    do {                                                    \
+        flag = (expr);                                      \
+        if (flag < 0) {                                     \
+            report_setup_failure(st, &run, call_name, flag); \
+            goto cleanup;                                   \
+        }                                                   \
+    } while (0)
+    max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
     started = 0;
     for (i = 0; i < n_out; i++) {
         double *xrow = x_out + (size_t)i * (size_t)n;
@@ -671,23 +732,51 @@ int fbg_simulate(const fbg_model *model, const double *params,
             memcpy(xrow, x0, row_bytes);
         } else {
             sunrealtype tret = t0;
+            long interval_events = 0;
             reset_interval_diagnostics(&run);
             run.have_cv_msg = 0;
-            flag = CVode(mem, ti, y, &tret, CV_NORMAL);
-            started = 1;
-            if (flag < 0) {
-                report_cvode_failure(st, &run, mem, flag, ti);
-                goto cleanup;
+            for (;;) {
+                flag = CVode(mem, ti, y, &tret, CV_NORMAL);
+                started = 1;
+                if (flag < 0) {
+                    report_cvode_failure(st, &run, mem, flag, ti);
+                    goto cleanup;
+                }
+                if (flag != CV_ROOT_RETURN)
+                    break;
+                /* A switching surface was crossed: flip its mode and restart the
+                 * integrator there, so that no step spans the switch. */
+                FBG_SETUP_LOOP("CVodeGetRootInfo", CVodeGetRootInfo(mem, rootsfound));
+                for (k = 0; k < model->n_modes; k++) {
+                    if (rootsfound[k] == 0)
+                        continue;
+                    run.pbuf[model->n_params + k] = rootsfound[k] > 0 ? 1.0 : 0.0;
+                    record_event(st, options, (double)tret, rootsfound[k] > 0 ? k : -k - 1);
+                    interval_events++;
+                }
+                if (interval_events > max_interval_events) {
+                    set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
+                    st->t_solver = (double)tret;
+                    set_message(st, "more than %ld switching events between two output times, the last at "
+                                "t = %.15g (surface %d): the switching chatters (Zeno behaviour); smooth "
+                                "this law (argument smooth = width) or add damping", max_interval_events,
+                                (double)tret, k);
+                    goto cleanup;
+                }
+                FBG_SETUP_LOOP("CVodeReInit", CVodeReInit(mem, tret, y));
+                if (is_initial_time(ti, (double)tret))
+                    break; /* the switch fell on the output time itself */
             }
             memcpy(xrow, N_VGetArrayPointer(y), row_bytes);
         }
-        if (write_outputs(model, params, ti, xrow, y_out, i, st) != FBG_OK)
+        if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK)
             goto cleanup;
         st->n_written = i + 1;
         st->t_reached = ti;
         st->t_solver = ti;
     }
     set_message(st, "ok");
+#undef FBG_SETUP_LOOP
 
 cleanup:
     if (mem != NULL) {
@@ -706,5 +795,7 @@ cleanup:
         SUNContext_Free(&ctx);
     free(xdot0);
     free(run.jx);
+    free(run.pbuf);
+    free(rootsfound);
     return st->flag;
 }

@@ -26,6 +26,11 @@ typedef int (*fbg_outputs_fn)(double t, const double *x, const double *p,
 typedef int (*fbg_jacobian_fn)(double t, const double *x, const double *p,
                                double *jx);
 
+/* Exact switching: g[k] = root function k, with the modes frozen in p[n_params + k]
+ * (1.0 or 0.0); init_modes writes the modes' values at (t, x) from the live conditions. */
+typedef int (*fbg_roots_fn)(double t, const double *x, const double *p, double *g);
+typedef int (*fbg_modes_fn)(double t, const double *x, const double *p, double *modes);
+
 typedef struct fbg_model {
     int n_states;
     int n_params;
@@ -36,6 +41,9 @@ typedef struct fbg_model {
     int jac_nnz;
     const int *jac_colptr;      /* n_states + 1 column pointers */
     const int *jac_rowind;      /* jac_nnz row indices */
+    int n_modes;                /* switching surfaces; 0: the model is smooth */
+    fbg_roots_fn roots;
+    fbg_modes_fn init_modes;
 } fbg_model;
 
 /* Linear solvers (fbg_options.linear_solver). */
@@ -53,6 +61,10 @@ typedef struct fbg_options {
     double h_max;         /* maximum step size, 0 = unlimited */
     int max_order;        /* BDF order limit 1..5, 0 = default (5) */
     int linear_solver;    /* FBG_LINSOL_*; the one used is reported in stats */
+    double *event_times;  /* optional buffers for up to max_events events: */
+    int *event_surfaces;  /* time and surface (k >= 0: g_k rose through 0, -k-1: fell) */
+    int max_events;
+    long max_events_per_interval;  /* chattering guard, 0 = default 10000 */
 } fbg_options;
 
 typedef struct fbg_stats {
@@ -64,6 +76,7 @@ typedef struct fbg_stats {
     long nonlin_conv_fails;
     long lin_rhs_evals;      /* RHS evaluations spent on difference-quotient Jacobians */
     int linear_solver;       /* FBG_LINSOL_* actually used */
+    long n_events;           /* switching events (all, also those not stored) */
     int last_order;
     double last_step;
     double t_reached;        /* last time for which output was written */
@@ -81,6 +94,7 @@ typedef struct fbg_stats {
 #define FBG_ERR_ALLOC        -1002  /* a SUNDIALS object could not be created */
 #define FBG_ERR_OUTPUTS      -1003  /* the outputs function failed */
 #define FBG_ERR_INITIAL_RHS  -1004  /* the RHS failed or was non-finite at t0 */
+#define FBG_ERR_CHATTER      -1005  /* too many switching events in one output interval */
 
 /* Integrate from t0 (state x0) and write, for each t_out[i] (increasing,
  * >= t0), the states into x_out[i*n_states ...] and the outputs into

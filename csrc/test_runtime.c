@@ -73,7 +73,7 @@ static int decay_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * x[0];
     return 0;
 }
-static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL};
+static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* Harmonic oscillator q' = v, v' = -w^2 q, p = {w}; output = energy. */
 static int osc_rhs(double t, const double *x, const double *p, double *xdot)
@@ -89,7 +89,7 @@ static int osc_out(double t, const double *x, const double *p, double *y)
     y[0] = 0.5 * (x[1] * x[1] + p[0] * p[0] * x[0] * x[0]);
     return 0;
 }
-static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL};
+static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* x' = -x, but the derivative is NaN for t > 1. */
 static int nan_after_1_rhs(double t, const double *x, const double *p,
@@ -99,7 +99,7 @@ static int nan_after_1_rhs(double t, const double *x, const double *p,
     xdot[0] = t > 1.0 ? NAN : -x[0];
     return 0;
 }
-static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL};
+static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* Second derivative is infinite everywhere: must fail before integrating. */
 static int inf_rhs(double t, const double *x, const double *p, double *xdot)
@@ -111,7 +111,7 @@ static int inf_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[2] = NAN;
     return 0;
 }
-static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL};
+static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* The RHS reports an unrecoverable failure for t > 0.5. */
 static int fail_rhs(double t, const double *x, const double *p, double *xdot)
@@ -122,7 +122,7 @@ static int fail_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[0] = -x[0];
     return 0;
 }
-static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL};
+static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* Outputs function that fails from t >= 1 on. */
 static int failing_out(double t, const double *x, const double *p, double *y)
@@ -133,7 +133,7 @@ static int failing_out(double t, const double *x, const double *p, double *y)
     y[0] = x[0];
     return 0;
 }
-static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL};
+static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* Robertson's stiff chemical kinetics: the classic BDF test problem. */
 static int robertson_rhs(double t, const double *x, const double *p,
@@ -146,7 +146,7 @@ static int robertson_rhs(double t, const double *x, const double *p,
     xdot[1] = -xdot[0] - xdot[2];
     return 0;
 }
-static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL};
+static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* The analytic Jacobian of Robertson's problem in CSC order (the diagonal
  * entry (2,2) is stored as an explicit zero, as the generated code does). */
@@ -161,7 +161,52 @@ static int robertson_jac(double t, const double *x, const double *p, double *jx)
     return 0;
 }
 static const fbg_model robertson_jac_model = {3, 0, 0, robertson_rhs, NULL, robertson_jac, 8,
-                                              robertson_colptr, robertson_rowind};
+                                              robertson_colptr, robertson_rowind, 0, NULL, NULL};
+
+/* Exact switching: x' = +1 until x reaches 1 (mode 0), then -1 (mode 1).  The mode is
+ * p[0] (no parameters before it); the surface is g = x - 1. */
+static int switch_rhs(double t, const double *x, const double *p, double *xdot)
+{
+    (void)t; (void)x;
+    xdot[0] = p[0] != 0.0 ? -1.0 : 1.0;
+    return 0;
+}
+static int switch_roots(double t, const double *x, const double *p, double *g)
+{
+    (void)t; (void)p;
+    g[0] = x[0] - 1.0;
+    return 0;
+}
+static int switch_modes(double t, const double *x, const double *p, double *modes)
+{
+    (void)t; (void)p;
+    modes[0] = x[0] - 1.0 > 0.0 ? 1.0 : 0.0;
+    return 0;
+}
+static const fbg_model switch_model = {1, 0, 0, switch_rhs, NULL, NULL, 0, NULL, NULL, 1, switch_roots,
+                                       switch_modes};
+
+static void test_switching(suite *s)
+{
+    const double x0 = 0.0, atol = 1e-12, t_out[] = {0.5, 2.0, 3.0};
+    double x[3], ev_t[4];
+    int ev_k[4];
+    fbg_options o = default_options(&atol, 1);
+    fbg_stats st;
+    int rc;
+
+    o.rtol = 1e-10;
+    o.event_times = ev_t;
+    o.event_surfaces = ev_k;
+    o.max_events = 4;
+    rc = fbg_simulate(&switch_model, NULL, &x0, 0.0, t_out, 3, &o, x, NULL, &st);
+    CHECK(s, rc == FBG_OK, "switching rc = %d (%s: %s)", rc, st.flag_name, st.message);
+    CHECK(s, st.n_events == 1, "one event, got %ld", st.n_events);
+    CHECK(s, st.n_events >= 1 && fabs(ev_t[0] - 1.0) < 1e-9 && ev_k[0] == 0,
+          "event at t = 1 on surface 0 rising: t = %.17g, k = %d", ev_t[0], ev_k[0]);
+    CHECK(s, fabs(x[0] - 0.5) < 1e-9 && fabs(x[1]) < 1e-8 && fabs(x[2] + 1.0) < 1e-8,
+          "x = %g %g %g (expected 0.5 0 -1)", x[0], x[1], x[2]);
+}
 
 /* No states at all: y = a sin(t). */
 static int stateless_out(double t, const double *x, const double *p, double *y)
@@ -170,7 +215,7 @@ static int stateless_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * sin(t);
     return 0;
 }
-static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL};
+static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL, 0, NULL, NULL};
 
 /* ------------------------------------------------------------------ */
 /* Tests                                                                */
@@ -576,6 +621,8 @@ int main(int argc, char **argv)
     test_decay(&s);
     printf("oscillator\n");
     test_oscillator(&s);
+    printf("switching (roots and modes)\n");
+    test_switching(&s);
     printf("robertson (stiff)\n");
     test_robertson(&s);
     printf("NaN after t > 1\n");

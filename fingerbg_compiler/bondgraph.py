@@ -169,6 +169,7 @@ class Element:
     law_text: str  # the law as written, for comments and reports
     initial: sp.Expr | None  # initial q or p, in parameters
     location: Location
+    smooth: sp.Expr | None = None  # width of smoothing for this element's switches, None: exact events
 
     @property
     def spec(self) -> ElementKind:
@@ -205,6 +206,7 @@ class BondGraph:
     outputs: tuple[Output, ...]
     signals: tuple[Signal, ...] = ()
     aux_states: tuple[AuxState, ...] = ()
+    smoothing: sp.Expr | None = None  # model-wide smoothing width; None: exact switching with events
 
     def element(self, name: str) -> Element:
         for e in self.elements:
@@ -438,11 +440,23 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         if initial is not None and derivative is not None:
             aux_states.append(AuxState(decl.name, initial, derivative, decl.unit, decl.location))
 
+    smoothing = None
+    for decl in model.options:
+        if decl.name != "switching":
+            errors.error(f"unknown option '{decl.name}' (known: switching)", decl.location)
+        elif isinstance(decl.value, ast.Name) and decl.value.parts == ("events",):
+            smoothing = None
+        elif isinstance(decl.value, ast.Call) and decl.value.function == "smooth" and len(decl.value.args) == 1:
+            smoothing = resolver.convert(decl.value.args[0], lambda n: resolver.parameter(n) if n.parts != ("t",)
+                                         else None, "the smoothing width (parameters only)")
+        else:
+            errors.error("option switching is 'events' (exact, the default) or 'smooth(width)'", decl.value.location)
+
     errors.raise_if_any()
     if not elements:
         raise ModelError("the model has no elements", Location(model.path, 1, 1))
     return BondGraph(model.path, tuple(params.values()), tuple(elements), tuple(bonds), tuple(outputs),
-                     tuple(signals), tuple(aux_states))
+                     tuple(signals), tuple(aux_states), smoothing)
 
 
 def _check_finite_constant(value: sp.Expr, loc: Location, errors: ErrorCollector) -> None:
@@ -466,8 +480,8 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
         if a.name in seen:
             errors.error(f"argument '{a.name}' given twice", a.location)
         seen.add(a.name)
-        if a.name not in spec.laws and a.name != spec.initial:
-            allowed = list(spec.laws) + ([spec.initial] if spec.initial else [])
+        if a.name not in spec.laws and a.name != spec.initial and not (a.name == "smooth" and spec.laws):
+            allowed = list(spec.laws) + ([spec.initial] if spec.initial else []) + (["smooth"] if spec.laws else [])
             hint = f" (it takes {', '.join(allowed)})" if allowed else " (it takes no arguments)"
             errors.error(f"{spec.description} '{decl.name}' has no argument '{a.name}'{hint}", a.location)
             unknown_arguments = True
@@ -518,7 +532,14 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
         )
         if initial is None:
             return None
-    return Element(decl.name, spec.name, law_variable, law, law_text, initial, decl.location)
+    width = None
+    for a in decl.arguments:
+        if a.name == "smooth":
+            width = resolver.convert(a.value, lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
+                                     f"the smoothing width of {spec.name} '{decl.name}' (parameters only)")
+            if width is None:
+                return None
+    return Element(decl.name, spec.name, law_variable, law, law_text, initial, decl.location, width)
 
 
 def _check_bond_counts(elements: list[Element], bonds: list[Bond], errors: ErrorCollector) -> None:

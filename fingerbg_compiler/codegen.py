@@ -19,6 +19,7 @@ from sympy.printing.c import C99CodePrinter
 from . import __version__
 from .equations import StateEquations
 from .sequence import Assignment
+from .switching import mode_symbol
 from .errors import BuildError
 from .resources import resource_dir
 
@@ -100,6 +101,8 @@ def generate_c(equations: StateEquations) -> CSource:
     base = {equations.time: "t"}
     base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
     base.update({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
+    n_params = len(equations.parameters)
+    base.update({mode_symbol(k): f"(p[{n_params + k}] != 0.0)" for k in range(len(equations.surfaces))})
 
     rhs_names = _local_names(equations.assignments, base, "v")
     rhs_printer = _Printer(rhs_names)
@@ -109,6 +112,11 @@ def generate_c(equations: StateEquations) -> CSource:
     jacobian = equations.jacobian
     jac_names = _local_names(jacobian.assignments, base, "v")
     jac_printer = _Printer(jac_names)
+
+    root_names = _local_names(equations.root_assignments, base, "v")
+    root_printer = _Printer(root_names)
+    mode_names = _local_names(equations.mode_assignments, base, "v")
+    mode_printer = _Printer(mode_names)
 
     context = {
         "compiler_version": __version__,
@@ -125,6 +133,11 @@ def generate_c(equations: StateEquations) -> CSource:
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
         "jac_blocks": _blocks(jacobian.assignments, jac_names, jac_printer),
         "jac_entries": [{"row": r, "col": c, "code": jac_printer.doprint(e)} for r, c, e in jacobian.entries],
+        "surfaces": equations.surfaces,
+        "root_blocks": _blocks(equations.root_assignments, root_names, root_printer),
+        "roots": [root_printer.doprint(g) for g in equations.roots],
+        "mode_blocks": _blocks(equations.mode_assignments, mode_names, mode_printer),
+        "mode_values": [mode_printer.doprint(m) for m in equations.mode_values],
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),
     }

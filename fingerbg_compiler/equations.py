@@ -19,6 +19,7 @@ from .causality import SIGNAL, CausalBondGraph, CausalEquation, Var
 from .errors import ModelError
 from .jacobian import Jacobian, derive_jacobian
 from .sequence import Assignment, prune, share_subexpressions
+from .switching import SwitchingSurface, extract_modes, piecewise_form, smooth
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,14 @@ class StateEquations:
     output_assignments: tuple[Assignment, ...]
     outputs: tuple[OutputVariable, ...]
     jacobian: Jacobian  # df/dx, analytic and sparse
+    # Exact switching: mode k is surfaces[k] (g_k > 0), frozen while CVODE steps; the root
+    # functions g_k are computed by root_assignments then roots (with the current modes).
+    surfaces: tuple[SwitchingSurface, ...] = ()
+    root_assignments: tuple[Assignment, ...] = ()
+    roots: tuple[sp.Expr, ...] = ()
+    # The modes' values from the live conditions (at the start, and for checks).
+    mode_assignments: tuple[Assignment, ...] = ()
+    mode_values: tuple[sp.Expr, ...] = ()
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -188,6 +197,9 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
             continue
         expr, origin = _element_equation(graph, eq, state_of)
         expr = expr.xreplace(raw_ports)
+        element = graph.element(eq.element)
+        if element.smooth is not None:
+            expr = smooth(expr, element.smooth)
         if expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
             element = graph.element(eq.element)
             cause = f"its {element.law_variable} is zero" if element.kind in ("TF", "GY") else "it divides by zero"
@@ -215,8 +227,18 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     for aux in graph.aux_states:
         derivatives.append(aux.derivative.xreplace(raw_ports).xreplace(alias))
 
-    rhs_sequence = prune(sequence, derivatives)
+    if graph.smoothing is not None:
+        sequence = [Assignment(a.target, smooth(a.expr, graph.smoothing), a.origin) for a in sequence]
+        derivatives = [smooth(d, graph.smoothing) for d in derivatives]
+    moded, derivatives, surfaces = extract_modes(sequence, derivatives)
+    rhs_sequence = prune(moded, derivatives)
     rhs, derivatives = share_subexpressions(rhs_sequence, derivatives, "w")
+    gs = [sf.expr for sf in surfaces]
+    root_assignments, roots = share_subexpressions(prune(moded, gs), gs, "r")
+    live = [(sp.Ge if sf.inclusive else sp.Gt)(sf.expr, 0) for sf in surfaces]
+    mode_values = [sp.Piecewise((1, condition), (0, True)) for condition in live]
+    mode_assignments, mode_values = share_subexpressions(prune([piecewise_live(a) for a in sequence], gs),
+                                                         mode_values, "s")
 
     # Outputs: element variables in terms of bond variables, then the needed assignments.
     ports = _port_definitions(graph, state_of, resolved)
@@ -241,6 +263,11 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         output_assignments=tuple(out_assign),
         outputs=tuple(outputs),
         jacobian=derive_jacobian(tuple(states), tuple(rhs), tuple(derivatives)),
+        surfaces=surfaces,
+        root_assignments=tuple(root_assignments),
+        roots=tuple(roots),
+        mode_assignments=tuple(mode_assignments),
+        mode_values=tuple(mode_values),
     )
 
 
@@ -274,6 +301,11 @@ def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
     for x in graph.signals:
         ports[signal_symbol(x.name)] = resolved(signal_symbol(x.name))
     return ports
+
+
+def piecewise_live(a: Assignment) -> Assignment:
+    """An assignment with its switches evaluated from the live conditions (max/abs as piecewise)."""
+    return Assignment(a.target, piecewise_form(a.expr), a.origin)
 
 
 def _where(declaration) -> str:

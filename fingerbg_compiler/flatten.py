@@ -126,7 +126,7 @@ def flatten(model: ast.ModelFile) -> ast.ModelFile:
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(out.params), tuple(out.elements), tuple(bonds),
                          tuple(out.outputs), signals=tuple(out.signals), states=tuple(out.states),
-                         ders=tuple(out.ders))
+                         ders=tuple(out.ders), options=model.options)
 
 
 def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple, definitions, out: _Output,
@@ -189,6 +189,8 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
         out.signals.append(here(dataclasses.replace(x, name=prefix + x.name, value=_rename(x.value, rename))))
     for x in scope.states:
         out.states.append(here(dataclasses.replace(x, name=prefix + x.name, initial=_rename(x.initial, rename))))
+    for x in scope.options if inside else ():
+        errors.error("options apply to a whole model; put them at the top level", here(x.location))
     for x in scope.ders:
         out.ders.append(here(dataclasses.replace(x, name=prefix + x.name, value=_rename(x.value, rename))))
 

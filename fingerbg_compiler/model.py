@@ -21,7 +21,7 @@ from .codegen import CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
 from .errors import SimulationError
-from .simulation import LINEAR_SOLVERS, Result, Simulator, SolverOptions
+from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
 
 
@@ -66,6 +66,8 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
     return Model(front, source, library)
 
 
+MAX_EVENTS = 100_000  # events kept per simulation (all are counted in stats["n_events"])
+
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
                 "lin_rhs_evals", "last_order", "last_step")
 
@@ -95,10 +97,21 @@ class Model(Simulator):
         self._lib.fbgm_initial(self._ffi.from_buffer("double[]", p), self._ffi.from_buffer("double[]", x0))
         return x0
 
+    def _with_modes(self, t: float, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Parameters followed by the modes of the switching surfaces at (t, x), as the C code reads them."""
+        n = len(self.equations.surfaces)
+        if not n:
+            return p
+        modes = np.zeros(n)
+        ffi = self._ffi
+        self._lib.fbgm_init_modes(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", p),
+                                  ffi.from_buffer("double[]", modes))
+        return np.concatenate([p, modes])
+
     def rhs(self, t: float, x, params: dict | None = None) -> np.ndarray:
-        """One evaluation of dx/dt in C (for checks and profiling)."""
-        p = self.parameter_vector(params)
+        """One evaluation of dx/dt in C (for checks and profiling), with the modes of (t, x)."""
         x = np.ascontiguousarray(x, dtype=float)
+        p = self._with_modes(t, x, self.parameter_vector(params))
         xdot = np.zeros(len(self.state_names))
         ffi = self._ffi
         self._lib.fbgm_rhs(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", p),
@@ -107,8 +120,8 @@ class Model(Simulator):
 
     def jacobian(self, t: float, x, params: dict | None = None) -> np.ndarray:
         """The analytic Jacobian df/dx at (t, x), evaluated in C, as a dense array."""
-        p = self.parameter_vector(params)
         x = np.ascontiguousarray(x, dtype=float)
+        p = self._with_modes(t, x, self.parameter_vector(params))
         jac = self.equations.jacobian
         values = np.zeros(max(jac.nnz, 1))
         ffi = self._ffi
@@ -134,6 +147,12 @@ class Model(Simulator):
         opts.h_max = options.h_max
         opts.max_order = options.max_order
         opts.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
+        n_surfaces = len(self.equations.surfaces)
+        event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
+        event_codes = np.zeros(event_times.size, dtype=np.intc)
+        opts.event_times = ffi.from_buffer("double[]", event_times)
+        opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
+        opts.max_events = event_times.size if n_surfaces else 0
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
         flag = lib.fbgm_simulate(
@@ -142,6 +161,11 @@ class Model(Simulator):
             ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
+        info["n_events"] = stats.n_events
+        stored = min(stats.n_events, opts.max_events)
+        info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
+                                self.equations.surfaces[c if c >= 0 else -c - 1].describe())
+                          for t, c in zip(event_times[:stored], event_codes[:stored])]
         info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
         if flag != 0:
             written = stats.n_written

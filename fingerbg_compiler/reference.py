@@ -13,17 +13,21 @@ import sympy as sp
 
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
-from .simulation import Result, Simulator, SolverOptions
+from .simulation import Event, Result, Simulator, SolverOptions
+from .switching import mode_symbol
 
 
 def _safe_symbols(equations: StateEquations):
-    """Rename every symbol to a plain identifier (model names like 'spring.q' are not)."""
+    """Rename every symbol to a plain identifier (model names like 'spring.q' are not).
+
+    Modes of switching surfaces come after the parameters, as in the C code."""
     t = sp.Symbol("t", real=True)
     xs = [sp.Symbol(f"x_{i}", real=True) for i in range(len(equations.states))]
-    ps = [sp.Symbol(f"p_{i}", real=True) for i in range(len(equations.parameters))]
+    ps = [sp.Symbol(f"p_{i}", real=True) for i in range(len(equations.parameters) + len(equations.surfaces))]
     table = {equations.time: t}
     table.update({s.symbol: x for s, x in zip(equations.states, xs)})
     table.update({p.symbol: q for p, q in zip(equations.parameters, ps)})
+    table.update({mode_symbol(k): ps[len(equations.parameters) + k] for k in range(len(equations.surfaces))})
     return t, xs, ps, table
 
 
@@ -33,7 +37,7 @@ def _function(args, assignments, results, table, prefix):
         names[a.target] = sp.Symbol(f"{prefix}{i}", real=True)
     sequence = [(names[a.target], a.expr.xreplace(names)) for a in assignments]
     outputs = [sp.sympify(r).xreplace(names) for r in results]
-    return sp.lambdify(args, outputs, modules=["math", "numpy"], cse=lambda exprs: (sequence, list(exprs)))
+    return sp.lambdify(args, outputs, modules=["math"], cse=lambda exprs: (sequence, list(exprs)))
 
 
 class ReferenceModel(Simulator):
@@ -51,10 +55,17 @@ class ReferenceModel(Simulator):
         self._jac_values = _function(args, jac.assignments, [e for _, _, e in jac.entries], table, "z")
         self._jac_rows = np.array([r for r, _, _ in jac.entries], dtype=int)
         self._jac_cols = np.array([c for _, c, _ in jac.entries], dtype=int)
+        self._roots = _function(args, equations.root_assignments, equations.roots, table, "r")
+        self._modes = _function(args, equations.mode_assignments, equations.mode_values, table, "s")
+        self.n_surfaces = len(equations.surfaces)
+
+    def _with_modes(self, t: float, x, p) -> list:
+        modes = [float(m) for m in self._modes(t, list(x), list(p) + [0.0] * self.n_surfaces)]
+        return list(p) + modes
 
     def jacobian(self, t: float, x, params: dict | None = None) -> np.ndarray:
         """The analytic Jacobian df/dx, evaluated in Python, as a dense array."""
-        return self._dense_jacobian(float(t), list(x), list(self.parameter_vector(params)))
+        return self._dense_jacobian(float(t), list(x), self._with_modes(t, x, self.parameter_vector(params)))
 
     def _dense_jacobian(self, t, x, plist) -> np.ndarray:
         n = len(self.state_names)
@@ -63,27 +74,54 @@ class ReferenceModel(Simulator):
         return dense
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
-        return np.array(self._initial(list(p)), dtype=float).reshape(len(self.state_names))
+        return np.array(self._initial(list(p) + [0.0] * self.n_surfaces), dtype=float).reshape(len(self.state_names))
 
     def rhs(self, t: float, x, params: dict | None = None) -> np.ndarray:
-        p = list(self.parameter_vector(params))
+        p = self._with_modes(t, x, self.parameter_vector(params))
         return np.array(self._rhs(float(t), list(x), p), dtype=float)
 
     def _integrate(self, times, x0, p, options: SolverOptions, t0: float):
-        plist = list(p)
-        if self.method == "cvode":
-            states, info = self._cvode(times, x0, plist, options, t0)
-        else:
-            states, info = self._scipy(times, x0, plist, options, t0)
+        """Integrate segment by segment: each switching event ends a segment, flips its mode
+        and restarts the integrator there (as the C runtime does)."""
+        n = len(self.state_names)
+        plist = self._with_modes(t0, x0, p)  # the RHS closures read the current modes from here
+        segment = self._cvode if self.method == "cvode" else self._scipy
+        states = np.empty((len(times), n))
+        events, info = [], {}
+        t, x, i = t0, np.array(x0, dtype=float), 0
+        while i < len(times) and times[i] <= t:
+            states[i] = x
+            i += 1
+        while i < len(times):
+            values, root, stats = segment(times[i:], t, x, plist, options)
+            for key, value in stats.items():
+                info[key] = info.get(key, 0) + value if isinstance(value, (int, np.integer)) else value
+            states[i:i + len(values)] = values
+            i += len(values)
+            if root is None:
+                break
+            t, x, crossed = root
+            for k in crossed:
+                plist[len(p) + k] = 1.0 - plist[len(p) + k]
+                events.append(Event(float(t), k, 1 if plist[len(p) + k] else -1,
+                                    self.equations.surfaces[k].describe()))
+            while i < len(times) and times[i] <= t:  # an output time on the switch itself
+                states[i] = x
+                i += 1
+        info["events"] = events
+        info["n_events"] = len(events)
         outputs = np.array([self._outputs(t, list(x), plist) for t, x in zip(times, states)], dtype=float)
         outputs = outputs.reshape(len(times), len(self.output_names))
         return states, outputs, info
 
-    def _cvode(self, times, x0, plist, options: SolverOptions, t0: float):
+    def _surface_values(self, t, x, plist) -> np.ndarray:
+        return np.asarray(self._roots(t, list(x), plist), dtype=float).reshape(self.n_surfaces)
+
+    def _cvode(self, times, t0, x0, plist, options: SolverOptions):
+        """One segment with scikits.odes CVODE: up to the last time, or to the first switching event."""
         from scikits.odes import ode
 
-        f = self._rhs
-        n = len(x0)
+        f, n = self._rhs, len(x0)
 
         def rhs(t, x, xdot):
             xdot[:] = f(t, list(x), plist)
@@ -97,28 +135,34 @@ class ReferenceModel(Simulator):
             extra["first_step_size"] = options.h_init
         if options.max_order:
             extra["max_order_bdf"] = options.max_order
+        if self.n_surfaces:
+            def roots(t, x, g):
+                g[:] = self._surface_values(t, x, plist)
+                return 0
+            extra.update(rootfn=roots, nr_rootfns=self.n_surfaces)
         solver = ode("cvode", rhs, old_api=False, lmm_type="BDF", nonlinsolver="newton", linsolver="dense",
                      rtol=options.rtol, atol=atol, max_steps=options.max_steps, **extra)
-        grid = np.concatenate([[t0], times]) if times[0] > t0 else times
-        sol = solver.solve(grid, np.array(x0, dtype=float))
-        values = np.asarray(sol.values.y, dtype=float).reshape(-1, n)
-        if times[0] > t0:
-            values = values[1:]
-        info = {"solver": "scikits.odes CVODE BDF, Newton, dense (Python RHS)"}
+        sol = solver.solve(np.concatenate([[t0], times]), np.array(x0, dtype=float))
+        values = np.asarray(sol.values.y, dtype=float).reshape(-1, n)[1:]
+        stats = {"solver": "scikits.odes CVODE BDF, Newton, dense (Python RHS)"}
         try:
             s = solver.get_info()
-            info.update(steps=s.get("NumSteps"), rhs_evals=s.get("NumRhsEvals"), jac_evals=s.get("DlsNumJacEvals"),
-                        err_test_fails=s.get("NumErrTestFails"))
+            stats.update(steps=s.get("NumSteps"), rhs_evals=s.get("NumRhsEvals"), err_test_fails=s.get("NumErrTestFails"))
         except Exception:  # statistics are a courtesy; older releases lack get_info
             pass
-        if not sol.flag >= 0:
+        if sol.flag == 2:  # ROOT_RETURN: a surface crossed zero
+            t_root = float(np.atleast_1d(sol.roots.t)[0])
+            x_root = np.asarray(sol.roots.y, dtype=float).reshape(-1, n)[0]
+            g = np.abs(self._surface_values(t_root, x_root, plist))
+            crossed = [k for k in range(self.n_surfaces) if g[k] <= max(1e-9, 10 * g.min())]
+            return values[times[: len(values)] < t_root], (t_root, x_root, crossed), stats
+        if sol.flag < 0:
             t_reached = float(sol.errors.t) if sol.errors.t is not None else float(t0)
-            partial = Result(times[: len(values)], self.state_names, self.output_names, values,
-                             np.zeros((len(values), len(self.output_names))), info)
-            raise SimulationError(str(sol.message), int(sol.flag), "CVODE", t_reached, partial)
-        return values, info
+            raise SimulationError(str(sol.message), int(sol.flag), "CVODE", t_reached)
+        return values, None, stats
 
-    def _scipy(self, times, x0, plist, options: SolverOptions, t0: float):
+    def _scipy(self, times, t0, x0, plist, options: SolverOptions):
+        """One segment with scipy's BDF: up to the last time, or to the first switching event."""
         from scipy.integrate import solve_ivp
 
         f = self._rhs
@@ -126,16 +170,28 @@ class ReferenceModel(Simulator):
         extra = {"max_step": options.h_max} if options.h_max else {}
         if options.h_init:
             extra["first_step"] = options.h_init
-        t_end = float(times[-1])
-        if t_end == t0:
-            return np.tile(x0, (len(times), 1)), {"solver": "scipy solve_ivp BDF"}
         if options.linear_solver != "dense-fd":  # the analytic Jacobian, unless asked for differences
             extra["jac"] = lambda t, x: self._dense_jacobian(t, list(x), plist)
-        sol = solve_ivp(lambda t, x: f(t, list(x), plist), (t0, t_end), np.array(x0, dtype=float), method="BDF",
-                        t_eval=times, rtol=options.rtol, atol=atol, **extra)
-        info = {"solver": "scipy solve_ivp BDF (Python RHS" + (", analytic Jacobian)" if "jac" in extra else ")"),
-                "rhs_evals": int(sol.nfev), "jac_evals": int(sol.njev)}
-        if not sol.success:
+        events = []
+        for k in range(self.n_surfaces):
+            def event(t, x, k=k):
+                return self._surface_values(t, x, plist)[k]
+            event.terminal = True
+            # only the crossing that leaves the current mode: mode 1 (g > 0) ends when g falls
+            event.direction = -1 if plist[len(plist) - self.n_surfaces + k] else 1
+            events.append(event)
+        sol = solve_ivp(lambda t, x: f(t, list(x), plist), (t0, float(times[-1])), np.array(x0, dtype=float),
+                        method="BDF", t_eval=times, rtol=options.rtol, atol=atol, events=events or None, **extra)
+        stats = {"solver": "scipy solve_ivp BDF (Python RHS" + (", analytic Jacobian)" if "jac" in extra else ")"),
+                 "rhs_evals": int(sol.nfev), "jac_evals": int(sol.njev)}
+        if sol.status == -1:
             raise SimulationError(str(sol.message), int(sol.status), "solve_ivp",
                                   float(sol.t[-1]) if len(sol.t) else t0)
-        return sol.y.T.copy(), info
+        values = sol.y.T.copy()
+        if sol.status == 1:  # a terminal event
+            hits = [(float(te[0]), k) for k, te in enumerate(sol.t_events) if len(te)]
+            t_root = min(t for t, _ in hits)
+            crossed = [k for t, k in hits if t == t_root]
+            x_root = sol.y_events[crossed[0]][0]
+            return values, (t_root, np.asarray(x_root, dtype=float), crossed), stats
+        return values, None, stats

@@ -37,6 +37,16 @@ class SolverOptions:
 LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu")
 
 
+@dataclass(frozen=True)
+class Event:
+    """A switching event: surface `surface` crossed zero at time `t` (direction +1 rising, -1 falling)."""
+
+    t: float
+    surface: int
+    direction: int
+    description: str
+
+
 @dataclass
 class Result:
     """Time series of one simulation: `result.t`, `result["spring.q"]`, `result.stats`."""
@@ -60,6 +70,11 @@ class Result:
 
     def __contains__(self, name: str) -> bool:
         return name == "t" or name in self.state_names or name in self.output_names
+
+    @property
+    def events(self) -> list[Event]:
+        """Switching events in time order (exact switching only)."""
+        return self.stats.get("events", [])
 
     @property
     def names(self) -> tuple[str, ...]:

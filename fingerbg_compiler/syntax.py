@@ -113,6 +113,13 @@ class DerDecl:
 
 
 @dataclass(frozen=True)
+class OptionDecl:
+    name: str
+    value: Expr
+    location: Location
+
+
+@dataclass(frozen=True)
 class ElementDecl:
     kind: str
     name: str
@@ -159,6 +166,7 @@ class Definition:
     signals: tuple[SignalDecl, ...] = ()
     states: tuple[StateDecl, ...] = ()
     ders: tuple[DerDecl, ...] = ()
+    options: tuple[OptionDecl, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -180,6 +188,7 @@ class ModelFile:
     signals: tuple[SignalDecl, ...] = ()
     states: tuple[StateDecl, ...] = ()
     ders: tuple[DerDecl, ...] = ()
+    options: tuple[OptionDecl, ...] = ()
 
 
 # ---------------------------------------------------------------- parsing
@@ -353,16 +362,17 @@ class _Builder:
                 statements.append(st)
         body = self.statements(statements)
         return ModelFile(self.src.path, version, body["params"], body["elements"], body["bonds"], body["outputs"],
-                         tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"])
+                         tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
+                         body["options"])
 
     def statements(self, statements) -> dict[str, tuple]:
-        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders")}
+        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options")}
         for st in statements:
             if st.data == "param":
                 out["params"].append(self.param(st))
-            elif st.data in ("output", "signal", "der"):
+            elif st.data in ("output", "signal", "der", "option"):
                 name, value = st.children
-                kind = {"output": OutputDecl, "signal": SignalDecl, "der": DerDecl}[st.data]
+                kind = {"output": OutputDecl, "signal": SignalDecl, "der": DerDecl, "option": OptionDecl}[st.data]
                 out[st.data + "s"].append(kind(str(name), self.expr(value), self.src.of_token(name)))
             elif st.data == "state":
                 name, value, unit = st.children
@@ -380,7 +390,7 @@ class _Builder:
         body = self.statements([c for c in rest if isinstance(c, lark.Tree)])
         return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
-                          body["signals"], body["states"], body["ders"])
+                          body["signals"], body["states"], body["ders"], body["options"])
 
     def param(self, st: lark.Tree) -> ParamDecl:
         name, value, unit = st.children
