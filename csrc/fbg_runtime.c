@@ -227,6 +227,72 @@ static void record_event(fbg_stats *st, const fbg_options *o, double t, int code
     st->n_events++;
 }
 
+/* At a point where surface k is zero (a switch, or the start on a surface), the mode must be
+ * the side the trajectory actually moves to: mode 1 needs dg/dt > 0 with mode 1's dynamics,
+ * mode 0 needs dg/dt <= 0 with mode 0's.  Each candidate is tried with an explicit Euler
+ * probe.  Returns 0 when a consistent mode was set, 1 when neither side is consistent (a
+ * sliding mode: the law would chatter), < 0 when the model could not be evaluated. */
+static int settle_mode(fbg_run *run, int k, double t, const double *x, double *probe_x,
+                       double *probe_f, double *g_now, double *g_probe)
+{
+    const fbg_model *m = run->model;
+    double *mode = run->pbuf + m->n_params + k;
+    double h = 1e-7 * fmax(1.0, fabs(t)), original = *mode, dg[2];
+    int n = m->n_states, j, side, rc;
+
+    for (side = 0; side < 2; side++) {
+        *mode = (double)side;
+        if ((rc = m->rhs(t, x, run->pbuf, probe_f)) != 0 ||
+            (rc = m->roots(t, x, run->pbuf, g_now)) != 0)
+            return rc < 0 ? rc : -1;
+        for (j = 0; j < n; j++)
+            probe_x[j] = x[j] + h * probe_f[j];
+        if ((rc = m->roots(t + h, probe_x, run->pbuf, g_probe)) != 0)
+            return rc < 0 ? rc : -1;
+        dg[side] = g_probe[k] - g_now[k];
+    }
+    if (dg[1] > 0.0) {
+        *mode = 1.0; /* moving to the positive side (if both are consistent: keep the rising one) */
+        return 0;
+    }
+    if (dg[0] <= 0.0) {
+        *mode = 0.0;
+        return 0;
+    }
+    *mode = original;
+    return 1;
+}
+
+/* Settle every surface that is (numerically) zero at (t, x); records the mode changes as events. */
+static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, double t, const double *x,
+                        const int *on_surface, double *work)
+{
+    const fbg_model *m = run->model;
+    int n = m->n_states, nm = m->n_modes, k, rc;
+    double *probe_x = work, *probe_f = work + n, *g_now = work + 2 * n, *g_probe = work + 2 * n + nm;
+
+    for (k = 0; k < nm; k++) {
+        double before;
+        if (!on_surface[k])
+            continue;
+        before = run->pbuf[m->n_params + k];
+        rc = settle_mode(run, k, t, x, probe_x, probe_f, g_now, g_probe);
+        if (rc < 0)
+            return rc;
+        if (rc == 1) {
+            set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
+            st->t_solver = t;
+            set_message(st, "sliding on switching surface %d at t = %.15g: neither side of the switch is "
+                        "consistent, so the law chatters (a stuck Coulomb friction, say); smooth this law "
+                        "(argument smooth = width) or model the stick phase", k, t);
+            return 1;
+        }
+        if (run->pbuf[m->n_params + k] != before)
+            record_event(st, o, t, run->pbuf[m->n_params + k] > 0.0 ? k : -k - 1);
+    }
+    return 0;
+}
+
 /* The solver to use: the caller's choice, or by size and density. */
 static int choose_linear_solver(const fbg_model *m, int requested)
 {
@@ -517,7 +583,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
     SUNLinearSolver LS = NULL;
     void *mem = NULL;
     double *xdot0 = NULL;
-    int *rootsfound = NULL;
+    int *rootsfound = NULL, *on_surface = NULL;
+    double *work = NULL;
     long max_interval_events;
     int n, i, k, rc, flag, started;
     size_t row_bytes;
@@ -582,6 +649,29 @@ int fbg_simulate(const fbg_model *model, const double *params,
             goto cleanup;
         }
         run.params = run.pbuf;
+        /* Starting exactly on a surface: choose the side the trajectory moves to. */
+        work = (double *)malloc((size_t)(2 * n + 2 * model->n_modes) * sizeof(double));
+        on_surface = (int *)calloc((size_t)model->n_modes, sizeof(int));
+        if (work == NULL || on_surface == NULL) {
+            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+            set_message(st, "could not allocate the switching buffers");
+            goto cleanup;
+        }
+        if (model->roots(t0, x0, run.pbuf, work) != 0) {
+            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+            set_message(st, "the switching surfaces could not be evaluated at t0 = %.15g", t0);
+            goto cleanup;
+        }
+        for (k = 0; k < model->n_modes; k++)
+            on_surface[k] = fabs(work[k]) <= 1e-14;
+        rc = settle_modes(&run, st, options, t0, x0, on_surface, work);
+        if (rc != 0) {
+            if (rc < 0) {
+                set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+                set_message(st, "the model could not be evaluated at t0 = %.15g", t0);
+            }
+            goto cleanup;
+        }
     }
     rc = model->rhs(t0, x0, run.params, xdot0);
     if (rc != 0) {
@@ -748,11 +838,21 @@ int fbg_simulate(const fbg_model *model, const double *params,
                  * integrator there, so that no step spans the switch. */
                 FBG_SETUP_LOOP("CVodeGetRootInfo", CVodeGetRootInfo(mem, rootsfound));
                 for (k = 0; k < model->n_modes; k++) {
+                    on_surface[k] = rootsfound[k] != 0;
                     if (rootsfound[k] == 0)
                         continue;
                     run.pbuf[model->n_params + k] = rootsfound[k] > 0 ? 1.0 : 0.0;
                     record_event(st, options, (double)tret, rootsfound[k] > 0 ? k : -k - 1);
                     interval_events++;
+                }
+                /* The crossing direction gives the new side; check that the dynamics agree. */
+                rc = settle_modes(&run, st, options, (double)tret, N_VGetArrayPointer(y), on_surface, work);
+                if (rc != 0) {
+                    if (rc < 0) {
+                        set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+                        set_message(st, "the model could not be evaluated at the switch at t = %.15g", (double)tret);
+                    }
+                    goto cleanup;
                 }
                 if (interval_events > max_interval_events) {
                     set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
@@ -797,5 +897,7 @@ cleanup:
     free(run.jx);
     free(run.pbuf);
     free(rootsfound);
+    free(on_surface);
+    free(work);
     return st->flag;
 }

@@ -163,12 +163,12 @@ static int robertson_jac(double t, const double *x, const double *p, double *jx)
 static const fbg_model robertson_jac_model = {3, 0, 0, robertson_rhs, NULL, robertson_jac, 8,
                                               robertson_colptr, robertson_rowind, 0, NULL, NULL};
 
-/* Exact switching: x' = +1 until x reaches 1 (mode 0), then -1 (mode 1).  The mode is
+/* Exact switching: x' = 1 until x reaches 1 (mode 0), then 2 (mode 1).  The mode is
  * p[0] (no parameters before it); the surface is g = x - 1. */
 static int switch_rhs(double t, const double *x, const double *p, double *xdot)
 {
     (void)t; (void)x;
-    xdot[0] = p[0] != 0.0 ? -1.0 : 1.0;
+    xdot[0] = p[0] != 0.0 ? 2.0 : 1.0;
     return 0;
 }
 static int switch_roots(double t, const double *x, const double *p, double *g)
@@ -204,8 +204,32 @@ static void test_switching(suite *s)
     CHECK(s, st.n_events == 1, "one event, got %ld", st.n_events);
     CHECK(s, st.n_events >= 1 && fabs(ev_t[0] - 1.0) < 1e-9 && ev_k[0] == 0,
           "event at t = 1 on surface 0 rising: t = %.17g, k = %d", ev_t[0], ev_k[0]);
-    CHECK(s, fabs(x[0] - 0.5) < 1e-9 && fabs(x[1]) < 1e-8 && fabs(x[2] + 1.0) < 1e-8,
-          "x = %g %g %g (expected 0.5 0 -1)", x[0], x[1], x[2]);
+    CHECK(s, fabs(x[0] - 0.5) < 1e-9 && fabs(x[1] - 3.0) < 1e-8 && fabs(x[2] - 5.0) < 1e-8,
+          "x = %g %g %g (expected 0.5 3 5)", x[0], x[1], x[2]);
+}
+
+/* Sliding: x' = -1 above x = 1 and +1 below, so the trajectory is pushed onto the surface
+ * from both sides; the runtime must say so instead of chattering through it. */
+static int sliding_rhs(double t, const double *x, const double *p, double *xdot)
+{
+    (void)t; (void)x;
+    xdot[0] = p[0] != 0.0 ? -1.0 : 1.0;
+    return 0;
+}
+static const fbg_model sliding_model = {1, 0, 0, sliding_rhs, NULL, NULL, 0, NULL, NULL, 1, switch_roots,
+                                        switch_modes};
+
+static void test_sliding(suite *s)
+{
+    const double x0 = 0.0, atol = 1e-12, t_out[] = {0.5, 2.0};
+    double x[2];
+    fbg_options o = default_options(&atol, 1);
+    fbg_stats st;
+    int rc = fbg_simulate(&sliding_model, NULL, &x0, 0.0, t_out, 2, &o, x, NULL, &st);
+    CHECK(s, rc == FBG_ERR_CHATTER && strstr(st.message, "sliding") != NULL,
+          "sliding reported: rc = %d (%s)", rc, st.message);
+    CHECK(s, st.n_written == 1 && fabs(st.t_solver - 1.0) < 1e-8, "stopped at the surface: %d rows, t = %g",
+          st.n_written, st.t_solver);
 }
 
 /* No states at all: y = a sin(t). */
@@ -623,6 +647,7 @@ int main(int argc, char **argv)
     test_oscillator(&s);
     printf("switching (roots and modes)\n");
     test_switching(&s);
+    test_sliding(&s);
     printf("robertson (stiff)\n");
     test_robertson(&s);
     printf("NaN after t > 1\n");
