@@ -705,6 +705,13 @@ int fbg_simulate(const fbg_model *model, const double *params,
         set_message(st, "could not install the SUNDIALS error handler");
         goto cleanup;
     }
+    /* In 7, warnings (e.g. "t + h = t") bypass the error handler and go to the logger,
+     * which prints them on stdout; keep the library as quiet as 6 is. */
+    {
+        SUNLogger logger = NULL;
+        if (SUNContext_GetLogger(ctx, &logger) == SUN_SUCCESS && logger != NULL)
+            (void)SUNLogger_SetWarningFilename(logger, "");
+    }
 #endif
 
     y = N_VNew_Serial((sunindextype)n, ctx);
