@@ -293,6 +293,47 @@ static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, doubl
     return 0;
 }
 
+int fbg_linear_solve(int n, double *A, double *b)
+{
+    int i, j, k, pivot;
+    for (k = 0; k < n; k++) {
+        double best = fabs(A[k * n + k]), factor, tmp;
+        pivot = k;
+        for (i = k + 1; i < n; i++)
+            if (fabs(A[i * n + k]) > best) {
+                best = fabs(A[i * n + k]);
+                pivot = i;
+            }
+        if (!(best > 0.0) || !isfinite(best))
+            return 1;
+        if (pivot != k) {
+            for (j = 0; j < n; j++) {
+                tmp = A[k * n + j];
+                A[k * n + j] = A[pivot * n + j];
+                A[pivot * n + j] = tmp;
+            }
+            tmp = b[k];
+            b[k] = b[pivot];
+            b[pivot] = tmp;
+        }
+        for (i = k + 1; i < n; i++) {
+            factor = A[i * n + k] / A[k * n + k];
+            for (j = k; j < n; j++)
+                A[i * n + j] -= factor * A[k * n + j];
+            b[i] -= factor * b[k];
+        }
+    }
+    for (i = n - 1; i >= 0; i--) {
+        double sum = b[i];
+        for (j = i + 1; j < n; j++)
+            sum -= A[i * n + j] * b[j];
+        b[i] = sum / A[i * n + i];
+        if (!isfinite(b[i]))
+            return 1;
+    }
+    return 0;
+}
+
 /* The solver to use: the caller's choice, or by size and density. */
 static int choose_linear_solver(const fbg_model *m, int requested)
 {

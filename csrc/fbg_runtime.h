@@ -96,6 +96,11 @@ typedef struct fbg_stats {
 #define FBG_ERR_INITIAL_RHS  -1004  /* the RHS failed or was non-finite at t0 */
 #define FBG_ERR_CHATTER      -1005  /* too many switching events in one output interval */
 
+/* Solve the n x n system A u = b in place (A row-major, overwritten by its LU factors; b
+ * becomes u), by Gaussian elimination with partial pivoting.  Generated code calls it for
+ * algebraic loops.  Returns 0, or 1 if A is singular or the result is not finite. */
+int fbg_linear_solve(int n, double *A, double *b);
+
 /* Integrate from t0 (state x0) and write, for each t_out[i] (increasing,
  * >= t0), the states into x_out[i*n_states ...] and the outputs into
  * y_out[i*n_outputs ...].  Returns stats->flag. */

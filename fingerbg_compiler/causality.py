@@ -67,8 +67,12 @@ class CausalEquation:
 class CausalBondGraph:
     graph: BondGraph
     bonds: tuple[BondCausality, ...]  # aligned with graph.bonds
-    equations: tuple[CausalEquation, ...]  # in a valid evaluation order
+    equations: tuple  # CausalEquation | AlgebraicLoop, in a valid evaluation order
     warnings: tuple[Diagnostic, ...]
+
+    @property
+    def loops(self) -> tuple["AlgebraicLoop", ...]:
+        return tuple(eq for eq in self.equations if isinstance(eq, AlgebraicLoop))
 
     def causality(self, bond_index: int) -> BondCausality:
         return self.bonds[bond_index - 1]
@@ -425,33 +429,42 @@ def _order(graph: BondGraph, a: _Assigner, eqs: list[CausalEquation]) -> tuple[C
             if work:
                 parent = work[-1][0]
                 low[parent] = min(low[parent], low[node])
-    loops = [c for c in components if len(c) > 1 or components and c[0] in deps[c[0]]]
-    if loops:
-        raise _loop_error(graph, a, [[eqs[i] for i in c] for c in loops])
     # Tarjan emits components in reverse topological order of the "depends on" edges,
-    # i.e. dependencies first -- exactly an evaluation order.
-    return tuple(eqs[c[0]] for c in components)
+    # i.e. dependencies first -- exactly an evaluation order.  A component of several
+    # equations (or one reading itself) is an algebraic loop, solved as one block.
+    ordered = []
+    for c in components:
+        if len(c) > 1 or c[0] in deps[c[0]]:
+            loop = tuple(eqs[i] for i in sorted(c))
+            ordered.append(AlgebraicLoop(loop, _loop_diagnostic(graph, a, loop)))
+        else:
+            ordered.append(eqs[c[0]])
+    return tuple(ordered)
 
 
-def _loop_error(graph: BondGraph, a: _Assigner, loops) -> ModelError:
-    diagnostics = []
+@dataclass(frozen=True)
+class AlgebraicLoop:
+    """Causal equations that determine each other: solved together, numerically."""
+
+    equations: tuple[CausalEquation, ...]
+    diagnostic: Diagnostic  # names the elements and bonds, for reports and errors
+
+
+def _loop_diagnostic(graph: BondGraph, a: _Assigner, loop) -> Diagnostic:
     element_names = [e.name for e in graph.elements]
-    for loop in loops:
-        signals = sorted({eq.element for eq in loop if eq.target[1] == SIGNAL})
-        elements = sorted({eq.element for eq in loop if eq.target[1] != SIGNAL}, key=element_names.index)
-        bonds = sorted({eq.target[0] for eq in loop if eq.target[1] != SIGNAL})
-        names = ", ".join([f"{graph.element(n).kind} '{n}'" for n in elements] + [f"signal '{n}'" for n in signals])
-        bond_names = ", ".join(a.bond[i].name for i in bonds)
-        where = (graph.element(elements[0]).location if elements
-                 else next(x.location for x in graph.signals if x.name == signals[0]))
-        free = [a.bond[i] for i in bonds if a.cause[i].kind in ("resistor", "free", "preference")]
-        notes = [(f"bond {a.bond[i].name}: effort set by '{a.setter[i]}' ({a.cause[i].describe(graph)})",
-                  a.bond[i].location) for i in bonds]
-        hint = ("hint: an algebraic loop: these resistive relations determine each other with no storage "
-                "in between; add a small C or I element in the loop, or change the causal preference of "
-                + (f"bond {free[0].name}" if free else "one of its bonds")
-                + "; solving loops in the generated code is not available in this version")
-        notes.append((hint, None))
-        diagnostics.append(Diagnostic(f"algebraic loop through {names} (bonds {bond_names})",
-                                      where, notes=tuple(notes)))
-    return ModelError(diagnostics)
+    signals = sorted({eq.element for eq in loop if eq.target[1] == SIGNAL})
+    elements = sorted({eq.element for eq in loop if eq.target[1] != SIGNAL}, key=element_names.index)
+    bonds = sorted({eq.target[0] for eq in loop if eq.target[1] != SIGNAL})
+    names = ", ".join([f"{graph.element(n).kind} '{n}'" for n in elements] + [f"signal '{n}'" for n in signals])
+    bond_names = ", ".join(a.bond[i].name for i in bonds)
+    where = (graph.element(elements[0]).location if elements
+             else next(x.location for x in graph.signals if x.name == signals[0]))
+    free = [a.bond[i] for i in bonds if a.cause[i].kind in ("resistor", "free", "preference")]
+    notes = [(f"bond {a.bond[i].name}: effort set by '{a.setter[i]}' ({a.cause[i].describe(graph)})",
+              a.bond[i].location) for i in bonds]
+    hint = ("these relations determine each other with no storage in between; the generated code "
+            "solves them together at each evaluation. To avoid the loop, add a small C or I element in it, "
+            "or change the causal preference of " + (f"bond {free[0].name}" if free else "one of its bonds"))
+    notes.append((hint, None))
+    return Diagnostic(f"algebraic loop through {names} (bonds {bond_names})", where, severity="note",
+                      notes=tuple(notes))

@@ -18,7 +18,7 @@ from sympy.printing.c import C99CodePrinter
 
 from . import __version__
 from .equations import StateEquations
-from .sequence import Assignment
+from .sequence import LinearSolve
 from .switching import mode_symbol
 from .errors import BuildError
 from .resources import resource_dir
@@ -80,20 +80,35 @@ def _environment() -> jinja2.Environment:
 
 
 def _blocks(assignments, names, printer):
-    """Group consecutive assignments of the same origin under one comment."""
+    """Group consecutive steps of the same origin under one comment."""
     blocks = []
     for origin, group in groupby(assignments, key=lambda a: a.origin):
         lines = []
         for a in group:
-            lines.append(f"const double {names[a.target]} = {printer.doprint(a.expr)};  /* {c_comment(a.target)} */")
+            if isinstance(a, LinearSolve):
+                lines += _solve_lines(a, names, printer)
+            else:
+                lines.append(f"const double {names[a.target]} = {printer.doprint(a.expr)};  /* {c_comment(a.target)} */")
         blocks.append({"origin": origin, "lines": lines})
     return blocks
 
 
-def _local_names(assignments: tuple[Assignment, ...], base: dict, prefix: str) -> dict:
+def _solve_lines(step: LinearSolve, names, printer) -> list[str]:
+    """An algebraic loop: fill A and b, solve numerically, read the unknowns out."""
+    n, tag = len(step.targets), names[step.targets[0]]
+    entries = ", ".join(printer.doprint(e) for e in step.matrix)
+    rhs = ", ".join(printer.doprint(e) for e in step.rhs)
+    lines = [f"double A_{tag}[{n * n}] = {{ {entries} }};",
+             f"double u_{tag}[{n}] = {{ {rhs} }};",
+             f"if (fbg_linear_solve({n}, A_{tag}, u_{tag}) != 0) return 1;  /* singular: let CVODE retry */"]
+    lines += [f"const double {names[u]} = u_{tag}[{i}];  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
+    return lines
+
+
+def _local_names(assignments, base: dict, prefix: str) -> dict:
     names = dict(base)
-    for i, a in enumerate(assignments):
-        names[a.target] = f"{prefix}{i}"
+    for target in (t for a in assignments for t in a.targets):
+        names[target] = f"{prefix}{len(names) - len(base)}"
     return names
 
 

@@ -15,10 +15,10 @@ import sympy as sp
 
 from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, Element, Parameter,
                         output_symbol, port_symbol, signal_symbol)
-from .causality import SIGNAL, CausalBondGraph, CausalEquation, Var
-from .errors import ModelError
+from .causality import SIGNAL, AlgebraicLoop, CausalBondGraph, CausalEquation, Var
+from .errors import Diagnostic, ModelError
 from .jacobian import Jacobian, derive_jacobian
-from .sequence import Assignment, prune, share_subexpressions
+from .sequence import Assignment, LinearSolve, prune, share_subexpressions
 from .switching import SwitchingSurface, extract_modes, piecewise_form, smooth
 
 
@@ -184,29 +184,31 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
 
     # The causal sequence, with copies folded into their uses.
     alias: dict[sp.Symbol, sp.Expr] = {}
-    sequence: list[Assignment] = []
-    for eq in causal.equations:
+    sequence: list = []
+
+    def equation(eq: CausalEquation) -> tuple[sp.Symbol, sp.Expr, str]:
+        """Target, right-hand side (aliases not yet applied) and origin of one causal equation."""
         if eq.target[1] == SIGNAL:
             signal = signals[eq.element]
-            expr = signal.expr.xreplace(raw_ports).xreplace(alias)
-            target = signal_symbol(signal.name)
-            if _is_trivial(expr):
-                alias[target] = expr
-            else:
-                sequence.append(Assignment(target, expr, f"signal {signal.name} ({_where(signal)})"))
-            continue
+            return (signal_symbol(signal.name), signal.expr.xreplace(raw_ports),
+                    f"signal {signal.name} ({_where(signal)})")
         expr, origin = _element_equation(graph, eq, state_of)
         expr = expr.xreplace(raw_ports)
         element = graph.element(eq.element)
         if element.smooth is not None:
             expr = smooth(expr, element.smooth)
         if expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
-            element = graph.element(eq.element)
             cause = f"its {element.law_variable} is zero" if element.kind in ("TF", "GY") else "it divides by zero"
             raise ModelError(f"{element.kind} '{element.name}' gives a non-finite value for "
                              f"{bond_symbol(graph, eq.target)}: {cause} ({element.law_text})", element.location)
+        return bond_symbol(graph, eq.target), expr, origin
+
+    for eq in causal.equations:
+        if isinstance(eq, AlgebraicLoop):
+            sequence.extend(_solve_loop(eq, [equation(e) for e in eq.equations], alias))
+            continue
+        target, expr, origin = equation(eq)
         expr = expr.xreplace(alias)
-        target = bond_symbol(graph, eq.target)
         if _is_trivial(expr):
             alias[target] = expr
         else:
@@ -228,7 +230,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         derivatives.append(aux.derivative.xreplace(raw_ports).xreplace(alias))
 
     if graph.smoothing is not None:
-        sequence = [Assignment(a.target, smooth(a.expr, graph.smoothing), a.origin) for a in sequence]
+        sequence = [a.with_exprs([smooth(e, graph.smoothing) for e in a.exprs]) for a in sequence]
         derivatives = [smooth(d, graph.smoothing) for d in derivatives]
     moded, derivatives, surfaces = extract_modes(sequence, derivatives)
     rhs_sequence = prune(moded, derivatives)
@@ -303,9 +305,56 @@ def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
     return ports
 
 
-def piecewise_live(a: Assignment) -> Assignment:
-    """An assignment with its switches evaluated from the live conditions (max/abs as piecewise)."""
-    return Assignment(a.target, piecewise_form(a.expr), a.origin)
+def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict) -> list:
+    """The steps that compute the variables of an algebraic loop.
+
+    Copies inside the loop are folded first; what remains, if linear in its unknowns, becomes
+    one numerical solve A u = b in the generated code (one unknown: a division).  A nonlinear
+    loop is reported: it needs an iterative solver."""
+    pending = {target: expr.xreplace(alias) for target, expr, _ in equations}
+    origins = {target: origin for target, _, origin in equations}
+    folded: dict[sp.Symbol, sp.Expr] = {}
+    changed = True
+    while changed:
+        changed = False
+        for target, expr in list(pending.items()):
+            if _is_trivial(expr) and target not in expr.free_symbols:
+                folded[target] = expr
+                del pending[target]
+                pending = {t: e.xreplace({target: expr}) for t, e in pending.items()}
+                folded = {t: e.xreplace({target: expr}) for t, e in folded.items()}
+                changed = True
+                break
+    unknowns = tuple(pending)
+    if not unknowns:
+        raise ModelError([Diagnostic(
+            "algebraic loop of pure copies: its variables are not determined (a structurally singular "
+            "junction structure)", loop.diagnostic.location, notes=loop.diagnostic.notes)])
+    residuals = [target - expr for target, expr in pending.items()]
+    matrix = [[sp.diff(r, u) for u in unknowns] for r in residuals]
+    if any(set(unknowns) & entry.free_symbols for row in matrix for entry in row):
+        raise ModelError([Diagnostic(
+            loop.diagnostic.message.replace("algebraic loop", "nonlinear algebraic loop", 1)
+            + ": it is not linear in its unknowns, which this version cannot solve",
+            loop.diagnostic.location, notes=loop.diagnostic.notes)])
+    zero = {u: 0 for u in unknowns}
+    rhs = [-r.xreplace(zero) for r in residuals]
+    origin = loop.diagnostic.message + f", {len(unknowns)} unknown{'s' if len(unknowns) > 1 else ''}"
+    if len(unknowns) == 1:
+        steps = [Assignment(unknowns[0], rhs[0] / matrix[0][0], origin)]
+    else:
+        steps = [LinearSolve(unknowns, tuple(e for row in matrix for e in row), tuple(rhs), origin)]
+    for target, expr in folded.items():
+        if _is_trivial(expr):
+            alias[target] = expr
+        else:
+            steps.append(Assignment(target, expr, origins[target]))
+    return steps
+
+
+def piecewise_live(a):
+    """A step with its switches evaluated from the live conditions (max/abs as piecewise)."""
+    return a.with_exprs([piecewise_form(e) for e in a.exprs])
 
 
 def _where(declaration) -> str:

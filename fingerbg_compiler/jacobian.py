@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .sequence import Assignment, prune, share_subexpressions
+from .sequence import Assignment, LinearSolve, prune, share_subexpressions
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,29 @@ def _printable(expr: sp.Expr) -> sp.Expr:
     return expr
 
 
+def _differentiate_solve(step: LinearSolve, states, gradient, gradient_of, program) -> None:
+    """d/dx of u = A^-1 b: solve A du = db - dA u, with the same A, for each state that moves it."""
+    n = len(step.targets)
+    d_matrix = [gradient(e) for e in step.matrix]
+    d_rhs = [gradient(e) for e in step.rhs]
+    columns = sorted(set().union(*d_matrix, *d_rhs))
+    for target in step.targets:
+        gradient_of[target] = {}
+    for j in columns:
+        rhs = []
+        for i in range(n):
+            value = d_rhs[i].get(j, 0)
+            for k in range(n):
+                value -= d_matrix[i * n + k].get(j, 0) * step.targets[k]
+            rhs.append(sp.sympify(value))
+        if all(v == 0 for v in rhs):
+            continue
+        derivs = tuple(sp.Symbol(f"d({u.name})/d({states[j].name})", real=True) for u in step.targets)
+        program.append(LinearSolve(derivs, step.matrix, tuple(rhs), step.origin + " (derivative)"))
+        for u, d in zip(step.targets, derivs):
+            gradient_of[u][j] = d
+
+
 def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
                     derivatives: tuple[sp.Expr, ...]) -> Jacobian:
     index = {s.symbol: j for j, s in enumerate(states)}
@@ -68,6 +91,9 @@ def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
         return {j: _printable(e) for j, e in g.items() if e != 0}
 
     for a in assignments:
+        if isinstance(a, LinearSolve):
+            _differentiate_solve(a, states, gradient, gradient_of, program)
+            continue
         named = {}
         for j, e in sorted(gradient(a.expr).items()):
             if e.is_Symbol or e.is_Number:

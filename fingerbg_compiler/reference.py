@@ -14,6 +14,7 @@ import sympy as sp
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
 from .simulation import Event, Result, Simulator, SolverOptions
+from .sequence import Assignment, LinearSolve
 from .switching import mode_symbol
 
 
@@ -31,13 +32,59 @@ def _safe_symbols(equations: StateEquations):
     return t, xs, ps, table
 
 
-def _function(args, assignments, results, table, prefix):
+def _function(args, steps, results, table, prefix):
+    """f(t, x, p) evaluating a straight-line program and returning `results`.
+
+    Plain assignments are handed to lambdify as its common-subexpression list, so Python runs
+    exactly the sequence the C code runs; an algebraic loop (LinearSolve) splits the program
+    into stages around a numerical solve (numpy.linalg.solve)."""
     names = dict(table)
-    for i, a in enumerate(assignments):
-        names[a.target] = sp.Symbol(f"{prefix}{i}", real=True)
-    sequence = [(names[a.target], a.expr.xreplace(names)) for a in assignments]
+    for i, target in enumerate(t for a in steps for t in a.targets):
+        names[target] = sp.Symbol(f"{prefix}{i}", real=True)
     outputs = [sp.sympify(r).xreplace(names) for r in results]
-    return sp.lambdify(args, outputs, modules=["math"], cse=lambda exprs: (sequence, list(exprs)))
+    if not any(isinstance(a, LinearSolve) for a in steps):
+        sequence = [(names[a.target], a.expr.xreplace(names)) for a in steps]
+        return sp.lambdify(args, outputs, modules=["math"], cse=lambda exprs: (sequence, list(exprs)))
+
+    known: list[sp.Symbol] = []  # values computed by earlier stages, passed to later ones
+    stages = []
+    run: list[Assignment] = []
+
+    def close_run():
+        if run:
+            sequence = [(names[a.target], a.expr.xreplace(names)) for a in run]
+            targets = [names[a.target] for a in run]
+            stages.append(("run", sp.lambdify(args + [list(known)], targets, modules=["math"],
+                                              cse=lambda exprs, seq=sequence: (seq, list(exprs)))))
+            known.extend(targets)
+            run.clear()
+
+    for a in steps:
+        if isinstance(a, LinearSolve):
+            close_run()
+            entries = [e.xreplace(names) for e in a.exprs]
+            stages.append(("solve", len(a.targets), sp.lambdify(args + [list(known)], entries, modules=["math"])))
+            known.extend(names[u] for u in a.targets)
+        else:
+            run.append(a)
+    close_run()
+    final = sp.lambdify(args + [list(known)], outputs, modules=["math"])
+
+    def evaluate(t, x, p):
+        values: list[float] = []
+        for stage in stages:
+            if stage[0] == "run":
+                values.extend(stage[1](t, x, p, values))
+            else:
+                n, entries = stage[1], stage[2](t, x, p, values)
+                matrix = np.array(entries[: n * n], dtype=float).reshape(n, n)
+                try:
+                    values.extend(np.linalg.solve(matrix, np.array(entries[n * n:], dtype=float)))
+                except np.linalg.LinAlgError:
+                    raise FingerbgError(f"the algebraic loop's matrix is singular at t = {t}") from None
+        return final(t, x, p, values)
+
+    return evaluate
 
 
 class ReferenceModel(Simulator):

@@ -7,6 +7,7 @@ import sympy as sp
 
 from .causality import CausalBondGraph
 from .equations import StateEquations
+from .sequence import Assignment, LinearSolve, reads
 
 
 def causality_table(causal: CausalBondGraph) -> str:
@@ -21,6 +22,8 @@ def causality_table(causal: CausalBondGraph) -> str:
     storages = [e for e in causal.graph.elements if e.kind in ("C", "I")]
     summary = f"{len(causal.bonds)} bonds, {len(storages)} storage elements in integral causality"
     out = "\n".join(lines) + "\n" + summary + "\n"
+    for loop in causal.loops:
+        out += loop.diagnostic.format() + "\n"
     for w in causal.warnings:
         out += w.format() + "\n"
     return out
@@ -57,7 +60,7 @@ def _display_names(equations: StateEquations) -> dict:
     names = {}
     symbols = set()
     for a in equations.assignments + equations.output_assignments:
-        symbols |= a.expr.free_symbols | {a.target}
+        symbols |= reads(a) | set(a.targets)
     for d in equations.derivatives:
         symbols |= d.free_symbols
     escape = lambda text: text.replace("_", r"\_")  # noqa: E731
@@ -83,7 +86,7 @@ def equations_text(equations: StateEquations) -> str:
         out.append(f"  {s.name}(0) = {s.initial}    # {s.origin}")
     out += ["", "assignments, in causal order:"]
     for a in equations.assignments:
-        out.append(f"  {a.target} = {a.expr}    # {a.origin}")
+        out += _step_text(a, str)
     out += ["", "state derivatives:"]
     for s, d in zip(equations.states, equations.derivatives):
         out.append(f"  d{s.name}/dt = {d}")
@@ -91,19 +94,38 @@ def equations_text(equations: StateEquations) -> str:
         shown = lambda e: e.xreplace({o.expr: sp.Symbol(o.name) for o in equations.outputs})  # noqa: E731
         out += ["", "outputs:"]
         for a in equations.output_assignments:
-            if a.target.name.endswith("@output"):
+            if isinstance(a, Assignment) and a.target.name.endswith("@output"):
                 out.append(f"  {a.target.name[:-7]} = {shown(a.expr)}")
-        helpers = [a for a in equations.output_assignments if not a.target.name.endswith("@output")]
+        helpers = [a for a in equations.output_assignments
+                   if not (isinstance(a, Assignment) and a.target.name.endswith("@output"))]
         if helpers:
             out.append("  where")
-            out += [f"    {a.target} = {shown(a.expr)}" for a in helpers]
+            for a in helpers:
+                out += ["  " + line for line in _step_text(a, shown)]
     return "\n".join(out) + "\n"
+
+
+def _step_text(a, show) -> list[str]:
+    if isinstance(a, LinearSolve):
+        n = len(a.targets)
+        rows = [f"    [{', '.join(show(e) for e in a.matrix[i * n:(i + 1) * n])}] | {show(a.rhs[i])}" for i in range(n)]
+        return [f"  solve A u = b for u = ({', '.join(str(t) for t in a.targets)})    # {a.origin}", *rows]
+    return [f"  {a.target} = {show(a.expr)}    # {a.origin}"]
 
 
 def equations_latex(equations: StateEquations) -> str:
     names = _display_names(equations)
     tex = lambda e: sp.latex(e, symbol_names=names)  # noqa: E731
-    rows = [f"{tex(a.target)} &= {tex(a.expr)}" for a in equations.assignments]
+
+    def row(a) -> str:
+        if isinstance(a, LinearSolve):
+            n = len(a.targets)
+            matrix = sp.Matrix(n, n, list(a.matrix))
+            return (f"{tex(sp.Matrix(a.targets))} &= {tex(matrix)}^{{-1}} {tex(sp.Matrix(a.rhs))}"
+                    " \\quad\\text{(solved numerically)}")
+        return f"{tex(a.target)} &= {tex(a.expr)}"
+
+    rows = [row(a) for a in equations.assignments]
     rows += [f"\\dot{{{tex(s.symbol)}}} &= {tex(d)}" for s, d in zip(equations.states, equations.derivatives)]
-    rows += [f"{tex(a.target)} &= {tex(a.expr)}" for a in equations.output_assignments]
+    rows += [row(a) for a in equations.output_assignments]
     return "\\begin{align*}\n" + " \\\\\n".join(rows) + "\n\\end{align*}\n"

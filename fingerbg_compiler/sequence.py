@@ -17,33 +17,73 @@ class Assignment:
     expr: sp.Expr
     origin: str  # which element and model line this comes from, for comments
 
+    @property
+    def targets(self) -> tuple[sp.Symbol, ...]:
+        return (self.target,)
 
-def prune(assignments: list[Assignment], results) -> list[Assignment]:
-    """Keep only the assignments that `results` depend on (reverse sweep)."""
+    @property
+    def exprs(self) -> tuple[sp.Expr, ...]:
+        return (self.expr,)
+
+    def with_exprs(self, exprs) -> "Assignment":
+        return Assignment(self.target, exprs[0], self.origin)
+
+
+@dataclass(frozen=True)
+class LinearSolve:
+    """`targets` = A^-1 b, with A (row-major, n x n) and b solved numerically where evaluated
+    (an algebraic loop): never inverted symbolically."""
+
+    targets: tuple[sp.Symbol, ...]
+    matrix: tuple[sp.Expr, ...]  # n*n entries, row-major
+    rhs: tuple[sp.Expr, ...]
+    origin: str
+
+    @property
+    def exprs(self) -> tuple[sp.Expr, ...]:
+        return self.matrix + self.rhs
+
+    def with_exprs(self, exprs) -> "LinearSolve":
+        n = len(self.targets)
+        return LinearSolve(self.targets, tuple(exprs[: n * n]), tuple(exprs[n * n:]), self.origin)
+
+
+Step = Assignment | LinearSolve
+
+
+def reads(step: Step) -> set:
+    return set().union(*(e.free_symbols for e in step.exprs))
+
+
+def prune(assignments: list[Step], results) -> list[Step]:
+    """Keep only the steps that `results` depend on (reverse sweep)."""
     needed = set().union(*(sp.sympify(r).free_symbols for r in results)) if results else set()
     kept = []
     for a in reversed(assignments):
-        if a.target in needed:
+        if any(t in needed for t in a.targets):
             kept.append(a)
-            needed |= a.expr.free_symbols
+            needed |= reads(a)
     return kept[::-1]
 
 
-def share_subexpressions(assignments: list[Assignment], results: list[sp.Expr], prefix: str):
+def share_subexpressions(assignments: list[Step], results: list[sp.Expr], prefix: str):
     """Common-subexpression elimination over a whole sequence, keeping it a valid sequence."""
     if not assignments and not results:
         return [], []
-    exprs = [a.expr for a in assignments] + list(results)
+    exprs = [e for a in assignments for e in a.exprs] + list(results)
     symbols = sp.numbered_symbols(prefix, real=True)
     replacements, reduced = sp.cse(exprs, symbols=symbols, order="none")
-    out = [Assignment(s, e, "shared subexpression") for s, e in replacements]
-    out += [Assignment(a.target, r, a.origin) for a, r in zip(assignments, reduced)]
-    return topological(out), reduced[len(assignments):]
+    out: list[Step] = [Assignment(s, e, "shared subexpression") for s, e in replacements]
+    at = 0
+    for a in assignments:
+        out.append(a.with_exprs(reduced[at: at + len(a.exprs)]))
+        at += len(a.exprs)
+    return topological(out), reduced[at:]
 
 
 def topological(assignments: list[Assignment]) -> list[Assignment]:
     """Stable topological order: each assignment after everything it reads."""
-    defined_by = {a.target: i for i, a in enumerate(assignments)}
+    defined_by = {t: i for i, a in enumerate(assignments) for t in a.targets}
     done, order = set(), []
     for i in range(len(assignments)):
         stack = [(i, False)]
@@ -56,6 +96,6 @@ def topological(assignments: list[Assignment]) -> list[Assignment]:
                 order.append(assignments[j])
                 continue
             stack.append((j, True))
-            deps = sorted(defined_by[s] for s in assignments[j].expr.free_symbols if s in defined_by)
+            deps = sorted({defined_by[s] for s in reads(assignments[j]) if s in defined_by})
             stack.extend((d, False) for d in reversed(deps) if d not in done)
     return order

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import sympy as sp
 from sympy.core.relational import Relational
 
-from .sequence import Assignment
 
 
 @dataclass(frozen=True)
@@ -118,7 +117,7 @@ def _smooth_fold(args, width, sign):
     return out
 
 
-def extract_modes(assignments: list[Assignment], derivatives: list[sp.Expr]):
+def extract_modes(assignments: list, derivatives: list[sp.Expr]):
     """Replace each relational inside a piecewise by a mode symbol; return the surfaces."""
     surfaces: list[SwitchingSurface] = []
     index: dict[sp.Expr, int] = {}
@@ -151,6 +150,6 @@ def extract_modes(assignments: list[Assignment], derivatives: list[sp.Expr]):
 
         return expr.replace(sp.Piecewise, moded_piecewise)
 
-    out = [Assignment(a.target, rewrite(a.expr, a.origin), a.origin) for a in assignments]
+    out = [a.with_exprs([rewrite(e, a.origin) for e in a.exprs]) for a in assignments]
     ders = [rewrite(d, "state derivative") for d in derivatives]
     return out, ders, tuple(surfaces)

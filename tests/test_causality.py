@@ -268,21 +268,24 @@ j0 -> r2, r3
 
 
 def test_algebraic_loop_names_elements_and_bonds():
-    exc = causal_error(LOOP)
-    (d,) = exc.diagnostics
+    (loop,) = causal(LOOP).loops
+    d = loop.diagnostic
     assert str(d.location) == "c.bg:3:4"  # the first element of the loop
+    assert d.severity == "note"
     assert d.message == "algebraic loop through R 'r1', R 'r2', R 'r3', 1 'j1', 0 'j0' (bonds b2, b3, b4, b5)"
     notes = note_texts(d)
     assert any(n.startswith("bond b2: effort set by 'r1'") for n in notes)
-    hint = next(n for n in notes if n.startswith("hint:"))
-    assert "algebraic loop" in hint and "add a small C or I" in hint and "bond b2" in hint
+    hint = notes[-1]
+    assert "solves them together" in hint and "add a small C or I" in hint and "bond b2" in hint
     lines = {loc.split(":")[1] for loc in note_locations(d)}
     assert lines == {"8", "9"}  # every bond note points into the bond lines
-    assert str(exc).startswith("c.bg:3:4: error: algebraic loop")
+    assert d.format().startswith("c.bg:3:4: note: algebraic loop")
+    # the loop's equations are one block of the causal order
+    assert {eq.element for eq in loop.equations} == {"r1", "r2", "r3", "j1", "j0"}
 
 
 def test_parallel_resistors_on_a_flow_source_are_a_loop():
-    exc = causal_error("""\
+    cbg = causal("""\
 fingerbg 1
 Sf s(f = 1)
 R  r1(resistance = 1)
@@ -290,8 +293,8 @@ R  r2(resistance = 2)
 0  j
 s -> j -> r1, r2
 """)
-    (d,) = exc.diagnostics
-    assert d.message.startswith("algebraic loop through R 'r1', R 'r2', 0 'j' (bonds b2, b3)")
+    (loop,) = cbg.loops
+    assert loop.diagnostic.message.startswith("algebraic loop through R 'r1', R 'r2', 0 'j' (bonds b2, b3)")
 
 
 def test_storage_breaks_the_loop():
@@ -318,12 +321,12 @@ def test_preference_decides_a_free_choice():
     # honoured preference is seen in the loop report: with the stroke on r1's end,
     # j sets r1's effort (conductance), and r2 must take resistance causality.
     base = "fingerbg 1\nSf s(f = 1)\nR r1(resistance = 1)\nR r2(resistance = 2)\n0 j\ns -> j\nj ARROW r1\nj -> r2\n"
-    plain = causal_error(base.replace("ARROW", "->")).diagnostics[0]
+    plain = causal(base.replace("ARROW", "->")).loops[0].diagnostic
     assert "bond b2: effort set by 'r1' (resistance causality chosen for R 'r1')" in note_texts(plain)
-    pref = causal_error(base.replace("ARROW", "->|")).diagnostics[0]
+    pref = causal(base.replace("ARROW", "->|")).loops[0].diagnostic
     assert "bond b2: effort set by 'j' (the causal preference written on the bond)" in note_texts(pref)
     assert "bond b3: effort set by 'r2' (propagation through 0 'j')" in note_texts(pref)
-    other = causal_error(base.replace("ARROW", "|->")).diagnostics[0]
+    other = causal(base.replace("ARROW", "|->")).loops[0].diagnostic
     assert "bond b2: effort set by 'r1' (the causal preference written on the bond)" in note_texts(other)
 
 

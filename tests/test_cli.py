@@ -58,8 +58,8 @@ BAD = {
                  "bad.bg:3:4: error: causal conflict", "Se b(e = 2)"),
     "derivative": ("fingerbg 1\nSe a(e = 1)\nI m1(mass = 1)\nI m2(mass = 2)\n1 j\na -> j -> m1, m2\n",
                    "bad.bg:4:3: error: derivative causality: I 'm2'", "I m2(mass = 2)"),
-    "loop": ("fingerbg 1\nSf s(f = 1)\nR r1(resistance = 1)\nR r2(resistance = 2)\n0 j\ns -> j -> r1, r2\n",
-             "bad.bg:3:3: error: algebraic loop", "R r1(resistance = 1)"),
+    "loop": ("fingerbg 1\nSf s(f = 1)\nR r1(e = f^3)\nR r2(resistance = 2)\n0 j\ns -> j -> r1, r2\n",
+             "bad.bg:3:3: error: nonlinear algebraic loop", "R r1(e = f^3)"),
 }
 
 

@@ -68,11 +68,19 @@ control -> v -> m, spring, brake
     assert np.allclose(model.rhs(0.0, x), expected, rtol=1e-14)
 
 
-def test_signal_loop_is_reported():
-    text = "fingerbg 1\nsignal a = 2*b\nsignal b = a + 1\nSe s(e = a)\nR r(resistance = 1)\ns -> r\n"
+def test_linear_signal_loop_is_solved():
+    # a = 2 b, b = a + 1  =>  a = -2, b = -1
+    text = "fingerbg 1\nsignal a = 2*b\nsignal b = a + 1\nSe s(e = a)\nR r(resistance = 1)\nI m(mass = 1)\n1 j\n" \
+           "s -> j -> r, m\noutput A = a\noutput B = b\n"
+    r = fb.compile(text).simulate(t_eval=[0.0])
+    assert r["A"][0] == pytest.approx(-2) and r["B"][0] == pytest.approx(-1)
+
+
+def test_nonlinear_signal_loop_is_reported():
+    text = "fingerbg 1\nsignal a = b^2 + 1\nsignal b = a/2\nSe s(e = a)\nR r(resistance = 1)\ns -> r\n"
     with pytest.raises(ModelError) as info:
         fb.load_equations(text)
-    assert "algebraic loop through" in str(info.value) and "signal 'a'" in str(info.value)
+    assert "nonlinear algebraic loop through" in str(info.value) and "signal 'a'" in str(info.value)
 
 
 @pytest.mark.parametrize("text, expected", [
