@@ -545,6 +545,7 @@ static void report_cvode_failure(fbg_stats *st, const fbg_run *run,
                                          : "no message from CVODE";
 
     set_cvode_flag(st, flag);
+    st->rhs_fail_code = run->rhs_fail_count > 0 ? run->rhs_fail_code : 0;
     if (CVodeGetCurrentTime(mem, &tcur) != CV_SUCCESS)
         tcur = NAN;
     st->t_solver = (double)tcur;
@@ -717,6 +718,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     rc = model->rhs(t0, x0, run.params, xdot0);
     if (rc != 0) {
         set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+        st->rhs_fail_code = rc;
         set_message(st, "right-hand side returned %d at t0 = %.15g", rc, t0);
         goto cleanup;
     }

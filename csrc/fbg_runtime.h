@@ -82,6 +82,7 @@ typedef struct fbg_stats {
     double t_reached;        /* last time for which output was written */
     double t_solver;         /* time the integrator itself reached (on failure: where it stopped) */
     int n_written;           /* number of output rows written */
+    int rhs_fail_code;       /* the model function's last nonzero return (e.g. 100 + k: loop k diverged) */
     int flag;                /* 0 on success, else an FBG_ERR_* or CVODE flag */
     char flag_name[64];      /* e.g. "CV_TOO_MUCH_WORK" */
     char message[512];       /* human-readable cause */

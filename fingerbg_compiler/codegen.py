@@ -18,7 +18,7 @@ from sympy.printing.c import C99CodePrinter
 
 from . import __version__
 from .equations import StateEquations
-from .sequence import LinearSolve
+from .sequence import LinearSolve, NewtonSolve
 from .switching import mode_symbol
 from .errors import BuildError
 from .resources import resource_dir
@@ -87,6 +87,8 @@ def _blocks(assignments, names, printer):
         for a in group:
             if isinstance(a, LinearSolve):
                 lines += _solve_lines(a, names, printer)
+            elif isinstance(a, NewtonSolve):
+                lines += _newton_lines(a, names, printer)
             else:
                 lines.append(f"const double {names[a.target]} = {printer.doprint(a.expr)};  /* {c_comment(a.target)} */")
         blocks.append({"origin": origin, "lines": lines})
@@ -101,6 +103,46 @@ def _solve_lines(step: LinearSolve, names, printer) -> list[str]:
     lines = [f"double A_{tag}[{n * n}] = {{ {entries} }};",
              f"double u_{tag}[{n}] = {{ {rhs} }};",
              f"if (fbg_linear_solve({n}, A_{tag}, u_{tag}) != 0) return 1;  /* singular: let CVODE retry */"]
+    lines += [f"const double {names[u]} = u_{tag}[{i}];  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
+    return lines
+
+
+NEWTON_FAILURE = 100  # RHS return code 100 + k: Newton's method did not converge in loop k
+NEWTON_TOLERANCE = 1e-12  # relative size of the last Newton correction
+NEWTON_MAX_ITERATIONS = 50
+
+
+def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
+    """A nonlinear algebraic loop: damped Newton's method (the step is halved until the residual
+    does not grow), each iteration a numerical linear solve."""
+    n, tag = len(step.targets), names[step.targets[0]]
+    at = lambda array: _Printer({**printer.names, **{u: f"{array}[{i}]" for i, u in enumerate(step.targets)}})  # noqa: E731
+    residuals = lambda array: ", ".join(at(array).doprint(r) for r in step.residuals)  # noqa: E731
+    fail = f"return {NEWTON_FAILURE + step.index};  /* no convergence: CVODE retries, then reports it */"
+    lines = [f"double u_{tag}[{n}] = {{ {', '.join(printer.doprint(g) for g in step.guess)} }};",
+             f"for (int it_{tag} = 0; ; it_{tag}++) {{",
+             f"    double r_{tag}[{n}] = {{ {residuals(f'u_{tag}')} }};",
+             f"    double J_{tag}[{n * n}] = {{ {', '.join(at(f'u_{tag}').doprint(j) for j in step.jacobian)} }};",
+             f"    double d_{tag}[{n}], w_{tag}[{n}], norm = 0.0, lambda = 1.0, change = 0.0;",
+             f"    for (int i = 0; i < {n}; i++) {{ d_{tag}[i] = r_{tag}[i]; norm = fmax(norm, fabs(r_{tag}[i])); }}",
+             f"    if (!(norm == norm) || fbg_linear_solve({n}, J_{tag}, d_{tag}) != 0) {fail}",
+             "    for (int halving = 0; ; halving++) {",
+             "        double trial = 0.0;",
+             f"        change = 0.0;",
+             f"        for (int i = 0; i < {n}; i++) {{",
+             f"            w_{tag}[i] = u_{tag}[i] - lambda * d_{tag}[i];",
+             f"            change = fmax(change, fabs(lambda * d_{tag}[i]) / (1.0 + fabs(w_{tag}[i])));",
+             "        }",
+             f"        {{ double rt[{n}] = {{ {residuals(f'w_{tag}')} }};",
+             f"          for (int i = 0; i < {n}; i++) trial = fmax(trial, fabs(rt[i])); }}",
+             f"        if ((trial == trial && trial <= norm) || change <= {NEWTON_TOLERANCE!r}) break;",
+             f"        if (halving >= 40) {fail}",
+             "        lambda *= 0.5;",
+             "    }",
+             f"    for (int i = 0; i < {n}; i++) u_{tag}[i] = w_{tag}[i];",
+             f"    if (change <= {NEWTON_TOLERANCE!r}) break;",
+             f"    if (it_{tag} >= {NEWTON_MAX_ITERATIONS}) {fail}",
+             "}"]
     lines += [f"const double {names[u]} = u_{tag}[{i}];  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
     return lines
 

@@ -9,6 +9,7 @@ sequence, and assignments that no derivative (or output) needs are dropped.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import sympy as sp
@@ -18,7 +19,7 @@ from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, E
 from .causality import SIGNAL, AlgebraicLoop, CausalBondGraph, CausalEquation, Var
 from .errors import Diagnostic, ModelError
 from .jacobian import Jacobian, derive_jacobian
-from .sequence import Assignment, LinearSolve, prune, share_subexpressions
+from .sequence import Assignment, LinearSolve, NewtonSolve, prune, share_subexpressions
 from .switching import SwitchingSurface, extract_modes, piecewise_form, smooth
 
 
@@ -145,8 +146,9 @@ def _element_equation(graph: BondGraph, eq: CausalEquation, state_of: dict) -> t
         total = sp.Add(*[sign[i] * sym((i, k)) for i, k in eq.inputs])
         law = "flows sum to zero" if kind == "0" else "efforts sum to zero"
         return -total / sign[target_index], _origin(element, law)
-    # two-ports: port 1 points in, port 2 points out
-    (src,) = eq.inputs
+    # two-ports: port 1 points in, port 2 points out; the first input is the structural one
+    # (any others are what a modulated ratio reads)
+    src = eq.inputs[0]
     port1 = next(b for b in bonds if b.target == element.name).index
     m = element.law
     if kind == "TF":  # e1 = m e2, f2 = m f1
@@ -185,6 +187,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     # The causal sequence, with copies folded into their uses.
     alias: dict[sp.Symbol, sp.Expr] = {}
     sequence: list = []
+    newton_index = itertools.count()
 
     def equation(eq: CausalEquation) -> tuple[sp.Symbol, sp.Expr, str]:
         """Target, right-hand side (aliases not yet applied) and origin of one causal equation."""
@@ -205,7 +208,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
 
     for eq in causal.equations:
         if isinstance(eq, AlgebraicLoop):
-            sequence.extend(_solve_loop(eq, [equation(e) for e in eq.equations], alias))
+            sequence.extend(_solve_loop(eq, [equation(e) for e in eq.equations], alias, newton_index))
             continue
         target, expr, origin = equation(eq)
         expr = expr.xreplace(alias)
@@ -305,7 +308,7 @@ def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
     return ports
 
 
-def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict) -> list:
+def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict, newton_index) -> list:
     """The steps that compute the variables of an algebraic loop.
 
     Copies inside the loop are folded first; what remains, if linear in its unknowns, becomes
@@ -332,18 +335,19 @@ def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict) -> list:
             "junction structure)", loop.diagnostic.location, notes=loop.diagnostic.notes)])
     residuals = [target - expr for target, expr in pending.items()]
     matrix = [[sp.diff(r, u) for u in unknowns] for r in residuals]
-    if any(set(unknowns) & entry.free_symbols for row in matrix for entry in row):
-        raise ModelError([Diagnostic(
-            loop.diagnostic.message.replace("algebraic loop", "nonlinear algebraic loop", 1)
-            + ": it is not linear in its unknowns, which this version cannot solve",
-            loop.diagnostic.location, notes=loop.diagnostic.notes)])
-    zero = {u: 0 for u in unknowns}
-    rhs = [-r.xreplace(zero) for r in residuals]
-    origin = loop.diagnostic.message + f", {len(unknowns)} unknown{'s' if len(unknowns) > 1 else ''}"
-    if len(unknowns) == 1:
-        steps = [Assignment(unknowns[0], rhs[0] / matrix[0][0], origin)]
+    origin = loop.diagnostic.message + f"; {len(unknowns)} unknown{'s' if len(unknowns) > 1 else ''}"
+    flat = tuple(e for row in matrix for e in row)
+    if any(set(unknowns) & entry.free_symbols for entry in flat):
+        # Nonlinear: Newton's method in the generated code, from u = 0.
+        steps = [NewtonSolve(unknowns, tuple(residuals), flat, tuple(sp.Integer(0) for _ in unknowns),
+                             origin + "; solved by Newton's method", next(newton_index))]
     else:
-        steps = [LinearSolve(unknowns, tuple(e for row in matrix for e in row), tuple(rhs), origin)]
+        zero = {u: 0 for u in unknowns}
+        rhs = [-r.xreplace(zero) for r in residuals]
+        if len(unknowns) == 1:
+            steps = [Assignment(unknowns[0], rhs[0] / matrix[0][0], origin)]
+        else:
+            steps = [LinearSolve(unknowns, flat, tuple(rhs), origin)]
     for target, expr in folded.items():
         if _is_trivial(expr):
             alias[target] = expr

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .sequence import Assignment, LinearSolve, prune, share_subexpressions
+from .sequence import Assignment, LinearSolve, NewtonSolve, prune, share_subexpressions
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,19 @@ def _differentiate_solve(step: LinearSolve, states, gradient, gradient_of, progr
             gradient_of[u][j] = d
 
 
+def _differentiate_newton(step: NewtonSolve, states, gradient, gradient_of, program) -> None:
+    """d/dx of the root u(x) of r(u, x) = 0: solve (dr/du) du = -dr/dx (implicit function theorem)."""
+    d_residuals = [gradient(r) for r in step.residuals]  # dr/dx with u held fixed
+    for target in step.targets:
+        gradient_of[target] = {}
+    for j in sorted(set().union(*d_residuals)):
+        rhs = tuple(-d.get(j, sp.Integer(0)) for d in d_residuals)
+        derivs = tuple(sp.Symbol(f"d({u.name})/d({states[j].name})", real=True) for u in step.targets)
+        program.append(LinearSolve(derivs, step.jacobian, rhs, step.origin + " (derivative)"))
+        for u, d in zip(step.targets, derivs):
+            gradient_of[u][j] = d
+
+
 def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
                     derivatives: tuple[sp.Expr, ...]) -> Jacobian:
     index = {s.symbol: j for j, s in enumerate(states)}
@@ -93,6 +106,9 @@ def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
     for a in assignments:
         if isinstance(a, LinearSolve):
             _differentiate_solve(a, states, gradient, gradient_of, program)
+            continue
+        if isinstance(a, NewtonSolve):
+            _differentiate_newton(a, states, gradient, gradient_of, program)
             continue
         named = {}
         for j, e in sorted(gradient(a.expr).items()):

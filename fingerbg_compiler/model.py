@@ -17,9 +17,10 @@ import numpy as np
 from .bondgraph import build_bond_graph
 from .build import Library, build_library
 from .causality import CausalBondGraph, assign_causality
-from .codegen import CSource, generate_c
+from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
+from .sequence import NewtonSolve
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
@@ -171,6 +172,12 @@ class Model(Simulator):
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
-            raise SimulationError(ffi.string(stats.message).decode(errors="replace"), flag,
+            message = ffi.string(stats.message).decode(errors="replace")
+            loop = stats.rhs_fail_code - NEWTON_FAILURE
+            newton = [a for a in self.equations.assignments if isinstance(a, NewtonSolve)]
+            if 0 <= loop < len(newton):
+                message = (f"Newton's method did not converge in the {newton[loop].origin.split('; ')[0]}; "
+                           + message)
+            raise SimulationError(message, flag,
                                   ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info

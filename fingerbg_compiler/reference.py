@@ -14,7 +14,7 @@ import sympy as sp
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
 from .simulation import Event, Result, Simulator, SolverOptions
-from .sequence import Assignment, LinearSolve
+from .sequence import Assignment, LinearSolve, NewtonSolve
 from .switching import mode_symbol
 
 
@@ -42,7 +42,7 @@ def _function(args, steps, results, table, prefix):
     for i, target in enumerate(t for a in steps for t in a.targets):
         names[target] = sp.Symbol(f"{prefix}{i}", real=True)
     outputs = [sp.sympify(r).xreplace(names) for r in results]
-    if not any(isinstance(a, LinearSolve) for a in steps):
+    if not any(isinstance(a, (LinearSolve, NewtonSolve)) for a in steps):
         sequence = [(names[a.target], a.expr.xreplace(names)) for a in steps]
         return sp.lambdify(args, outputs, modules=["math"], cse=lambda exprs: (sequence, list(exprs)))
 
@@ -65,6 +65,14 @@ def _function(args, steps, results, table, prefix):
             entries = [e.xreplace(names) for e in a.exprs]
             stages.append(("solve", len(a.targets), sp.lambdify(args + [list(known)], entries, modules=["math"])))
             known.extend(names[u] for u in a.targets)
+        elif isinstance(a, NewtonSolve):
+            close_run()
+            unknowns = [names[u] for u in a.targets]
+            system = [e.xreplace(names) for e in a.residuals + a.jacobian]
+            guess = sp.lambdify(args + [list(known)], [g.xreplace(names) for g in a.guess], modules=["math"])
+            stages.append(("newton", len(a.targets), guess,
+                           sp.lambdify(args + [list(known), unknowns], system, modules=["math"]), a.origin))
+            known.extend(unknowns)
         else:
             run.append(a)
     close_run()
@@ -75,6 +83,8 @@ def _function(args, steps, results, table, prefix):
         for stage in stages:
             if stage[0] == "run":
                 values.extend(stage[1](t, x, p, values))
+            elif stage[0] == "newton":
+                values.extend(_newton(stage, t, x, p, values))
             else:
                 n, entries = stage[1], stage[2](t, x, p, values)
                 matrix = np.array(entries[: n * n], dtype=float).reshape(n, n)
@@ -85,6 +95,45 @@ def _function(args, steps, results, table, prefix):
         return final(t, x, p, values)
 
     return evaluate
+
+
+def _newton(stage, t, x, p, values) -> list[float]:
+    """Damped Newton's method for a nonlinear algebraic loop, as in the generated C."""
+    from .codegen import NEWTON_MAX_ITERATIONS, NEWTON_TOLERANCE
+
+    _, n, guess, system, origin = stage
+
+    def evaluate(u):
+        try:
+            entries = np.array(system(t, x, p, values, list(u)), dtype=float)
+        except (OverflowError, ValueError, ZeroDivisionError):
+            return np.full(n, np.inf), None
+        return entries[:n], entries[n:].reshape(n, n)
+
+    u = np.array(guess(t, x, p, values), dtype=float)
+    for _ in range(NEWTON_MAX_ITERATIONS + 1):
+        r, jac = evaluate(u)
+        norm = np.max(np.abs(r)) if n else 0.0
+        if not np.isfinite(norm):
+            break
+        try:
+            d = np.linalg.solve(jac, r)
+        except np.linalg.LinAlgError:
+            break
+        lam = 1.0
+        for halving in range(41):
+            w = u - lam * d
+            change = np.max(np.abs(lam * d) / (1 + np.abs(w)))
+            trial = np.max(np.abs(evaluate(w)[0]))
+            if (np.isfinite(trial) and trial <= norm) or change <= NEWTON_TOLERANCE:
+                break
+            lam *= 0.5
+        else:
+            break
+        u = w
+        if change <= NEWTON_TOLERANCE:
+            return list(u)
+    raise FingerbgError(f"Newton's method did not converge in the {origin.split('; ')[0]} at t = {t}")
 
 
 class ReferenceModel(Simulator):

@@ -7,7 +7,7 @@ import sympy as sp
 
 from .causality import CausalBondGraph
 from .equations import StateEquations
-from .sequence import Assignment, LinearSolve, reads
+from .sequence import Assignment, LinearSolve, NewtonSolve, reads
 
 
 def causality_table(causal: CausalBondGraph) -> str:
@@ -110,6 +110,9 @@ def _step_text(a, show) -> list[str]:
         n = len(a.targets)
         rows = [f"    [{', '.join(show(e) for e in a.matrix[i * n:(i + 1) * n])}] | {show(a.rhs[i])}" for i in range(n)]
         return [f"  solve A u = b for u = ({', '.join(str(t) for t in a.targets)})    # {a.origin}", *rows]
+    if isinstance(a, NewtonSolve):
+        rows = [f"    0 = {show(r)}" for r in a.residuals]
+        return [f"  find u = ({', '.join(str(t) for t in a.targets)}) by Newton's method    # {a.origin}", *rows]
     return [f"  {a.target} = {show(a.expr)}    # {a.origin}"]
 
 
@@ -123,6 +126,9 @@ def equations_latex(equations: StateEquations) -> str:
             matrix = sp.Matrix(n, n, list(a.matrix))
             return (f"{tex(sp.Matrix(a.targets))} &= {tex(matrix)}^{{-1}} {tex(sp.Matrix(a.rhs))}"
                     " \\quad\\text{(solved numerically)}")
+        if isinstance(a, NewtonSolve):
+            return (f"0 &= {tex(sp.Matrix(a.residuals))} \\quad\\text{{(Newton's method for }} "
+                    f"{tex(sp.Matrix(a.targets))}\\text{{)}}")
         return f"{tex(a.target)} &= {tex(a.expr)}"
 
     rows = [row(a) for a in equations.assignments]

@@ -48,11 +48,36 @@ class LinearSolve:
         return LinearSolve(self.targets, tuple(exprs[: n * n]), tuple(exprs[n * n:]), self.origin)
 
 
-Step = Assignment | LinearSolve
+@dataclass(frozen=True)
+class NewtonSolve:
+    """`targets` u with residuals(u) = 0, found by Newton's method where evaluated (a nonlinear
+    algebraic loop).  The residuals and their Jacobian d residuals/du (row-major) are symbolic;
+    each Newton step solves its linear system numerically.  `index` numbers the loop so a
+    failure to converge can be reported by name; `guess` is the starting point."""
+
+    targets: tuple[sp.Symbol, ...]
+    residuals: tuple[sp.Expr, ...]
+    jacobian: tuple[sp.Expr, ...]
+    guess: tuple[sp.Expr, ...]
+    origin: str
+    index: int = 0
+
+    @property
+    def exprs(self) -> tuple[sp.Expr, ...]:
+        return self.residuals + self.jacobian + self.guess
+
+    def with_exprs(self, exprs) -> "NewtonSolve":
+        n = len(self.targets)
+        return NewtonSolve(self.targets, tuple(exprs[:n]), tuple(exprs[n:n + n * n]), tuple(exprs[n + n * n:]),
+                           self.origin, self.index)
+
+
+Step = Assignment | LinearSolve | NewtonSolve
 
 
 def reads(step: Step) -> set:
-    return set().union(*(e.free_symbols for e in step.exprs))
+    """The symbols a step needs from before it (a Newton step's own unknowns excluded)."""
+    return set().union(*(e.free_symbols for e in step.exprs)) - set(step.targets)
 
 
 def prune(assignments: list[Step], results) -> list[Step]:
@@ -70,12 +95,18 @@ def share_subexpressions(assignments: list[Step], results: list[sp.Expr], prefix
     """Common-subexpression elimination over a whole sequence, keeping it a valid sequence."""
     if not assignments and not results:
         return [], []
-    exprs = [e for a in assignments for e in a.exprs] + list(results)
+    # A Newton step's expressions read its own unknowns: sharing their subexpressions outside
+    # the step would make them depend on the step, so they are left whole.
+    shared = [a for a in assignments if not isinstance(a, NewtonSolve)]
+    exprs = [e for a in shared for e in a.exprs] + list(results)
     symbols = sp.numbered_symbols(prefix, real=True)
     replacements, reduced = sp.cse(exprs, symbols=symbols, order="none")
     out: list[Step] = [Assignment(s, e, "shared subexpression") for s, e in replacements]
     at = 0
     for a in assignments:
+        if isinstance(a, NewtonSolve):
+            out.append(a)
+            continue
         out.append(a.with_exprs(reduced[at: at + len(a.exprs)]))
         at += len(a.exprs)
     return topological(out), reduced[at:]

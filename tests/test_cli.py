@@ -58,8 +58,8 @@ BAD = {
                  "bad.bg:3:4: error: causal conflict", "Se b(e = 2)"),
     "derivative": ("fingerbg 1\nSe a(e = 1)\nI m1(mass = 1)\nI m2(mass = 2)\n1 j\na -> j -> m1, m2\n",
                    "bad.bg:4:3: error: derivative causality: I 'm2'", "I m2(mass = 2)"),
-    "loop": ("fingerbg 1\nSf s(f = 1)\nR r1(e = f^3)\nR r2(resistance = 2)\n0 j\ns -> j -> r1, r2\n",
-             "bad.bg:3:3: error: nonlinear algebraic loop", "R r1(e = f^3)"),
+    "inversion": ("fingerbg 1\nSf s(f = 1)\nR r1(f = e^3)\nR r2(resistance = 2)\n1 j\ns -> j -> r1, r2\n",
+                  "bad.bg:3:3: error: R 'r1' is in resistance causality", "R r1(f = e^3)"),
 }
 
 
@@ -229,7 +229,7 @@ def test_simulate_reference_agrees_with_c(env, work, c_run, method):
 
 
 # Every stage's errors via `check`; `simulate` must report them the same way.
-CASES = [("check", case) for case in sorted(BAD)] + [("simulate", "syntax"), ("simulate", "loop")]
+CASES = [("check", case) for case in sorted(BAD)] + [("simulate", "syntax"), ("simulate", "inversion")]
 
 
 @pytest.mark.parametrize("command, case", CASES)

@@ -182,6 +182,7 @@ T_END = {
 # to 1e-6 of the signal scale with a margin of several times.
 CROSS = dict(rtol=1e-10, atol=1e-12, max_steps=10**6)
 CROSS_REL = 1e-6
+ROUNDOFF_SIGNAL = 1e-8  # far below every physical signal of the examples, far above round-off
 
 
 @pytest.mark.parametrize("path", MODEL_FILES, ids=lambda p: p.stem)
@@ -212,8 +213,10 @@ def test_compiled_agrees_with_reference(compiled, path, method):
     np.testing.assert_array_equal(c.t, ref.t)
     assert c.names == ref.names
     for name in c.names:
-        if np.max(np.abs(ref[name])) == 0:
-            np.testing.assert_array_equal(c[name], 0.0, err_msg=name)
+        if np.max(np.abs(ref[name])) < ROUNDOFF_SIGNAL:
+            # an error indicator (orthogonality, norm drift) that stays at round-off in both:
+            # relative agreement means nothing there, closeness to zero does
+            assert np.max(np.abs(c[name])) < ROUNDOFF_SIGNAL, name
             continue
         assert_rel(c[name], ref[name], CROSS_REL, f"{path.stem}: {name} (C vs {method})")
 

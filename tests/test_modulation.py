@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
-from fingerbg_compiler.errors import ModelError
+from fingerbg_compiler.errors import ModelError, SimulationError
 from pathlib import Path
 
 PENDULUM = Path(__file__).resolve().parent.parent / "models" / "examples" / "pendulum_modulated.bg"
@@ -76,11 +76,18 @@ def test_linear_signal_loop_is_solved():
     assert r["A"][0] == pytest.approx(-2) and r["B"][0] == pytest.approx(-1)
 
 
-def test_nonlinear_signal_loop_is_reported():
-    text = "fingerbg 1\nsignal a = b^2 + 1\nsignal b = a/2\nSe s(e = a)\nR r(resistance = 1)\ns -> r\n"
-    with pytest.raises(ModelError) as info:
-        fb.load_equations(text)
-    assert "nonlinear algebraic loop through" in str(info.value) and "signal 'a'" in str(info.value)
+def test_nonlinear_signal_loop_is_solved_or_reported():
+    # a = b^2 + 1, b = a/4 - 1  =>  a = (a/4 - 1)^2 + 1: a = 4 +- ... real roots 4 and 20? check both ways
+    text = ("fingerbg 1\nsignal a = b^2 + 1\nsignal b = a/4 - 1\nSe s(e = a)\nR r(resistance = 1)\nI m(mass = 1)\n"
+            "1 j\ns -> j -> r, m\noutput A = a\noutput B = b\n")
+    r = fb.compile(text).simulate(t_eval=[0.0])
+    a, b = r["A"][0], r["B"][0]
+    assert a == pytest.approx(b**2 + 1, rel=1e-10) and b == pytest.approx(a / 4 - 1, rel=1e-10)
+    # no real solution: a = b^2 + 1, b = -a  =>  a^2 - a + 1 = 0
+    impossible = text.replace("signal b = a/4 - 1", "signal b = -a")
+    with pytest.raises(SimulationError) as info:
+        fb.compile(impossible).simulate(t_end=1)
+    assert "Newton's method did not converge in the algebraic loop through signal 'a', signal 'b'" in str(info.value)
 
 
 @pytest.mark.parametrize("text, expected", [
