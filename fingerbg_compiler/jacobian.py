@@ -50,7 +50,7 @@ def _printable(expr: sp.Expr) -> sp.Expr:
     return expr
 
 
-def _differentiate_solve(step: LinearSolve, states, gradient, gradient_of, program) -> None:
+def _differentiate_solve(step: LinearSolve, seed_names, gradient, gradient_of, program) -> None:
     """d/dx of u = A^-1 b: solve A du = db - dA u, with the same A, for each state that moves it."""
     n = len(step.targets)
     d_matrix = [gradient(e) for e in step.matrix]
@@ -67,30 +67,34 @@ def _differentiate_solve(step: LinearSolve, states, gradient, gradient_of, progr
             rhs.append(sp.sympify(value))
         if all(v == 0 for v in rhs):
             continue
-        derivs = tuple(sp.Symbol(f"d({u.name})/d({states[j].name})", real=True) for u in step.targets)
+        derivs = tuple(sp.Symbol(f"d({u.name})/d({seed_names[j]})", real=True) for u in step.targets)
         program.append(LinearSolve(derivs, step.matrix, tuple(rhs), step.origin + " (derivative)"))
         for u, d in zip(step.targets, derivs):
             gradient_of[u][j] = d
 
 
-def _differentiate_newton(step: NewtonSolve, states, gradient, gradient_of, program) -> None:
+def _differentiate_newton(step: NewtonSolve, seed_names, gradient, gradient_of, program) -> None:
     """d/dx of the root u(x) of r(u, x) = 0: solve (dr/du) du = -dr/dx (implicit function theorem)."""
     d_residuals = [gradient(r) for r in step.residuals]  # dr/dx with u held fixed
     for target in step.targets:
         gradient_of[target] = {}
     for j in sorted(set().union(*d_residuals)):
         rhs = tuple(-d.get(j, sp.Integer(0)) for d in d_residuals)
-        derivs = tuple(sp.Symbol(f"d({u.name})/d({states[j].name})", real=True) for u in step.targets)
+        derivs = tuple(sp.Symbol(f"d({u.name})/d({seed_names[j]})", real=True) for u in step.targets)
         program.append(LinearSolve(derivs, step.jacobian, rhs, step.origin + " (derivative)"))
         for u, d in zip(step.targets, derivs):
             gradient_of[u][j] = d
 
 
-def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
-                    derivatives: tuple[sp.Expr, ...]) -> Jacobian:
-    index = {s.symbol: j for j, s in enumerate(states)}
+def forward_gradients(seeds: list, seed_names: list[str], assignments):
+    """Forward differentiation of a straight-line program with respect to `seeds`.
+
+    Returns the steps that compute the non-trivial gradient entries (to run after
+    `assignments`) and a function giving the sparse gradient {seed index: expression} of any
+    expression over the program's symbols."""
+    index = {s: j for j, s in enumerate(seeds)}
     gradient_of: dict[sp.Symbol, dict[int, sp.Expr]] = {}
-    program: list[Assignment] = list(assignments)
+    program: list = []
 
     def gradient(expr: sp.Expr) -> dict[int, sp.Expr]:
         g: dict[int, sp.Expr] = {}
@@ -105,20 +109,27 @@ def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
 
     for a in assignments:
         if isinstance(a, LinearSolve):
-            _differentiate_solve(a, states, gradient, gradient_of, program)
+            _differentiate_solve(a, seed_names, gradient, gradient_of, program)
             continue
         if isinstance(a, NewtonSolve):
-            _differentiate_newton(a, states, gradient, gradient_of, program)
+            _differentiate_newton(a, seed_names, gradient, gradient_of, program)
             continue
         named = {}
         for j, e in sorted(gradient(a.expr).items()):
             if e.is_Symbol or e.is_Number:
                 named[j] = e
             else:
-                symbol = sp.Symbol(f"d({a.target.name})/d({states[j].name})", real=True)
+                symbol = sp.Symbol(f"d({a.target.name})/d({seed_names[j]})", real=True)
                 program.append(Assignment(symbol, e, a.origin))
                 named[j] = symbol
         gradient_of[a.target] = named
+    return program, gradient
+
+
+def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
+                    derivatives: tuple[sp.Expr, ...]) -> Jacobian:
+    added, gradient = forward_gradients([s.symbol for s in states], [s.name for s in states], assignments)
+    program = list(assignments) + added
 
     entries = {}
     for row, d in enumerate(derivatives):
