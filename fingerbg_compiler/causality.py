@@ -69,6 +69,7 @@ class CausalBondGraph:
     bonds: tuple[BondCausality, ...]  # aligned with graph.bonds
     equations: tuple  # CausalEquation | AlgebraicLoop, in a valid evaluation order
     warnings: tuple[Diagnostic, ...]
+    dependent: tuple["DependentStorage", ...] = ()
 
     @property
     def loops(self) -> tuple["AlgebraicLoop", ...]:
@@ -251,8 +252,9 @@ def assign_causality(graph: BondGraph) -> CausalBondGraph:
             integral = (a.setter[b.index] == e.name) == (e.kind == "C")
             if not integral:
                 derivative.append((e, b))
-    if derivative:
-        raise _derivative_error(a, derivative)
+    # Storages forced into derivative causality are dependent: their energy variable follows
+    # from the other states, and the equations stage solves for them (M(x) dx/dt = f).
+    dependent = tuple(DependentStorage(e.name, b.index, _derivative_diagnostic(a, e, b)) for e, b in derivative)
 
     # (3) causal preferences written on bonds
     for b in graph.bonds:
@@ -289,22 +291,28 @@ def assign_causality(graph: BondGraph) -> CausalBondGraph:
     bonds = tuple(BondCausality(b, a.setter[b.index], a.cause[b.index]) for b in graph.bonds)
     equations = _causal_equations(graph, a)
     ordered = _order(graph, a, equations)
-    return CausalBondGraph(graph, bonds, ordered, tuple(warnings))
+    return CausalBondGraph(graph, bonds, ordered, tuple(warnings), dependent)
 
 
-def _derivative_error(a: _Assigner, derivative) -> ModelError:
-    diagnostics = []
-    for e, b in derivative:
-        notes = _explain(a, b.index)
-        notes.append((
-            "hint: this storage is not independent (it is rigidly tied to another storage or to a source); "
-            "put a compliance (C) or a small mass (I) or a resistor (R) between them, or merge the two into "
-            "one element; this version needs every storage in integral causality", None))
-        what = "effort" if e.kind == "C" else "flow"  # integral causality would have it *set* this
-        diagnostics.append(Diagnostic(
-            f"derivative causality: {e.kind} '{e.name}' has its {what} imposed through bond {b.name}",
-            e.location, notes=tuple(notes)))
-    return ModelError(diagnostics)
+@dataclass(frozen=True)
+class DependentStorage:
+    """A C or I in derivative causality: its state is a function of the others."""
+
+    element: str
+    bond: int
+    diagnostic: Diagnostic  # which assignment forced it, and what the user could change
+
+
+def _derivative_diagnostic(a: _Assigner, e, b) -> Diagnostic:
+    notes = _explain(a, b.index)
+    notes.append((
+        "this storage is not independent (it is rigidly tied to another storage or to a source): the "
+        "compiler eliminates its state and solves M(x) dx/dt = f(x) numerically at each evaluation. To keep "
+        "it independent instead, put a compliance (C), a small mass (I) or a resistor (R) between them, or "
+        "merge the two into one element", None))
+    what = "effort" if e.kind == "C" else "flow"  # integral causality would have it *set* this
+    return Diagnostic(f"derivative causality: {e.kind} '{e.name}' has its {what} imposed through bond "
+                      f"{a.bond[b.index].name}", e.location, severity="note", notes=tuple(notes))
 
 
 def _causal_equations(graph: BondGraph, a: _Assigner) -> list[CausalEquation]:
@@ -315,11 +323,12 @@ def _causal_equations(graph: BondGraph, a: _Assigner) -> list[CausalEquation]:
         if e.kind in ("Se", "Sf", "C", "I", "R"):
             (b,) = bonds
             sets_effort = a.setter[b.index] == n
-            if e.kind in ("Se", "C") or (e.kind == "R" and sets_effort):
-                inputs = ((b.index, "f"),) if e.kind == "R" else ()
+            # Se and integral C set the effort; a dependent I sets it from the flow it is given.
+            if e.kind == "Se" or (e.kind in ("C", "I", "R") and sets_effort):
+                inputs = ((b.index, "f"),) if e.kind in ("R", "I") else ()
                 eqs.append(CausalEquation(n, (b.index, "e"), inputs))
             else:
-                inputs = ((b.index, "e"),) if e.kind == "R" else ()
+                inputs = ((b.index, "e"),) if e.kind in ("R", "C") else ()
                 eqs.append(CausalEquation(n, (b.index, "f"), inputs))
         elif e.kind == "0":
             (k,) = [b for b in bonds if a.setter[b.index] != n]

@@ -9,6 +9,7 @@ sequence, and assignments that no derivative (or output) needs are dropped.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -17,6 +18,7 @@ import sympy as sp
 from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, Element, Parameter,
                         output_symbol, port_symbol, signal_symbol)
 from .causality import SIGNAL, AlgebraicLoop, CausalBondGraph, CausalEquation, Var
+from .dependent import Dependent, solve_dependent
 from .errors import Diagnostic, ModelError
 from .jacobian import Jacobian, derive_jacobian
 from .sequence import Assignment, LinearSolve, NewtonSolve, prune, share_subexpressions
@@ -172,8 +174,9 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     graph = causal.graph
     states: list[StateVariable] = []
     state_of: dict[str, sp.Symbol] = {}
+    dependent_names = {d.element for d in causal.dependent}
     for element in graph.elements:
-        if element.kind in ("C", "I"):
+        if element.kind in ("C", "I") and element.name not in dependent_names:
             var = "q" if element.kind == "C" else "p"
             symbol = port_symbol(element.name, var)
             state_of[element.name] = symbol
@@ -206,7 +209,11 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
                              f"{bond_symbol(graph, eq.target)}: {cause} ({element.law_text})", element.location)
         return bond_symbol(graph, eq.target), expr, origin
 
+    dependents: list[Dependent] = []
     for eq in causal.equations:
+        if not isinstance(eq, AlgebraicLoop) and eq.element in dependent_names:
+            dependents.append(_dependent(graph, eq))
+            continue
         if isinstance(eq, AlgebraicLoop):
             sequence.extend(_solve_loop(eq, [equation(e) for e in eq.equations], alias, newton_index))
             continue
@@ -232,6 +239,9 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     for aux in graph.aux_states:
         derivatives.append(aux.derivative.xreplace(raw_ports).xreplace(alias))
 
+    if dependents:
+        dependents = [dataclasses.replace(d, driver=d.driver.xreplace(alias)) for d in dependents]
+        sequence = solve_dependent(sequence, derivatives, states, TIME, dependents) + sequence
     if graph.smoothing is not None:
         sequence = [a.with_exprs([smooth(e, graph.smoothing) for e in a.exprs]) for a in sequence]
         derivatives = [smooth(d, graph.smoothing) for d in derivatives]
@@ -247,6 +257,12 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
 
     # Outputs: element variables in terms of bond variables, then the needed assignments.
     ports = _port_definitions(graph, state_of, resolved)
+    for dep in causal.dependent:  # the eliminated state, from the variable imposed on it
+        element = graph.element(dep.element)
+        energy = MOMENTUM if element.kind == "I" else DISPLACEMENT
+        slope = sp.diff(element.law, energy)
+        imposed = ports[port_symbol(element.name, "f" if element.kind == "I" else "e")]
+        ports[port_symbol(element.name, "p" if element.kind == "I" else "q")] = imposed / slope
     out_assign: list[Assignment] = list(sequence)
     outputs: list[OutputVariable] = []
     for out in graph.outputs:
@@ -306,6 +322,22 @@ def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
     for x in graph.signals:
         ports[signal_symbol(x.name)] = resolved(signal_symbol(x.name))
     return ports
+
+
+def _dependent(graph: BondGraph, eq: CausalEquation) -> Dependent:
+    """A C or I in derivative causality: what it returns, and from what."""
+    element = graph.element(eq.element)
+    (index, returned) = eq.target
+    s = _orientation(graph, element, index)
+    energy = MOMENTUM if element.kind == "I" else DISPLACEMENT
+    slope = sp.diff(element.law, energy)
+    if element.law != slope * energy or slope.free_symbols - {p.symbol for p in graph.parameters} or slope == 0:
+        raise ModelError(f"{element.kind} '{element.name}' is in derivative causality, which needs a linear law "
+                         f"with a constant {'mass' if element.kind == 'I' else 'compliance'} (it has "
+                         f"'{element.law_text}')", element.location)
+    imposed = "f" if returned == "e" else "e"
+    return Dependent(bond_symbol(graph, eq.target), s / slope, bond_symbol(graph, (index, imposed)),
+                     _origin(element), element.location)
 
 
 def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict, newton_index) -> list:

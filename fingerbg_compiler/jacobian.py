@@ -50,7 +50,7 @@ def _printable(expr: sp.Expr) -> sp.Expr:
     return expr
 
 
-def _differentiate_solve(step: LinearSolve, seed_names, gradient, gradient_of, program) -> None:
+def _differentiate_solve(step: LinearSolve, seed_names, gradient, gradient_of, program, tag="") -> None:
     """d/dx of u = A^-1 b: solve A du = db - dA u, with the same A, for each state that moves it."""
     n = len(step.targets)
     d_matrix = [gradient(e) for e in step.matrix]
@@ -67,26 +67,26 @@ def _differentiate_solve(step: LinearSolve, seed_names, gradient, gradient_of, p
             rhs.append(sp.sympify(value))
         if all(v == 0 for v in rhs):
             continue
-        derivs = tuple(sp.Symbol(f"d({u.name})/d({seed_names[j]})", real=True) for u in step.targets)
+        derivs = tuple(sp.Symbol(f"d{tag}({u.name})/d({seed_names[j]})", real=True) for u in step.targets)
         program.append(LinearSolve(derivs, step.matrix, tuple(rhs), step.origin + " (derivative)"))
         for u, d in zip(step.targets, derivs):
             gradient_of[u][j] = d
 
 
-def _differentiate_newton(step: NewtonSolve, seed_names, gradient, gradient_of, program) -> None:
+def _differentiate_newton(step: NewtonSolve, seed_names, gradient, gradient_of, program, tag="") -> None:
     """d/dx of the root u(x) of r(u, x) = 0: solve (dr/du) du = -dr/dx (implicit function theorem)."""
     d_residuals = [gradient(r) for r in step.residuals]  # dr/dx with u held fixed
     for target in step.targets:
         gradient_of[target] = {}
     for j in sorted(set().union(*d_residuals)):
         rhs = tuple(-d.get(j, sp.Integer(0)) for d in d_residuals)
-        derivs = tuple(sp.Symbol(f"d({u.name})/d({seed_names[j]})", real=True) for u in step.targets)
+        derivs = tuple(sp.Symbol(f"d{tag}({u.name})/d({seed_names[j]})", real=True) for u in step.targets)
         program.append(LinearSolve(derivs, step.jacobian, rhs, step.origin + " (derivative)"))
         for u, d in zip(step.targets, derivs):
             gradient_of[u][j] = d
 
 
-def forward_gradients(seeds: list, seed_names: list[str], assignments):
+def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str = ""):
     """Forward differentiation of a straight-line program with respect to `seeds`.
 
     Returns the steps that compute the non-trivial gradient entries (to run after
@@ -109,17 +109,17 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments):
 
     for a in assignments:
         if isinstance(a, LinearSolve):
-            _differentiate_solve(a, seed_names, gradient, gradient_of, program)
+            _differentiate_solve(a, seed_names, gradient, gradient_of, program, tag)
             continue
         if isinstance(a, NewtonSolve):
-            _differentiate_newton(a, seed_names, gradient, gradient_of, program)
+            _differentiate_newton(a, seed_names, gradient, gradient_of, program, tag)
             continue
         named = {}
         for j, e in sorted(gradient(a.expr).items()):
             if e.is_Symbol or e.is_Number:
                 named[j] = e
             else:
-                symbol = sp.Symbol(f"d({a.target.name})/d({seed_names[j]})", real=True)
+                symbol = sp.Symbol(f"d{tag}({a.target.name})/d({seed_names[j]})", real=True)
                 program.append(Assignment(symbol, e, a.origin))
                 named[j] = symbol
         gradient_of[a.target] = named

@@ -20,8 +20,13 @@ def causality_table(causal: CausalBondGraph) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     storages = [e for e in causal.graph.elements if e.kind in ("C", "I")]
-    summary = f"{len(causal.bonds)} bonds, {len(storages)} storage elements in integral causality"
+    dependent = len(causal.dependent)
+    summary = (f"{len(causal.bonds)} bonds, {len(storages) - dependent} storage elements in integral causality"
+               + (f", {dependent} in derivative causality (dependent, eliminated)" if dependent else "")
+               + (f", {len(causal.loops)} algebraic loop{'s' if len(causal.loops) > 1 else ''}" if causal.loops else ""))
     out = "\n".join(lines) + "\n" + summary + "\n"
+    for dep in causal.dependent:
+        out += dep.diagnostic.format() + "\n"
     for loop in causal.loops:
         out += loop.diagnostic.format() + "\n"
     for w in causal.warnings:

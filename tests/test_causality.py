@@ -185,10 +185,12 @@ j -> r
 
 
 def _derivative(text):
-    exc = causal_error(text)
-    (d,) = exc.diagnostics
+    """Dependent storages are reported (as notes) and kept for the equations stage to eliminate."""
+    (dep,) = causal(text).dependent
+    d = dep.diagnostic
+    assert d.severity == "note"
     assert d.message.startswith("derivative causality:")
-    assert any(n.startswith("hint:") and "integral causality" in n for n in note_texts(d))
+    assert any("M(x) dx/dt = f(x)" in n and "compliance" in n for n in note_texts(d))
     return d
 
 

@@ -56,8 +56,8 @@ BAD = {
               "TF n(ratio = 2)"),
     "conflict": ("fingerbg 1\nSe a(e = 1)\nSe b(e = 2)\n0 j\nR r(resistance = 1)\na -> j\nb -> j\nj -> r\n",
                  "bad.bg:3:4: error: causal conflict", "Se b(e = 2)"),
-    "derivative": ("fingerbg 1\nSe a(e = 1)\nI m1(mass = 1)\nI m2(mass = 2)\n1 j\na -> j -> m1, m2\n",
-                   "bad.bg:4:3: error: derivative causality: I 'm2'", "I m2(mass = 2)"),
+    "derivative": ("fingerbg 1\nSe a(e = 1)\nI m1(mass = 1)\nI m2(f = p^3)\n1 j\na -> j -> m1, m2\n",
+                   "bad.bg:4:3: error: I 'm2' is in derivative causality, which needs a linear law", "I m2(f = p^3)"),
     "inversion": ("fingerbg 1\nSf s(f = 1)\nR r1(f = e^3)\nR r2(resistance = 2)\n1 j\ns -> j -> r1, r2\n",
                   "bad.bg:3:3: error: R 'r1' is in resistance causality", "R r1(f = e^3)"),
 }
