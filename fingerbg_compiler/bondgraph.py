@@ -227,7 +227,10 @@ def _unparse(node: ast.Expr) -> str:
     if isinstance(node, ast.Call):
         return f"{node.function}({', '.join(_unparse(a) for a in node.args)})"
     if isinstance(node, ast.Unary):
-        return f"{'not ' if node.op == 'not' else node.op}{_unparse(node.operand)}"
+        inner = _unparse(node.operand)
+        if isinstance(node.operand, ast.Binary):
+            inner = f"({inner})"
+        return f"{'not ' if node.op == 'not' else node.op}{inner}"
     if isinstance(node, ast.Binary):
         left, right = _unparse(node.left), _unparse(node.right)
         if isinstance(node.left, ast.Binary):

@@ -158,10 +158,10 @@ def _element_equation(graph: BondGraph, eq: CausalEquation, state_of: dict) -> t
             value = m * sym(src) if target_kind == "e" else sym(src) / m
         else:
             value = sym(src) / m if target_kind == "e" else m * sym(src)
-        return value, _origin(element, f"e1 = {element.law_text.split('=', 1)[1].strip()}*e2, f2 = ratio*f1")
+        return value, _origin(element, f"e1 = ({element.law_text.split('=', 1)[1].strip()})*e2, f2 = ratio*f1")
     # GY: e1 = m f2, e2 = m f1
     value = m * sym(src) if target_kind == "e" else sym(src) / m
-    return value, _origin(element, f"e1 = {element.law_text.split('=', 1)[1].strip()}*f2, e2 = modulus*f1")
+    return value, _origin(element, f"e1 = ({element.law_text.split('=', 1)[1].strip()})*f2, e2 = modulus*f1")
 
 
 def _is_trivial(expr: sp.Expr) -> bool:

@@ -46,16 +46,27 @@ def causal_dot(causal: CausalBondGraph) -> str:
     choice (integral causality, a source, a preference) are solid; propagated ones are dashed.
     """
     lines = ["digraph bondgraph {", "  rankdir=LR;", '  node [shape=plaintext, fontname="Helvetica"];']
+    dependent = {d.element for d in causal.dependent}
     for e in causal.graph.elements:
-        lines.append(f'  {_dot_id(e.name)} [label="{e.kind}: {e.name}"];')
+        mark = ', fontcolor="blue", label="' + f"{e.kind}: {e.name} (dependent)" + '"' if e.name in dependent else ""
+        lines.append(f'  {_dot_id(e.name)} [label="{e.kind}: {e.name}"{mark}];')
+    # Bonds of algebraic loops are drawn in colour, one colour per loop.
+    palette = ["red", "darkorange", "purple", "brown", "magenta"]
+    loop_colour = {}
+    for k, loop in enumerate(causal.loops):
+        for eq in loop.equations:
+            if isinstance(eq.target[0], int):
+                loop_colour[eq.target[0]] = palette[k % len(palette)]
     for bc in causal.bonds:
         b = bc.bond
         stroke_at_target = bc.effort_setter == b.source
         head = "teelnormal" if stroke_at_target else "lnormal"
         tail = "none" if stroke_at_target else "tee"
+        # solid: the stroke was chosen (source, integral causality, a preference); dashed: forced
         style = "dashed" if bc.cause.kind == "propagated" else "solid"
+        colour = f', color="{loop_colour[b.index]}", penwidth=2' if b.index in loop_colour else ""
         lines.append(f'  {_dot_id(b.source)} -> {_dot_id(b.target)} [label="{b.name}", dir=both, '
-                     f'arrowhead={head}, arrowtail={tail}, style={style}];')
+                     f'arrowhead={head}, arrowtail={tail}, style={style}{colour}];')
     lines.append("}")
     return "\n".join(lines) + "\n"
 

@@ -99,7 +99,8 @@ def share_subexpressions(assignments: list[Step], results: list[sp.Expr], prefix
     # the step would make them depend on the step, so they are left whole.
     shared = [a for a in assignments if not isinstance(a, NewtonSolve)]
     exprs = [e for a in shared for e in a.exprs] + list(results)
-    symbols = sp.numbered_symbols(prefix, real=True)
+    # '$' keeps these names apart from every model name (a parameter may well be called w0)
+    symbols = sp.numbered_symbols(prefix + "$", real=True)
     replacements, reduced = sp.cse(exprs, symbols=symbols, order="none")
     out: list[Step] = [Assignment(s, e, "shared subexpression") for s, e in replacements]
     at = 0
