@@ -69,3 +69,23 @@ def test_check_reports_the_dependent_storage(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "1 in derivative causality (dependent, eliminated)" in proc.stdout
     assert "note: derivative causality: I 'j2' has its flow imposed through bond" in proc.stdout
+
+
+def test_rigid_pin_pendulum_is_the_limit_of_the_compliant_one():
+    rigid = fb.compile(CAUSALITY / "pendulum_rigid.bg")
+    assert {d.element for d in rigid.causal.dependent} == {"link.p_y", "link.h_z"}
+    compliant = fb.compile(CAUSALITY.parent / "pendulum_compliant.bg")
+    grid = dict(t_end=2, dt=0.01, max_steps=10**6, **TIGHT)
+    r = rigid.simulate(**grid)
+    # the rigid pendulum: exact period and conserved energy
+    from scipy.special import ellipk
+    a, t = r["angle"], r.t
+    i = np.where((a[:-1] < 0) & (a[1:] >= 0))[0]
+    crossings = t[i] - a[i] * (t[i + 1] - t[i]) / (a[i + 1] - a[i])
+    exact = 4 * np.sqrt((1 / 3) / (9.81 * 0.5)) * ellipk(np.sin(0.25) ** 2)
+    assert np.diff(crossings).mean() == pytest.approx(exact, rel=1e-6)
+    assert np.ptp(r["E"]) < 1e-7
+    # the compliant one converges to it, the difference falling like 1/k
+    errors = [np.max(np.abs(compliant.simulate(params={"k": k}, **grid)["angle"] - a)) for k in (1e4, 1e5, 1e6)]
+    assert errors[0] > 5 * errors[1] > 25 * errors[2]
+    assert errors[2] < 1e-4
