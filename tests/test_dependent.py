@@ -79,13 +79,15 @@ def test_rigid_pin_pendulum_is_the_limit_of_the_compliant_one():
     r = rigid.simulate(**grid)
     # the rigid pendulum: exact period and conserved energy
     from scipy.special import ellipk
-    a, t = r["angle"], r.t
+    long = rigid.simulate(t_end=6, dt=0.01, **TIGHT)
+    a, t = long["angle"], long.t
     i = np.where((a[:-1] < 0) & (a[1:] >= 0))[0]
     crossings = t[i] - a[i] * (t[i + 1] - t[i]) / (a[i + 1] - a[i])
     exact = 4 * np.sqrt((1 / 3) / (9.81 * 0.5)) * ellipk(np.sin(0.25) ** 2)
     assert np.diff(crossings).mean() == pytest.approx(exact, rel=1e-6)
-    assert np.ptp(r["E"]) < 1e-7
+    assert np.ptp(long["E"]) < 1e-7
     # the compliant one converges to it, the difference falling like 1/k
-    errors = [np.max(np.abs(compliant.simulate(params={"k": k}, **grid)["angle"] - a)) for k in (1e4, 1e5, 1e6)]
+    errors = [np.max(np.abs(compliant.simulate(params={"k": k}, **grid)["angle"] - r["angle"]))
+              for k in (1e4, 1e5, 1e6)]
     assert errors[0] > 5 * errors[1] > 25 * errors[2]
     assert errors[2] < 1e-4
