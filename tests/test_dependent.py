@@ -91,3 +91,13 @@ def test_rigid_pin_pendulum_is_the_limit_of_the_compliant_one():
               for k in (1e4, 1e5, 1e6)]
     assert errors[0] > 5 * errors[1] > 25 * errors[2]
     assert errors[2] < 1e-4
+
+
+@pytest.mark.parametrize("method", ["cvode", "scipy"])
+def test_rigid_pin_pendulum_reference_agrees(method):
+    model = fb.compile(CAUSALITY / "pendulum_rigid.bg")
+    grid = dict(t_end=2, dt=0.02, **TIGHT)
+    c, ref = model.simulate(**grid), model.reference(method).simulate(**grid)
+    assert np.max(np.abs(c["angle"] - ref["angle"])) < 1e-7
+    x = c.states[37]
+    assert np.allclose(model.jacobian(0.7, x), model.reference().jacobian(0.7, x), rtol=1e-10, atol=1e-12)
