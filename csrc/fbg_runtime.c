@@ -24,6 +24,10 @@
  *    Only the sunrealtype / sunbooleantype spellings are used; both versions
  *    have them.
  */
+/* clock_gettime (POSIX) for profiling, also under -std=c99 */
+#ifndef _POSIX_C_SOURCE
+#define _POSIX_C_SOURCE 199309L
+#endif
 #include "fbg_runtime.h"
 
 #include <float.h>
@@ -33,6 +37,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include <sundials/sundials_config.h>
 #include <sundials/sundials_types.h>
@@ -79,6 +84,8 @@ typedef struct fbg_run {
     int linear_solver;   /* FBG_LINSOL_* in use */
     double *jx;          /* nonzeros of the analytic Jacobian (dense path) */
     double *pbuf;        /* parameters followed by the modes (models with switching) */
+    int profile;         /* time the callbacks */
+    double time_rhs, time_jac;
 
     /* Non-finite derivatives seen during the current CVode() call (reset
      * before each call, so a failure is only blamed on values produced while
@@ -102,6 +109,13 @@ typedef struct fbg_run {
 /* ------------------------------------------------------------------ */
 /* Small helpers                                                        */
 /* ------------------------------------------------------------------ */
+
+static double now_seconds(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
 
 static void set_message(fbg_stats *st, const char *fmt, ...) FBG_PRINTF(2, 3);
 
@@ -149,8 +163,12 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
     const double *x = N_VGetArrayPointer(y);
     double *xdot = N_VGetArrayPointer(ydot);
     int n = run->model->n_states;
+    double start = run->profile ? now_seconds() : 0.0;
     int rc = run->model->rhs(t, x, run->params, xdot);
     int i;
+
+    if (run->profile)
+        run->time_rhs += now_seconds() - start;
 
     if (rc != 0) {
         run->rhs_fail_count++;
@@ -181,7 +199,7 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
     const fbg_model *m = run->model;
     const double *x = N_VGetArrayPointer(y);
     int n = m->n_states, nnz = m->jac_nnz, j, k, rc;
-    double *values;
+    double *values, start = run->profile ? now_seconds() : 0.0;
     (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
 
     if (run->linear_solver == FBG_LINSOL_KLU) {
@@ -202,6 +220,8 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
             for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++)
                 dense[(size_t)j * (size_t)n + (size_t)m->jac_rowind[k]] = values[k];
     }
+    if (run->profile)
+        run->time_jac += now_seconds() - start;
     if (rc != 0)
         return rc;
     for (k = 0; k < nnz; k++)
@@ -531,6 +551,8 @@ static void collect_stats(void *mem, fbg_stats *st)
         st->last_order = q;
     if (CVodeGetLastStep(mem, &h) == CV_SUCCESS)
         st->last_step = h;
+    if (CVodeGetNumLinSolvSetups(mem, &v) == CV_SUCCESS)
+        st->lin_setups = v;
 }
 
 /* Build the message for a failed CVode() call towards t_target.  The
@@ -628,6 +650,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     int *rootsfound = NULL, *on_surface = NULL;
     double *work = NULL;
     long max_interval_events;
+    double started_at;
     int n, i, k, rc, flag, started;
     size_t row_bytes;
 
@@ -649,6 +672,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
     memset(&run, 0, sizeof run);
     run.model = model;
     run.params = params;
+    run.profile = options->profile;
+    started_at = run.profile ? now_seconds() : 0.0;
 
     /* A model without storage elements has nothing to integrate: its outputs
      * are algebraic functions of t and the parameters. */
@@ -943,6 +968,11 @@ cleanup:
         N_VDestroy(y);
     if (ctx != NULL)
         SUNContext_Free(&ctx);
+    if (run.profile) {
+        st->time_total = now_seconds() - started_at;
+        st->time_rhs = run.time_rhs;
+        st->time_jac = run.time_jac;
+    }
     free(xdot0);
     free(run.jx);
     free(run.pbuf);
@@ -950,4 +980,102 @@ cleanup:
     free(on_surface);
     free(work);
     return st->flag;
+}
+
+/* ------------------------------------------------------------------ */
+/* Profiling kernels                                                    */
+/* ------------------------------------------------------------------ */
+
+int fbg_profile_kernels(const fbg_model *model, const double *params, double t, const double *x,
+                        int linear_solver, long repeats, double out[4])
+{
+    int n = model->n_states, rc = FBG_OK;
+    long r;
+    double start, *xdot = NULL;
+    SUNContext ctx = NULL;
+    N_Vector y = NULL, b = NULL;
+    SUNMatrix A = NULL;
+    SUNLinearSolver LS = NULL;
+    fbg_run run;
+
+    out[0] = out[1] = out[2] = out[3] = 0.0;
+    if (n <= 0 || repeats <= 0)
+        return FBG_ERR_BAD_INPUT;
+    memset(&run, 0, sizeof run);
+    run.model = model;
+    run.params = params;
+    run.linear_solver = choose_linear_solver(model, linear_solver);
+    xdot = (double *)malloc((size_t)n * sizeof(double));
+    if (xdot == NULL || SUNContext_Create(FBG_SUN_COMM_NULL, &ctx) != 0) {
+        rc = FBG_ERR_ALLOC;
+        goto done;
+    }
+    start = now_seconds();
+    for (r = 0; r < repeats; r++)
+        model->rhs(t, x, params, xdot);
+    out[0] = (now_seconds() - start) / (double)repeats;
+
+    y = N_VNew_Serial((sunindextype)n, ctx);
+    b = N_VNew_Serial((sunindextype)n, ctx);
+    if (y == NULL || b == NULL) {
+        rc = FBG_ERR_ALLOC;
+        goto done;
+    }
+    memcpy(N_VGetArrayPointer(y), x, (size_t)n * sizeof(double));
+    if (run.linear_solver == FBG_LINSOL_KLU) {
+        A = SUNSparseMatrix((sunindextype)n, (sunindextype)n, (sunindextype)model->jac_nnz, CSC_MAT, ctx);
+        LS = A != NULL ? SUNLinSol_KLU(y, A, ctx) : NULL;
+    } else {
+        A = SUNDenseMatrix((sunindextype)n, (sunindextype)n, ctx);
+        LS = A != NULL ? SUNLinSol_Dense(y, A, ctx) : NULL;
+        run.jx = (double *)malloc((size_t)(model->jac_nnz > 0 ? model->jac_nnz : 1) * sizeof(double));
+    }
+    if (A == NULL || LS == NULL || (run.linear_solver != FBG_LINSOL_KLU && run.jx == NULL) ||
+        SUNLinSolInitialize(LS) != 0) {
+        rc = FBG_ERR_ALLOC;
+        goto done;
+    }
+    if (model->jacobian != NULL) {
+        if (run.linear_solver == FBG_LINSOL_DENSE_FD)
+            run.linear_solver = FBG_LINSOL_DENSE;
+        start = now_seconds();
+        for (r = 0; r < repeats; r++)
+            fbg_cvode_jac(t, y, y, A, &run, y, y, y);
+        out[1] = (now_seconds() - start) / (double)repeats;
+    } else {
+        /* No analytic Jacobian: CVODE's difference quotients cost n right-hand sides. */
+        out[1] = out[0] * n;
+        SUNMatZero(A);
+    }
+    /* I - gamma J with a typical small gamma, factorized and solved. */
+    start = now_seconds();
+    for (r = 0; r < repeats; r++) {
+        if (model->jacobian != NULL)
+            fbg_cvode_jac(t, y, y, A, &run, y, y, y);
+        SUNMatScaleAddI(-1e-3, A);
+        SUNLinSolSetup(LS, A);
+    }
+    out[2] = (now_seconds() - start) / (double)repeats - (model->jacobian != NULL ? out[1] : 0.0);
+    N_VConst(1.0, b);
+    start = now_seconds();
+    for (r = 0; r < repeats; r++) {
+        N_VConst(1.0, b);
+        SUNLinSolSolve(LS, A, y, b, 0.0);
+    }
+    out[3] = (now_seconds() - start) / (double)repeats;
+
+done:
+    if (LS != NULL)
+        SUNLinSolFree(LS);
+    if (A != NULL)
+        SUNMatDestroy(A);
+    if (y != NULL)
+        N_VDestroy(y);
+    if (b != NULL)
+        N_VDestroy(b);
+    if (ctx != NULL)
+        SUNContext_Free(&ctx);
+    free(run.jx);
+    free(xdot);
+    return rc;
 }

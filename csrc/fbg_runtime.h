@@ -65,6 +65,7 @@ typedef struct fbg_options {
     int *event_surfaces;  /* time and surface (k >= 0: g_k rose through 0, -k-1: fell) */
     int max_events;
     long max_events_per_interval;  /* chattering guard, 0 = default 10000 */
+    int profile;          /* nonzero: time the RHS and Jacobian callbacks (stats.time_*) */
 } fbg_options;
 
 typedef struct fbg_stats {
@@ -83,6 +84,10 @@ typedef struct fbg_stats {
     double t_solver;         /* time the integrator itself reached (on failure: where it stopped) */
     int n_written;           /* number of output rows written */
     int rhs_fail_code;       /* the model function's last nonzero return (e.g. 100 + k: loop k diverged) */
+    long lin_setups;         /* linear solver setups (matrix factorizations) */
+    double time_total;       /* seconds in fbg_simulate (with options.profile) */
+    double time_rhs;         /* ... of which in the right-hand side */
+    double time_jac;         /* ... and in the analytic Jacobian */
     int flag;                /* 0 on success, else an FBG_ERR_* or CVODE flag */
     char flag_name[64];      /* e.g. "CV_TOO_MUCH_WORK" */
     char message[512];       /* human-readable cause */
@@ -101,6 +106,13 @@ typedef struct fbg_stats {
  * becomes u), by Gaussian elimination with partial pivoting.  Generated code calls it for
  * algebraic loops.  Returns 0, or 1 if A is singular or the result is not finite. */
 int fbg_linear_solve(int n, double *A, double *b);
+
+/* Microbenchmarks for Model.profile(): seconds per call of the right-hand side, the
+ * analytic Jacobian (0 if none), one linear-solver setup (factorization of I - gamma J) and
+ * one solve, with the given solver, at (t, x); `repeats` calls each.  Returns 0 or an
+ * FBG_ERR_* code. */
+int fbg_profile_kernels(const fbg_model *model, const double *params, double t, const double *x,
+                        int linear_solver, long repeats, double out[4]);
 
 /* Integrate from t0 (state x0) and write, for each t_out[i] (increasing,
  * >= t0), the states into x_out[i*n_states ...] and the outputs into

@@ -70,7 +70,7 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
 MAX_EVENTS = 100_000  # events kept per simulation (all are counted in stats["n_events"])
 
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
-                "lin_rhs_evals", "last_order", "last_step")
+                "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac")
 
 
 class Model(Simulator):
@@ -133,6 +133,39 @@ class Model(Simulator):
             dense[row, col] = values[k]
         return dense
 
+    def profile(self, t_end: float = 1.0, dt: float | None = None, params: dict | None = None,
+                linear_solver: str = "auto", repeats: int = 2000, **options) -> dict:
+        """Where the time of one simulation goes: the cost of one right-hand-side and one Jacobian
+        evaluation (ns, measured in C), the callbacks' share of the simulation's wall time (timed in
+        C during the run), and the linear solver's share estimated from its measured cost per
+        factorization and solve times CVODE's counts; the rest is CVODE itself."""
+        self._profiling = True
+        try:
+            result = self.simulate(t_end=t_end, dt=dt, params=params, linear_solver=linear_solver, **options)
+        finally:
+            self._profiling = False
+        s = result.stats
+        x = np.ascontiguousarray(result.states[len(result.t) // 2], dtype=float)
+        p = self._with_modes(float(result.t[len(result.t) // 2]), x, self.parameter_vector(params))
+        out = np.zeros(4)
+        ffi = self._ffi
+        self._lib.fbgm_profile_kernels(ffi.from_buffer("double[]", p), float(result.t[len(result.t) // 2]),
+                                       ffi.from_buffer("double[]", x), LINEAR_SOLVERS.index(s["linear_solver"]),
+                                       int(repeats), ffi.from_buffer("double[]", out))
+        out = [float(v) for v in out]
+        total = s["time_total"]
+        linear = s["lin_setups"] * out[2] + s["nonlin_iters"] * out[3]
+        return {
+            "linear_solver": s["linear_solver"], "steps": s["steps"], "rhs_evals": s["rhs_evals"],
+            "jac_evals": s["jac_evals"], "lin_setups": s["lin_setups"],
+            "rhs_ns": out[0] * 1e9, "jacobian_ns": out[1] * 1e9, "lin_setup_ns": out[2] * 1e9,
+            "lin_solve_ns": out[3] * 1e9, "simulation_s": total,
+            "share_rhs": s["time_rhs"] / total if total else 0.0,
+            "share_jacobian": s["time_jac"] / total if total else 0.0,
+            "share_linear_solver": linear / total if total else 0.0,
+            "share_cvode_rest": max(0.0, 1 - (s["time_rhs"] + s["time_jac"] + linear) / total) if total else 0.0,
+        }
+
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
         ffi, lib = self._ffi, self._lib
         n = len(times)
@@ -148,6 +181,7 @@ class Model(Simulator):
         opts.h_max = options.h_max
         opts.max_order = options.max_order
         opts.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
+        opts.profile = int(getattr(self, "_profiling", False))
         n_surfaces = len(self.equations.surfaces)
         event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
         event_codes = np.zeros(event_times.size, dtype=np.intc)

@@ -86,3 +86,14 @@ def test_reference_jacobian_equals_compiled():
     reference = model.reference("scipy")
     x = np.array([0.3, -0.4])
     assert np.allclose(reference.jacobian(0.5, x), model.jacobian(0.5, x), rtol=1e-13, atol=1e-13)
+
+
+def test_profile_reports_costs_and_shares():
+    model = fb.compile(EXAMPLES[0])
+    for solver in ("dense", "klu"):
+        prof = model.profile(t_end=2, dt=0.01, linear_solver=solver, repeats=200)
+        assert prof["linear_solver"] == solver
+        assert prof["rhs_ns"] > 0 and prof["jacobian_ns"] > 0 and prof["lin_setup_ns"] > 0 and prof["lin_solve_ns"] > 0
+        shares = [prof[k] for k in ("share_rhs", "share_jacobian", "share_linear_solver", "share_cvode_rest")]
+        assert all(0 <= v <= 1 for v in shares) and sum(shares) == pytest.approx(1, abs=0.2)
+        assert prof["simulation_s"] > 0 and prof["steps"] > 0
