@@ -7,6 +7,7 @@ returns an immutable `BondGraph`.  All errors of a file are reported together.
 """
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -209,13 +210,24 @@ class BondGraph:
     smoothing: sp.Expr | None = None  # model-wide smoothing width; None: exact switching with events
 
     def element(self, name: str) -> Element:
-        for e in self.elements:
-            if e.name == name:
-                return e
-        raise KeyError(name)
+        return self._elements[name]
 
     def bonds_of(self, name: str) -> tuple[Bond, ...]:
-        return tuple(b for b in self.bonds if name in (b.source, b.target))
+        return self._bonds_of.get(name, ())
+
+    # Lookup tables, built once (the graph is immutable); large models look names up often.
+    @functools.cached_property
+    def _elements(self) -> dict[str, Element]:
+        return {e.name: e for e in self.elements}
+
+    @functools.cached_property
+    def _bonds_of(self) -> dict[str, tuple[Bond, ...]]:
+        table: dict[str, list[Bond]] = {}
+        for b in self.bonds:
+            table.setdefault(b.source, []).append(b)
+            if b.target != b.source:
+                table.setdefault(b.target, []).append(b)
+        return {k: tuple(v) for k, v in table.items()}
 
 
 def _unparse(node: ast.Expr) -> str:

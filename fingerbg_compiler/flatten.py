@@ -197,9 +197,13 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
 
 def _join_ports(out: _Output, errors: ErrorCollector) -> list[ast.BondDecl]:
     """Replace each pair (bond outside a port, bond inside it) by one bond."""
-    bonds = list(out.bonds)
+    bonds: list = list(out.bonds)  # joined-away bonds become None
+    at: dict[str, set[int]] = {}  # endpoint name -> positions in `bonds` (large models have many ports)
+    for k, b in enumerate(bonds):
+        at.setdefault(b.decl.source, set()).add(k)
+        at.setdefault(b.decl.target, set()).add(k)
     for port_name, (scope, port, instance_loc) in out.ports.items():
-        touching = [b for b in bonds if port_name in (b.decl.source, b.decl.target)]
+        touching = [bonds[k] for k in sorted(at.get(port_name, ()))]
         inner = [b for b in touching if b.scope == scope]
         outer = [b for b in touching if b.scope != scope]
         short = port_name.rsplit(".", 1)
@@ -237,7 +241,13 @@ def _join_ports(out: _Output, errors: ErrorCollector) -> list[ast.BondDecl]:
             stroke=o.decl.stroke or i.decl.stroke,
             source_location=(o.decl if o.decl.source == source else i.decl).source_location,
             target_location=(o.decl if o.decl.target == target else i.decl).target_location)
-        index = bonds.index(o)
+        index = next(k for k in at[port_name] if bonds[k] is o)
+        gone = next(k for k in at[port_name] if bonds[k] is i)
         bonds[index] = _FlatBond(joined, o.scope)
-        bonds.remove(i)
-    return [b.decl for b in bonds]
+        bonds[gone] = None
+        for end in (i.decl.source, i.decl.target, o.decl.source, o.decl.target):
+            at[end].discard(gone)
+            at[end].discard(index)
+        at.setdefault(joined.source, set()).add(index)
+        at.setdefault(joined.target, set()).add(index)
+    return [b.decl for b in bonds if b is not None]
