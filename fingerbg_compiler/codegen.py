@@ -90,20 +90,48 @@ def _blocks(assignments, names, printer):
             elif isinstance(a, NewtonSolve):
                 lines += _newton_lines(a, names, printer)
             else:
-                lines.append(f"const double {names[a.target]} = {printer.doprint(a.expr)};  /* {c_comment(a.target)} */")
+                lines.append(f"{_define(names[a.target], printer.doprint(a.expr))}  /* {c_comment(a.target)} */")
         blocks.append({"origin": origin, "lines": lines})
     return blocks
 
 
+def _define(name: str, value: str) -> str:
+    """A local constant, or an element of the values array of a split function."""
+    return f"{name} = {value};" if "[" in name else f"const double {name} = {value};"
+
+
+def _tag(name: str) -> str:
+    """An identifier fragment for the scratch arrays of a solve step."""
+    return re.sub(r"\W", "", name)
+
+
+PART_SIZE = 300  # steps per C function when a program is split (large models)
+
+
+def _body(steps, base: dict):
+    """How a program is emitted: inline constants for small ones; for large ones, part functions
+    filling an array of values, so that no C function grows huge (gcc's time is superlinear)."""
+    if len(steps) <= PART_SIZE:
+        names = _local_names(steps, base, "v")
+        printer = _Printer(names)
+        return {"parts": [], "blocks": _blocks(steps, names, printer), "n_values": 0}, printer
+    names = dict(base)
+    for k, target in enumerate(t for a in steps for t in a.targets):
+        names[target] = f"v[{k}]"
+    printer = _Printer(names)
+    parts = [_blocks(steps[i:i + PART_SIZE], names, printer) for i in range(0, len(steps), PART_SIZE)]
+    return {"parts": parts, "blocks": [], "n_values": len(names) - len(base)}, printer
+
+
 def _solve_lines(step: LinearSolve, names, printer) -> list[str]:
     """An algebraic loop: fill A and b, solve numerically, read the unknowns out."""
-    n, tag = len(step.targets), names[step.targets[0]]
+    n, tag = len(step.targets), _tag(names[step.targets[0]])
     entries = ", ".join(printer.doprint(e) for e in step.matrix)
     rhs = ", ".join(printer.doprint(e) for e in step.rhs)
     lines = [f"double A_{tag}[{n * n}] = {{ {entries} }};",
              f"double u_{tag}[{n}] = {{ {rhs} }};",
              f"if (fbg_linear_solve({n}, A_{tag}, u_{tag}) != 0) return 1;  /* singular: let CVODE retry */"]
-    lines += [f"const double {names[u]} = u_{tag}[{i}];  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
+    lines += [f"{_define(names[u], f'u_{tag}[{i}]')}  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
     return lines
 
 
@@ -115,7 +143,7 @@ NEWTON_MAX_ITERATIONS = 50
 def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
     """A nonlinear algebraic loop: damped Newton's method (the step is halved until the residual
     does not grow), each iteration a numerical linear solve."""
-    n, tag = len(step.targets), names[step.targets[0]]
+    n, tag = len(step.targets), _tag(names[step.targets[0]])
     at = lambda array: _Printer({**printer.names, **{u: f"{array}[{i}]" for i, u in enumerate(step.targets)}})  # noqa: E731
     residuals = lambda array: ", ".join(at(array).doprint(r) for r in step.residuals)  # noqa: E731
     fail = f"return {NEWTON_FAILURE + step.index};  /* no convergence: CVODE retries, then reports it */"
@@ -143,7 +171,7 @@ def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
              f"    if (change <= {NEWTON_TOLERANCE!r}) break;",
              f"    if (it_{tag} >= {NEWTON_MAX_ITERATIONS}) {fail}",
              "}"]
-    lines += [f"const double {names[u]} = u_{tag}[{i}];  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
+    lines += [f"{_define(names[u], f'u_{tag}[{i}]')}  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
     return lines
 
 
@@ -161,19 +189,13 @@ def generate_c(equations: StateEquations) -> CSource:
     n_params = len(equations.parameters)
     base.update({mode_symbol(k): f"(p[{n_params + k}] != 0.0)" for k in range(len(equations.surfaces))})
 
-    rhs_names = _local_names(equations.assignments, base, "v")
-    rhs_printer = _Printer(rhs_names)
-    out_names = _local_names(equations.output_assignments, base, "v")
-    out_printer = _Printer(out_names)
+    rhs, rhs_printer = _body(equations.assignments, base)
+    outputs_body, out_printer = _body(equations.output_assignments, base)
     init_printer = _Printer({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
     jacobian = equations.jacobian
-    jac_names = _local_names(jacobian.assignments, base, "v")
-    jac_printer = _Printer(jac_names)
-
-    root_names = _local_names(equations.root_assignments, base, "v")
-    root_printer = _Printer(root_names)
-    mode_names = _local_names(equations.mode_assignments, base, "v")
-    mode_printer = _Printer(mode_names)
+    jac, jac_printer = _body(jacobian.assignments, base)
+    roots_body, root_printer = _body(equations.root_assignments, base)
+    modes_body, mode_printer = _body(equations.mode_assignments, base)
 
     context = {
         "compiler_version": __version__,
@@ -181,19 +203,19 @@ def generate_c(equations: StateEquations) -> CSource:
         "states": equations.states,
         "parameters": equations.parameters,
         "outputs": equations.outputs,
-        "rhs_blocks": _blocks(equations.assignments, rhs_names, rhs_printer),
+        "rhs": rhs,
         "derivatives": [
             {"name": s.name, "code": rhs_printer.doprint(d)} for s, d in zip(equations.states, equations.derivatives)
         ],
-        "output_blocks": _blocks(equations.output_assignments, out_names, out_printer),
+        "outputs_body": outputs_body,
         "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
-        "jac_blocks": _blocks(jacobian.assignments, jac_names, jac_printer),
+        "jac": jac,
         "jac_entries": [{"row": r, "col": c, "code": jac_printer.doprint(e)} for r, c, e in jacobian.entries],
         "surfaces": equations.surfaces,
-        "root_blocks": _blocks(equations.root_assignments, root_names, root_printer),
+        "roots_body": roots_body,
         "roots": [root_printer.doprint(g) for g in equations.roots],
-        "mode_blocks": _blocks(equations.mode_assignments, mode_names, mode_printer),
+        "modes_body": modes_body,
         "mode_values": [mode_printer.doprint(m) for m in equations.mode_values],
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),

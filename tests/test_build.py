@@ -318,3 +318,23 @@ def test_two_processes_building_the_same_model_at_once(tmp_path, files):
 def test_library_path_exists_for_a_second_cache_folder(msd, files, tmp_path):
     other = fb.compile(files["msd"], cache_dir=tmp_path / "second")
     assert other.library.path.is_file()
+
+
+def test_split_functions_compute_the_same(monkeypatch, tmp_path):
+    """Large programs are emitted as part functions filling a values array; the numbers must not change."""
+    import numpy as np
+
+    import fingerbg_compiler as fb
+    from fingerbg_compiler import codegen
+
+    path = Path(__file__).resolve().parent.parent / "models" / "examples" / "causality" / "diode_clamp.bg"
+    whole = fb.compile(path, cache_dir=tmp_path / "a")
+    monkeypatch.setattr(codegen, "PART_SIZE", 2)
+    split = fb.compile(path, cache_dir=tmp_path / "b")
+    assert "_part1(" in split.source.code and "_part1(" not in whole.source.code
+    for x in ([0.0], [1e-3], [1.5e-3]):
+        assert np.array_equal(split.rhs(0.1, x), whole.rhs(0.1, x))
+        assert np.array_equal(split.jacobian(0.1, x), whole.jacobian(0.1, x))
+    a = whole.simulate(t_end=0.1, dt=0.01)
+    b = split.simulate(t_end=0.1, dt=0.01)
+    assert np.array_equal(a.states, b.states) and np.array_equal(a.outputs, b.outputs)
