@@ -14,9 +14,12 @@ demo: setup
 test: setup
 	@$(PY) -m pytest -q
 
-## Benchmark: C path against the pure-Python reference; writes bench/results/.
+## Benchmark: C path against the Python reference, scipy, CasADi and JiTCODE, and compile time
+## against model size; writes bench/results/.
 bench: setup
+	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
 	@$(PY) bench/run_bench.py
+	@$(PY) bench/chain.py
 
 clean:
 	rm -rf build .pytest_cache bench/results/*.tmp
