@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .sequence import Assignment, LinearSolve, NewtonSolve, prune, share_subexpressions
+from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr, prune, share_subexpressions
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ def _differentiate_solve(step: LinearSolve, seed_names, gradient, gradient_of, p
             value = d_rhs[i].get(j, 0)
             for k in range(n):
                 value -= d_matrix[i * n + k].get(j, 0) * step.targets[k]
-            rhs.append(sp.sympify(value))
+            rhs.append(as_expr(value))
         if all(v == 0 for v in rhs):
             continue
         derivs = tuple(sp.Symbol(f"d{tag}({u.name})/d({seed_names[j]})", real=True) for u in step.targets)

@@ -14,7 +14,7 @@ import sympy as sp
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
 from .simulation import Event, Result, Simulator, SolverOptions
-from .sequence import Assignment, LinearSolve, NewtonSolve
+from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .switching import mode_symbol
 
 
@@ -41,7 +41,7 @@ def _function(args, steps, results, table, prefix):
     names = dict(table)
     for i, target in enumerate(t for a in steps for t in a.targets):
         names[target] = sp.Symbol(f"{prefix}{i}", real=True)
-    outputs = [sp.sympify(r).xreplace(names) for r in results]
+    outputs = [as_expr(r).xreplace(names) for r in results]
     if not any(isinstance(a, (LinearSolve, NewtonSolve)) for a in steps):
         sequence = [(names[a.target], a.expr.xreplace(names)) for a in steps]
         return sp.lambdify(args, outputs, modules=["math"], cse=lambda exprs: (sequence, list(exprs)))

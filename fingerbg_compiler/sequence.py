@@ -75,6 +75,12 @@ class NewtonSolve:
 Step = Assignment | LinearSolve | NewtonSolve
 
 
+def as_expr(value) -> sp.Expr:
+    """A sympy expression from an internal value (plain numbers come from sparse sums' zeros).
+    Never applied to model text: that is parsed by our own grammar (syntax.py)."""
+    return value if isinstance(value, sp.Basic) else sp.Integer(value) if isinstance(value, int) else sp.Float(value)
+
+
 def reads(step: Step) -> set:
     """The symbols a step needs from before it (a Newton step's own unknowns excluded)."""
     return set().union(*(e.free_symbols for e in step.exprs)) - set(step.targets)
@@ -82,7 +88,7 @@ def reads(step: Step) -> set:
 
 def prune(assignments: list[Step], results) -> list[Step]:
     """Keep only the steps that `results` depend on (reverse sweep)."""
-    needed = set().union(*(sp.sympify(r).free_symbols for r in results)) if results else set()
+    needed = set().union(*(as_expr(r).free_symbols for r in results)) if results else set()
     kept = []
     for a in reversed(assignments):
         if any(t in needed for t in a.targets):
