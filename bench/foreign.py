@@ -225,25 +225,10 @@ def _run_program(equations, env: dict, ops: dict) -> list:
     return [walk(d) for d in equations.derivatives]
 
 
-@contextlib.contextmanager
 def _quiet():
-    """Silence the C-level stdout/stderr of a tool (compiler chatter), like the project's own build."""
-    import sys
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = os.dup(1), os.dup(2)
-    with open(os.devnull, "wb") as sink:
-        os.dup2(sink.fileno(), 1)
-        os.dup2(sink.fileno(), 2)
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
+    """Silence the C-level stdout/stderr of a tool (compiler chatter), as the project's own build does."""
+    from fingerbg_compiler.build import captured_output
+    return captured_output(os.devnull)
 
 
 @contextlib.contextmanager

@@ -354,6 +354,28 @@ int fbg_linear_solve(int n, double *A, double *b)
     return 0;
 }
 
+/* The matrix and linear solver of run->linear_solver (and the dense path's buffer of
+ * Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever was
+ * created is left in *A / *LS / run->jx for the caller to free. */
+static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMatrix *A, SUNLinearSolver *LS)
+{
+    const fbg_model *m = run->model;
+    sunindextype n = (sunindextype)m->n_states;
+    if (run->linear_solver == FBG_LINSOL_KLU) {
+        *A = SUNSparseMatrix(n, n, (sunindextype)m->jac_nnz, CSC_MAT, ctx);
+        *LS = *A != NULL ? SUNLinSol_KLU(y, *A, ctx) : NULL;
+    } else {
+        *A = SUNDenseMatrix(n, n, ctx);
+        *LS = *A != NULL ? SUNLinSol_Dense(y, *A, ctx) : NULL;
+        if (run->linear_solver == FBG_LINSOL_DENSE) {
+            run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
+            if (run->jx == NULL)
+                return 1;
+        }
+    }
+    return *A == NULL || *LS == NULL;
+}
+
 /* The solver to use: the caller's choice, or by size and density. */
 static int choose_linear_solver(const fbg_model *m, int requested)
 {
@@ -792,20 +814,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
 
     run.linear_solver = choose_linear_solver(model, options->linear_solver);
     st->linear_solver = run.linear_solver;
-    if (run.linear_solver == FBG_LINSOL_KLU) {
-        A = SUNSparseMatrix((sunindextype)n, (sunindextype)n,
-                            (sunindextype)model->jac_nnz, CSC_MAT, ctx);
-        LS = A != NULL ? SUNLinSol_KLU(y, A, ctx) : NULL;
-    } else {
-        A = SUNDenseMatrix((sunindextype)n, (sunindextype)n, ctx);
-        LS = A != NULL ? SUNLinSol_Dense(y, A, ctx) : NULL;
-        if (run.linear_solver == FBG_LINSOL_DENSE) {
-            run.jx = (double *)malloc((size_t)(model->jac_nnz > 0 ? model->jac_nnz : 1) * sizeof(double));
-            if (run.jx == NULL)
-                LS = NULL;
-        }
-    }
-    if (A == NULL || LS == NULL) {
+    if (create_linear_solver(&run, y, ctx, &A, &LS) != 0) {
         set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
         set_message(st, "could not create the %s linear solver for %d states",
                     run.linear_solver == FBG_LINSOL_KLU ? "KLU" : "dense", n);
@@ -876,17 +885,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
         FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(mem, options->h_max));
     if (options->max_order > 0)
         FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(mem, options->max_order));
-#undef FBG_SETUP
 
     /* --- integration loop ------------------------------------------ */
-#define FBG_SETUP_LOOP(call_name, expr)                     \
-    do {                                                    \
-        flag = (expr);                                      \
-        if (flag < 0) {                                     \
-            report_setup_failure(st, &run, call_name, flag); \
-            goto cleanup;                                   \
-        }                                                   \
-    } while (0)
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
     started = 0;
     for (i = 0; i < n_out; i++) {
@@ -911,7 +911,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
                     break;
                 /* A switching surface was crossed: flip its mode and restart the
                  * integrator there, so that no step spans the switch. */
-                FBG_SETUP_LOOP("CVodeGetRootInfo", CVodeGetRootInfo(mem, rootsfound));
+                FBG_SETUP("CVodeGetRootInfo", CVodeGetRootInfo(mem, rootsfound));
                 for (k = 0; k < model->n_modes; k++) {
                     on_surface[k] = rootsfound[k] != 0;
                     if (rootsfound[k] == 0)
@@ -938,7 +938,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
                                 (double)tret, k);
                     goto cleanup;
                 }
-                FBG_SETUP_LOOP("CVodeReInit", CVodeReInit(mem, tret, y));
+                FBG_SETUP("CVodeReInit", CVodeReInit(mem, tret, y));
                 if (is_initial_time(ti, (double)tret))
                     break; /* the switch fell on the output time itself */
             }
@@ -951,7 +951,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
         st->t_solver = ti;
     }
     set_message(st, "ok");
-#undef FBG_SETUP_LOOP
+#undef FBG_SETUP
 
 cleanup:
     if (mem != NULL) {
@@ -1022,22 +1022,13 @@ int fbg_profile_kernels(const fbg_model *model, const double *params, double t, 
         goto done;
     }
     memcpy(N_VGetArrayPointer(y), x, (size_t)n * sizeof(double));
-    if (run.linear_solver == FBG_LINSOL_KLU) {
-        A = SUNSparseMatrix((sunindextype)n, (sunindextype)n, (sunindextype)model->jac_nnz, CSC_MAT, ctx);
-        LS = A != NULL ? SUNLinSol_KLU(y, A, ctx) : NULL;
-    } else {
-        A = SUNDenseMatrix((sunindextype)n, (sunindextype)n, ctx);
-        LS = A != NULL ? SUNLinSol_Dense(y, A, ctx) : NULL;
-        run.jx = (double *)malloc((size_t)(model->jac_nnz > 0 ? model->jac_nnz : 1) * sizeof(double));
-    }
-    if (A == NULL || LS == NULL || (run.linear_solver != FBG_LINSOL_KLU && run.jx == NULL) ||
-        SUNLinSolInitialize(LS) != 0) {
+    if (model->jacobian != NULL && run.linear_solver == FBG_LINSOL_DENSE_FD)
+        run.linear_solver = FBG_LINSOL_DENSE; /* time the analytic Jacobian all the same */
+    if (create_linear_solver(&run, y, ctx, &A, &LS) != 0 || SUNLinSolInitialize(LS) != 0) {
         rc = FBG_ERR_ALLOC;
         goto done;
     }
     if (model->jacobian != NULL) {
-        if (run.linear_solver == FBG_LINSOL_DENSE_FD)
-            run.linear_solver = FBG_LINSOL_DENSE;
         start = now_seconds();
         for (r = 0; r < repeats; r++)
             fbg_cvode_jac(t, y, y, A, &run, y, y, y);

@@ -118,7 +118,7 @@ def _key(source: CSource) -> str:
 
 
 @contextmanager
-def _captured_output(path: Path):
+def captured_output(path):
     """Send this process's stdout and stderr (file descriptors 1 and 2) to a file, for the compiler's chatter."""
     sys.stdout.flush()
     sys.stderr.flush()
@@ -168,7 +168,7 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
     )
     log = work / "compiler.log"
     try:
-        with _captured_output(log):
+        with captured_output(log):
             built = ffi.compile(tmpdir=str(work / "build"), verbose=False)
     except Exception as exc:  # cffi raises VerificationError, setuptools CompileError/LinkError
         text = log.read_text(errors="replace") if log.exists() else ""
