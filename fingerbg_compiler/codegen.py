@@ -138,6 +138,10 @@ def _solve_lines(step: LinearSolve, names, printer) -> list[str]:
 NEWTON_FAILURE = 100  # RHS return code 100 + k: Newton's method did not converge in loop k
 NEWTON_TOLERANCE = 1e-12  # relative size of the last Newton correction
 NEWTON_MAX_ITERATIONS = 50
+# A badly scaled loop can stall just above the tolerance: after the last iteration it is accepted
+# if its steps are below NEWTON_STALL or its residual fell by NEWTON_RESIDUAL.
+NEWTON_STALL = 1e-8
+NEWTON_RESIDUAL = 1e-12
 
 
 def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
@@ -148,11 +152,13 @@ def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
     residuals = lambda array: ", ".join(at(array).doprint(r) for r in step.residuals)  # noqa: E731
     fail = f"return {NEWTON_FAILURE + step.index};  /* no convergence: CVODE retries, then reports it */"
     lines = [f"double u_{tag}[{n}] = {{ {', '.join(printer.doprint(g) for g in step.guess)} }};",
+             f"double first_{tag} = -1.0;",
              f"for (int it_{tag} = 0; ; it_{tag}++) {{",
              f"    double r_{tag}[{n}] = {{ {residuals(f'u_{tag}')} }};",
              f"    double J_{tag}[{n * n}] = {{ {', '.join(at(f'u_{tag}').doprint(j) for j in step.jacobian)} }};",
              f"    double d_{tag}[{n}], w_{tag}[{n}], norm = 0.0, lambda = 1.0, change = 0.0;",
              f"    for (int i = 0; i < {n}; i++) {{ d_{tag}[i] = r_{tag}[i]; norm = fmax(norm, fabs(r_{tag}[i])); }}",
+             f"    if (first_{tag} < 0.0) first_{tag} = norm;",
              f"    if (!(norm == norm) || fbg_linear_solve({n}, J_{tag}, d_{tag}) != 0) {fail}",
              "    for (int halving = 0; ; halving++) {",
              "        double trial = 0.0;",
@@ -169,7 +175,11 @@ def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
              "    }",
              f"    for (int i = 0; i < {n}; i++) u_{tag}[i] = w_{tag}[i];",
              f"    if (change <= {NEWTON_TOLERANCE!r}) break;",
-             f"    if (it_{tag} >= {NEWTON_MAX_ITERATIONS}) {fail}",
+             f"    if (it_{tag} >= {NEWTON_MAX_ITERATIONS}) {{",
+             f"        if (change <= {NEWTON_STALL!r} || norm <= {NEWTON_RESIDUAL!r} * first_{tag}) break;"
+             "  /* stalled at round-off: accept */",
+             f"        {fail}",
+             "    }",
              "}"]
     lines += [f"{_define(names[u], f'u_{tag}[{i}]')}  /* {c_comment(u)} */" for i, u in enumerate(step.targets)]
     return lines

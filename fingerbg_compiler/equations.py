@@ -20,7 +20,7 @@ from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, E
 from .causality import SIGNAL, AlgebraicLoop, CausalBondGraph, CausalEquation, Var
 from .dependent import Dependent, solve_dependent
 from .errors import Diagnostic, ModelError
-from .jacobian import Jacobian, derive_jacobian
+from .jacobian import Jacobian, derive_jacobian, printable
 from .sequence import Assignment, LinearSolve, NewtonSolve, prune, share_subexpressions
 from .switching import SwitchingSurface, extract_modes, piecewise_form, smooth
 
@@ -246,13 +246,16 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         sequence = [a.with_exprs([smooth(e, graph.smoothing) for e in a.exprs]) for a in sequence]
         derivatives = [smooth(d, graph.smoothing) for d in derivatives]
     moded, derivatives, surfaces = extract_modes(sequence, derivatives)
+    # A Newton step's Jacobian must be that of its residuals as they now read (smoothed, moded).
+    moded = [_rederive_newton(a) for a in moded]
     rhs_sequence = prune(moded, derivatives)
     rhs, derivatives = share_subexpressions(rhs_sequence, derivatives, "w")
     gs = [sf.expr for sf in surfaces]
     root_assignments, roots = share_subexpressions(prune(moded, gs), gs, "r")
     live = [(sp.Ge if sf.inclusive else sp.Gt)(sf.expr, 0) for sf in surfaces]
     mode_values = [sp.Piecewise((1, condition), (0, True)) for condition in live]
-    mode_assignments, mode_values = share_subexpressions(prune([piecewise_live(a) for a in sequence], gs),
+    mode_assignments, mode_values = share_subexpressions(prune([_rederive_newton(piecewise_live(a))
+                                                                for a in sequence], gs),
                                                          mode_values, "s")
 
     # Outputs: element variables in terms of bond variables, then the needed assignments.
@@ -263,7 +266,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         slope = sp.diff(element.law, energy)
         imposed = ports[port_symbol(element.name, "f" if element.kind == "I" else "e")]
         ports[port_symbol(element.name, "p" if element.kind == "I" else "q")] = imposed / slope
-    out_assign: list[Assignment] = list(sequence)
+    out_assign: list = [_rederive_newton(piecewise_live(a)) for a in sequence]
     outputs: list[OutputVariable] = []
     for out in graph.outputs:
         expr = out.expr.xreplace(ports)
@@ -386,6 +389,13 @@ def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict, newton_index)
         else:
             steps.append(Assignment(target, expr, origins[target]))
     return steps
+
+
+def _rederive_newton(step):
+    if not isinstance(step, NewtonSolve):
+        return step
+    jacobian = tuple(printable(sp.diff(r, u)) for r in step.residuals for u in step.targets)
+    return dataclasses.replace(step, jacobian=jacobian)
 
 
 def piecewise_live(a):

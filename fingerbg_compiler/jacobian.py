@@ -39,7 +39,7 @@ class Jacobian:
         return [row for row, _, _ in self.entries]
 
 
-def _printable(expr: sp.Expr) -> sp.Expr:
+def printable(expr: sp.Expr) -> sp.Expr:
     """Derivatives of min, max, abs bring Heaviside and sign; write them as piecewise."""
     if expr.has(sp.Heaviside):
         expr = expr.replace(sp.Heaviside, lambda x, *h: sp.Piecewise((1, x > 0), (0, True)))
@@ -105,7 +105,7 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str 
                 da = expr.diff(a)
                 for j, ga in gradient_of[a].items():
                     g[j] = g.get(j, 0) + da * ga
-        return {j: _printable(e) for j, e in g.items() if e != 0}
+        return {j: printable(e) for j, e in g.items() if e != 0}
 
     for a in assignments:
         if isinstance(a, LinearSolve):

@@ -99,7 +99,7 @@ def _function(args, steps, results, table, prefix):
 
 def _newton(stage, t, x, p, values) -> list[float]:
     """Damped Newton's method for a nonlinear algebraic loop, as in the generated C."""
-    from .codegen import NEWTON_MAX_ITERATIONS, NEWTON_TOLERANCE
+    from .codegen import NEWTON_MAX_ITERATIONS, NEWTON_RESIDUAL, NEWTON_STALL, NEWTON_TOLERANCE
 
     _, n, guess, system, origin = stage
 
@@ -111,9 +111,11 @@ def _newton(stage, t, x, p, values) -> list[float]:
         return entries[:n], entries[n:].reshape(n, n)
 
     u = np.array(guess(t, x, p, values), dtype=float)
+    first, change, norm = None, np.inf, np.inf
     for _ in range(NEWTON_MAX_ITERATIONS + 1):
         r, jac = evaluate(u)
         norm = np.max(np.abs(r)) if n else 0.0
+        first = norm if first is None else first
         if not np.isfinite(norm):
             break
         try:
@@ -133,6 +135,8 @@ def _newton(stage, t, x, p, values) -> list[float]:
         u = w
         if change <= NEWTON_TOLERANCE:
             return list(u)
+    if first is not None and np.isfinite(norm) and (change <= NEWTON_STALL or norm <= NEWTON_RESIDUAL * first):
+        return list(u)  # stalled at round-off: accept, as the C code does
     raise FingerbgError(f"Newton's method did not converge in the {origin.split('; ')[0]} at t = {t}")
 
 
@@ -283,7 +287,8 @@ class ReferenceModel(Simulator):
         if sol.status == -1:
             raise SimulationError(str(sol.message), int(sol.status), "solve_ivp",
                                   float(sol.t[-1]) if len(sol.t) else t0)
-        values = sol.y.T.copy()
+        # no output time before an event: scipy returns an empty list
+        values = np.asarray(sol.y, dtype=float).reshape(len(x0), -1).T.copy()
         if sol.status == 1:  # a terminal event
             hits = [(float(te[0]), k) for k, te in enumerate(sol.t_events) if len(te)]
             t_root = min(t for t, _ in hits)
