@@ -912,8 +912,15 @@ int fbg_simulate(const fbg_model *model, const double *params,
                 /* A switching surface was crossed: flip its mode and restart the
                  * integrator there, so that no step spans the switch. */
                 FBG_SETUP("CVodeGetRootInfo", CVodeGetRootInfo(mem, rootsfound));
+                /* Surfaces the state sits exactly on (not only the crossed ones) are settled
+                 * too: the restart must not keep a side the trajectory is about to leave. */
+                if (model->roots((double)tret, N_VGetArrayPointer(y), run.pbuf, work) != 0) {
+                    set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+                    set_message(st, "the switching surfaces could not be evaluated at t = %.15g", (double)tret);
+                    goto cleanup;
+                }
                 for (k = 0; k < model->n_modes; k++) {
-                    on_surface[k] = rootsfound[k] != 0;
+                    on_surface[k] = rootsfound[k] != 0 || fabs(work[k]) <= 1e-14;
                     if (rootsfound[k] == 0)
                         continue;
                     run.pbuf[model->n_params + k] = rootsfound[k] > 0 ? 1.0 : 0.0;

@@ -600,11 +600,6 @@ v -> r
 """
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (C runtime): a switching surface on which the state sits "
-                   "(g == 0) when another surface's event restarts the integrator is not re-settled, and "
-                   "CVODE does not report a root for leaving g == 0: the mode stays on the wrong side. Here "
-                   "the damper keeps its f <= 0 slope after the push: terminal velocity 1 instead of 1/2 "
-                   "(the cvode reference gets 1/2)")
 def test_bug_leaving_a_surface_after_a_restart():
     r = fb.compile(PUSH).simulate(t_end=10, dt=0.5, rtol=1e-10, atol=1e-12)
     assert r["m.p"][-1] == pytest.approx(0.5, rel=1e-4)
