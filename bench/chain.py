@@ -13,7 +13,6 @@ the generated C.  Results: bench/results/compile_scaling.md and .json.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import tempfile
 import time
@@ -42,10 +41,8 @@ def chain_model(n: int) -> str:
                       f"Rotation r{i}(k_theta = 0.05, b_theta = 1e-3)",
                       f"r{i}.wa -> w{i - 1}", f"r{i}.wb -> w{i}"]
     # close the free ends: the last link's lower point, and the first/last angular junctions
-    lines += [f"Free end_x", f"Free end_y", f"end_x.a -> link{n}.p2x", f"end_y.a -> link{n}.p2y",
+    lines += ["Free end_x", "Free end_y", f"end_x.a -> link{n}.p2x", f"end_y.a -> link{n}.p2y",
               "Se free_w1(e = 0)", "free_w1 -> w1"]
-    if n == 1:
-        pass
     lines += [f"output tip_y = link{n}.r_P2y"]
     return "\n".join(lines) + "\n"
 

@@ -162,7 +162,7 @@ def _newton_lines(step: NewtonSolve, names, printer) -> list[str]:
              f"    if (!(norm == norm) || fbg_linear_solve({n}, J_{tag}, d_{tag}) != 0) {fail}",
              "    for (int halving = 0; ; halving++) {",
              "        double trial = 0.0;",
-             f"        change = 0.0;",
+             "        change = 0.0;",
              f"        for (int i = 0; i < {n}; i++) {{",
              f"            w_{tag}[i] = u_{tag}[i] - lambda * d_{tag}[i];",
              f"            change = fmax(change, fabs(lambda * d_{tag}[i]) / (1.0 + fabs(w_{tag}[i])));",

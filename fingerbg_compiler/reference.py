@@ -13,7 +13,7 @@ import sympy as sp
 
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
-from .simulation import Event, Result, Simulator, SolverOptions
+from .simulation import Event, Simulator, SolverOptions
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .switching import mode_symbol
 
