@@ -106,7 +106,8 @@ KINDS: dict[str, ElementKind] = {
             },
         ),
         ElementKind("TF", "transformer: e1 = ratio*e2, f2 = ratio*f1", 2,
-                    {"ratio": ("ratio", (), _identity)}, port_variables=("e1", "f1", "e2", "f2")),
+                    {"ratio": ("ratio", (), _identity), "modulus": ("ratio", (), _identity)},
+                    port_variables=("e1", "f1", "e2", "f2")),
         ElementKind("GY", "gyrator: e1 = modulus*f2, e2 = modulus*f1", 2,
                     {"modulus": ("modulus", (), _identity)}, port_variables=("e1", "f1", "e2", "f2")),
         ElementKind("0", "0-junction (common effort)", None, {}, port_variables=("e",)),
@@ -134,6 +135,7 @@ class Signal:
     name: str
     expr: sp.Expr  # in parameters, TIME, states, element variables, other signals
     location: Location
+    system: str | None = None  # an unknown of a numerical solve() (see vectors.py): where it was written
 
 
 @dataclass(frozen=True)
@@ -430,7 +432,7 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         if declare(decl.name, decl.location, "signal"):
             value = resolver.convert(decl.value, resolver.variable, f"signal '{decl.name}'")
             if value is not None:
-                signals.append(Signal(decl.name, value, decl.location))
+                signals.append(Signal(decl.name, value, decl.location, decl.system))
     ders = {}
     for decl in model.ders:
         if decl.name not in resolver.aux_states:

@@ -73,7 +73,8 @@ class CausalBondGraph:
 
     @property
     def loops(self) -> tuple["AlgebraicLoop", ...]:
-        return tuple(eq for eq in self.equations if isinstance(eq, AlgebraicLoop))
+        """The algebraic loops of the junction structure (not the linear systems of solve())."""
+        return tuple(eq for eq in self.equations if isinstance(eq, AlgebraicLoop) and not eq.written_solve)
 
     def causality(self, bond_index: int) -> BondCausality:
         return self.bonds[bond_index - 1]
@@ -442,10 +443,18 @@ def _order(graph: BondGraph, a: _Assigner, eqs: list[CausalEquation]) -> tuple[C
     # i.e. dependencies first -- exactly an evaluation order.  A component of several
     # equations (or one reading itself) is an algebraic loop, solved as one block.
     ordered = []
+    systems_of = {x.name: x.system for x in graph.signals if x.system}
     for c in components:
         if len(c) > 1 or c[0] in deps[c[0]]:
             loop = tuple(eqs[i] for i in sorted(c))
-            ordered.append(AlgebraicLoop(loop, _loop_diagnostic(graph, a, loop)))
+            systems = {systems_of.get(eq.element) if eq.target[1] == SIGNAL else None for eq in loop}
+            if len(systems) == 1 and None not in systems:
+                (system,) = systems
+                where = next(x.location for x in graph.signals if x.name == loop[0].element)
+                ordered.append(AlgebraicLoop(loop, Diagnostic(f"linear system of {system}", where, severity="note"),
+                                             written_solve=True))
+            else:
+                ordered.append(AlgebraicLoop(loop, _loop_diagnostic(graph, a, loop)))
         else:
             ordered.append(eqs[c[0]])
     return tuple(ordered)
@@ -457,6 +466,7 @@ class AlgebraicLoop:
 
     equations: tuple[CausalEquation, ...]
     diagnostic: Diagnostic  # names the elements and bonds, for reports and errors
+    written_solve: bool = False  # the unknowns of one solve()/inv() in the model text, nothing else
 
 
 def _loop_diagnostic(graph: BondGraph, a: _Assigner, loop) -> Diagnostic:

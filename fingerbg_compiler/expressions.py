@@ -157,3 +157,9 @@ def names_in(node: ast.Expr):
     elif isinstance(node, ast.Binary):
         yield from names_in(node.left)
         yield from names_in(node.right)
+    elif isinstance(node, ast.Matrix):
+        for row in node.rows:
+            for item in row:
+                yield from names_in(item)
+    elif isinstance(node, ast.Index):
+        yield from names_in(node.base)

@@ -45,6 +45,10 @@ def _rename(node, rename):
         return dataclasses.replace(node, operand=_rename(node.operand, rename))
     if isinstance(node, ast.Binary):
         return dataclasses.replace(node, left=_rename(node.left, rename), right=_rename(node.right, rename))
+    if isinstance(node, ast.Matrix):
+        return dataclasses.replace(node, rows=tuple(tuple(_rename(x, rename) for x in row) for row in node.rows))
+    if isinstance(node, ast.Index):
+        return dataclasses.replace(node, base=_rename(node.base, rename))
     return node
 
 

@@ -24,6 +24,7 @@ from .sequence import NewtonSolve
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
+from .vectors import expand_vectors
 
 
 class CausalityWarning(UserWarning):
@@ -49,7 +50,7 @@ def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
 def analyse(path_or_text: str | os.PathLike) -> Frontend:
     """Model file (or text) -> causal bond graph and state equations."""
     text, name = _read(path_or_text)
-    causal = assign_causality(build_bond_graph(flatten(parse_model(text, name))))
+    causal = assign_causality(build_bond_graph(expand_vectors(flatten(parse_model(text, name)))))
     return Frontend(causal, derive_equations(causal))
 
 

@@ -79,13 +79,15 @@ def _display_names(equations: StateEquations) -> dict:
         symbols |= reads(a) | set(a.targets)
     for d in equations.derivatives:
         symbols |= d.free_symbols
-    escape = lambda text: text.replace("_", r"\_")  # noqa: E731
+    escape = lambda text: text.replace("_", r"\_").replace("$", r"\$")  # noqa: E731
     for s in symbols:
         if "." in s.name:
             owner, var = s.name.rsplit(".", 1)
             names[s] = f"{var}_{{\\mathrm{{{escape(owner)}}}}}"
-        elif s.name.endswith("@output"):
-            names[s] = f"\\mathrm{{{escape(s.name[:-7])}}}"
+        elif s.name.endswith("@output") or s.name.endswith("@signal"):
+            names[s] = f"\\mathrm{{{escape(s.name.rsplit('@', 1)[0])}}}"
+        elif "$" in s.name:
+            names[s] = f"\\mathrm{{{escape(s.name)}}}"
     return names
 
 
@@ -124,7 +126,8 @@ def equations_text(equations: StateEquations) -> str:
 def _step_text(a, show) -> list[str]:
     if isinstance(a, LinearSolve):
         n = len(a.targets)
-        rows = [f"    [{', '.join(show(e) for e in a.matrix[i * n:(i + 1) * n])}] | {show(a.rhs[i])}" for i in range(n)]
+        rows = [f"    [{', '.join(str(show(e)) for e in a.matrix[i * n:(i + 1) * n])}] | {show(a.rhs[i])}"
+                for i in range(n)]
         return [f"  solve A u = b for u = ({', '.join(str(t) for t in a.targets)})    # {a.origin}", *rows]
     if isinstance(a, NewtonSolve):
         rows = [f"    0 = {show(r)}" for r in a.residuals]

@@ -59,7 +59,24 @@ class Binary:
     location: Location
 
 
-Expr = Number | Name | Call | Unary | Binary
+@dataclass(frozen=True)
+class Matrix:
+    """A literal `[a, b, c]` (a column: rows ((a,), (b,), (c,))) or `[[a, b], [c, d]]` (by rows)."""
+
+    rows: tuple[tuple["Expr", ...], ...]
+    location: Location
+
+
+@dataclass(frozen=True)
+class Index:
+    """`v[2]` or `A[1, 3]`: indices from 1, integer literals."""
+
+    base: "Expr"
+    indices: tuple[int, ...]
+    location: Location
+
+
+Expr = Number | Name | Call | Unary | Binary | Matrix | Index
 
 # ---------------------------------------------------------------- statements
 
@@ -91,6 +108,9 @@ class SignalDecl:
     name: str
     value: Expr
     location: Location
+    # Set on the unknowns of a numerical solve() (written by vectors.py, never by the parser):
+    # the signals of one system are solved together, and that is not reported as a loop.
+    system: str | None = None
 
 
 @dataclass(frozen=True)
@@ -126,6 +146,7 @@ class ElementDecl:
     arguments: tuple[Argument, ...]
     location: Location
     kind_location: Location
+    dimension: int | None = None  # a multibond element `I[3] h`: None for a scalar one
 
 
 @dataclass(frozen=True)
@@ -195,16 +216,16 @@ class ModelFile:
 
 
 class ParenthesisNewlines:
-    """Post-lexer that drops newlines inside (...), so arguments may span lines."""
+    """Post-lexer that drops newlines inside (...) and [...], so arguments and matrices may span lines."""
 
     always_accept = ("_NL",)
 
     def process(self, stream):
         depth = 0
         for token in stream:
-            if token.type == "LPAR":
+            if token.type in ("LPAR", "LSQB"):
                 depth += 1
-            elif token.type == "RPAR":
+            elif token.type in ("RPAR", "RSQB"):
                 depth = max(depth - 1, 0)
             elif token.type == "_NL" and depth > 0:
                 continue
@@ -232,6 +253,8 @@ _TOKEN_DESCRIPTIONS = {
     "ARROW": "a bond arrow (->, ->|, |->)",
     "LPAR": "'('",
     "RPAR": "')'",
+    "LSQB": "'['",
+    "RSQB": "']'",
     "EQUAL": "'='",
     "COMMA": "','",
     "COLON": "':'",
@@ -398,7 +421,13 @@ class _Builder:
         return ParamDecl(str(name), self.expr(value), unit_text, self.src.of_token(name))
 
     def element(self, st: lark.Tree) -> ElementDecl:
-        kind, name, args = st.children
+        kind, dimension, name, args = st.children
+        size = None
+        if dimension is not None:
+            token = dimension.children[0]
+            size = int(token)
+            if size < 1:
+                raise ModelError("the dimension of a multibond element is a positive integer", self.src.of_token(token))
         arguments = ()
         if args is not None:
             arguments = tuple(
@@ -406,7 +435,8 @@ class _Builder:
                 for a in args.children
                 if a is not None
             )
-        return ElementDecl(str(kind), str(name), arguments, self.src.of_token(name), self.src.of_token(kind))
+        return ElementDecl(str(kind), str(name), arguments, self.src.of_token(name), self.src.of_token(kind),
+                           size if size != 1 else None)
 
     def bonds(self, st: lark.Tree) -> list[BondDecl]:
         children = list(st.children)
@@ -468,6 +498,24 @@ class _Builder:
         if kind == "call":
             fname, *args = node.children
             return Call(str(fname), tuple(self.expr(a) for a in args if a is not None), src.of_token(fname))
+        if kind == "matrix":
+            items = [self.expr(c) for c in node.children]
+            loc = src.of_meta(node.meta)
+            if all(isinstance(i, Matrix) and all(len(r) == 1 for r in i.rows) for i in items):
+                rows = tuple(tuple(r[0] for r in i.rows) for i in items)  # [[a, b], [c, d]]: rows
+                if len({len(r) for r in rows}) > 1:
+                    raise ModelError("the rows of a matrix must have the same length", loc)
+                return Matrix(rows, loc)
+            if any(isinstance(i, Matrix) for i in items):
+                raise ModelError("a matrix is written by rows, [[a, b], [c, d]]: every item a row, or none",
+                                 loc)
+            return Matrix(tuple((i,) for i in items), loc)
+        if kind == "index":
+            base, *indices = node.children
+            for tok in indices:
+                if int(tok) < 1:
+                    raise ModelError("indices count from 1", src.of_token(tok))
+            return Index(self.expr(base), tuple(int(t) for t in indices), src.of_token(indices[0]))
         if kind == "unary":
             op, operand = node.children
             return Unary(str(op), self.expr(operand), src.of_token(op))
