@@ -4,6 +4,7 @@ The compiler is a pipeline, one module per stage::
 
     text --syntax.parse_model--> ModelFile (with submodels)
          --flatten.flatten--> ModelFile (flat, hierarchical names)
+         --vectors.expand_vectors--> ModelFile (flat, scalar bonds only)
          --bondgraph.build_bond_graph--> BondGraph
          --causality.assign_causality--> CausalBondGraph
          --equations.derive_equations--> StateEquations
