@@ -20,7 +20,7 @@ from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, E
 from .causality import SIGNAL, AlgebraicLoop, CausalBondGraph, CausalEquation, Var
 from .dependent import Dependent, solve_dependent
 from .errors import Diagnostic, ModelError
-from .jacobian import Jacobian, derive_jacobian, printable
+from .jacobian import Jacobian, derive_jacobian, partial, printable
 from .sequence import Assignment, LinearSolve, NewtonSolve, prune, share_subexpressions
 from .switching import SwitchingSurface, extract_modes, piecewise_form, smooth
 
@@ -369,7 +369,7 @@ def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict, newton_index)
             "algebraic loop of pure copies: its variables are not determined (a structurally singular "
             "junction structure)", loop.diagnostic.location, notes=loop.diagnostic.notes)])
     residuals = [target - expr for target, expr in pending.items()]
-    matrix = [[sp.diff(r, u) for u in unknowns] for r in residuals]
+    matrix = [[partial(r, u) for u in unknowns] for r in residuals]
     origin = loop.diagnostic.message + f"; {len(unknowns)} unknown{'s' if len(unknowns) > 1 else ''}"
     flat = tuple(e for row in matrix for e in row)
     if any(set(unknowns) & entry.free_symbols for entry in flat):
@@ -394,7 +394,7 @@ def _solve_loop(loop: AlgebraicLoop, equations: list, alias: dict, newton_index)
 def _rederive_newton(step):
     if not isinstance(step, NewtonSolve):
         return step
-    jacobian = tuple(printable(sp.diff(r, u)) for r in step.residuals for u in step.targets)
+    jacobian = tuple(printable(partial(r, u)) for r in step.residuals for u in step.targets)
     return dataclasses.replace(step, jacobian=jacobian)
 
 

@@ -50,6 +50,25 @@ def printable(expr: sp.Expr) -> sp.Expr:
     return expr
 
 
+class _Power(sp.Function):
+    """b^e for differentiation only: d/db = e*b^(e - 1).
+
+    sympy's own rule for a symbolic exponent gives e*b^e/b, which is 0/0 at b = 0 (a tendon at
+    its slack length) and zoo where a max() branch makes b the constant 0."""
+
+    def fdiff(self, argindex=1):
+        base, exponent = self.args
+        return exponent * _Power(base, exponent - 1) if argindex == 1 else self * sp.log(base)
+
+
+def partial(expr: sp.Expr, symbol: sp.Symbol) -> sp.Expr:
+    """d expr / d symbol, powers with symbolic exponents differentiated as `_Power`."""
+    if not any(not p.exp.is_number for p in expr.atoms(sp.Pow)):
+        return sp.diff(expr, symbol)
+    wrapped = expr.replace(lambda e: e.is_Pow and not e.exp.is_number, lambda e: _Power(e.base, e.exp))
+    return sp.diff(wrapped, symbol).replace(_Power, lambda base, exponent: sp.Pow(base, exponent))
+
+
 def _differentiate_solve(step: LinearSolve, seed_names, gradient, gradient_of, program, tag="") -> None:
     """d/dx of u = A^-1 b: solve A du = db - dA u, with the same A, for each state that moves it."""
     n = len(step.targets)
@@ -100,9 +119,9 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str 
         g: dict[int, sp.Expr] = {}
         for a in expr.free_symbols:
             if a in index:
-                g[index[a]] = g.get(index[a], 0) + expr.diff(a)
+                g[index[a]] = g.get(index[a], 0) + partial(expr, a)
             elif a in gradient_of and gradient_of[a]:
-                da = expr.diff(a)
+                da = partial(expr, a)
                 for j, ga in gradient_of[a].items():
                     g[j] = g.get(j, 0) + da * ga
         return {j: printable(e) for j, e in g.items() if e != 0}

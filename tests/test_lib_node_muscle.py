@@ -566,19 +566,14 @@ drive -> v -> s, r
 """
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: d(u^nu)/du with a parameter exponent is generated as nu*u^nu/u; "
-                   "inside a max branch whose value is 0 sympy turns it into zoo and the C printer raises "
-                   "PrintMethodNotImplementedError (ComplexInfinity) while compiling")
-def test_bug_power_of_a_quotient_with_parameter_exponent_compiles():
+def test_power_of_a_quotient_with_parameter_exponent_compiles():
     a = fb.compile(_spring("(max(q, 0)/w)^nu", 0.1)).simulate(t_end=1, dt=0.1)
     b = fb.compile(_spring("max(q, 0)^1.5/0.35^1.5", 0.1)).simulate(t_end=1, dt=0.1)
     np.testing.assert_allclose(a["s.q"], b["s.q"], rtol=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: the same nu*u^nu/u Jacobian is 0/0 = NaN at u = 0; the runtime "
-                   "rejects a non-finite Jacobian, so a model at rest exactly on u = 0 (a CE at l_opt, a tendon "
-                   "at slack length with a parameter exponent) stops with CV_CONV_FAILURE at t = 0")
-def test_bug_parameter_exponent_at_zero_base():
+def test_parameter_exponent_at_zero_base():
+    # (was a bug: sympy's d(u^nu)/du = nu*u^nu/u is 0/0 at u = 0; jacobian.partial differentiates to nu*u^(nu-1))
     # q = 0 is an equilibrium: the drive (1) balances exp(-0) = 1; the run should just stay there
     r = fb.compile(_spring("exp(-max(q, 0)^nu)", 0)).simulate(t_end=1, dt=0.1)
     np.testing.assert_array_equal(r["s.q"], 0.0)
