@@ -189,6 +189,10 @@ class ReferenceModel(Simulator):
         states = np.empty((len(times), n))
         events, info = [], {}
         t, x, i = t0, np.array(x0, dtype=float), 0
+        if self.n_surfaces:  # starting exactly on a surface: the side the trajectory moves to
+            g = self._surface_values(t0, x, plist)
+            for k in self._settle(t0, x, plist, [k for k in range(self.n_surfaces) if abs(g[k]) <= 1e-14]):
+                events.append(Event(float(t0), k, 1 if plist[len(p) + k] else -1, self.equations.surfaces[k].describe()))
         while i < len(times) and times[i] <= t:
             states[i] = x
             i += 1
@@ -201,10 +205,15 @@ class ReferenceModel(Simulator):
             if root is None:
                 break
             t, x, crossed = root
+            before = plist[len(p):]
             for k in crossed:
                 plist[len(p) + k] = 1.0 - plist[len(p) + k]
-                events.append(Event(float(t), k, 1 if plist[len(p) + k] else -1,
-                                    self.equations.surfaces[k].describe()))
+            g = self._surface_values(t, x, plist)
+            self._settle(t, x, plist, sorted(set(crossed) | {k for k in range(self.n_surfaces) if abs(g[k]) <= 1e-14}))
+            for k in range(self.n_surfaces):
+                if plist[len(p) + k] != before[k]:
+                    events.append(Event(float(t), k, 1 if plist[len(p) + k] else -1,
+                                        self.equations.surfaces[k].describe()))
             while i < len(times) and times[i] <= t:  # an output time on the switch itself
                 states[i] = x
                 i += 1
@@ -213,6 +222,34 @@ class ReferenceModel(Simulator):
         outputs = np.array([self._outputs(t, list(x), plist) for t, x in zip(times, states)], dtype=float)
         outputs = outputs.reshape(len(times), len(self.output_names))
         return states, outputs, info
+
+    def _settle(self, t, x, plist, surfaces) -> list[int]:
+        """On surface k (g_k = 0) take the side the trajectory moves to, as the C runtime does:
+        mode 1 needs g to rise under mode 1's dynamics, mode 0 needs it not to rise under mode
+        0's, judged by two explicit Euler probe steps (two, so that a state at rest, whose g
+        moves only through the acceleration, is judged too).  Returns the surfaces changed."""
+        base, changed = len(plist) - self.n_surfaces, []
+        h = 1e-7 * max(1.0, abs(t))
+        for k in surfaces:
+            original, dg = plist[base + k], []
+            for side in (0.0, 1.0):
+                plist[base + k] = side
+                x1 = np.asarray(x) + h * np.asarray(self._rhs(t, list(x), plist), dtype=float)
+                x2 = x1 + h * np.asarray(self._rhs(t + h, list(x1), plist), dtype=float)
+                dg.append(self._surface_values(t + 2 * h, x2, plist)[k] - self._surface_values(t, x, plist)[k])
+            if dg[1] > 0:
+                plist[base + k] = 1.0
+            elif dg[0] <= 0:
+                plist[base + k] = 0.0
+            else:
+                plist[base + k] = original
+                raise SimulationError(f"sliding on switching surface {k} ({self.equations.surfaces[k].describe()}): "
+                                      "neither side of the switch is consistent, so the law chatters; smooth this "
+                                      "law (argument smooth = width) or model the stick phase", 1, "FBG_ERR_CHATTER",
+                                      float(t))
+            if plist[base + k] != original:
+                changed.append(k)
+        return changed
 
     def _surface_values(self, t, x, plist) -> np.ndarray:
         return np.asarray(self._roots(t, list(x), plist), dtype=float).reshape(self.n_surfaces)
@@ -274,11 +311,17 @@ class ReferenceModel(Simulator):
             extra["jac"] = lambda t, x: self._dense_jacobian(t, list(x), plist)
         events = []
         for k in range(self.n_surfaces):
-            def event(t, x, k=k):
-                return self._surface_values(t, x, plist)[k]
+            # only the crossing that leaves the current mode: mode 1 (g > 0) ends when g falls below
+            # 0, mode 0 when g rises above it.  scipy counts g = 0 -> 0 as a crossing, so a segment
+            # that starts on the surface would end at once: the event is offset by a hair (1e-12)
+            # towards the side being left.
+            on = plist[len(plist) - self.n_surfaces + k]
+            offset = 1e-12 if on else -1e-12
+
+            def event(t, x, k=k, offset=offset):
+                return self._surface_values(t, x, plist)[k] + offset
             event.terminal = True
-            # only the crossing that leaves the current mode: mode 1 (g > 0) ends when g falls
-            event.direction = -1 if plist[len(plist) - self.n_surfaces + k] else 1
+            event.direction = -1 if on else 1
             events.append(event)
         sol = solve_ivp(lambda t, x: f(t, list(x), plist), (t0, float(times[-1])), np.array(x0, dtype=float),
                         method="BDF", t_eval=times, rtol=options.rtol, atol=atol, events=events or None, **extra)

@@ -617,19 +617,14 @@ def test_c_path_takes_the_side_a_time_switch_moves_to():
     np.testing.assert_allclose(r["m.p"], [0, 0.5, 1.0], atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reference, cvode): starting on a time-dependent switching "
-                   "surface (if(t > 0, 1, 0) at t0 = 0) the reference keeps the live condition's mode (false) "
-                   "and never switches: the force stays 0 (the C path switches at t = 0)")
-def test_bug_reference_cvode_start_on_a_time_switch():
+def test_reference_cvode_start_on_a_time_switch():
+    # (was a bug: the reference kept the live condition's mode at t0; it now settles like the C path)
     r = fb.compile(STEP_AT_START).reference("cvode").simulate(t_end=1, dt=0.5, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(r["m.p"], [0, 0.5, 1.0], atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reference, scipy): at rest on a switching surface (the damper's "
-                   "f = 0 in PUSH while the push is still off) every segment ends at once with a terminal "
-                   "event at t0 and the mode is flipped back and forth for ever: the run never returns "
-                   "(guarded here after 1000 segments)")
-def test_bug_reference_scipy_at_rest_on_a_surface():
+def test_reference_scipy_at_rest_on_a_surface():
+    # (was a bug: scipy counts g = 0 -> 0 as a crossing; the events are offset by 1e-12 now)
     ref = fb.compile(PUSH).reference("scipy")
     segment, count = ref._scipy, [0]
 
