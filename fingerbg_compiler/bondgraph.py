@@ -214,6 +214,9 @@ class BondGraph:
     def element(self, name: str) -> Element:
         return self._elements[name]
 
+    def has_element(self, name: str) -> bool:
+        return name in self._elements
+
     def bonds_of(self, name: str) -> tuple[Bond, ...]:
         return self._bonds_of.get(name, ())
 

@@ -89,7 +89,11 @@ def _origin(element: Element, what: str = "") -> str:
 
 def bond_symbol(graph: BondGraph, var: Var) -> sp.Symbol:
     index, kind = var
-    return sp.Symbol(f"{graph.bonds[index - 1].name}.{kind}", real=True)
+    bond = graph.bonds[index - 1]
+    name = bond.name
+    if bond.label is None and graph.has_element(name):
+        name = f"bond {name}"  # an element may be called b5: its variables are b5.e, b5.f
+    return sp.Symbol(f"{name}.{kind}", real=True)
 
 
 def _orientation(graph: BondGraph, element: Element, index: int) -> int:
