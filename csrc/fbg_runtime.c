@@ -249,9 +249,12 @@ static void record_event(fbg_stats *st, const fbg_options *o, double t, int code
 
 /* At a point where surface k is zero (a switch, or the start on a surface), the mode must be
  * the side the trajectory actually moves to: mode 1 needs dg/dt > 0 with mode 1's dynamics,
- * mode 0 needs dg/dt <= 0 with mode 0's.  Each candidate is tried with an explicit Euler
- * probe.  Returns 0 when a consistent mode was set, 1 when neither side is consistent (a
- * sliding mode: the law would chatter), < 0 when the model could not be evaluated. */
+ * mode 0 needs dg/dt <= 0 with mode 0's.  Each candidate is tried with two explicit Euler
+ * probe steps: two, so that a state at rest, whose g moves only through the acceleration
+ * (a node resting on a bone surface and pressed onto it), is judged by that acceleration.
+ * The Python reference (reference.py, _settle) makes the same probe.  Returns 0 when a
+ * consistent mode was set, 1 when neither side is consistent (a sliding mode: the law would
+ * chatter), < 0 when the model could not be evaluated. */
 static int settle_mode(fbg_run *run, int k, double t, const double *x, double *probe_x,
                        double *probe_f, double *g_now, double *g_probe)
 {
@@ -267,7 +270,11 @@ static int settle_mode(fbg_run *run, int k, double t, const double *x, double *p
             return rc < 0 ? rc : -1;
         for (j = 0; j < n; j++)
             probe_x[j] = x[j] + h * probe_f[j];
-        if ((rc = m->roots(t + h, probe_x, run->pbuf, g_probe)) != 0)
+        if ((rc = m->rhs(t + h, probe_x, run->pbuf, probe_f)) != 0)
+            return rc < 0 ? rc : -1;
+        for (j = 0; j < n; j++)
+            probe_x[j] += h * probe_f[j];
+        if ((rc = m->roots(t + 2.0 * h, probe_x, run->pbuf, g_probe)) != 0)
             return rc < 0 ? rc : -1;
         dg[side] = g_probe[k] - g_now[k];
     }

@@ -8,7 +8,7 @@ balances, and Haeufle et al. 2014's algorithm for the CE velocity written out be
 Python (their published procedure: concentric root of the quadratic, eccentric one if it is
 positive) and integrated with scipy.
 
-The last section documents compiler/runtime bugs met on the way (strict xfails).
+The last section keeps the compiler/runtime bugs met on the way, fixed since, as regression tests.
 """
 from __future__ import annotations
 
@@ -600,11 +600,8 @@ def test_bug_leaving_a_surface_after_a_restart():
     assert r["m.p"][-1] == pytest.approx(0.5, rel=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (C runtime, same cause at t0): a node starting exactly on the "
-                   "surface (delta = 0) at rest and pressed on it: the start-on-surface probe sees no motion "
-                   "of delta (the velocity is zero) and picks 'no contact'; the contact is never switched on "
-                   "and the node falls through the bone")
-def test_bug_node_starting_exactly_on_the_surface(fixed):
+def test_node_starting_exactly_on_the_surface(fixed):
+    # (was a bug: a one-step probe saw no motion at rest; the runtime now probes two Euler steps)
     r = fixed.simulate(t_end=0.01, dt=1e-4, params={"node.y0": 0.01}, **TIGHT)
     assert r["node.penetration"][-1] == pytest.approx(1e-5, rel=1e-6)
 
