@@ -135,7 +135,8 @@ def flatten(model: ast.ModelFile) -> ast.ModelFile:
 
 def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple, definitions, out: _Output,
             errors: ErrorCollector, stack: tuple) -> None:
-    local = ({p.name for p in scope.params} | {e.name for e in scope.elements} | {p.name for p in scope.ports}
+    local = ({p.name for p in scope.params} | {x.name for x in scope.inputs} | {e.name for e in scope.elements}
+             | {p.name for p in scope.ports}
              | {b.label for b in scope.bonds if b.label} | {o.name for o in scope.outputs}
              | {x.name for x in scope.signals} | {x.name for x in scope.states})
     inside = bool(prefix)
@@ -155,8 +156,11 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
     for p in scope.params:
         default = overrides.pop(p.name).value if p.name in overrides else _rename(p.default, rename)
         out.params.append(here(dataclasses.replace(p, name=prefix + p.name, default=default)))
+    for x in scope.inputs:  # a signal, bound by the instance to an outside expression
+        value = overrides.pop(x.name).value if x.name in overrides else _rename(x.default, rename)
+        out.signals.append(here(ast.SignalDecl(prefix + x.name, value, x.location)))
     for name, arg in overrides.items():
-        errors.error(f"{scope.name} has no parameter '{name}'", arg.location,
+        errors.error(f"{scope.name} has no parameter or input '{name}'", arg.location,
                      notes=[(f"{scope.name} is defined here", scope.location)])
 
     for e in scope.elements:

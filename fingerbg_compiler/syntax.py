@@ -97,6 +97,16 @@ class ParamDecl:
 
 
 @dataclass(frozen=True)
+class InputDecl:
+    """`input x1 = 0 [m]` in a definition: a signal an instance may bind to an outside expression."""
+
+    name: str
+    default: Expr
+    unit: str | None
+    location: Location
+
+
+@dataclass(frozen=True)
 class OutputDecl:
     name: str
     value: Expr
@@ -188,6 +198,7 @@ class Definition:
     states: tuple[StateDecl, ...] = ()
     ders: tuple[DerDecl, ...] = ()
     options: tuple[OptionDecl, ...] = ()
+    inputs: tuple[InputDecl, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -364,6 +375,7 @@ class _Builder:
 
     def __init__(self, source: _Source) -> None:
         self.src = source
+        self.in_definition = False
 
     def model(self, tree: lark.Tree) -> ModelFile:
         version_tree = tree.children[0]
@@ -389,10 +401,17 @@ class _Builder:
                          body["options"])
 
     def statements(self, statements) -> dict[str, tuple]:
-        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options")}
+        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options",
+                               "inputs")}
         for st in statements:
             if st.data == "param":
                 out["params"].append(self.param(st))
+            elif st.data == "input":
+                decl = self.param(st)
+                if self.src is not None and not self.in_definition:
+                    raise ModelError("an input belongs to a definition (model Name(...) ... end); at the top "
+                                     "level write a signal", decl.location)
+                out["inputs"].append(InputDecl(decl.name, decl.default, decl.unit, decl.location))
             elif st.data in ("output", "signal", "der", "option"):
                 name, value = st.children
                 kind = {"output": OutputDecl, "signal": SignalDecl, "der": DerDecl, "option": OptionDecl}[st.data]
@@ -410,10 +429,12 @@ class _Builder:
     def definition(self, st: lark.Tree) -> Definition:
         name, *rest = st.children
         ports = [c for c in rest if isinstance(c, lark.Token)]
+        self.in_definition = True
         body = self.statements([c for c in rest if isinstance(c, lark.Tree)])
+        self.in_definition = False
         return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
-                          body["signals"], body["states"], body["ders"], body["options"])
+                          body["signals"], body["states"], body["ders"], body["options"], body["inputs"])
 
     def param(self, st: lark.Tree) -> ParamDecl:
         name, value, unit = st.children

@@ -151,7 +151,7 @@ def test_error_inside_an_instance_names_both_lines():
 
 @pytest.mark.parametrize("text, expected", [
     ("fingerbg 1\nmodel A(a)\n    R r(resistance = 1)\n    a -> r\nend\nSe s(e = 1)\nA x(zz = 3)\ns -> x.a\n",
-     "m.bg:7:5: error: A has no parameter 'zz'"),
+     "m.bg:7:5: error: A has no parameter or input 'zz'"),
     ("fingerbg 1\nmodel A(a)\n    R r(resistance = 1)\n    a -> r\nend\nSe s(e = 1)\nR q(resistance = 1)\n"
      "A x\ns -> q\n", "port 'a' of instance 'x' needs exactly one bond outside, found 0 (it is not connected)"),
     ("fingerbg 1\nmodel A(a)\n    R r(resistance = 1)\n    r -> a\nend\nSe s(e = 1)\nA x\ns -> x.a\n",
@@ -174,4 +174,48 @@ def test_cli_reports_submodel_errors_without_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "fingerbg_compiler.cli", "check", "m.bg"], cwd=tmp_path,
                           capture_output=True, text=True)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
-    assert proc.stderr.startswith("m.bg:7:5: error: A has no parameter 'zz'")
+    assert proc.stderr.startswith("m.bg:7:5: error: A has no parameter or input 'zz'")
+
+
+INPUTS = """fingerbg 1
+# A spring whose rest length follows an outside signal: the definition cannot see the outside,
+# its input is bound by the instance.
+model MovingSpring(a)
+    param k = 10
+    input rest = 0 [m]
+    C s(e = k*(q - rest))
+    a -> s
+    output stretch = s.q - rest
+end
+Se push(e = 1)
+I m(mass = 2)
+1 v
+push -> v -> m
+MovingSpring ms(k = 5, rest = 0.1*sin(t) + m.p/20)
+v -> ms.a
+output x = ms.stretch
+"""
+
+INPUTS_FLAT = """fingerbg 1
+Se push(e = 1)
+I m(mass = 2)
+1 v
+push -> v -> m
+C s(e = 5*(q - (0.1*sin(t) + m.p/20)))
+v -> s
+output x = s.q - (0.1*sin(t) + m.p/20)
+"""
+
+
+def test_an_input_is_bound_to_an_outside_expression():
+    a = fb.compile(INPUTS).simulate(t_end=2, dt=0.1, rtol=1e-10, atol=1e-12)
+    b = fb.compile(INPUTS_FLAT).simulate(t_end=2, dt=0.1, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a["x"], b["x"], rtol=1e-9, atol=1e-12)
+    # unbound, the default is used
+    c = fb.compile(INPUTS.replace(", rest = 0.1*sin(t) + m.p/20", "")).simulate(t_end=1, dt=0.5)
+    np.testing.assert_allclose(c["x"], c["ms.s.q"])
+
+
+def test_an_input_at_the_top_level_is_an_error():
+    with pytest.raises(ModelError, match=r"m.bg:2:7: error: an input belongs to a definition"):
+        parse_model("fingerbg 1\ninput u = 1\n", "m.bg")
