@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import sympy as sp
+from sympy.simplify.cse_main import tree_cse
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,10 @@ def share_subexpressions(assignments: list[Step], results: list[sp.Expr], prefix
     exprs = [e for a in shared for e in a.exprs] + list(results)
     # '$' keeps these names apart from every model name (a parameter may well be called w0)
     symbols = sp.numbered_symbols(prefix + "$", real=True)
-    replacements, reduced = sp.cse(exprs, symbols=symbols, order="none")
+    # Repeated subtrees only (sympy's tree_cse, without the opt_cse pass that also factors
+    # common parts out of sums and products): on the finger models that pass costs two thirds of
+    # the CSE time for ~10 % fewer operations, and compile time is the scarcer resource.
+    replacements, reduced = tree_cse(exprs, symbols, opt_subs={}, order="none")
     out: list[Step] = [Assignment(s, e, "shared subexpression") for s, e in replacements]
     at = 0
     for a in assignments:
