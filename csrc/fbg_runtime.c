@@ -2,9 +2,11 @@
  *
  * See fbg_runtime.h for the contract.  Design notes:
  *
- *  - Solver: CVODE, BDF, default Newton nonlinear solver, dense direct linear
- *    solver, CVODE's own difference-quotient Jacobian (no Jacobian function
- *    yet).  Bond-graph models are frequently stiff, hence BDF.
+ *  - Solver: CVODE, BDF, default Newton nonlinear solver.  Bond-graph models
+ *    are frequently stiff, hence BDF.  Direct linear solvers: dense with
+ *    CVODE's difference-quotient Jacobian, or, with the model's analytic
+ *    Jacobian (nonzeros in CSC order), dense, band (half-bandwidths taken
+ *    from the CSC pattern) or sparse KLU; see choose_linear_solver().
  *
  *  - No global or static mutable state.  Every call owns its SUNContext,
  *    vectors, matrix, linear solver and CVODE memory, and everything the
@@ -46,6 +48,8 @@
 #include <nvector/nvector_serial.h>
 #include <sunmatrix/sunmatrix_dense.h>
 #include <sunlinsol/sunlinsol_dense.h>
+#include <sunmatrix/sunmatrix_band.h>
+#include <sunlinsol/sunlinsol_band.h>
 #include <sunmatrix/sunmatrix_sparse.h>
 #include <sunlinsol/sunlinsol_klu.h>
 
@@ -82,7 +86,8 @@ typedef struct fbg_run {
     const fbg_model *model;
     const double *params;
     int linear_solver;   /* FBG_LINSOL_* in use */
-    double *jx;          /* nonzeros of the analytic Jacobian (dense path) */
+    int band_upper, band_lower; /* half-bandwidths of the Jacobian's pattern (-1: none) */
+    double *jx;          /* nonzeros of the analytic Jacobian (dense and band paths) */
     double *pbuf;        /* parameters followed by the modes (models with switching) */
     int profile;         /* time the callbacks */
     double time_rhs, time_jac;
@@ -190,7 +195,7 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
 
 /* CVODE Jacobian callback: the generated function writes the nonzeros in
  * CSC order; for KLU they go straight into the sparse matrix, for the dense
- * solver they are scattered into the column-major array. */
+ * and band solvers they are scattered into the matrix's columns. */
 static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
                          void *user_data, N_Vector tmp1, N_Vector tmp2,
                          N_Vector tmp3)
@@ -211,6 +216,15 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
         for (k = 0; k < nnz; k++)
             rowind[k] = (sunindextype)m->jac_rowind[k];
         rc = m->jacobian(t, x, run->params, values);
+    } else if (run->linear_solver == FBG_LINSOL_BAND) {
+        values = run->jx;
+        rc = m->jacobian(t, x, run->params, values);
+        SUNMatZero(J);
+        for (j = 0; j < n; j++) {
+            double *column = SUNBandMatrix_Column(J, (sunindextype)j); /* column[i - j] = J(i, j) */
+            for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++)
+                column[m->jac_rowind[k] - j] = values[k];
+        }
     } else {
         double *dense = SUNDenseMatrix_Data(J);
         values = run->jx;
@@ -354,9 +368,9 @@ int fbg_linear_solve(int n, double *A, double *b)
     return 0;
 }
 
-/* The matrix and linear solver of run->linear_solver (and the dense path's buffer of
- * Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever was
- * created is left in *A / *LS / run->jx for the caller to free. */
+/* The matrix and linear solver of run->linear_solver (and, for the dense and band paths, the
+ * buffer of Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever
+ * was created is left in *A / *LS / run->jx for the caller to free. */
 static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMatrix *A, SUNLinearSolver *LS)
 {
     const fbg_model *m = run->model;
@@ -364,27 +378,56 @@ static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMat
     if (run->linear_solver == FBG_LINSOL_KLU) {
         *A = SUNSparseMatrix(n, n, (sunindextype)m->jac_nnz, CSC_MAT, ctx);
         *LS = *A != NULL ? SUNLinSol_KLU(y, *A, ctx) : NULL;
+    } else if (run->linear_solver == FBG_LINSOL_BAND) {
+        /* SUNBandMatrix itself keeps the extra upper diagonals the LU factors fill in. */
+        *A = SUNBandMatrix(n, (sunindextype)run->band_upper, (sunindextype)run->band_lower, ctx);
+        *LS = *A != NULL ? SUNLinSol_Band(y, *A, ctx) : NULL;
     } else {
         *A = SUNDenseMatrix(n, n, ctx);
         *LS = *A != NULL ? SUNLinSol_Dense(y, *A, ctx) : NULL;
-        if (run->linear_solver == FBG_LINSOL_DENSE) {
-            run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
-            if (run->jx == NULL)
-                return 1;
-        }
+    }
+    if (run->linear_solver == FBG_LINSOL_DENSE || run->linear_solver == FBG_LINSOL_BAND) {
+        run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
+        if (run->jx == NULL)
+            return 1;
     }
     return *A == NULL || *LS == NULL;
 }
 
-/* The solver to use: the caller's choice, or by size and density. */
-static int choose_linear_solver(const fbg_model *m, int requested)
+/* Half-bandwidths of the analytic Jacobian's CSC pattern (checked by validate_inputs):
+ * entry (i, j) is stored only for -lower <= j - i <= upper.  -1 and -1 without a Jacobian. */
+static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
+{
+    int j, k;
+    *upper = *lower = -1;
+    if (m->jacobian == NULL)
+        return;
+    *upper = *lower = 0;
+    for (j = 0; j < m->n_states; j++)
+        for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++) {
+            int i = m->jac_rowind[k];
+            if (j - i > *upper)
+                *upper = j - i;
+            if (i - j > *lower)
+                *lower = i - j;
+        }
+}
+
+/* The solver to use: the caller's choice, or by size, density and bandwidth.
+ *
+ * The rule (measured with bench/band.py, results in bench/results/band.md: whole simulations
+ * and the factorization and solve costs of Model.profile() on mass-spring chains of 4 to 400
+ * states, half-bandwidths 1 to n/2, and on the planar-link chains of bench/chain.py):
+ *   (provisional)
+ */
+static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
     if (m->jacobian == NULL)
-        return FBG_LINSOL_DENSE_FD;
+        return FBG_LINSOL_DENSE_FD; /* (band without a Jacobian is refused by validate_inputs) */
     if (requested != FBG_LINSOL_AUTO)
         return requested;
-    /* KLU pays off once the matrix is large and mostly zero. */
+    (void)upper; (void)lower;
     if (n >= 40 && (double)m->jac_nnz <= 0.2 * (double)n * (double)n)
         return FBG_LINSOL_KLU;
     return FBG_LINSOL_DENSE;
@@ -519,13 +562,28 @@ static int validate_inputs(const fbg_model *model, const double *params,
     if (!isfinite(opt->h_max) || opt->h_max < 0.0)
         FBG_BAD("options->h_max = %g must be finite and >= 0 (0 = unlimited)",
                 opt->h_max);
-    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_KLU)
+    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_BAND)
         FBG_BAD("options->linear_solver = %d is not one of FBG_LINSOL_*",
                 opt->linear_solver);
-    if (model->jacobian != NULL &&
-        (model->jac_nnz < 0 || model->jac_colptr == NULL ||
-         (model->jac_nnz > 0 && model->jac_rowind == NULL)))
-        FBG_BAD("model->jacobian is set but its sparsity pattern is missing");
+    if (model->jacobian != NULL) {
+        if (model->jac_nnz < 0 || model->jac_colptr == NULL ||
+            (model->jac_nnz > 0 && model->jac_rowind == NULL))
+            FBG_BAD("model->jacobian is set but its sparsity pattern is missing");
+        /* The pattern is scattered into the matrices: it must stay inside n x n. */
+        if (model->jac_colptr[0] != 0 || model->jac_colptr[n] != model->jac_nnz)
+            FBG_BAD("model->jac_colptr must run from 0 to jac_nnz = %d (it runs from %d to %d)",
+                    model->jac_nnz, model->jac_colptr[0], model->jac_colptr[n]);
+        for (i = 0; i < n; i++)
+            if (model->jac_colptr[i + 1] < model->jac_colptr[i])
+                FBG_BAD("model->jac_colptr decreases after column %d", i);
+        for (i = 0; i < model->jac_nnz; i++)
+            if (model->jac_rowind[i] < 0 || model->jac_rowind[i] >= n)
+                FBG_BAD("model->jac_rowind[%d] = %d is not a row index 0..%d", i, model->jac_rowind[i], n - 1);
+    } else if (opt->linear_solver == FBG_LINSOL_BAND && n > 0) {
+        FBG_BAD("options->linear_solver = FBG_LINSOL_BAND needs the bandwidths of the Jacobian, "
+                "which come from the analytic Jacobian's sparsity pattern, and this model has no "
+                "analytic Jacobian (use FBG_LINSOL_DENSE_FD or FBG_LINSOL_AUTO)");
+    }
     if (model->n_modes < 0 || (model->n_modes > 0 && (model->roots == NULL || model->init_modes == NULL)))
         FBG_BAD("model->n_modes = %d but its root or mode function is missing", model->n_modes);
     if (opt->max_events < 0)
@@ -677,6 +735,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     size_t row_bytes;
 
     memset(st, 0, sizeof *st);
+    st->band_upper = st->band_lower = -1;
     st->t_reached = t0;
     st->t_solver = t0;
     set_flag(st, FBG_OK, "FBG_OK");
@@ -812,12 +871,16 @@ int fbg_simulate(const fbg_model *model, const double *params,
     }
     memcpy(N_VGetArrayPointer(y), x0, row_bytes);
 
-    run.linear_solver = choose_linear_solver(model, options->linear_solver);
+    jacobian_bandwidths(model, &run.band_upper, &run.band_lower);
+    st->band_upper = run.band_upper;
+    st->band_lower = run.band_lower;
+    run.linear_solver = choose_linear_solver(model, options->linear_solver, run.band_upper, run.band_lower);
     st->linear_solver = run.linear_solver;
     if (create_linear_solver(&run, y, ctx, &A, &LS) != 0) {
         set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
         set_message(st, "could not create the %s linear solver for %d states",
-                    run.linear_solver == FBG_LINSOL_KLU ? "KLU" : "dense", n);
+                    run.linear_solver == FBG_LINSOL_KLU ? "KLU"
+                    : run.linear_solver == FBG_LINSOL_BAND ? "band" : "dense", n);
         goto cleanup;
     }
     mem = CVodeCreate(CV_BDF, ctx);
@@ -1006,12 +1069,14 @@ int fbg_profile_kernels(const fbg_model *model, const double *params, double t, 
     fbg_run run;
 
     out[0] = out[1] = out[2] = out[3] = 0.0;
-    if (n <= 0 || repeats <= 0)
+    if (n <= 0 || repeats <= 0 || linear_solver < FBG_LINSOL_AUTO || linear_solver > FBG_LINSOL_BAND ||
+        (linear_solver == FBG_LINSOL_BAND && model->jacobian == NULL))
         return FBG_ERR_BAD_INPUT;
     memset(&run, 0, sizeof run);
     run.model = model;
     run.params = params;
-    run.linear_solver = choose_linear_solver(model, linear_solver);
+    jacobian_bandwidths(model, &run.band_upper, &run.band_lower);
+    run.linear_solver = choose_linear_solver(model, linear_solver, run.band_upper, run.band_lower);
     xdot = (double *)malloc((size_t)n * sizeof(double));
     if (xdot == NULL || SUNContext_Create(FBG_SUN_COMM_NULL, &ctx) != 0) {
         rc = FBG_ERR_ALLOC;

@@ -47,10 +47,11 @@ typedef struct fbg_model {
 } fbg_model;
 
 /* Linear solvers (fbg_options.linear_solver). */
-#define FBG_LINSOL_AUTO 0      /* KLU for large sparse Jacobians, else dense analytic */
+#define FBG_LINSOL_AUTO 0      /* by size, density and bandwidth (choose_linear_solver in the .c) */
 #define FBG_LINSOL_DENSE_FD 1  /* dense, CVODE's difference-quotient Jacobian */
 #define FBG_LINSOL_DENSE 2     /* dense, analytic Jacobian */
 #define FBG_LINSOL_KLU 3       /* sparse KLU, analytic Jacobian */
+#define FBG_LINSOL_BAND 4      /* band, analytic Jacobian; half-bandwidths from jac_colptr/jac_rowind */
 
 typedef struct fbg_options {
     double rtol;          /* scalar relative tolerance */
@@ -77,6 +78,8 @@ typedef struct fbg_stats {
     long nonlin_conv_fails;
     long lin_rhs_evals;      /* RHS evaluations spent on difference-quotient Jacobians */
     int linear_solver;       /* FBG_LINSOL_* actually used */
+    int band_upper;          /* half-bandwidths of the Jacobian's pattern: entry (i, j) only */
+    int band_lower;          /* for -band_lower <= j - i <= band_upper (-1: no analytic Jacobian) */
     long n_events;           /* switching events (all, also those not stored) */
     int last_order;
     double last_step;

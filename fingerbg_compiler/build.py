@@ -29,7 +29,10 @@ from .codegen import CSource
 from .errors import BuildError
 from .resources import resource_dir
 
+# SUNDIALS 6.4 also bundles the dense and band matrices and solvers into libsundials_cvode, 7 does
+# not promise it: each module used is linked by name (Debian 12 ships them all with libsundials-dev).
 SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixdense", "sundials_sunlinsoldense",
+                      "sundials_sunmatrixband", "sundials_sunlinsolband",
                       "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"]
 SUITESPARSE_INCLUDE = ["/usr/include/suitesparse"]  # Debian's klu.h, included by sunlinsol_klu.h
 COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]

@@ -229,6 +229,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "mode_values": [mode_printer.doprint(m) for m in equations.mode_values],
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),
+        "jac_bandwidths": jacobian.bandwidths(),
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)

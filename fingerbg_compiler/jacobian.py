@@ -38,6 +38,12 @@ class Jacobian:
     def row_indices(self) -> list[int]:
         return [row for row, _, _ in self.entries]
 
+    def bandwidths(self) -> tuple[int, int]:
+        """(upper, lower) half-bandwidths of the pattern: entries only where -lower <= col - row <= upper
+        (the runtime derives the same from the CSC arrays for the band solver)."""
+        return (max((c - r for r, c, _ in self.entries), default=0),
+                max((r - c for r, c, _ in self.entries), default=0))
+
 
 def printable(expr: sp.Expr) -> sp.Expr:
     """Derivatives of min, max, abs bring Heaviside and sign; write them as piecewise."""

@@ -70,7 +70,8 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
 MAX_EVENTS = 100_000  # events kept per simulation (all are counted in stats["n_events"])
 
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
-                "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac")
+                "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac",
+                "band_upper", "band_lower")
 
 
 class Model(Simulator):
@@ -149,9 +150,12 @@ class Model(Simulator):
         p = self._with_modes(float(result.t[len(result.t) // 2]), x, self.parameter_vector(params))
         out = np.zeros(4)
         ffi = self._ffi
-        self._lib.fbgm_profile_kernels(ffi.from_buffer("double[]", p), float(result.t[len(result.t) // 2]),
-                                       ffi.from_buffer("double[]", x), LINEAR_SOLVERS.index(s["linear_solver"]),
-                                       int(repeats), ffi.from_buffer("double[]", out))
+        rc = self._lib.fbgm_profile_kernels(ffi.from_buffer("double[]", p), float(result.t[len(result.t) // 2]),
+                                            ffi.from_buffer("double[]", x), LINEAR_SOLVERS.index(s["linear_solver"]),
+                                            int(repeats), ffi.from_buffer("double[]", out))
+        if rc != 0:
+            raise SimulationError(f"profiling the {s['linear_solver']} linear solver failed (code {rc})", rc,
+                                  "FBG_ERR_ALLOC" if rc == -1002 else "FBG_ERR_BAD_INPUT", float(result.t[-1]))
         out = [float(v) for v in out]
         total = s["time_total"]
         linear = s["lin_setups"] * out[2] + s["nonlin_iters"] * out[3]

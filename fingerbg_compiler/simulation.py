@@ -32,9 +32,11 @@ class SolverOptions:
     linear_solver: str  # one of LINEAR_SOLVERS
 
 
-# "auto": KLU for large sparse Jacobians, else dense with the analytic Jacobian;
-# "dense-fd": dense with CVODE's difference-quotient Jacobian.
-LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu")
+# In the order of the runtime's FBG_LINSOL_* codes.  "auto": chosen in C by size, density and
+# bandwidth of the analytic Jacobian (choose_linear_solver in csrc/fbg_runtime.c); "dense-fd":
+# dense with CVODE's difference-quotient Jacobian; "dense", "klu" (sparse) and "band" use the
+# analytic Jacobian, "band" with the half-bandwidths of its sparsity pattern.
+LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu", "band")
 
 
 @dataclass(frozen=True)
