@@ -413,13 +413,22 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
         }
 }
 
-/* The solver to use: the caller's choice, or by size, density and bandwidth.
+/* The solver to use: the caller's choice, or by size, density and bandwidth:
  *
- * The rule (measured with bench/band.py, results in bench/results/band.md: whole simulations
- * and the factorization and solve costs of Model.profile() on mass-spring chains of 4 to 400
- * states, half-bandwidths 1 to n/2, and on the planar-link chains of bench/chain.py):
- *   (provisional)
- */
+ *   n < 12 states                          dense (all three within ~20% of each other)
+ *   n >= 40 and nnz <= 0.2 n^2             KLU
+ *   upper + lower <= n / 3                 band
+ *   otherwise                              dense
+ *
+ * Measured with bench/band.py (bench/results/band.md: whole simulations, and the cost of one
+ * factorization and one solve from Model.profile(), on mass-spring chains and stiff
+ * reaction-diffusion lines of 10 to 400 states and half-bandwidths 1 to n/2).  Band beats dense
+ * from about 12 states on once the band is narrow: 1.2-1.3x at 13-17 states and half-bandwidths
+ * 1-2, 1.6x at 25, 2-4x at 33 states (half-bandwidths 1-4), and by the operation count
+ * (n lower (upper + lower) against n^3 / 3) more the larger n.  KLU was as fast as band (within
+ * 5%) on narrow bands and faster on wide ones (2x at 201 states, half-bandwidth 16) and on
+ * sparse unbanded patterns (planar chains: 5x), so it keeps the large sparse systems; band
+ * fills the gap below 40 states where the choice used to be dense. */
 static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
@@ -427,9 +436,12 @@ static int choose_linear_solver(const fbg_model *m, int requested, int upper, in
         return FBG_LINSOL_DENSE_FD; /* (band without a Jacobian is refused by validate_inputs) */
     if (requested != FBG_LINSOL_AUTO)
         return requested;
-    (void)upper; (void)lower;
+    if (n < 12)
+        return FBG_LINSOL_DENSE;
     if (n >= 40 && (double)m->jac_nnz <= 0.2 * (double)n * (double)n)
         return FBG_LINSOL_KLU;
+    if (3 * (upper + lower) <= n)
+        return FBG_LINSOL_BAND;
     return FBG_LINSOL_DENSE;
 }
 

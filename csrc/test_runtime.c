@@ -2,7 +2,7 @@
  * model descriptors.
  *
  * Build (from the repository root):
- *   gcc -O2 -Wall -Wextra -Icsrc -I/usr/include/suitesparse csrc/test_runtime.c csrc/fbg_runtime.c -lsundials_cvode -lsundials_nvecserial -lsundials_sunmatrixdense -lsundials_sunlinsoldense -lsundials_sunmatrixsparse -lsundials_sunlinsolklu -lklu -lm -lpthread -o test_runtime
+ *   gcc -O2 -Wall -Wextra -Icsrc -I/usr/include/suitesparse csrc/test_runtime.c csrc/fbg_runtime.c -lsundials_cvode -lsundials_nvecserial -lsundials_sunmatrixdense -lsundials_sunlinsoldense -lsundials_sunmatrixband -lsundials_sunlinsolband -lsundials_sunmatrixsparse -lsundials_sunlinsolklu -lklu -lm -lpthread -o test_runtime
  *
  * Run:  ./test_runtime              (all tests)
  *       ./test_runtime --no-threads (skip the pthread test, e.g. under valgrind)
@@ -331,6 +331,9 @@ static void test_robertson_solver(suite *s, const fbg_model *model, int linear_s
     CHECK(s, st.linear_solver == (linear_solver == FBG_LINSOL_AUTO ? FBG_LINSOL_DENSE : linear_solver),
           "robertson (%s): linear solver used %d", label, st.linear_solver);
     if (model->jacobian != NULL)
+        CHECK(s, st.band_upper == 2 && st.band_lower == 1, "robertson (%s): bandwidths %d %d", label,
+              st.band_upper, st.band_lower);
+    if (model->jacobian != NULL)
         CHECK(s, st.lin_rhs_evals == 0 && st.jac_evals > 0,
               "robertson (%s): analytic Jacobian used (jac %ld, lin rhs %ld)", label, st.jac_evals,
               st.lin_rhs_evals);
@@ -351,7 +354,104 @@ static void test_robertson(suite *s)
     test_robertson_solver(s, &robertson_model, FBG_LINSOL_DENSE_FD, "dense, difference quotients");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_DENSE, "dense, analytic");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_KLU, "KLU, analytic");
+    test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_BAND, "band, analytic");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_AUTO, "auto");
+}
+
+/* A stiff linear heat line x_i' = k (x_{i-1} - 2 x_i + x_{i+1}) (ends held at 0) with a
+ * tridiagonal Jacobian, p = {k}; the pattern is built by the test (no static state). */
+enum { HEAT_N = 30 }; /* auto: band (12 <= n < 40, narrow band) */
+static int heat_rhs(double t, const double *x, const double *p, double *xdot)
+{
+    int i;
+    (void)t;
+    for (i = 0; i < HEAT_N; i++)
+        xdot[i] = p[0] * ((i > 0 ? x[i - 1] : 0.0) - 2.0 * x[i] + (i < HEAT_N - 1 ? x[i + 1] : 0.0));
+    return 0;
+}
+static int heat_jac(double t, const double *x, const double *p, double *jx)
+{
+    int j, k = 0;
+    (void)t; (void)x;
+    for (j = 0; j < HEAT_N; j++) { /* column j: rows j-1, j, j+1 */
+        if (j > 0)
+            jx[k++] = p[0];
+        jx[k++] = -2.0 * p[0];
+        if (j < HEAT_N - 1)
+            jx[k++] = p[0];
+    }
+    return 0;
+}
+
+static void test_band(suite *s)
+{
+    int colptr[HEAT_N + 1], rowind[3 * HEAT_N], bad_rowind[3 * HEAT_N], i, j, k = 0, rc;
+    const double kappa = 400.0, atol = 1e-12, t_out[] = {0.01, 0.1, 1.0};
+    const int solvers[4] = {FBG_LINSOL_DENSE, FBG_LINSOL_BAND, FBG_LINSOL_KLU, FBG_LINSOL_AUTO};
+    double x0[HEAT_N], x[4][3 * HEAT_N], worst = 0.0, scale = 0.0;
+    fbg_options o = default_options(&atol, 1);
+    fbg_model heat = {HEAT_N, 1, 0, heat_rhs, NULL, heat_jac, 0, colptr, rowind, 0, NULL, NULL};
+    fbg_model no_jac = heat;
+    fbg_stats st;
+
+    for (j = 0; j < HEAT_N; j++) {
+        colptr[j] = k;
+        for (i = j - 1; i <= j + 1; i++)
+            if (i >= 0 && i < HEAT_N)
+                rowind[k++] = i;
+        x0[j] = sin(3.14159 * (j + 1) / (HEAT_N + 1)) + 0.3 * sin(9.0 * (j + 1));
+    }
+    colptr[HEAT_N] = heat.jac_nnz = k;
+    o.rtol = 1e-10;
+    for (i = 0; i < 4; i++) {
+        o.linear_solver = solvers[i];
+        rc = fbg_simulate(&heat, &kappa, x0, 0.0, t_out, 3, &o, x[i], NULL, &st);
+        CHECK(s, rc == FBG_OK, "heat line, solver %d: rc = %d (%s: %s)", solvers[i], rc, st.flag_name, st.message);
+        CHECK(s, st.band_upper == 1 && st.band_lower == 1, "heat line bandwidths %d %d", st.band_upper,
+              st.band_lower);
+        CHECK(s, st.linear_solver == (solvers[i] == FBG_LINSOL_AUTO ? FBG_LINSOL_BAND : solvers[i]),
+              "heat line: solver %d requested, %d used", solvers[i], st.linear_solver);
+        CHECK(s, st.lin_rhs_evals == 0 && st.jac_evals > 0, "heat line, solver %d: analytic Jacobian",
+              solvers[i]);
+    }
+    for (k = 0; k < 3 * HEAT_N; k++) {
+        scale = fmax(scale, fabs(x[0][k]));
+        for (i = 1; i < 4; i++)
+            worst = fmax(worst, fabs(x[i][k] - x[0][k]));
+    }
+    CHECK(s, worst <= 1e-7 * scale, "band, KLU and auto agree with dense: worst difference %g", worst);
+
+    /* Band without an analytic Jacobian: no bandwidths to use, a clear refusal. */
+    no_jac.jacobian = NULL;
+    no_jac.jac_colptr = NULL;
+    no_jac.jac_rowind = NULL;
+    no_jac.jac_nnz = 0;
+    o.linear_solver = FBG_LINSOL_BAND;
+    rc = fbg_simulate(&no_jac, &kappa, x0, 0.0, t_out, 3, &o, x[0], NULL, &st);
+    CHECK(s, rc == FBG_ERR_BAD_INPUT && strstr(st.message, "FBG_LINSOL_BAND needs the bandwidths") != NULL,
+          "band without a Jacobian: rc = %d (%s)", rc, st.message);
+    CHECK(s, st.band_upper == -1 && st.band_lower == -1 && st.n_written == 0, "nothing done");
+    /* A pattern that leaves the matrix is refused before anything is scattered. */
+    memcpy(bad_rowind, rowind, sizeof rowind);
+    bad_rowind[5] = HEAT_N;
+    heat.jac_rowind = bad_rowind;
+    rc = fbg_simulate(&heat, &kappa, x0, 0.0, t_out, 3, &o, x[0], NULL, &st);
+    CHECK(s, rc == FBG_ERR_BAD_INPUT && strstr(st.message, "jac_rowind[5]") != NULL,
+          "bad row index: rc = %d (%s)", rc, st.message);
+    heat.jac_rowind = rowind;
+    o.linear_solver = 7;
+    rc = fbg_simulate(&heat, &kappa, x0, 0.0, t_out, 3, &o, x[0], NULL, &st);
+    CHECK(s, rc == FBG_ERR_BAD_INPUT && strstr(st.message, "linear_solver = 7") != NULL,
+          "unknown solver: rc = %d (%s)", rc, st.message);
+    /* The profiling kernels take the band path too. */
+    {
+        double out[4];
+        rc = fbg_profile_kernels(&heat, &kappa, 0.0, x0, FBG_LINSOL_BAND, 20, out);
+        CHECK(s, rc == FBG_OK && out[1] > 0.0 && out[2] > 0.0 && out[3] > 0.0,
+              "band kernels: rc %d, %g %g %g", rc, out[1], out[2], out[3]);
+        rc = fbg_profile_kernels(&no_jac, &kappa, 0.0, x0, FBG_LINSOL_BAND, 20, out);
+        CHECK(s, rc == FBG_ERR_BAD_INPUT, "band kernels without a Jacobian: rc %d", rc);
+    }
 }
 
 static void test_nan_after_1(suite *s)
@@ -650,6 +750,8 @@ int main(int argc, char **argv)
     test_sliding(&s);
     printf("robertson (stiff)\n");
     test_robertson(&s);
+    printf("band (heat line)\n");
+    test_band(&s);
     printf("NaN after t > 1\n");
     test_nan_after_1(&s);
     printf("non-finite initial RHS\n");

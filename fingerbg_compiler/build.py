@@ -35,7 +35,10 @@ SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatr
                       "sundials_sunmatrixband", "sundials_sunlinsolband",
                       "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"]
 SUITESPARSE_INCLUDE = ["/usr/include/suitesparse"]  # Debian's klu.h, included by sunlinsol_klu.h
+# Appended after Python's own CFLAGS (e.g. "-g -O3"), so these win: -O2, no debug info.
 COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
+# Generated C larger than this is built with -O1: PLACEHOLDER
+LARGE_SOURCE_BYTES = 10**12
 
 _loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
 _lock = threading.Lock()
@@ -102,6 +105,13 @@ def runtime_cdef() -> str:
     return "\n".join(lines)
 
 
+def compile_flags(source: CSource) -> list[str]:
+    """The C compiler flags for this model's library (see LARGE_SOURCE_BYTES)."""
+    if len(source.code) > LARGE_SOURCE_BYTES:
+        return ["-O1" if flag == "-O2" else flag for flag in COMPILE_FLAGS]
+    return list(COMPILE_FLAGS)
+
+
 def _key(source: CSource) -> str:
     csrc = resource_dir("csrc")
     parts = {
@@ -109,7 +119,7 @@ def _key(source: CSource) -> str:
         "cdef": source.cdef,
         "runtime": (csrc / "fbg_runtime.c").read_text(),
         "header": (csrc / "fbg_runtime.h").read_text(),
-        "flags": COMPILE_FLAGS,
+        "flags": compile_flags(source),
         "libraries": SUNDIALS_LIBRARIES,
         "sundials": sundials_version(),
         "sundials_dir": os.environ.get("SUNDIALS_DIR", ""),
@@ -167,7 +177,7 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
         library_dirs=libdirs,
         runtime_library_dirs=libdirs,
         libraries=SUNDIALS_LIBRARIES + ["m"],
-        extra_compile_args=COMPILE_FLAGS,
+        extra_compile_args=compile_flags(source),
     )
     log = work / "compiler.log"
     try:

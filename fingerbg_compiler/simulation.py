@@ -144,11 +144,16 @@ class Simulator:
         self.parameter_names = equations.parameter_names
         self.output_names = equations.output_names
         symbols = [p.symbol for p in equations.parameters]
-        # Defaults are numbers or expressions of earlier parameters.
+        # Defaults are numbers or expressions of earlier parameters: (function, indices of the
+        # parameters it reads).  Each function takes only the parameters its expression uses:
+        # lambdify's cost grows with its argument list, so passing all earlier parameters made
+        # this quadratic in their number (a minute for the 512 parameters of a 32-link chain).
         self._defaults = []
         for i, p in enumerate(equations.parameters):
             if p.default.free_symbols:
-                self._defaults.append(sp.lambdify([symbols[:i]], p.default, modules="math"))
+                used = [j for j in range(i) if symbols[j] in p.default.free_symbols]
+                function = sp.lambdify([symbols[j] for j in used], p.default, modules="math")
+                self._defaults.append((function, used))
             else:
                 self._defaults.append(float(p.default))
 
@@ -171,7 +176,7 @@ class Simulator:
                     raise ArgumentError(f"parameter {name!r} must be a number, got {params[name]!r}") from None
             else:
                 d = self._defaults[i]
-                v = d(list(values[:i])) if callable(d) else d
+                v = d[0](*(values[j] for j in d[1])) if isinstance(d, tuple) else d
             if not math.isfinite(v):
                 raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite numbers")
             values[i] = v

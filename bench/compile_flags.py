@@ -1,0 +1,98 @@
+"""-O1 against -O2 for large generated C: compile time and simulation time (bench/results/compile_flags.md).
+
+For each chain of bench/chain.py the C is generated once and built with each optimisation level
+into an empty cache (cold: the C compiler runs), then simulated: the best of a few runs of the
+same simulation, once with the solver the automatic choice takes (KLU for these chains) and
+once with dense (where the RHS and Jacobian code, the part the flags change, weigh more).
+
+    python bench/compile_flags.py [N ...]      (default 16 32 64)
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+from unittest import mock
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "results"
+sys.path.insert(0, str(ROOT / "bench"))
+
+LEVELS = ("-O1", "-O2")
+
+
+def flags_for(level: str, base: list[str]) -> list[str]:
+    return [level if f.startswith("-O") else f for f in base]
+
+
+def best(model, repeats: int, **kw) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        model.simulate(**kw)
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def measure(n: int) -> list[dict]:
+    from chain import chain_model
+
+    from fingerbg_compiler import build
+    from fingerbg_compiler.codegen import generate_c
+    from fingerbg_compiler.model import Model, analyse
+
+    front = analyse(chain_model(n))
+    source = generate_c(front.equations)
+    rows = []
+    for level in LEVELS:
+        flags = flags_for(level, build.COMPILE_FLAGS)
+        with tempfile.TemporaryDirectory() as cache, \
+                mock.patch.object(build, "compile_flags", lambda source, flags=flags: flags):
+            start = time.perf_counter()
+            library = build.build_library(source, Path(cache))
+            compile_s = time.perf_counter() - start
+            model = Model(front, source, library)
+            sim = {"t_end": 0.5, "dt": 0.01, "max_steps": 1_000_000}
+            stats = model.simulate(**sim).stats
+            rows.append({"N": n, "states": len(front.equations.states), "c_bytes": len(source.code),
+                         "level": level, "compile_s": compile_s, "auto_solver": stats["linear_solver"],
+                         "steps": stats["steps"], "sim_auto_s": best(model, 3, **sim),
+                         "sim_dense_s": best(model, 3, linear_solver="dense", **sim),
+                         "rhs_ns": model.profile(repeats=2000, **sim)["rhs_ns"]})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main() -> None:
+    sizes = [int(a) for a in sys.argv[1:]] or [16, 32, 64]
+    rows = [r for n in sizes for r in measure(n)]
+    lines = ["# -O1 against -O2 on large generated C", "",
+             "`python bench/compile_flags.py` on this machine (2 cores, gcc "
+             f"{_gcc_version()}).  Chains of N planar links (bench/chain.py); compile: cold build of the "
+             "generated C and the runtime into an empty cache (cffi, gcc); simulation: t = 0..0.5 s, best of 3, "
+             "with the automatic solver choice and with dense; RHS: one right-hand side, ns (Model.profile).", "",
+             "| N | states | C [MB] | flags | compile [s] | steps | simulation, auto [ms] | simulation, dense [ms] "
+             "| RHS [ns] |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['N']} | {r['states']} | {r['c_bytes'] / 1e6:.2f} | {r['level']} | {r['compile_s']:.1f} | "
+                     f"{r['steps']} | {1e3 * r['sim_auto_s']:.1f} ({r['auto_solver']}) | {1e3 * r['sim_dense_s']:.1f} "
+                     f"| {r['rhs_ns']:.0f} |")
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / "compile_flags.md"
+    text = "\n".join(lines) + "\n"
+    if path.exists() and "## Rule" in path.read_text():  # keep the hand-written conclusions
+        text += "\n" + path.read_text()[path.read_text().index("## Rule"):]
+    path.write_text(text)
+    print(text)
+
+
+def _gcc_version() -> str:
+    import subprocess
+
+    out = subprocess.run(["gcc", "-dumpfullversion"], capture_output=True, text=True).stdout.strip()
+    return out or "?"
+
+
+if __name__ == "__main__":
+    main()
