@@ -60,12 +60,14 @@ def stencil_chain(n: int, b: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def best_time(model, solver, repeats=3, **kw):
+def best_time(model, solver, repeats=5, **kw):
+    """Best CPU time of this process over a few runs (the simulation is single-threaded C; CPU
+    time is what other work on the machine disturbs least)."""
     best = float("inf")
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         result = model.simulate(linear_solver=solver, **kw)
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time.process_time() - start)
     return best, result
 
 
@@ -111,11 +113,12 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "band.json").write_text(json.dumps(rows, indent=1))
     lines = ["# Linear solvers against size and bandwidth", "",
-             "`python bench/band.py` on this machine (2 cores).  Wall: whole simulation, best of 3; "
+             "`python bench/band.py` on this machine (2 cores, shared with other work: times are CPU "
+             "times of the process).  Time: whole simulation, best of 5; "
              "setup / solve: one factorization of I - gamma J and one solve, from Model.profile(); "
              "auto: the solver the automatic choice takes.  upper / lower: half-bandwidths of the "
              "Jacobian's pattern.", "",
-             "| model | states | nnz | upper | lower | solver | wall [ms] | steps | setups | setup [us] | "
+             "| model | states | nnz | upper | lower | solver | time [ms] | steps | setups | setup [us] | "
              "solve [us] | linear solver share | auto |",
              "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:

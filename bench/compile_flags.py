@@ -9,6 +9,7 @@ once with dense (where the RHS and Jacobian code, the part the flags change, wei
 """
 from __future__ import annotations
 
+import resource
 import sys
 import tempfile
 import time
@@ -27,12 +28,18 @@ def flags_for(level: str, base: list[str]) -> list[str]:
 
 
 def best(model, repeats: int, **kw) -> float:
+    """Best CPU time of this process (the machine is shared: CPU time is disturbed least)."""
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         model.simulate(**kw)
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     return min(times)
+
+
+def children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def measure(n: int) -> list[dict]:
@@ -49,15 +56,15 @@ def measure(n: int) -> list[dict]:
         flags = flags_for(level, build.COMPILE_FLAGS)
         with tempfile.TemporaryDirectory() as cache, \
                 mock.patch.object(build, "compile_flags", lambda source, flags=flags: flags):
-            start = time.perf_counter()
+            start, wall = children_cpu(), time.perf_counter()
             library = build.build_library(source, Path(cache))
-            compile_s = time.perf_counter() - start
+            compile_s, compile_wall_s = children_cpu() - start, time.perf_counter() - wall
             model = Model(front, source, library)
             sim = {"t_end": 0.5, "dt": 0.01, "max_steps": 1_000_000}
             stats = model.simulate(**sim).stats
             rows.append({"N": n, "states": len(front.equations.states), "c_bytes": len(source.code),
-                         "level": level, "compile_s": compile_s, "auto_solver": stats["linear_solver"],
-                         "steps": stats["steps"], "sim_auto_s": best(model, 3, **sim),
+                         "level": level, "compile_s": compile_s, "compile_wall_s": compile_wall_s, "auto_solver": stats["linear_solver"],
+                         "steps": stats["steps"], "sim_auto_s": best(model, 5, **sim),
                          "sim_dense_s": best(model, 3, linear_solver="dense", **sim),
                          "rhs_ns": model.profile(repeats=2000, **sim)["rhs_ns"]})
         print(rows[-1], flush=True)
@@ -69,13 +76,15 @@ def main() -> None:
     rows = [r for n in sizes for r in measure(n)]
     lines = ["# -O1 against -O2 on large generated C", "",
              "`python bench/compile_flags.py` on this machine (2 cores, gcc "
-             f"{_gcc_version()}).  Chains of N planar links (bench/chain.py); compile: cold build of the "
-             "generated C and the runtime into an empty cache (cffi, gcc); simulation: t = 0..0.5 s, best of 3, "
-             "with the automatic solver choice and with dense; RHS: one right-hand side, ns (Model.profile).", "",
+             f"{_gcc_version()}; the machine is shared with other work, so times are CPU times).  Chains of N "
+             "planar links (bench/chain.py); compile: cold build of the generated C and the runtime into an "
+             "empty cache, CPU time of the C compiler (wall time in brackets); simulation: t = 0..0.5 s, best of "
+             "5 (auto) or 3 (dense) runs, with the automatic solver choice and with dense; RHS: one right-hand "
+             "side, ns (Model.profile).", "",
              "| N | states | C [MB] | flags | compile [s] | steps | simulation, auto [ms] | simulation, dense [ms] "
              "| RHS [ns] |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
-        lines.append(f"| {r['N']} | {r['states']} | {r['c_bytes'] / 1e6:.2f} | {r['level']} | {r['compile_s']:.1f} | "
+        lines.append(f"| {r['N']} | {r['states']} | {r['c_bytes'] / 1e6:.2f} | {r['level']} | {r['compile_s']:.1f} ({r['compile_wall_s']:.1f}) | "
                      f"{r['steps']} | {1e3 * r['sim_auto_s']:.1f} ({r['auto_solver']}) | {1e3 * r['sim_dense_s']:.1f} "
                      f"| {r['rhs_ns']:.0f} |")
     OUT.mkdir(parents=True, exist_ok=True)

@@ -147,11 +147,12 @@ class Simulator:
         # Defaults are numbers or expressions of earlier parameters: (function, indices of the
         # parameters it reads).  Each function takes only the parameters its expression uses:
         # lambdify's cost grows with its argument list, so passing all earlier parameters made
-        # this quadratic in their number (a minute for the 512 parameters of a 32-link chain).
+        # this quadratic in their number (33 s of CPU for the 1178 parameters of chain_model(32), now 0.2 s).
         self._defaults = []
+        index = {s: j for j, s in enumerate(symbols)}
         for i, p in enumerate(equations.parameters):
             if p.default.free_symbols:
-                used = [j for j in range(i) if symbols[j] in p.default.free_symbols]
+                used = sorted(index[s] for s in p.default.free_symbols if index.get(s, i) < i)
                 function = sp.lambdify([symbols[j] for j in used], p.default, modules="math")
                 self._defaults.append((function, used))
             else:
