@@ -5,7 +5,7 @@ into an empty cache (cold: the C compiler runs), then simulated: the best of a f
 same simulation, once with the solver the automatic choice takes (KLU for these chains) and
 once with dense (where the RHS and Jacobian code, the part the flags change, weigh more).
 
-    python bench/compile_flags.py [N ...]      (default 16 32 64)
+    python bench/compile_flags.py [N ...]      (default 4 8 16 32 64)
 """
 from __future__ import annotations
 
@@ -37,6 +37,13 @@ def best(model, repeats: int, **kw) -> float:
     return min(times)
 
 
+def kernel_costs(model, sim, tries: int = 10) -> dict:
+    """One right-hand side and one Jacobian [ns], timed in C: the least of several tries, so that
+    the other work on the machine shows as little as possible."""
+    runs = [model.profile(repeats=300, **sim) for _ in range(tries)]
+    return {"rhs_ns": min(r["rhs_ns"] for r in runs), "jac_ns": min(r["jacobian_ns"] for r in runs)}
+
+
 def children_cpu() -> float:
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     return usage.ru_utime + usage.ru_stime
@@ -66,27 +73,27 @@ def measure(n: int) -> list[dict]:
                          "level": level, "compile_s": compile_s, "compile_wall_s": compile_wall_s, "auto_solver": stats["linear_solver"],
                          "steps": stats["steps"], "sim_auto_s": best(model, 5, **sim),
                          "sim_dense_s": best(model, 3, linear_solver="dense", **sim),
-                         "rhs_ns": model.profile(repeats=2000, **sim)["rhs_ns"]})
+                         **kernel_costs(model, sim)})
         print(rows[-1], flush=True)
     return rows
 
 
 def main() -> None:
-    sizes = [int(a) for a in sys.argv[1:]] or [16, 32, 64]
+    sizes = [int(a) for a in sys.argv[1:]] or [4, 8, 16, 32, 64]
     rows = [r for n in sizes for r in measure(n)]
     lines = ["# -O1 against -O2 on large generated C", "",
              "`python bench/compile_flags.py` on this machine (2 cores, gcc "
              f"{_gcc_version()}; the machine is shared with other work, so times are CPU times).  Chains of N "
              "planar links (bench/chain.py); compile: cold build of the generated C and the runtime into an "
              "empty cache, CPU time of the C compiler (wall time in brackets); simulation: t = 0..0.5 s, best of "
-             "5 (auto) or 3 (dense) runs, with the automatic solver choice and with dense; RHS: one right-hand "
-             "side, ns (Model.profile).", "",
+             "5 (auto) or 3 (dense) runs, with the automatic solver choice and with dense; RHS, Jacobian: one "
+             "evaluation, ns (Model.profile, least of 10).", "",
              "| N | states | C [MB] | flags | compile [s] | steps | simulation, auto [ms] | simulation, dense [ms] "
-             "| RHS [ns] |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|"]
+             "| RHS [ns] | Jacobian [ns] |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['N']} | {r['states']} | {r['c_bytes'] / 1e6:.2f} | {r['level']} | {r['compile_s']:.1f} ({r['compile_wall_s']:.1f}) | "
                      f"{r['steps']} | {1e3 * r['sim_auto_s']:.1f} ({r['auto_solver']}) | {1e3 * r['sim_dense_s']:.1f} "
-                     f"| {r['rhs_ns']:.0f} |")
+                     f"| {r['rhs_ns']:.0f} | {r['jac_ns']:.0f} |")
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / "compile_flags.md"
     text = "\n".join(lines) + "\n"
