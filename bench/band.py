@@ -98,7 +98,7 @@ def main() -> None:
             for g in sorted({1, 4, n}):
                 model = fb.compile(mass_spring_chain(n, g), cache_dir=tmp)
                 rows += measure(model, f"mass-spring n={n} g={g}", sim)
-        for n in ([25, 100] if quick else [10, 25, 50, 100, 200]):
+        for n in ([24, 100] if quick else [12, 16, 24, 32, 48, 100, 200]):
             for b in (1, 2, 4, 8, 16):
                 if 2 * b < n:
                     model = fb.compile(stencil_chain(n, b), cache_dir=tmp)

@@ -41,7 +41,30 @@ def kernel_costs(model, sim, tries: int = 10) -> dict:
     """One right-hand side and one Jacobian [ns], timed in C: the least of several tries, so that
     the other work on the machine shows as little as possible."""
     runs = [model.profile(repeats=300, **sim) for _ in range(tries)]
-    return {"rhs_ns": min(r["rhs_ns"] for r in runs), "jac_ns": min(r["jacobian_ns"] for r in runs)}
+    costs = {"rhs_ns": min(r["rhs_ns"] for r in runs), "jac_ns": min(r["jacobian_ns"] for r in runs)}
+    return {**costs, **cpu_kernel_costs(model, sim)}
+
+
+def cpu_kernel_costs(model, sim, tries: int = 7) -> dict:
+    """The same in CPU time of this process, called through cffi (includes the call, ~0.1-0.2 us)."""
+    import numpy as np
+
+    ffi, lib = model._ffi, model._lib
+    x = np.ascontiguousarray(model.simulate(**sim).states[-1])
+    p = model.parameter_vector(None)
+    jx, xdot = np.zeros(max(model.equations.jacobian.nnz, 1)), np.zeros(len(x))
+    X, P, J, XD = (ffi.from_buffer("double[]", a) for a in (x, p, jx, xdot))
+    rhs = jac = float("inf")
+    for _ in range(tries):
+        start = time.process_time()
+        for _ in range(300):
+            lib.fbgm_jacobian(sim["t_end"], X, P, J)
+        jac = min(jac, (time.process_time() - start) / 300)
+        start = time.process_time()
+        for _ in range(3000):
+            lib.fbgm_rhs(sim["t_end"], X, P, XD)
+        rhs = min(rhs, (time.process_time() - start) / 3000)
+    return {"rhs_cpu_ns": rhs * 1e9, "jac_cpu_ns": jac * 1e9}
 
 
 def children_cpu() -> float:
@@ -87,13 +110,15 @@ def main() -> None:
              "planar links (bench/chain.py); compile: cold build of the generated C and the runtime into an "
              "empty cache, CPU time of the C compiler (wall time in brackets); simulation: t = 0..0.5 s, best of "
              "5 (auto) or 3 (dense) runs, with the automatic solver choice and with dense; RHS, Jacobian: one "
-             "evaluation, ns (Model.profile, least of 10).", "",
+             "evaluation, ns, timed in C (Model.profile, least of 10 tries), and in CPU time through cffi "
+             "(least of 7 tries, the call included).", "",
              "| N | states | C [MB] | flags | compile [s] | steps | simulation, auto [ms] | simulation, dense [ms] "
-             "| RHS [ns] | Jacobian [ns] |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "| RHS [ns] | Jacobian [ns] | RHS, CPU [ns] | Jacobian, CPU [ns] |",
+             "|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['N']} | {r['states']} | {r['c_bytes'] / 1e6:.2f} | {r['level']} | {r['compile_s']:.1f} ({r['compile_wall_s']:.1f}) | "
                      f"{r['steps']} | {1e3 * r['sim_auto_s']:.1f} ({r['auto_solver']}) | {1e3 * r['sim_dense_s']:.1f} "
-                     f"| {r['rhs_ns']:.0f} | {r['jac_ns']:.0f} |")
+                     f"| {r['rhs_ns']:.0f} | {r['jac_ns']:.0f} | {r['rhs_cpu_ns']:.0f} | {r['jac_cpu_ns']:.0f} |")
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / "compile_flags.md"
     text = "\n".join(lines) + "\n"

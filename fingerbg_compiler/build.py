@@ -37,8 +37,11 @@ SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatr
 SUITESPARSE_INCLUDE = ["/usr/include/suitesparse"]  # Debian's klu.h, included by sunlinsol_klu.h
 # Appended after Python's own CFLAGS (e.g. "-g -O3"), so these win: -O2, no debug info.
 COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
-# Generated C larger than this is built with -O1: PLACEHOLDER
-LARGE_SOURCE_BYTES = 10**12
+# Generated C larger than this is built with -O1 instead: on the chains of bench/chain.py gcc
+# then takes half the CPU time (0.25 MB: 1.4 s instead of 3.0 s; 1.1 MB: 4.9 s instead of 10.5 s)
+# while the right-hand side, the Jacobian and whole simulations run as fast as with -O2
+# (straight-line code; bench/results/compile_flags.md).
+LARGE_SOURCE_BYTES = 200_000
 
 _loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
 _lock = threading.Lock()

@@ -338,3 +338,15 @@ def test_split_functions_compute_the_same(monkeypatch, tmp_path):
     a = whole.simulate(t_end=0.1, dt=0.01)
     b = split.simulate(t_end=0.1, dt=0.01)
     assert np.array_equal(a.states, b.states) and np.array_equal(a.outputs, b.outputs)
+
+
+def test_compile_flags_by_source_size(msd):
+    from fingerbg_compiler import build
+    from fingerbg_compiler.codegen import CSource
+
+    small = build.compile_flags(msd.source)
+    assert "-O2" in small and "-g0" in small and len(msd.source.code) <= build.LARGE_SOURCE_BYTES
+    huge = CSource(" " * (build.LARGE_SOURCE_BYTES + 1), "", 0, 0, 0)
+    flags = build.compile_flags(huge)
+    assert "-O1" in flags and "-O2" not in flags and "-g0" in flags
+    assert build.COMPILE_FLAGS == small  # the default list itself is unchanged
