@@ -415,20 +415,20 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
 
 /* The solver to use: the caller's choice, or by size, density and bandwidth:
  *
- *   n < 12 states                          dense (all three within ~20% of each other)
- *   n >= 40 and nnz <= 0.2 n^2             KLU
- *   upper + lower <= n / 3                 band
+ *   n < 12 states                          dense (all three within ~15% of each other)
+ *   n >= 40 and nnz <= 0.2 n^2             KLU (as before)
+ *   upper + lower <= n / 2                 band
  *   otherwise                              dense
  *
- * Measured with bench/band.py (bench/results/band.md: whole simulations, and the cost of one
- * factorization and one solve from Model.profile(), on mass-spring chains and stiff
- * reaction-diffusion lines of 10 to 400 states and half-bandwidths 1 to n/2).  Band beats dense
- * from about 12 states on once the band is narrow: 1.2-1.3x at 13-17 states and half-bandwidths
- * 1-2, 1.6x at 25, 2-4x at 33 states (half-bandwidths 1-4), and by the operation count
- * (n lower (upper + lower) against n^3 / 3) more the larger n.  KLU was as fast as band (within
- * 5%) on narrow bands and faster on wide ones (2x at 201 states, half-bandwidth 16) and on
- * sparse unbanded patterns (planar chains: 5x), so it keeps the large sparse systems; band
- * fills the gap below 40 states where the choice used to be dense. */
+ * Measured with bench/band.py (bench/results/band.md; CPU time of whole simulations) on
+ * mass-spring chains (10-400 states, 3 nonzeros a column) and stiff reaction-diffusion lines
+ * (13-201 states, full bands of half-bandwidth 1-16).  Wherever this rule picks band it beat
+ * dense, the previous choice there: 1.2-1.4x at 13-20 states, 1.3-1.6x at 25-33, 1.7-1.9x at 49
+ * and 101 states with 30% dense bands; band was never slower than dense, down to a tie at full
+ * bandwidth, and its lead grows with n / (upper + lower).  On narrow bands KLU was 15-30% slower
+ * than band at 13 states, even at 17-25, up to 13% faster from 33 on; it was faster on wide bands
+ * (1.5x at 201 states, half-bandwidth 16) and on sparse unbanded patterns (planar-link chains:
+ * 6x at 143 states), so its rule is kept. */
 static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
@@ -440,7 +440,7 @@ static int choose_linear_solver(const fbg_model *m, int requested, int upper, in
         return FBG_LINSOL_DENSE;
     if (n >= 40 && (double)m->jac_nnz <= 0.2 * (double)n * (double)n)
         return FBG_LINSOL_KLU;
-    if (3 * (upper + lower) <= n)
+    if (2 * (upper + lower) <= n)
         return FBG_LINSOL_BAND;
     return FBG_LINSOL_DENSE;
 }

@@ -91,7 +91,7 @@ def expected_auto(jac) -> str:
         return "dense"
     if n >= 40 and nnz <= 0.2 * n * n:
         return "klu"
-    return "band" if 3 * (upper + lower) <= n else "dense"
+    return "band" if 2 * (upper + lower) <= n else "dense"
 
 
 def test_automatic_choice_follows_the_rule(banded, wide):
