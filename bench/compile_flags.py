@@ -93,7 +93,8 @@ def measure(n: int) -> list[dict]:
             sim = {"t_end": 0.5, "dt": 0.01, "max_steps": 1_000_000}
             stats = model.simulate(**sim).stats
             rows.append({"N": n, "states": len(front.equations.states), "c_bytes": len(source.code),
-                         "level": level, "compile_s": compile_s, "compile_wall_s": compile_wall_s, "auto_solver": stats["linear_solver"],
+                         "level": level, "compile_s": compile_s, "compile_wall_s": compile_wall_s,
+                         "auto_solver": stats["linear_solver"],
                          "steps": stats["steps"], "sim_auto_s": best(model, 5, **sim),
                          "sim_dense_s": best(model, 3, linear_solver="dense", **sim),
                          **kernel_costs(model, sim)})
