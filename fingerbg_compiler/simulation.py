@@ -32,9 +32,11 @@ class SolverOptions:
     linear_solver: str  # one of LINEAR_SOLVERS
 
 
-# "auto": KLU for large sparse Jacobians, else dense with the analytic Jacobian;
-# "dense-fd": dense with CVODE's difference-quotient Jacobian.
-LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu")
+# In the order of the runtime's FBG_LINSOL_* codes.  "auto": chosen in C by size, density and
+# bandwidth of the analytic Jacobian (choose_linear_solver in csrc/fbg_runtime.c); "dense-fd":
+# dense with CVODE's difference-quotient Jacobian; "dense", "klu" (sparse) and "band" use the
+# analytic Jacobian, "band" with the half-bandwidths of its sparsity pattern.
+LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu", "band")
 
 
 @dataclass(frozen=True)
@@ -142,11 +144,17 @@ class Simulator:
         self.parameter_names = equations.parameter_names
         self.output_names = equations.output_names
         symbols = [p.symbol for p in equations.parameters]
-        # Defaults are numbers or expressions of earlier parameters.
+        # Defaults are numbers or expressions of earlier parameters: (function, indices of the
+        # parameters it reads).  Each function takes only the parameters its expression uses:
+        # lambdify's cost grows with its argument list, so passing all earlier parameters made
+        # this quadratic in their number (33 s of CPU for the 1178 parameters of chain_model(32), now 0.2 s).
         self._defaults = []
+        index = {s: j for j, s in enumerate(symbols)}
         for i, p in enumerate(equations.parameters):
             if p.default.free_symbols:
-                self._defaults.append(sp.lambdify([symbols[:i]], p.default, modules="math"))
+                used = sorted(index[s] for s in p.default.free_symbols if index.get(s, i) < i)
+                function = sp.lambdify([symbols[j] for j in used], p.default, modules="math")
+                self._defaults.append((function, used))
             else:
                 self._defaults.append(float(p.default))
 
@@ -169,7 +177,7 @@ class Simulator:
                     raise ArgumentError(f"parameter {name!r} must be a number, got {params[name]!r}") from None
             else:
                 d = self._defaults[i]
-                v = d(list(values[:i])) if callable(d) else d
+                v = d[0](*(values[j] for j in d[1])) if isinstance(d, tuple) else d
             if not math.isfinite(v):
                 raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite numbers")
             values[i] = v
