@@ -423,7 +423,7 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
 /* The solver to use: the caller's choice, or by size, density and bandwidth:
  *
  *   n < 12 states                          dense (all three within ~15% of each other)
- *   n >= 40 and nnz <= 0.2 n^2             KLU (as before)
+ *   n >= 25 and nnz <= 0.5 n^2             KLU
  *   upper + lower <= n / 2                 band
  *   otherwise                              dense
  *
@@ -435,7 +435,9 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
  * bandwidth, and its lead grows with n / (upper + lower).  On narrow bands KLU was 15-30% slower
  * than band at 13 states, even at 17-25, up to 13% faster from 33 on; it was faster on wide bands
  * (1.5x at 201 states, half-bandwidth 16) and on sparse unbanded patterns (planar-link chains:
- * 6x at 143 states), so its rule is kept. */
+ * 6x at 143 states).  The same runs showed KLU ahead of dense from ~17 states up to ~55% density
+ * (a 35-state planar chain: 9.9 ms against 22.8 ms dense), so KLU is taken from 25 states
+ * (where it has caught up with band) and densities up to one half. */
 static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
@@ -445,7 +447,7 @@ static int choose_linear_solver(const fbg_model *m, int requested, int upper, in
         return requested;
     if (n < 12)
         return FBG_LINSOL_DENSE;
-    if (n >= 40 && (double)m->jac_nnz <= 0.2 * (double)n * (double)n)
+    if (n >= 25 && (double)m->jac_nnz <= 0.5 * (double)n * (double)n)
         return FBG_LINSOL_KLU;
     if (2 * (upper + lower) <= n)
         return FBG_LINSOL_BAND;

@@ -360,7 +360,7 @@ static void test_robertson(suite *s)
 
 /* A stiff linear heat line x_i' = k (x_{i-1} - 2 x_i + x_{i+1}) (ends held at 0) with a
  * tridiagonal Jacobian, p = {k}; the pattern is built by the test (no static state). */
-enum { HEAT_N = 30 }; /* auto: band (12 <= n < 40, narrow band) */
+enum { HEAT_N = 20 }; /* auto: band (12 <= n < 25, narrow band) */
 static int heat_rhs(double t, const double *x, const double *p, double *xdot)
 {
     int i;

@@ -89,7 +89,7 @@ def expected_auto(jac) -> str:
     upper, lower = jac.bandwidths()
     if n < 12:
         return "dense"
-    if n >= 40 and nnz <= 0.2 * n * n:
+    if n >= 25 and nnz <= 0.5 * n * n:
         return "klu"
     return "band" if 2 * (upper + lower) <= n else "dense"
 
