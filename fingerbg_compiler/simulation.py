@@ -62,16 +62,23 @@ class Result:
     parameters: dict = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> np.ndarray:
+        """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
+        of shape (len(t), n) or (len(t), rows, columns)."""
         if name == "t":
             return self.t
         if name in self.state_names:
             return self.states[:, self.state_names.index(name)]
         if name in self.output_names:
             return self.outputs[:, self.output_names.index(name)]
+        entries = vector_entries(name, self.names)
+        if entries:
+            shape, names = entries
+            return np.stack([self[n] for n in names], axis=-1).reshape((len(self.t),) + shape)
         raise KeyError(f"no state or output named {name!r}; have {', '.join(self.names)}")
 
     def __contains__(self, name: str) -> bool:
-        return name == "t" or name in self.state_names or name in self.output_names
+        return (name == "t" or name in self.state_names or name in self.output_names
+                or vector_entries(name, self.names) is not None)
 
     @property
     def events(self) -> list[Event]:
@@ -99,6 +106,28 @@ class Result:
 
 
 MAX_OUTPUT_TIMES = 10_000_000  # rows of results kept in memory by one simulation
+
+
+def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None:
+    """The entries `name[i]` (a vector) or `name[i,j]` (a matrix) among `names`, with the shape;
+    a matrix's structural zeros (entries without a name) are left out of the list."""
+    prefix = name + "["
+    found = [n for n in names if n.startswith(prefix) and n.endswith("]")]
+    if not found:
+        return None
+    indices = []
+    for n in found:
+        try:
+            indices.append(tuple(int(k) for k in n[len(prefix):-1].split(",")))
+        except ValueError:
+            return None
+    if len({len(i) for i in indices}) != 1:
+        return None
+    if len(indices[0]) == 1:
+        n = max(i[0] for i in indices)
+        return (n,), [f"{name}[{k}]" for k in range(1, n + 1)] if len(indices) == n else None
+    rows, cols = max(i[0] for i in indices), max(i[1] for i in indices)
+    return (rows, cols), [f"{name}[{i},{j}]" for i in range(1, rows + 1) for j in range(1, cols + 1)]
 
 
 def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
@@ -163,7 +192,7 @@ class Simulator:
         return dict(zip(self.parameter_names, self.parameter_vector(None)))
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
-        params = dict(params or {})
+        params = self._scalar_parameters(dict(params or {}))
         unknown = [k for k in params if k not in self.parameter_names]
         if unknown:
             raise ArgumentError(
@@ -182,6 +211,28 @@ class Simulator:
                 raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite numbers")
             values[i] = v
         return values
+
+    def _scalar_parameters(self, params: dict) -> dict:
+        """`{"rho": [a, b, c]}` -> `{"rho[1]": a, ...}` for a vector or matrix parameter; a matrix
+        entry the model keeps as a structural zero must be given as 0."""
+        out = {}
+        for name, value in params.items():
+            entries = None if name in self.parameter_names else vector_entries(name, self.parameter_names)
+            if entries is None or isinstance(value, (int, float, str)):
+                out[name] = value
+                continue
+            shape, _ = entries
+            array = np.asarray(value, dtype=float)
+            if array.shape != shape and not (len(shape) == 1 and array.shape == (shape[0], 1)):
+                raise ArgumentError(f"parameter {name!r} has shape {shape}, got an array of shape {array.shape}")
+            for index, v in np.ndenumerate(array.reshape(shape)):
+                entry = f"{name}[{','.join(str(i + 1) for i in index)}]"
+                if entry in self.parameter_names:
+                    out[entry] = v
+                elif v != 0:
+                    raise ArgumentError(f"{entry} is a structural zero of the model (written as 0 in the "
+                                        f"matrix); it cannot be set to {v}")
+        return out
 
     def apply_initial(self, x0: np.ndarray, initial: dict | None) -> np.ndarray:
         for name, value in (initial or {}).items():

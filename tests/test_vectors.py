@@ -314,3 +314,15 @@ def test_reading_the_ports_of_a_matrix_transformer_asks_for_labels(tmp_path):
     text = error_of(tmp_path, "fingerbg 1\nSe[3] s(e = 0)\nTF t(ratio = [[1, 0, 0]])\nC c(stiffness = 1)\n"
                               "s -> t -> c\noutput y = t.f2\n")
     assert "label the bonds" in text and ":6:12:" in text
+
+
+def test_vectors_from_python_parameters_and_results(tmp_path):
+    model = compile_text(tmp_path, MASS_3D)
+    r = model.simulate(t_end=1, dt=0.5, params={"K": [[100, 10, 0], [10, 200, 0], [0, 0, 50]], "m": 1})
+    assert r["x"].shape == (3, 3) and "x" in r and "mass.p" not in r
+    np.testing.assert_array_equal(r["x"][:, 2], r["x[3]"])
+    assert r.parameters["K[3,3]"] == 50 and r.parameters["m"] == 1
+    with pytest.raises(fb.FingerbgError, match=r"K\[1,3\] is a structural zero"):
+        model.simulate(t_end=1, params={"K": [[100, 10, 1], [10, 200, 0], [0, 0, 50]]})
+    with pytest.raises(fb.FingerbgError, match=r"parameter 'K' has shape \(3, 3\)"):
+        model.simulate(t_end=1, params={"K": [1, 2, 3]})
