@@ -39,7 +39,9 @@ class _Printer(C99CodePrinter):
     """C99 printer whose symbols are looked up in a table of generated C names."""
 
     def __init__(self, names: dict[sp.Symbol, str]) -> None:
-        super().__init__()
+        # order="none": terms in sympy's own (deterministic) argument order; sorting them for
+        # display took half of the C generation time on the finger models.
+        super().__init__({"order": "none"})
         self.names = names
 
     def _print_Symbol(self, expr):

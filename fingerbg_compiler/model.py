@@ -7,8 +7,11 @@ directly in numpy arrays.
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +20,7 @@ import numpy as np
 from .bondgraph import build_bond_graph
 from .build import Library, build_library
 from .causality import CausalBondGraph, assign_causality
+from . import codegen
 from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
@@ -47,11 +51,60 @@ def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
     return read_model_text(path), str(path)
 
 
+_IMPORT_LINE = re.compile(r'^[ \t]*import[ \t]+"([^"\n]*)"', re.MULTILINE)
+_FRONTENDS: "OrderedDict[str, Frontend]" = OrderedDict()  # this process's analysed models, by source key
+_SOURCES: dict[tuple, CSource] = {}  # their generated C, by (the same key, generator settings)
+_FRONTENDS_KEPT = 32
+
+
+def _source_key(text: str, name: str) -> str | None:
+    """A hash of the model text and of every file it imports (found by their import lines), or None
+    when an import cannot be read (the pipeline then reports it)."""
+    digest = hashlib.sha256()
+    seen: set[Path] = set()
+
+    def add(text: str, name: str) -> bool:
+        digest.update(name.encode() + b"\0" + text.encode() + b"\0")
+        base = Path(name).resolve().parent if name != "<string>" else Path.cwd()
+        for match in _IMPORT_LINE.finditer(text):
+            target = (base / match.group(1)).resolve()
+            if target in seen:
+                continue
+            seen.add(target)
+            try:
+                imported = target.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError):
+                return False
+            if not add(imported, str(target)):
+                return False
+        return True
+
+    return digest.hexdigest() if add(text, name) else None
+
+
 def analyse(path_or_text: str | os.PathLike) -> Frontend:
     """Model file (or text) -> causal bond graph and state equations."""
+    return _analysed(path_or_text)[1]
+
+
+def _analysed(path_or_text) -> tuple[str | None, Frontend]:
+    """(source key, Frontend).  The Frontend is kept for the life of the process, keyed by the
+    text of the model and of its imports: compiling the same model again (another test, another
+    step of a script) skips the symbolic work; the generated library is cached on disk anyway."""
     text, name = _read(path_or_text)
+    key = _source_key(text, name)
+    if key is not None and key in _FRONTENDS:
+        _FRONTENDS.move_to_end(key)
+        return key, _FRONTENDS[key]
     causal = assign_causality(build_bond_graph(expand_vectors(flatten(parse_model(text, name)))))
-    return Frontend(causal, derive_equations(causal))
+    front = Frontend(causal, derive_equations(causal))
+    if key is not None:
+        _FRONTENDS[key] = front
+        while len(_FRONTENDS) > _FRONTENDS_KEPT:
+            dropped, _ = _FRONTENDS.popitem(last=False)
+            for stale in [k for k in _SOURCES if k[0] == dropped]:
+                del _SOURCES[stale]
+    return key, front
 
 
 def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
@@ -60,10 +113,16 @@ def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
 
 def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> "Model":  # noqa: A001
     """Compile a model file (a path, or model text containing a newline) to a loaded `Model`."""
-    front = analyse(path_or_text)
+    key, front = _analysed(path_or_text)
     for diagnostic in front.causal.warnings:
         warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
-    source = generate_c(front.equations)
+    # The generated C depends on the equations and on the code generator's settings.
+    source_key = (key, codegen.PART_SIZE) if key is not None else None
+    source = _SOURCES.get(source_key) if source_key else None
+    if source is None:
+        source = generate_c(front.equations)
+        if key in _FRONTENDS:
+            _SOURCES[source_key] = source
     library = build_library(source, Path(cache_dir) if cache_dir else None)
     return Model(front, source, library)
 
