@@ -10,7 +10,6 @@ import io
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -296,8 +295,8 @@ def test_bad_solver_arguments(env, work, args, words):
 
 
 def test_solver_failure_max_steps(env, work):
-    err = assert_user_error(fingerbg(["simulate", "msd.bg", "--t-end", "1", "--max-steps", "1"], env, work),
-                            "simulation failed at t = ", "CV_TOO_MUCH_WORK", "reached t = ")
+    assert_user_error(fingerbg(["simulate", "msd.bg", "--t-end", "1", "--max-steps", "1"], env, work),
+                      "simulation failed at t = ", "CV_TOO_MUCH_WORK", "reached t = ")
 
 
 def test_solver_failure_blow_up_names_the_time(env, work):

@@ -65,6 +65,7 @@ f2 -> b -> m2, k2
     names = model.state_names
     first, second = {names.index("m1.p"), names.index("k1.q")}, {names.index("m2.p"), names.index("k2.q")}
     assert not any((r in first) != (c in first) for r, c in pattern)
+    assert not any((r in second) != (c in second) for r, c in pattern)
     assert all((j, j) in pattern for j in range(len(names)))  # diagonal always stored
     assert jac.column_pointers()[-1] == jac.nnz == len(pattern)
 

@@ -15,7 +15,6 @@ import pytest
 from scipy.optimize import brentq
 
 import fingerbg_compiler as fb
-from fingerbg_compiler.errors import SimulationError
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "models" / "examples" / "string_over_hooks.bg"
