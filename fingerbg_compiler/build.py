@@ -193,6 +193,24 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
     return Path(built)
 
 
+def load_cached_library(key: str, cache_dir: Path | None = None) -> Library | None:
+    """The library of cache key `key` if it was built before (None otherwise)."""
+    module_name = f"_fbg_{key[:24]}"
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    root = Path(cache_dir) if cache_dir else cache_root()
+    target = root / key[:2] / key / (module_name + suffix)
+    with _lock:
+        if key in _loaded:
+            known = _loaded[key]
+            return Library(key, known.path, True, 0.0, known.module)
+        if not target.is_file():
+            return None
+        start = time.perf_counter()
+        library = Library(key, target, True, time.perf_counter() - start, _load(key, target))
+        _loaded[key] = library
+        return library
+
+
 def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
     key = _key(source)
     module_name = f"_fbg_{key[:24]}"

@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from .bondgraph import build_bond_graph
-from .build import Library, build_library
+from .build import Library, build_library, cache_root, load_cached_library
+from .info import ModelInfo
+from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
 from . import codegen
 from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
-from .sequence import NewtonSolve
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
@@ -57,10 +58,26 @@ _SOURCES: dict[tuple, CSource] = {}  # their generated C, by (the same key, gene
 _FRONTENDS_KEPT = 32
 
 
+def _compiler_fingerprint() -> str:
+    """A hash of the compiler's own files: a cached model is stale when the compiler changes."""
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        digest = hashlib.sha256()
+        for folder in (Path(__file__).resolve().parent, resource_dir("templates"), resource_dir("csrc")):
+            for path in sorted(folder.rglob("*")):
+                if path.suffix in (".py", ".lark", ".j2", ".c", ".h") and "__pycache__" not in path.parts:
+                    digest.update(path.name.encode() + b"\0" + path.read_bytes())
+        _FINGERPRINT = digest.hexdigest()
+    return _FINGERPRINT
+
+
+_FINGERPRINT: str | None = None
+
+
 def _source_key(text: str, name: str) -> str | None:
-    """A hash of the model text and of every file it imports (found by their import lines), or None
-    when an import cannot be read (the pipeline then reports it)."""
-    digest = hashlib.sha256()
+    """A hash of the compiler, the model text and every file it imports (found by their import
+    lines), or None when an import cannot be read (the pipeline then reports it)."""
+    digest = hashlib.sha256(_compiler_fingerprint().encode())
     seen: set[Path] = set()
 
     def add(text: str, name: str) -> bool:
@@ -112,7 +129,27 @@ def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
 
 
 def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> "Model":  # noqa: A001
-    """Compile a model file (a path, or model text containing a newline) to a loaded `Model`."""
+    """Compile a model file (a path, or model text containing a newline) to a loaded `Model`.
+
+    A model compiled before (same text, same imports, same compiler) is loaded from the cache
+    without the symbolic work: what the loaded library needs from the front end (names, the
+    parameter defaults, the descriptions of the switching surfaces, the Jacobian's pattern) is
+    kept next to it as `ModelInfo`; the equations themselves are derived again only if asked
+    for (`model.equations`, `model.reference()`)."""
+    text, name = _read(path_or_text)
+    key = _source_key(text, name)
+    root = Path(cache_dir) if cache_dir else cache_root()
+    info_path = root / "models" / key[:2] / f"{key}.json" if key is not None else None
+    if key is not None and key not in _FRONTENDS and info_path.is_file():
+        try:
+            info = ModelInfo.from_json(info_path.read_text())
+            library = load_cached_library(info.library_key, root)
+        except (OSError, ValueError, KeyError, TypeError):
+            library = None  # an unreadable or stale entry: compile again
+        if library is not None:
+            for warning in info.warnings:
+                warnings.warn(warning, CausalityWarning, stacklevel=2)
+            return Model(info, library, origin=(text, name))
     key, front = _analysed(path_or_text)
     for diagnostic in front.causal.warnings:
         warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
@@ -123,8 +160,14 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         source = generate_c(front.equations)
         if key in _FRONTENDS:
             _SOURCES[source_key] = source
-    library = build_library(source, Path(cache_dir) if cache_dir else None)
-    return Model(front, source, library)
+    library = build_library(source, root)
+    info = ModelInfo.of(front, library.key)
+    if info_path is not None and info.cacheable:
+        info_path.parent.mkdir(parents=True, exist_ok=True)
+        staged = info_path.with_suffix(f".{os.getpid()}.tmp")
+        staged.write_text(info.to_json())
+        os.replace(staged, info_path)
+    return Model(info, library, front=front, source=source, origin=(text, name))
 
 
 MAX_EVENTS = 100_000  # events kept per simulation (all are counted in stats["n_events"])
@@ -137,12 +180,35 @@ _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_ite
 class Model(Simulator):
     """A compiled model: `simulate()` runs CVODE in C; `reference()` gives the pure-Python twin."""
 
-    def __init__(self, front: Frontend, source: CSource, library: Library) -> None:
-        super().__init__(front.equations)
-        self.causal = front.causal
-        self.source = source
+    def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
+                 source: CSource | None = None, origin: tuple[str, str] | None = None) -> None:
+        super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions())
+        self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
+        self._front, self._source, self._origin = front, source, origin
+
+    @property
+    def front(self) -> Frontend:
+        """The causal bond graph and the equations (derived again for a model loaded from the cache)."""
+        if self._front is None:
+            text, name = self._origin
+            self._front = _analysed(text if name == "<string>" else name)[1]
+        return self._front
+
+    @property
+    def equations(self) -> StateEquations:
+        return self.front.equations
+
+    @property
+    def causal(self) -> CausalBondGraph:
+        return self.front.causal
+
+    @property
+    def source(self) -> CSource:
+        if self._source is None:
+            self._source = generate_c(self.equations)
+        return self._source
 
     @property
     def warnings(self):
@@ -161,7 +227,7 @@ class Model(Simulator):
 
     def _with_modes(self, t: float, x: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Parameters followed by the modes of the switching surfaces at (t, x), as the C code reads them."""
-        n = len(self.equations.surfaces)
+        n = len(self.info.surfaces)
         if not n:
             return p
         modes = np.zeros(n)
@@ -184,14 +250,14 @@ class Model(Simulator):
         """The analytic Jacobian df/dx at (t, x), evaluated in C, as a dense array."""
         x = np.ascontiguousarray(x, dtype=float)
         p = self._with_modes(t, x, self.parameter_vector(params))
-        jac = self.equations.jacobian
-        values = np.zeros(max(jac.nnz, 1))
+        rows, cols = self.info.jacobian_rows, self.info.jacobian_cols
+        values = np.zeros(max(len(rows), 1))
         ffi = self._ffi
         self._lib.fbgm_jacobian(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", p),
                                 ffi.from_buffer("double[]", values))
-        dense = np.zeros((jac.n, jac.n))
-        for k, (row, col, _) in enumerate(jac.entries):
-            dense[row, col] = values[k]
+        n = len(self.state_names)
+        dense = np.zeros((n, n))
+        dense[list(rows), list(cols)] = values[:len(rows)]
         return dense
 
     def profile(self, t_end: float = 1.0, dt: float | None = None, params: dict | None = None,
@@ -246,7 +312,7 @@ class Model(Simulator):
         opts.max_order = options.max_order
         opts.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
         opts.profile = int(getattr(self, "_profiling", False))
-        n_surfaces = len(self.equations.surfaces)
+        n_surfaces = len(self.info.surfaces)
         event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
         event_codes = np.zeros(event_times.size, dtype=np.intc)
         opts.event_times = ffi.from_buffer("double[]", event_times)
@@ -263,7 +329,7 @@ class Model(Simulator):
         info["n_events"] = stats.n_events
         stored = min(stats.n_events, opts.max_events)
         info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
-                                self.equations.surfaces[c if c >= 0 else -c - 1].describe())
+                                self.info.surfaces[c if c >= 0 else -c - 1])
                           for t, c in zip(event_times[:stored], event_codes[:stored])]
         info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
         if flag != 0:
@@ -272,10 +338,8 @@ class Model(Simulator):
                              outputs[:written], info)
             message = ffi.string(stats.message).decode(errors="replace")
             loop = stats.rhs_fail_code - NEWTON_FAILURE
-            newton = [a for a in self.equations.assignments if isinstance(a, NewtonSolve)]
-            if 0 <= loop < len(newton):
-                message = (f"Newton's method did not converge in the {newton[loop].origin.split('; ')[0]}; "
-                           + message)
+            if 0 <= loop < len(self.info.newton_loops):
+                message = f"Newton's method did not converge in the {self.info.newton_loops[loop]}; " + message
             raise SimulationError(message, flag,
                                   ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info

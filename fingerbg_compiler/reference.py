@@ -13,7 +13,7 @@ import sympy as sp
 
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
-from .simulation import Event, Simulator, SolverOptions
+from .simulation import Event, Simulator, SolverOptions, default_functions
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .switching import mode_symbol
 
@@ -142,7 +142,9 @@ def _newton(stage, t, x, p, values) -> list[float]:
 
 class ReferenceModel(Simulator):
     def __init__(self, equations: StateEquations, method: str = "cvode") -> None:
-        super().__init__(equations)
+        super().__init__(equations.state_names, equations.parameter_names, equations.output_names,
+                         default_functions(equations))
+        self.equations = equations
         if method not in ("cvode", "scipy"):
             raise FingerbgError(f"unknown reference method {method!r}; use 'cvode' or 'scipy'")
         self.method = method

@@ -164,28 +164,33 @@ def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
     return times
 
 
+def default_functions(equations: StateEquations) -> list:
+    """The parameter defaults of `equations` in the form `Simulator` takes, lambdified.  Each
+    function takes only the parameters its expression uses: lambdify's cost grows with its
+    argument list, so passing all earlier parameters made this quadratic in their number (33 s of
+    CPU for the 1178 parameters of chain_model(32), now 0.2 s)."""
+    symbols = [p.symbol for p in equations.parameters]
+    index = {s: j for j, s in enumerate(symbols)}
+    out = []
+    for i, p in enumerate(equations.parameters):
+        if p.default.free_symbols:
+            used = sorted(index[s] for s in p.default.free_symbols if index.get(s, i) < i)
+            out.append((sp.lambdify([symbols[j] for j in used], p.default, modules="math"), used))
+        else:
+            out.append(float(p.default))
+    return out
+
+
 class Simulator:
     """Argument handling common to the C path and the reference."""
 
-    def __init__(self, equations: StateEquations) -> None:
-        self.equations = equations
-        self.state_names = equations.state_names
-        self.parameter_names = equations.parameter_names
-        self.output_names = equations.output_names
-        symbols = [p.symbol for p in equations.parameters]
-        # Defaults are numbers or expressions of earlier parameters: (function, indices of the
-        # parameters it reads).  Each function takes only the parameters its expression uses:
-        # lambdify's cost grows with its argument list, so passing all earlier parameters made
-        # this quadratic in their number (33 s of CPU for the 1178 parameters of chain_model(32), now 0.2 s).
-        self._defaults = []
-        index = {s: j for j, s in enumerate(symbols)}
-        for i, p in enumerate(equations.parameters):
-            if p.default.free_symbols:
-                used = sorted(index[s] for s in p.default.free_symbols if index.get(s, i) < i)
-                function = sp.lambdify([symbols[j] for j in used], p.default, modules="math")
-                self._defaults.append((function, used))
-            else:
-                self._defaults.append(float(p.default))
+    def __init__(self, state_names, parameter_names, output_names, defaults) -> None:
+        """`defaults`: for each parameter a number, or (function, indices of the earlier
+        parameters it reads) for a default written as an expression of them."""
+        self.state_names = tuple(state_names)
+        self.parameter_names = tuple(parameter_names)
+        self.output_names = tuple(output_names)
+        self._defaults = list(defaults)
 
     @property
     def defaults(self) -> dict[str, float]:

@@ -350,3 +350,34 @@ def test_compile_flags_by_source_size(msd):
     flags = build.compile_flags(huge)
     assert "-O1" in flags and "-O2" not in flags and "-g0" in flags
     assert build.COMPILE_FLAGS == small  # the default list itself is unchanged
+
+
+def test_a_model_compiled_before_loads_without_the_front_end(tmp_path):
+    """Second compile in a fresh process: names, defaults, events and the Jacobian come from the cached
+    ModelInfo, the symbolic work is skipped, and the answers are those of a full compile."""
+    lib = tmp_path / "lib.bg"
+    lib.write_text("fingerbg 1\nmodel Spring(a)\n    param k = 100\n    C s(e = k*max(q, 0), q0 = 0.01)\n"
+                   "    a -> s\nend\n")
+    main = tmp_path / "m.bg"
+    main.write_text('fingerbg 1\nimport "lib.bg"\nparam m = 2\nparam k2 = 4*m\nI mass(mass = m)\n'
+                    "Se g(e = -1)\n1 v\ng -> v -> mass\nSpring sp(k = k2*25)\nv -> sp.a\noutput x = sp.s.q\n")
+    script = ("import sys, json, fingerbg_compiler as fb\n"
+              "m = fb.compile(sys.argv[1])\n"
+              "r = m.simulate(t_end=2, dt=0.5, params={'m': 3})\n"
+              "print(json.dumps({'front': m._front is not None, 'x': list(r['x']), 'events': len(r.events),"
+              " 'k2': m.defaults['k2'], 'sp.k': m.defaults['sp.k'], 'jac': m.jacobian(0, [0.1, 0.02]).tolist()}))\n")
+    env = {**os.environ, "FINGERBG_CACHE": str(tmp_path / "cache")}
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", script, str(main)], env=env, capture_output=True, text=True,
+                             check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    assert first["front"] and not second["front"]
+    assert first == {**second, "front": True}
+    assert second["k2"] == 8 and second["sp.k"] == 200 and second["events"] >= 1
+    # an edit of the imported file is a different model
+    lib.write_text(lib.read_text().replace("param k = 100", "param k = 50"))
+    third = run()
+    assert third["front"]
