@@ -159,10 +159,10 @@ STRING_HEAD = '''fingerbg 1
 # to the integration error (~rtol).  A point closed with Sf(f = 0) keeps its copy constant.
 #
 # Tendon law (per segment, or for the whole string): tension only in stretch, smoothed slack
-#     T = k smax(delta),  smax(x) = (x + sqrt(x^2 + w_slack^2))/2
-# (k smax is the gradient of the potential  k/4 (delta^2 + delta sqrt(delta^2 + w^2) + w^2 asinh(delta/w)),
-# so the string stays conservative; the residual slack tension is k w_slack/2: 2.5 mN for k = 5e5 N/m and
-# the default w_slack = 1e-8 m).  The stretch delta is stored in `unit` (micrometres by default:
+#     potential V = k smax(delta)^2/2,  smax(x) = (x + sqrt(x^2 + w_slack^2))/2
+#     T = dV/ddelta = k smax(delta) (1 + delta/sqrt(delta^2 + w_slack^2))/2
+# (-> k delta for delta >> w_slack, -> 0 for delta << -w_slack; conservative, closed form; the
+# residual tension at delta = 0 is k w_slack/4: 1.25 mN for k = 5e5 N/m and the default w_slack = 1e-8 m).  The stretch delta is stored in `unit` (micrometres by default:
 # C of law e = k unit^2 smax(q) behind a TF of ratio 1/unit, q = delta/unit), as in planar/string.bg,
 # so the solver controls it relatively.  Written out explicitly (no switch): no events in a
 # string, ever; a string at rest exactly slack is no special case.
@@ -247,7 +247,12 @@ def _ports(n: int, driven: bool) -> str:
 
 
 def smax(x: str, w: str) -> str:
-    return f"(({x}) + sqrt(({x})^2 + {w}^2))/2"
+    return f"((({x}) + sqrt(({x})^2 + {w}^2))/2)"
+
+
+def slack(x: str, w: str) -> str:
+    """d/dx of smax(x)^2/2: the smoothed slack law (potential smax^2/2, closed form)."""
+    return f"{smax(x, w)}*(1 + ({x})/sqrt(({x})^2 + {w}^2))/2"
 
 
 def string_frictionless(k: int, driven: bool) -> str:
@@ -282,9 +287,9 @@ def string_frictionless(k: int, driven: bool) -> str:
     else:
         text += f"""    1 S
     TF scale(ratio = 1/unit)
-    C spring(e = kk*unit^2*{smax('q', 'ws')}, q0 = delta0/unit)
+    C spring(e = kk*unit^2*{slack('q', 'ws')}, q0 = delta0/unit)
     Z -> S -> scale -> spring
-    signal energy = kk*unit^2*(spring.q^2 + spring.q*sqrt(spring.q^2 + ws^2) + ws^2*asinh(spring.q/ws))/4
+    signal energy = kk*unit^2*{smax('spring.q', 'ws')}^2/2
     output T = Z.e
     output stretch = unit*spring.q
     output E = energy
@@ -324,10 +329,10 @@ def string_friction(k: int, driven: bool) -> str:
     for s in range(first, k + 1):
         text += f"""    1 S{s}
     TF sc{s}(ratio = 1/unit)
-    C K{s}(e = k{s}*unit^2*{smax('q', 'ws')}, q0 = tension0_{s}/(k{s}*unit))
+    C K{s}(e = k{s}*unit^2*{slack('q', 'ws')}, q0 = tension0_{s}/(k{s}*unit))
     Z{s} -> S{s} -> sc{s} -> K{s}
 """
-        energy.append(f"k{s}*(K{s}.q^2 + K{s}.q*sqrt(K{s}.q^2 + ws^2) + ws^2*asinh(K{s}.q/ws))")
+        energy.append(f"k{s}*{smax(f'K{s}.q', 'ws')}^2")
     for h in range(1, k + 1):
         text += _wrap(h)
         hi, lo = f"Z{h}.e", f"Z{h - 1}.e"
@@ -339,7 +344,7 @@ def string_friction(k: int, driven: bool) -> str:
 """
     diss = " + ".join(f"hook{h}.e*hook{h}.f" for h in range(1, k + 1)) or "0"
     text += f"    signal power_diss = {diss}\n"
-    text += f"    signal energy = unit^2*({' + '.join(energy) if energy else '0'})/4\n"
+    text += f"    signal energy = unit^2*({' + '.join(energy) if energy else '0'})/2\n"
     if driven:
         text += "    signal power_in = pin.e*pin.f\n"
         text += "    output P_in = power_in\n"
