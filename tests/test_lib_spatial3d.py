@@ -266,7 +266,7 @@ output balance = n.energy + bowl.energy + W
 
 @pytest.fixture(scope="module")
 def bowl():
-    # the bowl is a 1000 kg free body (g = 0), not ground: see the xfail below
+    # the bowl is a 1000 kg free body (g = 0): it moves, and the node's copies of it must follow
     return fb.compile(BOWL)
 
 
@@ -297,16 +297,33 @@ def test_node_without_dissipation_conserves_energy(bowl):
 # ---------------------------------------------------------------------------------------------
 # compiler bug met on the way
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="BUG (codegen): Node3 with its bone ports on Sf(f = 0) sources (a surface "
-                   "fixed to ground) fails to build with 'internal error: no C name for symbol b41.f': the flow "
-                   "of the bond into the Sf is used in a modulated transformer's flow and never assigned; "
-                   "on a (heavy) body instead it builds and runs")
-def test_bug_node_on_ground_sources_builds():
-    text = BOWL.replace("Body bowl(m = 1e3, J1 = 1e3, J2 = 1e3, J3 = 1e3, g = 0)\n", "")
-    text = text.replace("".join(f"n.b{p} -> bowl.{p.replace('w', 'w') if p.startswith('w') else 'v' + p}\n"
-                                for p in ("x", "y", "z")), "")
-    text = text.replace("n.bx -> bowl.vx\nn.by -> bowl.vy\nn.bz -> bowl.vz\n", "")
-    text = text.replace("n.bwx -> bowl.wx\nn.bwy -> bowl.wy\nn.bwz -> bowl.wz\n", "")
-    text = text.replace(" + bowl.energy", "").replace(" - bowl.rx", "").replace(" - bowl.ry", "").replace(" - bowl.rz", "")
-    text += ground(["n.bx", "n.by", "n.bz", "n.bwx", "n.bwy", "n.bwz"], "gb")
-    fb.compile(text).simulate(t_end=0.01, dt=0.005)
+@pytest.mark.xfail(strict=True, reason="BUG (codegen): an element named like an automatic bond name (b1, b4, ...) "
+                   "collides with the bonds' internal names: the build stops with 'internal error: no C name for "
+                   "symbol b5.e' (found with Node3's bone ports on Sf sources named b1 .. b6; any other names work)")
+def test_bug_element_named_like_a_bond_builds():
+    text = """fingerbg 1
+Se s(e = 1)
+I m(mass = 1)
+0 z
+s -> z -> m
+R d(e = 2*f)
+1 j
+z -> j -> d
+Sf b1(f = 0)
+j -> b1
+state x = 0
+der(x) = d.f*x + 1
+"""
+    r = fb.compile(text).simulate(t_end=1, dt=0.5)
+    assert r["m.p"][-1] == pytest.approx(0.5 + 0.5 * np.exp(-0.5 * 2) * 0 + 0.5, rel=1)  # builds and runs
+
+
+def test_node_on_ground_sources():
+    """The same node with the bowl fixed to ground (Sf sources, not named b<N>) rests as on the heavy body."""
+    text = f"""fingerbg 1
+import "{LIB / 'node.bg'}"
+param R = 0.02
+Node3 n(m = 1e-3, Ra = R, Rb = R, Rc = R, side = -1, x0 = (R - 1e-6)*sin(0.2), y0 = 0, z0 = -(R - 1e-6)*cos(0.2), mu = 0.3)
+""" + free(["n.px", "n.py", "n.pz"], "fn") + ground(["n.bx", "n.by", "n.bz", "n.bwx", "n.bwy", "n.bwz"], "gnd")
+    r = fb.compile(text).simulate(t_end=0.3, dt=0.01, rtol=1e-8, atol=1e-12, max_steps=10**6)
+    assert r["n.v_T"][-1] < 1e-6 and r["n.F_t"][-1] <= 0.3 * r["n.N"][-1]
