@@ -325,5 +325,5 @@ import "{LIB / 'node.bg'}"
 param R = 0.02
 Node3 n(m = 1e-3, Ra = R, Rb = R, Rc = R, side = -1, x0 = (R - 1e-6)*sin(0.2), y0 = 0, z0 = -(R - 1e-6)*cos(0.2), mu = 0.3)
 """ + free(["n.px", "n.py", "n.pz"], "fn") + ground(["n.bx", "n.by", "n.bz", "n.bwx", "n.bwy", "n.bwz"], "gnd")
-    r = fb.compile(text).simulate(t_end=0.3, dt=0.01, rtol=1e-8, atol=1e-12, max_steps=10**6)
+    r = fb.compile(text).simulate(t_end=1.0, dt=0.01, rtol=1e-8, atol=1e-12, max_steps=10**6)
     assert r["n.v_T"][-1] < 1e-6 and r["n.F_t"][-1] <= 0.3 * r["n.N"][-1]
