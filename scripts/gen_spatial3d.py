@@ -340,7 +340,7 @@ def string_friction(k: int, driven: bool) -> str:
         text += f"""    1 J{h}
     R hook{h}(f = {law})
     Z{h} -> J{h} -> Z{h - 1}
-    J{h} -> hook{h}
+    J{h} ->| hook{h}
 """
     diss = " + ".join(f"hook{h}.e*hook{h}.f" for h in range(1, k + 1)) or "0"
     text += f"    signal power_diss = {diss}\n"
@@ -365,7 +365,7 @@ def write_string() -> None:
         text += string_frictionless(k, False)
     for k in (1, 2):
         text += string_frictionless(k, True)
-    for k in (0, 1, 2, 3):
+    for k in (0, 1, 2, 3, 4):
         text += string_friction(k, False)
     for k in (1, 2, 3, 4):
         text += string_friction(k, True)
