@@ -386,7 +386,9 @@ def main() -> None:
             for c in "xyz":
                 w(f"output {label}_{c} = {name}.r{i}{c}")
     for gname, (x, y, z) in GROUND.items():
-        if gname.endswith("_0"):
+        if gname.endswith("_0"):   # the muscle end (moves along x with its end mass)
+            sn = gname[:-2].lower()
+            w(f"output hook_{gname}_x = {sn}.x0\noutput hook_{gname}_y = {y}\noutput hook_{gname}_z = {z}")
             continue
         for c, v in zip("xyz", (x, y, z)):
             w(f"output hook_{gname}_{c} = {v}")
