@@ -124,7 +124,7 @@ param g = 9.81 [m/s^2]       # gravity along -y (y dorsal up)
 param k_cart = 2e5 [N/m]
 param c_cart = 20 [N*s/m]    # ~critical 2 sqrt(k m_P1) = 112 / 3 (chosen: well damped, not stiffer than needed)
 # passive moments (Jindrich 2004 and others: 0.03-0.5 N*m/rad, damping ~1e-3 N*m*s/rad; chosen within)
-param k_MCP = 0.1 [N*m/rad]
+param k_MCP = 0.3 [N*m/rad]   # the stiffest joint (chosen within the range: with 0.1 FDP alone flexes the MCP first)
 param k_PIP = 0.05 [N*m/rad]
 param k_DIP = 0.03 [N*m/rad]
 param b_joint = 1e-3 [N*m*s/rad]

@@ -91,11 +91,21 @@ def test_long_extensors_extend_mcp_and_pip_dip_least(extensors):
     assert r["T_ES"][-1] > 0 and r["T_TE"][-1] >= 0
 
 
-def test_fdp_alone_flexes_pip_first(finger):
+def test_fdp_alone_flexes_pip_first_then_dip_then_mcp(finger):
     r = finger.simulate(t_end=0.4, dt=0.004, params={"F_FDP": 2.0, "t_ramp": 0.1}, **RUN)
-    i = np.searchsorted(r.t, 0.05)
-    assert r["theta_PIP"][i] > 0 and r["theta_PIP"][i] >= r["theta_DIP"][i] and r["theta_PIP"][i] >= r["theta_MCP"][i]
-    assert r["theta_DIP"][-1] > 0 and r["theta_MCP"][-1] > 0
+    th = np.column_stack([r["theta_MCP"], r["theta_PIP"], r["theta_DIP"]])
+    i = np.flatnonzero(th.max(axis=1) > 0.1)[0]          # the first moment a joint has flexed by 0.1 rad
+    mcp, pip, dip = th[i]
+    assert pip > dip > mcp > 0
+    assert th[-1, 0] < min(th[-1, 1], th[-1, 2])        # at rest the MCP is the least flexed
+
+
+def test_fdp_with_intrinsic_load_flexes_mcp_first(finger):
+    r = finger.simulate(t_end=0.3, dt=0.003, params={"F_FDP": 2.0, "F_LUM": 1.0, "F_DI": 1.0, "F_PI": 1.0,
+                                                     "t_ramp": 0.1}, **RUN)
+    th = np.column_stack([r["theta_MCP"], r["theta_PIP"], r["theta_DIP"]])
+    i = np.flatnonzero(np.abs(th).max(axis=1) > 0.05)[0]
+    assert th[i, 0] == th[i].max() and th[i, 0] > 0
 
 
 def test_intrinsics_flex_mcp_and_extend_the_ip_joints(finger):
