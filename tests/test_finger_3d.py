@@ -131,3 +131,10 @@ def test_compiled_path_agrees_with_reference(finger):
     ref = finger.reference().simulate(**kw)
     scale = np.abs(ref.states).max(axis=0)
     assert np.all(np.abs(r.states - ref.states) <= 1e-4 * scale + 1e-9)
+
+
+def test_mtu_drive_extends_with_the_long_extensors_and_balances_energy(finger):
+    """drive_mtu = 1: the Hill MTUs act on the tendon ends (the other MTUs passive, at a_min)."""
+    r = finger.simulate(t_end=0.2, dt=0.01, params={"drive_mtu": 1, "a_EDC": 0.3, "a_EIP": 0.3, "t_ramp": 0.05}, **RUN)
+    assert r["T_EDC"][-1] > 1.0 and r["theta_PIP"][-1] < -0.1 and r["theta_MCP"][-1] < 0
+    assert np.ptp(r["balance"]) < 2e-3 * r["W_in"][-1]
