@@ -297,10 +297,8 @@ def test_node_without_dissipation_conserves_energy(bowl):
 # ---------------------------------------------------------------------------------------------
 # compiler bug met on the way
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="BUG (codegen): an element named like an automatic bond name (b1, b4, ...) "
-                   "collides with the bonds' internal names: the build stops with 'internal error: no C name for "
-                   "symbol b5.e' (found with Node3's bone ports on Sf sources named b1 .. b6; any other names work)")
-def test_bug_element_named_like_a_bond_builds():
+def test_element_named_like_a_bond_builds():
+    # (was a bug: element b5's variables collided with bond b5's; fixed in equations.bond_symbol)
     text = """fingerbg 1
 Se s(e = 1)
 I m(mass = 1)
