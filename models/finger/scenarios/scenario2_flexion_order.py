@@ -38,6 +38,21 @@ def crossing_times(result, threshold_rad: float) -> dict:
     return out
 
 
+def half_times(result) -> dict:
+    """First time each joint has covered half of its total flexion over the run (None if it does not
+    flex, i.e. ends less than 0.5 deg from its start)."""
+    out = {}
+    for j in sc.JOINTS:
+        th = result[f"theta_{j}"] - result[f"theta_{j}"][0]
+        total = float(th[-1])
+        if total < np.radians(0.5):
+            out[j] = None
+            continue
+        k = int(np.nonzero(th >= 0.5 * total)[0][0])
+        out[j] = float(result.t[k])
+    return out
+
+
 def flexion_order(times: dict) -> list[str]:
     crossed = [j for j in times if times[j] is not None]
     return sorted(crossed, key=lambda j: times[j])
@@ -65,8 +80,10 @@ def main(argv=None) -> dict:
             sc.plot_tensions(r, finger.file(f"scenario2_{key}_tensions.png"), f"{label}: tendon tensions")
             sc.plot_trajectories(finger, r, finger.file(f"scenario2_{key}_trajectories.png"), label)
             times = crossing_times(r, np.radians(args.threshold))
+            halves = half_times(r)
             summary_runs[key] = {"label": label, "params": {k: v for k, v in params.items() if k.startswith("F_")},
                                  "crossing_time_s": times, "order": flexion_order(times),
+                                 "half_time_s": halves, "order_by_half_time": flexion_order(halves),
                                  "final_deg": {j: sc.deg(sc.final(r, f"theta_{j}")) for j in sc.JOINTS}}
         sc.plot_angles(runs, finger.file("scenario2_flexion_order_angles.png"),
                        f"FDP {args.F_FDP:g} N alone and with intrinsics")
@@ -79,10 +96,14 @@ def main(argv=None) -> dict:
         sc.log(f"  {s['label']} ({', '.join(f'{k} {v:g}' for k, v in s['params'].items() if v)}):")
         for j in sc.JOINTS:
             t = s["crossing_time_s"][j]
+            h = s["half_time_s"][j]
             sc.log(f"    {j}: passes {args.threshold:g} deg at "
-                   + (f"{1e3 * t:7.1f} ms" if t is not None else "  never ") + f", final {s['final_deg'][j]:7.2f} deg")
+                   + (f"{1e3 * t:7.1f} ms" if t is not None else "  never ")
+                   + ", half of its flexion at " + (f"{1e3 * h:7.1f} ms" if h is not None else "  never ")
+                   + f", final {s['final_deg'][j]:7.2f} deg")
         sc.log(f"    order of flexion: {' -> '.join(s['order']) or '(no joint passed the threshold)'}"
-               + (f"; first: {s['order'][0]}" if s["order"] else ""))
+               + (f"; first: {s['order'][0]}" if s["order"] else "")
+               + f"; by half-time: {' -> '.join(s['order_by_half_time']) or '-'}")
     sc.log(f"  runtime {timer.seconds:.1f} s")
     return summary
 

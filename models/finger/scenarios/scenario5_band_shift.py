@@ -20,14 +20,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import scenario_common as sc  # noqa: E402
 
-# parameter names taken for "lateral-band hook position", most specific first
-_PATTERNS = (r"(?i)^(hook_)?LB.*(shift|palmar|dy|_y)", r"(?i)lat(eral)?_?band.*(shift|palmar|dy|_y)",
-             r"(?i)band.*(shift|palmar|dy)", r"(?i)^(hook_)?LB", r"(?i)lat(eral)?_?band")
+# parameter names taken for "lateral-band hook position", most specific first (whole-name matches)
+_PATTERNS = (r"(?i)^(hook_)?LB_?\w*?_(y|dy|b|shift|palmar)$", r"(?i)^\w*lat(eral)?_?band\w*_(y|dy|b|shift|palmar)$",
+             r"(?i)^\w*band\w*_(dy|shift|palmar)$")
 
 
-def band_hook_parameters(parameters) -> list[str]:
+def band_hook_parameters(parameters, free=None) -> list[str]:
+    """Names of the lateral-band hook position parameters; `free` (if given) is the set of parameters
+    whose default is a number (derived ones, like initial positions computed from them, are skipped)."""
     for pat in _PATTERNS:
-        found = [p for p in parameters if re.search(pat, p)]
+        found = [p for p in parameters if re.search(pat, p) and (free is None or p in free)]
         if found:
             return found
     return []
@@ -48,7 +50,7 @@ def main(argv=None) -> dict:
     p.add_argument("--sign", type=float, default=None,
                    help="+1: the parameter grows palmarward, -1: it grows dorsalward (default from its name)")
     p.add_argument("--scale", type=float, default=1.0, help="parameter units per metre of shift [1: metres]")
-    p.add_argument("--max-shift", type=float, default=2.0, help="largest palmar shift [mm] (default 2)")
+    p.add_argument("--max-shift", type=float, default=4.0, help="largest palmar shift [mm] (default 4)")
     p.add_argument("--points", type=int, default=5, help="number of shifts from 0 (default 5)")
     p.add_argument("--F-EDC", type=float, default=4.0)
     p.add_argument("--F-EIP", type=float, default=3.0)
@@ -59,7 +61,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     with sc.Timer() as timer:
         finger = sc.setup(args)
-        hooks = args.hook_param or band_hook_parameters(finger.parameters)
+        free = {q.name for q in finger.model.equations.parameters if not q.default.free_symbols}
+        hooks = args.hook_param or band_hook_parameters(finger.parameters, free)
         if not hooks:
             raise SystemExit("error: the model has no parameter for a lateral-band hook position (looked for names "
                              "like LB*_y, lateral_band*shift); pass --hook-param NAME")

@@ -225,6 +225,10 @@ def node_names(result: Result) -> list[str]:
     return _points(result, "node_")
 
 
+def insertion_names(result: Result) -> list[str]:
+    return _points(result, "ins_")
+
+
 def joint_names(result: Result) -> list[str]:
     return [f"theta_{j}" for j in JOINTS if f"theta_{j}" in result] + (["abd_MCP"] if "abd_MCP" in result else [])
 
@@ -327,7 +331,8 @@ def plot_trajectories(finger: Finger, result: Result, path: Path, title: str = "
             b = _bones(finger, result, k, plane)
             if b is not None:
                 ax.plot(b[:, 0], b[:, 1], "-", color=colour, lw=3, alpha=0.6, zorder=1)
-        items = [("hook_" + h, 1.0) for h in hook_names(result)] + [("node_" + n, 2.2) for n in node_names(result)]
+        items = ([("hook_" + h, 1.0) for h in hook_names(result)] + [("ins_" + h, 1.0) for h in insertion_names(result)]
+                 + [("node_" + n, 2.2) for n in node_names(result)])
         for i, (name, lw) in enumerate(items):
             p = point(result, name, plane)
             if p is None:
@@ -384,6 +389,10 @@ def draw_finger(finger: Finger, runs: dict, path: Path, times: list[float] | Non
                     p = point(r, "hook_" + h, plane)
                     if p is not None:
                         ax.plot(1e3 * p[k, 0], 1e3 * p[k, 1], ".", color="k", ms=4, alpha=alpha, zorder=4)
+                for h in insertion_names(r):
+                    p = point(r, "ins_" + h, plane)
+                    if p is not None:
+                        ax.plot(1e3 * p[k, 0], 1e3 * p[k, 1], "^", color="k", ms=4, alpha=alpha, zorder=4)
                 for nd in node_names(r):
                     p = point(r, "node_" + nd, plane)
                     if p is not None:
@@ -393,7 +402,7 @@ def draw_finger(finger: Finger, runs: dict, path: Path, times: list[float] | Non
             ax.set_ylabel(_AXIS_LABEL[plane[1]])
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, alpha=0.3)
-            ax.set_title(f"{title}: {label} ({plane[0]}-{plane[1]}); dots hooks, squares nodes")
+            ax.set_title(f"{title}: {label} ({plane[0]}-{plane[1]}); dots hooks, triangles insertions, squares nodes", fontsize=9)
             if col == len(planes) - 1 and ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return save(fig, path)
