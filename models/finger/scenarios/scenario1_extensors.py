@@ -34,7 +34,7 @@ def main(argv=None) -> dict:
                "order_of_extension": order,
                "dip_least": order[-1] == "DIP",
                "mcp_pip_extend": extension["MCP"] > 0 and extension["PIP"] > 0,
-               "tensions_final": {n: sc.final(r, n) for n in sc.tension_names(r)},
+               "tensions_final": {n: sc.final(r, n) for n in sc.main_tension_names(r)},
                "E_total": sc.final(r, "E_total") if "E_total" in r else float("nan"),
                "runtime_s": timer.seconds, "files": [str(f) for f in files], "variant": finger.variant}
     sc.log(f"\nScenario 1 ({finger.variant}): EDC {args.F_EDC:g} N + EIP {args.F_EIP:g} N, ramp {args.t_ramp:g} s, "

@@ -208,12 +208,19 @@ def concatenate(results: list[Result]) -> Result:
 # names in the results
 
 def tension_names(result: Result) -> list[str]:
-    return [n for n in result.output_names if n.startswith("T_")]
+    """Top-level tension outputs T_* (names with a '.' belong to submodels and are skipped)."""
+    return [n for n in result.output_names if n.startswith("T_") and "." not in n]
+
+
+def main_tension_names(result: Result) -> list[str]:
+    """T_* without the per-segment ones (T_<tendon>_<k>) when T_<tendon> exists."""
+    names = tension_names(result)
+    return [n for n in names if not ((m := re.fullmatch(r"(T_.+)_\d+", n)) and m.group(1) in names)]
 
 
 def _points(result: Result, prefix: str) -> list[str]:
     names = set(result.output_names)
-    pat = re.compile(rf"^{prefix}(.+)_x$")
+    pat = re.compile(rf"^{prefix}([^.]+)_x$")  # top-level points only (a '.' is inside a submodel)
     return [m.group(1) for n in result.output_names if (m := pat.match(n)) and f"{prefix}{m.group(1)}_y" in names]
 
 
@@ -299,17 +306,24 @@ def plot_angles(runs: dict, path: Path, title: str = "joint angles") -> Path:
 
 
 def plot_tensions(result: Result, path: Path, title: str = "tendon tensions") -> Path:
-    names = tension_names(result)
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    """Tendon and band tensions (left) and, if the model has them, the per-segment tensions
+    T_<tendon>_<k> (right)."""
+    main = main_tension_names(result)
+    segments = [n for n in tension_names(result) if n not in main]
+    panels = [(main, "tendons and bands")] + ([(segments, "per segment (T_<tendon>_<k>, 0 = pulled end)")]
+                                               if segments else [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(8.5 * len(panels), 4.8), squeeze=False)
     cmap = plt.get_cmap("tab20")
-    for i, name in enumerate(names):
-        ax.plot(result.t, result[name], label=name, color=cmap(i % 20), lw=1.2)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("tension [N]")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    if names:
-        ax.legend(fontsize=7, ncol=2 if len(names) > 8 else 1, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    for ax, (names, what) in zip(axes[0], panels):
+        for i, name in enumerate(names):
+            ax.plot(result.t, result[name], label=name, color=cmap(i % 20), lw=1.2,
+                    ls="-" if i < 20 else "--")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("tension [N]")
+        ax.set_title(f"{title}: {what}", fontsize=10)
+        ax.grid(True, alpha=0.3)
+        if names:
+            ax.legend(fontsize=6, ncol=2 if len(names) > 10 else 1, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return save(fig, path)
 
 
