@@ -1,8 +1,9 @@
 """The finger scenarios (models/finger/scenarios/) run end to end with a short t_end.
 
 Each scenario's main() runs on the planar finger model (skipped while
-models/finger/index_finger_planar.bg does not exist) and on the kinematic stand-in of
-tests/finger_standin/ (which only checks the scripts' plumbing, never the finger's behaviour):
+models/finger/index_finger_planar.bg does not exist), or, while it is missing (or with
+FINGER_STANDIN=1 in the environment), on the kinematic stand-in of tests/finger_standin/ (which only checks the
+scripts' plumbing, never the finger's behaviour):
 the CSV and PNG files are written, the time-series CSVs have the columns t, states, outputs, all
 numbers are finite, and the summaries of scenarios 2 and 3 have the right structure.  No tuned
 numbers are asserted.
@@ -12,6 +13,7 @@ from __future__ import annotations
 import csv
 import importlib
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -32,18 +34,22 @@ MODELS = {
 
 # short runs: (module, extra arguments)
 RUNS = {
-    1: ("scenario1_extensors", ["--t-end", "0.1", "--t-ramp", "0.05"]),
-    2: ("scenario2_flexion_order", ["--t-end", "0.12", "--t-ramp", "0.06", "--dt", "0.002"]),
-    3: ("scenario3_ratio_sweep", ["--t-end", "0.08", "--t-ramp", "0.04", "--points", "3"]),
-    4: ("scenario4_hook_friction", ["--t-end", "0.16", "--steps", "2"]),
-    5: ("scenario5_band_shift", ["--t-end", "0.08", "--t-ramp", "0.04", "--points", "2"]),
+    1: ("scenario1_extensors", ["--t-end", "0.05", "--t-ramp", "0.03"]),
+    2: ("scenario2_flexion_order", ["--t-end", "0.06", "--t-ramp", "0.03", "--dt", "0.002"]),
+    3: ("scenario3_ratio_sweep", ["--t-end", "0.04", "--t-ramp", "0.02", "--points", "3"]),
+    4: ("scenario4_hook_friction", ["--t-end", "0.06", "--steps", "1"]),
+    5: ("scenario5_band_shift", ["--t-end", "0.04", "--t-ramp", "0.02", "--points", "2"]),
 }
 
 
 @pytest.fixture(params=list(MODELS))
 def model_args(request):
+    """The planar finger model; the stand-in only while the planar model is missing (it checks the
+    scripts' plumbing, and compiling the real model already dominates the test time)."""
     if request.param == "planar" and not PLANAR.exists():
         pytest.skip(f"{PLANAR.relative_to(REPO)} does not exist yet")
+    if request.param == "standin" and PLANAR.exists() and not os.environ.get("FINGER_STANDIN"):
+        pytest.skip("the planar finger model exists (FINGER_STANDIN=1 runs the stand-in too)")
     return request.param, MODELS[request.param]
 
 
@@ -122,7 +128,7 @@ def test_scenario2_flexion_order(model_args, tmp_path):
         times = run_summary["crossing_time_s"]
         assert set(times) == {"MCP", "PIP", "DIP"}
         for t in times.values():
-            assert t is None or 0 <= t <= 0.12 + 1e-9
+            assert t is None or 0 <= t <= 0.06 + 1e-9
         order = run_summary["order"]
         assert len(set(order)) == len(order) and set(order) <= {"MCP", "PIP", "DIP"}
         assert order == sorted(order, key=lambda j: times[j])
@@ -151,7 +157,7 @@ def test_scenario4_hook_friction(model_args, tmp_path):
     csvs, _ = check_files(tmp_path, 4)
     table = check_table_csv(tmp_path / "scenario4_hook_friction.csv",
                             ["mu_hook", "step", "branch", "F_applied", "T_insertion", "W_diss"])
-    assert len(table) == 2 * 4  # two runs of 2 up + 2 down steps
+    assert len(table) == 2 * 2  # two runs of 1 step up + 1 down
     ts = [p for p in csvs if p.name.startswith("scenario4_mu_")]
     assert len(ts) == 2
     for p in ts:

@@ -416,7 +416,8 @@ def draw_finger(finger: Finger, runs: dict, path: Path, times: list[float] | Non
             ax.set_ylabel(_AXIS_LABEL[plane[1]])
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, alpha=0.3)
-            ax.set_title(f"{title}: {label} ({plane[0]}-{plane[1]}); dots hooks, triangles insertions, squares nodes", fontsize=9)
+            ax.set_title(f"{title}: {label} ({plane[0]}-{plane[1]}); dots hooks, triangles insertions, "
+                         "squares nodes", fontsize=9)
             if col == len(planes) - 1 and ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return save(fig, path)
