@@ -36,6 +36,7 @@ def main(argv=None) -> dict:
                "mcp_pip_extend": extension["MCP"] > 0 and extension["PIP"] > 0,
                "tensions_final": {n: sc.final(r, n) for n in sc.main_tension_names(r)},
                "E_total": sc.final(r, "E_total") if "E_total" in r else float("nan"),
+               "failure": r.stats.get("failure"), "t_reached": float(r.t[-1]),
                "runtime_s": timer.seconds, "files": [str(f) for f in files], "variant": finger.variant}
     sc.log(f"\nScenario 1 ({finger.variant}): EDC {args.F_EDC:g} N + EIP {args.F_EIP:g} N, ramp {args.t_ramp:g} s, "
            f"t_end {args.t_end:g} s")
@@ -45,6 +46,8 @@ def main(argv=None) -> dict:
     sc.log(f"  largest to smallest extension: {' > '.join(order)}; MCP and PIP extend: "
            f"{summary['mcp_pip_extend']}; DIP least: {summary['dip_least']}")
     sc.log("  final tensions: " + ", ".join(f"{n} {v:.3g}" for n, v in summary["tensions_final"].items()))
+    if summary["failure"]:
+        sc.log(f"  NOTE: the run stopped at t = {r.t[-1]:.4g} s ({summary['failure']}); values are at that time")
     sc.log(f"  runtime {timer.seconds:.1f} s")
     return summary
 

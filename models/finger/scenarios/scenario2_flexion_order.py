@@ -83,7 +83,8 @@ def main(argv=None) -> dict:
             halves = half_times(r)
             summary_runs[key] = {"label": label, "params": {k: v for k, v in params.items() if k.startswith("F_")},
                                  "crossing_time_s": times, "order": flexion_order(times),
-                                 "half_time_s": halves, "order_by_half_time": flexion_order(halves),
+                                 "half_time_s": halves, "failure": r.stats.get("failure"),
+                                 "t_reached": float(r.t[-1]), "order_by_half_time": flexion_order(halves),
                                  "final_deg": {j: sc.deg(sc.final(r, f"theta_{j}")) for j in sc.JOINTS}}
         sc.plot_angles(runs, finger.file("scenario2_flexion_order_angles.png"),
                        f"FDP {args.F_FDP:g} N alone and with intrinsics")
@@ -104,6 +105,8 @@ def main(argv=None) -> dict:
         sc.log(f"    order of flexion: {' -> '.join(s['order']) or '(no joint passed the threshold)'}"
                + (f"; first: {s['order'][0]}" if s["order"] else "")
                + f"; by half-time: {' -> '.join(s['order_by_half_time']) or '-'}")
+        if s["failure"]:
+            sc.log(f"    NOTE: the run stopped at t = {s['t_reached']:.4g} s ({s['failure']})")
     sc.log(f"  runtime {timer.seconds:.1f} s")
     return summary
 

@@ -37,8 +37,10 @@ def main(argv=None) -> dict:
             r = finger.simulate(args.t_end, params)
             row = {"share_EDC": float(s), "ratio_EDC_DI": float(s / (1 - s)) if s < 1 else float("inf"),
                    "F_EDC": s * args.total, "F_DI": (1 - s) * args.total}
-            row |= {n: sc.final(r, n) for n in sc.tension_names(r)}
-            row |= {f"theta_{j}_deg": sc.deg(sc.final(r, f"theta_{j}")) for j in sc.JOINTS}
+            ok = not sc.failed(r)  # a failed run: its final values are NaN, t_reached says where it stopped
+            row |= {n: sc.final(r, n) if ok else float("nan") for n in sc.tension_names(r)}
+            row |= {f"theta_{j}_deg": sc.deg(sc.final(r, f"theta_{j}")) if ok else float("nan") for j in sc.JOINTS}
+            row["t_reached"] = float(r.t[-1])
             rows.append(row)
             if i in keep:
                 label = f"share {s:.2f}"

@@ -45,7 +45,7 @@ def cycle(finger, base: dict, force: str, levels, step_time: float):
     """Chained constant-force runs; returns (joined Result, [(level, Result of the step), ...])."""
     runs, t0, initial = [], 0.0, None
     for level in levels:
-        r = finger.simulate(t0 + step_time, base | {force: float(level)}, initial=initial, t0=t0)
+        r = finger.simulate(t0 + step_time, base | {force: float(level)}, initial=initial, t0=t0, partial_ok=False)
         runs.append((float(level), r))
         t0, initial = float(r.t[-1]), sc.final_state(r)
     return sc.concatenate([r for _, r in runs]), runs

@@ -80,8 +80,10 @@ def main(argv=None) -> dict:
             moved = {h: defaults[h] + signs[h] * args.scale * s * 1e-3 for h in hooks}
             r = finger.simulate(args.t_end, load | moved)
             row = {"shift_mm": float(s)} | {h: v for h, v in moved.items()}
-            row |= {f"theta_{j}_deg": sc.deg(sc.final(r, f"theta_{j}")) for j in sc.JOINTS}
-            row |= {n: sc.final(r, n) for n in sc.tension_names(r)}
+            ok = not sc.failed(r)  # a failed run: its final values are NaN, t_reached says where it stopped
+            row |= {f"theta_{j}_deg": sc.deg(sc.final(r, f"theta_{j}")) if ok else float("nan") for j in sc.JOINTS}
+            row |= {n: sc.final(r, n) if ok else float("nan") for n in sc.tension_names(r)}
+            row["t_reached"] = float(r.t[-1])
             rows.append(row)
             if i in keep:
                 kept[f"shift {s:.2f} mm"] = r
@@ -94,7 +96,8 @@ def main(argv=None) -> dict:
         sc.draw_finger(finger, kept, finger.file("scenario5_band_shift_finger.png"), n=3, title="finger")
     shifts = np.array([r["shift_mm"] for r in rows])
     change = np.array([r["PIP_extension_change_deg"] for r in rows])
-    slope = float(np.polyfit(shifts, change, 1)[0]) if len(rows) > 1 else float("nan")
+    good = np.isfinite(change)
+    slope = float(np.polyfit(shifts[good], change[good], 1)[0]) if good.sum() > 1 else float("nan")
     summary = {"hook_parameters": hooks, "shift_mm": shifts.tolist(), "PIP_extension_change_deg": change.tolist(),
                "theta_PIP_deg": [r["theta_PIP_deg"] for r in rows], "slope_deg_per_mm": slope, "rows": rows,
                "runtime_s": timer.seconds, "variant": finger.variant}

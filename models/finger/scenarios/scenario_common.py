@@ -161,7 +161,9 @@ class Finger:
         return params
 
     def simulate(self, t_end: float, params: dict, dt: float | None = None, initial: dict | None = None,
-                 t0: float = 0.0) -> Result:
+                 t0: float = 0.0, partial_ok: bool = True) -> Result:
+        """One run.  If the solver fails and `partial_ok`, the rows up to the failure are returned with
+        result.stats["failure"] (the message) set, and a warning is printed; else the script stops."""
         dt = dt if dt is not None else self.args.dt
         dt = min(dt, (t_end - t0) / 10)
         params = self.check_params(dict(params))
@@ -169,7 +171,13 @@ class Finger:
             return self.model.simulate(t_end=t_end, dt=dt, t0=t0, params=params, initial=initial,
                                        rtol=self.args.rtol, atol=self.args.atol, max_steps=500_000)
         except fb.SimulationError as exc:
-            raise SystemExit(f"error: simulation failed with {params}: {exc}") from exc
+            shown = {k: v for k, v in params.items() if v}
+            r = exc.result
+            if not partial_ok or r is None or len(r.t) < 2:
+                raise SystemExit(f"error: simulation failed with {shown}: {exc}") from exc
+            r.stats["failure"] = str(exc)
+            log(f"WARNING: simulation failed with {shown}: {exc}; keeping the {len(r.t)} rows up to t = {r.t[-1]:.4g}")
+            return r
 
     def file(self, name: str) -> Path:
         return self.out / name
@@ -186,6 +194,10 @@ def setup(args: argparse.Namespace) -> Finger:
                              else (path.parent / "topology.json" if args.model is not None else None))
     log(f"model {path.name} ({variant}), output to {out}")
     return Finger(model, path, variant, topology, out, args)
+
+
+def failed(result: Result) -> bool:
+    return "failure" in result.stats
 
 
 def final_state(result: Result) -> dict:
