@@ -52,11 +52,11 @@ def cycle(finger, base: dict, force: str, levels, step_time: float):
 
 
 def main(argv=None) -> dict:
-    p = sc.parser(__doc__.splitlines()[0], t_end=1.2, dt=0.002)
+    p = sc.parser(__doc__.splitlines()[0], t_end=1.0, dt=0.002)
     p.add_argument("--tendon", default="FDP", help="tendon loaded (its F_<tendon>), default FDP")
     p.add_argument("--insertion", default=None, help="output with the insertion tension (default: discovered)")
     p.add_argument("--F-max", type=float, default=10.0, help="peak force [N] (default 10)")
-    p.add_argument("--steps", type=int, default=6, help="steps up (and as many down), default 6")
+    p.add_argument("--steps", type=int, default=5, help="steps up (and as many down), default 5")
     p.add_argument("--mu", type=float, default=None, help="mu_hook with friction (default: the model's, or 0.1)")
     p.add_argument("--hold", default="", help="other constant forces, e.g. F_EDC=1,F_DI=0.5")
     args = p.parse_args(argv)

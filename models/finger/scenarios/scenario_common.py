@@ -392,7 +392,7 @@ def draw_finger(finger: Finger, runs: dict, path: Path, times: list[float] | Non
     planes = _planes(finger)
     fig, axes = plt.subplots(len(runs), len(planes), figsize=(6.5 * len(planes), 4.8 * len(runs)), squeeze=False)
     tcmap = plt.get_cmap("viridis")
-    tendon_cmap = plt.get_cmap("tab10")
+    tendon_cmap = plt.get_cmap("tab20")
     for row, (label, r) in enumerate(runs.items()):
         inst = times if times is not None else list(np.linspace(r.t[0], r.t[-1], n))
         idx = [int(np.argmin(np.abs(r.t - t))) for t in inst]
@@ -409,7 +409,7 @@ def draw_finger(finger: Finger, runs: dict, path: Path, times: list[float] | Non
                     pts = [point(r, nm, plane) for nm in names]
                     pts = np.array([1e3 * p[k] for p in pts if p is not None])
                     if len(pts) >= 2:
-                        ax.plot(pts[:, 0], pts[:, 1], "-", color=tendon_cmap(ti % 10), lw=1.0, alpha=alpha,
+                        ax.plot(pts[:, 0], pts[:, 1], "-", color=tendon_cmap(ti % 20), lw=1.0, alpha=alpha,
                                 zorder=2, label=tendon if j == len(idx) - 1 else None)
                 for h in hook_names(r):
                     p = point(r, "hook_" + h, plane)
