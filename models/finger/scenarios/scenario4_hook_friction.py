@@ -70,6 +70,9 @@ def main(argv=None) -> dict:
             raise SystemExit(f"error: no output {ins!r} for the insertion tension of {args.tendon}")
         if ins == applied:
             sc.log(f"note: no separate insertion tension of {args.tendon} found; using {ins} (pass --insertion)")
+        wd = sc.w_diss_name(finger.model.output_names + finger.model.state_names)
+        if wd is None:
+            sc.log("note: the model has no W_diss output; the dissipated work is not reported")
         mu_on = args.mu if args.mu is not None else (finger.defaults().get("mu_hook") or 0.1)
         base = finger.zero_forces() | {"t_ramp": 0.0}
         for item in filter(None, args.hold.split(",")):
@@ -89,7 +92,7 @@ def main(argv=None) -> dict:
             pts = []
             for k, ((level, s), b) in enumerate(zip(steps, branch)):
                 row = {"mu_hook": mu, "step": k + 1, "branch": b, "F_applied": level, "t": float(s.t[-1]),
-                       "T_insertion": sc.final(s, ins), "W_diss": sc.final(s, "W_diss")}
+                       "T_insertion": sc.final(s, ins), "W_diss": sc.final(s, wd) if wd else float("nan")}
                 if applied:
                     row["T_applied"] = sc.final(s, applied)
                 row |= {f"theta_{j}_deg": sc.deg(sc.final(s, f"theta_{j}")) for j in sc.JOINTS}
@@ -115,7 +118,7 @@ def main(argv=None) -> dict:
         # the loop (0, 0) -> loading points -> unloading points (ends at F = 0), closed: shoelace area
         px, py = np.concatenate([[0.0], F]), np.concatenate([[0.0], T])
         area = 0.5 * float(np.dot(px, np.roll(py, -1)) - np.dot(py, np.roll(px, -1)))
-        w = sc.final(joined[label], "W_diss")
+        w = sc.final(joined[label], wd) if wd else float("nan")
         summary["runs"][label] = {"F": F.tolist(), "T_insertion": T.tolist(), "max_gap_N": float(np.max(np.abs(gap))),
                                   "loop_area_N2": abs(area), "W_diss_J": w,
                                   "T_insertion_at_peak": float(load[-1]), "T_insertion_after": float(unload[-1])}
@@ -147,7 +150,9 @@ def _plot(joined, loops, rows, ins, force, path):
         axes[1].plot(r.t, r[ins], color=c, label=f"{label}: {ins}")
         if f"T_{force[2:]}" in r and f"T_{force[2:]}" != ins:
             axes[1].plot(r.t, r[f"T_{force[2:]}"], color=c, lw=0.8, ls=":", label=f"{label}: T_{force[2:]}")
-        axes[2].plot(r.t, 1e3 * r["W_diss"], color=c, label=label)
+        wd = sc.w_diss_name(r)
+        if wd:
+            axes[2].plot(r.t, 1e3 * r[wd], color=c, label=label)
     axes[1].set_xlabel("t [s]")
     axes[1].set_ylabel("tension [N]")
     axes[1].set_title("tensions over the cycle")

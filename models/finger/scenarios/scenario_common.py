@@ -47,6 +47,7 @@ from fingerbg_compiler.simulation import Result  # noqa: E402
 FINGER_DIR = REPO / "models" / "finger"
 MODEL_FILES = {"3d": FINGER_DIR / "index_finger.bg", "planar": FINGER_DIR / "index_finger_planar.bg"}
 TOPOLOGY_FILE = FINGER_DIR / "topology.json"
+TOPOLOGY_FILES = {"3d": (FINGER_DIR / "topology3d.json", TOPOLOGY_FILE), "planar": (TOPOLOGY_FILE,)}
 DEFAULT_OUT = REPO / "results"
 JOINTS = ("MCP", "PIP", "DIP")
 FORCES = ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")
@@ -190,14 +191,28 @@ def setup(args: argparse.Namespace) -> Finger:
     model = compile_model(path)
     if args.model is not None:  # another model file: its variant from its outputs
         variant = "3d" if "MCP_z" in model.output_names else "planar"
-    topology = load_topology(args.topology if args.topology is not None
-                             else (path.parent / "topology.json" if args.model is not None else None))
+    if args.topology is not None:
+        topology_file = args.topology
+    elif args.model is not None:
+        topology_file = path.parent / "topology.json"
+    else:  # the 3-D model may come with its own topology3d.json
+        topology_file = next((f for f in TOPOLOGY_FILES[variant] if f.exists()), TOPOLOGY_FILE)
+    topology = load_topology(topology_file)
     log(f"model {path.name} ({variant}), output to {out}")
     return Finger(model, path, variant, topology, out, args)
 
 
 def failed(result: Result) -> bool:
     return "failure" in result.stats
+
+
+def first_name(result, *names: str) -> str | None:
+    """The first of `names` the result has (the energy outputs are spelt W_diss or W_dissipated...)."""
+    return next((n for n in names if n in result), None)
+
+
+def w_diss_name(result) -> str | None:
+    return first_name(result, "W_diss", "W_dissipated")
 
 
 def final_state(result: Result) -> dict:
