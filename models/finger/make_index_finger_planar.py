@@ -624,7 +624,8 @@ def generate() -> tuple[str, dict]:
     topology["bones"] = ["MCP", "PIP", "DIP", "tip"]
     head = out[:head_end]
     rest = out[head_end:]
-    late.append("param E_contact0 = 0 [J]    # the nodes start off their surfaces")
+    late.append(f"param E_contact0 = {len(NODES)}*k_node*max(-gap0, 0)^2/2 [J]    # contact energy at t = 0 "
+                "(nonzero only if the nodes start pressed in, gap0 < 0)")
     text = "\n".join([HEADER] + head + ["# ---- derived: segment stiffnesses EA/l(0) ----"] + late + [""] + rest)
     return text + "\n", topology
 

@@ -1,0 +1,310 @@
+"""The planar index-finger extensor-mechanism model (models/finger/index_finger_planar.bg, issue #5).
+
+What is checked, against things the compiler does not produce itself:
+  * the interface the scenario scripts and the 3-D model rely on (parameter and output names,
+    topology.json points that exist as outputs);
+  * energy: without any dissipator E_total - W_in is constant (to the solver tolerance); with all of
+    them E_total + W_diss - W_in is constant;
+  * statics: with constant tendon forces the finger comes to rest, and then Newton's laws hold for
+    the finger as a whole (phalanges and the nodes on them), summed here from the model's outputs:
+    the cartilage force and passive moment at the MCP, the strings that cross from the metacarpal
+    into the finger (tension times direction), and gravity, balance in force and in moment;
+  * the behaviour list of finger_model.md, as signs and orderings (relative to a run with no tendon
+    force, so that the passive settling under gravity is taken out);
+  * the C path against the pure-Python reference (scikits.odes CVODE) on a short run.
+
+The model is compiled once (cold, ~80 s on a 2-core machine: it is the bulk of this file's runtime).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fingerbg_compiler as fb
+
+ROOT = Path(__file__).resolve().parent.parent
+MODEL = ROOT / "models" / "finger" / "index_finger_planar.bg"
+TOPOLOGY = ROOT / "models" / "finger" / "topology.json"
+JOINTS = ("theta_MCP", "theta_PIP", "theta_DIP")
+RUN = dict(rtol=1e-6, atol=1e-9, max_steps=10**5)
+
+
+@pytest.fixture(scope="module")
+def finger():
+    return fb.compile(MODEL)
+
+
+@pytest.fixture(scope="module")
+def baseline(finger):
+    """No tendon force beyond the resting tone: the finger settles under gravity and its passive moments."""
+    return finger.simulate(t_end=0.4, dt=1e-3, **RUN)
+
+
+def run(finger, params, t_end=0.4, dt=1e-3, **kw):
+    return finger.simulate(t_end=t_end, dt=dt, params=params, **{**RUN, **kw})
+
+
+def change(result, baseline, name):
+    """Final value of an angle relative to the passive run."""
+    return result[name][-1] - baseline[name][-1]
+
+
+def first_time_above(result, baseline, name, threshold):
+    excess = result[name] - baseline[name]
+    above = np.nonzero(excess > threshold)[0]
+    assert len(above), f"{name} never flexes by {threshold} rad"
+    return result.t[above[0]]
+
+
+# =====================================================================================================
+# Interface
+# =====================================================================================================
+
+def test_interface_names_and_topology(finger):
+    params = set(finger.parameter_names)
+    for name in ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS", "t_ramp", "drive_mtu",
+                 "a_EDC", "a_EIP", "a_FDP", "a_FDS", "mu_hook", "mu_bone", "sw_damp", "g"):
+        assert name in params, name
+    outputs = set(finger.output_names)
+    for name in JOINTS + ("T_ES", "T_TE", "E_total", "W_diss", "W_in", "E_balance"):
+        assert name in outputs or name in finger.state_names, name
+    for point in ("MCP", "PIP", "DIP", "tip"):
+        assert {f"{point}_x", f"{point}_y"} <= outputs
+    topology = json.loads(TOPOLOGY.read_text())
+    assert topology["bones"] == ["MCP", "PIP", "DIP", "tip"]
+    tendons = {k: v for k, v in topology.items() if k != "bones"}
+    assert {"EDC", "EIP", "LUM", "DI", "PI", "FDP", "FDS", "ES", "TE"} <= set(tendons)
+    for path in tendons.values():
+        for point in path:
+            assert {f"{point}_x", f"{point}_y"} <= outputs, point
+    # every hook and node has its position as an output, every segment its tension
+    top = {n for n in outputs if "." not in n}  # the model's own outputs, not its instances'
+    assert sum(n.startswith("hook_") and n.endswith("_x") for n in top) == 13
+    assert sum(n.startswith("node_") and n.endswith("_x") for n in top) == 5
+    assert len([n for n in top if n.startswith("T_")]) == 38  # 31 segments + 7 tendon ends
+    assert len(finger.state_names) == 243
+
+
+def test_straight_finger_geometry(finger):
+    """Joint centres of the initial posture from the segment lengths (An 1983) and the flexion angles."""
+    p = {"th_MCP0": 0.0, "th_PIP0": 0.0, "th_DIP0": 0.0, "rest_MCP": 0.0, "rest_PIP": 0.0, "rest_DIP": 0.0}
+    r = run(finger, {**p, "g": 0.0}, t_end=1e-3, dt=1e-3)
+    np.testing.assert_allclose([r["PIP_x"][0], r["DIP_x"][0], r["tip_x"][0]],
+                               [0.0436, 0.0436 + 0.0247, 0.0436 + 0.0247 + 0.0197], rtol=1e-12)
+    np.testing.assert_allclose([r["PIP_y"][0], r["DIP_y"][0], r["tip_y"][0]], 0.0, atol=1e-15)
+    r = run(finger, {}, t_end=1e-3, dt=1e-3)
+    # flexed posture: each bone turned palmarward (clockwise) by the sum of the flexion angles
+    a1, a2, a3 = 0.35, 0.35 + 0.45, 0.35 + 0.45 + 0.2
+    tip = 0.0436 * np.array([np.cos(a1), -np.sin(a1)]) + 0.0247 * np.array([np.cos(a2), -np.sin(a2)]) \
+        + 0.0197 * np.array([np.cos(a3), -np.sin(a3)])
+    np.testing.assert_allclose([r["tip_x"][0], r["tip_y"][0]], tip, rtol=1e-12)
+    np.testing.assert_allclose([r[j][0] for j in JOINTS], [0.35, 0.45, 0.2], rtol=1e-12)
+
+
+# =====================================================================================================
+# Energy
+# =====================================================================================================
+
+def test_energy_is_conserved_without_dissipators(finger):
+    """sw_damp = 0 and mu_hook = mu_bone = 0: no element dissipates; E_total changes only by the work of
+    the drives.  The strings start pre-stretched and the nodes pressed in, so that the undamped lumps
+    oscillate about taut strings instead of rattling through slack (which only costs events)."""
+    params = dict(F_EDC=1.0, F_FDP=1.0, t_ramp=0.005, sw_damp=0, mu_hook=0, mu_bone=0,
+                  F_tone=0.5, slack0=-2e-5, gap0=-5e-6)
+    r = run(finger, params, t_end=0.01, dt=2e-4, rtol=1e-8, atol=1e-10, max_steps=10**6)
+    scale = np.ptp(r["E_total"])
+    assert scale > 1e-3 and r["W_in"][-1] > 1e-3  # the drives did work and it was stored
+    drift = np.ptp(r["E_total"] - r["W_in"])
+    assert drift < 1e-6 * scale, drift / scale
+    # nothing dissipated (W_diss includes the node contacts' power less their elastic energy: zero to
+    # the integration error)
+    assert np.ptp(r["W_diss"]) < 1e-6 * scale
+
+
+def test_energy_balance_with_dissipators(finger):
+    """Everything on (dampers, hook and bone friction): E_total + W_diss - W_in is constant, and the
+    dissipated work is a sizeable part of the input."""
+    params = dict(F_EDC=1.5, F_EIP=1.0, F_FDP=2.0, F_LUM=0.5, F_DI=0.5, mu_hook=0.2, mu_bone=0.2)
+    r = run(finger, params, t_end=0.3, dt=1e-3, rtol=1e-8, atol=1e-11)
+    assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]
+    assert r["W_diss"][-1] > 0.1 * r["W_in"][-1]
+    assert np.all(np.diff(r["W_diss"]) > -1e-9 * r["W_in"][-1])  # dissipation is never negative
+
+
+# =====================================================================================================
+# Statics
+# =====================================================================================================
+
+# strings that cross from the metacarpal side (fixed hooks, the hood node on the metacarpal head) into
+# the finger: (segment, point on the finger it pulls)
+CROSSING = [("LUM_1", "hook_LUM_P1"), ("DI_1", "hook_DI_P1"), ("PI_1", "hook_PI_P1"),
+            ("FDP_1", "hook_A2"), ("FDS_1", "hook_A2"), ("RS", "node_r"), ("US", "node_u"), ("CS", "node_CS")]
+
+
+def test_static_equilibrium_balances_the_loads(finger):
+    params = dict(F_EDC=1.5, F_EIP=1.0, F_FDP=2.0, F_LUM=0.7, F_DI=0.5, F_PI=0.5, t_ramp=0)
+    r = run(finger, params, t_end=1.0, dt=1e-3)
+    p = finger.defaults
+    end = -1
+    # at rest
+    for bone in ("P1", "P2", "P3"):
+        assert abs(r[f"{bone}.omega"][end]) < 1e-4
+        assert np.hypot(r[f"{bone}.v_x"][end], r[f"{bone}.v_y"][end]) < 1e-5
+    assert np.ptp(np.array([r[j][-50:] for j in JOINTS]), axis=1).max() < 1e-5
+    # force and moment (about the MCP centre, the origin) on the finger: phalanges + the nodes on them
+    F = np.zeros(2)
+    M = 0.0
+
+    def add(force, at):
+        nonlocal F, M
+        F += force
+        M += at[0] * force[1] - at[1] * force[0]
+
+    # cartilage at the MCP: Fx, Fy is the force on the metacarpal side; the finger gets the opposite
+    add(-np.array([r["MCP_Fx"][end], r["MCP_Fy"][end]]), (r["MCP_x"][end], r["MCP_y"][end]))
+    M += -r["tau_MCP"][end]  # passive moment on P1 (+ in flexion = clockwise)
+    # strings from the metacarpal side pull their finger end back towards where they come from
+    for seg, point in CROSSING:
+        u = np.array([r[f"g_{seg}.u_x"][end], r[f"g_{seg}.u_y"][end]])
+        add(-r[f"T_{seg}"][end] * u, (r[f"{point}_x"][end], r[f"{point}_y"][end]))
+    g = p["g"]
+    for bone, mass in (("P1", "m1"), ("P2", "m2"), ("P3", "m3")):
+        add(np.array([0.0, -p[mass] * g]), (r[f"{bone}.r_x"][end], r[f"{bone}.r_y"][end]))
+    for node in ("node_r", "node_u", "node_CS", "node_TE"):
+        add(np.array([0.0, -p["m_node"] * g]), (r[f"{node}_x"][end], r[f"{node}_y"][end]))
+    load = sum(abs(r[f"T_{seg}"][end]) for seg, _ in CROSSING)
+    assert load > 3.0
+    assert np.max(np.abs(F)) < 1e-6 * load, F
+    assert abs(M) < 1e-6 * load * 0.01, M  # moment arms ~1 cm
+    # the loads are real: the MCP joint carries a compressive force of the order of the tendon loads
+    assert np.hypot(r["MCP_Fx"][end], r["MCP_Fy"][end]) > 1.0
+    assert r["MCP_Fx"][end] < 0  # the finger is pulled proximally into the metacarpal
+
+
+# =====================================================================================================
+# Behaviour (finger_model.md)
+# =====================================================================================================
+
+def test_long_extensors_extend_mcp_and_pip_dip_least(finger, baseline):
+    r = run(finger, dict(F_EDC=2.0, F_EIP=1.5))
+    d = {j: change(r, baseline, j) for j in JOINTS}
+    assert d["theta_MCP"] < -0.05 and d["theta_PIP"] < -0.05 and d["theta_DIP"] < 0  # all extend
+    assert abs(d["theta_DIP"]) < min(abs(d["theta_MCP"]), abs(d["theta_PIP"]))  # measured -0.25, -0.26, -0.17
+
+
+def test_fdp_alone_flexes_pip_then_dip_then_mcp(finger, baseline):
+    r = run(finger, dict(F_FDP=1.5))
+    for threshold in (0.05, 0.1):
+        t = {j: first_time_above(r, baseline, j, threshold) for j in JOINTS}
+        assert t["theta_PIP"] < t["theta_DIP"] < t["theta_MCP"], t
+    d = {j: change(r, baseline, j) for j in JOINTS}
+    assert d["theta_PIP"] > d["theta_DIP"] > d["theta_MCP"] > 0
+
+
+def test_with_intrinsic_load_mcp_flexes_first(finger, baseline):
+    r = run(finger, dict(F_FDP=1.5, F_LUM=1.0, F_DI=1.0, F_PI=1.0))
+    alone = run(finger, dict(F_FDP=1.5))
+    for threshold in (0.05, 0.1):
+        t = {j: first_time_above(r, baseline, j, threshold) for j in JOINTS}
+        assert t["theta_MCP"] < min(t["theta_PIP"], t["theta_DIP"]), t
+    assert change(r, baseline, "theta_MCP") > change(alone, baseline, "theta_MCP")
+    assert change(r, baseline, "theta_PIP") < change(alone, baseline, "theta_PIP")
+
+
+def test_intrinsics_flex_mcp_and_extend_the_ip_joints(finger, baseline):
+    r = run(finger, dict(F_LUM=1.0, F_DI=1.5, F_PI=1.5))
+    assert change(r, baseline, "theta_MCP") > 0.05
+    assert change(r, baseline, "theta_PIP") < -0.05
+    assert change(r, baseline, "theta_DIP") < -0.05
+
+
+def test_extensor_to_interosseous_ratio_shifts_tension_from_es_to_te(finger):
+    """At a fixed total (EDC + DI = 3 N) a larger interosseous share sends a larger part of the
+    extensor tension to the terminal extensor.  (The effect is small in this planar model: the TE share
+    T_TE/(T_ES + T_TE) moves by ~1 % over the sweep; the medial slips and the lateral bands leave the
+    band node in nearly the same direction, so the node's position hardly depends on the ratio.)"""
+    shares = []
+    for f_edc in (3.0, 1.5, 0.5):
+        r = run(finger, dict(F_EDC=f_edc, F_DI=3.0 - f_edc), t_end=0.4, dt=0.01)
+        shares.append(r["T_TE"][-1] / (r["T_ES"][-1] + r["T_TE"][-1]))
+    assert shares[0] < shares[1] < shares[2], shares
+
+
+def _chain(finger, params, forces, t_each):
+    """Constant forces held for t_each each, every run started from the previous final state."""
+    finals, initial, t0 = [], None, 0.0
+    for force in forces:
+        r = finger.simulate(t_end=t0 + t_each, dt=t_each / 50, t0=t0,
+                            params={**params, "F_FDP": force, "t_ramp": 0}, initial=initial, **RUN)
+        finals.append({j: r[j][-1] for j in JOINTS} | {"T_TE": r["T_TE"][-1], "W_diss": r["W_diss"][-1]})
+        initial = {n: r[n][-1] for n in finger.state_names}
+        t0 += t_each
+    return finals
+
+
+def test_hook_friction_gives_hysteresis(finger):
+    """FDP loaded 1 N -> 3 N -> 1 N: with hook friction the finger stays more flexed at 1 N after the
+    unloading than before it (the pulleys hold tension back); without hook friction both are the same
+    equilibrium.  (mu_bone stays at its default: with mu_bone = 0 too, a node whose bands go slack,
+    as the terminal-extensor node does in strong flexion, slides away over its bone under gravity,
+    and the unloaded finger does not return to the same network configuration.)"""
+    out = {}
+    for mu in (0.0, 0.3):
+        out[mu] = _chain(finger, dict(mu_hook=mu), (1.0, 3.0, 1.0), 0.3)
+    loading, unloading = out[0.3][0], out[0.3][2]
+    assert unloading["theta_PIP"] - loading["theta_PIP"] > 0.02  # measured 0.06 rad
+    assert unloading["theta_DIP"] - loading["theta_DIP"] > 0.02
+    no_fric = out[0.0]
+    assert abs(no_fric[2]["theta_PIP"] - no_fric[0]["theta_PIP"]) < 0.1 * (unloading["theta_PIP"]
+                                                                           - loading["theta_PIP"])
+
+
+def test_mtu_drive_extends_and_keeps_the_energy_balance(finger, baseline):
+    r = run(finger, dict(drive_mtu=1, a_EDC=0.2, a_EIP=0.2, a_FDP=0.005, a_FDS=0.005))
+    assert change(r, baseline, "theta_MCP") < -0.1
+    # the tendon end carries the MTU's force once at rest (the end lump and damper take nothing)
+    assert r["T_EDC"][-1] == pytest.approx(r["mtu_EDC.F"][-1], rel=1e-3)
+    assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]
+
+
+# =====================================================================================================
+# C against the pure-Python reference
+# =====================================================================================================
+
+def test_c_matches_reference(finger):
+    params = dict(F_EDC=2.0, F_EIP=1.5, F_FDP=1.0, t_ramp=0.002)
+    ref = finger.reference()
+    p = finger.parameter_vector(params)
+    x0 = finger.initial_state(p)
+    np.testing.assert_allclose(x0, ref.initial_state(p), rtol=1e-15, atol=0)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        x = x0 + np.maximum(np.abs(x0), 1e-3) * 1e-3 * rng.normal(size=x0.size)
+        a, b = finger.rhs(1e-3, x, params), ref.rhs(1e-3, x, params)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.max(np.abs(b)))
+    tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
+    c = finger.simulate(t_end=1e-3, dt=1e-4, params=params, **tight)
+    r = ref.simulate(t_end=1e-3, dt=1e-4, params=params, **tight)
+    assert len(c.events) > 10  # the strings have taken up their slack, the nodes met their bones
+    assert [round(e.t, 8) for e in c.events] == [round(e.t, 8) for e in r.events]
+    for name in JOINTS + ("T_EDC", "T_ES", "T_TE", "T_FDP_3", "node_hood_y", "E_total", "W_in"):
+        scale = np.max(np.abs(r[name]))
+        assert np.max(np.abs(c[name] - r[name])) <= 1e-5 * scale + 1e-12, name
+
+
+# =====================================================================================================
+# Compiler/runtime bug met while building the model (see the report)
+# =====================================================================================================
+
+@pytest.mark.xfail(strict=True, reason="BUG (C runtime): an unloaded tendon (F_tone = 0) dragged at ~zero "
+                   "tension sits on its slack switch (stretch ~1e-17); after a restart the spring's mode is "
+                   "frozen 'slack' although the stretch is positive, no root is found as it grows, and the "
+                   "free segment stretches by mm without acting on its end: energy is created "
+                   "(E_total + W_diss - W_in drifts by ~0.2 J in 1 s).  The model works around it with a "
+                   "resting tension F_tone = 0.05 N")
+def test_bug_unloaded_tendon_on_its_slack_switch(finger):
+    r = run(finger, dict(F_EDC=2.0, F_EIP=1.5, F_tone=0.0), t_end=1.0, dt=0.01)
+    assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]
