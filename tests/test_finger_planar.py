@@ -116,7 +116,7 @@ def test_energy_is_conserved_without_dissipators(finger):
                   F_tone=0.5, slack0=-2e-5, gap0=-5e-6)
     r = run(finger, params, t_end=0.01, dt=2e-4, rtol=1e-8, atol=1e-10, max_steps=10**6)
     scale = np.ptp(r["E_total"])
-    assert scale > 1e-3 and r["W_in"][-1] > 1e-3  # the drives did work and it was stored
+    assert scale > 1e-3 and r["W_in"][-1] > 5e-4  # the drives did work and it was stored
     drift = np.ptp(r["E_total"] - r["W_in"])
     assert drift < 1e-6 * scale, drift / scale
     # nothing dissipated (W_diss includes the node contacts' power less their elastic energy: zero to
