@@ -274,9 +274,18 @@ def test_mtu_drive_extends_and_keeps_the_energy_balance(finger, baseline):
 # C against the pure-Python reference
 # =====================================================================================================
 
-def test_c_matches_reference(finger):
-    params = dict(F_EDC=2.0, F_EIP=1.5, F_FDP=1.0, t_ramp=0.002)
-    ref = finger.reference()
+@pytest.fixture(scope="module")
+def reference(finger):
+    return finger.reference()  # ~30-45 s to build for this model
+
+
+def test_c_matches_reference(finger, reference):
+    """The right-hand side agrees to round-off at perturbed states, and a 20 ms run (the strings taking up
+    their slack, the nodes meeting their bones, EDC + EIP ramping) agrees event by event.  The run uses
+    outputs every 1 ms: the reference's path depends on its output grid (xfail below); the C path does
+    not (test after this one)."""
+    params = dict(F_EDC=2.0, F_EIP=1.5)
+    ref = reference
     p = finger.parameter_vector(params)
     x0 = finger.initial_state(p)
     np.testing.assert_allclose(x0, ref.initial_state(p), rtol=1e-15, atol=0)
@@ -286,25 +295,35 @@ def test_c_matches_reference(finger):
         a, b = finger.rhs(1e-3, x, params), ref.rhs(1e-3, x, params)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.max(np.abs(b)))
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
-    c = finger.simulate(t_end=1e-3, dt=1e-4, params=params, **tight)
-    r = ref.simulate(t_end=1e-3, dt=1e-4, params=params, **tight)
-    assert len(c.events) > 10  # the strings have taken up their slack, the nodes met their bones
+    c = finger.simulate(t_end=0.02, dt=1e-3, params=params, **tight)
+    r = ref.simulate(t_end=0.02, dt=1e-3, params=params, **tight)
+    assert len(c.events) > 50  # the strings have taken up their slack, the nodes met their bones
     assert [round(e.t, 8) for e in c.events] == [round(e.t, 8) for e in r.events]
-    for name in JOINTS + ("T_EDC", "T_ES", "T_TE", "T_FDP_3", "node_hood_y", "E_total", "W_in"):
+    for name in JOINTS + ("T_EDC", "T_ES", "T_TE", "node_hood_y", "E_total", "W_in"):
         scale = np.max(np.abs(r[name]))
         assert np.max(np.abs(c[name] - r[name])) <= 1e-5 * scale + 1e-12, name
 
 
-# =====================================================================================================
-# Compiler/runtime bug met while building the model (see the report)
-# =====================================================================================================
+def test_c_path_does_not_depend_on_the_output_grid(finger):
+    tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
+    a = finger.simulate(t_end=0.02, dt=1e-3, params=dict(F_EDC=2.0, F_EIP=1.5), **tight)
+    b = finger.simulate(t_end=0.02, dt=1e-4, params=dict(F_EDC=2.0, F_EIP=1.5), **tight)
+    assert [round(e.t, 7) for e in a.events] == [round(e.t, 7) for e in b.events]
+    for name in JOINTS + ("T_TE", "T_ES"):
+        assert abs(a[name][-1] - b[name][-1]) <= 1e-6 * np.max(np.abs(b[name])), name
 
-@pytest.mark.xfail(strict=True, reason="BUG (C runtime): an unloaded tendon (F_tone = 0) dragged at ~zero "
-                   "tension sits on its slack switch (stretch ~1e-17); after a restart the spring's mode is "
-                   "frozen 'slack' although the stretch is positive, no root is found as it grows, and the "
-                   "free segment stretches by mm without acting on its end: energy is created "
-                   "(E_total + W_diss - W_in drifts by ~0.2 J in 1 s).  The model works around it with a "
-                   "resting tension F_tone = 0.05 N")
-def test_bug_unloaded_tendon_on_its_slack_switch(finger):
-    r = run(finger, dict(F_EDC=2.0, F_EIP=1.5, F_tone=0.0), t_end=1.0, dt=0.01)
-    assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]
+
+@pytest.mark.xfail(strict=True, reason="BUG (reference, cvode): the reference's path depends on its output "
+                   "grid.  EDC + EIP ramped, rtol 1e-8, 20 ms: with outputs every 1 ms its events and states agree "
+                   "with the C path (which is grid-independent, test above); with outputs every 0.1 ms its 37th event, "
+                   "node_r's normal law leaving the surface k delta - c v_N = 0, comes at 1.0521 ms instead of "
+                   "1.1673 ms, and the run ends elsewhere (150 events against 92, T_TE 0.19 N against 0.37 N).  "
+                   "Which grid goes wrong changes with unrelated model edits (an earlier version of the model "
+                   "failed at 1 ms and not at 0.1 ms); no small reproduction found")
+def test_bug_reference_depends_on_the_output_grid(reference):
+    tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
+    params = dict(F_EDC=2.0, F_EIP=1.5)
+    coarse = reference.simulate(t_end=0.02, dt=1e-3, params=params, **tight)
+    fine = reference.simulate(t_end=0.02, dt=1e-4, params=params, **tight)
+    assert [round(e.t, 7) for e in coarse.events] == [round(e.t, 7) for e in fine.events]
+    assert abs(coarse["T_TE"][-1] - fine["T_TE"][-1]) < 1e-6

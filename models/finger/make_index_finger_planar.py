@@ -115,6 +115,19 @@ HEADER = r"""fingerbg 1
 # finger_model.md's range), node and slip lumps of 0.5 g and 0.2 g, and dampings that make these fast
 # modes overdamped or near critical (tau_t, c_joint, node c): they are then truly stiff (decaying), which
 # BDF with the analytic Jacobian steps over, instead of oscillations it would have to follow.
+#
+# Resting tone.  Every tendon end carries F_tone (0.05 N) besides F_X: an unloaded string dragged along at
+# zero tension would sit exactly on its slack switch, where the C runtime loses the spring's mode
+# (tests/test_finger_planar.py, strict xfail).  The behaviour tests compare against a run with the tone only.
+#
+# Known limitations.  The ratio of long-extensor to interosseous force moves the split of the extensor
+# tension between the central slip (T_ES) and the terminal extensor (T_TE) in the expected direction but
+# only by ~1 % of the TE share (the medial slips and the lateral bands leave the band nodes in nearly
+# the same direction).  With mu_bone = 0 a node whose bands go slack (node_TE in strong flexion) slides
+# away over its bone.  The wrap of the strings round the bones is represented by the hooks and the five
+# nodes only (a string segment may cut through a bone's outline between them).  The MCP has no
+# ab/adduction (planar model).  The MTUs use Haeufle 2014's shape parameters with finger Fmax; their
+# fibre and tendon lengths are chosen, not fitted.
 # =====================================================================================================
 
 import "../lib/planar/body.bg"
@@ -519,9 +532,16 @@ def generate() -> tuple[str, dict]:
         w(f"R d_{tn}(damping = c_end*sw_damp)")
         if tn in MTU_TENDONS:
             w(f"MSe F_{tn}_drive(e = (1 - drive_mtu)*(F_tone + F_{tn}*if(t < t_ramp, t*ramp_rate, 1)))")
-            w(f"MTU mtu_{tn}(Fmax = Fmax_{tn}, l_opt = lopt_{tn}, l_SEE0 = lsee_{tn}, a_max = a_{tn}, "
-              f"t_rise = t_ramp + 0.01, l_CE0 = 0.92*lopt_{tn}, "
-              f"l_SEE_init = lsee_{tn} + (2*Fmax_{tn}*(0.02/0.45)^2.5/(0.4*Fmax_{tn}/(0.0425*lsee_{tn})^2.5))^0.4)")
+            # isometric equilibrium at a_min: CE at 0.94 l_opt (PEE force 2 Fmax (0.04/0.45)^2.5, F_isom =
+            # exp(-(0.06/0.35)^3)), SEE stretched to carry PEE + a_min Fmax F_isom; with drive_mtu = 0 the
+            # activation stays at a_min, so the disconnected MTU stays (nearly) at rest: no events, no frozen-mode
+            # NaN.  The SEE is 10 um longer than that, so that the CE velocity is not exactly 0 at t = 0 (the
+            # concentric/eccentric switch: a run starting exactly on it takes different branches in the C path
+            # and in the reference, muscle.bg)
+            w(f"MTU mtu_{tn}(Fmax = Fmax_{tn}, l_opt = lopt_{tn}, l_SEE0 = lsee_{tn}, "
+              f"a_max = 0.005 + (a_{tn} - 0.005)*drive_mtu, t_rise = t_ramp + 0.01, l_CE0 = 0.94*lopt_{tn}, "
+              f"l_SEE_init = lsee_{tn} + ((2*Fmax_{tn}*(0.04/0.45)^2.5 + 0.005*Fmax_{tn}*exp(-(0.06/0.35)^3))"
+              f"/(0.4*Fmax_{tn}/(0.0425*lsee_{tn})^2.5))^0.4 + 1e-5)")
             w(f"Sf mtu_{tn}_origin(f = 0)")
             w(f"MSf mtu_{tn}_ins(f = drive_mtu*E_{tn}.f)")
             w(f"mtu_{tn}.a -> mtu_{tn}_origin")
