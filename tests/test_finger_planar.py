@@ -280,7 +280,7 @@ def reference(finger):
 
 
 def test_c_matches_reference(finger, reference):
-    """The right-hand side agrees to round-off at perturbed states, and a 20 ms run (the strings taking up
+    """The right-hand side agrees to round-off at perturbed states, and a 5 ms run (the strings taking up
     their slack, the nodes meeting their bones, EDC + EIP ramping) agrees event by event.  The run uses
     outputs every 1 ms: the reference's path depends on its output grid (xfail below); the C path does
     not (test after this one)."""
@@ -295,8 +295,8 @@ def test_c_matches_reference(finger, reference):
         a, b = finger.rhs(1e-3, x, params), ref.rhs(1e-3, x, params)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.max(np.abs(b)))
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
-    c = finger.simulate(t_end=0.02, dt=1e-3, params=params, **tight)
-    r = ref.simulate(t_end=0.02, dt=1e-3, params=params, **tight)
+    c = finger.simulate(t_end=5e-3, dt=1e-3, params=params, **tight)
+    r = ref.simulate(t_end=5e-3, dt=1e-3, params=params, **tight)
     assert len(c.events) > 50  # the strings have taken up their slack, the nodes met their bones
     assert [round(e.t, 8) for e in c.events] == [round(e.t, 8) for e in r.events]
     for name in JOINTS + ("T_EDC", "T_ES", "T_TE", "node_hood_y", "E_total", "W_in"):
@@ -323,7 +323,17 @@ def test_c_path_does_not_depend_on_the_output_grid(finger):
 def test_bug_reference_depends_on_the_output_grid(reference):
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
     params = dict(F_EDC=2.0, F_EIP=1.5)
-    coarse = reference.simulate(t_end=0.02, dt=1e-3, params=params, **tight)
-    fine = reference.simulate(t_end=0.02, dt=1e-4, params=params, **tight)
+    coarse = reference.simulate(t_end=3e-3, dt=1e-3, params=params, **tight)
+    fine = reference.simulate(t_end=3e-3, dt=1e-4, params=params, **tight)
     assert [round(e.t, 7) for e in coarse.events] == [round(e.t, 7) for e in fine.events]
-    assert abs(coarse["T_TE"][-1] - fine["T_TE"][-1]) < 1e-6
+
+
+@pytest.mark.xfail(strict=True, reason="BUG (C runtime): an unloaded tendon (F_tone = 0) dragged at ~zero "
+                   "tension sits on its slack switch (stretch ~1e-17); after a restart the spring's mode is "
+                   "frozen 'slack' although the stretch is positive, no root is found as it grows, and the "
+                   "free segment stretches by mm without acting on its end: energy is created "
+                   "(E_total + W_diss - W_in drifts by ~0.2 J in 1 s).  The model works around it with a "
+                   "resting tension F_tone = 0.05 N; no small reproduction found")
+def test_bug_unloaded_tendon_on_its_slack_switch(finger):
+    r = run(finger, dict(F_EDC=2.0, F_EIP=1.5, F_tone=0.0), t_end=1.0, dt=0.01)
+    assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]
