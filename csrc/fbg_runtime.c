@@ -2,9 +2,11 @@
  *
  * See fbg_runtime.h for the contract.  Design notes:
  *
- *  - Solver: CVODE, BDF, default Newton nonlinear solver, dense direct linear
- *    solver, CVODE's own difference-quotient Jacobian (no Jacobian function
- *    yet).  Bond-graph models are frequently stiff, hence BDF.
+ *  - Solver: CVODE, BDF, default Newton nonlinear solver.  Bond-graph models
+ *    are frequently stiff, hence BDF.  Direct linear solvers: dense with
+ *    CVODE's difference-quotient Jacobian, or, with the model's analytic
+ *    Jacobian (nonzeros in CSC order), dense, band (half-bandwidths taken
+ *    from the CSC pattern) or sparse KLU; see choose_linear_solver().
  *
  *  - No global or static mutable state.  Every call owns its SUNContext,
  *    vectors, matrix, linear solver and CVODE memory, and everything the
@@ -46,6 +48,8 @@
 #include <nvector/nvector_serial.h>
 #include <sunmatrix/sunmatrix_dense.h>
 #include <sunlinsol/sunlinsol_dense.h>
+#include <sunmatrix/sunmatrix_band.h>
+#include <sunlinsol/sunlinsol_band.h>
 #include <sunmatrix/sunmatrix_sparse.h>
 #include <sunlinsol/sunlinsol_klu.h>
 
@@ -82,7 +86,8 @@ typedef struct fbg_run {
     const fbg_model *model;
     const double *params;
     int linear_solver;   /* FBG_LINSOL_* in use */
-    double *jx;          /* nonzeros of the analytic Jacobian (dense path) */
+    int band_upper, band_lower; /* half-bandwidths of the Jacobian's pattern (-1: none) */
+    double *jx;          /* nonzeros of the analytic Jacobian (dense and band paths) */
     double *pbuf;        /* parameters followed by the modes (models with switching) */
     int profile;         /* time the callbacks */
     double time_rhs, time_jac;
@@ -190,7 +195,7 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
 
 /* CVODE Jacobian callback: the generated function writes the nonzeros in
  * CSC order; for KLU they go straight into the sparse matrix, for the dense
- * solver they are scattered into the column-major array. */
+ * and band solvers they are scattered into the matrix's columns. */
 static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
                          void *user_data, N_Vector tmp1, N_Vector tmp2,
                          N_Vector tmp3)
@@ -211,6 +216,15 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
         for (k = 0; k < nnz; k++)
             rowind[k] = (sunindextype)m->jac_rowind[k];
         rc = m->jacobian(t, x, run->params, values);
+    } else if (run->linear_solver == FBG_LINSOL_BAND) {
+        values = run->jx;
+        rc = m->jacobian(t, x, run->params, values);
+        SUNMatZero(J);
+        for (j = 0; j < n; j++) {
+            double *column = SUNBandMatrix_Column(J, (sunindextype)j); /* column[i - j] = J(i, j) */
+            for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++)
+                column[m->jac_rowind[k] - j] = values[k];
+        }
     } else {
         double *dense = SUNDenseMatrix_Data(J);
         values = run->jx;
@@ -249,9 +263,12 @@ static void record_event(fbg_stats *st, const fbg_options *o, double t, int code
 
 /* At a point where surface k is zero (a switch, or the start on a surface), the mode must be
  * the side the trajectory actually moves to: mode 1 needs dg/dt > 0 with mode 1's dynamics,
- * mode 0 needs dg/dt <= 0 with mode 0's.  Each candidate is tried with an explicit Euler
- * probe.  Returns 0 when a consistent mode was set, 1 when neither side is consistent (a
- * sliding mode: the law would chatter), < 0 when the model could not be evaluated. */
+ * mode 0 needs dg/dt <= 0 with mode 0's.  Each candidate is tried with two explicit Euler
+ * probe steps: two, so that a state at rest, whose g moves only through the acceleration
+ * (a node resting on a bone surface and pressed onto it), is judged by that acceleration.
+ * The Python reference (reference.py, _settle) makes the same probe.  Returns 0 when a
+ * consistent mode was set, 1 when neither side is consistent (a sliding mode: the law would
+ * chatter), < 0 when the model could not be evaluated. */
 static int settle_mode(fbg_run *run, int k, double t, const double *x, double *probe_x,
                        double *probe_f, double *g_now, double *g_probe)
 {
@@ -267,7 +284,11 @@ static int settle_mode(fbg_run *run, int k, double t, const double *x, double *p
             return rc < 0 ? rc : -1;
         for (j = 0; j < n; j++)
             probe_x[j] = x[j] + h * probe_f[j];
-        if ((rc = m->roots(t + h, probe_x, run->pbuf, g_probe)) != 0)
+        if ((rc = m->rhs(t + h, probe_x, run->pbuf, probe_f)) != 0)
+            return rc < 0 ? rc : -1;
+        for (j = 0; j < n; j++)
+            probe_x[j] += h * probe_f[j];
+        if ((rc = m->roots(t + 2.0 * h, probe_x, run->pbuf, g_probe)) != 0)
             return rc < 0 ? rc : -1;
         dg[side] = g_probe[k] - g_now[k];
     }
@@ -354,9 +375,9 @@ int fbg_linear_solve(int n, double *A, double *b)
     return 0;
 }
 
-/* The matrix and linear solver of run->linear_solver (and the dense path's buffer of
- * Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever was
- * created is left in *A / *LS / run->jx for the caller to free. */
+/* The matrix and linear solver of run->linear_solver (and, for the dense and band paths, the
+ * buffer of Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever
+ * was created is left in *A / *LS / run->jx for the caller to free. */
 static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMatrix *A, SUNLinearSolver *LS)
 {
     const fbg_model *m = run->model;
@@ -364,29 +385,72 @@ static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMat
     if (run->linear_solver == FBG_LINSOL_KLU) {
         *A = SUNSparseMatrix(n, n, (sunindextype)m->jac_nnz, CSC_MAT, ctx);
         *LS = *A != NULL ? SUNLinSol_KLU(y, *A, ctx) : NULL;
+    } else if (run->linear_solver == FBG_LINSOL_BAND) {
+        /* SUNBandMatrix itself keeps the extra upper diagonals the LU factors fill in. */
+        *A = SUNBandMatrix(n, (sunindextype)run->band_upper, (sunindextype)run->band_lower, ctx);
+        *LS = *A != NULL ? SUNLinSol_Band(y, *A, ctx) : NULL;
     } else {
         *A = SUNDenseMatrix(n, n, ctx);
         *LS = *A != NULL ? SUNLinSol_Dense(y, *A, ctx) : NULL;
-        if (run->linear_solver == FBG_LINSOL_DENSE) {
-            run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
-            if (run->jx == NULL)
-                return 1;
-        }
+    }
+    if (run->linear_solver == FBG_LINSOL_DENSE || run->linear_solver == FBG_LINSOL_BAND) {
+        run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
+        if (run->jx == NULL)
+            return 1;
     }
     return *A == NULL || *LS == NULL;
 }
 
-/* The solver to use: the caller's choice, or by size and density. */
-static int choose_linear_solver(const fbg_model *m, int requested)
+/* Half-bandwidths of the analytic Jacobian's CSC pattern (checked by validate_inputs):
+ * entry (i, j) is stored only for -lower <= j - i <= upper.  -1 and -1 without a Jacobian. */
+static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
+{
+    int j, k;
+    *upper = *lower = -1;
+    if (m->jacobian == NULL)
+        return;
+    *upper = *lower = 0;
+    for (j = 0; j < m->n_states; j++)
+        for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++) {
+            int i = m->jac_rowind[k];
+            if (j - i > *upper)
+                *upper = j - i;
+            if (i - j > *lower)
+                *lower = i - j;
+        }
+}
+
+/* The solver to use: the caller's choice, or by size, density and bandwidth:
+ *
+ *   n < 12 states                          dense (all three within ~15% of each other)
+ *   n >= 25 and nnz <= 0.5 n^2             KLU
+ *   upper + lower <= n / 2                 band
+ *   otherwise                              dense
+ *
+ * Measured with bench/band.py (bench/results/band.md; CPU time of whole simulations) on
+ * mass-spring chains (10-400 states, 3 nonzeros a column) and stiff reaction-diffusion lines
+ * (13-201 states, full bands of half-bandwidth 1-16).  Wherever this rule picks band it beat
+ * dense, the previous choice there: 1.2-1.4x at 13-20 states, 1.3-1.6x at 25-33, 1.7-1.9x at 49
+ * and 101 states with 30% dense bands; band was never slower than dense, down to a tie at full
+ * bandwidth, and its lead grows with n / (upper + lower).  On narrow bands KLU was 15-30% slower
+ * than band at 13 states, even at 17-25, up to 13% faster from 33 on; it was faster on wide bands
+ * (1.5x at 201 states, half-bandwidth 16) and on sparse unbanded patterns (planar-link chains:
+ * 6x at 143 states).  The same runs showed KLU ahead of dense from ~17 states up to ~55% density
+ * (a 35-state planar chain: 9.9 ms against 22.8 ms dense), so KLU is taken from 25 states
+ * (where it has caught up with band) and densities up to one half. */
+static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
     if (m->jacobian == NULL)
-        return FBG_LINSOL_DENSE_FD;
+        return FBG_LINSOL_DENSE_FD; /* (band without a Jacobian is refused by validate_inputs) */
     if (requested != FBG_LINSOL_AUTO)
         return requested;
-    /* KLU pays off once the matrix is large and mostly zero. */
-    if (n >= 40 && (double)m->jac_nnz <= 0.2 * (double)n * (double)n)
+    if (n < 12)
+        return FBG_LINSOL_DENSE;
+    if (n >= 25 && (double)m->jac_nnz <= 0.5 * (double)n * (double)n)
         return FBG_LINSOL_KLU;
+    if (2 * (upper + lower) <= n)
+        return FBG_LINSOL_BAND;
     return FBG_LINSOL_DENSE;
 }
 
@@ -519,13 +583,28 @@ static int validate_inputs(const fbg_model *model, const double *params,
     if (!isfinite(opt->h_max) || opt->h_max < 0.0)
         FBG_BAD("options->h_max = %g must be finite and >= 0 (0 = unlimited)",
                 opt->h_max);
-    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_KLU)
+    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_BAND)
         FBG_BAD("options->linear_solver = %d is not one of FBG_LINSOL_*",
                 opt->linear_solver);
-    if (model->jacobian != NULL &&
-        (model->jac_nnz < 0 || model->jac_colptr == NULL ||
-         (model->jac_nnz > 0 && model->jac_rowind == NULL)))
-        FBG_BAD("model->jacobian is set but its sparsity pattern is missing");
+    if (model->jacobian != NULL) {
+        if (model->jac_nnz < 0 || model->jac_colptr == NULL ||
+            (model->jac_nnz > 0 && model->jac_rowind == NULL))
+            FBG_BAD("model->jacobian is set but its sparsity pattern is missing");
+        /* The pattern is scattered into the matrices: it must stay inside n x n. */
+        if (model->jac_colptr[0] != 0 || model->jac_colptr[n] != model->jac_nnz)
+            FBG_BAD("model->jac_colptr must run from 0 to jac_nnz = %d (it runs from %d to %d)",
+                    model->jac_nnz, model->jac_colptr[0], model->jac_colptr[n]);
+        for (i = 0; i < n; i++)
+            if (model->jac_colptr[i + 1] < model->jac_colptr[i])
+                FBG_BAD("model->jac_colptr decreases after column %d", i);
+        for (i = 0; i < model->jac_nnz; i++)
+            if (model->jac_rowind[i] < 0 || model->jac_rowind[i] >= n)
+                FBG_BAD("model->jac_rowind[%d] = %d is not a row index 0..%d", i, model->jac_rowind[i], n - 1);
+    } else if (opt->linear_solver == FBG_LINSOL_BAND && n > 0) {
+        FBG_BAD("options->linear_solver = FBG_LINSOL_BAND needs the bandwidths of the Jacobian, "
+                "which come from the analytic Jacobian's sparsity pattern, and this model has no "
+                "analytic Jacobian (use FBG_LINSOL_DENSE_FD or FBG_LINSOL_AUTO)");
+    }
     if (model->n_modes < 0 || (model->n_modes > 0 && (model->roots == NULL || model->init_modes == NULL)))
         FBG_BAD("model->n_modes = %d but its root or mode function is missing", model->n_modes);
     if (opt->max_events < 0)
@@ -677,6 +756,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     size_t row_bytes;
 
     memset(st, 0, sizeof *st);
+    st->band_upper = st->band_lower = -1;
     st->t_reached = t0;
     st->t_solver = t0;
     set_flag(st, FBG_OK, "FBG_OK");
@@ -812,12 +892,16 @@ int fbg_simulate(const fbg_model *model, const double *params,
     }
     memcpy(N_VGetArrayPointer(y), x0, row_bytes);
 
-    run.linear_solver = choose_linear_solver(model, options->linear_solver);
+    jacobian_bandwidths(model, &run.band_upper, &run.band_lower);
+    st->band_upper = run.band_upper;
+    st->band_lower = run.band_lower;
+    run.linear_solver = choose_linear_solver(model, options->linear_solver, run.band_upper, run.band_lower);
     st->linear_solver = run.linear_solver;
     if (create_linear_solver(&run, y, ctx, &A, &LS) != 0) {
         set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
         set_message(st, "could not create the %s linear solver for %d states",
-                    run.linear_solver == FBG_LINSOL_KLU ? "KLU" : "dense", n);
+                    run.linear_solver == FBG_LINSOL_KLU ? "KLU"
+                    : run.linear_solver == FBG_LINSOL_BAND ? "band" : "dense", n);
         goto cleanup;
     }
     mem = CVodeCreate(CV_BDF, ctx);
@@ -1006,12 +1090,14 @@ int fbg_profile_kernels(const fbg_model *model, const double *params, double t, 
     fbg_run run;
 
     out[0] = out[1] = out[2] = out[3] = 0.0;
-    if (n <= 0 || repeats <= 0)
+    if (n <= 0 || repeats <= 0 || linear_solver < FBG_LINSOL_AUTO || linear_solver > FBG_LINSOL_BAND ||
+        (linear_solver == FBG_LINSOL_BAND && model->jacobian == NULL))
         return FBG_ERR_BAD_INPUT;
     memset(&run, 0, sizeof run);
     run.model = model;
     run.params = params;
-    run.linear_solver = choose_linear_solver(model, linear_solver);
+    jacobian_bandwidths(model, &run.band_upper, &run.band_lower);
+    run.linear_solver = choose_linear_solver(model, linear_solver, run.band_upper, run.band_lower);
     xdot = (double *)malloc((size_t)n * sizeof(double));
     if (xdot == NULL || SUNContext_Create(FBG_SUN_COMM_NULL, &ctx) != 0) {
         rc = FBG_ERR_ALLOC;

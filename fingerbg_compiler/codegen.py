@@ -39,7 +39,9 @@ class _Printer(C99CodePrinter):
     """C99 printer whose symbols are looked up in a table of generated C names."""
 
     def __init__(self, names: dict[sp.Symbol, str]) -> None:
-        super().__init__()
+        # order="none": terms in sympy's own (deterministic) argument order; sorting them for
+        # display took half of the C generation time on the finger models.
+        super().__init__({"order": "none"})
         self.names = names
 
     def _print_Symbol(self, expr):
@@ -229,6 +231,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "mode_values": [mode_printer.doprint(m) for m in equations.mode_values],
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),
+        "jac_bandwidths": jacobian.bandwidths(),
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)

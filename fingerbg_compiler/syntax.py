@@ -59,7 +59,24 @@ class Binary:
     location: Location
 
 
-Expr = Number | Name | Call | Unary | Binary
+@dataclass(frozen=True)
+class Matrix:
+    """A literal `[a, b, c]` (a column: rows ((a,), (b,), (c,))) or `[[a, b], [c, d]]` (by rows)."""
+
+    rows: tuple[tuple["Expr", ...], ...]
+    location: Location
+
+
+@dataclass(frozen=True)
+class Index:
+    """`v[2]` or `A[1, 3]`: indices from 1, integer literals."""
+
+    base: "Expr"
+    indices: tuple[int, ...]
+    location: Location
+
+
+Expr = Number | Name | Call | Unary | Binary | Matrix | Index
 
 # ---------------------------------------------------------------- statements
 
@@ -80,6 +97,16 @@ class ParamDecl:
 
 
 @dataclass(frozen=True)
+class InputDecl:
+    """`input x1 = 0 [m]` in a definition: a signal an instance may bind to an outside expression."""
+
+    name: str
+    default: Expr
+    unit: str | None
+    location: Location
+
+
+@dataclass(frozen=True)
 class OutputDecl:
     name: str
     value: Expr
@@ -91,6 +118,9 @@ class SignalDecl:
     name: str
     value: Expr
     location: Location
+    # Set on the unknowns of a numerical solve() (written by vectors.py, never by the parser):
+    # the signals of one system are solved together, and that is not reported as a loop.
+    system: str | None = None
 
 
 @dataclass(frozen=True)
@@ -126,6 +156,7 @@ class ElementDecl:
     arguments: tuple[Argument, ...]
     location: Location
     kind_location: Location
+    dimension: int | None = None  # a multibond element `I[3] h`: None for a scalar one
 
 
 @dataclass(frozen=True)
@@ -167,6 +198,7 @@ class Definition:
     states: tuple[StateDecl, ...] = ()
     ders: tuple[DerDecl, ...] = ()
     options: tuple[OptionDecl, ...] = ()
+    inputs: tuple[InputDecl, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -195,16 +227,16 @@ class ModelFile:
 
 
 class ParenthesisNewlines:
-    """Post-lexer that drops newlines inside (...), so arguments may span lines."""
+    """Post-lexer that drops newlines inside (...) and [...], so arguments and matrices may span lines."""
 
     always_accept = ("_NL",)
 
     def process(self, stream):
         depth = 0
         for token in stream:
-            if token.type == "LPAR":
+            if token.type in ("LPAR", "LSQB"):
                 depth += 1
-            elif token.type == "RPAR":
+            elif token.type in ("RPAR", "RSQB"):
                 depth = max(depth - 1, 0)
             elif token.type == "_NL" and depth > 0:
                 continue
@@ -232,6 +264,8 @@ _TOKEN_DESCRIPTIONS = {
     "ARROW": "a bond arrow (->, ->|, |->)",
     "LPAR": "'('",
     "RPAR": "')'",
+    "LSQB": "'['",
+    "RSQB": "']'",
     "EQUAL": "'='",
     "COMMA": "','",
     "COLON": "':'",
@@ -341,6 +375,7 @@ class _Builder:
 
     def __init__(self, source: _Source) -> None:
         self.src = source
+        self.in_definition = False
 
     def model(self, tree: lark.Tree) -> ModelFile:
         version_tree = tree.children[0]
@@ -366,10 +401,17 @@ class _Builder:
                          body["options"])
 
     def statements(self, statements) -> dict[str, tuple]:
-        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options")}
+        out = {k: [] for k in ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options",
+                               "inputs")}
         for st in statements:
             if st.data == "param":
                 out["params"].append(self.param(st))
+            elif st.data == "input":
+                decl = self.param(st)
+                if self.src is not None and not self.in_definition:
+                    raise ModelError("an input belongs to a definition (model Name(...) ... end); at the top "
+                                     "level write a signal", decl.location)
+                out["inputs"].append(InputDecl(decl.name, decl.default, decl.unit, decl.location))
             elif st.data in ("output", "signal", "der", "option"):
                 name, value = st.children
                 kind = {"output": OutputDecl, "signal": SignalDecl, "der": DerDecl, "option": OptionDecl}[st.data]
@@ -387,10 +429,12 @@ class _Builder:
     def definition(self, st: lark.Tree) -> Definition:
         name, *rest = st.children
         ports = [c for c in rest if isinstance(c, lark.Token)]
+        self.in_definition = True
         body = self.statements([c for c in rest if isinstance(c, lark.Tree)])
+        self.in_definition = False
         return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
-                          body["signals"], body["states"], body["ders"], body["options"])
+                          body["signals"], body["states"], body["ders"], body["options"], body["inputs"])
 
     def param(self, st: lark.Tree) -> ParamDecl:
         name, value, unit = st.children
@@ -398,7 +442,13 @@ class _Builder:
         return ParamDecl(str(name), self.expr(value), unit_text, self.src.of_token(name))
 
     def element(self, st: lark.Tree) -> ElementDecl:
-        kind, name, args = st.children
+        kind, dimension, name, args = st.children
+        size = None
+        if dimension is not None:
+            token = dimension.children[0]
+            size = int(token)
+            if size < 1:
+                raise ModelError("the dimension of a multibond element is a positive integer", self.src.of_token(token))
         arguments = ()
         if args is not None:
             arguments = tuple(
@@ -406,7 +456,8 @@ class _Builder:
                 for a in args.children
                 if a is not None
             )
-        return ElementDecl(str(kind), str(name), arguments, self.src.of_token(name), self.src.of_token(kind))
+        return ElementDecl(str(kind), str(name), arguments, self.src.of_token(name), self.src.of_token(kind),
+                           size if size != 1 else None)
 
     def bonds(self, st: lark.Tree) -> list[BondDecl]:
         children = list(st.children)
@@ -468,6 +519,24 @@ class _Builder:
         if kind == "call":
             fname, *args = node.children
             return Call(str(fname), tuple(self.expr(a) for a in args if a is not None), src.of_token(fname))
+        if kind == "matrix":
+            items = [self.expr(c) for c in node.children]
+            loc = src.of_meta(node.meta)
+            if all(isinstance(i, Matrix) and all(len(r) == 1 for r in i.rows) for i in items):
+                rows = tuple(tuple(r[0] for r in i.rows) for i in items)  # [[a, b], [c, d]]: rows
+                if len({len(r) for r in rows}) > 1:
+                    raise ModelError("the rows of a matrix must have the same length", loc)
+                return Matrix(rows, loc)
+            if any(isinstance(i, Matrix) for i in items):
+                raise ModelError("a matrix is written by rows, [[a, b], [c, d]]: every item a row, or none",
+                                 loc)
+            return Matrix(tuple((i,) for i in items), loc)
+        if kind == "index":
+            base, *indices = node.children
+            for tok in indices:
+                if int(tok) < 1:
+                    raise ModelError("indices count from 1", src.of_token(tok))
+            return Index(self.expr(base), tuple(int(t) for t in indices), src.of_token(indices[0]))
         if kind == "unary":
             op, operand = node.children
             return Unary(str(op), self.expr(operand), src.of_token(op))

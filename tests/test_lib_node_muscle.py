@@ -8,7 +8,7 @@ balances, and Haeufle et al. 2014's algorithm for the CE velocity written out be
 Python (their published procedure: concentric root of the quadratic, eccentric one if it is
 positive) and integrated with scipy.
 
-The last section documents compiler/runtime bugs met on the way (strict xfails).
+The last section keeps the compiler/runtime bugs met on the way, fixed since, as regression tests.
 """
 from __future__ import annotations
 
@@ -566,19 +566,14 @@ drive -> v -> s, r
 """
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: d(u^nu)/du with a parameter exponent is generated as nu*u^nu/u; "
-                   "inside a max branch whose value is 0 sympy turns it into zoo and the C printer raises "
-                   "PrintMethodNotImplementedError (ComplexInfinity) while compiling")
-def test_bug_power_of_a_quotient_with_parameter_exponent_compiles():
+def test_power_of_a_quotient_with_parameter_exponent_compiles():
     a = fb.compile(_spring("(max(q, 0)/w)^nu", 0.1)).simulate(t_end=1, dt=0.1)
     b = fb.compile(_spring("max(q, 0)^1.5/0.35^1.5", 0.1)).simulate(t_end=1, dt=0.1)
     np.testing.assert_allclose(a["s.q"], b["s.q"], rtol=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: the same nu*u^nu/u Jacobian is 0/0 = NaN at u = 0; the runtime "
-                   "rejects a non-finite Jacobian, so a model at rest exactly on u = 0 (a CE at l_opt, a tendon "
-                   "at slack length with a parameter exponent) stops with CV_CONV_FAILURE at t = 0")
-def test_bug_parameter_exponent_at_zero_base():
+def test_parameter_exponent_at_zero_base():
+    # (was a bug: sympy's d(u^nu)/du = nu*u^nu/u is 0/0 at u = 0; jacobian.partial differentiates to nu*u^(nu-1))
     # q = 0 is an equilibrium: the drive (1) balances exp(-0) = 1; the run should just stay there
     r = fb.compile(_spring("exp(-max(q, 0)^nu)", 0)).simulate(t_end=1, dt=0.1)
     np.testing.assert_array_equal(r["s.q"], 0.0)
@@ -605,11 +600,8 @@ def test_bug_leaving_a_surface_after_a_restart():
     assert r["m.p"][-1] == pytest.approx(0.5, rel=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (C runtime, same cause at t0): a node starting exactly on the "
-                   "surface (delta = 0) at rest and pressed on it: the start-on-surface probe sees no motion "
-                   "of delta (the velocity is zero) and picks 'no contact'; the contact is never switched on "
-                   "and the node falls through the bone")
-def test_bug_node_starting_exactly_on_the_surface(fixed):
+def test_node_starting_exactly_on_the_surface(fixed):
+    # (was a bug: a one-step probe saw no motion at rest; the runtime now probes two Euler steps)
     r = fixed.simulate(t_end=0.01, dt=1e-4, params={"node.y0": 0.01}, **TIGHT)
     assert r["node.penetration"][-1] == pytest.approx(1e-5, rel=1e-6)
 
@@ -622,19 +614,14 @@ def test_c_path_takes_the_side_a_time_switch_moves_to():
     np.testing.assert_allclose(r["m.p"], [0, 0.5, 1.0], atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reference, cvode): starting on a time-dependent switching "
-                   "surface (if(t > 0, 1, 0) at t0 = 0) the reference keeps the live condition's mode (false) "
-                   "and never switches: the force stays 0 (the C path switches at t = 0)")
-def test_bug_reference_cvode_start_on_a_time_switch():
+def test_reference_cvode_start_on_a_time_switch():
+    # (was a bug: the reference kept the live condition's mode at t0; it now settles like the C path)
     r = fb.compile(STEP_AT_START).reference("cvode").simulate(t_end=1, dt=0.5, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(r["m.p"], [0, 0.5, 1.0], atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reference, scipy): at rest on a switching surface (the damper's "
-                   "f = 0 in PUSH while the push is still off) every segment ends at once with a terminal "
-                   "event at t0 and the mode is flipped back and forth for ever: the run never returns "
-                   "(guarded here after 1000 segments)")
-def test_bug_reference_scipy_at_rest_on_a_surface():
+def test_reference_scipy_at_rest_on_a_surface():
+    # (was a bug: scipy counts g = 0 -> 0 as a crossing; the events are offset by 1e-12 now)
     ref = fb.compile(PUSH).reference("scipy")
     segment, count = ref._scipy, [0]
 
