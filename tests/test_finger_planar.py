@@ -85,7 +85,7 @@ def test_interface_names_and_topology(finger):
     assert sum(n.startswith("hook_") and n.endswith("_x") for n in top) == 13
     assert sum(n.startswith("node_") and n.endswith("_x") for n in top) == 5
     assert len([n for n in top if n.startswith("T_")]) == 38  # 31 segments + 7 tendon ends
-    assert len(finger.state_names) == 243
+    assert len(finger.state_names) == 145
 
 
 def test_straight_finger_geometry(finger):
@@ -281,9 +281,7 @@ def reference(finger):
 
 def test_c_matches_reference(finger, reference):
     """The right-hand side agrees to round-off at perturbed states, and a 5 ms run (the strings taking up
-    their slack, the nodes meeting their bones, EDC + EIP ramping) agrees event by event.  The run uses
-    outputs every 1 ms: the reference's path depends on its output grid (xfail below); the C path does
-    not (test after this one)."""
+    their slack, the nodes meeting their bones, EDC + EIP ramping) agrees event by event.  """
     params = dict(F_EDC=2.0, F_EIP=1.5)
     ref = reference
     p = finger.parameter_vector(params)
@@ -313,14 +311,11 @@ def test_c_path_does_not_depend_on_the_output_grid(finger):
         assert abs(a[name][-1] - b[name][-1]) <= 1e-6 * np.max(np.abs(b[name])), name
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reference, cvode): the reference's path depends on its output "
-                   "grid.  EDC + EIP ramped, rtol 1e-8, 20 ms: with outputs every 1 ms its events and states agree "
-                   "with the C path (which is grid-independent, test above); with outputs every 0.1 ms its 37th event, "
-                   "node_r's normal law leaving the surface k delta - c v_N = 0, comes at 1.0521 ms instead of "
-                   "1.1673 ms, and the run ends elsewhere (150 events against 92, T_TE 0.19 N against 0.37 N).  "
-                   "Which grid goes wrong changes with unrelated model edits (an earlier version of the model "
-                   "failed at 1 ms and not at 0.1 ms); no small reproduction found")
-def test_bug_reference_depends_on_the_output_grid(reference):
+# Regression (a strict xfail until main was merged; fixed there, presumably by c3655ff "Reference
+# simulators settle modes like the C runtime"): the reference's path depended on its output grid.  EDC + EIP ramped, rtol 1e-8: with
+# outputs every 0.1 ms node_r's normal law left its surface k delta - c v_N = 0 at 1.0521 ms instead of
+# 1.1673 ms and the run ended elsewhere (T_TE at 20 ms: 0.19 N against 0.37 N).
+def test_reference_does_not_depend_on_the_output_grid(reference):
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
     params = dict(F_EDC=2.0, F_EIP=1.5)
     coarse = reference.simulate(t_end=3e-3, dt=1e-3, params=params, **tight)
@@ -328,12 +323,11 @@ def test_bug_reference_depends_on_the_output_grid(reference):
     assert [round(e.t, 7) for e in coarse.events] == [round(e.t, 7) for e in fine.events]
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (C runtime): an unloaded tendon (F_tone = 0) dragged at ~zero "
-                   "tension sits on its slack switch (stretch ~1e-17); after a restart the spring's mode is "
-                   "frozen 'slack' although the stretch is positive, no root is found as it grows, and the "
-                   "free segment stretches by mm without acting on its end: energy is created "
-                   "(E_total + W_diss - W_in drifts by ~0.2 J in 1 s).  The model works around it with a "
-                   "resting tension F_tone = 0.05 N; no small reproduction found")
-def test_bug_unloaded_tendon_on_its_slack_switch(finger):
+# Regression (a strict xfail until main was merged; fixed there, presumably by 3c1a009 "settle a mode
+# with a two-step Euler probe"): an unloaded tendon (F_tone = 0) dragged at ~zero tension sits on its slack switch (stretch
+# ~1e-17); after a restart the spring's mode was frozen 'slack' although the stretch was positive, no
+# root was found as it grew, and the free segment stretched by mm without acting on its end: energy
+# was created (E_total + W_diss - W_in drifted by ~0.2 J in 1 s).  The model keeps F_tone = 0.05 N.
+def test_unloaded_tendon_on_its_slack_switch_keeps_the_energy_balance(finger):
     r = run(finger, dict(F_EDC=2.0, F_EIP=1.5, F_tone=0.0), t_end=1.0, dt=0.01)
     assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]

@@ -27,7 +27,8 @@ HEADER = r"""fingerbg 1
 #     theta_MCP = -(angle of P1),  theta_PIP = -(angle P2 - angle P1),  theta_DIP = -(angle P3 - angle P2)
 # (positive in flexion: the distal bone rotates palmarward, towards -y; zero when straight).
 #
-# Bodies (library planar/body.bg: Body + one BodyPoint per attachment point).  Proximal (P1), middle
+# Bodies (library planar/body.bg: Body + one BodyPointIn per attachment point, the body angle bound as
+# its input).  Proximal (P1), middle
 # (P2), distal (P3) phalanges, lengths 43.6/24.7/19.7 mm (An 1983), masses and the inertia about the
 # flexion axis from Wu et al. 2008 (finger_model.md; the flexion axis is the radial-ulnar axis, the
 # second of their principal inertias), centre of mass midway between the joint centres.  A point on
@@ -39,8 +40,9 @@ HEADER = r"""fingerbg 1
 # one) and Rotation (passive moment: torsion spring to a relaxed rest angle, damper, exponential
 # range-of-motion limits).  The planar MCP has one (flexion) axis.
 #
-# Tendons (library planar/string.bg: AnchoredSegment from a fixed hook on the metacarpal, Segment
-# between two moving points, Tendon = elastic segment with slack).  Every string is split into
+# Tendons (library planar/string.bg: AnchoredSegmentIn from a fixed hook on the metacarpal, SegmentIn
+# between two moving points, both with the end positions bound as inputs (bone position + lever of the
+# point, node position), Tendon = elastic segment with slack).  Every string is split into
 # segments at its hooks; each segment has its own material length and tension (a Tendon on its own
 # 0-junction of tension, finger_model.md "Hook-string": "with friction each segment has its own material
 # length and tension").  At each hook the material slips from one segment into the next on a
@@ -117,8 +119,10 @@ HEADER = r"""fingerbg 1
 # BDF with the analytic Jacobian steps over, instead of oscillations it would have to follow.
 #
 # Resting tone.  Every tendon end carries F_tone (0.05 N) besides F_X: an unloaded string dragged along at
-# zero tension would sit exactly on its slack switch, where the C runtime loses the spring's mode
-# (tests/test_finger_planar.py, strict xfail).  The behaviour tests compare against a run with the tone only.
+# zero tension sits exactly on its slack switch, where the C runtime used to lose the spring's mode (fixed
+# on main by the two-step mode settling; tests/test_finger_planar.py keeps a regression test with
+# F_tone = 0).  The tone keeps such strings off the switch.  The behaviour tests compare against a run
+# with the tone only.
 #
 # Known limitations.  The ratio of long-extensor to interosseous force moves the split of the extensor
 # tension between the central slip (T_ES) and the terminal extensor (T_TE) in the expected direction but
@@ -400,7 +404,7 @@ def generate() -> tuple[str, dict]:
         w(f"{bone}_jw -> {bone}.w")
     for name, (bone, s, b) in POINTS.items():
         L = BONES[bone][1]
-        w(f"BodyPoint bp_{name}(a = {s} - {L}/2, b = {b}, theta0 = {bone}.theta0)")
+        w(f"BodyPointIn bp_{name}(a = {s} - {L}/2, b = {b}, theta = {bone}.theta)")
         w(f"bp_{name}.vx -> {bone}_jx")
         w(f"bp_{name}.vy -> {bone}_jy")
         w(f"bp_{name}.w -> {bone}_jw")
@@ -476,17 +480,26 @@ def generate() -> tuple[str, dict]:
         (xa, ya), (xb, yb) = pos0[a], pos0[b]
         return f"sqrt(({xb} - {xa})^2 + ({yb} - {ya})^2)"
 
+    def now(point: str) -> tuple[str, str]:
+        """The point's position now, as expressions of states and signals (bound to segment inputs)."""
+        if point in FIXED:
+            return FIXED[point]
+        if point in NODES:
+            return (f"{point}.r_x", f"{point}.r_y")
+        bone = POINTS[point][0]
+        return (f"{bone}.r_x + bp_{point}.lever_x", f"{bone}.r_y + bp_{point}.lever_y")
+
     def geometry(seg: str, a: str, b: str) -> tuple[str, str] | None:
         """Emit the geometric segment a -> b; return the names of its unit-vector signals."""
-        (xa, ya), (xb, yb) = pos0[a], pos0[b]
+        (xa, ya), (xb, yb) = now(a), now(b)
         if a in FIXED and b in FIXED:
             raise ValueError("fixed-fixed segment")
         if a in FIXED:
-            w(f"AnchoredSegment g_{seg}(xa = {xa}, ya = {ya}, xb0 = {xb}, yb0 = {yb})")
+            w(f"AnchoredSegmentIn g_{seg}(xa = {xa}, ya = {ya}, xb = {xb}, yb = {yb})")
             w(f"g_{seg}.bx -> {b}_vx")
             w(f"g_{seg}.by -> {b}_vy")
         else:
-            w(f"Segment g_{seg}(xa0 = {xa}, ya0 = {ya}, xb0 = {xb}, yb0 = {yb})")
+            w(f"SegmentIn g_{seg}(xa = {xa}, ya = {ya}, xb = {xb}, yb = {yb})")
             w(f"g_{seg}.ax -> {a}_vx")
             w(f"g_{seg}.ay -> {a}_vy")
             w(f"g_{seg}.bx -> {b}_vx")
