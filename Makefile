@@ -6,9 +6,10 @@ PY := .venv/bin/python
 setup:
 	@bash scripts/setup.sh
 
-## The main job: compile and simulate an example model, print some rows.
+## The main job: scenario 1 on the 3-D finger (EDC + EIP pulled with a ramped force): compiles the
+## model, simulates it, prints the joint angles and writes CSV and PNG plots to results/.
 demo: setup
-	@$(PY) scripts/demo.py
+	@$(PY) models/finger/scenarios/scenario1_extensors.py --variant 3d --out results
 
 ## The test suite (Python stages, compiled models, the C runtime's own test).
 test: setup
@@ -19,6 +20,7 @@ test: setup
 bench: setup
 	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
 	@$(PY) bench/run_bench.py
+	@$(PY) bench/finger.py
 	@$(PY) bench/chain.py
 
 clean:

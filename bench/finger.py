@@ -30,6 +30,9 @@ OUT = ROOT / "bench" / "results"
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 T_END, DT, RTOL, ATOL = 1.0, 1e-3, 1e-6, 1e-8
+# The Python simulators are far slower on the finger: they run a shorter span, and the ratio is
+# taken against the C path (KLU) on that same span.
+REFERENCE_T_END = {"index_finger_planar.bg": 1.0, "index_finger.bg": 0.01}
 SCENARIO_1 = {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2}  # scenario1_extensors.py's defaults
 
 
@@ -66,14 +69,25 @@ def bench(path: Path) -> dict:
     grid = dict(t_end=T_END, dt=DT, params=params)
     tight = model.simulate(**grid, rtol=1e-10, atol=1e-12, max_steps=10**7)
     rows = {}
-    simulators = [("C, KLU, analytic J", model, 5, "klu"), ("C, band, analytic J", model, 3, "band"),
-                  ("C, dense, analytic J", model, 3, "dense"), ("C, dense, CVODE FD J", model, 3, "dense-fd"),
-                  ("C, auto", model, 5, "auto"),
-                  ("Python ref (scikits.odes CVODE)", model.reference("cvode"), 1, "auto"),
-                  ("Python ref (scipy BDF)", model.reference("scipy"), 1, "auto")]
-    for label, sim, repeats, solver in simulators:
+    t_ref = REFERENCE_T_END.get(path.name, T_END)
+    w = time.perf_counter()
+    references = {"cvode": model.reference("cvode"), "scipy": model.reference("scipy")}
+    reference_setup = time.perf_counter() - w
+    span = dict(t_end=t_ref, dt=min(DT, t_ref / 10), params=params)
+    tight_short = model.simulate(**span, rtol=1e-10, atol=1e-12, max_steps=10**7) if t_ref < T_END else tight
+    simulators = [("C, KLU, analytic J", model, 5, "klu", grid, tight),
+                  ("C, band, analytic J", model, 3, "band", grid, tight),
+                  ("C, dense, analytic J", model, 3, "dense", grid, tight),
+                  ("C, dense, CVODE FD J", model, 3, "dense-fd", grid, tight),
+                  ("C, auto", model, 5, "auto", grid, tight)]
+    if t_ref < T_END:
+        simulators.append((f"C, KLU, analytic J (t = 0..{t_ref:g} s)", model, 5, "klu", span, tight_short))
+    simulators += [(f"Python ref (scikits.odes CVODE, t = 0..{t_ref:g} s)", references["cvode"], 1, "auto", span,
+                    tight_short),
+                   (f"Python ref (scipy BDF, t = 0..{t_ref:g} s)", references["scipy"], 1, "auto", span, tight_short)]
+    for label, sim, repeats, solver, run_grid, reference in simulators:
         try:
-            wall, cpu, r = timed(lambda: sim.simulate(**grid, rtol=RTOL, atol=ATOL, max_steps=10**6,
+            wall, cpu, r = timed(lambda: sim.simulate(**run_grid, rtol=RTOL, atol=ATOL, max_steps=10**6,
                                                       linear_solver=solver), repeats)
         except Exception as exc:  # a failure is a result
             rows[label] = {"note": f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
@@ -81,9 +95,10 @@ def bench(path: Path) -> dict:
         rows[label] = {"seconds": wall, "cpu_seconds": cpu, "steps": r.stats.get("steps"),
                        "rhs_evals": r.stats.get("rhs_evals"), "jac_evals": r.stats.get("jac_evals"),
                        "solver": r.stats.get("linear_solver", r.stats.get("solver")),
-                       "error": error(r.states, tight)}
-    base = rows.get("C, KLU, analytic J", {}).get("cpu_seconds")
+                       "error": error(r.states, reference), "t_end": run_grid["t_end"]}
     for r in rows.values():
+        same_span = [x for k, x in rows.items() if k.startswith("C, KLU") and x.get("t_end") == r.get("t_end")]
+        base = same_span[0].get("cpu_seconds") if same_span else None
         r["cpu_ratio_to_C_klu"] = r["cpu_seconds"] / base if base and "cpu_seconds" in r else None
     try:
         profile = model.profile(t_end=T_END, dt=DT, params=params, rtol=RTOL, atol=ATOL)
@@ -92,7 +107,7 @@ def bench(path: Path) -> dict:
     return {"model": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path),
             "states": len(model.state_names), "jacobian_nnz": model.equations.jacobian.nnz,
             "surfaces": len(model.equations.surfaces), "cold_compile_wall": cold[0], "cold_compile_cpu": cold[1],
-            "warm_compile_wall": warm, "runs": rows, "profile": profile if isinstance(profile, dict) else
+            "warm_compile_wall": warm, "reference_setup_seconds": reference_setup, "runs": rows, "profile": profile if isinstance(profile, dict) else
             {k: v for k, v in vars(profile).items() if isinstance(v, (int, float, str))}}
 
 
@@ -112,7 +127,8 @@ def main() -> None:
         lines += [f"## {r['model']}: {r['states']} states, {r['jacobian_nnz']} Jacobian nonzeros, "
                   f"{r['surfaces']} switching surfaces", "",
                   f"Cold compile {r['cold_compile_wall']:.1f} s wall, {r['cold_compile_cpu']:.1f} s CPU (C compiler "
-                  f"included); warm (cache hit) {r['warm_compile_wall']:.2f} s.", "",
+                  f"included); warm (cache hit) {r['warm_compile_wall']:.2f} s; building the two Python "
+                  f"references {r['reference_setup_seconds']:.1f} s.", "",
                   "| simulator | wall [s] | CPU [s] | CPU × C KLU | steps | RHS evals | Jacobian evals | error |",
                   "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for label, row in r["runs"].items():
@@ -123,6 +139,9 @@ def main() -> None:
             lines.append(f"| {label} ({row['solver']}) | {row['seconds']:.3f} | {row['cpu_seconds']:.3f} | {ratio} | "
                          f"{row['steps']} | {row['rhs_evals']} | {row['jac_evals']} | {row['error']:.1e} |")
         lines += ["", f"Profile (C, auto): {r['profile']}", ""]
+    lines += ["CPU × C KLU: against the C path with KLU over the same span.  The references' per-step cost "
+              "is that of the Python right-hand side (and, for scikits.odes, CVODE's difference-quotient dense "
+              "Jacobian on top of it)."]
     (OUT / "finger.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
