@@ -239,8 +239,11 @@ def main() -> None:
         extra = (f", k_psi = k_abd, b_psi = diss*b_joint, psi_min = -ABD_max, psi_max = ABD_max, A1p = A_rom, B1p = B_rom, "
                  f"A2p = A_rom, B2p = B_rom") if kind == "Joint2" else ""
         w(f"Translation3 {jn}_t(k = k_cart, c = diss*c_cart)")
-        w(f"{kind} {jn}(sgn = -1, k_theta = k_{K}, b_theta = diss*b_joint, theta_min = {K}_min, theta_max = {K}_max,")
-        w(f"    A1 = A_rom, B1 = B_rom, A2 = A_rom, B2 = B_rom, k_al = k_align, b_al = diss*b_align{extra})")
+        # the bodies' quaternions as inputs (a ground side keeps the defaults 1, 0, 0, 0)
+        quats = "".join(f", q{s_}{i} = {bn}.core.q{i}" for s_, bn in (("a", a), ("b", bname)) if bn for i in range(4))
+        w(f"{kind}In {jn}(sgn = -1, k_theta = k_{K}, b_theta = diss*b_joint, theta_min = {K}_min, theta_max = {K}_max,")
+        w(f"    A1 = A_rom, B1 = B_rom, A2 = A_rom, B2 = B_rom, k_al = k_align, b_al = diss*b_align{extra},")
+        w(f"    {quats[2:]})")
         for c in "xyz":
             if a is None:
                 w(f"Sf gnd_{jn}_t{c}(f = 0)\n{jn}_t.a{c} -> gnd_{jn}_t{c}")
@@ -254,14 +257,14 @@ def main() -> None:
     w("# ---- floating nodes (Winslow's rhombus)")
     for nn, nd in NODES.items():
         s = nd["surf"]
-        if nd["bone"] is None:
-            o = ("0", "0", "0")
-        else:
-            o = (BONES[nd["bone"]]["x"], "0", "0")
+        # the bone's pose as inputs (O = its centre of mass; the metacarpal = ground keeps the defaults)
+        bn = nd["bone"]
+        pose = "" if bn is None else (", " + ", ".join(f"o_{c} = {bn}.core.r{c}" for c in "xyz") + ",\n    "
+                                       + ", ".join(f"o{i} = {bn}.core.q{i}" for i in range(4)))
         x, y, z = nd["pos"]
-        w(f"Node3 {nn}(m = m_node, g = g, gx = 0, gy = 1, gz = 0, x0 = {x}, y0 = {y}, z0 = {z},")
-        w(f"    ox0 = {o[0]}, oy0 = {o[1]}, oz0 = {o[2]}, Ra = {s['Ra']}, Rb = {s['Rb']}, Rc = {s['Rc']}, cyl = {s['cyl']},")
-        w(f"    k = k_node, c_n = diss*c_node, mu = diss*mu_bone)")
+        w(f"Node3In {nn}(m = m_node, g = g, gx = 0, gy = 1, gz = 0, x0 = {x}, y0 = {y}, z0 = {z},")
+        w(f"    Ra = {s['Ra']}, Rb = {s['Rb']}, Rc = {s['Rc']}, cyl = {s['cyl']},")
+        w(f"    k = k_node, c_n = diss*c_node, mu = diss*mu_bone{pose})")
         for c in "xyz":
             if nd["bone"] is None:
                 w(f"Sf gnd_{nn}_v{c}(f = 0)\n{nn}.b{c} -> gnd_{nn}_v{c}")
@@ -277,8 +280,25 @@ def main() -> None:
         if drive:
             kind = kind.replace("FPulled", "FString")
         init = ", ".join(f"x{i}_0 = {p[0]}, y{i}_0 = {p[1]}, z{i}_0 = {p[2]}" for i, p in enumerate(map(pt_pos, pts)))
-        w(f"{kind} {sn}({init},")
-        w(f"    EA = {EA}, mu = mu_hook, b = b_hook, slip_on = diss)")
+        # the point positions as inputs: a body point's position signal, a node's position state, a ground
+        # point's constant coordinates; the driven end (P0, moving along x with the end mass) its own state
+        binds = []
+        for i, spec in enumerate(pts):
+            kindp, *rest = spec.split(":")
+            for c, v in zip("xyz", pt_pos(spec)):
+                if kindp == "g" and drive and i == 0 and c == "x":
+                    v = f"x_end_{sn}"
+                elif kindp == "n":
+                    v = f"{rest[0]}.r_{c}"
+                elif kindp == "b":
+                    v = f"{rest[0]}.r{point_index(*rest)}{c}"
+                binds.append(f"{c}{i} = {v}")
+        if drive:
+            w(f"state x_end_{sn} = {pt_pos(pts[0])[0]} [m]")
+            w(f"der(x_end_{sn}) = E_{sn}.f")
+        w(f"{kind}In {sn}({init},")
+        w(f"    EA = {EA}, mu = mu_hook, b = b_hook, slip_on = diss,")
+        w(f"    {', '.join(binds)})")
         for i, spec in enumerate(pts):
             kindp, *rest = spec.split(":")
             for c in "xyz":
@@ -388,7 +408,7 @@ def main() -> None:
     for gname, (x, y, z) in GROUND.items():
         if gname.endswith("_0"):   # the muscle end (moves along x with its end mass)
             sn = gname[:-2].lower()
-            w(f"output hook_{gname}_x = {sn}.x0\noutput hook_{gname}_y = {y}\noutput hook_{gname}_z = {z}")
+            w(f"output hook_{gname}_x = x_end_{sn}\noutput hook_{gname}_y = {y}\noutput hook_{gname}_z = {z}")
             continue
         for c, v in zip("xyz", (x, y, z)):
             w(f"output hook_{gname}_{c} = {v}")
@@ -409,6 +429,8 @@ HEADER = '''# The 3-D index finger (issue #5): phalanges as spatial rigid bodies
 # with its long axis along body axis 1; at t = 0 the finger is straight and every body frame is {0}.
 # Joints: MCP Joint2 (flexion about z, ab/adduction), PIP and DIP Hinge, each with a Translation3 at the joint
 # centre (cartilage); flexion angles positive palmarward (rotation about -z), 0 straight.
+# The couplings, strings and nodes are the library's *In variants: they read the bodies' quaternions, point
+# positions and poses (and the nodes' positions) as inputs, with no integrated copies of them.
 # Tendons (proximal -> distal; topology3d.json lists the points):
 #   EDC, EIP: origin -> hook on the metacarpal head -> hood node (sphere of the metacarpal head, ground)
 #   LUM, DI: origin -> hook at the MCP (palmar to its axis) -> radial band node (P1 radial side)

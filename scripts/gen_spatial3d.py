@@ -157,6 +157,9 @@ STRING_HEAD = '''fingerbg 1
 # (der(x_i) = v_ix).  The copies equal the points as long as the initial positions passed in
 # (x{i}_0, y{i}_0, z{i}_0) are the points' initial positions; both integrate the same flows and agree
 # to the integration error (~rtol).  A point closed with Sf(f = 0) keeps its copy constant.
+# The variants *In (String{K}In, Pulled{K}In, FString{K}In, FPulled{K}In) take the point positions as
+# inputs x{i}, y{i}, z{i} instead (bind them outside to the points, e.g. `x2 = bone.r3x`, a node's
+# `node.r_x`, constants for a fixed point): no copies, no states for the points.
 #
 # Tendon law (per segment, or for the whole string): tension only in stretch, smoothed slack
 #     potential V = k smax(delta)^2/2,  smax(x) = (x + sqrt(x^2 + w_slack^2))/2
@@ -192,6 +195,7 @@ STRING_HEAD = '''fingerbg 1
 #                                      drive's effort, no spring (the string just carries the force)
 #   FString{K}(p0.., .., p{K+1}..)     capstan friction, both ends attached (K = 0: a single segment)
 #   FPulled{K}(s, p0.., .., p{K+1}..)  capstan friction, driven at P_0 (segment 0 carries T_0 = drive)
+#   String{K}In, Pulled{K}In, FString{K}In, FPulled{K}In   the same with the point positions as inputs
 # Parameters: x{i}_0, y{i}_0, z{i}_0 [m] initial point positions; EA = 1e4 [N] axial stiffness (k = EA/l(0));
 #   (String) delta0 = 0 [m] initial stretch (total length at t = 0 minus rest length); (FString/FPulled)
 #   tension0_s = 0 [N] initial segment tensions (the stretch T/k_s; a negative value means slack),
@@ -202,10 +206,18 @@ STRING_HEAD = '''fingerbg 1
 '''
 
 
-def _points(n: int) -> tuple[str, str]:
+def _points(n: int, inputs: bool = False) -> tuple[str, str]:
     """Parameters and kinematics of points 0 .. n-1."""
     par, body = [], []
     for i in range(n):
+        if inputs:
+            # the point positions are inputs (bound outside to the points' positions); the x{i}_0 .. only
+            # set the initial segment lengths (stiffness, rest length)
+            par += [f"    param x{i}_0 = {0.1*i:g} [m]", f"    param y{i}_0 = 0 [m]", f"    param z{i}_0 = 0 [m]"]
+            body += [f"    1 P{i}x", f"    1 P{i}y", f"    1 P{i}z",
+                     f"    input x{i} = {0.1*i:g} [m]", f"    input y{i} = 0 [m]", f"    input z{i} = 0 [m]",
+                     f"    P{i}x -> p{i}x", f"    P{i}y -> p{i}y", f"    P{i}z -> p{i}z"]
+            continue
         par += [f"    param x{i}_0 = {0.1*i:g} [m]", f"    param y{i}_0 = 0 [m]", f"    param z{i}_0 = 0 [m]"]
         body += [f"    1 P{i}x", f"    1 P{i}y", f"    1 P{i}z",
                  f"    state x{i} = x{i}_0 [m]", f"    state y{i} = y{i}_0 [m]", f"    state z{i} = z{i}_0 [m]",
@@ -255,10 +267,10 @@ def slack(x: str, w: str) -> str:
     return f"{smax(x, w)}*(1 + ({x})/sqrt(({x})^2 + {w}^2))/2"
 
 
-def string_frictionless(k: int, driven: bool) -> str:
+def string_frictionless(k: int, driven: bool, inputs: bool = False) -> str:
     n = k + 2
-    name = f"{'Pulled' if driven else 'String'}{k}"
-    par, kin = _points(n)
+    name = f"{'Pulled' if driven else 'String'}{k}" + ("In" if inputs else "")
+    par, kin = _points(n, inputs)
     total0 = " + ".join(_len0(s) for s in range(k + 1))
     text = f"""
 # ---------------------------------------------------------------------------------------------
@@ -275,6 +287,10 @@ def string_frictionless(k: int, driven: bool) -> str:
 #   L_rest = L(0) - delta0.  States: the point copies and spring.q = delta/unit.
 #   Outputs: T, length, stretch, E (spring energy).
 """
+    if inputs:
+        text += ("#   Inputs: x{i}, y{i}, z{i} the point positions (bind them outside to the points, e.g. x1 = bone.r3x,\n"
+                 "#   a fixed point to constants): no copies, the points have no states here; x{i}_0 .. only set the\n"
+                 "#   initial segment lengths (stiffness EA/l(0), rest length) and must be the points' initial positions.\n")
     text += "# ---------------------------------------------------------------------------------------------\n"
     text += f"model {name}({_ports(n, driven)})\n" + par
     text += f"    param EA = 1e4 [N]\n    param delta0 = 0 [m]\n    param w_slack = 1e-8 [m]\n    param unit = 1e-6 [m]\n"
@@ -297,13 +313,17 @@ def string_frictionless(k: int, driven: bool) -> str:
     text += "    output length = " + " + ".join(f"len{s}" for s in range(k + 1)) + "\n"
     text += "".join(f"    output u{s}_x = u{s}x\n    output u{s}_y = u{s}y\n    output u{s}_z = u{s}z\n" for s in range(k + 1))
     text += "end\n"
+    if inputs:
+        text = (text.replace("States: the point copies and spring.q", "States: spring.q")
+                .replace("States: the point copies (3 per point).  ", "States: none.  ")
+                .replace("States: the point copies (3 per point), ", "States: "))
     return text
 
 
-def string_friction(k: int, driven: bool) -> str:
+def string_friction(k: int, driven: bool, inputs: bool = False) -> str:
     n = k + 2
-    name = f"{'FPulled' if driven else 'FString'}{k}"
-    par, kin = _points(n)
+    name = f"{'FPulled' if driven else 'FString'}{k}" + ("In" if inputs else "")
+    par, kin = _points(n, inputs)
     text = f"""
 # ---------------------------------------------------------------------------------------------
 # {name}({_ports(n, driven)}): string P0 -> {' -> '.join(f'P{i}' for i in range(1, n))} with capstan friction at
@@ -312,6 +332,10 @@ def string_friction(k: int, driven: bool) -> str:
     text += ("#   Driven: segment 0 has no spring, its tension T0 is the effort on s.\n"
              if driven else "#   Both ends attached: every segment is a spring.\n")
     text += f"#   States: the point copies (3 per point), K{'1' if driven else '0'}.q .. K{k}.q (segment stretches / unit).\n"
+    if inputs:
+        text += ("#   Inputs: x{i}, y{i}, z{i} the point positions (bind them outside to the points, e.g. x1 = bone.r3x,\n"
+                 "#   a fixed point to constants): no copies, the points have no states here; x{i}_0 .. only set the\n"
+                 "#   initial segment lengths (stiffness EA/l(0), rest length) and must be the points' initial positions.\n")
     text += "# ---------------------------------------------------------------------------------------------\n"
     text += f"model {name}({_ports(n, driven)})\n" + par
     text += "    param EA = 1e4 [N]\n    param mu = 0.1\n    param b = 1 [N*s/m]\n    param w_slip = 1e-3 [N]\n"
@@ -356,19 +380,24 @@ def string_friction(k: int, driven: bool) -> str:
     text += "    output E = energy\n    output P_diss = power_diss\n"
     text += "".join(f"    output u{s}_x = u{s}x\n    output u{s}_y = u{s}y\n    output u{s}_z = u{s}z\n" for s in range(k + 1))
     text += "end\n"
+    if inputs:
+        text = (text.replace("States: the point copies and spring.q", "States: spring.q")
+                .replace("States: the point copies (3 per point).  ", "States: none.  ")
+                .replace("States: the point copies (3 per point), ", "States: "))
     return text
 
 
 def write_string() -> None:
     text = STRING_HEAD
-    for k in (1, 2):
-        text += string_frictionless(k, False)
-    for k in (1, 2):
-        text += string_frictionless(k, True)
-    for k in (0, 1, 2, 3, 4):
-        text += string_friction(k, False)
-    for k in (1, 2, 3, 4):
-        text += string_friction(k, True)
+    for inputs in (False, True):
+        for k in (1, 2):
+            text += string_frictionless(k, False, inputs)
+        for k in (1, 2):
+            text += string_frictionless(k, True, inputs)
+        for k in (0, 1, 2, 3, 4):
+            text += string_friction(k, False, inputs)
+        for k in (1, 2, 3, 4):
+            text += string_friction(k, True, inputs)
     (LIB / "string.bg").write_text(text)
 
 
@@ -380,7 +409,7 @@ if __name__ == "__main__":
 # ------------------------------------------------------------------------------------------------
 # rotation couplings (Hinge, Joint2): the same structure, different defaults of the second axis
 # ------------------------------------------------------------------------------------------------
-def rotation_coupling(name: str) -> str:
+def rotation_coupling(name: str, inputs: bool = False) -> str:
     if name == "Hinge":
         psi = """    param k_psi = k_al [N*m/rad]
     param b_psi = b_al [N*m*s/rad]
@@ -403,8 +432,26 @@ def rotation_coupling(name: str) -> str:
     param A2p = 1e-3 [N*m]
     param B2p = 20 [1/rad]
 """
+    if inputs:
+        quat = "".join(line for line in QUAT_COPIES.splitlines(True) if not line.startswith("    param "))
+        quat = quat[:quat.index("    # copies of the two orientations")] + """    # the two orientations: the bodies' quaternions as inputs (bind them outside, e.g. qb0 = bone.core.q0;
+    # a ground side keeps the defaults 1, 0, 0, 0)
+    input qa0 = 1
+    input qa1 = 0
+    input qa2 = 0
+    input qa3 = 0
+    input qb0 = 1
+    input qb1 = 0
+    input qb2 = 0
+    input qb3 = 0
+    signal na2 = qa0^2 + qa1^2 + qa2^2 + qa3^2
+    signal nb2 = qb0^2 + qb1^2 + qb2^2 + qb3^2
+"""
+    else:
+        quat = QUAT_COPIES
+    title = name + ("In" if inputs else "")
     return f"""
-model {name}(wax, way, waz, wbx, wby, wbz)
+model {title}(wax, way, waz, wbx, wby, wbz)
     param k_theta = 0.1 [N*m/rad]
     param b_theta = 1e-3 [N*m*s/rad]
     param theta0 = 0 [rad]
@@ -419,61 +466,7 @@ model {name}(wax, way, waz, wbx, wby, wbz)
 {psi}    param sgn = 1
     param theta_init = 0 [rad]
     param psi_init = 0 [rad]
-    param kq = 1 [1/s]
-    param qa0_0 = 1
-    param qa1_0 = 0
-    param qa2_0 = 0
-    param qa3_0 = 0
-    param qb0_0 = 1
-    param qb1_0 = 0
-    param qb2_0 = 0
-    param qb3_0 = 0
-    param nqa_0 = sqrt(qa0_0^2 + qa1_0^2 + qa2_0^2 + qa3_0^2)
-    param nqb_0 = sqrt(qb0_0^2 + qb1_0^2 + qb2_0^2 + qb3_0^2)
-
-    # relative angular velocity omega_b - omega_a on the 1-junctions Rx, Ry, Rz
-    1 Rx
-    1 Ry
-    1 Rz
-    0 Fx
-    0 Fy
-    0 Fz
-    TF nx(ratio = -1)
-    TF ny(ratio = -1)
-    TF nz(ratio = -1)
-    Rx -> Fx
-    Ry -> Fy
-    Rz -> Fz
-    obx: Fx -> wbx
-    oby: Fy -> wby
-    obz: Fz -> wbz
-    Fx -> nx
-    Fy -> ny
-    Fz -> nz
-    oax: nx -> wax
-    oay: ny -> way
-    oaz: nz -> waz
-
-    # copies of the two orientations (quaternions, as Body)
-    state qa0 = qa0_0/nqa_0
-    state qa1 = qa1_0/nqa_0
-    state qa2 = qa2_0/nqa_0
-    state qa3 = qa3_0/nqa_0
-    state qb0 = qb0_0/nqb_0
-    state qb1 = qb1_0/nqb_0
-    state qb2 = qb2_0/nqb_0
-    state qb3 = qb3_0/nqb_0
-    signal na2 = qa0^2 + qa1^2 + qa2^2 + qa3^2
-    signal nb2 = qb0^2 + qb1^2 + qb2^2 + qb3^2
-    der(qa0) = -0.5*(oax.f*qa1 + oay.f*qa2 + oaz.f*qa3) + kq*(1 - na2)*qa0
-    der(qa1) = 0.5*(oax.f*qa0 + oay.f*qa3 - oaz.f*qa2) + kq*(1 - na2)*qa1
-    der(qa2) = 0.5*(oay.f*qa0 + oaz.f*qa1 - oax.f*qa3) + kq*(1 - na2)*qa2
-    der(qa3) = 0.5*(oaz.f*qa0 + oax.f*qa2 - oay.f*qa1) + kq*(1 - na2)*qa3
-    der(qb0) = -0.5*(obx.f*qb1 + oby.f*qb2 + obz.f*qb3) + kq*(1 - nb2)*qb0
-    der(qb1) = 0.5*(obx.f*qb0 + oby.f*qb3 - obz.f*qb2) + kq*(1 - nb2)*qb1
-    der(qb2) = 0.5*(oby.f*qb0 + obz.f*qb1 - obx.f*qb3) + kq*(1 - nb2)*qb2
-    der(qb3) = 0.5*(obz.f*qb0 + obx.f*qb2 - oby.f*qb1) + kq*(1 - nb2)*qb3
-    # body axes in {{0}}: x_a, y_a, z_a (columns of R_a), x_b, y_b
+{quat}    # body axes in {{0}}: x_a, y_a, z_a (columns of R_a), x_b, y_b
     signal xa1 = (qa0^2 + qa1^2 - qa2^2 - qa3^2)/na2
     signal xa2 = 2*(qa1*qa2 + qa0*qa3)/na2
     signal xa3 = 2*(qa1*qa3 - qa0*qa2)/na2
@@ -574,6 +567,74 @@ end
 """
 
 
+QUAT_COPIES = """    param kq = 1 [1/s]
+    param qa0_0 = 1
+    param qa1_0 = 0
+    param qa2_0 = 0
+    param qa3_0 = 0
+    param qb0_0 = 1
+    param qb1_0 = 0
+    param qb2_0 = 0
+    param qb3_0 = 0
+    param nqa_0 = sqrt(qa0_0^2 + qa1_0^2 + qa2_0^2 + qa3_0^2)
+    param nqb_0 = sqrt(qb0_0^2 + qb1_0^2 + qb2_0^2 + qb3_0^2)
+
+    # relative angular velocity omega_b - omega_a on the 1-junctions Rx, Ry, Rz
+    1 Rx
+    1 Ry
+    1 Rz
+    0 Fx
+    0 Fy
+    0 Fz
+    TF nx(ratio = -1)
+    TF ny(ratio = -1)
+    TF nz(ratio = -1)
+    Rx -> Fx
+    Ry -> Fy
+    Rz -> Fz
+    obx: Fx -> wbx
+    oby: Fy -> wby
+    obz: Fz -> wbz
+    Fx -> nx
+    Fy -> ny
+    Fz -> nz
+    oax: nx -> wax
+    oay: ny -> way
+    oaz: nz -> waz
+
+    # copies of the two orientations (quaternions, as Body)
+    state qa0 = qa0_0/nqa_0
+    state qa1 = qa1_0/nqa_0
+    state qa2 = qa2_0/nqa_0
+    state qa3 = qa3_0/nqa_0
+    state qb0 = qb0_0/nqb_0
+    state qb1 = qb1_0/nqb_0
+    state qb2 = qb2_0/nqb_0
+    state qb3 = qb3_0/nqb_0
+    signal na2 = qa0^2 + qa1^2 + qa2^2 + qa3^2
+    signal nb2 = qb0^2 + qb1^2 + qb2^2 + qb3^2
+    der(qa0) = -0.5*(oax.f*qa1 + oay.f*qa2 + oaz.f*qa3) + kq*(1 - na2)*qa0
+    der(qa1) = 0.5*(oax.f*qa0 + oay.f*qa3 - oaz.f*qa2) + kq*(1 - na2)*qa1
+    der(qa2) = 0.5*(oay.f*qa0 + oaz.f*qa1 - oax.f*qa3) + kq*(1 - na2)*qa2
+    der(qa3) = 0.5*(oaz.f*qa0 + oax.f*qa2 - oay.f*qa1) + kq*(1 - na2)*qa3
+    der(qb0) = -0.5*(obx.f*qb1 + oby.f*qb2 + obz.f*qb3) + kq*(1 - nb2)*qb0
+    der(qb1) = 0.5*(obx.f*qb0 + oby.f*qb3 - obz.f*qb2) + kq*(1 - nb2)*qb1
+    der(qb2) = 0.5*(oby.f*qb0 + obz.f*qb1 - obx.f*qb3) + kq*(1 - nb2)*qb2
+    der(qb3) = 0.5*(obz.f*qb0 + obx.f*qb2 - oby.f*qb1) + kq*(1 - nb2)*qb3
+"""
+
+
+IN_NOTE = """
+# ---------------------------------------------------------------------------------------------
+# HingeIn(wax, way, waz, wbx, wby, wbz), Joint2In(wax, way, waz, wbx, wby, wbz): Hinge and Joint2 with the
+#   two bodies' orientation quaternions as inputs qa0 .. qa3, qb0 .. qb3 instead of integrated copies
+#   (bind them outside to the bodies' states: qa0 = P1.core.q0, .., qb3 = P2.core.q3; a ground side keeps
+#   the defaults 1, 0, 0, 0).  Parameters as Hinge/Joint2 without kq and qa*_0, qb*_0.
+#   States: th.q, ps.q, tw.q (3).  Outputs as Hinge/Joint2.
+# ---------------------------------------------------------------------------------------------
+"""
+
+
 COUPLING_HEAD = open(Path(__file__).resolve().parent / "coupling3d_head.txt").read() if (Path(__file__).resolve().parent / "coupling3d_head.txt").exists() else ""
 
 
@@ -584,8 +645,73 @@ def write_coupling() -> None:
     if mark in text:
         text = text[:text.index(mark)]
     text = text.rstrip("\n") + "\n\n" + mark + "\n" + rotation_coupling("Hinge") + rotation_coupling("Joint2")
+    text += IN_NOTE + rotation_coupling("Hinge", True) + rotation_coupling("Joint2", True)
     path.write_text(text)
 
 
 if __name__ == "__main__":
     write_coupling()
+
+
+# ------------------------------------------------------------------------------------------------
+# Node3In: Node3 (node.bg, written by hand) with the bone's pose as inputs instead of integrated copies
+# ------------------------------------------------------------------------------------------------
+NODE_MARK = "# ==== generated by scripts/gen_spatial3d.py: Node3In (do not edit below) ===="
+NODE_IN_HEAD = """
+# ---------------------------------------------------------------------------------------------
+# Node3In(px, py, pz, bx, by, bz, bwx, bwy, bwz): Node3 with the bone's pose as inputs instead of
+#   integrated copies: o_x, o_y, o_z (position of the reference point O, where the ports bx .. bz act:
+#   bind them to the body's centre of mass, o_x = bone.core.rx, ..) and o0 .. o3 (its orientation
+#   quaternion, o0 = bone.core.q0, ..).  A surface fixed to ground keeps the defaults (O at the origin,
+#   identity).  Parameters as Node3 without ox0 .. oz0, qo0_0 .. qo3_0, kq.  States: mx.p, my.p, mz.p,
+#   r_x, r_y, r_z, w_x, w_y, w_z (9).  Outputs as Node3.  (Generated from Node3's text.)
+# ---------------------------------------------------------------------------------------------
+"""
+NODE_COPIES = """    state o_x = ox0 [m]
+    state o_y = oy0 [m]
+    state o_z = oz0 [m]
+    der(o_x) = Bx.f
+    der(o_y) = By.f
+    der(o_z) = Bz.f
+    state o0 = qo0_0/nqo_0
+    state o1 = qo1_0/nqo_0
+    state o2 = qo2_0/nqo_0
+    state o3 = qo3_0/nqo_0
+    signal no2 = o0^2 + o1^2 + o2^2 + o3^2
+    der(o0) = -0.5*(Wx.f*o1 + Wy.f*o2 + Wz.f*o3) + kq*(1 - no2)*o0
+    der(o1) = 0.5*(Wx.f*o0 + Wy.f*o3 - Wz.f*o2) + kq*(1 - no2)*o1
+    der(o2) = 0.5*(Wy.f*o0 + Wz.f*o1 - Wx.f*o3) + kq*(1 - no2)*o2
+    der(o3) = 0.5*(Wz.f*o0 + Wx.f*o2 - Wy.f*o1) + kq*(1 - no2)*o3
+"""
+NODE_INPUTS = """    # the bone's pose (inputs)
+    input o_x = 0 [m]
+    input o_y = 0 [m]
+    input o_z = 0 [m]
+    input o0 = 1
+    input o1 = 0
+    input o2 = 0
+    input o3 = 0
+    signal no2 = o0^2 + o1^2 + o2^2 + o3^2
+"""
+NODE_DROP = ("ox0", "oy0", "oz0", "qo0_0", "qo1_0", "qo2_0", "qo3_0", "nqo_0", "kq")
+
+
+def write_node() -> None:
+    path = LIB / "node.bg"
+    text = path.read_text()
+    if NODE_MARK in text:
+        text = text[:text.index(NODE_MARK)]
+    a = text.index("model Node3(")
+    b = text.index("\nend\n", a) + len("\nend\n")
+    node = text[a:b]
+    assert NODE_COPIES in node
+    node = node.replace(NODE_COPIES, NODE_INPUTS).replace("    # positions, copies, bristle", "    # positions, bristle")
+    node = "".join(line for line in node.splitlines(True)
+                   if not (line.startswith("    param ") and line.split()[1] in NODE_DROP))
+    node = node.replace("model Node3(", "model Node3In(", 1)
+    text = text.rstrip("\n") + "\n\n" + NODE_MARK + "\n" + NODE_IN_HEAD + node
+    path.write_text(text)
+
+
+if __name__ == "__main__":
+    write_node()
