@@ -236,8 +236,8 @@ def main() -> None:
     w("# ---- joints: cartilage (translation) + rotation couplings; flexion + palmarward (sgn = -1: about -z)")
     for jn, kind, a, bname, pname in JOINTS:
         K = pname
-        extra = (f", k_psi = k_abd, b_psi = diss*b_joint, psi_min = -ABD_max, psi_max = ABD_max, A1p = A_rom, B1p = B_rom, "
-                 f"A2p = A_rom, B2p = B_rom") if kind == "Joint2" else ""
+        extra = (", k_psi = k_abd, b_psi = diss*b_joint, psi_min = -ABD_max, psi_max = ABD_max, A1p = A_rom, B1p = B_rom, "
+                 "A2p = A_rom, B2p = B_rom") if kind == "Joint2" else ""
         w(f"Translation3 {jn}_t(k = k_cart, c = diss*c_cart)")
         # the bodies' quaternions as inputs (a ground side keeps the defaults 1, 0, 0, 0)
         quats = "".join(f", q{s_}{i} = {bn}.core.q{i}" for s_, bn in (("a", a), ("b", bname)) if bn for i in range(4))
@@ -362,7 +362,6 @@ def main() -> None:
                     w(f"Se free_{port.replace('.', '_')}(e = 0)\nfree_{port.replace('.', '_')} -> {port}")
     w("")
     w("# ---- energy and work")
-    bodies = " + ".join(f"{n}.core.T_trans_s + {n}.core.T_rot_s" for n in BONES)
     ebody = " + ".join(f"({n}.core.px.p^2 + {n}.core.py.p^2 + {n}.core.pz.p^2)/(2*{BONES[n]['m']}) + "
                        f"0.5*({n}.core.hx.p*{n}.core.Wx.f + {n}.core.hy.p*{n}.core.Wy.f + {n}.core.hz.p*{n}.core.Wz.f) + "
                        f"{BONES[n]['m']}*g*{n}.core.ry" for n in BONES)

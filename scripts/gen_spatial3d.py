@@ -293,7 +293,7 @@ def string_frictionless(k: int, driven: bool, inputs: bool = False) -> str:
                  "#   initial segment lengths (stiffness EA/l(0), rest length) and must be the points' initial positions.\n")
     text += "# ---------------------------------------------------------------------------------------------\n"
     text += f"model {name}({_ports(n, driven)})\n" + par
-    text += f"    param EA = 1e4 [N]\n    param delta0 = 0 [m]\n    param w_slack = 1e-8 [m]\n    param unit = 1e-6 [m]\n"
+    text += "    param EA = 1e4 [N]\n    param delta0 = 0 [m]\n    param w_slack = 1e-8 [m]\n    param unit = 1e-6 [m]\n"
     text += f"    param L_0 = {total0} [m]\n    param kk = EA/L_0 [N/m]\n    param ws = w_slack/unit\n"
     text += kin + "    0 Z\n"
     text += "".join(_segment(s, "Z") for s in range(k + 1))
