@@ -75,11 +75,12 @@ def bench(path: Path) -> dict:
     reference_setup = time.perf_counter() - w
     span = dict(t_end=t_ref, dt=min(DT, t_ref / 10), params=params)
     tight_short = model.simulate(**span, rtol=1e-10, atol=1e-12, max_steps=10**7) if t_ref < T_END else tight
-    simulators = [("C, KLU, analytic J", model, 5, "klu", grid, tight),
-                  ("C, band, analytic J", model, 3, "band", grid, tight),
-                  ("C, dense, analytic J", model, 3, "dense", grid, tight),
-                  ("C, dense, CVODE FD J", model, 3, "dense-fd", grid, tight),
-                  ("C, auto", model, 5, "auto", grid, tight)]
+    few = 1 if len(model.state_names) > 100 else 3  # the slow solvers on the large model: once
+    simulators = [("C, KLU, analytic J", model, 3, "klu", grid, tight),
+                  ("C, band, analytic J", model, few, "band", grid, tight),
+                  ("C, dense, analytic J", model, few, "dense", grid, tight),
+                  ("C, dense, CVODE FD J", model, few, "dense-fd", grid, tight),
+                  ("C, auto", model, 3, "auto", grid, tight)]
     if t_ref < T_END:
         simulators.append((f"C, KLU, analytic J (t = 0..{t_ref:g} s)", model, 5, "klu", span, tight_short))
     simulators += [(f"Python ref (scikits.odes CVODE, t = 0..{t_ref:g} s)", references["cvode"], 1, "auto", span,
