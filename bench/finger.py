@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 T_END, DT, RTOL, ATOL = 1.0, 1e-3, 1e-6, 1e-8
 # The Python simulators are far slower on the finger: they run a shorter span, and the ratio is
 # taken against the C path (KLU) on that same span.
-REFERENCE_T_END = {"index_finger_planar.bg": 1.0, "index_finger.bg": 0.01}
+REFERENCE_T_END = {"index_finger_planar.bg": 0.2, "index_finger.bg": 0.01}
 SCENARIO_1 = {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2}  # scenario1_extensors.py's defaults
 
 
@@ -52,7 +52,10 @@ def timed(fn, repeats: int):
 
 
 def error(states, tight) -> float:
-    scale = np.maximum(np.max(np.abs(tight.states), axis=0), 1e-300)
+    """Largest difference from the tight solution in units of the requested tolerance,
+    |x - x_tight| / (rtol max|x_tight| + atol) over states and times (1 = the tolerance asked for;
+    a plain relative error is meaningless for the states that stay near zero, a slack string's)."""
+    scale = RTOL * np.max(np.abs(tight.states), axis=0) + ATOL
     return float(np.max(np.abs(np.asarray(states) - tight.states) / scale))
 
 
@@ -122,7 +125,9 @@ def main() -> None:
     (OUT / "finger.json").write_text(json.dumps(results, indent=1, default=str))
     lines = ["# Finger models: scenario 1 (EDC 4 N + EIP 3 N ramped over 0.2 s), t = 0..1 s",
              "", f"`python bench/finger.py`; rtol {RTOL}, atol {ATOL}, output every {DT} s; error: max over states "
-             "of |x - x_tight| / max|x_tight| against a C run at rtol 1e-10.  Wall: median of repeats; CPU: the "
+             "and times of |x - x_tight| / (rtol max|x_tight| + atol), in units of the requested tolerance, against "
+             "a C run at rtol 1e-10 (the finger's many switches make its trajectories sensitive: errors of 10-1000 "
+             "tolerances are its conditioning, not a solver's fault).  Wall: median of repeats; CPU: the "
              "process's CPU time (the machine may be shared).", ""]
     for r in results:
         lines += [f"## {r['model']}: {r['states']} states, {r['jacobian_nnz']} Jacobian nonzeros, "
