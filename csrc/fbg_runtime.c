@@ -623,7 +623,9 @@ static int validate_inputs(const fbg_model *model, const double *params,
 
 /* Statistics are collected whenever CVODE memory exists, also after a
  * failure, because they are what tells a user *why* it failed (e.g. many
- * error-test failures vs. many convergence failures). */
+ * error-test failures vs. many convergence failures).  CVodeReInit, at every
+ * switch, sets CVODE's counters back to zero, so they are added up here:
+ * called before each restart and once at the end. */
 static void collect_stats(void *mem, fbg_stats *st)
 {
     long int v = 0, nfe = 0, nfe_ls = 0;
@@ -631,29 +633,29 @@ static void collect_stats(void *mem, fbg_stats *st)
     sunrealtype h = 0.0;
 
     if (CVodeGetNumSteps(mem, &v) == CV_SUCCESS)
-        st->steps = v;
+        st->steps += v;
     if (CVodeGetNumRhsEvals(mem, &nfe) != CV_SUCCESS)
         nfe = 0;
     if (CVodeGetNumLinRhsEvals(mem, &nfe_ls) != CVLS_SUCCESS)
         nfe_ls = 0;
     /* The header documents rhs_evals as including the difference-quotient
      * Jacobian evaluations, which CVODE counts separately. */
-    st->rhs_evals = nfe + nfe_ls;
-    st->lin_rhs_evals = nfe_ls;
+    st->rhs_evals += nfe + nfe_ls;
+    st->lin_rhs_evals += nfe_ls;
     if (CVodeGetNumJacEvals(mem, &v) == CVLS_SUCCESS)
-        st->jac_evals = v;
+        st->jac_evals += v;
     if (CVodeGetNumErrTestFails(mem, &v) == CV_SUCCESS)
-        st->err_test_fails = v;
+        st->err_test_fails += v;
     if (CVodeGetNumNonlinSolvIters(mem, &v) == CV_SUCCESS)
-        st->nonlin_iters = v;
+        st->nonlin_iters += v;
     if (CVodeGetNumNonlinSolvConvFails(mem, &v) == CV_SUCCESS)
-        st->nonlin_conv_fails = v;
+        st->nonlin_conv_fails += v;
     if (CVodeGetLastOrder(mem, &q) == CV_SUCCESS)
         st->last_order = q;
     if (CVodeGetLastStep(mem, &h) == CV_SUCCESS)
         st->last_step = h;
     if (CVodeGetNumLinSolvSetups(mem, &v) == CV_SUCCESS)
-        st->lin_setups = v;
+        st->lin_setups += v;
 }
 
 /* Build the message for a failed CVode() call towards t_target.  The
@@ -1029,6 +1031,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
                                 (double)tret, k);
                     goto cleanup;
                 }
+                collect_stats(mem, st); /* ReInit zeroes CVODE's counters */
                 FBG_SETUP("CVodeReInit", CVodeReInit(mem, tret, y));
                 if (is_initial_time(ti, (double)tret))
                     break; /* the switch fell on the output time itself */

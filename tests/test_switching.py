@@ -104,3 +104,15 @@ push -> v -> m, friction
         model.simulate(t_end=1, dt=0.1, max_steps=100000)
     assert "sliding on switching surface" in str(info.value) and "smooth" in str(info.value)
     assert info.value.t_reached == 0.0  # it starts at rest, on the surface
+
+
+def test_solver_statistics_add_up_over_the_restarts_at_switches():
+    # CVodeReInit at a switch zeroes CVODE's counters; the reported statistics must cover the whole
+    # run: a run across a switch at t = 0.9 takes more steps than the same run stopped at 0.85.
+    import fingerbg_compiler as fb
+    model = fb.compile("fingerbg 1\nSe push(e = if(t > 0.9, 1, 0))\nI m(mass = 1, p0 = 1)\nC k(stiffness = 400)\n"
+                       "1 v\npush -> v -> m, k\n")
+    before = model.simulate(t_end=0.85, dt=0.05, rtol=1e-8, atol=1e-10).stats
+    after = model.simulate(t_end=1.0, dt=0.05, rtol=1e-8, atol=1e-10).stats
+    assert after["n_events"] == 1
+    assert after["steps"] > before["steps"] and after["rhs_evals"] > before["rhs_evals"]
