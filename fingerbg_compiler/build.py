@@ -193,12 +193,15 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
     return Path(built)
 
 
+def _library_path(key: str, root: Path) -> Path:
+    """Where the library of cache key `key` lives: root/ab/abcd.../_fbg_abcd...<suffix>."""
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    return root / key[:2] / key / (f"_fbg_{key[:24]}" + suffix)
+
+
 def load_cached_library(key: str, cache_dir: Path | None = None) -> Library | None:
     """The library of cache key `key` if it was built before (None otherwise)."""
-    module_name = f"_fbg_{key[:24]}"
-    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-    root = Path(cache_dir) if cache_dir else cache_root()
-    target = root / key[:2] / key / (module_name + suffix)
+    target = _library_path(key, Path(cache_dir) if cache_dir else cache_root())
     with _lock:
         if key in _loaded:
             known = _loaded[key]
@@ -213,11 +216,9 @@ def load_cached_library(key: str, cache_dir: Path | None = None) -> Library | No
 
 def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
     key = _key(source)
-    module_name = f"_fbg_{key[:24]}"
-    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     root = Path(cache_dir) if cache_dir else cache_root()
-    folder = root / key[:2] / key
-    target = folder / (module_name + suffix)
+    target = _library_path(key, root)
+    folder, module_name = target.parent, target.name.split(".")[0]
     with _lock:
         if key in _loaded:
             known = _loaded[key]

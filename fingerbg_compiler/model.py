@@ -101,18 +101,17 @@ def _source_key(text: str, name: str) -> str | None:
 
 def analyse(path_or_text: str | os.PathLike) -> Frontend:
     """Model file (or text) -> causal bond graph and state equations."""
-    return _analysed(path_or_text)[1]
-
-
-def _analysed(path_or_text) -> tuple[str | None, Frontend]:
-    """(source key, Frontend).  The Frontend is kept for the life of the process, keyed by the
-    text of the model and of its imports: compiling the same model again (another test, another
-    step of a script) skips the symbolic work; the generated library is cached on disk anyway."""
     text, name = _read(path_or_text)
-    key = _source_key(text, name)
+    return _analysed(text, name, _source_key(text, name))
+
+
+def _analysed(text: str, name: str, key: str | None) -> Frontend:
+    """The Frontend of a model text, kept for the life of the process under its source key (the
+    text of the model and of its imports): compiling the same model again (another test, another
+    step of a script) skips the symbolic work; the generated library is cached on disk anyway."""
     if key is not None and key in _FRONTENDS:
         _FRONTENDS.move_to_end(key)
-        return key, _FRONTENDS[key]
+        return _FRONTENDS[key]
     causal = assign_causality(build_bond_graph(expand_vectors(flatten(parse_model(text, name)))))
     front = Frontend(causal, derive_equations(causal))
     if key is not None:
@@ -121,7 +120,7 @@ def _analysed(path_or_text) -> tuple[str | None, Frontend]:
             dropped, _ = _FRONTENDS.popitem(last=False)
             for stale in [k for k in _SOURCES if k[0] == dropped]:
                 del _SOURCES[stale]
-    return key, front
+    return front
 
 
 def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
@@ -149,8 +148,8 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         if library is not None:
             for warning in info.warnings:
                 warnings.warn(warning, CausalityWarning, stacklevel=2)
-            return Model(info, library, origin=(text, name))
-    key, front = _analysed(path_or_text)
+            return Model(info, library, origin=(text, name, key))
+    front = _analysed(text, name, key)
     for diagnostic in front.causal.warnings:
         warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
     # The generated C depends on the equations and on the code generator's settings.
@@ -167,7 +166,7 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         staged = info_path.with_suffix(f".{os.getpid()}.tmp")
         staged.write_text(info.to_json())
         os.replace(staged, info_path)
-    return Model(info, library, front=front, source=source, origin=(text, name))
+    return Model(info, library, front=front, source=source, origin=(text, name, key))
 
 
 MAX_EVENTS = 100_000  # events kept per simulation (all are counted in stats["n_events"])
@@ -181,7 +180,7 @@ class Model(Simulator):
     """A compiled model: `simulate()` runs CVODE in C; `reference()` gives the pure-Python twin."""
 
     def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
-                 source: CSource | None = None, origin: tuple[str, str] | None = None) -> None:
+                 source: CSource | None = None, origin: tuple | None = None) -> None:
         super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions())
         self.info = info
         self.library = library
@@ -192,8 +191,7 @@ class Model(Simulator):
     def front(self) -> Frontend:
         """The causal bond graph and the equations (derived again for a model loaded from the cache)."""
         if self._front is None:
-            text, name = self._origin
-            self._front = _analysed(text if name == "<string>" else name)[1]
+            self._front = _analysed(*self._origin)  # the text the library was built from
         return self._front
 
     @property

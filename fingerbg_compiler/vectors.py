@@ -29,13 +29,32 @@ import dataclasses
 import itertools
 from dataclasses import dataclass
 
+import sympy as sp
+
 from . import syntax as ast
+from .bondgraph import _LOCAL, KIND_ALIASES as _ALIASES, KINDS
 from .errors import ErrorCollector, Location, ModelError
 
-_ALIASES = {"MTF": "TF", "MGY": "GY", "MR": "R", "MSe": "Se", "MSf": "Sf"}
-_PORT_VARIABLES = {"Se": ("e", "f"), "Sf": ("e", "f"), "C": ("e", "f", "q"), "I": ("e", "f", "p"),
-                   "R": ("e", "f"), "0": ("e",), "1": ("f",)}
-_LOCALS = {"C": ("q",), "I": ("p",), "R": ("e", "f"), "Se": (), "Sf": ()}
+# The one-port elements a multibond may be made of, and the variables their laws may use (from
+# the element table of bondgraph.py, so that the two stages cannot disagree).
+_LOCALS = {k: tuple(sorted({v for _, names, _ in KINDS[k].laws.values() for v in names}))
+           for k in ("Se", "Sf", "C", "I", "R")}
+
+
+def _shorthand(kind: str, argument: str):
+    """For a law given by a coefficient (`stiffness = k`, `mass = m`): (the variable it defines,
+    the variable it multiplies, whether it divides instead), read off the element table."""
+    law_variable, names, build = KINDS[kind].laws[argument]
+    coefficient = sp.Symbol("coefficient")
+    law = build(coefficient)
+    placeholders = law.free_symbols - {coefficient}
+    if names or not placeholders:
+        return None  # a law written out (e = k*q), or a source's value (Se e = ...)
+    (placeholder,) = placeholders
+    by_placeholder = {v: k for k, v in _LOCAL.items()}
+    return law_variable, by_placeholder[placeholder], coefficient in sp.denom(law).free_symbols
+
+
 VECTOR_FUNCTIONS = {"transpose", "dot", "cross", "skew", "norm", "eye", "zeros", "diag", "solve", "inv"}
 
 
@@ -188,6 +207,19 @@ def _uses_vectors(model: ast.ModelFile) -> bool:
     return any(_has_vectors(e, lambda n: False) for e in exprs)
 
 
+def _product(a: Value, b: Value, loc) -> Value:
+    """a*b: a scalar times anything, or a matrix product."""
+    if a.is_scalar:
+        return Value(b.rows, b.cols, tuple(_mul(a.items[0], x, loc) for x in b.items))
+    if b.is_scalar:
+        return Value(a.rows, a.cols, tuple(_mul(x, b.items[0], loc) for x in a.items))
+    if a.cols != b.rows:
+        raise ModelError(f"matrix product of {a.shape} and {b.shape}: the inner dimensions differ", loc)
+    items = tuple(_sum([_mul(a.at(i, k), b.at(k, j), loc) for k in range(a.cols)], loc)
+                  for i in range(a.rows) for j in range(b.cols))
+    return Value(a.rows, b.cols, items)
+
+
 class _Expander:
     def __init__(self, model: ast.ModelFile) -> None:
         self.model = model
@@ -259,7 +291,7 @@ class _Expander:
                     raise ModelError(f"the port variables of the multibond {e.kind} '{owner}' are vectors of its "
                                      "bonds: label the bonds and read label.e, label.f", name.location)
                 n = e.dimension or 1
-                if n > 1 and var in _PORT_VARIABLES.get(kind, ()):
+                if n > 1 and kind in KINDS and var in KINDS[kind].port_variables:
                     return Value(n, 1, tuple(_component(name, f"[{k}]", len(name.parts) - 1)
                                              for k in range(1, n + 1)))
             if owner in self.labels:
@@ -358,15 +390,7 @@ class _Expander:
             combine = _add if op == "+" else _sub
             return Value(a.rows, a.cols, tuple(combine(x, y, loc) for x, y in zip(a.items, b.items)))
         if op == "*":
-            if a.is_scalar or b.is_scalar:
-                s, m = (a, b) if a.is_scalar else (b, a)
-                return Value(m.rows, m.cols, tuple(_mul(s.items[0], x, loc) if s is a else _mul(x, s.items[0], loc)
-                                                   for x in m.items))
-            if a.cols != b.rows:
-                raise ModelError(f"matrix product of {a.shape} and {b.shape}: the inner dimensions differ", loc)
-            items = tuple(_sum([_mul(a.at(i, k), b.at(k, j), loc) for k in range(a.cols)], loc)
-                          for i in range(a.rows) for j in range(b.cols))
-            return Value(a.rows, b.cols, items)
+            return _product(a, b, loc)
         if op == "/":
             if not b.is_scalar:
                 raise ModelError(f"division by {b.shape}; use solve(A, b) or inv(A)", loc)
@@ -546,33 +570,27 @@ class _Expander:
 
     def _element_argument(self, e, kind, arg, local, n):
         """(argument name, one scalar tree per component) of a multibond element's argument."""
-        shorthand = {("C", "stiffness"): ("e", "q", False), ("C", "compliance"): ("e", "q", True),
-                     ("C", "capacitance"): ("e", "q", True), ("I", "mass"): ("f", "p", True),
-                     ("I", "inertia"): ("f", "p", True), ("I", "inductance"): ("f", "p", True),
-                     ("R", "resistance"): ("e", "f", False), ("R", "damping"): ("e", "f", False),
-                     ("R", "conductance"): ("f", "e", False)}
-        laws = {"Se": ("e",), "Sf": ("f",), "C": ("e",), "I": ("f",), "R": ("e", "f")}[kind]
-        initial = {"C": "q0", "I": "p0"}.get(kind)
-        if arg.name == "smooth" or (arg.name not in laws and arg.name != initial and (kind, arg.name) not in shorthand):
-            return (arg.name, [arg.value] * n) if arg.name == "smooth" else None
+        spec = KINDS[kind]
+        if arg.name == "smooth":
+            return arg.name, [arg.value] * n
+        if arg.name not in spec.laws and arg.name != spec.initial:
+            return None
         value = self.evaluate(arg.value, local)
-        if (kind, arg.name) in shorthand:
-            law, var, inverse = shorthand[(kind, arg.name)]
+        shorthand = _shorthand(kind, arg.name) if arg.name in spec.laws else None
+        if shorthand is not None:
             if value.is_scalar:
-                if n == 1:
-                    return arg.name, [value.items[0]]
                 return arg.name, [value.items[0]] * n
             if (value.rows, value.cols) != (n, n):
                 raise ModelError(f"{kind} '{e.name}' has dimension {n}; its {arg.name} must be a scalar or "
                                  f"{n}x{n}, not {value.shape}", arg.location)
+            law, var, inverse = shorthand
             x = local[var]
-            value = self._solve(value, x, arg.location, arg.name) if inverse else \
-                self._binary(ast.Binary("*", arg.value, arg.value, arg.location), value, x)
+            value = self._solve(value, x, arg.location, arg.name) if inverse else _product(value, x, arg.location)
             return law, list(value.items)
         if value.is_scalar:
             return arg.name, [value.items[0]] * n
         if (value.rows, value.cols) != (n, 1):
-            what = "initial value" if arg.name == initial else "law"
+            what = "initial value" if arg.name == spec.initial else "law"
             raise ModelError(f"{kind} '{e.name}' has dimension {n}; its {what} '{arg.name} = ...' is {value.shape}",
                              arg.location)
         return arg.name, list(value.items)
