@@ -417,8 +417,13 @@ SCALED_DAMPERS_NEW = """\
     S2j -> Rs2"""
 
 
+def _lib_text_for_tmp() -> str:
+    """string.bg's text for a copy in another folder: its relative import made absolute."""
+    return (LIB / "string.bg").read_text().replace('import "../tendon.bg"', f'import "{LIB.parent / "tendon.bg"}"')
+
+
 def test_newton_converged_on_the_residual(tmp_path):
-    text = (LIB / "string.bg").read_text()
+    text = _lib_text_for_tmp()
     assert SCALED_DAMPERS_NEW in text
     (tmp_path / "string.bg").write_text(text.replace(SCALED_DAMPERS_NEW, SCALED_DAMPERS_OLD))
     (tmp_path / "body.bg").write_text((LIB / "body.bg").read_text())
@@ -458,7 +463,7 @@ def test_model_wide_smoothing_of_a_loop():
 
 def test_exact_switching_inside_a_loop(tmp_path):
     """CapstanString2 with exact (event) hook laws at mu = 0: the tensions equalise."""
-    text = (LIB / "string.bg").read_text()
+    text = _lib_text_for_tmp()
     assert text.count(", smooth = w_slip)") == 2
     (tmp_path / "string.bg").write_text(text.replace(", smooth = w_slip)", ")"))
     (tmp_path / "body.bg").write_text((LIB / "body.bg").read_text())

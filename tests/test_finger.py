@@ -1,19 +1,23 @@
-"""The planar index-finger extensor-mechanism model (models/finger/index_finger_planar.bg, issue #5).
+"""The index-finger extensor-mechanism models (issue #5): every test runs on both variants,
+models/finger/index_finger_planar.bg and models/finger/index_finger.bg (3-D), which
+models/finger/make_finger.py generates from the same tables and parameters.
 
 What is checked, against things the compiler does not produce itself:
-  * the interface the scenario scripts and the 3-D model rely on (parameter and output names,
-    topology.json points that exist as outputs);
+  * the interface the scenario scripts rely on (parameter and output names, topology.json points
+    that exist as outputs);
   * energy: without any dissipator E_total - W_in is constant (to the solver tolerance); with all of
     them E_total + W_diss - W_in is constant;
   * statics: with constant tendon forces the finger comes to rest, and then Newton's laws hold for
     the finger as a whole (phalanges and the nodes on them), summed here from the model's outputs:
-    the cartilage force and passive moment at the MCP, the strings that cross from the metacarpal
-    into the finger (tension times direction), and gravity, balance in force and in moment;
+    the cartilage force at the MCP, the strings that cross from the metacarpal into the finger
+    (tension times direction), and gravity balance in force (3-D: in all three components); in the
+    plane the moment about the MCP, with its passive moment, balances too;
   * the behaviour list of finger_model.md, as signs and orderings (relative to a run with no tendon
     force, so that the passive settling under gravity is taken out);
   * the C path against the pure-Python reference (scikits.odes CVODE) on a short run.
 
-The model is compiled once (cold, ~80 s on a 2-core machine: it is the bulk of this file's runtime).
+Each model is compiled once (cold, ~20 s and ~60 s on a 2-core machine); tests/test_finger_agreement.py
+checks that the 3-D variant kept in the sagittal plane solves the planar variant's equations.
 """
 from __future__ import annotations
 
@@ -26,15 +30,23 @@ import pytest
 import fingerbg_compiler as fb
 
 ROOT = Path(__file__).resolve().parent.parent
-MODEL = ROOT / "models" / "finger" / "index_finger_planar.bg"
+MODELS = {"planar": ROOT / "models" / "finger" / "index_finger_planar.bg",
+          "3d": ROOT / "models" / "finger" / "index_finger.bg"}
+STATES = {"planar": 135, "3d": 180}
 TOPOLOGY = ROOT / "models" / "finger" / "topology.json"
 JOINTS = ("theta_MCP", "theta_PIP", "theta_DIP")
 RUN = dict(rtol=1e-6, atol=1e-9, max_steps=10**5)
 
 
-@pytest.fixture(scope="module")
-def finger():
-    return fb.compile(MODEL)
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def finger(request):
+    model = fb.compile(MODELS[request.param])
+    model.variant = request.param
+    return model
+
+
+def axes(finger):
+    return "xyz" if finger.variant == "3d" else "xy"
 
 
 @pytest.fixture(scope="module")
@@ -71,21 +83,23 @@ def test_interface_names_and_topology(finger):
     outputs = set(finger.output_names)
     for name in JOINTS + ("T_ES", "T_TE", "E_total", "W_diss", "W_in", "E_balance"):
         assert name in outputs or name in finger.state_names, name
+    if finger.variant == "3d":
+        assert "abd_MCP" in outputs and "lateral" in params
     for point in ("MCP", "PIP", "DIP", "tip"):
-        assert {f"{point}_x", f"{point}_y"} <= outputs
+        assert {f"{point}_{ax}" for ax in axes(finger)} <= outputs
     topology = json.loads(TOPOLOGY.read_text())
     assert topology["bones"] == ["MCP", "PIP", "DIP", "tip"]
     tendons = {k: v for k, v in topology.items() if k != "bones"}
     assert {"EDC", "EIP", "LUM", "DI", "PI", "FDP", "FDS", "ES", "TE"} <= set(tendons)
     for path in tendons.values():
         for point in path:
-            assert {f"{point}_x", f"{point}_y"} <= outputs, point
+            assert {f"{point}_{ax}" for ax in axes(finger)} <= outputs, point
     # every hook and node has its position as an output, every segment its tension
     top = {n for n in outputs if "." not in n}  # the model's own outputs, not its instances'
     assert sum(n.startswith("hook_") and n.endswith("_x") for n in top) == 13
     assert sum(n.startswith("node_") and n.endswith("_x") for n in top) == 5
     assert len([n for n in top if n.startswith("T_")]) == 38  # 31 segments + 7 tendon ends
-    assert len(finger.state_names) == 145
+    assert len(finger.state_names) == STATES[finger.variant]
 
 
 def test_straight_finger_geometry(finger):
@@ -95,6 +109,8 @@ def test_straight_finger_geometry(finger):
     np.testing.assert_allclose([r["PIP_x"][0], r["DIP_x"][0], r["tip_x"][0]],
                                [0.0436, 0.0436 + 0.0247, 0.0436 + 0.0247 + 0.0197], rtol=1e-12)
     np.testing.assert_allclose([r["PIP_y"][0], r["DIP_y"][0], r["tip_y"][0]], 0.0, atol=1e-15)
+    if finger.variant == "3d":
+        np.testing.assert_allclose([r["PIP_z"][0], r["DIP_z"][0], r["tip_z"][0]], 0.0, atol=1e-15)
     r = run(finger, {}, t_end=1e-3, dt=1e-3)
     # flexed posture: each bone turned palmarward (clockwise) by the sum of the flexion angles
     a1, a2, a3 = 0.35, 0.35 + 0.45, 0.35 + 0.45 + 0.2
@@ -149,36 +165,41 @@ def test_static_equilibrium_balances_the_loads(finger):
     r = run(finger, params, t_end=1.0, dt=1e-3)
     p = finger.defaults
     end = -1
-    # at rest
-    for bone in ("P1", "P2", "P3"):
-        assert abs(r[f"{bone}.omega"][end]) < 1e-4
-        assert np.hypot(r[f"{bone}.v_x"][end], r[f"{bone}.v_y"][end]) < 1e-5
+    ax = axes(finger)
+    # at rest: the joint angles and every point of the finger stand still
     assert np.ptp(np.array([r[j][-50:] for j in JOINTS]), axis=1).max() < 1e-5
+    points = [f"{p}_{a}" for p in ("PIP", "DIP", "tip", "node_r", "node_CS", "node_TE") for a in ax]
+    assert np.ptp(np.array([r[n][-50:] for n in points]), axis=1).max() < 1e-7
+
+    def vec(prefix):
+        return np.array([r[f"{prefix}{a}"][end] for a in ax] + [0.0] * (3 - len(ax)))
+
     # force and moment (about the MCP centre, the origin) on the finger: phalanges + the nodes on them
-    F = np.zeros(2)
-    M = 0.0
+    F = np.zeros(3)
+    M = np.zeros(3)
 
     def add(force, at):
         nonlocal F, M
         F += force
-        M += at[0] * force[1] - at[1] * force[0]
+        M += np.cross(at, force)
 
-    # cartilage at the MCP: Fx, Fy is the force on the metacarpal side; the finger gets the opposite
-    add(-np.array([r["MCP_Fx"][end], r["MCP_Fy"][end]]), (r["MCP_x"][end], r["MCP_y"][end]))
-    M += -r["tau_MCP"][end]  # passive moment on P1 (+ in flexion = clockwise)
+    # cartilage at the MCP: Fx, Fy(, Fz) is the force on the metacarpal side; the finger gets the opposite
+    add(-vec("MCP_F"), vec("MCP_"))
+    M[2] += -r["tau_MCP"][end]  # passive flexion moment on P1 (+ in flexion = clockwise)
     # strings from the metacarpal side pull their finger end back towards where they come from
     for seg, point in CROSSING:
-        u = np.array([r[f"g_{seg}.u_x"][end], r[f"g_{seg}.u_y"][end]])
-        add(-r[f"T_{seg}"][end] * u, (r[f"{point}_x"][end], r[f"{point}_y"][end]))
+        add(-r[f"T_{seg}"][end] * vec(f"g_{seg}.u_"), vec(f"{point}_"))
     g = p["g"]
     for bone, mass in (("P1", "m1"), ("P2", "m2"), ("P3", "m3")):
-        add(np.array([0.0, -p[mass] * g]), (r[f"{bone}.r_x"][end], r[f"{bone}.r_y"][end]))
+        centre = vec(f"{bone}.r_") if finger.variant == "planar" else vec(f"{bone}.r")
+        add(np.array([0.0, -p[mass] * g, 0.0]), centre)
     for node in ("node_r", "node_u", "node_CS", "node_TE"):
-        add(np.array([0.0, -p["m_node"] * g]), (r[f"{node}_x"][end], r[f"{node}_y"][end]))
+        add(np.array([0.0, -p["m_node"] * g, 0.0]), vec(f"{node}_"))
     load = sum(abs(r[f"T_{seg}"][end]) for seg, _ in CROSSING)
     assert load > 3.0
     assert np.max(np.abs(F)) < 1e-6 * load, F
-    assert abs(M) < 1e-6 * load * 0.01, M  # moment arms ~1 cm
+    if finger.variant == "planar":  # (the 3-D MCP's moment has ab/adduction and alignment parts too)
+        assert abs(M[2]) < 1e-6 * load * 0.01, M  # moment arms ~1 cm
     # the loads are real: the MCP joint carries a compressive force of the order of the tendon loads
     assert np.hypot(r["MCP_Fx"][end], r["MCP_Fy"][end]) > 1.0
     assert r["MCP_Fx"][end] < 0  # the finger is pulled proximally into the metacarpal
@@ -295,8 +316,10 @@ def test_c_matches_reference(finger, reference):
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
     c = finger.simulate(t_end=5e-3, dt=1e-3, params=params, **tight)
     r = ref.simulate(t_end=5e-3, dt=1e-3, params=params, **tight)
-    assert len(c.events) > 50  # the strings have taken up their slack, the nodes met their bones
-    assert [round(e.t, 8) for e in c.events] == [round(e.t, 8) for e in r.events]
+    assert len(c.events) > 50  # the strings have taken up their slack
+    # the same switches in the same order, at the same times to well within the event tolerance
+    assert [(e.surface, e.direction) for e in c.events] == [(e.surface, e.direction) for e in r.events]
+    np.testing.assert_allclose([e.t for e in c.events], [e.t for e in r.events], rtol=0, atol=1e-8)
     for name in JOINTS + ("T_EDC", "T_ES", "T_TE", "node_hood_y", "E_total", "W_in"):
         scale = np.max(np.abs(r[name]))
         assert np.max(np.abs(c[name] - r[name])) <= 1e-5 * scale + 1e-12, name
@@ -331,3 +354,16 @@ def test_reference_does_not_depend_on_the_output_grid(reference):
 def test_unloaded_tendon_on_its_slack_switch_keeps_the_energy_balance(finger):
     r = run(finger, dict(F_EDC=2.0, F_EIP=1.5, F_tone=0.0), t_end=1.0, dt=0.01)
     assert np.ptp(r["E_balance"]) < 1e-6 * r["W_in"][-1]
+
+
+def test_interossei_abduct_and_adduct_the_mcp(finger):
+    """3-D only: the dorsal interosseous (radial side) turns the MCP radially (abduction of the index
+    finger, abd_MCP > 0), the palmar interosseous (ulnar side) ulnarly; the long extensors, nearly in
+    the sagittal plane, hardly at all."""
+    if finger.variant != "3d":
+        pytest.skip("the planar MCP has no ab/adduction")
+    di = run(finger, dict(F_DI=1.5), t_end=0.3, dt=0.01)
+    pi = run(finger, dict(F_PI=1.5), t_end=0.3, dt=0.01)
+    ext = run(finger, dict(F_EDC=1.5), t_end=0.3, dt=0.01)
+    assert di["abd_MCP"][-1] > 0.01 and pi["abd_MCP"][-1] < -0.01
+    assert abs(ext["abd_MCP"][-1]) < 0.3 * min(di["abd_MCP"][-1], -pi["abd_MCP"][-1])
