@@ -80,7 +80,7 @@ HEADER = r"""fingerbg 1
 #
 # Winslow's rhombus (finger_model.md, Topology).  Floating nodes (planar/node.bg's NodeIn, 3-D
 # spatial/node.bg's Node3In: the same smoothed contact law, no events), each a small mass pressed on a
-# bone surface whose sagittal section is a circle (3-D: an ellipsoid with the lateral semi-axis Rc_*),
+# bone surface that is a circle in the plane and a sphere in 3-D (exactly conservative contact laws),
 # with normal reaction and bristle friction mu_bone:
 #     node_hood  EDC + EIP join, on the metacarpal head (circle R_mc about the MCP centre, ground)
 #     node_r     radial band node, on the dorsum of P1 (large circle approximating the flat dorsum)
@@ -217,7 +217,8 @@ PARAMS = [
     ("ext_DIP", "0.2", "rad", ""),
     ("flex_DIP", "1.4", "rad", ""),
     ("A_lim", "1e-3", "N*m", "limit moment at the limit (coupling.bg defaults; chosen)"),
-    ("k_abd", "0.1", "N*m/rad", "MCP ab/adduction passive stiffness (chosen = k_MCP)", "3d"),
+    ("k_abd", "0.5", "N*m/rad", "MCP ab/adduction passive stiffness (chosen: the collateral ligaments; with k_MCP "
+                              "the finger buckles sideways under ~15 N of extensor force)", "3d"),
     ("abd_max", "0.35", "rad", "MCP ab/adduction range +-20 deg (chosen, typical)", "3d"),
     ("k_align", "5", "N*m/rad", "hinge-axis alignment penalty (chosen: 50-170 x the passive stiffness)", "3d"),
     ("b_align", "1e-3", "N*m*s/rad", "its damping", "3d"),
@@ -247,11 +248,10 @@ PARAMS = [
     ("s_band", "0.45*L1", "m", "band nodes along P1 (chosen)"),
     ("R_P1h", "0.0045", "m", "P1 head radius about the PIP centre (node_CS surface; chosen)"),
     ("R_P2h", "0.003", "m", "P2 head radius about the DIP centre (node_TE surface; chosen)"),
-    ("Rc_mc", "0.008", "m", "lateral semi-axis of the node surfaces (3-D; chosen: the bones' half-widths)", "3d"),
-    ("Rc_P1d", "0.008", "m", "", "3d"),
-    ("Rc_P1h", "0.006", "m", "", "3d"),
-    ("Rc_P2h", "0.005", "m", "", "3d"),
     ("z_band", "0.003", "m", "radial (+) and ulnar (-) offset of the band nodes (3-D; chosen)", "3d"),
+    ("k_ret", "1e3", "N/m", "lateral restraint of each node on its bone (3-D: sagittal bands at the hood, "
+                            "retinacular ligaments on the phalanges; chosen: ~0.5 mm under a 0.5 N side load)", "3d"),
+    ("c_ret", "1.5", "N*s/m", "its damping (critical 2 sqrt(k_ret m_node) = 1.4; chosen)", "3d"),
     "# ---- hooks: (s along the bone from its proximal joint, b dorsal) [m], chosen so that the moment",
     "# ---- arms are of the order of An 1983 / Wu 2008 (MCP: FDP ~10, EDC ~8, intrinsics ~6-8 mm; PIP:",
     "# ---- FDP ~6.6, FDS ~6, ES ~4 mm; DIP: FDP ~5, TE ~3 mm).  Metacarpal hooks are fixed (x, y).",
@@ -347,14 +347,16 @@ FIXED = {  # fixed hooks on the metacarpal: name -> parameters of its position (
     "hook_LUM_mc": ("mc_LUM_x", "mc_LUM_y", "mc_LUM_z"), "hook_DI_mc": ("mc_DI_x", "mc_DI_y", "mc_DI_z"),
     "hook_PI_mc": ("mc_PI_x", "mc_PI_y", "mc_PI_z"), "hook_A1": ("mc_A1_x", "mc_A1_y", "0"),
 }
-# floating nodes: name -> (bone or None for ground, centre s, centre b, radius of the sagittal section,
-# lateral semi-axis (3-D), angle on the circle, lateral offset z (3-D))
+# floating nodes: name -> (bone or None for ground, centre s, centre b, radius, angle on the circle,
+# lateral offset z (3-D)).  The surface is a circle in the plane and a sphere in 3-D, so that the
+# contact law is exactly conservative in both (its penetration is the first-order distance, exact for
+# circles and spheres only); the sideways hold in 3-D comes from the tethers (k_ret).
 NODES = {
-    "node_hood": (None, "0", "0", "R_mc", "Rc_mc", "pi/2", "0"),
-    "node_r": ("P1", "s_band", "h_P1 - R_P1d", "R_P1d", "Rc_P1d", "pi/2", "z_band"),
-    "node_u": ("P1", "s_band", "h_P1 - R_P1d", "R_P1d", "Rc_P1d", "pi/2", "-z_band"),
-    "node_CS": ("P1", "L1", "0", "R_P1h", "Rc_P1h", "pi/2", "0"),
-    "node_TE": ("P2", "L2", "0", "R_P2h", "Rc_P2h", "pi/2", "0"),
+    "node_hood": (None, "0", "0", "R_mc", "pi/2", "0"),
+    "node_r": ("P1", "s_band", "h_P1 - R_P1d", "R_P1d", "pi/2", "z_band"),
+    "node_u": ("P1", "s_band", "h_P1 - R_P1d", "R_P1d", "pi/2", "-z_band"),
+    "node_CS": ("P1", "L1", "0", "R_P1h", "pi/2", "0"),
+    "node_TE": ("P2", "L2", "0", "R_P2h", "pi/2", "0"),
 }
 
 # tendons: name -> points proximal to distal after the pulled end
@@ -442,15 +444,15 @@ def generate(dim: int) -> tuple[str, dict]:
         pos0[name] = tuple(f"{name}_{ax}0" for ax in v.axes)
     for name, xyz in FIXED.items():
         pos0[name] = xyz[:2] + ((xyz[2] if xyz[2] == "0" else f"lateral*{xyz[2]}",) if v.is3d else ())
-    for name, (bone, cs, cb, R, Rc, ang, z) in NODES.items():
+    for name, (bone, cs, cb, R, ang, z) in NODES.items():
         if bone is None:
             cx, cy = f"({cs})", f"({cb})"
             thb = "0"
         else:
             cx, cy, _ = world(Variant(3), bone, cs, cb, "0")
             thb = f"th{BONES[bone][0]}"
-        # the sagittal section at the node's lateral offset z is a circle of radius R sqrt(1 - (z/Rc)^2)
-        Rz = R if not v.is3d or z == "0" else f"{R}*sqrt(1 - (lateral*{z}/{Rc})^2)"
+        # the sphere's section at the node's lateral offset z is a circle of radius R sqrt(1 - (z/R)^2)
+        Rz = R if not v.is3d or z == "0" else f"{R}*sqrt(1 - (lateral*{z}/{R})^2)"
         w(f"param {name}_x0 = {cx} + ({Rz} + gap0)*cos({ang} + {thb}) [m]")
         w(f"param {name}_y0 = {cy} + ({Rz} + gap0)*sin({ang} + {thb}) [m]")
         if v.is3d:
@@ -458,6 +460,9 @@ def generate(dim: int) -> tuple[str, dict]:
         pos0[name] = tuple(f"{name}_{ax}0" for ax in v.axes)
     head_end = len(out)
     w("")
+
+    energy_terms: list[str] = []
+    diss_terms: list[str] = []
 
     # ------------------------------------------------------------------ bodies
     w("# =====================================================================================================")
@@ -524,10 +529,37 @@ def generate(dim: int) -> tuple[str, dict]:
     w("")
 
     # ------------------------------------------------------------------ nodes
+    def tether(name, bone, cs, cb, R, ang, z) -> None:
+        """3-D: the tissue that holds a node from sliding sideways over its convex bone (sagittal bands
+        at the hood, retinacular ligaments on the phalanges), a spring along the bone's lateral axis
+        between the node and the bone point under it.  In the sagittal plane it carries nothing."""
+        pose = "" if bone is None else f", ex = {bone}.R13, ey = {bone}.R23, ez = {bone}.R33"
+        w(f"Tether3 ret_{name}(k = k_ret, c = c_ret*sw_damp{pose})")
+        for ax in v.axes:
+            if bone is None:
+                w(f"Sf ret_{name}_g{ax}(f = 0)")
+                w(f"ret_{name}.a{ax} -> ret_{name}_g{ax}")
+            else:
+                w(f"ret_{name}.a{ax} -> rp_{name}_v{ax}")
+            w(f"ret_{name}.b{ax} -> {name}_v{ax}")
+        energy_terms.append(f"ret_{name}.energy")
+        diss_terms.append(f"ret_{name}.power_diss")
+        if bone is None:
+            return
+        L = BONES[bone][1]
+        w(f"PointIn3 rp_{name}(a = {cs} - {L}/2 + {R}*cos({ang}), b = {cb} + {R}*sin({ang}), c = lateral*({z}), "
+          f"{v.pose_inputs(bone)})")
+        for ax in v.axes:
+            w(f"rp_{name}.v{ax} -> {bone}_j{ax}")
+            w(f"1 rp_{name}_v{ax}")
+            w(f"rp_{name}_v{ax} -> rp_{name}.p{ax}")
+        for port in v.rot:
+            w(f"rp_{name}.{port} -> {bone}_j{port}")
+
     w("# =====================================================================================================")
     w("# Floating nodes of the extensor network, pressed on bone")
     w("# =====================================================================================================")
-    for name, (bone, cs, cb, R, Rc, ang, z) in NODES.items():
+    for name, (bone, cs, cb, R, ang, z) in NODES.items():
         law = (f"k = k_node, w_N = w_node, c_n = c_node*sw_damp, mu = mu_bone, xs = x_s, tau_b = tau_b, vs = v_s")
         centre = f"cx = {cs}" + ("" if bone is None else f" - {BONES[bone][1]}/2") + f", cy = {cb}"
         start = ", ".join(f"{ax}0 = {name}_{ax}0" for ax in v.axes)
@@ -535,7 +567,7 @@ def generate(dim: int) -> tuple[str, dict]:
             pose = "" if bone is None else (f", o_x = {bone}.rx, o_y = {bone}.ry, o_z = {bone}.rz, "
                                             + ", ".join(f"o{i} = {bone}.q{i}" for i in range(4)))
             w(f"Node3In {name}(m = m_node, g = g, gx = 0, gy = 1, gz = 0, {start}, {centre}, cz = 0, "
-              f"Ra = {R}, Rb = {R}, Rc = {Rc}, {law}{pose})")
+              f"Ra = {R}, Rb = {R}, Rc = {R}, {law}{pose})")
         else:
             pose = "" if bone is None else f", o_x = {bone}.r_x, o_y = {bone}.r_y, theta = {bone}.theta"
             w(f"NodeIn {name}(m = m_node, g = g, {start}, {centre}, Ra = {R}, {law}{pose})")
@@ -549,11 +581,11 @@ def generate(dim: int) -> tuple[str, dict]:
         for ax in v.axes:
             w(f"1 {name}_v{ax}")
             w(f"{name}_v{ax} -> {name}.p{ax}")
+        if v.is3d:
+            tether(name, bone, cs, cb, R, ang, z)
     w("")
 
     # ------------------------------------------------------------------ strings
-    energy_terms: list[str] = []
-    diss_terms: list[str] = []
     in_terms: list[str] = []
     tension_outputs: list[tuple[str, str]] = []
     topology: dict[str, list[str]] = {}

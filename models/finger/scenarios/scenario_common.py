@@ -47,7 +47,7 @@ from fingerbg_compiler.simulation import Result  # noqa: E402
 FINGER_DIR = REPO / "models" / "finger"
 MODEL_FILES = {"3d": FINGER_DIR / "index_finger.bg", "planar": FINGER_DIR / "index_finger_planar.bg"}
 TOPOLOGY_FILE = FINGER_DIR / "topology.json"
-TOPOLOGY_FILES = {"3d": (FINGER_DIR / "topology3d.json", TOPOLOGY_FILE), "planar": (TOPOLOGY_FILE,)}
+TOPOLOGY_FILES = {"3d": (TOPOLOGY_FILE,), "planar": (TOPOLOGY_FILE,)}  # one topology: both variants share it
 DEFAULT_OUT = REPO / "results"
 JOINTS = ("MCP", "PIP", "DIP")
 FORCES = ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")
@@ -195,7 +195,7 @@ def setup(args: argparse.Namespace) -> Finger:
         topology_file = args.topology
     elif args.model is not None:
         topology_file = path.parent / "topology.json"
-    else:  # the 3-D model may come with its own topology3d.json
+    else:
         topology_file = next((f for f in TOPOLOGY_FILES[variant] if f.exists()), TOPOLOGY_FILE)
     topology = load_topology(topology_file)
     log(f"model {path.name} ({variant}), output to {out}")
