@@ -325,7 +325,9 @@ def test_c_matches_reference(finger, reference):
     assert [(e.surface, e.direction) for e in c.events] == [(e.surface, e.direction) for e in r.events]
     np.testing.assert_allclose([e.t for e in c.events], [e.t for e in r.events], rtol=0, atol=1e-8)
     for name in JOINTS + ("T_EDC", "T_ES", "T_TE", "node_hood_y", "E_total", "W_in"):
-        scale = np.max(np.abs(r[name]))
+        # a tension is a stiff spring's force (k ~1e5 N/m on a stretch controlled to ~1e-11 m): it is
+        # compared to 1e-5 of the drive's 2 N as well as of itself
+        scale = max(np.max(np.abs(r[name])), 2.0 if name.startswith("T_") else 0.0)
         assert np.max(np.abs(c[name] - r[name])) <= 1e-5 * scale + 1e-12, name
 
 
