@@ -362,7 +362,8 @@ def _causal_equations(graph: BondGraph, a: _Assigner) -> list[CausalEquation]:
                             CausalEquation(n, (p1.index, "f"), ((p2.index, "e"),))]
     # Modulation: a law that reads another element's effort or flow, or a signal, must be
     # evaluated after them.  Signals are equations of their own.
-    reads = lambda expr: modulation_inputs(graph, a, expr)  # noqa: E731
+    lookups = _modulation_lookups(graph)  # once: a model has thousands of laws to read
+    reads = lambda expr: modulation_inputs(graph, a, expr, lookups)  # noqa: E731
     eqs = [CausalEquation(eq.element, eq.target, eq.inputs + reads(graph.element(eq.element).law))
            if graph.element(eq.element).law is not None else eq for eq in eqs]
     for sig in graph.signals:
@@ -373,12 +374,18 @@ def _causal_equations(graph: BondGraph, a: _Assigner) -> list[CausalEquation]:
 SIGNAL = "signal"  # the kind of a signal's Var: (signal name, SIGNAL)
 
 
-def modulation_inputs(graph: BondGraph, a: "_Assigner", expr) -> tuple[Var, ...]:
-    """The bond variables and signals an expression reads (states and parameters need no ordering)."""
+def _modulation_lookups(graph: BondGraph) -> tuple[set, dict]:
+    """The graph's signal names and its bonds by label, for `modulation_inputs`."""
+    return {s.name for s in graph.signals}, {b.label: b for b in graph.bonds if b.label}
+
+
+def modulation_inputs(graph: BondGraph, a: "_Assigner", expr, lookups: tuple[set, dict] | None = None
+                      ) -> tuple[Var, ...]:
+    """The bond variables and signals an expression reads (states and parameters need no ordering).
+    `lookups`: `_modulation_lookups(graph)`, when the caller reads many expressions of one graph."""
     if expr is None:
         return ()
-    signals = {s.name for s in graph.signals}
-    labels = {b.label: b for b in graph.bonds if b.label}
+    signals, labels = lookups if lookups is not None else _modulation_lookups(graph)
     found: list[Var] = []
     for symbol in sorted(expr.free_symbols, key=lambda x: x.name):
         name = symbol.name

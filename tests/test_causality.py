@@ -352,3 +352,41 @@ def test_preference_for_derivative_causality_is_not_honoured():
     assert rows["b4"] == ("v", "integral")
     (w,) = cbg.warnings
     assert "bond b4 not honoured" in w.message and "integral causality of I 'mass'" in w.message
+
+
+# --------------------------------------------------------------------------- modulation inputs
+
+MODULATED = """\
+fingerbg 1
+signal g = 1 + c.q^2
+Se s(e = g*sin(t))
+I m(mass = 1)
+TF n(ratio = 3)
+C c(stiffness = 2)
+R r(resistance = 1 + n.f2^2)
+R d(resistance = 1 + lab.e^2 + m.f^2)
+1 j
+0 z
+s -> j -> m
+lab: j -> n
+n -> z -> c, r
+j -> d
+"""
+
+
+def test_modulation_inputs_of_signals_labelled_bonds_and_two_port_variables():
+    eqs = {(eq.element, eq.target): eq.inputs for eq in causal(MODULATED).equations}
+    assert eqs[("s", (1, "e"))] == (("g", "signal"),)           # reads a signal
+    assert eqs[("r", (6, "f"))] == ((6, "e"), (4, "f"))         # its own effort, then TF n's port-2 flow
+    assert eqs[("d", (7, "e"))] == ((7, "f"), (3, "e"), (2, "f"))  # labelled bond lab = b3, then m's flow
+
+
+def test_modulation_lookups_built_once_give_the_same_equations(monkeypatch):
+    """The signal names and bond labels are looked up once per graph (they were rebuilt for every law:
+    quadratic in the model size); the causal equations are those of the per-law lookups."""
+    import fingerbg_compiler.causality as causality
+
+    shared = causal(MODULATED).equations
+    per_law = causality.modulation_inputs
+    monkeypatch.setattr(causality, "modulation_inputs", lambda graph, a, expr, lookups=None: per_law(graph, a, expr))
+    assert causal(MODULATED).equations == shared
