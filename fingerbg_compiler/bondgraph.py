@@ -563,9 +563,14 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
 
 
 def _check_bond_counts(elements: list[Element], bonds: list[Bond], errors: ErrorCollector) -> None:
+    attached_to: dict[str, list[Bond]] = {}  # each element's bonds in bond order (one pass: large models)
+    for b in bonds:
+        attached_to.setdefault(b.source, []).append(b)
+        if b.target != b.source:
+            attached_to.setdefault(b.target, []).append(b)
     for element in elements:
         spec = element.spec
-        attached = [b for b in bonds if element.name in (b.source, b.target)]
+        attached = attached_to.get(element.name, [])
         n = len(attached)
         if spec.ports is None:
             if n < 2:

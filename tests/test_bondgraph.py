@@ -223,6 +223,22 @@ def test_c_with_two_bonds():
     assert [str(loc) for _, loc in d.notes] == ["g.bg:5:3", "g.bg:5:8"]
 
 
+def test_bond_count_notes_list_the_bonds_in_the_order_written():
+    # the bonds of 'c' are written apart, between bonds of other elements
+    diags = errors("fingerbg 1\nSe s(e = 1)\nC c(stiffness = 1)\nR r(resistance = 1)\nR q(resistance = 1)\n1 j\n"
+                   "s -> j\nj -> c\nj -> r\nq -> c\nc -> r\n")
+    d = find(diags, "C 'c' has 3 bonds", "exactly 1")
+    assert [n for n, _ in d.notes] == ["bond b2 here", "bond b4 here", "bond b5 here"]
+    assert [str(loc) for _, loc in d.notes] == ["g.bg:8:3", "g.bg:10:3", "g.bg:11:3"]
+    assert not [x for x in diags if "'j'" in x.message or "'q'" in x.message]  # j has 3 bonds, q 1 (as R needs)
+
+
+def test_bond_to_itself_counts_once():
+    # j has the bond from s and the (erroneous) bond to itself: two, as a junction needs; no count error
+    diags = errors("fingerbg 1\n1 j\nSe s(e = 1)\ns -> j\nj -> j\n")
+    assert [d.message for d in diags] == ["bond from element 'j' to itself"]
+
+
 def test_element_with_no_bond():
     diags = errors("fingerbg 1\nSe s(e = 1)\nR r(resistance = 1)\nC lonely(stiffness = 1)\ns -> r\n")
     d = find(diags, "C 'lonely' has 0 bonds")
