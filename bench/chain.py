@@ -1,95 +1,343 @@
-"""Compile time against model size: a chain of N planar links hung from ground.
+"""Compile time against model size (issue 6, section 2): a chain of N spatial bodies with a hook-string.
 
-Each link is a `PlanarBody2` (two body points); consecutive links are joined by a stiff
-translational coupling at their points and a rotational coupling (passive joint moment with
-range-of-motion limits, exact switching off: smooth exponentials).  The chain for N links has
-about 10 N states.  For each N this script writes the model, compiles it with an empty cache
-(cold) and once more (warm), and records the time of each stage: front end (parse, flatten,
-causality, equations with the analytic Jacobian), C generation, C compiler, and the size of
-the generated C.  Results: bench/results/compile_scaling.md and .json.
+The family: N rigid bodies `Body3` (models/lib/spatial/body.bg) hung from ground, gravity along
+-(gx, gy, gz) = -x, the chain along -x, every body frame {0} at t = 0.  Body i has its proximal
+joint point p1 at (L/2, 0, 0) and its distal joint point p2 at (-L/2, 0, 0) in body axes, a hook p3
+at (0, h, 0); the last body's p2 is the string's insertion at (-L/2, h, 0) instead.  Consecutive
+bodies (and the first with ground) are joined by a `Translation3` at their joint points and a
+rotational coupling with the two bodies' quaternions bound as inputs (coupling.bg: `Joint2In` at
+ground, `HingeIn` along the chain, flexion about body axis 3).  A string with capstan friction runs
+from a fixed point at ground over one hook per body to the insertion on the last body, pulled at
+the ground end by a ramped force F: the library's own N-hook form `FPulled{N}In`, made by the
+generator of models/lib/spatial/string.bg (scripts/gen_spatial3d.py: the library holds it for
+N <= 4 only; for N = 4 the text is the library's), with the hook and insertion positions bound as
+inputs.  States: 13 per body, 3 + 3 per joint, 1 per string segment beyond the pulled one, and the
+two work integrals W_diss, W_in: 20 N + 2.  Output `balance` = kinetic + potential + stored energy
++ W_diss - W_in is constant up to the integration error.
 
-    python bench/chain.py [N ...]        (default 1 2 4 8 16 32 64)
+For each N the script writes the model, compiles it cold (empty cache directory, fresh process)
+with the time of each stage (front end: parse, flatten, causality, equations, analytic Jacobian;
+C generation; the C compiler), the size of the generated C and the Jacobian, then compiles it
+warm in another fresh process (a cache hit) and simulates it for 0.05 s.  Times are CPU times of
+the process plus its children (gcc), and wall times; the machine is shared.  Also the finger
+models (models/finger/index_finger.bg, index_finger_planar.bg) as they are at the time of the run.
+Results: bench/results/compile_scaling.md and .json.
+
+    python bench/chain.py [N ...] [--no-finger] [--t-end T]        (default N = 1 2 4 8 16 32 64)
+    python bench/chain.py --one MODEL.bg OUT.json [--t-end T]      (one cold compile; used internally)
 """
 from __future__ import annotations
 
+import functools
+import importlib.util
 import json
+import math
+import os
+import resource
+import subprocess
 import sys
 import tempfile
 import time
+from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "results"
+LIB = ROOT / "models" / "lib" / "spatial"
+FINGERS = [ROOT / "models" / "finger" / "index_finger.bg", ROOT / "models" / "finger" / "index_finger_planar.bg"]
+PYTHON = sys.executable
+
+L = 0.05    # body length [m]
+HOOK = 0.005  # hook and insertion offset from the body axis [m]
+ANCHOR = 0.02  # the string's fixed ground point is at x = ANCHOR, y = HOOK
+
+
+def string_definition(n: int) -> str:
+    """`FPulled{n}In`: the library's driven string with capstan friction over n hooks, positions as inputs."""
+    spec = importlib.util.spec_from_file_location("gen_spatial3d", ROOT / "scripts" / "gen_spatial3d.py")
+    generator = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(generator)
+    return generator.string_friction(n, driven=True, inputs=True)
 
 
 def chain_model(n: int) -> str:
-    lines = ["fingerbg 1", f'import "{ROOT / "models" / "lib" / "planar" / "body.bg"}"',
-             f'import "{ROOT / "models" / "lib" / "planar" / "coupling.bg"}"',
-             "param L = 0.05 [m]", "param m = 0.01 [kg]", "param k = 1e5 [N/m]", "param c = 5 [N*s/m]",
-             "Sf gx(f = 0)", "Sf gy(f = 0)"]
+    """The model text of the chain of n bodies (self-contained: absolute imports)."""
+    lines = ["fingerbg 1",
+             f"# Chain of {n} spatial bodies with a hook-string (bench/chain.py; generated).",
+             f'import "{LIB / "body.bg"}"', f'import "{LIB / "coupling.bg"}"',
+             string_definition(n),
+             f"param L = {L} [m]", "param m = 0.01 [kg]", "param r = 0.005 [m]",
+             "param g = 9.81 [m/s^2]", "param gx = 1", "param gy = 0", "param gz = 0",
+             "param k_t = 1e6 [N/m]", "param c_t = 5 [N*s/m]",
+             "param k_j = 0.05 [N*m/rad]", "param b_j = 1e-3 [N*m*s/rad]",
+             "param F = 1 [N]", "param t_ramp = 0.02 [s]", "param mu = 0.1", "param EA = 1e4 [N]",
+             "", "# ---- bodies"]
     for i in range(1, n + 1):
-        lines += [f"PlanarBody2 link{i}(m = m, J = m*L^2/12, a1 = 0, b1 = L/2, a2 = 0, b2 = -L/2, "
-                  f"y0 = -L*({i} - 0.5), theta0 = 0)",
-                  f"Translation t{i}(k = k, c = c)",
-                  f"1 w{i}",
-                  f"w{i} -> link{i}.w",
-                  f"t{i}.bx -> link{i}.p1x", f"t{i}.by -> link{i}.p1y"]
+        last = i == n
+        lines.append(f"Body3 B{i}(m = m, J1 = m*r^2/2, J2 = m*L^2/12, J3 = m*L^2/12, g = g, gx = gx, gy = gy, gz = gz, "
+                     f"rx_0 = -L*({i} - 0.5), a1 = L/2, b1 = 0, c1 = 0, a2 = -L/2, b2 = {'HOOK' if last else '0'}, c2 = 0, "
+                     f"a3 = 0, b3 = HOOK, c3 = 0)".replace("HOOK", repr(HOOK)))
+        for c in "xyz":
+            lines += [f"Se free_B{i}_v{c}(e = 0)", f"free_B{i}_v{c} -> B{i}.v{c}"]
+    lines += ["", "# ---- joints: Translation3 at the joint point, rotation coupling with the quaternions as inputs"]
+    for i in range(1, n + 1):
+        qb = ", ".join(f"qb{k} = B{i}.core.q{k}" for k in range(4))
+        lines.append(f"Translation3 t{i}(k = k_t, c = c_t)")
         if i == 1:
-            lines += ["t1.ax -> gx", "t1.ay -> gy"]
+            lines.append(f"Joint2In j1(sgn = -1, k_theta = k_j, b_theta = b_j, k_psi = k_j, b_psi = b_j, {qb})")
+            for c in "xyz":
+                lines += [f"Sf gnd_t_{c}(f = 0)", f"t1.a{c} -> gnd_t_{c}", f"Sf gnd_w_{c}(f = 0)", f"j1.wa{c} -> gnd_w_{c}"]
         else:
-            lines += [f"t{i}.ax -> link{i - 1}.p2x", f"t{i}.ay -> link{i - 1}.p2y",
-                      f"Rotation r{i}(k_theta = 0.05, b_theta = 1e-3)",
-                      f"r{i}.wa -> w{i - 1}", f"r{i}.wb -> w{i}"]
-    # close the free ends: the last link's lower point, and the first/last angular junctions
-    lines += ["Free end_x", "Free end_y", f"end_x.a -> link{n}.p2x", f"end_y.a -> link{n}.p2y",
-              "Se free_w1(e = 0)", "free_w1 -> w1"]
-    lines += [f"output tip_y = link{n}.r_P2y"]
+            qa = ", ".join(f"qa{k} = B{i - 1}.core.q{k}" for k in range(4))
+            lines.append(f"HingeIn j{i}(sgn = -1, k_theta = k_j, b_theta = b_j, {qa}, {qb})")
+            lines += [f"t{i}.a{c} -> B{i - 1}.p2{c}" for c in "xyz"]
+        lines += [f"t{i}.b{c} -> B{i}.p1{c}" for c in "xyz"]
+    lines += ["", "# ---- angular velocity of each body: the couplings on either side"]
+    for i in range(1, n + 1):
+        for c in "xyz":
+            if i < n:
+                lines += [f"1 G{i}_w{c}", f"j{i}.wb{c} -> G{i}_w{c}", f"j{i + 1}.wa{c} -> G{i}_w{c}", f"G{i}_w{c} -> B{i}.w{c}"]
+            else:
+                lines.append(f"j{i}.wb{c} -> B{i}.w{c}")
+    # the string: P0 fixed at ground, P1 .. Pn the hooks, P{n+1} the insertion on the last body
+    points = [(ANCHOR, HOOK)] + [(-L * (i - 0.5), HOOK) for i in range(1, n + 1)] + [(-L * n, HOOK)]
+    init = ", ".join(f"x{i}_0 = {x!r}, y{i}_0 = {y!r}, z{i}_0 = 0" for i, (x, y) in enumerate(points))
+    bind = [f"x0 = {ANCHOR!r}, y0 = {HOOK!r}, z0 = 0"]
+    bind += [f"x{i} = B{i}.r3x, y{i} = B{i}.r3y, z{i} = B{i}.r3z" for i in range(1, n + 1)]
+    bind.append(f"x{n + 1} = B{n}.r2x, y{n + 1} = B{n}.r2y, z{n + 1} = B{n}.r2z")
+    lines += ["", "# ---- the string over one hook per body, pulled at the ground end",
+              f"FPulled{n}In s({init},\n    EA = EA, mu = mu,\n    {', '.join(bind)})",
+              "Se pull(e = F*min(t/t_ramp, 1))", "pull -> s.s"]
+    for c in "xyz":
+        lines += [f"Sf gnd_s_{c}(f = 0)", f"s.p0{c} -> gnd_s_{c}"]
+    for i in range(1, n + 1):
+        lines += [f"s.p{i}{c} -> B{i}.p3{c}" for c in "xyz"]
+    lines += [f"s.p{n + 1}{c} -> B{n}.p2{c}" for c in "xyz"]
+    # energy and work
+    bodies = " + ".join(f"(B{i}.core.px.p^2 + B{i}.core.py.p^2 + B{i}.core.pz.p^2)/(2*m)"
+                        f" + 0.5*(B{i}.core.hx.p*B{i}.core.Wx.f + B{i}.core.hy.p*B{i}.core.Wy.f + B{i}.core.hz.p*B{i}.core.Wz.f)"
+                        f" + m*g*(gx*B{i}.core.rx + gy*B{i}.core.ry + gz*B{i}.core.rz)" for i in range(1, n + 1))
+    stored = " + ".join([f"t{i}.energy + j{i}.energy" for i in range(1, n + 1)] + ["s.energy"])
+    diss = " + ".join([f"t{i}.power_diss + j{i}.power_diss" for i in range(1, n + 1)] + ["s.power_diss"])
+    lines += ["", "# ---- energy and work", f"signal E_bodies = {bodies}", f"signal E_springs = {stored}",
+              "state W_diss = 0 [J]", "state W_in = 0 [J]", f"der(W_diss) = {diss}", "der(W_in) = pull.e*pull.f",
+              "output E_total = E_bodies + E_springs", "output W_dissipated = W_diss", "output W_input = W_in",
+              "output balance = E_bodies + E_springs + W_diss - W_in",
+              f"output tip_x = B{n}.r2x", f"output tip_y = B{n}.r2y", "output T_pull = s.Z0.e",
+              f"output T_ins = s.Z{n}.e", f"output theta_last = j{n}.th.q"]
     return "\n".join(lines) + "\n"
 
 
-def measure(n: int, workdir: Path) -> dict:
-    from fingerbg_compiler.build import build_library
-    from fingerbg_compiler.codegen import generate_c
-    from fingerbg_compiler.model import analyse
+# ------------------------------------------------------------------------------------------------
+# one cold compile, instrumented (runs in a fresh process: `--one`)
+# ------------------------------------------------------------------------------------------------
+def cpu() -> float:
+    """CPU time of this process and of its finished children (the C compiler)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
 
-    path = workdir / f"chain_{n}.bg"
-    path.write_text(chain_model(n))
-    start = time.perf_counter()
-    front = analyse(path)
-    t_front = time.perf_counter() - start
-    start = time.perf_counter()
-    source = generate_c(front.equations)
-    t_codegen = time.perf_counter() - start
+
+STAGES = [("parse", "parse"), ("flatten", "flatten"), ("vectors", "vectors"), ("bond_graph", "bond graph"),
+          ("causality", "causality"), ("equations", "equations"), ("jacobian", "Jacobian"),
+          ("codegen", "C generation"), ("c_compile", "C compiler")]
+
+
+def instrument(spent: dict) -> None:
+    """Time the stages where `fingerbg_compiler.compile` calls them (CPU and wall)."""
+    from fingerbg_compiler import equations, model
+
+    def timed(label, function):
+        @functools.wraps(function)
+        def wrapper(*args, **kwargs):
+            c0, w0 = cpu(), time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                spent[label + "_cpu_s"] += cpu() - c0
+                spent[label + "_wall_s"] += time.perf_counter() - w0
+        return wrapper
+
+    for name, label in [("parse_model", "parse"), ("flatten", "flatten"), ("expand_vectors", "vectors"),
+                        ("build_bond_graph", "bond_graph"), ("assign_causality", "causality"),
+                        ("derive_equations", "equations"), ("generate_c", "codegen"), ("build_library", "c_compile")]:
+        setattr(model, name, timed(label, getattr(model, name)))
+    # derive_equations calls derive_jacobian: counted in both; subtracted from "equations" below
+    equations.derive_jacobian = timed("jacobian", equations.derive_jacobian)
+
+
+def measure_one(path: Path, t_end: float) -> dict:
+    spent: dict = defaultdict(float)
+    instrument(spent)
+    import fingerbg_compiler as fb
+
     cache = Path(tempfile.mkdtemp(prefix="fbg-cold-"))
-    start = time.perf_counter()
-    library = build_library(source, cache)
-    t_build = time.perf_counter() - start
-    return {"N": n, "states": len(front.equations.states), "assignments": len(front.equations.assignments),
-            "jacobian_nnz": front.equations.jacobian.nnz, "c_lines": source.code.count("\n"),
-            "front_s": t_front, "codegen_s": t_codegen, "c_compile_s": t_build,
-            "cold_total_s": t_front + t_codegen + t_build, "cache_hit": library.from_cache}
+    c0, w0 = cpu(), time.perf_counter()
+    model = fb.compile(path, cache_dir=cache)
+    row = {"cold_cpu_s": cpu() - c0, "cold_wall_s": time.perf_counter() - w0}
+    for kind in ("cpu", "wall"):
+        spent[f"equations_{kind}_s"] -= spent[f"jacobian_{kind}_s"]
+    row.update({k: spent[k] for k in sorted(spent)})
+    for kind in ("cpu", "wall"):
+        row[f"front_{kind}_s"] = sum(spent[f"{s}_{kind}_s"] for s in
+                                     ("parse", "flatten", "vectors", "bond_graph", "causality", "equations", "jacobian"))
+        row[f"other_{kind}_s"] = row[f"cold_{kind}_s"] - row[f"front_{kind}_s"] - spent[f"codegen_{kind}_s"] \
+            - spent[f"c_compile_{kind}_s"]
+    eq = model.equations
+    row.update({"states": len(eq.states), "assignments": len(eq.assignments), "jacobian_nnz": eq.jacobian.nnz,
+                "c_bytes": len(model.source.code), "c_lines": model.source.code.count("\n"),
+                "cache_hit": model.library.from_cache, "cache_dir": str(cache),
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+    if t_end > 0:
+        c0, w0 = time.process_time(), time.perf_counter()
+        try:
+            result = model.simulate(t_end, dt=t_end / 50)
+        except Exception as exc:  # noqa: BLE001 - recorded in the table
+            row["sim_error"] = f"{type(exc).__name__}: {exc}"
+        else:
+            row.update({"sim_t_end": t_end, "sim_cpu_s": time.process_time() - c0,
+                        "sim_wall_s": time.perf_counter() - w0, "sim_steps": int(result.stats["steps"]),
+                        "sim_linear_solver": result.stats.get("linear_solver")})
+            if "balance" in result:
+                b = result["balance"]
+                row["balance_drift_J"] = float(abs(b - b[0]).max())
+                row["W_in_J"] = float(result["W_input"][-1])
+            if "tip_y" in result:
+                row["tip_y_end_m"] = float(result["tip_y"][-1])
+    return row
+
+
+WARM = """
+import json, resource, sys, time
+def cpu():
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + c.ru_utime + c.ru_stime
+import fingerbg_compiler as fb
+c0, w0 = cpu(), time.perf_counter()
+m = fb.compile(sys.argv[1], cache_dir=sys.argv[2])
+print(json.dumps({"warm_cpu_s": cpu() - c0, "warm_wall_s": time.perf_counter() - w0, "warm_hit": m.library.from_cache}))
+"""
+
+
+def run(args: list[str]) -> str:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    done = subprocess.run([PYTHON, *args], capture_output=True, text=True, env=env, cwd=str(ROOT))
+    if done.returncode:
+        raise RuntimeError(f"{' '.join(args)} failed:\n{done.stderr[-3000:]}")
+    return done.stdout
+
+
+def measure(path: Path, t_end: float, out: Path) -> dict:
+    """Cold compile and simulation in one fresh process, then a warm compile in another."""
+    run([str(Path(__file__).resolve()), "--one", str(path), str(out), "--t-end", str(t_end)])
+    row = json.loads(out.read_text())
+    row.update(json.loads(run(["-c", WARM, str(path), row["cache_dir"]]).strip().splitlines()[-1]))
+    return row
+
+
+def slope(xs, ys) -> float:
+    """Least-squares slope of log y against log x."""
+    lx, ly = [math.log(x) for x in xs], [math.log(y) for y in ys]
+    mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
+    return sum((a - mx) * (b - my) for a, b in zip(lx, ly)) / sum((a - mx) ** 2 for a in lx)
+
+
+def report(rows: list[dict], fingers: list[dict]) -> dict:
+    chain = [r for r in rows if r["N"] >= 4]
+    fits = {}
+    if len(chain) >= 2:
+        ns = [r["N"] for r in chain]
+        fits["total_cpu"] = slope(ns, [r["cold_cpu_s"] for r in chain])
+        fits["total_wall"] = slope(ns, [r["cold_wall_s"] for r in chain])
+        for key, _ in STAGES + [("front", "")]:
+            values = [r[f"{key}_cpu_s"] for r in chain]
+            if min(values) > 0:
+                fits[key] = slope(ns, values)
+    return {"chain": rows, "fingers": fingers, "growth_exponent_N_ge_4": fits}
+
+
+def markdown(data: dict) -> str:
+    rows, fingers, fits = data["chain"], data["fingers"], data["growth_exponent_N_ge_4"]
+    lines = ["# Compile time against model size (chain of N spatial bodies with a hook-string)", "",
+             "Generated by `python bench/chain.py` (issue 6, section 2).  The family: N `Body3` (spatial rigid bodies) hung",
+             "from ground, joined by `Translation3` + `Joint2In`/`HingeIn` (quaternions bound as inputs), and one string",
+             "with capstan friction (`FPulled{N}In`, the library generator's N-hook form) from a fixed ground point over",
+             "one hook per body to an insertion on the last body, pulled by a ramped force: 20 N + 2 states.",
+             "Cold compile = model file to loaded library with an empty cache directory, in a fresh process; warm = the",
+             "same in another fresh process (cache hit).  Times are CPU seconds of the process and its children (gcc;",
+             "the machine has 2 shared cores), wall seconds in the JSON.  Front end = parse + flatten + vectors + bond",
+             "graph + causality + equations (incl. CSE) + analytic Jacobian (split out below).",
+             "`other` = the rest of `compile` (hashing, ModelInfo, loading).  Simulation: 0.05 s of model time,",
+             "rtol 1e-6, CPU seconds of the one C call.", "",
+             "| model | N | states | Jacobian nnz | C [kB] | parse+flatten+bg | causality | equations | Jacobian | front end | "
+             "C generation | C compiler | other | **total** | total / state [ms] | warm [s] | peak RSS [MB] | "
+             "sim steps | sim [s] |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def line(name, n, r):
+        pre = r["parse_cpu_s"] + r["flatten_cpu_s"] + r["vectors_cpu_s"] + r["bond_graph_cpu_s"]
+        sim = (f"{r['sim_steps']} | {r['sim_cpu_s']:.2f}" if "sim_steps" in r
+               else ("failed | –" if "sim_error" in r else "– | –"))
+        return (f"| {name} | {n} | {r['states']} | {r['jacobian_nnz']} | {r['c_bytes'] / 1024:.0f} | {pre:.2f} | "
+                f"{r['causality_cpu_s']:.2f} | {r['equations_cpu_s']:.2f} | {r['jacobian_cpu_s']:.2f} | "
+                f"{r['front_cpu_s']:.2f} | {r['codegen_cpu_s']:.2f} | {r['c_compile_cpu_s']:.2f} | "
+                f"{r['other_cpu_s']:.2f} | **{r['cold_cpu_s']:.2f}** | {1000 * r['cold_cpu_s'] / r['states']:.1f} | "
+                f"{r['warm_cpu_s']:.2f} | {r['peak_rss_mb']:.0f} | {sim} |")
+
+    for r in rows:
+        lines.append(line("chain", r["N"], r))
+    for r in fingers:
+        lines.append(line(Path(r["model"]).name, "–", r))
+    lines += ["", "Growth exponent (least-squares slope of log CPU time against log N over N >= 4):", ""]
+    if fits:
+        names = {"total_cpu": "total (CPU)", "total_wall": "total (wall)", "front": "front end"}
+        names.update(dict(STAGES))
+        lines.append("| " + " | ".join(names.get(k, k) for k in fits) + " |")
+        lines.append("|" + "---:|" * len(fits))
+        lines.append("| " + " | ".join(f"{v:.2f}" for v in fits.values()) + " |")
+    sims = [r for r in rows if "balance_drift_J" in r]
+    if sims:
+        lines += ["", "Energy balance over the simulation (max |balance(t) - balance(0)|, against the work put in W_in):", "",
+                  "| N | W_in [J] | balance drift [J] | tip y at the end [m] | linear solver |", "|---:|---:|---:|---:|---|"]
+        for r in sims:
+            lines.append(f"| {r['N']} | {r['W_in_J']:.3e} | {r['balance_drift_J']:.1e} | {r['tip_y_end_m']:.4f} | "
+                         f"{r.get('sim_linear_solver')} |")
+    errors = [r for r in rows + fingers if "sim_error" in r]
+    for r in errors:
+        lines.append(f"\nSimulation of {r.get('N', r.get('model'))} failed: {r['sim_error']}")
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
-    sizes = [int(a) for a in sys.argv[1:]] or [1, 2, 4, 8, 16, 32, 64]
-    rows = []
+    argv = sys.argv[1:]
+    t_end = 0.05
+    if "--t-end" in argv:
+        i = argv.index("--t-end")
+        t_end = float(argv[i + 1])
+        del argv[i:i + 2]
+    if argv and argv[0] == "--one":
+        Path(argv[2]).write_text(json.dumps(measure_one(Path(argv[1]), t_end)))
+        return
+    finger = "--no-finger" not in argv
+    sizes = [int(a) for a in argv if not a.startswith("--")] or [1, 2, 4, 8, 16, 32, 64]
+    rows, fingers = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            row = measure(n, Path(tmp))
+            path = Path(tmp) / f"chain_{n}.bg"
+            path.write_text(chain_model(n))
+            row = {"N": n, **measure(path, t_end, path.with_suffix(".json"))}
             rows.append(row)
             print(json.dumps(row), flush=True)
+        if finger:
+            for path in FINGERS:  # the files as they are now
+                row = {"model": str(path.relative_to(ROOT)), **measure(path, t_end, Path(tmp) / f"{path.stem}.json")}
+                fingers.append(row)
+                print(json.dumps(row), flush=True)
+    data = report(rows, fingers)
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "compile_scaling.json").write_text(json.dumps(rows, indent=2))
-    lines = ["# Compile time against model size (chain of N planar links)", "",
-             "Cold compile: model file to loaded library with an empty cache, one process, this machine.", "",
-             "| N | states | assignments | Jacobian nnz | C lines | front end [s] | C generation [s] | "
-             "C compiler [s] | total [s] | total / N [s] |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in rows:
-        lines.append(f"| {r['N']} | {r['states']} | {r['assignments']} | {r['jacobian_nnz']} | {r['c_lines']} | "
-                     f"{r['front_s']:.2f} | {r['codegen_s']:.2f} | {r['c_compile_s']:.2f} | "
-                     f"{r['cold_total_s']:.2f} | {r['cold_total_s'] / r['N']:.3f} |")
-    (OUT / "compile_scaling.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    (OUT / "compile_scaling.json").write_text(json.dumps(data, indent=2))
+    text = markdown(data)
+    (OUT / "compile_scaling.md").write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":
