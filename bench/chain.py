@@ -29,6 +29,7 @@ Results: bench/results/compile_scaling.md and .json.
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib.util
 import json
 import math
@@ -255,6 +256,19 @@ def report(rows: list[dict], fingers: list[dict]) -> dict:
     return {"chain": rows, "fingers": fingers, "growth_exponent_N_ge_4": fits}
 
 
+NOTES = """Notes (from the first runs of this family, 2026-12):
+* Two stages were quadratic in N and are fixed: causality rebuilt the set of signal names and the bonds by
+  label for every law it read (`modulation_inputs`), and the bond-graph check counted each element's bonds
+  by scanning all bonds.  Measured on the chain N = 64 in one process, before -> after: causality
+  32.2 s -> 1.1 s, the bond-count check 10.7 s -> 0.02 s (about 43 s of a ~395 s compile); at N = 4 .. 16
+  causality had grown with exponent 1.9 before.
+* What is left grows nearly linearly: the C compiler is about half of the total, the analytic Jacobian
+  (forward differentiation and its CSE) about a quarter; the equations stage (sympy: xreplace, piecewise
+  forms, tree CSE) grows by ~2.1-2.4x per doubling under cProfile, inside sympy, with no quadratic loop of
+  the compiler's own.
+* The machine is shared: wall times run up to twice the CPU times (N = 64: 352 s CPU, 645 s wall)."""
+
+
 def markdown(data: dict) -> str:
     rows, fingers, fits = data["chain"], data["fingers"], data["growth_exponent_N_ge_4"]
     lines = ["# Compile time against model size (chain of N spatial bodies with a hook-string)", "",
@@ -269,9 +283,9 @@ def markdown(data: dict) -> str:
              "`other` = the rest of `compile` (hashing, ModelInfo, loading).  Simulation: 0.05 s of model time,",
              "rtol 1e-6, CPU seconds of the one C call.", "",
              "| model | N | states | Jacobian nnz | C [kB] | parse+flatten+bg | causality | equations | Jacobian | front end | "
-             "C generation | C compiler | other | **total** | total / state [ms] | warm [s] | peak RSS [MB] | "
-             "sim steps | sim [s] |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "C generation | C compiler | other | **total** | total wall | total / state [ms] | warm [s] | "
+             "peak RSS [MB] | sim steps | sim [s] |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
     def line(name, n, r):
         pre = r["parse_cpu_s"] + r["flatten_cpu_s"] + r["vectors_cpu_s"] + r["bond_graph_cpu_s"]
@@ -280,7 +294,8 @@ def markdown(data: dict) -> str:
         return (f"| {name} | {n} | {r['states']} | {r['jacobian_nnz']} | {r['c_bytes'] / 1024:.0f} | {pre:.2f} | "
                 f"{r['causality_cpu_s']:.2f} | {r['equations_cpu_s']:.2f} | {r['jacobian_cpu_s']:.2f} | "
                 f"{r['front_cpu_s']:.2f} | {r['codegen_cpu_s']:.2f} | {r['c_compile_cpu_s']:.2f} | "
-                f"{r['other_cpu_s']:.2f} | **{r['cold_cpu_s']:.2f}** | {1000 * r['cold_cpu_s'] / r['states']:.1f} | "
+                f"{r['other_cpu_s']:.2f} | **{r['cold_cpu_s']:.2f}** | {r['cold_wall_s']:.1f} | "
+                f"{1000 * r['cold_cpu_s'] / r['states']:.1f} | "
                 f"{r['warm_cpu_s']:.2f} | {r['peak_rss_mb']:.0f} | {sim} |")
 
     for r in rows:
@@ -301,6 +316,7 @@ def markdown(data: dict) -> str:
         for r in sims:
             lines.append(f"| {r['N']} | {r['W_in_J']:.3e} | {r['balance_drift_J']:.1e} | {r['tip_y_end_m']:.4f} | "
                          f"{r.get('sim_linear_solver')} |")
+    lines += ["", NOTES]
     errors = [r for r in rows + fingers if "sim_error" in r]
     for r in errors:
         lines.append(f"\nSimulation of {r.get('N', r.get('model'))} failed: {r['sim_error']}")
@@ -329,7 +345,8 @@ def main() -> None:
             print(json.dumps(row), flush=True)
         if finger:
             for path in FINGERS:  # the files as they are now
-                row = {"model": str(path.relative_to(ROOT)), **measure(path, t_end, Path(tmp) / f"{path.stem}.json")}
+                row = {"model": str(path.relative_to(ROOT)), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                       **measure(path, t_end, Path(tmp) / f"{path.stem}.json")}
                 fingers.append(row)
                 print(json.dumps(row), flush=True)
     data = report(rows, fingers)
