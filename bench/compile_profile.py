@@ -6,7 +6,7 @@ processes), since the machine is shared.  Nested steps are also counted in the s
 them.  With --cprofile the whole compile also runs under cProfile (CPU timer) and the functions
 with the largest own time are listed (cProfile inflates many-small-call code: shares only).
 
-    python bench/compile_profile.py [N] [--cprofile]       (default N = 32)
+    python bench/compile_profile.py [N | MODEL_FILE] [--cprofile]       (default N = 32)
 """
 from __future__ import annotations
 
@@ -64,13 +64,15 @@ def instrument() -> None:
 
 def main() -> None:
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    n = int(args[0]) if args else 32
-    from chain import chain_model
-
     instrument()
     import fingerbg_compiler as fb
 
-    text = chain_model(n)
+    if args and not args[0].isdigit():  # a model file, e.g. models/finger/index_finger.bg
+        text, name = Path(args[0]), args[0]
+    else:
+        from chain import chain_model
+        n = int(args[0]) if args else 32
+        text, name = chain_model(n), f"chain_model({n})"
     profiler = cProfile.Profile(time.process_time) if "--cprofile" in sys.argv else None
     start = cpu()
     if profiler:
@@ -79,7 +81,7 @@ def main() -> None:
     if profiler:
         profiler.disable()
     total = cpu() - start
-    print(f"compile(chain_model({n})): {total:.2f} s CPU (gcc included)")
+    print(f"compile({name}): {total:.2f} s CPU (gcc included)")
     order = ["parse", "flatten", "bond graph", "causality", "state equations (all)", "  analytic Jacobian (all)",
              "    forward differentiation", "  sympy.cse (share_subexpressions)", "C generation (all)",
              "  sympy C printing", "build_library: cffi + gcc", "  C compiler (cffi, gcc)", "Model(): parameter defaults"]

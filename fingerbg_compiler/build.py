@@ -14,6 +14,7 @@ import json
 import os
 import re
 import shutil
+import subprocess
 import sys
 import sysconfig
 import tempfile
@@ -42,6 +43,12 @@ COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
 # while the right-hand side, the Jacobian and whole simulations run as fast as with -O2
 # (straight-line code; bench/results/compile_flags.md).
 LARGE_SOURCE_BYTES = 200_000
+# Generated C larger than this has its part functions (codegen.PART_SIZE steps each) compiled as
+# separate translation units, one C compiler per core, before cffi builds the rest: gcc is about
+# half of a large model's cold compile, and one translation unit keeps one core busy.
+PARALLEL_SOURCE_BYTES = 400_000
+_PART_FUNCTION = re.compile(r"^static int (model_\w+_part\d+)(\(double t, const double \*x, const double \*p, "
+                            r"double \*v\))\n\{\n.*?^\}\n", re.DOTALL | re.MULTILINE)
 
 _loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
 _lock = threading.Lock()
@@ -166,21 +173,71 @@ def _load(key: str, path: Path):
     return module
 
 
+def split_parts(code: str, units: int) -> tuple[str, list[str]]:
+    """The generated code with its part functions moved into `units` separate translation units
+    (balanced by size), and those units.  Each unit starts with the code's preamble (its comment
+    and includes); the main code keeps a declaration of each moved function.  The functions become
+    external with hidden visibility, so the shared library exports nothing new."""
+    parts = list(_PART_FUNCTION.finditer(code))
+    if units < 2 or len(parts) < 2:
+        return code, []
+    preamble = code[:parts[0].start()]
+    bins: list[list[str]] = [[] for _ in range(min(units, len(parts)))]
+    sizes = [0] * len(bins)
+    for m in sorted(parts, key=lambda m: -(m.end() - m.start())):
+        i = sizes.index(min(sizes))
+        bins[i].append('__attribute__((visibility("hidden"))) int' + m.group(0)[len("static int"):])
+        sizes[i] += m.end() - m.start()
+    main, last = [], 0
+    for m in parts:
+        main.append(code[last:m.start()])
+        main.append(f'__attribute__((visibility("hidden"))) int {m.group(1)}{m.group(2)};\n')
+        last = m.end()
+    main.append(code[last:])
+    return "".join(main), [preamble + "\n".join(b) for b in bins]
+
+
+def _compile_units(units: list[str], flags: list[str], include_dirs: list[str], work: Path) -> list[str]:
+    """Compile translation units to object files, all at once (one process each)."""
+    cc = (sysconfig.get_config_var("CC") or "cc").split()
+    procs = []
+    for i, text in enumerate(units):
+        c_file, o_file = work / f"model_part{i}.c", work / f"model_part{i}.o"
+        c_file.write_text(text)
+        cmd = cc + ["-c", "-fPIC"] + flags + [f"-I{d}" for d in include_dirs] + [str(c_file), "-o", str(o_file)]
+        procs.append((o_file, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)))
+    failed = []
+    for o_file, proc in procs:
+        output = proc.communicate()[0].decode(errors="replace")
+        if proc.returncode != 0:
+            failed.append(output)
+    if failed:
+        tail = "\n".join(failed[0].strip().splitlines()[-30:])
+        raise BuildError(f"the C compiler failed on a part of the generated model\n{tail}")
+    return [str(o) for o, _ in procs]
+
+
 def _compile(source: CSource, module_name: str, work: Path) -> Path:
     csrc = resource_dir("csrc")
     includes, libdirs = _sundials_dirs()
+    include_dirs = [str(csrc)] + includes + [d for d in SUITESPARSE_INCLUDE if Path(d).is_dir()]
     ffi = cffi.FFI()
     ffi.cdef(runtime_cdef() + "\n" + source.cdef)
     (work / "model.c").write_text(source.code)
+    code, objects = source.code, []
+    if len(source.code) > PARALLEL_SOURCE_BYTES:
+        code, units = split_parts(source.code, os.cpu_count() or 1)
+        objects = _compile_units(units, compile_flags(source), include_dirs, work)
     ffi.set_source(
         module_name,
-        source.code,
+        code,
         sources=[str(csrc / "fbg_runtime.c")],
-        include_dirs=[str(csrc)] + includes + [d for d in SUITESPARSE_INCLUDE if Path(d).is_dir()],
+        include_dirs=include_dirs,
         library_dirs=libdirs,
         runtime_library_dirs=libdirs,
         libraries=SUNDIALS_LIBRARIES + ["m"],
         extra_compile_args=compile_flags(source),
+        extra_objects=objects,
     )
     log = work / "compiler.log"
     try:

@@ -340,6 +340,40 @@ def test_split_functions_compute_the_same(monkeypatch, tmp_path):
     assert np.array_equal(a.states, b.states) and np.array_equal(a.outputs, b.outputs)
 
 
+def test_part_functions_in_separate_translation_units_compute_the_same(monkeypatch, tmp_path):
+    """Large generated C has its part functions compiled as separate units, in parallel: the
+    library must compute exactly what the one-unit library computes, and export nothing new."""
+    import numpy as np
+
+    import fingerbg_compiler as fb
+    from fingerbg_compiler import build, codegen
+
+    path = Path(__file__).resolve().parent.parent / "models" / "examples" / "causality" / "diode_clamp.bg"
+    monkeypatch.setattr(codegen, "PART_SIZE", 2)
+    whole = fb.compile(path, cache_dir=tmp_path / "a")
+    code, units = build.split_parts(whole.source.code, 3)
+    assert len(units) == 3 and "static int model_rhs_part0(" not in code
+    assert sum(u.count("int model_") for u in units) == whole.source.code.count("static int model_") - \
+        code.count("static int model_")
+    monkeypatch.setattr(build, "PARALLEL_SOURCE_BYTES", 0)
+    monkeypatch.setattr(build.os, "cpu_count", lambda: 3)  # split whatever this machine has
+    compiled = []
+    original = build._compile_units
+    monkeypatch.setattr(build, "_compile_units", lambda units, *a: compiled.append(len(units)) or original(units, *a))
+    build._loaded.clear()
+    split = fb.compile(path, cache_dir=tmp_path / "b")
+    assert compiled == [3] and not split.library.from_cache
+    for x in ([0.0], [1e-3], [1.5e-3]):
+        assert np.array_equal(split.rhs(0.1, x), whole.rhs(0.1, x))
+        assert np.array_equal(split.jacobian(0.1, x), whole.jacobian(0.1, x))
+    a = whole.simulate(t_end=0.1, dt=0.01)
+    b = split.simulate(t_end=0.1, dt=0.01)
+    assert np.array_equal(a.states, b.states) and np.array_equal(a.outputs, b.outputs)
+    symbols = subprocess.run(["nm", "-D", "--defined-only", str(split.library.path)], capture_output=True,
+                             text=True).stdout
+    assert "_part0" not in symbols
+
+
 def test_compile_flags_by_source_size(msd):
     from fingerbg_compiler import build
     from fingerbg_compiler.codegen import CSource
