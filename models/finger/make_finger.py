@@ -560,7 +560,7 @@ def generate(dim: int) -> tuple[str, dict]:
     w("# Floating nodes of the extensor network, pressed on bone")
     w("# =====================================================================================================")
     for name, (bone, cs, cb, R, ang, z) in NODES.items():
-        law = (f"k = k_node, w_N = w_node, c_n = c_node*sw_damp, mu = mu_bone, xs = x_s, tau_b = tau_b, vs = v_s")
+        law = "k = k_node, w_N = w_node, c_n = c_node*sw_damp, mu = mu_bone, xs = x_s, tau_b = tau_b, vs = v_s"
         centre = f"cx = {cs}" + ("" if bone is None else f" - {BONES[bone][1]}/2") + f", cy = {cb}"
         start = ", ".join(f"{ax}0 = {name}_{ax}0" for ax in v.axes)
         if v.is3d:
