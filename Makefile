@@ -15,12 +15,13 @@ demo: setup
 test: setup
 	@$(PY) -m pytest -q
 
-## Benchmark: C path against the Python reference, scipy, CasADi and JiTCODE, and compile time
-## against model size; writes bench/results/.
+## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
+## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), then
+## compile time against model size (compile_scaling.md).  Development: make bench BENCH_ARGS=--quick
+## (or --only finger, --chain 1,4; see bench/run_bench.py).
 bench: setup
 	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
-	@$(PY) bench/run_bench.py
-	@$(PY) bench/finger.py
+	@$(PY) bench/run_bench.py $(BENCH_ARGS)
 	@$(PY) bench/chain.py
 
 clean:

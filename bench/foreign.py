@@ -21,24 +21,32 @@ inputs (not folded in as numbers), the initial state, the output grid and the to
   `helpers` would take a straight-line program, but that is not what is measured here).  The
   parameters are `control_pars`.  With its defaults JiTCODE simplifies f (n <= 10) and the symbolic
   Jacobian through sympy, writes C and compiles it (its own flags: -O3 -ffast-math -march=native).
+  (Without the simplification gcc took over a minute on tumbling_body's unsimplified Jacobian.)
   Integration: `set_integrator("LSODA")`, scipy's solve_ivp LSODA stepped from Python with the
   compiled f and Jacobian, one `integrate(t)` call per output time.  ("vode" with method="bdf", the
   closest to CVODE, was tried and dropped: on pendulum_compliant it ran ~300 s and missed the answer.)
 
-Models with switching surfaces (exact switching needs root finding and mode flips) or algebraic-loop
-`LinearSolve` steps are skipped for both tools, with the reason.
+Neither tool has our exact switching (root functions, modes frozen between events, restarts).  A
+model with switching surfaces is given to them smoothed instead: `smoothed_text` rewrites the model
+with the language's model-wide `option switching = smooth(w)`, which replaces every switch by a
+smooth blend of width w (switching.py), so the equations have no surfaces; the benchmark runs our C
+path on the same smoothed model as the row they are compared with.  Models with algebraic-loop
+solves (`LinearSolve`, `NewtonSolve` steps) are skipped for both tools, with the reason, and so is
+JiTCODE where the derivatives with the program substituted in would be too large (`jitcode_size`).
 """
 from __future__ import annotations
 
 import contextlib
 import math
 import os
+import re
 import time
+from pathlib import Path
 
 import numpy as np
 import sympy as sp
 
-from fingerbg_compiler.sequence import LinearSolve
+from fingerbg_compiler.sequence import Assignment, LinearSolve, NewtonSolve
 
 
 class Unsupported(Exception):
@@ -63,13 +71,54 @@ def versions() -> dict[str, str | None]:
     return found
 
 
-def skip_reason(equations) -> str | None:
-    """Why the foreign tools do not run this model, or None."""
-    if equations.surfaces:
-        return f"skipped: {len(equations.surfaces)} switching surface(s) (needs events and mode flips)"
+def loop_reason(equations) -> str | None:
+    """Why the foreign tools cannot take these equations even smoothed (an algebraic loop), or None."""
     if any(isinstance(a, LinearSolve) for a in equations.assignments):
         return "skipped: algebraic loop (LinearSolve step)"
+    if any(isinstance(a, NewtonSolve) for a in equations.assignments):
+        return "skipped: nonlinear algebraic loop (NewtonSolve step)"
     return None
+
+
+def skip_reason(equations) -> str | None:
+    """Why the foreign tools do not run these equations as they are, or None."""
+    if equations.surfaces:
+        return f"skipped: {len(equations.surfaces)} switching surface(s) (needs events and mode flips)"
+    return loop_reason(equations)
+
+
+_IMPORT = re.compile(r'^([ \t]*import[ \t]+)"([^"\n]*)"', re.MULTILINE)
+_OPTION = re.compile(r'^[ \t]*option[ \t]+switching[ \t]*=.*$', re.MULTILINE)
+
+
+def smoothed_text(source, width: float) -> str:
+    """The model (a path, or model text whose imports are absolute) with every switch smoothed:
+    its imports made absolute (so the text compiles from anywhere) and its own `option switching`
+    replaced by `option switching = smooth(width)`, the language's model-wide smoothing."""
+    if isinstance(source, os.PathLike):
+        base, text = Path(source).resolve().parent, Path(source).read_text(encoding="utf-8")
+        text = _IMPORT.sub(lambda m: f'{m.group(1)}"{(base / m.group(2)).resolve()}"', text)
+    else:
+        text = str(source)
+    return _OPTION.sub("", text).rstrip("\n") + f"\noption switching = smooth({float(width)!r})\n"
+
+
+JITCODE_MAX_OPS = 20_000  # tumbling_body (~4e3) already takes JiTCODE a minute of symbolic work
+
+
+def jitcode_size(equations) -> int:
+    """A lower bound on the size (operations) of the derivatives with the program substituted in, as
+    JiTCODE gets them: each target counts the operations of its right-hand side plus the size of every
+    target it reads (once per target read, not per occurrence), without building the trees."""
+    size: dict = {}
+
+    def of(expr) -> int:
+        return int(sp.count_ops(expr)) + sum(size.get(s, 0) for s in expr.free_symbols)
+
+    for a in equations.assignments:
+        if isinstance(a, Assignment):
+            size[a.target] = of(a.expr)
+    return sum(of(d) for d in equations.derivatives)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,8 +267,8 @@ def _symengine_ops():
 def _run_program(equations, env: dict, ops: dict) -> list:
     """Evaluate the assignments in order in the target library; return the derivatives there."""
     for a in equations.assignments:
-        if isinstance(a, LinearSolve):
-            raise Unsupported("algebraic loop (LinearSolve step)")
+        if not isinstance(a, Assignment):
+            raise Unsupported(f"algebraic loop ({type(a).__name__} step)")
         env[a.target] = _Walker(env, ops)(a.expr)
     walk = _Walker(env, ops)
     return [walk(d) for d in equations.derivatives]
@@ -282,7 +331,7 @@ def casadi_cvodes(equations, x0, p, times, rtol, atol, max_steps, jit=False, wor
         if not stats.get("success", True):
             raise RuntimeError(f"CasADi cvodes failed: {stats.get('return_status', stats)}")
         return np.array(out["xf"]).T.reshape(len(times), n), {
-            "steps": stats.get("nsteps"), "rhs_evals": stats.get("nfevals")}
+            "steps": stats.get("nsteps"), "rhs_evals": stats.get("nfevals"), "jac_evals": stats.get("n_call_jacF")}
 
     info = {"translate_seconds": translate_s, "sx_nodes": int(ca.Function("f", [t, x, p_sym], [rhs]).n_nodes())}
     return run, setup_s, info
@@ -331,6 +380,8 @@ def jitcode_ode(equations, x0, p, times, rtol, atol, max_steps, method="LSODA", 
         backend = getattr(ode.integrator, "backend", None)  # solve_ivp methods count their calls
         if backend is not None and hasattr(backend, "nfev"):
             stats["rhs_evals"] = int(backend.nfev)
+        if backend is not None and hasattr(backend, "njev"):
+            stats["jac_evals"] = int(backend.njev)
         return states, stats
 
     program_ops = sum(sp.count_ops(e) for a in equations.assignments for e in a.exprs) \
