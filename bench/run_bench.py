@@ -24,6 +24,7 @@ may be shared.  A "Targets" section compares the 3-D finger's numbers with the i
 Writes bench/results/bench.md and bench.json.  Benchmarks only: nothing here is asserted.
 
     python bench/run_bench.py [--quick] [--only NAME[,NAME...]] [--chain N,N,...] [--no-foreign] [--out DIR]
+    python bench/run_bench.py --render bench/results/bench.json     (bench.md again from the numbers)
 
 --only keeps the models whose family or file name contains one of the words (examples, finger,
 chain, index_finger.bg, ...); --quick is for development: fewer repeats, shorter spans.
@@ -74,7 +75,7 @@ class Settings:
     budget: float = 10.0      # seconds of repeats per row (at least one run)
     span_scale: float = 1.0   # --quick: shorter spans
     foreign: bool = True
-    deadline: float = 240.0   # seconds for a foreign tool's build and timed runs (in_child)
+    deadline: float = 150.0   # seconds for a foreign tool's build and timed runs (in_child)
 
 
 @dataclass
@@ -124,7 +125,7 @@ def example_cases() -> list[Case]:
 def finger_cases() -> list[Case]:
     folder = ROOT / "models" / "finger"
     return [Case("finger", "index_finger_planar.bg", folder / "index_finger_planar.bg", 1.0, 1e-3, SCENARIO_1,
-                 {"cvode": 0.2, "scipy": 0.02, "jitcode": 0.2}, *FINGER_WIDTH, FINGER_OUTPUTS),
+                 {"cvode": 0.2, "scipy": 0.01, "jitcode": 0.2}, *FINGER_WIDTH, FINGER_OUTPUTS),
             Case("finger", "index_finger.bg", folder / "index_finger.bg", 1.0, 1e-3, SCENARIO_1,
                  {"cvode": 0.01, "scipy": 0.01, "jitcode": 0.01}, *FINGER_WIDTH, FINGER_OUTPUTS)]
 
@@ -417,22 +418,23 @@ def targets(models: list[dict]) -> list[dict]:
     if finger is not None:
         by = {(r["simulator"], r["variant"], r["t_end"]): r for r in finger["runs"] if r.get("seconds")}
 
-        def ratio(label):
-            r = next((r for (lab, v, _), r in by.items() if lab == label and v == "exact"), None)
-            return (r["ratio"], r["t_end"]) if r and r.get("ratio") else (None, None)
-
         for label, name, target in (("Python ref (scikits.odes CVODE)", "faster than the Python reference", 300),
                                     ("Python ref (scipy BDF)", "faster than scipy BDF", 1000)):
-            value, t_end = ratio(label)
+            r = next((r for (lab, v, _), r in by.items() if lab == label and v == "exact" and r.get("ratio")), None)
+            value = r["ratio"] if r else None
             row(name, f">= {target}x", value, value is not None and value >= target,
-                f"wall time of {label} / C, auto over t = 0..{t_end:g} s" if t_end else "not measured")
+                f"wall time of {label} / C, auto over t = 0..{r['t_end']:g} s (CPU time: "
+                f"{_f(r['cpu_ratio'], '.3g')}x)" if r else "not measured")
         klu, fd = by.get(("C, KLU, analytic J", "exact", finger["t_end"])), by.get(
             ("C, dense, CVODE FD J", "exact", finger["t_end"]))
         value = fd["seconds"] / klu["seconds"] if klu and fd else None
+        cpu = fd["cpu_seconds"] / klu["cpu_seconds"] if klu and fd and klu["cpu_seconds"] > 0 else None
         row("analytic sparse Jacobian vs CVODE's FD dense Jacobian", ">= 2x", value,
-            value is not None and value >= 2, "wall time of C, dense, CVODE FD J / C, KLU, analytic J")
-        row("cold compile of the 3-D finger", "<= 30 s", finger["compile"]["wall"], finger["compile"]["wall"] <= 30,
-            "model file to loaded library, empty cache, wall time (C compiler included)")
+            value is not None and value >= 2, "wall time of C, dense, CVODE FD J / C, KLU, analytic J over "
+            f"t = 0..{finger['t_end']:g} s (CPU time: {_f(cpu, '.3g')}x)")
+        c = finger["compile"]
+        row("cold compile of the 3-D finger", "<= 30 s", c["wall"], c["wall"] <= 30,
+            f"model file to loaded library, empty cache, wall time, gcc included (CPU time: {c['cpu']:.1f} s)")
     slower = []
     compared = 0
     for m in models:
@@ -457,7 +459,9 @@ def _f(value, fmt: str, missing: str = "-") -> str:
 
 
 def _ms(seconds) -> str:
-    return "-" if seconds is None else f"{seconds * 1e3:.4g}"
+    if seconds is None:
+        return "-"
+    return f"{seconds * 1e3:,.0f}" if seconds >= 1 else f"{seconds * 1e3:.4g}"
 
 
 def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, notes: list[str]) -> str:
@@ -467,7 +471,7 @@ def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, 
              f"Every simulator: rtol = {RTOL}, atol = {ATOL}, the same output grid (examples t = 0..10 s every "
              "10 ms; finger t = 0..1 s every 1 ms, scenario 1: F_EDC = 4 N, F_EIP = 3 N ramped over 0.2 s; "
              "chain t = 0..0.1 s every 1 ms), the same parameters and initial state.", "",
-             "* **time**: wall time, median of repeats (up to 21 for C and CasADi, 3 for Python and JiTCODE, "
+             "* **time**: wall time (CPU time beside it), median of repeats (up to 21 for C and CasADi, 3 for Python and JiTCODE, "
              f"as many as fit {meta['budget_s']:g} s per row; the count is in the table). **× C**: against `C, auto` "
              "(simulate() as a user calls it; its linear solver in brackets) on the same model variant over the same "
              "span. The slow simulators run a shorter span on the large models (column span); their ratio is "
@@ -480,8 +484,9 @@ def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, 
              "equations and analytic Jacobian, C generation, gcc); the other C rows use the same library. Python "
              "ref: building the lambdified functions. CasADi: translating our program to SX and constructing the "
              "integrator (with jit on, gcc on its functions too). JiTCODE: translating with the program "
-             "substituted into each derivative, its symbolic Jacobian (its sympy simplification off: our program "
-             "is simplified already) and gcc. A foreign tool's build and timed runs run in a child "
+             "substituted into each derivative, its symbolic Jacobian (JiTCODE's defaults: simplified through "
+             "sympy) and gcc; skipped where that substituted form would be too large (at least "
+             f"{foreign.JITCODE_MAX_OPS:,} operations, a lower bound computed without building it). A foreign tool's build and timed runs run in a child "
              f"process with a deadline of {meta['deadline_s']:g} s.",
              f"* **foreign tools**: {tools} (bench/foreign.py; `pip install casadi jitcode`). They have no exact "
              "switching: on a model with switching surfaces they run the model smoothed (`option switching = "
@@ -489,24 +494,25 @@ def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, 
              "labelled *smoothed w=...* they are compared with; the exact-switching C rows stay. w per model, and "
              "how far the smoothed solution is from the exact one, under Smoothing below.", ""]
     lines += notes
-    lines += ["| model | states | variant | simulator | span [s] | compile [s] | time [ms] | × C | runs | steps | "
-              "RHS evals | Jac evals | error [tol] |", "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += ["| model | states | variant | simulator | span [s] | compile [s] | time [ms] | × C | CPU [ms] | runs | "
+              "steps | RHS evals | Jac evals | error [tol] |",
+              "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for m in models:
         for r in m["runs"]:
             head = f"| {m['model']} | {m['states']} | {r['variant']} | {r['simulator']}"
             if r.get("seconds") is None:
-                lines.append(f"{head} | {_f(r['t_end'], 'g')} | - | {r.get('note', '-')} | - | - | - | - | - | - |")
+                lines.append(f"{head} | {_f(r['t_end'], 'g')} | - | {r.get('note', '-')} | - | - | - | - | - | - | - |")
                 continue
             solver = f" ({r['solver']})" if r["simulator"] == BASE and r.get("solver") else ""
             lines.append(f"{head}{solver} | {r['t_end']:g} | {_f(r['compile_seconds'], '.3g')} | {_ms(r['seconds'])} | "
-                         f"{_f(r['ratio'], '.3g')} | {r['repeats']} | {_f(r['steps'], 'd')} | {_f(r['rhs_evals'], 'd')} | "
+                         f"{_f(r['ratio'], '.3g')} | {_ms(r['cpu_seconds'])} | {r['repeats']} | {_f(r['steps'], 'd')} | {_f(r['rhs_evals'], 'd')} | "
                          f"{_f(r['jac_evals'], 'd')} | {r['error']:.2g} |")
     if goals:
         lines += ["", "## Targets (issue 6, on the 3-D finger models/finger/index_finger.bg)", "",
                   "| target | wanted | measured | met | how |", "|---|---|---|---|---|"]
         for g in goals:
             value = g["measured"]
-            shown = f"{value:.3g}" + ("" if "compile" in g["target"] else "x") if isinstance(value, float) else str(value)
+            shown = f"{value:.3g}" + (" s" if "compile" in g["target"] else "x") if isinstance(value, float) else str(value)
             met = "yes" if g["met"] else "**no**"
             lines.append(f"| {g['target']} | {g['target_value']} | {shown} | {met} | {g['how']} |")
     lines += ["", "## Compile", "",
@@ -562,7 +568,15 @@ def main(argv=None) -> None:
     ap.add_argument("--chain", default="1,4,16", help="chain sizes N (default 1,4,16; empty: none)")
     ap.add_argument("--no-foreign", action="store_true", help="skip CasADi and JiTCODE")
     ap.add_argument("--out", type=Path, default=OUT, help="folder for bench.md and bench.json")
+    ap.add_argument("--render", type=Path, help="only write bench.md again from this bench.json")
     args = ap.parse_args(argv)
+    if args.render:
+        data = json.loads(args.render.read_text())
+        notes = data.get("notes", [])
+        text = markdown(data["meta"], data["models"], targets(data["models"]), data["call_overhead"], notes)
+        (args.out / "bench.md").write_text(text)
+        print(text)
+        return
     settings = Settings(foreign=not args.no_foreign)
     if args.quick:
         settings = Settings(repeats=3, slow_repeats=1, budget=1.0, span_scale=0.2, foreign=not args.no_foreign,
@@ -604,7 +618,7 @@ def main(argv=None) -> None:
         notes += [f"Chain family not run: {chain_note}.", ""]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench.json").write_text(json.dumps({"meta": meta, "models": models, "targets": goals,
-                                                     "call_overhead": overhead}, indent=1, default=str))
+                                                     "call_overhead": overhead, "notes": notes}, indent=1, default=str))
     text = markdown(meta, models, goals, overhead, notes)
     (args.out / "bench.md").write_text(text)
     print(text)
