@@ -62,9 +62,11 @@ def versions() -> dict[str, str | None]:
     except Exception:  # ImportError, or a broken binary wheel
         found["casadi"] = None
     try:
-        import jitcode  # noqa: F401
-        import symengine
+        import importlib
         from importlib.metadata import version
+
+        import symengine
+        importlib.import_module("jitcode")  # importable, not only installed
         found["jitcode"] = f"{version('jitcode')} (symengine {symengine.__version__})"
     except Exception:
         found["jitcode"] = None

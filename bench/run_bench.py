@@ -23,11 +23,14 @@ are medians of repeats (as many as fit a per-row budget); CPU times are recorded
 may be shared.  A "Targets" section compares the 3-D finger's numbers with the issue's targets.
 Writes bench/results/bench.md and bench.json.  Benchmarks only: nothing here is asserted.
 
-    python bench/run_bench.py [--quick] [--only NAME[,NAME...]] [--chain N,N,...] [--no-foreign] [--out DIR]
+    python bench/run_bench.py [--quick] [--only NAME[,NAME...]] [--chain N,N,...] [--no-foreign]
+                              [--deadline SECONDS] [--out DIR]
     python bench/run_bench.py --render bench/results/bench.json     (bench.md again from the numbers)
 
 --only keeps the models whose family or file name contains one of the words (examples, finger,
-chain, index_finger.bg, ...); --quick is for development: fewer repeats, shorter spans.
+chain, index_finger.bg, ...); --quick is for development: fewer repeats, spans cut to a fifth.
+A full run takes about 27 minutes on the 2-core machine (10 of them JiTCODE builds that run into
+their deadline); `--quick --only finger` about 9.
 """
 from __future__ import annotations
 
@@ -568,6 +571,8 @@ def main(argv=None) -> None:
     ap.add_argument("--chain", default="1,4,16", help="chain sizes N (default 1,4,16; empty: none)")
     ap.add_argument("--no-foreign", action="store_true", help="skip CasADi and JiTCODE")
     ap.add_argument("--out", type=Path, default=OUT, help="folder for bench.md and bench.json")
+    ap.add_argument("--deadline", type=float, help="seconds for each foreign tool's build and runs (default 150, "
+                    "quick 60): JiTCODE's symbolic work on the larger models runs into it")
     ap.add_argument("--render", type=Path, help="only write bench.md again from this bench.json")
     args = ap.parse_args(argv)
     if args.render:
@@ -581,6 +586,8 @@ def main(argv=None) -> None:
     if args.quick:
         settings = Settings(repeats=3, slow_repeats=1, budget=1.0, span_scale=0.2, foreign=not args.no_foreign,
                             deadline=60.0)
+    if args.deadline:
+        settings.deadline = args.deadline
     started = time.perf_counter()
     sizes = [int(n) for n in args.chain.split(",") if n.strip()]
     chains, chain_note = chain_cases(sizes) if sizes else ([], None)
