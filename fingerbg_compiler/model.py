@@ -55,6 +55,7 @@ def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
 _IMPORT_LINE = re.compile(r'^[ \t]*import[ \t]+"([^"\n]*)"', re.MULTILINE)
 _FRONTENDS: "OrderedDict[str, Frontend]" = OrderedDict()  # this process's analysed models, by source key
 _SOURCES: dict[tuple, CSource] = {}  # their generated C, by (the same key, generator settings)
+_INFOS: dict[tuple, ModelInfo] = {}  # their ModelInfo, by (the same key, library key, where it is stored)
 _FRONTENDS_KEPT = 32
 
 
@@ -118,8 +119,9 @@ def _analysed(text: str, name: str, key: str | None) -> Frontend:
         _FRONTENDS[key] = front
         while len(_FRONTENDS) > _FRONTENDS_KEPT:
             dropped, _ = _FRONTENDS.popitem(last=False)
-            for stale in [k for k in _SOURCES if k[0] == dropped]:
-                del _SOURCES[stale]
+            for memo in (_SOURCES, _INFOS):
+                for stale in [k for k in memo if k[0] == dropped]:
+                    del memo[stale]
     return front
 
 
@@ -160,12 +162,16 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         if key in _FRONTENDS:
             _SOURCES[source_key] = source
     library = build_library(source, root)
-    info = ModelInfo.of(front, library.key)
-    if info_path is not None and info.cacheable:
-        info_path.parent.mkdir(parents=True, exist_ok=True)
-        staged = info_path.with_suffix(f".{os.getpid()}.tmp")
-        staged.write_text(info.to_json())
-        os.replace(staged, info_path)
+    info = _INFOS.get((key, library.key, info_path)) if key is not None else None
+    if info is None:  # (kept per process: compiling the same model again neither encodes nor writes it)
+        info = ModelInfo.of(front, library.key)
+        if info_path is not None and info.cacheable:
+            info_path.parent.mkdir(parents=True, exist_ok=True)
+            staged = info_path.with_suffix(f".{os.getpid()}.tmp")
+            staged.write_text(info.to_json())
+            os.replace(staged, info_path)
+        if key in _FRONTENDS:
+            _INFOS[(key, library.key, info_path)] = info
     return Model(info, library, front=front, source=source, origin=(text, name, key))
 
 
