@@ -425,6 +425,7 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
  *   n < 12 states                          dense (all three within ~15% of each other)
  *   n >= 25 and nnz <= 0.5 n^2             KLU
  *   upper + lower <= n / 2                 band
+ *   n >= 17 and nnz <= 0.5 n^2             KLU
  *   otherwise                              dense
  *
  * Measured with bench/band.py (bench/results/band.md; CPU time of whole simulations) on
@@ -437,7 +438,9 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
  * (1.5x at 201 states, half-bandwidth 16) and on sparse unbanded patterns (planar-link chains:
  * 6x at 143 states).  The same runs showed KLU ahead of dense from ~17 states up to ~55% density
  * (a 35-state planar chain: 9.9 ms against 22.8 ms dense), so KLU is taken from 25 states
- * (where it has caught up with band) and densities up to one half. */
+ * (where it has caught up with band) and densities up to one half, and from 17 states where the
+ * pattern is not a narrow band (the 3-D chain of bench/chain.py with one body, 22 states and 45%
+ * dense: KLU 10.7 ms against 20.1 ms dense, bench/results/bench.md). */
 static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
@@ -451,6 +454,8 @@ static int choose_linear_solver(const fbg_model *m, int requested, int upper, in
         return FBG_LINSOL_KLU;
     if (2 * (upper + lower) <= n)
         return FBG_LINSOL_BAND;
+    if (n >= 17 && (double)m->jac_nnz <= 0.5 * (double)n * (double)n)
+        return FBG_LINSOL_KLU;
     return FBG_LINSOL_DENSE;
 }
 

@@ -91,12 +91,15 @@ def expected_auto(jac) -> str:
         return "dense"
     if n >= 25 and nnz <= 0.5 * n * n:
         return "klu"
-    return "band" if 2 * (upper + lower) <= n else "dense"
+    if 2 * (upper + lower) <= n:
+        return "band"
+    return "klu" if n >= 17 and nnz <= 0.5 * n * n else "dense"
 
 
 def test_automatic_choice_follows_the_rule(banded, wide):
     cases = {"small": (fb.compile(mass_spring_chain(3)), "dense"), "banded": (banded, "band"),
-             "wide": (wide, "dense"), "large": (fb.compile(mass_spring_chain(25)), "klu")}
+             "wide": (wide, "dense"), "large": (fb.compile(mass_spring_chain(25)), "klu"),
+             "wide, 20 states": (fb.compile(mass_spring_chain(10, interleaved=False)), "klu")}
     for name, (model, solver) in cases.items():
         assert expected_auto(model.equations.jacobian) == solver, name
         assert model.simulate(t_end=0.1).stats["linear_solver"] == solver, name
