@@ -320,10 +320,19 @@ def test_library_path_exists_for_a_second_cache_folder(msd, files, tmp_path):
     assert other.library.path.is_file()
 
 
-def test_split_functions_compute_the_same(monkeypatch, tmp_path):
-    """Large programs are emitted as part functions filling a values array; the numbers must not change."""
+def _assert_same_numbers(a, b):
+    """Two builds of the diode clamp compute bit for bit the same RHS, Jacobian and simulation."""
     import numpy as np
 
+    for x in ([0.0], [1e-3], [1.5e-3]):
+        assert np.array_equal(a.rhs(0.1, x), b.rhs(0.1, x))
+        assert np.array_equal(a.jacobian(0.1, x), b.jacobian(0.1, x))
+    ra, rb = a.simulate(t_end=0.1, dt=0.01), b.simulate(t_end=0.1, dt=0.01)
+    assert np.array_equal(ra.states, rb.states) and np.array_equal(ra.outputs, rb.outputs)
+
+
+def test_split_functions_compute_the_same(monkeypatch, tmp_path):
+    """Large programs are emitted as part functions filling a values array; the numbers must not change."""
     import fingerbg_compiler as fb
     from fingerbg_compiler import codegen
 
@@ -332,19 +341,12 @@ def test_split_functions_compute_the_same(monkeypatch, tmp_path):
     monkeypatch.setattr(codegen, "PART_SIZE", 2)
     split = fb.compile(path, cache_dir=tmp_path / "b")
     assert "_part1(" in split.source.code and "_part1(" not in whole.source.code
-    for x in ([0.0], [1e-3], [1.5e-3]):
-        assert np.array_equal(split.rhs(0.1, x), whole.rhs(0.1, x))
-        assert np.array_equal(split.jacobian(0.1, x), whole.jacobian(0.1, x))
-    a = whole.simulate(t_end=0.1, dt=0.01)
-    b = split.simulate(t_end=0.1, dt=0.01)
-    assert np.array_equal(a.states, b.states) and np.array_equal(a.outputs, b.outputs)
+    _assert_same_numbers(split, whole)
 
 
 def test_part_functions_in_separate_translation_units_compute_the_same(monkeypatch, tmp_path):
     """Large generated C has its part functions compiled as separate units, in parallel: the
     library must compute exactly what the one-unit library computes, and export nothing new."""
-    import numpy as np
-
     import fingerbg_compiler as fb
     from fingerbg_compiler import build, codegen
 
@@ -363,12 +365,7 @@ def test_part_functions_in_separate_translation_units_compute_the_same(monkeypat
     build._loaded.clear()
     split = fb.compile(path, cache_dir=tmp_path / "b")
     assert compiled == [3] and not split.library.from_cache
-    for x in ([0.0], [1e-3], [1.5e-3]):
-        assert np.array_equal(split.rhs(0.1, x), whole.rhs(0.1, x))
-        assert np.array_equal(split.jacobian(0.1, x), whole.jacobian(0.1, x))
-    a = whole.simulate(t_end=0.1, dt=0.01)
-    b = split.simulate(t_end=0.1, dt=0.01)
-    assert np.array_equal(a.states, b.states) and np.array_equal(a.outputs, b.outputs)
+    _assert_same_numbers(split, whole)
     symbols = subprocess.run(["nm", "-D", "--defined-only", str(split.library.path)], capture_output=True,
                              text=True).stdout
     assert "_part0" not in symbols
