@@ -199,7 +199,7 @@ def split_parts(code: str, units: int) -> tuple[str, list[str]]:
 
 def _compile_units(units: list[str], flags: list[str], include_dirs: list[str], work: Path) -> list[str]:
     """Compile translation units to object files, all at once (one process each)."""
-    cc = (sysconfig.get_config_var("CC") or "cc").split()
+    cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()  # as setuptools picks it
     procs = []
     for i, text in enumerate(units):
         c_file, o_file = work / f"model_part{i}.c", work / f"model_part{i}.o"
