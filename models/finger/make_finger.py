@@ -449,7 +449,7 @@ def generate(dim: int) -> tuple[str, dict]:
             cx, cy = f"({cs})", f"({cb})"
             thb = "0"
         else:
-            cx, cy, _ = world(Variant(3), bone, cs, cb, "0")
+            cx, cy = world(v, bone, cs, cb, "0")[:2]
             thb = f"th{BONES[bone][0]}"
         # the sphere's section at the node's lateral offset z is a circle of radius R sqrt(1 - (z/R)^2)
         Rz = R if not v.is3d or z == "0" else f"{R}*sqrt(1 - (lateral*{z}/{R})^2)"

@@ -47,7 +47,6 @@ from fingerbg_compiler.simulation import Result  # noqa: E402
 FINGER_DIR = REPO / "models" / "finger"
 MODEL_FILES = {"3d": FINGER_DIR / "index_finger.bg", "planar": FINGER_DIR / "index_finger_planar.bg"}
 TOPOLOGY_FILE = FINGER_DIR / "topology.json"
-TOPOLOGY_FILES = {"3d": (TOPOLOGY_FILE,), "planar": (TOPOLOGY_FILE,)}  # one topology: both variants share it
 DEFAULT_OUT = REPO / "results"
 JOINTS = ("MCP", "PIP", "DIP")
 FORCES = ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")
@@ -196,7 +195,7 @@ def setup(args: argparse.Namespace) -> Finger:
     elif args.model is not None:
         topology_file = path.parent / "topology.json"
     else:
-        topology_file = next((f for f in TOPOLOGY_FILES[variant] if f.exists()), TOPOLOGY_FILE)
+        topology_file = TOPOLOGY_FILE  # both variants share it (make_finger.py writes it)
     topology = load_topology(topology_file)
     log(f"model {path.name} ({variant}), output to {out}")
     return Finger(model, path, variant, topology, out, args)
