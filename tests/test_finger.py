@@ -244,13 +244,12 @@ def test_intrinsics_flex_mcp_and_extend_the_ip_joints(finger, baseline):
 
 def test_extensor_to_interosseous_ratio_shifts_tension_from_es_to_te(finger):
     """At a fixed total (EDC + DI = 3 N) a larger interosseous share sends a larger part of the
-    extensor tension to the terminal extensor.  (The effect is small in this planar model: the TE share
-    T_TE/(T_ES + T_TE) moves by ~1 % over the sweep; the medial slips and the lateral bands leave the
-    band node in nearly the same direction, so the node's position hardly depends on the ratio.)"""
-    if finger.variant == "3d":
-        pytest.xfail("not shown by the 3-D finger: the TE share falls from 0.425 to 0.383 over the sweep; the "
-                     "dorsal interosseous pulls the radial band node palmarward round P1 (node_r_y 0.8 -> -6.3 mm) "
-                     "instead of into the lateral band (the band-node geometry is chosen, not fitted)")
+    extensor tension to the terminal extensor.  In 3-D the radial band node is where two lines cross:
+    the hood's radial slip and the medial slip (pulling it medially), the interosseous and the lateral
+    band (pulling it laterally); it slides sideways towards the line that pulls harder, which then
+    carries the load on (measured: the TE share T_TE/(T_ES + T_TE) 0.21 -> 0.37 -> 0.45).  In the plane
+    the node cannot move sideways and the effect is small (~1 %): the medial slip and the lateral band
+    leave it in nearly the same direction."""
     shares = []
     for f_edc in (3.0, 1.5, 0.5):
         r = run(finger, dict(F_EDC=f_edc, F_DI=3.0 - f_edc), t_end=0.4, dt=0.01)

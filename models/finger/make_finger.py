@@ -134,14 +134,20 @@ HEADER = r"""fingerbg 1
 #
 # Resting tone.  Every tendon end carries F_tone (0.05 N) besides F_X: an unloaded string dragged along at
 # zero tension sits exactly on its slack switch, where the C runtime used to lose the spring's mode (fixed
-# on main by the two-step mode settling; tests/test_finger_planar.py keeps a regression test with
+# on main by the two-step mode settling; tests/test_finger.py keeps a regression test with
 # F_tone = 0).  The tone keeps such strings off the switch.  The behaviour tests compare against a run
 # with the tone only.
 #
-# Known limitations.  The ratio of long-extensor to interosseous force moves the split of the extensor
-# tension between the central slip (T_ES) and the terminal extensor (T_TE) in the expected direction but
-# only by ~1 % of the TE share (the medial slips and the lateral bands leave the band nodes in nearly
-# the same direction).  With mu_bone = 0 a node whose bands go slack (node_TE in strong flexion) slides
+# The switch (3-D).  Each band node is where two lines cross on the dorso-lateral side of P1: the hood's
+# slip and the medial slip (RS -> RM, pulling the node medially) and the interosseous and the lateral band
+# (DI -> LB, pulling it laterally).  The node, held sideways only weakly (k_ret_band) and by its bone's
+# crown, slides towards the line that pulls harder until that line runs nearly straight through it and
+# carries its load on: a larger interosseous share sends more of the extensor tension to the terminal
+# extensor (TE share 0.21 -> 0.45 as DI goes from 0 to 2.5 of 3 N).
+#
+# Known limitations.  In the planar variant the band nodes cannot slide sideways, and the ratio of
+# long-extensor to interosseous force moves the split between T_ES and T_TE in the expected direction
+# only by ~1 % of the TE share.  With mu_bone = 0 a node whose bands go slack (node_TE in strong flexion) slides
 # away over its bone.  The wrap of the strings round the bones is represented by the hooks and the five
 # nodes only (a string segment may cut through a bone's outline between them).  The MCP has no
 # ab/adduction in the planar variant.  The MTUs use Haeufle 2014's shape parameters with finger Fmax; their
@@ -248,10 +254,15 @@ PARAMS = [
     ("s_band", "0.45*L1", "m", "band nodes along P1 (chosen)"),
     ("R_P1h", "0.0045", "m", "P1 head radius about the PIP centre (node_CS surface; chosen)"),
     ("R_P2h", "0.003", "m", "P2 head radius about the DIP centre (node_TE surface; chosen)"),
-    ("z_band", "0.003", "m", "radial (+) and ulnar (-) offset of the band nodes (3-D; chosen)", "3d"),
+    ("z_band", "0.006", "m", "radial (+) and ulnar (-) offset of the band nodes, where each interosseous tendon "
+                             "meets its lateral band on the dorso-lateral side of P1 (3-D; chosen)", "3d"),
     ("k_ret", "1e3", "N/m", "lateral restraint of each node on its bone (3-D: sagittal bands at the hood, "
                             "retinacular ligaments on the phalanges; chosen: ~0.5 mm under a 0.5 N side load)", "3d"),
     ("c_ret", "1.5", "N*s/m", "its damping (critical 2 sqrt(k_ret m_node) = 1.4; chosen)", "3d"),
+    ("k_ret_band", "10", "N/m", "the same restraint of the two band nodes (3-D; chosen weak: the thin transverse "
+                                "retinacular ligament; the bands' own pull and their bone's crown set the nodes' "
+                                "sideways place, which is how the network switches between ES and TE)", "3d"),
+    ("c_ret_band", "0.15", "N*s/m", "its damping (critical 2 sqrt(k_ret_band m_node) = 0.14; chosen)", "3d"),
     "# ---- hooks: (s along the bone from its proximal joint, b dorsal) [m], chosen so that the moment",
     "# ---- arms are of the order of An 1983 / Wu 2008 (MCP: FDP ~10, EDC ~8, intrinsics ~6-8 mm; PIP:",
     "# ---- FDP ~6.6, FDS ~6, ES ~4 mm; DIP: FDP ~5, TE ~3 mm).  Metacarpal hooks are fixed (x, y).",
@@ -348,9 +359,11 @@ FIXED = {  # fixed hooks on the metacarpal: name -> parameters of its position (
     "hook_PI_mc": ("mc_PI_x", "mc_PI_y", "mc_PI_z"), "hook_A1": ("mc_A1_x", "mc_A1_y", "0"),
 }
 # floating nodes: name -> (bone or None for ground, centre s, centre b, radius, angle on the circle,
-# lateral offset z (3-D)).  The surface is a circle in the plane and a sphere in 3-D, so that the
-# contact law is exactly conservative in both (its penetration is the first-order distance, exact for
-# circles and spheres only); the sideways hold in 3-D comes from the tethers (k_ret).
+# lateral offset z (3-D)).  The surface is a circle in the plane and a sphere in 3-D (centred at the
+# node's lateral offset, so that the node starts on its crown), so that the contact law is exactly
+# conservative in both (its penetration is the first-order distance, exact for circles and spheres
+# only); the sideways hold in 3-D comes from the tethers (k_ret; k_ret_band for the band nodes, whose
+# sideways place the network itself sets).
 NODES = {
     "node_hood": (None, "0", "0", "R_mc", "pi/2", "0"),
     "node_r": ("P1", "s_band", "h_P1 - R_P1d", "R_P1d", "pi/2", "z_band"),
@@ -358,6 +371,7 @@ NODES = {
     "node_CS": ("P1", "L1", "0", "R_P1h", "pi/2", "0"),
     "node_TE": ("P2", "L2", "0", "R_P2h", "pi/2", "0"),
 }
+BAND_NODES = ("node_r", "node_u")
 
 # tendons: name -> points proximal to distal after the pulled end
 TENDONS = {
@@ -451,10 +465,9 @@ def generate(dim: int) -> tuple[str, dict]:
         else:
             cx, cy = world(v, bone, cs, cb, "0")[:2]
             thb = f"th{BONES[bone][0]}"
-        # the sphere's section at the node's lateral offset z is a circle of radius R sqrt(1 - (z/R)^2)
-        Rz = R if not v.is3d or z == "0" else f"{R}*sqrt(1 - (lateral*{z}/{R})^2)"
-        w(f"param {name}_x0 = {cx} + ({Rz} + gap0)*cos({ang} + {thb}) [m]")
-        w(f"param {name}_y0 = {cy} + ({Rz} + gap0)*sin({ang} + {thb}) [m]")
+        # the sphere is centred at the node's own lateral offset z: the node starts on its crown
+        w(f"param {name}_x0 = {cx} + ({R} + gap0)*cos({ang} + {thb}) [m]")
+        w(f"param {name}_y0 = {cy} + ({R} + gap0)*sin({ang} + {thb}) [m]")
         if v.is3d:
             w(f"param {name}_z0 = lateral*({z}) [m]")
         pos0[name] = tuple(f"{name}_{ax}0" for ax in v.axes)
@@ -534,7 +547,8 @@ def generate(dim: int) -> tuple[str, dict]:
         at the hood, retinacular ligaments on the phalanges), a spring along the bone's lateral axis
         between the node and the bone point under it.  In the sagittal plane it carries nothing."""
         pose = "" if bone is None else f", ex = {bone}.R13, ey = {bone}.R23, ez = {bone}.R33"
-        w(f"Tether3 ret_{name}(k = k_ret, c = c_ret*sw_damp{pose})")
+        kind = "_band" if name in BAND_NODES else ""
+        w(f"Tether3 ret_{name}(k = k_ret{kind}, c = c_ret{kind}*sw_damp{pose})")
         for ax in v.axes:
             if bone is None:
                 w(f"Sf ret_{name}_g{ax}(f = 0)")
@@ -566,7 +580,7 @@ def generate(dim: int) -> tuple[str, dict]:
         if v.is3d:
             pose = "" if bone is None else (f", o_x = {bone}.rx, o_y = {bone}.ry, o_z = {bone}.rz, "
                                             + ", ".join(f"o{i} = {bone}.q{i}" for i in range(4)))
-            w(f"Node3In {name}(m = m_node, g = g, gx = 0, gy = 1, gz = 0, {start}, {centre}, cz = 0, "
+            w(f"Node3In {name}(m = m_node, g = g, gx = 0, gy = 1, gz = 0, {start}, {centre}, cz = {'0' if z == '0' else f'lateral*({z})'}, "
               f"Ra = {R}, Rb = {R}, Rc = {R}, {law}{pose})")
         else:
             pose = "" if bone is None else f", o_x = {bone}.r_x, o_y = {bone}.r_y, theta = {bone}.theta"
