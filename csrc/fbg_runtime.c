@@ -304,9 +304,10 @@ static int settle_mode(fbg_run *run, int k, double t, const double *x, double *p
     return 1;
 }
 
-/* Settle every surface that is (numerically) zero at (t, x); records the mode changes as events. */
+/* Settle every surface that is (numerically) zero at (t, x); records the mode changes as events
+ * if `record` (at a root return the caller records the net changes itself). */
 static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, double t, const double *x,
-                        const int *on_surface, double *work)
+                        const int *on_surface, double *work, int record)
 {
     const fbg_model *m = run->model;
     int n = m->n_states, nm = m->n_modes, k, rc;
@@ -328,7 +329,7 @@ static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, doubl
                         "(argument smooth = width) or model the stick phase", k, t);
             return 1;
         }
-        if (run->pbuf[m->n_params + k] != before)
+        if (record && run->pbuf[m->n_params + k] != before)
             record_event(st, o, t, run->pbuf[m->n_params + k] > 0.0 ? k : -k - 1);
     }
     return 0;
@@ -756,7 +757,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     void *mem = NULL;
     double *xdot0 = NULL;
     int *rootsfound = NULL, *on_surface = NULL;
-    double *work = NULL;
+    double *work = NULL, *modes_before = NULL;
     long max_interval_events;
     double started_at;
     int n, i, k, rc, flag, started;
@@ -826,13 +827,15 @@ int fbg_simulate(const fbg_model *model, const double *params,
         }
         run.params = run.pbuf;
         /* Starting exactly on a surface: choose the side the trajectory moves to. */
-        work = (double *)malloc((size_t)(2 * n + 2 * model->n_modes) * sizeof(double));
+        /* settle_modes' probes (2 n + 2 n_modes), then the modes before a switch (n_modes) */
+        work = (double *)malloc((size_t)(2 * n + 3 * model->n_modes) * sizeof(double));
         on_surface = (int *)calloc((size_t)model->n_modes, sizeof(int));
         if (work == NULL || on_surface == NULL) {
             set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
             set_message(st, "could not allocate the switching buffers");
             goto cleanup;
         }
+        modes_before = work + 2 * n + 2 * model->n_modes;
         if (model->roots(t0, x0, run.pbuf, work) != 0) {
             set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
             set_message(st, "the switching surfaces could not be evaluated at t0 = %.15g", t0);
@@ -840,7 +843,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
         }
         for (k = 0; k < model->n_modes; k++)
             on_surface[k] = fabs(work[k]) <= 1e-14;
-        rc = settle_modes(&run, st, options, t0, x0, on_surface, work);
+        rc = settle_modes(&run, st, options, t0, x0, on_surface, work, 1);
         if (rc != 0) {
             if (rc < 0) {
                 set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
@@ -1010,16 +1013,24 @@ int fbg_simulate(const fbg_model *model, const double *params,
                     set_message(st, "the switching surfaces could not be evaluated at t = %.15g", (double)tret);
                     goto cleanup;
                 }
+                memcpy(modes_before, run.pbuf + model->n_params, (size_t)model->n_modes * sizeof(double));
                 for (k = 0; k < model->n_modes; k++) {
                     on_surface[k] = rootsfound[k] != 0 || fabs(work[k]) <= 1e-14;
-                    if (rootsfound[k] == 0)
-                        continue;
-                    run.pbuf[model->n_params + k] = rootsfound[k] > 0 ? 1.0 : 0.0;
-                    record_event(st, options, (double)tret, rootsfound[k] > 0 ? k : -k - 1);
-                    interval_events++;
+                    if (rootsfound[k] != 0)
+                        run.pbuf[model->n_params + k] = rootsfound[k] > 0 ? 1.0 : 0.0;
                 }
                 /* The crossing direction gives the new side; check that the dynamics agree. */
-                rc = settle_modes(&run, st, options, (double)tret, N_VGetArrayPointer(y), on_surface, work);
+                rc = settle_modes(&run, st, options, (double)tret, N_VGetArrayPointer(y), on_surface, work, 0);
+                /* The events are the net mode changes: a crossing that settling undoes, or one that
+                 * only finds again the side a switch an instant before already took (the state a
+                 * hair past the surface after the restart), changes nothing and is no event; the
+                 * Python reference records the same. */
+                for (k = 0; k < model->n_modes; k++) {
+                    if (run.pbuf[model->n_params + k] == modes_before[k])
+                        continue;
+                    record_event(st, options, (double)tret, run.pbuf[model->n_params + k] > 0.0 ? k : -k - 1);
+                    interval_events++;
+                }
                 if (rc != 0) {
                     if (rc < 0) {
                         set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");

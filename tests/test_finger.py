@@ -339,6 +339,20 @@ def test_c_path_does_not_depend_on_the_output_grid(finger):
         assert abs(a[name][-1] - b[name][-1]) <= 1e-6 * np.max(np.abs(b[name])), name
 
 
+
+# Regression: the C runtime recorded every root CVODE returned, and at 1.27 ms of scenario 1 (rtol
+# 1e-8) the planar finger's US slip was "taken up" twice, 1.4e-17 s apart (after the restart the state
+# lay a hair back across the surface it had just left).  An event is a change of mode: per surface
+# the recorded directions alternate, in the C path as in the reference.
+def test_events_are_changes_of_mode(finger):
+    r = finger.simulate(t_end=0.02, dt=0.01, params=dict(F_EDC=4.0, F_EIP=3.0, t_ramp=0.2),
+                        rtol=1e-8, atol=1e-10, max_steps=10**6)
+    assert len(r.events) > 20
+    last = {}
+    for e in r.events:
+        assert last.get(e.surface) != e.direction, (e.t, e.description)
+        last[e.surface] = e.direction
+
 # Regression (a strict xfail until main was merged; fixed there, presumably by c3655ff "Reference
 # simulators settle modes like the C runtime"): the reference's path depended on its output grid.  EDC + EIP ramped, rtol 1e-8: with
 # outputs every 0.1 ms node_r's normal law left its surface k delta - c v_N = 0 at 1.0521 ms instead of

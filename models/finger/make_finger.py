@@ -244,6 +244,11 @@ PARAMS = [
     "# ---- floating nodes (planar/node.bg) ----",
     ("m_node", "5e-4", "kg", "node mass (chosen: lumps the hood/band tissue; keeps its modes < 2e4 rad/s)"),
     ("k_node", "1e5", "N/m", "normal penalty stiffness (node.bg default)"),
+    ("c_tissue", "1", "N*s/m", "viscous drag on a node moving relative to its bone (chosen: the loose tissue "
+                               "round the hood and the bands; it damps a node that hangs on its strings off its "
+                               "bone, where neither c_node nor friction act: without it node_CS and node_TE swing "
+                               "on their short insertion segments at ~1500 rad/s with a damping ratio of 0.003; 1 is near "
+                               "critical for them, 2 m_node 1500/s = 1.5)"),
     ("w_node", "1e-3", "N", "smoothing of the contact switch (spatial/node.bg default)"),
     ("c_node", "10", "s/m", "normal damping per newton of load (Hunt-Crossley type; at 1.4 N it is critical, "
                             "2 sqrt(k m) = 14 N*s/m)"),
@@ -574,7 +579,8 @@ def generate(dim: int) -> tuple[str, dict]:
     w("# Floating nodes of the extensor network, pressed on bone")
     w("# =====================================================================================================")
     for name, (bone, cs, cb, R, ang, z) in NODES.items():
-        law = "k = k_node, w_N = w_node, c_n = c_node*sw_damp, mu = mu_bone, xs = x_s, tau_b = tau_b, vs = v_s"
+        law = ("k = k_node, w_N = w_node, c_n = c_node*sw_damp, mu = mu_bone, xs = x_s, tau_b = tau_b, vs = v_s, "
+               "c_v = c_tissue*sw_damp")
         centre = f"cx = {cs}" + ("" if bone is None else f" - {BONES[bone][1]}/2") + f", cy = {cb}"
         start = ", ".join(f"{ax}0 = {name}_{ax}0" for ax in v.axes)
         if v.is3d:
