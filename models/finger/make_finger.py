@@ -117,10 +117,10 @@ HEADER = r"""fingerbg 1
 # Energy.  E_total = kinetic (bones, nodes, slip lumps, tendon ends) + gravity potential (bones, nodes)
 # + elastic (joint springs, passive joint moments, tendon segments, node contacts).  W_diss integrates
 # the power of every dissipator (joint dampers, tendon dampers, end dampers, hook and bone friction,
-# node contact damping and friction), W_in the power the drives deliver at the
+# node contact damping, tissue drag and friction), W_in the power the drives deliver at the
 # tendon ends; E_total + W_diss - W_in (output E_balance) is constant.  Switches for the energy tests:
 # sw_damp = 0 turns off every damper (joint translation and rotation, tendon segments, tendon ends,
-# node normal damping), mu_hook = mu_bone = 0 the friction.  (The MTUs' internal energy is not in
+# node normal damping, node tissue drag), mu_hook = mu_bone = 0 the friction.  (The MTUs' internal energy is not in
 # E_total: their power enters through W_in at the tendon end.)
 #
 # Stiffness and conditioning (chosen, see the parameter comments).  The physical tendon and band
@@ -129,8 +129,10 @@ HEADER = r"""fingerbg 1
 # stiffnesses only through small stretches, so the model uses an axial stiffness EA = 500 N for all
 # strings (a 20 mm segment: 2.5e4 N/m, 0.2 mm per 5 N), cartilage k = 1e5 N/m (the lower end of
 # finger_model.md's range), node and slip lumps of 0.5 g and 0.2 g, and dampings that make these fast
-# modes overdamped or near critical (tau_t, c_joint, node c): they are then truly stiff (decaying), which
-# BDF with the analytic Jacobian steps over, instead of oscillations it would have to follow.
+# modes overdamped or near critical (tau_t, c_joint, node c_node and c_tissue): they are then truly stiff
+# (decaying), which BDF with the analytic Jacobian steps over, instead of oscillations it would have to
+# follow.  (A node lifted off its bone, as node_CS and node_TE are in extension, hangs on its strings
+# and only c_tissue damps its swing: without it 1 s of scenario 1 took 3.4x as many steps.)
 #
 # Resting tone.  Every tendon end carries F_tone (0.05 N) besides F_X: an unloaded string dragged along at
 # zero tension sits exactly on its slack switch, where the C runtime used to lose the spring's mode (fixed
