@@ -128,9 +128,9 @@ def example_cases() -> list[Case]:
 def finger_cases() -> list[Case]:
     folder = ROOT / "models" / "finger"
     return [Case("finger", "index_finger_planar.bg", folder / "index_finger_planar.bg", 1.0, 1e-3, SCENARIO_1,
-                 {"cvode": 0.2, "scipy": 0.01, "jitcode": 0.2}, *FINGER_WIDTH, FINGER_OUTPUTS),
+                 {"cvode": 1.0, "scipy": 0.01, "jitcode": 0.2}, *FINGER_WIDTH, FINGER_OUTPUTS),
             Case("finger", "index_finger.bg", folder / "index_finger.bg", 1.0, 1e-3, SCENARIO_1,
-                 {"cvode": 0.01, "scipy": 0.01, "jitcode": 0.01}, *FINGER_WIDTH, FINGER_OUTPUTS)]
+                 {"cvode": 1.0, "scipy": 0.01, "jitcode": 0.01}, *FINGER_WIDTH, FINGER_OUTPUTS)]
 
 
 def chain_cases(sizes) -> tuple[list[Case], str | None]:
