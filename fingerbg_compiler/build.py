@@ -173,17 +173,21 @@ def _load(key: str, path: Path):
     return module
 
 
-def split_parts(code: str, units: int) -> tuple[str, list[str]]:
+def split_parts(code: str, units: int, main_alongside: bool = False) -> tuple[str, list[str]]:
     """The generated code with its part functions moved into `units` separate translation units
     (balanced by size), and those units.  Each unit starts with the code's preamble (its comment
     and includes); the main code keeps a declaration of each moved function.  The functions become
-    external with hidden visibility, so the shared library exports nothing new."""
+    external with hidden visibility, so the shared library exports nothing new.  With
+    `main_alongside` the main code is compiled at the same time as the units (as a unit of its own):
+    the first unit then gets that much less of the parts, so that each core has as much to do."""
     parts = list(_PART_FUNCTION.finditer(code))
     if units < 2 or len(parts) < 2:
         return code, []
     preamble = code[:parts[0].start()]
     bins: list[list[str]] = [[] for _ in range(min(units, len(parts)))]
     sizes = [0] * len(bins)
+    if main_alongside:
+        sizes[0] = len(code) - sum(m.end() - m.start() for m in parts)
     for m in sorted(parts, key=lambda m: -(m.end() - m.start())):
         i = sizes.index(min(sizes))
         bins[i].append('__attribute__((visibility("hidden"))) int' + m.group(0)[len("static int"):])
@@ -194,7 +198,7 @@ def split_parts(code: str, units: int) -> tuple[str, list[str]]:
         main.append(f'__attribute__((visibility("hidden"))) int {m.group(1)}{m.group(2)};\n')
         last = m.end()
     main.append(code[last:])
-    return "".join(main), [preamble + "\n".join(b) for b in bins]
+    return "".join(main), [preamble + "\n".join(b) for b in bins if b]
 
 
 def _compile_units(units: list[str], flags: list[str], include_dirs: list[str], work: Path) -> list[str]:
@@ -226,8 +230,12 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
     (work / "model.c").write_text(source.code)
     code, objects = source.code, []
     if len(source.code) > PARALLEL_SOURCE_BYTES:
-        code, units = split_parts(source.code, os.cpu_count() or 1)
-        objects = _compile_units(units, compile_flags(source), include_dirs, work)
+        main, units = split_parts(source.code, os.cpu_count() or 1, main_alongside=True)
+        if units:
+            # The main code is a unit too, compiled with the parts; what cffi compiles itself (its
+            # wrappers and the runtime) then only declares the entry points, and takes a moment.
+            objects = _compile_units([main] + units, compile_flags(source), include_dirs, work)
+            code = '#include "fbg_runtime.h"\n' + source.cdef
     ffi.set_source(
         module_name,
         code,

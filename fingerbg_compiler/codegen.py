@@ -194,6 +194,25 @@ def _local_names(assignments, base: dict, prefix: str) -> dict:
     return names
 
 
+_VALUE = re.compile(r"v\[(\d+)\]")
+
+
+def _jacobian_entries(jacobian, body: dict, printer) -> dict:
+    """The Jacobian's entries as C: each `jx[k] = value;` on a line of its own, except, in a split
+    program, the entries that are plain elements of the values array, which are copied in one loop
+    over a table of indices: thousands of single copies after the part calls cost gcc more time
+    (its alias walks) than all the rest of the function (the 3-D finger: 4.2 s of 4.9 s)."""
+    entries = [{"index": k, "row": r, "col": c, "code": printer.doprint(e)}
+               for k, (r, c, e) in enumerate(jacobian.entries)]
+    copies = []
+    if body["parts"]:
+        copies = [(entry, int(m.group(1))) for entry in entries if (m := _VALUE.fullmatch(entry["code"]))]
+        entries = [entry for entry in entries if not _VALUE.fullmatch(entry["code"])]
+    return {"jac_entries": entries, "jac_n": jacobian.nnz,
+            "jac_copies": [{"index": entry["index"], "value": value, "row": entry["row"], "col": entry["col"]}
+                           for entry, value in copies]}
+
+
 def generate_c(equations: StateEquations) -> CSource:
     base = {equations.time: "t"}
     base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
@@ -223,7 +242,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
         "jac": jac,
-        "jac_entries": [{"row": r, "col": c, "code": jac_printer.doprint(e)} for r, c, e in jacobian.entries],
+        **_jacobian_entries(jacobian, jac, jac_printer),
         "surfaces": equations.surfaces,
         "roots_body": roots_body,
         "roots": [root_printer.doprint(g) for g in equations.roots],

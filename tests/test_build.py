@@ -364,7 +364,9 @@ def test_part_functions_in_separate_translation_units_compute_the_same(monkeypat
     monkeypatch.setattr(build, "_compile_units", lambda units, *a: compiled.append(len(units)) or original(units, *a))
     build._loaded.clear()
     split = fb.compile(path, cache_dir=tmp_path / "b")
-    assert compiled == [3] and not split.library.from_cache
+    # the main code is a unit of its own, compiled with the parts (the first core gets fewer parts)
+    _, alongside = build.split_parts(whole.source.code, 3, main_alongside=True)
+    assert 2 <= len(alongside) <= 3 and compiled == [1 + len(alongside)] and not split.library.from_cache
     _assert_same_numbers(split, whole)
     symbols = subprocess.run(["nm", "-D", "--defined-only", str(split.library.path)], capture_output=True,
                              text=True).stdout
