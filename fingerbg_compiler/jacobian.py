@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
+from .engine import Bridge, Unsupported, se
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr, prune, share_subexpressions
 
 
@@ -120,16 +121,50 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str 
     index = {s: j for j, s in enumerate(seeds)}
     gradient_of: dict[sp.Symbol, dict[int, sp.Expr]] = {}
     program: list = []
+    bridge = Bridge() if se is not None else None
+
+    def engine_gradient(expr: sp.Expr) -> dict[int, sp.Expr] | None:
+        """The gradient differentiated and summed in SymEngine (None: not an expression it takes)."""
+        engine = bridge.to_engine(expr)
+        if engine is None:
+            return None
+        terms: dict[int, list] = {}
+        # (in a fixed order: SymEngine sums floating-point coefficients in the order given)
+        for a in sorted(expr.free_symbols, key=lambda s: s.name):
+            if a in index:
+                terms.setdefault(index[a], []).append(engine.diff(bridge.symbol(a)))
+            elif gradient_of.get(a):
+                da = engine.diff(bridge.symbol(a))
+                for j, ga in gradient_of[a].items():
+                    factor = bridge.to_engine(ga)
+                    if factor is None:
+                        return None
+                    terms.setdefault(j, []).append(da * factor)
+        g = {}
+        try:
+            for j, ts in terms.items():
+                total = se.Add(*ts)
+                if total != 0:
+                    g[j] = bridge.to_sympy(total)
+        except Unsupported:  # e.g. a derivative SymEngine could not take
+            return None
+        # (what comes back is made of the bridge's nodes only: no Heaviside, sign or DiracDelta)
+        return {j: e for j, e in g.items() if e != 0}
 
     def gradient(expr: sp.Expr) -> dict[int, sp.Expr]:
-        g: dict[int, sp.Expr] = {}
+        if bridge is not None:
+            g = engine_gradient(expr)
+            if g is not None:
+                return g
+        terms: dict[int, list] = {}
         for a in expr.free_symbols:
             if a in index:
-                g[index[a]] = g.get(index[a], 0) + partial(expr, a)
+                terms.setdefault(index[a], []).append(partial(expr, a))
             elif a in gradient_of and gradient_of[a]:
                 da = partial(expr, a)
                 for j, ga in gradient_of[a].items():
-                    g[j] = g.get(j, 0) + da * ga
+                    terms.setdefault(j, []).append(da * ga)
+        g = {j: sp.Add(*ts) for j, ts in terms.items()}
         return {j: printable(e) for j, e in g.items() if e != 0}
 
     for a in assignments:
