@@ -44,6 +44,20 @@ class _Printer(C99CodePrinter):
         super().__init__({"order": "none"})
         self.names = names
 
+    def doprint(self, expr, assign_to=None):
+        """CodePrinter.doprint without what these expressions never need and every call paid for
+        (a third of the C generation time): sympify, and a rebuild of the tree for
+        UnevaluatedExpr, which the compiler never makes.  Anything else goes the long way, and so
+        does an expression the printer marks as not translatable or needing a declared constant."""
+        if assign_to is not None or not isinstance(expr, sp.Basic):
+            return super().doprint(expr, assign_to)
+        self._not_supported = set()
+        self._number_symbols = set()
+        text = self._print(expr)
+        if self._not_supported or self._number_symbols:
+            return super().doprint(expr, assign_to)
+        return "\n".join(self._format_code(text.splitlines()))
+
     def _print_Symbol(self, expr):
         try:
             return self.names[expr]
