@@ -18,7 +18,7 @@ from sympy.printing.c import C99CodePrinter
 
 from . import __version__
 from .equations import StateEquations
-from .sequence import LinearSolve, NewtonSolve
+from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .errors import BuildError
 from .resources import resource_dir
@@ -43,6 +43,20 @@ class _Printer(C99CodePrinter):
         # display took half of the C generation time on the finger models.
         super().__init__({"order": "none"})
         self.names = names
+
+    def doprint(self, expr, assign_to=None):
+        """CodePrinter.doprint without what these expressions never need and every call paid for
+        (a third of the C generation time): sympify, and a rebuild of the tree for
+        UnevaluatedExpr, which the compiler never makes.  Anything else goes the long way, and so
+        does an expression the printer marks as not translatable or needing a declared constant."""
+        if assign_to is not None or not isinstance(expr, sp.Basic):
+            return super().doprint(expr, assign_to)
+        self._not_supported = set()
+        self._number_symbols = set()
+        text = self._print(expr)
+        if self._not_supported or self._number_symbols:
+            return super().doprint(expr, assign_to)
+        return "\n".join(self._format_code(text.splitlines()))
 
     def _print_Symbol(self, expr):
         try:
@@ -110,19 +124,33 @@ def _tag(name: str) -> str:
 PART_SIZE = 300  # steps per C function when a program is split (large models)
 
 
-def _body(steps, base: dict):
+def _body(steps, base: dict, results=()):
     """How a program is emitted: inline constants for small ones; for large ones, part functions
-    filling an array of values, so that no C function grows huge (gcc's time is superlinear)."""
+    filling an array of values, so that no C function grows huge (gcc's time is superlinear).
+    In the parts, a value read only in its own part (neither by a later part nor by `results`,
+    the expressions the caller prints) is a local constant there, not an element of the array:
+    on the 3-D finger that is 40 % of the values, and gcc takes a third less time over the parts."""
     if len(steps) <= PART_SIZE:
         names = _local_names(steps, base, "v")
         printer = _Printer(names)
         return {"parts": [], "blocks": _blocks(steps, names, printer), "n_values": 0}, printer
+    chunks = [steps[i:i + PART_SIZE] for i in range(0, len(steps), PART_SIZE)]
+    part_of = {t: i for i, chunk in enumerate(chunks) for a in chunk for t in a.targets}
+    shared = set().union(*(as_expr(r).free_symbols for r in results)) if results else set()
+    for i, chunk in enumerate(chunks):
+        for a in chunk:
+            shared.update(s for s in reads(a) if part_of.get(s, i) != i)
     names = dict(base)
+    slots = 0
     for k, target in enumerate(t for a in steps for t in a.targets):
-        names[target] = f"v[{k}]"
+        if target in shared:
+            names[target] = f"v[{slots}]"
+            slots += 1
+        else:
+            names[target] = f"s{k}"
     printer = _Printer(names)
-    parts = [_blocks(steps[i:i + PART_SIZE], names, printer) for i in range(0, len(steps), PART_SIZE)]
-    return {"parts": parts, "blocks": [], "n_values": len(names) - len(base)}, printer
+    parts = [_blocks(chunk, names, printer) for chunk in chunks]
+    return {"parts": parts, "blocks": [], "n_values": max(slots, 1)}, printer
 
 
 def _solve_lines(step: LinearSolve, names, printer) -> list[str]:
@@ -194,6 +222,25 @@ def _local_names(assignments, base: dict, prefix: str) -> dict:
     return names
 
 
+_VALUE = re.compile(r"v\[(\d+)\]")
+
+
+def _jacobian_entries(jacobian, body: dict, printer) -> dict:
+    """The Jacobian's entries as C: each `jx[k] = value;` on a line of its own, except, in a split
+    program, the entries that are plain elements of the values array, which are copied in one loop
+    over a table of indices: thousands of single copies after the part calls cost gcc more time
+    (its alias walks) than all the rest of the function (the 3-D finger: 4.2 s of 4.9 s)."""
+    entries = [{"index": k, "row": r, "col": c, "code": printer.doprint(e)}
+               for k, (r, c, e) in enumerate(jacobian.entries)]
+    copies = []
+    if body["parts"]:
+        copies = [(entry, int(m.group(1))) for entry in entries if (m := _VALUE.fullmatch(entry["code"]))]
+        entries = [entry for entry in entries if not _VALUE.fullmatch(entry["code"])]
+    return {"jac_entries": entries, "jac_n": jacobian.nnz,
+            "jac_copies": [{"index": entry["index"], "value": value, "row": entry["row"], "col": entry["col"]}
+                           for entry, value in copies]}
+
+
 def generate_c(equations: StateEquations) -> CSource:
     base = {equations.time: "t"}
     base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
@@ -201,13 +248,13 @@ def generate_c(equations: StateEquations) -> CSource:
     n_params = len(equations.parameters)
     base.update({mode_symbol(k): f"(p[{n_params + k}] != 0.0)" for k in range(len(equations.surfaces))})
 
-    rhs, rhs_printer = _body(equations.assignments, base)
-    outputs_body, out_printer = _body(equations.output_assignments, base)
+    rhs, rhs_printer = _body(equations.assignments, base, equations.derivatives)
+    outputs_body, out_printer = _body(equations.output_assignments, base, [o.expr for o in equations.outputs])
     init_printer = _Printer({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
     jacobian = equations.jacobian
-    jac, jac_printer = _body(jacobian.assignments, base)
-    roots_body, root_printer = _body(equations.root_assignments, base)
-    modes_body, mode_printer = _body(equations.mode_assignments, base)
+    jac, jac_printer = _body(jacobian.assignments, base, [e for _, _, e in jacobian.entries])
+    roots_body, root_printer = _body(equations.root_assignments, base, equations.roots)
+    modes_body, mode_printer = _body(equations.mode_assignments, base, equations.mode_values)
 
     context = {
         "compiler_version": __version__,
@@ -223,7 +270,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
         "jac": jac,
-        "jac_entries": [{"row": r, "col": c, "code": jac_printer.doprint(e)} for r, c, e in jacobian.entries],
+        **_jacobian_entries(jacobian, jac, jac_printer),
         "surfaces": equations.surfaces,
         "roots_body": roots_body,
         "roots": [root_printer.doprint(g) for g in equations.roots],
