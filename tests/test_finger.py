@@ -36,6 +36,7 @@ STATES = {"planar": 135, "3d": 185}
 TOPOLOGY = ROOT / "models" / "finger" / "topology.json"
 JOINTS = ("theta_MCP", "theta_PIP", "theta_DIP")
 RUN = dict(rtol=1e-6, atol=1e-9, max_steps=10**5)
+RAMP = 0.1  # [s] the tests' force ramp
 
 
 @pytest.fixture(scope="module", params=sorted(MODELS))
@@ -56,7 +57,8 @@ def baseline(finger):
 
 
 def run(finger, params, t_end=0.4, dt=1e-3, **kw):
-    return finger.simulate(t_end=t_end, dt=dt, params=params, **{**RUN, **kw})
+    """The forces ramped over RAMP unless the test says otherwise (the model's default is constant)."""
+    return finger.simulate(t_end=t_end, dt=dt, params={"t_ramp": RAMP, **params}, **{**RUN, **kw})
 
 
 def change(result, baseline, name):
@@ -306,7 +308,7 @@ def reference(finger):
 def test_c_matches_reference(finger, reference):
     """The right-hand side agrees to round-off at perturbed states, and a 5 ms run (the strings taking up
     their slack, the nodes meeting their bones, EDC + EIP ramping) agrees event by event.  """
-    params = dict(F_EDC=2.0, F_EIP=1.5)
+    params = dict(F_EDC=2.0, F_EIP=1.5, t_ramp=RAMP)
     ref = reference
     p = finger.parameter_vector(params)
     x0 = finger.initial_state(p)
@@ -332,8 +334,8 @@ def test_c_matches_reference(finger, reference):
 
 def test_c_path_does_not_depend_on_the_output_grid(finger):
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
-    a = finger.simulate(t_end=0.02, dt=1e-3, params=dict(F_EDC=2.0, F_EIP=1.5), **tight)
-    b = finger.simulate(t_end=0.02, dt=1e-4, params=dict(F_EDC=2.0, F_EIP=1.5), **tight)
+    a = finger.simulate(t_end=0.02, dt=1e-3, params=dict(F_EDC=2.0, F_EIP=1.5, t_ramp=RAMP), **tight)
+    b = finger.simulate(t_end=0.02, dt=1e-4, params=dict(F_EDC=2.0, F_EIP=1.5, t_ramp=RAMP), **tight)
     assert [round(e.t, 7) for e in a.events] == [round(e.t, 7) for e in b.events]
     for name in JOINTS + ("T_TE", "T_ES"):
         assert abs(a[name][-1] - b[name][-1]) <= 1e-6 * np.max(np.abs(b[name])), name
@@ -359,7 +361,7 @@ def test_events_are_changes_of_mode(finger):
 # 1.1673 ms and the run ended elsewhere (T_TE at 20 ms: 0.19 N against 0.37 N).
 def test_reference_does_not_depend_on_the_output_grid(reference):
     tight = dict(rtol=1e-8, atol=1e-11, max_steps=10**6)
-    params = dict(F_EDC=2.0, F_EIP=1.5)
+    params = dict(F_EDC=2.0, F_EIP=1.5, t_ramp=RAMP)
     coarse = reference.simulate(t_end=3e-3, dt=1e-3, params=params, **tight)
     fine = reference.simulate(t_end=3e-3, dt=1e-4, params=params, **tight)
     assert [round(e.t, 7) for e in coarse.events] == [round(e.t, 7) for e in fine.events]

@@ -108,8 +108,8 @@ HEADER = r"""fingerbg 1
 #   (FDP and FDS share the pulley points A1 and A2; each string has its own slip and friction there.)
 #   The drawing paths are in models/finger/topology.json.
 #
-# Drives.  F_X [N] at each tendon's proximal end, ramped linearly from 0 over t_ramp, then held
-# (t_ramp = 0: constant).  drive_mtu = 1: the EDC, EIP, FDP, FDS ends are pulled by Hill MTUs (library
+# Drives.  F_X [N] at each tendon's proximal end, constant (the default, t_ramp = 0) or ramped
+# linearly from 0 over t_ramp > 0, then held.  drive_mtu = 1: the EDC, EIP, FDP, FDS ends are pulled by Hill MTUs (library
 # muscle.bg, Haeufle et al. 2014) with activations a_EDC, a_EIP, a_FDP, a_FDS (rising over t_ramp + 10 ms),
 # instead of F_EDC, F_EIP, F_FDP, F_FDS (LUM, DI, PI stay force driven).  With drive_mtu = 0 the MTUs are
 # held isometric, disconnected from the finger.
@@ -174,7 +174,8 @@ PARAMS = [
     ("F_tone", "0.05", "N", "resting tension added at every tendon end (chosen: keeps unloaded tendons taut; "
                             "an unloaded string dragged at zero tension sits exactly on its slack switch, a sliding "
                             "mode that exact events cannot follow)"),
-    ("t_ramp", "0.1", "s", "forces ramp linearly 0 -> F_X over t_ramp, then hold; 0: constant (chosen)"),
+    ("t_ramp", "0", "s", "force profile: 0 (default) constant forces; > 0 each force ramps linearly from 0 to "
+                         "F_X over t_ramp, then holds"),
     ("drive_mtu", "0", "", "0: force drive; 1: EDC, EIP, FDP, FDS driven by Hill MTUs"),
     ("a_EDC", "0.1", "", "MTU activations (drive_mtu = 1; chosen)"),
     ("a_EIP", "0.1", "", ""),
