@@ -175,7 +175,7 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
     return Model(info, library, front=front, source=source, origin=(text, name, key))
 
 
-MAX_EVENTS = 100_000  # events kept per simulation (all are counted in stats["n_events"])
+MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])
 
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
                 "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac",

@@ -137,9 +137,10 @@ def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
         times = np.asarray(t_eval, dtype=float).ravel()
         if times.size == 0:
             raise ArgumentError("t_eval is empty")
-        if not np.all(np.isfinite(times)):
+        # (array methods, not np.all/np.diff: this is most of simulate()'s own cost on a short call)
+        if not np.isfinite(times).all():
             raise ArgumentError("t_eval contains NaN or infinite times")
-        if np.any(np.diff(times) < 0):
+        if (times[1:] < times[:-1]).any():
             raise ArgumentError("t_eval must be non-decreasing")
         if times[0] < t0:
             raise ArgumentError(f"t_eval starts at {times[0]} before t0 = {t0}")
@@ -191,6 +192,9 @@ class Simulator:
         self.parameter_names = tuple(parameter_names)
         self.output_names = tuple(output_names)
         self._defaults = list(defaults)
+        self._index = {name: i for i, name in enumerate(self.parameter_names)}
+        self._base: np.ndarray | None = None  # every parameter at its default
+        self._affected: dict[frozenset, list[int]] = {}  # given parameters -> the defaults that read them
 
     @property
     def defaults(self) -> dict[str, float]:
@@ -198,24 +202,57 @@ class Simulator:
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
         params = self._scalar_parameters(dict(params or {}))
-        unknown = [k for k in params if k not in self.parameter_names]
+        unknown = [k for k in params if k not in self._index]
         if unknown:
             raise ArgumentError(
                 f"unknown parameter {unknown[0]!r}; the model's parameters are: {', '.join(self.parameter_names) or 'none'}")
-        values = np.empty(len(self.parameter_names))
-        for i, name in enumerate(self.parameter_names):
-            if name in params:
+        if self._base is None:
+            self._base = self._evaluate(np.empty(len(self.parameter_names)), range(len(self.parameter_names)), {})
+        if not params:
+            return self._base.copy()
+        given = {self._index[k]: v for k, v in params.items()}
+        # Only the defaults that read a given parameter (directly or through others) are evaluated
+        # again: on the 3-D finger (933 parameters, most of them expressions) the whole list took
+        # 2.7 ms, most of simulate()'s own cost.
+        key = frozenset(given)
+        if key not in self._affected:
+            self._affected[key] = self._readers_of(key)
+        return self._evaluate(self._base.copy(), sorted(set(self._affected[key]) | set(given)), given)
+
+    def _evaluate(self, values: np.ndarray, indices, given: dict) -> np.ndarray:
+        """Set values[i] for i in `indices` (ascending: a default reads only earlier parameters)."""
+        for i in indices:
+            name = self.parameter_names[i]
+            if i in given:
                 try:
-                    v = float(params[name])
+                    v = float(given[i])
                 except (TypeError, ValueError):
-                    raise ArgumentError(f"parameter {name!r} must be a number, got {params[name]!r}") from None
+                    raise ArgumentError(f"parameter {name!r} must be a number, got {given[i]!r}") from None
             else:
                 d = self._defaults[i]
-                v = d[0](*(values[j] for j in d[1])) if isinstance(d, tuple) else d
-            if not math.isfinite(v):
-                raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite numbers")
+                try:
+                    v = d[0](*(values[j] for j in d[1])) if isinstance(d, tuple) else d
+                except (ArithmeticError, ValueError) as exc:  # math.sqrt(-1), 1/0, ...
+                    raise ArgumentError(f"parameter {name!r}: its default cannot be evaluated with these "
+                                        f"parameters ({exc})") from None
+            if isinstance(v, complex) or not math.isfinite(v):  # (-2)**0.5 is complex
+                raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite real numbers")
             values[i] = v
         return values
+
+    def _readers_of(self, given: frozenset) -> list[int]:
+        """The parameters whose defaults read one of `given`, directly or through other defaults."""
+        readers: dict[int, list[int]] = {}
+        for i, d in enumerate(self._defaults):
+            for j in (d[1] if isinstance(d, tuple) else ()):
+                readers.setdefault(j, []).append(i)
+        seen, todo = set(), list(given)
+        while todo:
+            for i in readers.get(todo.pop(), ()):
+                if i not in seen:
+                    seen.add(i)
+                    todo.append(i)
+        return sorted(seen)
 
     def _scalar_parameters(self, params: dict) -> dict:
         """`{"rho": [a, b, c]}` -> `{"rho[1]": a, ...}` for a vector or matrix parameter; a matrix
@@ -259,11 +296,16 @@ class Simulator:
         rtol = float(rtol)
         if not (math.isfinite(rtol) and rtol >= 0):
             raise ArgumentError(f"rtol must be a non-negative number, got {rtol}")
-        a = np.atleast_1d(np.asarray(atol, dtype=float)).ravel().copy()
-        if a.size not in (1, len(self.state_names)):
-            raise ArgumentError(f"atol must be one number or one per state ({len(self.state_names)}), got {a.size}")
-        if not np.all(np.isfinite(a)) or np.any(a < 0):
-            raise ArgumentError("atol must be non-negative and finite")
+        if isinstance(atol, (int, float)):  # the common case, without numpy's overhead
+            if not (math.isfinite(atol) and atol >= 0):
+                raise ArgumentError("atol must be non-negative and finite")
+            a = np.array([float(atol)])
+        else:
+            a = np.atleast_1d(np.asarray(atol, dtype=float)).ravel().copy()
+            if a.size not in (1, len(self.state_names)):
+                raise ArgumentError(f"atol must be one number or one per state ({len(self.state_names)}), got {a.size}")
+            if not np.isfinite(a).all() or (a < 0).any():
+                raise ArgumentError("atol must be non-negative and finite")
         if int(max_steps) <= 0:
             raise ArgumentError(f"max_steps must be positive, got {max_steps}")
         if not 0 <= int(max_order) <= 5:
