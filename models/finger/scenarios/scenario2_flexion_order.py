@@ -1,8 +1,9 @@
 """Scenario 2: FDP pulled alone, then with intrinsic (LUM, DI, PI) load: the order in which the joints flex.
 
 Expected (finger_model.md): FDP alone flexes PIP first, then DIP, then MCP; with intrinsic load the
-MCP flexes first.  A joint "flexes" when its angle first exceeds its start value by --threshold
-degrees.  Writes scenario2_fdp_alone.csv, scenario2_fdp_intrinsic.csv (all states and outputs),
+MCP flexes first.  A joint "flexes" when its angle first exceeds its angle in a passive run (the
+resting tone only, which settles under gravity and the passive moments) by --threshold degrees, as
+tests/test_finger.py measures it.  Writes scenario2_fdp_alone.csv, scenario2_fdp_intrinsic.csv (all states and outputs),
 scenario2_flexion_order_angles.png (both runs), scenario2_flexion_order_finger.png and each run's
 standard plots.
 
@@ -19,12 +20,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import scenario_common as sc  # noqa: E402
 
 
-def crossing_times(result, threshold_rad: float) -> dict:
-    """First time each joint's flexion from its start value exceeds the threshold (None: never),
+def flexion(result, passive, joint: str) -> np.ndarray:
+    """The joint's flexion beyond the passive run's at the same times."""
+    return result[f"theta_{joint}"] - passive[f"theta_{joint}"]
+
+
+def crossing_times(result, passive, threshold_rad: float) -> dict:
+    """First time each joint's flexion beyond the passive run exceeds the threshold (None: never),
     interpolated between output times."""
     out = {}
     for j in sc.JOINTS:
-        th = result[f"theta_{j}"] - result[f"theta_{j}"][0]
+        th = flexion(result, passive, j)
         above = np.nonzero(th >= threshold_rad)[0]
         if not len(above):
             out[j] = None
@@ -38,12 +44,12 @@ def crossing_times(result, threshold_rad: float) -> dict:
     return out
 
 
-def half_times(result) -> dict:
-    """First time each joint has covered half of its total flexion over the run (None if it does not
-    flex, i.e. ends less than 0.5 deg from its start)."""
+def half_times(result, passive) -> dict:
+    """First time each joint has covered half of its final flexion beyond the passive run (None if it
+    does not flex, i.e. ends less than 0.5 deg beyond it)."""
     out = {}
     for j in sc.JOINTS:
-        th = result[f"theta_{j}"] - result[f"theta_{j}"][0]
+        th = flexion(result, passive, j)
         total = float(th[-1])
         if total < np.radians(0.5):
             out[j] = None
@@ -73,14 +79,15 @@ def main(argv=None) -> dict:
         runs_params = {"FDP alone": base,
                        "FDP + intrinsics": base | {"F_LUM": args.F_LUM, "F_DI": args.F_DI, "F_PI": args.F_PI}}
         runs, summary_runs = {}, {}
+        passive = finger.simulate(args.t_end, finger.zero_forces() | {"t_ramp": args.t_ramp})
         for (label, params), key in zip(runs_params.items(), ("fdp_alone", "fdp_intrinsic")):
             r = finger.simulate(args.t_end, params)
             runs[label] = r
             sc.write_csv(r, finger.file(f"scenario2_{key}.csv"))
             sc.plot_tensions(r, finger.file(f"scenario2_{key}_tensions.png"), f"{label}: tendon tensions")
             sc.plot_trajectories(finger, r, finger.file(f"scenario2_{key}_trajectories.png"), label)
-            times = crossing_times(r, np.radians(args.threshold))
-            halves = half_times(r)
+            times = crossing_times(r, passive, np.radians(args.threshold))
+            halves = half_times(r, passive)
             summary_runs[key] = {"label": label, "params": {k: v for k, v in params.items() if k.startswith("F_")},
                                  "crossing_time_s": times, "order": flexion_order(times),
                                  "half_time_s": halves, "failure": r.stats.get("failure"),
@@ -92,7 +99,7 @@ def main(argv=None) -> dict:
     summary = {"threshold_deg": args.threshold, "runs": summary_runs, "runtime_s": timer.seconds,
                "variant": finger.variant}
     sc.log(f"\nScenario 2 ({finger.variant}): FDP {args.F_FDP:g} N, ramp {args.t_ramp:g} s, t_end {args.t_end:g} s; "
-           f"threshold {args.threshold:g} deg of flexion")
+           f"threshold {args.threshold:g} deg of flexion beyond the passive run")
     for s in summary_runs.values():
         sc.log(f"  {s['label']} ({', '.join(f'{k} {v:g}' for k, v in s['params'].items() if v)}):")
         for j in sc.JOINTS:
