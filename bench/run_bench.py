@@ -166,7 +166,8 @@ def timed(fn, repeats: int, budget: float):
     (at least one); returns (timing, the last result)."""
     walls, cpus, start = [], [], time.perf_counter()
     while True:
-        w, c = time.perf_counter(), cpu_seconds()
+        c = cpu_seconds()
+        w = time.perf_counter()  # the wall clock inside the CPU one: it does not time getrusage
         result = fn()
         walls.append(time.perf_counter() - w)
         cpus.append(cpu_seconds() - c)

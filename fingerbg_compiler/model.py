@@ -303,8 +303,8 @@ class Model(Simulator):
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
         ffi, lib = self._ffi, self._lib
         n = len(times)
-        states = np.zeros((n, len(self.state_names)))
-        outputs = np.zeros((n, len(self.output_names)))
+        states = np.empty((n, len(self.state_names)))  # the runtime writes every row it reaches
+        outputs = np.empty((n, len(self.output_names)))
         atol = np.ascontiguousarray(options.atol)
         opts = ffi.new("fbg_options *")
         opts.rtol = options.rtol
