@@ -195,6 +195,7 @@ class Simulator:
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> the defaults that read them
+        self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
 
     @property
     def defaults(self) -> dict[str, float]:
@@ -242,13 +243,14 @@ class Simulator:
 
     def _readers_of(self, given: frozenset) -> list[int]:
         """The parameters whose defaults read one of `given`, directly or through other defaults."""
-        readers: dict[int, list[int]] = {}
-        for i, d in enumerate(self._defaults):
-            for j in (d[1] if isinstance(d, tuple) else ()):
-                readers.setdefault(j, []).append(i)
+        if self._readers is None:
+            self._readers = {}
+            for i, d in enumerate(self._defaults):
+                for j in (d[1] if isinstance(d, tuple) else ()):
+                    self._readers.setdefault(j, []).append(i)
         seen, todo = set(), list(given)
         while todo:
-            for i in readers.get(todo.pop(), ()):
+            for i in self._readers.get(todo.pop(), ()):
                 if i not in seen:
                     seen.add(i)
                     todo.append(i)
