@@ -234,8 +234,14 @@ def _jacobian_entries(jacobian, body: dict, printer) -> dict:
                for k, (r, c, e) in enumerate(jacobian.entries)]
     copies = []
     if body["parts"]:
-        copies = [(entry, int(m.group(1))) for entry in entries if (m := _VALUE.fullmatch(entry["code"]))]
-        entries = [entry for entry in entries if not _VALUE.fullmatch(entry["code"])]
+        kept = []
+        for entry in entries:
+            m = _VALUE.fullmatch(entry["code"])
+            if m:
+                copies.append((entry, int(m.group(1))))
+            else:
+                kept.append(entry)
+        entries = kept
     return {"jac_entries": entries, "jac_n": jacobian.nnz,
             "jac_copies": [{"index": entry["index"], "value": value, "row": entry["row"], "col": entry["col"]}
                            for entry, value in copies]}

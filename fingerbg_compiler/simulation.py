@@ -194,7 +194,7 @@ class Simulator:
         self._defaults = list(defaults)
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
         self._base: np.ndarray | None = None  # every parameter at its default
-        self._affected: dict[frozenset, list[int]] = {}  # given parameters -> the defaults that read them
+        self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
         self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
 
     @property
@@ -217,8 +217,8 @@ class Simulator:
         # 2.7 ms, most of simulate()'s own cost.
         key = frozenset(given)
         if key not in self._affected:
-            self._affected[key] = self._readers_of(key)
-        return self._evaluate(self._base.copy(), sorted(set(self._affected[key]) | set(given)), given)
+            self._affected[key] = sorted(self._readers_of(key) | key)
+        return self._evaluate(self._base.copy(), self._affected[key], given)
 
     def _evaluate(self, values: np.ndarray, indices, given: dict) -> np.ndarray:
         """Set values[i] for i in `indices` (ascending: a default reads only earlier parameters)."""
@@ -241,7 +241,7 @@ class Simulator:
             values[i] = v
         return values
 
-    def _readers_of(self, given: frozenset) -> list[int]:
+    def _readers_of(self, given: frozenset) -> set[int]:
         """The parameters whose defaults read one of `given`, directly or through other defaults."""
         if self._readers is None:
             self._readers = {}
@@ -254,7 +254,7 @@ class Simulator:
                 if i not in seen:
                     seen.add(i)
                     todo.append(i)
-        return sorted(seen)
+        return seen
 
     def _scalar_parameters(self, params: dict) -> dict:
         """`{"rho": [a, b, c]}` -> `{"rho[1]": a, ...}` for a vector or matrix parameter; a matrix
