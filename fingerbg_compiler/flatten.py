@@ -1,4 +1,4 @@
-"""Stage 1b: syntax tree with submodels -> one flat syntax tree.
+"""Stage 2: elaborated syntax tree with submodels -> one flat syntax tree.
 
 Word bond graph objects (`model Name(port, ...) ... end`, possibly imported from
 other files) are expanded in place: every name inside an instance gets the
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from . import syntax as ast
 from .errors import ErrorCollector, Location, ModelError
@@ -71,48 +70,11 @@ class _Output:
 
 
 def load_definitions(model: ast.ModelFile, errors: ErrorCollector) -> dict[str, tuple[ast.Definition, str]]:
-    """All definitions visible in `model`: its own and, transitively, those of its imports."""
-    found: dict[str, tuple[ast.Definition, str]] = {}
-    loaded: dict[Path, ast.ModelFile] = {}
-
-    def add(file: ast.ModelFile) -> None:
-        for d in file.definitions:
-            if d.name in PRIMITIVE_KINDS:
-                errors.error(f"'{d.name}' is a built-in element kind and cannot name a definition", d.location)
-            elif d.name in found and found[d.name][0].location != d.location:
-                errors.error(f"duplicate definition '{d.name}'", d.location,
-                             notes=[("first defined here", found[d.name][0].location)])
-            else:
-                found[d.name] = (d, file.path)
-
-    def visit(file: ast.ModelFile, chain: tuple[Path, ...]) -> None:
-        add(file)
-        base = Path(file.path).parent if file.path != "<string>" else Path.cwd()
-        for imp in file.imports:
-            target = (base / imp.path).resolve()
-            if target in chain:
-                cycle = " -> ".join(str(p.name) for p in chain[chain.index(target):] + (target,))
-                errors.error(f"import cycle: {cycle}", imp.location)
-                continue
-            if target not in loaded:
-                try:
-                    text = ast.read_model_text(target)
-                    imported = ast.parse_model(text, str(target))
-                except ModelError as exc:
-                    errors.error(f"cannot import '{imp.path}'", imp.location)
-                    errors.diagnostics.extend(exc.diagnostics)
-                    continue
-                statements = imported.params + imported.elements + imported.bonds + imported.outputs
-                if statements:
-                    errors.error("an imported file may contain only definitions and imports",
-                                 statements[0].location, notes=[("imported here", imp.location)])
-                    continue
-                loaded[target] = imported
-                visit(imported, chain + (target,))
-
-    start = Path(model.path).resolve() if model.path != "<string>" else Path("<string>")
-    visit(model, (start,))
-    return found
+    """The definitions of an elaborated model (elaborate.py has read its imports)."""
+    if model.imports or model.includes or model.structure:
+        raise ModelError("internal error: flatten() takes an elaborated model (elaborate.elaborate)",
+                         Location(model.path, 1, 1))
+    return {d.name: (d, model.path) for d in model.definitions}
 
 
 def flatten(model: ast.ModelFile) -> ast.ModelFile:

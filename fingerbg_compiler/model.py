@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import re
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from .equations import StateEquations, derive_equations
 from .flatten import flatten
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
+from .elaborate import elaborate, source_files
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
 
@@ -52,7 +52,6 @@ def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
     return read_model_text(path), str(path)
 
 
-_IMPORT_LINE = re.compile(r'^[ \t]*import[ \t]+"([^"\n]*)"', re.MULTILINE)
 _FRONTENDS: "OrderedDict[str, Frontend]" = OrderedDict()  # this process's analysed models, by source key
 _SOURCES: dict[tuple, CSource] = {}  # their generated C, by (the same key, generator settings)
 _INFOS: dict[tuple, ModelInfo] = {}  # their ModelInfo, by (the same key, library key, where it is stored)
@@ -75,45 +74,35 @@ def _compiler_fingerprint() -> str:
 _FINGERPRINT: str | None = None
 
 
-def _source_key(text: str, name: str) -> str | None:
-    """A hash of the compiler, the model text and every file it imports (found by their import
-    lines), or None when an import cannot be read (the pipeline then reports it)."""
+def _source_key(text: str, name: str, define: dict | None = None) -> str | None:
+    """A hash of the compiler, the defines, the model text and every file it imports or includes
+    (found by their import lines, on the library path), or None when one cannot be read (the
+    pipeline then reports it)."""
+    files = source_files(text, name)
+    if files is None:
+        return None
     digest = hashlib.sha256(_compiler_fingerprint().encode())
-    seen: set[Path] = set()
-
-    def add(text: str, name: str) -> bool:
-        digest.update(name.encode() + b"\0" + text.encode() + b"\0")
-        base = Path(name).resolve().parent if name != "<string>" else Path.cwd()
-        for match in _IMPORT_LINE.finditer(text):
-            target = (base / match.group(1)).resolve()
-            if target in seen:
-                continue
-            seen.add(target)
-            try:
-                imported = target.read_text(encoding="utf-8")
-            except (OSError, UnicodeDecodeError):
-                return False
-            if not add(imported, str(target)):
-                return False
-        return True
-
-    return digest.hexdigest() if add(text, name) else None
+    digest.update(repr(sorted((str(k), repr(v)) for k, v in (define or {}).items())).encode() + b"\0")
+    for path, body in files:
+        digest.update(path.encode() + b"\0" + body.encode() + b"\0")
+    return digest.hexdigest()
 
 
-def analyse(path_or_text: str | os.PathLike) -> Frontend:
+def analyse(path_or_text: str | os.PathLike, define: dict | None = None) -> Frontend:
     """Model file (or text) -> causal bond graph and state equations."""
     text, name = _read(path_or_text)
-    return _analysed(text, name, _source_key(text, name))
+    return _analysed(text, name, _source_key(text, name, define), define)
 
 
-def _analysed(text: str, name: str, key: str | None) -> Frontend:
+def _analysed(text: str, name: str, key: str | None, define: dict | None = None) -> Frontend:
     """The Frontend of a model text, kept for the life of the process under its source key (the
     text of the model and of its imports): compiling the same model again (another test, another
     step of a script) skips the symbolic work; the generated library is cached on disk anyway."""
     if key is not None and key in _FRONTENDS:
         _FRONTENDS.move_to_end(key)
         return _FRONTENDS[key]
-    causal = assign_causality(build_bond_graph(expand_vectors(flatten(parse_model(text, name)))))
+    elaborated = elaborate(parse_model(text, name), define)
+    causal = assign_causality(build_bond_graph(expand_vectors(flatten(elaborated))))
     front = Frontend(causal, derive_equations(causal))
     if key is not None:
         _FRONTENDS[key] = front
@@ -125,20 +114,24 @@ def _analysed(text: str, name: str, key: str | None) -> Frontend:
     return front
 
 
-def load_equations(path_or_text: str | os.PathLike) -> StateEquations:
-    return analyse(path_or_text).equations
+def load_equations(path_or_text: str | os.PathLike, define: dict | None = None) -> StateEquations:
+    return analyse(path_or_text, define).equations
 
 
-def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> "Model":  # noqa: A001
+def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None,  # noqa: A001
+            define: dict | None = None) -> "Model":
     """Compile a model file (a path, or model text containing a newline) to a loaded `Model`.
 
     A model compiled before (same text, same imports, same compiler) is loaded from the cache
     without the symbolic work: what the loaded library needs from the front end (names, the
     parameter defaults, the descriptions of the switching surfaces, the Jacobian's pattern) is
     kept next to it as `ModelInfo`; the equations themselves are derived again only if asked
-    for (`model.equations`, `model.reference()`)."""
+    for (`model.equations`, `model.reference()`).
+
+    `define` sets the model's structural parameters (`define={"N": 16, "variant3d": True}`);
+    a different define is a different model, and a different cache entry."""
     text, name = _read(path_or_text)
-    key = _source_key(text, name)
+    key = _source_key(text, name, define)
     root = Path(cache_dir) if cache_dir else cache_root()
     info_path = root / "models" / key[:2] / f"{key}.json" if key is not None else None
     if key is not None and key not in _FRONTENDS and info_path.is_file():
@@ -150,8 +143,8 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         if library is not None:
             for warning in info.warnings:
                 warnings.warn(warning, CausalityWarning, stacklevel=2)
-            return Model(info, library, origin=(text, name, key))
-    front = _analysed(text, name, key)
+            return Model(info, library, origin=(text, name, key, define))
+    front = _analysed(text, name, key, define)
     for diagnostic in front.causal.warnings:
         warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
     # The generated C depends on the equations and on the code generator's settings.
@@ -172,7 +165,7 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
             os.replace(staged, info_path)
         if key in _FRONTENDS:
             _INFOS[(key, library.key, info_path)] = info
-    return Model(info, library, front=front, source=source, origin=(text, name, key))
+    return Model(info, library, front=front, source=source, origin=(text, name, key, define))
 
 
 MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])

@@ -23,3 +23,15 @@ def resource_dir(name: str) -> Path:
     if installed is not None and installed.is_dir():
         return installed
     raise BuildError(f"cannot find the '{name}' folder of fingerbg_compiler (broken installation?)")
+
+
+def library_dir() -> Path:
+    """The model library shipped with the package (`models/lib` in a checkout), where
+    `import "spatial/body.bg"` is looked up after the importing file's own folder."""
+    checkout = Path(__file__).resolve().parent.parent / "models" / "lib"
+    if checkout.is_dir():
+        return checkout
+    try:
+        return Path(str(importlib.resources.files("fingerbg_compiler.lib")))
+    except ModuleNotFoundError:
+        return checkout  # not installed with its library: nothing is found there

@@ -7,6 +7,7 @@ import pytest
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.errors import ModelError
+from fingerbg_compiler.elaborate import elaborate
 from fingerbg_compiler.flatten import flatten
 from fingerbg_compiler.syntax import parse_model
 
@@ -66,11 +67,11 @@ def _load(text, path):
     from fingerbg_compiler.bondgraph import build_bond_graph
     from fingerbg_compiler.causality import assign_causality
 
-    return assign_causality(build_bond_graph(flatten(parse_model(text, path))))
+    return assign_causality(build_bond_graph(flatten(elaborate(parse_model(text, path)))))
 
 
 def test_hierarchical_names_and_overrides():
-    flat = flatten(parse_model(NESTED, "m.bg"))
+    flat = flatten(elaborate(parse_model(NESTED, "m.bg")))
     assert [p.name for p in flat.params] == ["F", "osc.m", "osc.sd.k", "osc.sd.c", "osc.sd.x0"]
     assert {e.name for e in flat.elements} == {"push", "osc.mass", "osc.v", "osc.sd.spring", "osc.sd.damper",
                                                "osc.sd.v"}
