@@ -22,6 +22,17 @@ def _parse_sets(items: list[str]) -> dict[str, float]:
     return values
 
 
+def _parse_defines(items: list[str]) -> dict[str, str]:
+    """--define N=16 --define variant3d=true: structural values (read by elaborate.py)."""
+    values = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            raise FingerbgError(f"--define expects name=value, got {item!r}")
+        values[name.strip()] = value.strip()
+    return values
+
+
 def _print_warnings(model) -> None:
     for warning in model.warnings:
         print(warning.format(), file=sys.stderr)
@@ -31,7 +42,7 @@ def _check(args) -> int:
     from .model import analyse
     from .report import causal_dot, causality_table
 
-    front = analyse(args.model)
+    front = analyse(args.model, _parse_defines(args.define))
     print(causality_table(front.causal), end="")
     if args.dot:
         Path(args.dot).write_text(causal_dot(front.causal))
@@ -43,7 +54,7 @@ def _equations(args) -> int:
     from .model import load_equations
     from .report import equations_latex, equations_text
 
-    eqs = load_equations(args.model)
+    eqs = load_equations(args.model, _parse_defines(args.define))
     if args.format in ("text", "both"):
         print(equations_text(eqs), end="")
     if args.format in ("latex", "both"):
@@ -56,7 +67,7 @@ def _equations(args) -> int:
 def _compile(args) -> int:
     from .model import compile as compile_model
 
-    model = compile_model(args.model)
+    model = compile_model(args.model, define=_parse_defines(args.define))
     _print_warnings(model)
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -76,9 +87,9 @@ def _simulate(args) -> int:
     from .reference import ReferenceModel
 
     if args.reference:
-        sim = ReferenceModel(load_equations(args.model), method=args.reference)
+        sim = ReferenceModel(load_equations(args.model, _parse_defines(args.define)), method=args.reference)
     else:
-        sim = compile_model(args.model)
+        sim = compile_model(args.model, define=_parse_defines(args.define))
         _print_warnings(sim)
     result = sim.simulate(t_end=args.t_end, dt=args.dt, params=_parse_sets(args.set), rtol=args.rtol,
                           atol=args.atol, max_steps=args.max_steps)
@@ -121,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use the pure-Python reference instead of the compiled C")
     p.add_argument("-o", "--output", help="CSV file (default: standard output)")
     p.set_defaults(run=_simulate)
+    for command in sub.choices.values():
+        command.add_argument("--define", action="append", default=[], metavar="NAME=VALUE",
+                             help="set a structural parameter (an integer, a real number, true or false)")
     return parser
 
 

@@ -487,6 +487,19 @@ class Substitution(Evaluator):
         return dataclasses.replace(node, rows=tuple(tuple(self.expr(x, env) for x in r) for r in node.rows))
 
 
+def _dotted_parts(text: str) -> tuple[str, ...]:
+    """`a_{r.name}.p` -> ("a_{r.name}", "p"): the dots inside a template are not separators."""
+    parts, depth, current = [], 0, ""
+    for ch in text:
+        depth += (ch == "{") - (ch == "}")
+        if ch == "." and depth == 0:
+            parts.append(current)
+            current = ""
+        else:
+            current += ch
+    return tuple(parts + [current])
+
+
 def element_name(name: str, indices) -> str:
     return f"{name}[{','.join(str(i) for i in indices)}]"
 
@@ -717,7 +730,7 @@ class _Scope:
     def end(self, text: str, ref, location: Location, env) -> str:
         if ref is None and "{" not in text:
             return text
-        name = self.sub.expr(ref if ref is not None else ast.Name(tuple(text.split(".")), location), env)
+        name = self.sub.expr(ref if ref is not None else ast.Name(_dotted_parts(text), location), env)
         if not isinstance(name, ast.Name):
             raise ModelError("a bond end is an element or a port (seg[i].a), not a vector component", location)
         return name.dotted
@@ -812,8 +825,13 @@ def _show(value) -> str:
     return repr(value).lower() if isinstance(value, bool) else repr(value)
 
 
+def normalise_define(define) -> dict:
+    """`define={"N": 16}` or the CLI's "N=16" strings: structural values by name (so that both
+    give one cache key)."""
+    return {name: value for name, (value, _) in _parse_define(define).items()}
+
+
 def _parse_define(define) -> dict:
-    """`define={"N": 16}` or the CLI's "N=16" strings: structural values by name."""
     out = {}
     for name, value in (define or {}).items():
         if isinstance(value, str):

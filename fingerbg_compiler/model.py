@@ -27,7 +27,7 @@ from .equations import StateEquations, derive_equations
 from .flatten import flatten
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
-from .elaborate import elaborate, source_files
+from .elaborate import elaborate, normalise_define, source_files
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
 
@@ -82,7 +82,7 @@ def _source_key(text: str, name: str, define: dict | None = None) -> str | None:
     if files is None:
         return None
     digest = hashlib.sha256(_compiler_fingerprint().encode())
-    digest.update(repr(sorted((str(k), repr(v)) for k, v in (define or {}).items())).encode() + b"\0")
+    digest.update(repr(sorted((k, repr(v)) for k, v in normalise_define(define).items())).encode() + b"\0")
     for path, body in files:
         digest.update(path.encode() + b"\0" + body.encode() + b"\0")
     return digest.hexdigest()
