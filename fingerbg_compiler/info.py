@@ -5,39 +5,76 @@ descriptions of the switching surfaces and Newton loops (for events and error me
 causality warnings and the Jacobian's sparsity pattern.  It is written as JSON when a model is
 compiled, so that compiling it again loads the library without any symbolic work.
 
-A default that is an expression of earlier parameters is stored as a small tree of our own
-(`["+", a, b]`, `["p", 3]` for parameter 3, numbers, a few functions) and evaluated with `math`:
-nothing in the cache is ever executed as Python.  A default outside that vocabulary makes the
-model uncacheable (it is then compiled as usual).
+A default that is an expression of earlier parameters is stored as a small tree of our own and
+evaluated with `math`: nothing in the cache is ever executed as Python.  The tree carries every
+function of the language (`expressions.FUNCTIONS`) and every condition `if` can take:
+
+    3.5                         a number            ["p", 3]            parameter 3
+    ["+", a, ...]  ["*", a, ...]  ["^", a, b]       ["sin", a]  ["atan2", a, b]  ["Max", a, ...]
+    ["piecewise", cond, value, cond, value, ...]    the first value whose condition holds
+    ["<", a, b] (also <=, >, >=, ==, !=)  ["and", c, ...]  ["or", c, ...]  ["not", c]  true  false
+
+A default outside that vocabulary (sympy rewrote it into something else) is not replaced by a
+placeholder: the model is then not cached, and the default is evaluated from its expression.
 """
 from __future__ import annotations
 
 import json
 import math
+import operator
 from dataclasses import asdict, dataclass
 
 import sympy as sp
 
 from .sequence import NewtonSolve
 
-_FUNCTIONS = {sp.sin: math.sin, sp.cos: math.cos, sp.tan: math.tan, sp.asin: math.asin, sp.acos: math.acos,
-              sp.atan: math.atan, sp.atan2: math.atan2, sp.sinh: math.sinh, sp.cosh: math.cosh,
-              sp.tanh: math.tanh, sp.exp: math.exp, sp.log: math.log, sp.Abs: abs, sp.Min: min, sp.Max: max}
-_BY_NAME = {f.__name__: g for f, g in _FUNCTIONS.items()}
+
+def _sign(x: float) -> float:
+    return 0.0 if x == 0 else math.copysign(1.0, x)
+
+
+# sympy class -> (name in the tree, how `math` evaluates it)
+_FUNCTIONS = {
+    sp.sin: ("sin", math.sin), sp.cos: ("cos", math.cos), sp.tan: ("tan", math.tan),
+    sp.asin: ("asin", math.asin), sp.acos: ("acos", math.acos), sp.atan: ("atan", math.atan),
+    sp.atan2: ("atan2", math.atan2), sp.sinh: ("sinh", math.sinh), sp.cosh: ("cosh", math.cosh),
+    sp.tanh: ("tanh", math.tanh), sp.asinh: ("asinh", math.asinh), sp.acosh: ("acosh", math.acosh),
+    sp.atanh: ("atanh", math.atanh), sp.exp: ("exp", math.exp), sp.log: ("log", math.log),
+    sp.Abs: ("Abs", abs), sp.sign: ("sign", _sign), sp.Min: ("Min", min), sp.Max: ("Max", max),
+}
+_BY_NAME = {name: function for name, function in _FUNCTIONS.values()}
+_RELATIONS = {sp.Lt: ("<", operator.lt), sp.Le: ("<=", operator.le), sp.Gt: (">", operator.gt),
+              sp.Ge: (">=", operator.ge), sp.Eq: ("==", operator.eq), sp.Ne: ("!=", operator.ne)}
+_COMPARE = {name: compare for name, compare in _RELATIONS.values()}
+_LOGIC = {sp.And: "and", sp.Or: "or", sp.Not: "not"}
 
 
 class Unsupported(Exception):
     pass
 
 
-def encode(expr: sp.Expr, index: dict) -> object:
-    """A parameter default as a JSON tree over the parameters' positions."""
+def encode(expr: sp.Basic, index: dict) -> object:
+    """A parameter default (or a condition in one) as a JSON tree over the parameters' positions."""
+    if expr is sp.true or expr is sp.false:
+        return bool(expr)
+    if isinstance(expr, sp.Piecewise):
+        return ["piecewise", *[item for value, condition in expr.args
+                               for item in (encode(condition, index), encode(value, index))]]
+    if expr.func in _RELATIONS:
+        return [_RELATIONS[expr.func][0], encode(expr.lhs, index), encode(expr.rhs, index)]
+    if expr.func in _LOGIC:
+        return [_LOGIC[expr.func], *[encode(a, index) for a in expr.args]]
     if not expr.free_symbols:
-        value = float(expr)
+        try:
+            value = float(expr)
+        except TypeError:  # complex
+            raise Unsupported(str(expr)) from None
         if not math.isfinite(value):
             raise Unsupported(str(expr))
         return value
     if expr.is_Symbol:
+        if expr not in index:
+            raise Unsupported(f"the default reads {expr}, which is not a parameter")
         return ["p", index[expr]]
     if isinstance(expr, sp.Add):
         return ["+", *[encode(a, index) for a in expr.args]]
@@ -46,24 +83,117 @@ def encode(expr: sp.Expr, index: dict) -> object:
     if isinstance(expr, sp.Pow):
         return ["^", encode(expr.base, index), encode(expr.exp, index)]
     if expr.func in _FUNCTIONS:
-        return [expr.func.__name__, *[encode(a, index) for a in expr.args]]
+        return [_FUNCTIONS[expr.func][0], *[encode(a, index) for a in expr.args]]
     raise Unsupported(type(expr).__name__)
 
 
-def evaluate(tree, values) -> float:
+def evaluate(tree, values):
+    """The value of a tree (a float, or a bool for a condition); `values[i]` is parameter i.
+    Only the branch of a piecewise that is taken is evaluated, as in C: if(a > 0, sqrt(a), 0)."""
+    if isinstance(tree, bool):
+        return tree
     if isinstance(tree, (int, float)):
         return float(tree)
     op, *args = tree
     if op == "p":
         return float(values[args[0]])
+    if op == "piecewise":
+        for condition, value in zip(args[::2], args[1::2]):
+            if evaluate(condition, values):
+                return evaluate(value, values)
+        return math.nan  # no condition holds (sympy's Piecewise is undefined there, C gives NaN)
+    if op == "and":
+        return all(evaluate(a, values) for a in args)
+    if op == "or":
+        return any(evaluate(a, values) for a in args)
+    if op == "not":
+        return not evaluate(args[0], values)
     items = [evaluate(a, values) for a in args]
+    if op in _COMPARE:
+        return _COMPARE[op](items[0], items[1])
     if op == "+":
         return math.fsum(items)
     if op == "*":
         return math.prod(items)
     if op == "^":
-        return items[0] ** items[1]
+        power = items[0] ** items[1]
+        if isinstance(power, complex):  # (-2.0) ** 0.5; C's pow gives NaN
+            raise ValueError(f"({items[0]:g})^{items[1]:g} is not a real number")
+        return power
     return float(_BY_NAME[op](*items))
+
+
+_ARITY = {"+": (1, None), "*": (1, None), "^": (2, 2), "piecewise": (2, None), "and": (1, None),
+          "or": (1, None), "not": (1, 1), "atan2": (2, 2), "Min": (1, None), "Max": (1, None),
+          **{name: (2, 2) for name in _COMPARE},
+          **{name: (1, 1) for name in _BY_NAME if name not in ("atan2", "Min", "Max")}}
+
+
+def check_tree(tree, readable) -> None:
+    """Raise ValueError unless `tree` is a well-formed default reading only the parameters in
+    `readable` (a cached file could be damaged or foreign: it is then compiled again)."""
+    if isinstance(tree, (bool, int, float)):
+        return
+    if not isinstance(tree, list) or not tree or not isinstance(tree[0], str):
+        raise ValueError(f"malformed default {tree!r}")
+    op, *args = tree
+    if op == "p":
+        if len(args) != 1 or type(args[0]) is not int or args[0] not in readable:
+            raise ValueError(f"malformed parameter reference {tree!r}")
+        return
+    if op not in _ARITY:
+        raise ValueError(f"unknown operation {op!r} in a default")
+    low, high = _ARITY[op]
+    if len(args) < low or (high is not None and len(args) > high) or (op == "piecewise" and len(args) % 2):
+        raise ValueError(f"wrong number of arguments in {tree!r}")
+    for a in args:
+        check_tree(a, readable)
+
+
+def _lambdified(expr: sp.Expr, symbols: list, used: list):
+    """A default sympy rewrote outside the tree's vocabulary, as a function of the parameters it
+    reads.  They are renamed first: a parameter called `sqrt` or `exp` would otherwise shadow the
+    function of that name in the generated code."""
+    args = [sp.Symbol(f"p_{j}", real=True) for j in used]
+    return sp.lambdify(args, expr.xreplace(dict(zip((symbols[j] for j in used), args))), modules="math")
+
+
+def encoded_defaults(equations) -> list:
+    """Each parameter's default: a number, [tree, [indices of the parameters it reads]], or, for
+    a default outside the tree's vocabulary, (function, indices) evaluating its expression."""
+    symbols = [p.symbol for p in equations.parameters]
+    index = {s: j for j, s in enumerate(symbols)}
+    out = []
+    for p in equations.parameters:
+        if not p.default.free_symbols:
+            out.append(float(p.default))
+            continue
+        used = sorted(index[s] for s in p.default.free_symbols if s in index)
+        try:
+            out.append([encode(p.default, index), used])
+        except Unsupported:
+            out.append((_lambdified(p.default, symbols, used), used))
+    return out
+
+
+def simulator_defaults(entries) -> list:
+    """Entries of `encoded_defaults` in the form `Simulator` takes: numbers, or (function, indices)."""
+    out = []
+    for d in entries:
+        if isinstance(d, (int, float)):
+            out.append(float(d))
+        elif isinstance(d, tuple):
+            out.append(d)
+        else:
+            tree, used = d
+            used = tuple(used)
+            out.append((lambda *values, tree=tree, used=used: evaluate(tree, dict(zip(used, values))), list(used)))
+    return out
+
+
+def default_functions(equations) -> list:
+    """The parameter defaults of `equations` in the form `Simulator` takes."""
+    return simulator_defaults(encoded_defaults(equations))
 
 
 @dataclass(frozen=True)
@@ -72,7 +202,7 @@ class ModelInfo:
     state_names: tuple
     parameter_names: tuple
     output_names: tuple
-    defaults: tuple  # a number, or [tree, [indices of the parameters it reads]]
+    defaults: tuple  # a number, or [tree, [indices of the parameters it reads]] (see encoded_defaults)
     surfaces: tuple  # descriptions, by index
     newton_loops: tuple  # where each Newton loop is, by index
     warnings: tuple  # formatted causality warnings
@@ -83,15 +213,8 @@ class ModelInfo:
     @classmethod
     def of(cls, front, library_key: str) -> "ModelInfo":
         eq = front.equations
-        index = {p.symbol: i for i, p in enumerate(eq.parameters)}
-        defaults, cacheable = [], True
-        for p in eq.parameters:
-            try:
-                tree = encode(p.default, index)
-            except Unsupported:
-                tree, cacheable = 0.0, False
-            used = sorted({index[s] for s in p.default.free_symbols if s in index})
-            defaults.append(tree if isinstance(tree, float) else [tree, used])
+        defaults = encoded_defaults(eq)
+        cacheable = not any(isinstance(d, tuple) for d in defaults)  # a function cannot be written
         newton = [a.origin.split("; ")[0] for a in eq.assignments if isinstance(a, NewtonSolve)]
         return cls(library_key, eq.state_names, eq.parameter_names, eq.output_names, tuple(defaults),
                    tuple(s.describe() for s in eq.surfaces), tuple(newton),
@@ -101,21 +224,23 @@ class ModelInfo:
 
     def default_functions(self) -> list:
         """The defaults in the form `Simulator` takes: numbers, or (function, indices)."""
-        out = []
-        for d in self.defaults:
-            if isinstance(d, (int, float)):
-                out.append(float(d))
-            else:
-                tree, used = d
-                out.append((lambda *values, tree=tree, used=tuple(used):
-                            evaluate(tree, dict(zip(used, values))), list(used)))
-        return out
+        return simulator_defaults(self.defaults)
 
     def to_json(self) -> str:
+        if not self.cacheable:
+            raise ValueError("a model with a default outside the tree's vocabulary is not cached")
         return json.dumps(asdict(self))
 
     @classmethod
     def from_json(cls, text: str) -> "ModelInfo":
         data = json.loads(text)
         tuples = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**tuples)
+        info = cls(**tuples)
+        for d in info.defaults:
+            if isinstance(d, bool) or not isinstance(d, (int, float, list)):
+                raise ValueError(f"malformed default {d!r}")
+            if isinstance(d, list):
+                if len(d) != 2 or not isinstance(d[1], list) or any(type(j) is not int for j in d[1]):
+                    raise ValueError(f"malformed default {d!r}")
+                check_tree(d[0], set(d[1]))
+        return info

@@ -13,7 +13,8 @@ import sympy as sp
 
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
-from .simulation import Event, Simulator, SolverOptions, default_functions
+from .info import default_functions
+from .simulation import Event, Simulator, SolverOptions
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .switching import mode_symbol
 
