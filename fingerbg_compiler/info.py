@@ -109,6 +109,9 @@ def evaluate(tree, values):
     if op == "not":
         return not evaluate(args[0], values)
     items = [evaluate(a, values) for a in args]
+    for item in items:
+        if isinstance(item, complex):  # (-2.0) ** 0.5: not a real number, which Simulator reports
+            return item
     if op in _COMPARE:
         return _COMPARE[op](items[0], items[1])
     if op == "+":
@@ -116,10 +119,7 @@ def evaluate(tree, values):
     if op == "*":
         return math.prod(items)
     if op == "^":
-        power = items[0] ** items[1]
-        if isinstance(power, complex):  # (-2.0) ** 0.5; C's pow gives NaN
-            raise ValueError(f"({items[0]:g})^{items[1]:g} is not a real number")
-        return power
+        return items[0] ** items[1]
     return float(_BY_NAME[op](*items))
 
 
