@@ -4,9 +4,14 @@
 expressions.  Each piecewise law is then treated one of two ways:
 
 * **smoothed** (per model with `option switching = smooth(w)`, or per element with the
-  argument `smooth = w`): the condition g > 0 is replaced by the blend
-  H(g) = (1 + tanh(g/w))/2, `abs(x)` by sqrt(x^2 + w^2), `max(a, b)` by
-  (a + b + sqrt((a - b)^2 + w^2))/2.  The error is of order w where the law switches.
+  argument `smooth = w`): each law gets a smooth stand-in with the symmetry of the law itself
+  (docs/language.md lists them): a condition g > 0 becomes H(g) = (1 + tanh(g/w))/2, so
+  `step(x)` is H(x) (step_s(x) + step_s(-x) = 1) and `sign(x)` is tanh(x/w) (odd, sign_s(0) = 0:
+  the branch x = 0 of sign has no width and is dropped rather than blended); `abs(x)` becomes
+  sqrt(x^2 + w^2) (even; never below w, so sqrt(abs(x)) and 1/abs(x) stay smooth), and
+  `max(a, b)`, `min(a, b)` become (a + b +- sqrt((a - b)^2 + w^2))/2 (abs's smoothing of
+  max = (a + b + |a - b|)/2: symmetric in a and b, min(a, b) = -max(-a, -b), min + max = a + b).
+  The error is of order w where the law switches.
 * **exact** (the default): every condition g > 0 becomes a *mode*, a discrete value
   frozen while CVODE steps, and g becomes a root function.  CVODE stops where g
   crosses zero, the mode flips, and the integrator restarts there, so no step ever
@@ -62,6 +67,15 @@ def piecewise_form(expr: sp.Expr) -> sp.Expr:
     return expr
 
 
+def _half_space(condition):
+    """g for a condition g > 0 or g >= 0 (written either way round), else None."""
+    if isinstance(condition, (sp.Gt, sp.Ge)):
+        return condition.lhs - condition.rhs
+    if isinstance(condition, (sp.Lt, sp.Le)):
+        return condition.rhs - condition.lhs
+    return None
+
+
 def _blend(condition, width):
     """A smooth stand-in in [0, 1] for a condition."""
     if condition is sp.true:
@@ -80,37 +94,74 @@ def _blend(condition, width):
         return 1 - out
     if isinstance(condition, sp.Not):
         return 1 - _blend(condition.args[0], width)
-    if isinstance(condition, (sp.Gt, sp.Ge)):
-        g = condition.lhs - condition.rhs
-    elif isinstance(condition, (sp.Lt, sp.Le)):
-        g = condition.rhs - condition.lhs
-    else:  # == and != have no useful smooth form: keep them exact
+    g = _half_space(condition)
+    if g is None:  # == and != have no useful smooth form: keep them exact
         return sp.Piecewise((1, condition), (0, True))
     return (1 + sp.tanh(g / width)) / 2
 
 
+def _signed_blend(condition, width):
+    """2 H - 1 for the blend H of a condition: in [-1, 1], tanh(g/w) for g > 0 itself (written
+    so, a blend of two values is exactly symmetric about the switch)."""
+    g = _half_space(condition)
+    return sp.tanh(g / width) if g is not None else 2 * _blend(condition, width) - 1
+
+
+def _flat_pairs(pairs):
+    """The (value, condition) pairs of a piecewise, with a piecewise in its last ("otherwise")
+    branch spliced in: if(x > 0, 1, if(x < 0, -1, 0)) is the three-way sign(x)."""
+    pairs = list(pairs)
+    while pairs and pairs[-1][1] is sp.true and isinstance(pairs[-1][0], sp.Piecewise):
+        pairs = pairs[:-1] + [tuple(p) for p in pairs[-1][0].args]
+    return pairs
+
+
+def _without_null_branches(pairs):
+    """Cut a piecewise after two complementary half-spaces, g > 0 then g < 0 (either inclusive):
+    what is left is the surface g = 0 itself, which has no width to blend over.  This keeps
+    sign(x) = (1 if x > 0, -1 if x < 0, 0) odd when smoothed: tanh(x/w), not blended factor by
+    factor around a zero-width middle branch (which gave sign_s(0) = 1/4)."""
+    for i in range(len(pairs) - 1):
+        g, h = _half_space(pairs[i][1]), _half_space(pairs[i + 1][1])
+        if g is not None and h is not None and g + h == 0:
+            return pairs[:i + 1] + [(pairs[i + 1][0], sp.true)]
+    return pairs
+
+
+def _blend_piecewise(pairs, width):
+    """Blend the values of a piecewise: from the last branch back, value if the condition
+    holds, else what follows, as (value + rest)/2 + (value - rest)/2 * (2 H - 1)."""
+    pairs = _without_null_branches(_flat_pairs(pairs))
+    if pairs[-1][1] is sp.true:
+        out, pairs = pairs[-1][0], pairs[:-1]
+    else:
+        out = sp.Integer(0)
+    for value, condition in reversed(pairs):
+        out = (value + out) / 2 + (value - out) / 2 * _signed_blend(condition, width)
+    return out
+
+
 def smooth(expr: sp.Expr, width: sp.Expr) -> sp.Expr:
-    """Replace every switch in `expr` by a smooth blend of width `width`."""
+    """Replace every switch in `expr` by a smooth blend of width `width` (see the module's text)."""
     if expr.has(sp.Abs):
         expr = expr.replace(sp.Abs, lambda x: sp.sqrt(x**2 + width**2))
     if expr.has(sp.Max):
         expr = expr.replace(sp.Max, lambda *a: _smooth_fold(a, width, +1))
     if expr.has(sp.Min):
         expr = expr.replace(sp.Min, lambda *a: _smooth_fold(a, width, -1))
-
-    def blend_piecewise(*pairs):
-        out = pairs[-1][0] if pairs[-1][1] is sp.true else sp.Integer(0)
-        for value, condition in reversed(pairs[:-1] if pairs[-1][1] is sp.true else pairs):
-            h = _blend(condition, width)
-            out = h * value + (1 - h) * out
-        return out
-
     if expr.has(sp.Piecewise):
-        expr = expr.replace(sp.Piecewise, lambda *pairs: blend_piecewise(*[tuple(p) for p in pairs]))
+        # (sympy replaces bottom up: a nested piecewise is blended before the one holding it,
+        # unless _flat_pairs has spliced it into its parent first, as for a written sign)
+        expr = expr.replace(sp.Piecewise, lambda *pairs: sp.Piecewise(*_flat_pairs(pairs))
+                            if pairs[-1][1] is sp.true and isinstance(pairs[-1][0], sp.Piecewise)
+                            else sp.Piecewise(*pairs))
+        expr = expr.replace(sp.Piecewise, lambda *pairs: _blend_piecewise([tuple(p) for p in pairs], width))
     return expr
 
 
 def _smooth_fold(args, width, sign):
+    """max (sign +1) or min (sign -1) of two or more values: (a + b +- sqrt((a - b)^2 + w^2))/2,
+    which is abs's smoothing applied to max(a, b) = (a + b + |a - b|)/2."""
     out = args[0]
     for a in args[1:]:
         out = (out + a + sign * sp.sqrt((out - a) ** 2 + width**2)) / 2
