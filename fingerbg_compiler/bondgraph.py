@@ -311,6 +311,34 @@ class _Resolver:
             return sp.Symbol(name.dotted, real=True)
         return None
 
+    def width(self, node: ast.Expr, what: str) -> sp.Expr | None:
+        """A smoothing width: parameters only, and positive and finite at their defaults (a
+        negative width flips every switch it smooths, zero divides by zero)."""
+        value = self.convert(node, lambda n: self.parameter(n) if n.parts != ("t",) else None,
+                             f"{what} (parameters only)")
+        if value is None:
+            return None
+        defaults = {p.symbol: p.default for p in self.params.values()}
+        number = value
+        for _ in range(len(defaults) + 1):  # a default reads earlier parameters only
+            if not number.free_symbols & defaults.keys():
+                break
+            number = number.xreplace(defaults)
+        if number.free_symbols:
+            return value  # reads a parameter in error, reported where it is declared
+        try:
+            number = complex(number)
+        except (TypeError, ValueError):  # zoo, nan: no number at all
+            number = complex(math.nan, 0)
+        if number.imag == 0 and math.isfinite(number.real) and number.real > 0:
+            return value
+        shown = f"{number.real:g}" if number.imag == 0 else "not a real number"
+        text = _unparse(node)
+        got = shown if text == shown else f"{text} = {shown}"
+        at = " at the parameters' defaults" if value.free_symbols else ""
+        self.errors.error(f"{what} must be positive and finite, got {got}{at}", node.location)
+        return None
+
     def parameter(self, name: ast.Name):
         if name.dotted in self.params:  # hierarchical names (s1.k) from submodels included
             return self.params[name.dotted].symbol
@@ -467,8 +495,7 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
         elif isinstance(decl.value, ast.Name) and decl.value.parts == ("events",):
             smoothing = None
         elif isinstance(decl.value, ast.Call) and decl.value.function == "smooth" and len(decl.value.args) == 1:
-            smoothing = resolver.convert(decl.value.args[0], lambda n: resolver.parameter(n) if n.parts != ("t",)
-                                         else None, "the smoothing width (parameters only)")
+            smoothing = resolver.width(decl.value.args[0], "the smoothing width")
         else:
             errors.error("option switching is 'events' (exact, the default) or 'smooth(width)'", decl.value.location)
 
@@ -555,8 +582,7 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
     width = None
     for a in decl.arguments:
         if a.name == "smooth":
-            width = resolver.convert(a.value, lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
-                                     f"the smoothing width of {spec.name} '{decl.name}' (parameters only)")
+            width = resolver.width(a.value, f"the smoothing width of {spec.name} '{decl.name}'")
             if width is None:
                 return None
     return Element(decl.name, spec.name, law_variable, law, law_text, initial, decl.location, width)

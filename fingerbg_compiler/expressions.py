@@ -74,8 +74,13 @@ def to_sympy(node: ast.Expr, scope: Scope) -> sp.Basic:
         text = node.text
         if all(c.isdigit() for c in text):
             return sp.Integer(int(text))
-        if not math.isfinite(float(text)):
+        value = float(text)
+        if not math.isfinite(value):
             raise ModelError(f"number {text} is out of the range of double precision", node.location)
+        if value == 0 and any(c in "123456789" for c in text.lower().split("e")[0]):
+            # sympy would keep 1e-400 as a tiny nonzero number, which C reads as 0
+            raise ModelError(f"number {text} is out of the range of double precision (it is 0 in C)",
+                             node.location)
         return sp.Float(text, 17)
     if isinstance(node, ast.Name):
         if len(node.parts) == 1 and node.parts[0] in CONSTANTS:

@@ -126,3 +126,55 @@ def test_smoothed_friction_creeps_at_its_closed_form_and_is_odd():
     backward = model.simulate(t_end=1, dt=0.1, params={"F": -0.5, "v0": -0.2}, rtol=1e-10, atol=1e-14)
     assert forward["m.p"][-1] == pytest.approx(1e-3 * math.atanh(0.5), rel=1e-6)
     assert np.allclose(backward["m.p"], -forward["m.p"], rtol=1e-8, atol=1e-14)
+
+
+WIDTH_MODEL = """fingerbg 1
+param w_neg = -1e-3
+param tiny = 1e-200
+param x0 = 1
+option switching = smooth(WIDTH)
+Se s(e = sign(x0))
+I m(mass = 1)
+s -> m
+"""
+
+
+@pytest.mark.parametrize("width, got", [
+    ("-0.1", "got -0.1"), ("0", "got 0"), ("w_neg", "got w_neg = -0.001 at the parameters' defaults"),
+    ("tiny*tiny", "got tiny*tiny = 0 at the parameters' defaults"), ("1e300*1e300", "= inf"),
+    ("sqrt(-1)", "= not a real number")])
+def test_a_bad_model_wide_width_is_a_located_error(width, got):
+    with pytest.raises(fb.ModelError) as info:
+        fb.compile(WIDTH_MODEL.replace("WIDTH", width))
+    message = str(info.value)
+    assert message.startswith("<string>:5:") and "the smoothing width must be positive and finite" in message
+    assert got in message
+
+
+@pytest.mark.parametrize("argument", ["smooth = -2", "smooth = 0", "smooth = w_neg"])
+def test_a_bad_element_width_is_a_located_error(argument):
+    text = WIDTH_MODEL.replace("option switching = smooth(WIDTH)\n", "").replace("sign(x0))", f"sign(x0), {argument})")
+    with pytest.raises(fb.ModelError) as info:
+        fb.compile(text)
+    column = text.splitlines()[4].index(argument) + len("smooth = ") + 1
+    assert str(info.value).startswith(f"<string>:5:{column}: error: the smoothing width of Se 's' must be "
+                                      "positive and finite")
+
+
+def test_a_multibond_element_width_is_checked_too():
+    with pytest.raises(fb.ModelError, match="<string>:3:.*smoothing width of Se 's\\[1\\]' must be positive"):
+        fb.compile("fingerbg 1\nparam x0 = 1\nSe[2] s(e = sign(x0), smooth = -1)\nI[2] m(mass = 1)\ns -> m\n")
+
+
+def test_a_literal_below_double_precision_is_a_located_error():
+    """1e-400 is a nonzero number to sympy and 0 to C: refused where it is written."""
+    with pytest.raises(fb.ModelError, match=r"<string>:5:27: error: number 1e-400 is out of the range of double"):
+        fb.compile(WIDTH_MODEL.replace("WIDTH", "1e-400"))
+    with pytest.raises(fb.ModelError, match=r"number 0.5e-330 is out of the range"):
+        fb.compile(WIDTH_MODEL.replace("WIDTH", "1").replace("x0 = 1", "x0 = 0.5e-330"))
+    fb.compile(WIDTH_MODEL.replace("WIDTH", "1").replace("x0 = 1", "x0 = 0.0e-330"))  # zero is zero
+
+
+def test_a_positive_parameter_width_is_accepted():
+    model = fb.compile(WIDTH_MODEL.replace("WIDTH", "tiny"))
+    assert model.simulate(t_end=1, dt=1)["m.p"][-1] == pytest.approx(1.0)
