@@ -116,6 +116,11 @@ def _flat_pairs(pairs):
     return pairs
 
 
+def _spliced(pairs) -> sp.Expr:
+    nested = pairs[-1][1] is sp.true and isinstance(pairs[-1][0], sp.Piecewise)
+    return sp.Piecewise(*_flat_pairs(pairs)) if nested else sp.Piecewise(*pairs)
+
+
 def _without_null_branches(pairs):
     """Cut a piecewise after two complementary half-spaces, g > 0 then g < 0 (either inclusive):
     what is left is the surface g = 0 itself, which has no width to blend over.  This keeps
@@ -150,11 +155,9 @@ def smooth(expr: sp.Expr, width: sp.Expr) -> sp.Expr:
     if expr.has(sp.Min):
         expr = expr.replace(sp.Min, lambda *a: _smooth_fold(a, width, -1))
     if expr.has(sp.Piecewise):
-        # (sympy replaces bottom up: a nested piecewise is blended before the one holding it,
-        # unless _flat_pairs has spliced it into its parent first, as for a written sign)
-        expr = expr.replace(sp.Piecewise, lambda *pairs: sp.Piecewise(*_flat_pairs(pairs))
-                            if pairs[-1][1] is sp.true and isinstance(pairs[-1][0], sp.Piecewise)
-                            else sp.Piecewise(*pairs))
+        # sympy replaces bottom up, so a piecewise nested in an "otherwise" branch is spliced
+        # into its parent first (a written sign), then each is blended as a whole
+        expr = expr.replace(sp.Piecewise, lambda *pairs: _spliced(pairs))
         expr = expr.replace(sp.Piecewise, lambda *pairs: _blend_piecewise([tuple(p) for p in pairs], width))
     return expr
 
