@@ -261,26 +261,30 @@ static void record_event(fbg_stats *st, const fbg_options *o, double t, int code
     st->n_events++;
 }
 
-/* At a point where surface k is zero (a switch, or the start on a surface), the mode must be
- * the side the trajectory actually moves to: mode 1 needs dg/dt > 0 with mode 1's dynamics,
- * mode 0 needs dg/dt <= 0 with mode 0's.  Each candidate is tried with two explicit Euler
- * probe steps: two, so that a state at rest, whose g moves only through the acceleration
- * (a node resting on a bone surface and pressed onto it), is judged by that acceleration.
+/* At a point where surface k is (numerically) zero (a switch, or the start on a surface), the
+ * mode must be the side the trajectory actually moves to: mode 1 needs g > 0 after a probe with
+ * mode 1's dynamics, mode 0 needs g <= 0 after a probe with mode 0's.  Each candidate is tried
+ * with two explicit Euler probe steps: two, so that a state at rest, whose g moves only through
+ * the acceleration (a node resting on a bone surface and pressed onto it), is judged by that
+ * acceleration.  The test is the side g ends on, not only the way it moves: the state may sit a
+ * hair (|g| <= 1e-14) off the surface while moving along it (a string dragged at zero tension),
+ * and a mode that disagrees with the sign of g there is never corrected, because CVODE reports
+ * only later sign changes of g (issue 13, item 3: a tendon whose spring stayed slack while its
+ * stretch grew).  On the surface itself (g = 0) both tests are the same.
  * The Python reference (reference.py, _settle) makes the same probe.  Returns 0 when a
  * consistent mode was set, 1 when neither side is consistent (a sliding mode: the law would
  * chatter), < 0 when the model could not be evaluated. */
 static int settle_mode(fbg_run *run, int k, double t, const double *x, double *probe_x,
-                       double *probe_f, double *g_now, double *g_probe)
+                       double *probe_f, double *g_probe)
 {
     const fbg_model *m = run->model;
     double *mode = run->pbuf + m->n_params + k;
-    double h = 1e-7 * fmax(1.0, fabs(t)), original = *mode, dg[2];
+    double h = 1e-7 * fmax(1.0, fabs(t)), original = *mode, g_after[2];
     int n = m->n_states, j, side, rc;
 
     for (side = 0; side < 2; side++) {
         *mode = (double)side;
-        if ((rc = m->rhs(t, x, run->pbuf, probe_f)) != 0 ||
-            (rc = m->roots(t, x, run->pbuf, g_now)) != 0)
+        if ((rc = m->rhs(t, x, run->pbuf, probe_f)) != 0)
             return rc < 0 ? rc : -1;
         for (j = 0; j < n; j++)
             probe_x[j] = x[j] + h * probe_f[j];
@@ -290,13 +294,13 @@ static int settle_mode(fbg_run *run, int k, double t, const double *x, double *p
             probe_x[j] += h * probe_f[j];
         if ((rc = m->roots(t + 2.0 * h, probe_x, run->pbuf, g_probe)) != 0)
             return rc < 0 ? rc : -1;
-        dg[side] = g_probe[k] - g_now[k];
+        g_after[side] = g_probe[k];
     }
-    if (dg[1] > 0.0) {
-        *mode = 1.0; /* moving to the positive side (if both are consistent: keep the rising one) */
+    if (g_after[1] > 0.0) {
+        *mode = 1.0; /* ends on the positive side (if both are consistent: keep the positive one) */
         return 0;
     }
-    if (dg[0] <= 0.0) {
+    if (g_after[0] <= 0.0) {
         *mode = 0.0;
         return 0;
     }
@@ -311,14 +315,14 @@ static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, doubl
 {
     const fbg_model *m = run->model;
     int n = m->n_states, nm = m->n_modes, k, rc;
-    double *probe_x = work, *probe_f = work + n, *g_now = work + 2 * n, *g_probe = work + 2 * n + nm;
+    double *probe_x = work, *probe_f = work + n, *g_probe = work + 2 * n;
 
     for (k = 0; k < nm; k++) {
         double before;
         if (!on_surface[k])
             continue;
         before = run->pbuf[m->n_params + k];
-        rc = settle_mode(run, k, t, x, probe_x, probe_f, g_now, g_probe);
+        rc = settle_mode(run, k, t, x, probe_x, probe_f, g_probe);
         if (rc < 0)
             return rc;
         if (rc == 1) {

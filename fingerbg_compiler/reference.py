@@ -226,22 +226,25 @@ class ReferenceModel(Simulator):
         return states, outputs, info
 
     def _settle(self, t, x, plist, surfaces) -> list[int]:
-        """On surface k (g_k = 0) take the side the trajectory moves to, as the C runtime does:
-        mode 1 needs g to rise under mode 1's dynamics, mode 0 needs it not to rise under mode
-        0's, judged by two explicit Euler probe steps (two, so that a state at rest, whose g
-        moves only through the acceleration, is judged too).  Returns the surfaces changed."""
+        """On surface k (|g_k| <= 1e-14) take the side the trajectory moves to, as the C runtime
+        does: mode 1 needs g > 0 after a probe with mode 1's dynamics, mode 0 needs g <= 0 after
+        one with mode 0's, two explicit Euler steps (two, so that a state at rest, whose g moves
+        only through the acceleration, is judged too).  The side g ends on counts, not only the
+        way it moves: a state a hair off the surface and moving along it must keep the side it
+        is on, or no later crossing is ever seen (fbg_runtime.c, settle_mode).  Returns the
+        surfaces changed."""
         base, changed = len(plist) - self.n_surfaces, []
         h = 1e-7 * max(1.0, abs(t))
         for k in surfaces:
-            original, dg = plist[base + k], []
+            original, g_after = plist[base + k], []
             for side in (0.0, 1.0):
                 plist[base + k] = side
                 x1 = np.asarray(x) + h * np.asarray(self._rhs(t, list(x), plist), dtype=float)
                 x2 = x1 + h * np.asarray(self._rhs(t + h, list(x1), plist), dtype=float)
-                dg.append(self._surface_values(t + 2 * h, x2, plist)[k] - self._surface_values(t, x, plist)[k])
-            if dg[1] > 0:
+                g_after.append(self._surface_values(t + 2 * h, x2, plist)[k])
+            if g_after[1] > 0:
                 plist[base + k] = 1.0
-            elif dg[0] <= 0:
+            elif g_after[0] <= 0:
                 plist[base + k] = 0.0
             else:
                 plist[base + k] = original
