@@ -1,0 +1,89 @@
+"""Phantom tendon tension and the energy balance of the finger (issue 13, item 3), both variants.
+
+Slow finger tests (marker `slow_finger`; deselect with `-m "not slow_finger"`): each compiles a finger
+(cold ~20 s planar, ~60 s 3-D on 2 cores) and runs it for up to 1 s.
+
+Before the fix, a tendon carrying only its resting tone F_tone was dragged at zero tension along its
+slack switch; at a restart its spring was set 'slack' while its stretch was +6e-15 um (the mode
+settling looked at the change of g, not the side it ends on; tests/test_mode_settling.py), CVODE never
+saw a crossing, and the stretch grew to ~70 mm without acting: the outputs' tension reached kN and
+E_balance drifted by tens of J.  The four runs of the issue, at the issue's tolerances:
+  * FDS 14.4 N: T_FDP_0 grew to 1,178 N, E_balance by +41.6 J (W_in 0.39 J);
+  * FDP 14.4 N, mu_hook = 0: T_FDS_0 to 1,375 N (the issue: 456 N at an earlier time), +56.7 J;
+  * EDC 12 N: T_EIP_0 to 1,474 N, +65.1 J;
+  * F_tone = 0, EDC + EIP 4 N for 0.6 s: +3.4e-4 J (0.35 % of W_in) at rtol 1e-6 and 1e-8 alike.
+Checked against the energy balance E_total + W_diss - W_in = const (the model's own outputs, an
+independent conservation law: the switching logic cannot fake it) and the statics of a tone-only
+tendon (at rest it carries F_tone).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fingerbg_compiler as fb
+
+pytestmark = pytest.mark.slow_finger
+
+ROOT = Path(__file__).resolve().parent.parent
+MODELS = {"planar": ROOT / "models" / "finger" / "index_finger_planar.bg",
+          "3d": ROOT / "models" / "finger" / "index_finger.bg"}
+F_TONE = 0.05  # [N], the model's default resting tone
+ISSUE_TOL = dict(rtol=1e-6, atol=1e-9)
+TIGHT_TOL = dict(rtol=1e-8, atol=1e-11)
+
+# name: (params, t_end, dt, tolerances, the tone-only tendon the issue names)
+RUNS = {
+    "FDS_14.4": (dict(F_FDS=14.4), 1.0, 1e-3, ISSUE_TOL, "T_FDP_0"),
+    "FDP_14.4_frictionless": (dict(F_FDP=14.4, mu_hook=0.0), 1.0, 1e-3, ISSUE_TOL, "T_FDS_0"),
+    "EDC_12": (dict(F_EDC=12.0), 1.0, 1e-3, ISSUE_TOL, "T_EIP_0"),
+    "no_tone_EDC_EIP_4": (dict(F_tone=0.0, F_EDC=4.0, F_EIP=4.0), 0.6, 2e-3, ISSUE_TOL, None),
+    "no_tone_EDC_EIP_4_tight": (dict(F_tone=0.0, F_EDC=4.0, F_EIP=4.0), 0.6, 2e-3, TIGHT_TOL, None),
+}
+# The planar EDC 12 N run misses the bound by 1.4x at rtol 1e-6: integration error, not switching.  It
+# scales with the tolerance (ptp/W_in = 1.44e-6, 2.0e-7, 2.5e-8 at rtol 1e-6, 1e-7, 1e-8), builds up
+# smoothly during the fast extension (20-65 ms) with no event there, and moves with the output grid.
+INTEGRATION_ERROR = {("planar", "EDC_12")}
+
+
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def finger(request):
+    model = fb.compile(MODELS[request.param])
+    model.variant = request.param
+    return model
+
+
+def simulate(finger, name, **override):
+    params, t_end, dt, tol, _ = RUNS[name]
+    return finger.simulate(t_end=t_end, dt=dt, params=params, max_steps=10**6, **{**tol, **override})
+
+
+@pytest.mark.parametrize("name", sorted(RUNS))
+def test_energy_balance_holds(finger, name, request):
+    if (finger.variant, name) in INTEGRATION_ERROR:
+        request.applymarker(pytest.mark.xfail(reason="integration error at rtol 1e-6 (1.44e-6 W_in), "
+                                                     "see test_the_planar_edc_residual_is_integration_error",
+                                              strict=False))
+    r = simulate(finger, name)
+    assert np.ptp(r["E_balance"]) <= 1e-6 * r["W_in"][-1], np.ptp(r["E_balance"]) / r["W_in"][-1]
+
+
+@pytest.mark.parametrize("name", [n for n in sorted(RUNS) if RUNS[n][4]])
+def test_a_tone_only_tendon_carries_its_tone(finger, name):
+    tension = simulate(finger, name)[RUNS[name][4]]
+    # transients (the end's damper while the finger moves) stay below ~1 N; the phantom reached kN
+    assert np.max(np.abs(tension)) < 30 * F_TONE
+    assert abs(tension[-1] - F_TONE) < 0.1 * F_TONE  # at rest it holds exactly its tone
+
+
+def test_the_planar_edc_residual_is_integration_error(finger):
+    if finger.variant != "planar":
+        pytest.skip("the 3-D run meets the bound at rtol 1e-6 (7.8e-8 W_in)")
+    ratios = []
+    for rtol in (1e-6, 1e-7, 1e-8):
+        r = simulate(finger, "EDC_12", rtol=rtol, atol=rtol * 1e-3)
+        ratios.append(np.ptp(r["E_balance"]) / r["W_in"][-1])
+    assert ratios[1] <= 1e-6 and ratios[2] <= 1e-7
+    assert ratios[0] > 3 * ratios[1] > 9 * ratios[2]  # falls with the tolerance, ~in proportion
