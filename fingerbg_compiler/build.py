@@ -5,23 +5,33 @@ with the runtime `csrc/fbg_runtime.c` compiled in and SUNDIALS linked.  The
 library is cached in a folder keyed by a hash of everything that affects the
 binary (generated code, runtime, flags, cffi, Python ABI, SUNDIALS version),
 so compiling the same model again loads it without running the C compiler.
+
+The cache heals itself: each entry records its library's size and sha256 when it is written
+(`library.json`), and a library is loaded only after both are checked, since loading a damaged
+file can crash the process (a truncated mapped file gives SIGBUS).  An entry that fails the check
+or the load is removed and built again, with a `CacheWarning` naming it and the cause.  A lock file
+per entry keeps other processes out while one checks, removes or installs it.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import importlib.util
 import json
 import os
 import re
 import shutil
+import stat
 import subprocess
 import sys
 import sysconfig
 import tempfile
 import threading
 import time
+import uuid
+import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cffi
@@ -50,6 +60,9 @@ PARALLEL_SOURCE_BYTES = 400_000
 _PART_FUNCTION = re.compile(r"^static int (model_\w+_part\d+)(\(double t, const double \*x, const double \*p, "
                             r"double \*v\))\n\{\n.*?^\}\n", re.DOTALL | re.MULTILINE)
 
+MANIFEST = "library.json"  # in each cache entry: the library's file name, size and sha256
+_CACHE_KEY = re.compile(r"[0-9a-f]{64}")
+
 _loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
 _lock = threading.Lock()
 
@@ -69,6 +82,34 @@ class Library:
     @property
     def lib(self):
         return self.module.lib
+
+    def shape(self) -> "LibraryShape":
+        """The sizes and the Jacobian pattern of the library's own model descriptor."""
+        d = self.lib.fbgm_descriptor()
+        cols = [c for c in range(d.n_states) for _ in range(d.jac_colptr[c], d.jac_colptr[c + 1])]
+        return LibraryShape(d.n_states, d.n_params, d.n_outputs, d.n_modes,
+                            tuple(d.jac_rowind[k] for k in range(d.jac_nnz)), tuple(cols))
+
+
+@dataclass(frozen=True)
+class LibraryShape:
+    """What the compiled model says about itself: the cached ModelInfo must agree with it."""
+
+    n_states: int
+    n_params: int
+    n_outputs: int
+    n_modes: int  # switching surfaces
+    jacobian_rows: tuple  # the Jacobian's entries in the order the library writes them
+    jacobian_cols: tuple
+
+
+class CacheWarning(UserWarning):
+    """A damaged cache entry was found and removed; what it held is built again."""
+
+
+def is_cache_key(key) -> bool:
+    """Whether `key` is a cache key (64 lowercase hex digits): nothing else may name a cache folder."""
+    return isinstance(key, str) and _CACHE_KEY.fullmatch(key) is not None
 
 
 def cache_root() -> Path:
@@ -160,16 +201,19 @@ def captured_output(path):
             os.close(saved[1])
 
 
-def _load(key: str, path: Path):
+def _load(path: Path):
+    """Import the extension module at `path` (already checked against its record)."""
     module_name = path.name.split(".")[0]
     spec = importlib.util.spec_from_file_location(module_name, path)
     if spec is None or spec.loader is None:
         raise BuildError(f"cannot load the model library {path}")
-    module = importlib.util.module_from_spec(spec)
     try:
+        module = importlib.util.module_from_spec(spec)  # (dlopen happens here)
         spec.loader.exec_module(module)
-    except ImportError as exc:
+    except (ImportError, OSError) as exc:
         raise BuildError(f"cannot load the model library {path}: {exc}") from None
+    if not hasattr(getattr(module, "lib", None), "fbgm_descriptor"):
+        raise BuildError(f"cannot load the model library {path}: it is not a fingerbg model library")
     return module
 
 
@@ -260,54 +304,162 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
 
 def _library_path(key: str, root: Path) -> Path:
     """Where the library of cache key `key` lives: root/ab/abcd.../_fbg_abcd...<suffix>."""
+    if not is_cache_key(key):  # a key read from a file must not lead out of the cache
+        raise ValueError(f"not a cache key (64 lowercase hex digits): {key!r}")
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
     return root / key[:2] / key / (f"_fbg_{key[:24]}" + suffix)
 
 
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _write_manifest(library: Path) -> None:
+    record = {"library": library.name, "size": library.stat().st_size, "sha256": _file_sha256(library)}
+    (library.parent / MANIFEST).write_text(json.dumps(record))
+
+
+def _damage(target: Path) -> str | None:
+    """Why the library `target` of an existing cache entry must not be loaded, or None when it is
+    the file that was written: a regular file of the recorded size and sha256."""
+    try:
+        record = json.loads((target.parent / MANIFEST).read_text())
+    except FileNotFoundError:
+        return f"no size and hash are recorded for its library ({MANIFEST} is missing)"
+    except (OSError, ValueError) as exc:
+        return f"its record {MANIFEST} is unreadable ({exc})"
+    if not (isinstance(record, dict) and record.get("library") == target.name
+            and type(record.get("size")) is int and isinstance(record.get("sha256"), str)):
+        return f"its record {MANIFEST} is malformed"
+    try:
+        status = target.lstat()
+    except FileNotFoundError:
+        return f"its library {target.name} is missing"
+    if not stat.S_ISREG(status.st_mode):
+        return f"its library {target.name} is not a regular file"
+    if status.st_size != record["size"]:
+        return f"its library is {status.st_size} bytes long, {record['size']} were written"
+    if _file_sha256(target) != record["sha256"]:
+        return "its library's sha256 differs from the one recorded when it was written"
+    return None
+
+
+def _load_entry(key: str, target: Path) -> tuple[Library | None, str | None]:
+    """The cached library at `target`, checked and loaded, or None and why not (no cause: there is
+    no entry).  The file is checked before it is loaded, never after."""
+    if not target.parent.exists():
+        return None, None
+    start = time.perf_counter()
+    cause = _damage(target)
+    if cause is None:
+        try:
+            module = _load(target)
+        except BuildError as exc:
+            cause = f"it failed to load: {exc}"
+        else:
+            return Library(key, target, True, time.perf_counter() - start, module), None
+    return None, cause
+
+
+def _discard(folder: Path, cause: str) -> None:
+    """Remove a damaged cache entry (renamed away first, so that the key is free at once) and say so."""
+    warnings.warn(CacheWarning(f"damaged cache entry {folder}: {cause}; it was removed and is built again"),
+                  stacklevel=4)
+    trash = folder.parent / f"trash-{folder.name[:16]}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        os.replace(folder, trash)
+    except FileNotFoundError:
+        return
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+@contextmanager
+def _entry_lock(root: Path, key: str):
+    """Hold the lock file of one cache entry: other processes wait while this one checks, removes
+    or installs the entry (a crashed holder releases it).  A cache that cannot be written has
+    nothing to protect."""
+    path = root / key[:2] / f"{key}.lock"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
 def load_cached_library(key: str, cache_dir: Path | None = None) -> Library | None:
-    """The library of cache key `key` if it was built before (None otherwise)."""
-    target = _library_path(key, Path(cache_dir) if cache_dir else cache_root())
+    """The library of cache key `key` if it was built before and is whole (None otherwise; a
+    damaged entry is removed, with a CacheWarning)."""
+    root = Path(cache_dir) if cache_dir else cache_root()
+    target = _library_path(key, root)
     with _lock:
         if key in _loaded:
             known = _loaded[key]
             return Library(key, known.path, True, 0.0, known.module)
-        if not target.is_file():
+        if not target.parent.exists():
             return None
-        start = time.perf_counter()
-        library = Library(key, target, True, time.perf_counter() - start, _load(key, target))
-        _loaded[key] = library
+        with _entry_lock(root, key):
+            library, cause = _load_entry(key, target)
+            if cause is not None:
+                _discard(target.parent, cause)
+        if library is not None:
+            _loaded[key] = library
         return library
 
 
+def _install(source: CSource, target: Path) -> None:
+    """Compile the library and publish its cache entry (library, record, C source, cdef) at once."""
+    root, folder = target.parent.parent.parent, target.parent
+    root.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="build-", dir=root))
+    try:
+        built = _compile(source, target.name.split(".")[0], work)
+        staged = work / "staged"
+        staged.mkdir()
+        shutil.copy2(built, staged / target.name)
+        _write_manifest(staged / target.name)
+        shutil.copy2(work / "model.c", staged / "model.c")
+        (staged / "model.h").write_text(runtime_cdef() + "\n" + source.cdef)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(staged, folder)  # atomic: a process that does not take the lock may have won
+        except OSError:
+            if _damage(target) is not None:
+                raise
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
 def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
+    """The library of `source`: from the cache when a whole entry is there, else compiled and
+    cached (a damaged entry is removed and built again, with a CacheWarning)."""
     key = _key(source)
     root = Path(cache_dir) if cache_dir else cache_root()
     target = _library_path(key, root)
-    folder, module_name = target.parent, target.name.split(".")[0]
     with _lock:
         if key in _loaded:
             known = _loaded[key]
             return Library(key, known.path, True, 0.0, known.module)
         start = time.perf_counter()
-        from_cache = target.is_file()
-        if not from_cache:
-            root.mkdir(parents=True, exist_ok=True)
-            work = Path(tempfile.mkdtemp(prefix="build-", dir=root))
-            try:
-                built = _compile(source, module_name, work)
-                staged = work / "staged"
-                staged.mkdir()
-                shutil.copy2(built, staged / target.name)
-                shutil.copy2(work / "model.c", staged / "model.c")
-                (staged / "model.h").write_text(runtime_cdef() + "\n" + source.cdef)
-                folder.parent.mkdir(parents=True, exist_ok=True)
-                try:
-                    os.replace(staged, folder)  # atomic: a concurrent build of the same key may win
-                except OSError:
-                    if not target.is_file():
-                        raise
-            finally:
-                shutil.rmtree(work, ignore_errors=True)
-        library = Library(key, target, from_cache, time.perf_counter() - start, _load(key, target))
+        # Concurrent compiles of one model: the first builds, the others wait and load its library.
+        with _entry_lock(root, key):
+            library, cause = _load_entry(key, target)
+            if cause is not None:
+                _discard(target.parent, cause)
+            if library is None:
+                _install(source, target)
+                library, cause = _load_entry(key, target)
+                if library is None:
+                    raise BuildError(f"the library just built in {target.parent} cannot be used: {cause}")
+                library = replace(library, from_cache=False, build_seconds=time.perf_counter() - start)
         _loaded[key] = library
         return library

@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass
 
 import sympy as sp
 
+from .build import LibraryShape, is_cache_key
 from .sequence import NewtonSolve
 
 _FUNCTIONS = {sp.sin: math.sin, sp.cos: math.cos, sp.tan: math.tan, sp.asin: math.asin, sp.acos: math.acos,
@@ -119,3 +120,141 @@ class ModelInfo:
         data = json.loads(text)
         tuples = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**tuples)
+
+
+# --------------------------------------------------------------------------- checking a cached ModelInfo
+# A ModelInfo read back from the cache sizes the arrays handed to C and chooses the library to
+# load, so a damaged or edited file must not reach `Model`: it is checked against the schema of
+# what `ModelInfo.of` writes, then against the library's own descriptor.
+
+MAX_INFO_BYTES = 64 << 20  # the 3-D finger's is well under 1 MB
+_STRUCTURAL = {"+", "*"}  # n-ary; "p" and "^" are checked by arity below
+_ARITY = {"atan2": (2, 2), "Min": (1, None), "Max": (1, None), "^": (2, 2)}  # others in _BY_NAME: 1
+
+
+class InvalidModelInfo(ValueError):
+    """A cached ModelInfo that is not one `ModelInfo.of` writes; the message is the first fault."""
+
+
+def validated_info(text: str) -> ModelInfo:
+    """`ModelInfo.from_json` for a file read from the cache, raising InvalidModelInfo unless every
+    field has its type, the lists their lengths, the defaults the tree format (reading only earlier
+    parameters) and `library_key` is a cache key."""
+    try:
+        data = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise InvalidModelInfo(f"it is not JSON ({str(exc)[:80]})") from None
+    if not isinstance(data, dict):
+        raise InvalidModelInfo("it is not a JSON object")
+    fields = ModelInfo.__dataclass_fields__
+    unknown = sorted(set(data) - set(fields))
+    missing = [name for name, f in fields.items() if name not in data and f.default is MISSING and f.default_factory is MISSING]
+    if unknown or missing:
+        raise InvalidModelInfo(f"unknown fields {unknown}" if unknown else f"missing fields {missing}")
+    if not is_cache_key(data["library_key"]):
+        raise InvalidModelInfo(f"library_key {str(data['library_key'])[:80]!r} is not 64 lowercase hex digits")
+    for name in ("state_names", "parameter_names", "output_names"):
+        _check_strings(data, name, unique=True)
+    for name in ("surfaces", "newton_loops", "warnings"):
+        _check_strings(data, name, unique=False)
+    if data.get("cacheable", True) is not True:
+        raise InvalidModelInfo("it is marked as not cacheable")
+    _check_jacobian_lists(data)
+    _check_defaults(data["defaults"], len(data["parameter_names"]))
+    info = ModelInfo.from_json(text)
+    _check_defaults_evaluate(info)
+    return info
+
+
+def check_against_library(info: ModelInfo, shape: LibraryShape) -> None:
+    """Raise InvalidModelInfo unless `info` has the sizes and Jacobian pattern of its library."""
+    for what, listed, built in (("states", len(info.state_names), shape.n_states),
+                                ("parameters", len(info.parameter_names), shape.n_params),
+                                ("outputs", len(info.output_names), shape.n_outputs),
+                                ("switching surfaces", len(info.surfaces), shape.n_modes),
+                                ("Jacobian entries", len(info.jacobian_rows), len(shape.jacobian_rows))):
+        if listed != built:
+            raise InvalidModelInfo(f"it lists {listed} {what}, its library has {built}")
+    if (tuple(info.jacobian_rows), tuple(info.jacobian_cols)) != (shape.jacobian_rows, shape.jacobian_cols):
+        raise InvalidModelInfo("its Jacobian pattern differs from its library's")
+
+
+def _is_int(value) -> bool:
+    return type(value) is int
+
+
+def _is_number(value) -> bool:
+    return type(value) in (int, float) and math.isfinite(value)
+
+
+def _check_strings(data: dict, name: str, unique: bool) -> None:
+    items = data[name]
+    if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
+        raise InvalidModelInfo(f"{name} is not a list of strings")
+    if unique and len(set(items)) != len(items):
+        raise InvalidModelInfo(f"{name} has a name twice")
+
+
+def _check_jacobian_lists(data: dict) -> None:
+    rows, cols, n = data["jacobian_rows"], data["jacobian_cols"], len(data["state_names"])
+    for name, items in (("jacobian_rows", rows), ("jacobian_cols", cols)):
+        if not isinstance(items, list) or not all(_is_int(i) and 0 <= i < n for i in items):
+            raise InvalidModelInfo(f"{name} is not a list of state indices (0..{n - 1})")
+    if len(rows) != len(cols):
+        raise InvalidModelInfo(f"jacobian_rows has {len(rows)} entries, jacobian_cols {len(cols)}")
+
+
+def _check_defaults(defaults, n_params: int) -> None:
+    """Each default is a finite number or [tree, [indices it reads]], the indices ascending and
+    below its own (a default reads only earlier parameters); the tree reads only those."""
+    if not isinstance(defaults, list) or len(defaults) != n_params:
+        raise InvalidModelInfo(f"defaults is not a list of {n_params} entries, one per parameter")
+    for i, d in enumerate(defaults):
+        if _is_number(d):
+            continue
+        if not (isinstance(d, list) and len(d) == 2 and isinstance(d[1], list)
+                and all(_is_int(j) and 0 <= j < i for j in d[1]) and d[1] == sorted(set(d[1]))):
+            raise InvalidModelInfo(f"the default of parameter {i} is neither a number nor [tree, "
+                                   "[earlier parameters it reads]]")
+        fault = _tree_fault(d[0], set(d[1]))
+        if fault:
+            raise InvalidModelInfo(f"the default of parameter {i}: {fault}")
+
+
+def _tree_fault(tree, readable: set) -> str | None:
+    """What is wrong with a default's tree (walked without recursion), or None."""
+    pending = [tree]
+    while pending:
+        node = pending.pop()
+        if _is_number(node):
+            continue
+        if not (isinstance(node, list) and node and isinstance(node[0], str)):
+            return f"{json.dumps(node)[:60]} is not a number or [operator, operands...]"
+        op, args = node[0], node[1:]
+        if op == "p":
+            if len(args) != 1 or not _is_int(args[0]) or args[0] not in readable:
+                return f"{json.dumps(node)[:60]} reads a parameter it does not list"
+            continue
+        low, high = _ARITY.get(op, (1, None) if op in _STRUCTURAL or op not in _BY_NAME else (1, 1))
+        if len(args) < low or (high is not None and len(args) > high):
+            return f"{op!r} has {len(args)} operands"
+        pending.extend(args)
+    return None
+
+
+def _check_defaults_evaluate(info: ModelInfo) -> None:
+    """Evaluate every default once at the defaults: an operator the evaluator does not know fails
+    here (a value outside a function's domain does not: a fresh compile gives the same)."""
+    values: list = []
+    for name, d in zip(info.parameter_names, info.default_functions()):
+        if not isinstance(d, tuple):
+            values.append(d)
+            continue
+        function, used = d
+        try:
+            values.append(function(*(values[j] for j in used)))
+        except (ArithmeticError, ValueError, TypeError):  # e.g. log(0), or a complex power
+            values.append(math.nan)
+        except (KeyError, IndexError, RecursionError) as exc:
+            raise InvalidModelInfo(f"the default of parameter {name!r} cannot be evaluated "
+                                   f"({type(exc).__name__}: {exc})") from None

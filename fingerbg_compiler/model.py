@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from .bondgraph import build_bond_graph
-from .build import Library, build_library, cache_root, load_cached_library
-from .info import ModelInfo
+from .build import CacheWarning, Library, build_library, cache_root, load_cached_library
+from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
 from . import codegen
@@ -142,12 +142,9 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
     root = Path(cache_dir) if cache_dir else cache_root()
     info_path = root / "models" / key[:2] / f"{key}.json" if key is not None else None
     if key is not None and key not in _FRONTENDS and info_path.is_file():
-        try:
-            info = ModelInfo.from_json(info_path.read_text())
-            library = load_cached_library(info.library_key, root)
-        except (OSError, ValueError, KeyError, TypeError):
-            library = None  # an unreadable or stale entry: compile again
-        if library is not None:
+        cached = _cached_model(info_path, root)
+        if cached is not None:
+            info, library = cached
             for warning in info.warnings:
                 warnings.warn(warning, CausalityWarning, stacklevel=2)
             return Model(info, library, origin=(text, name, key))
@@ -173,6 +170,30 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         if key in _FRONTENDS:
             _INFOS[(key, library.key, info_path)] = info
     return Model(info, library, front=front, source=source, origin=(text, name, key))
+
+
+def _cached_model(info_path: Path, root: Path) -> tuple[ModelInfo, Library] | None:
+    """The ModelInfo kept at `info_path` and its library, both checked, or None: compile again.  An
+    info file that is not what `compile` writes (or disagrees with its library's own sizes) is
+    removed with a CacheWarning; a missing or damaged library is build.py's to report."""
+    try:
+        with open(info_path, "rb") as f:
+            text = f.read(MAX_INFO_BYTES + 1)
+        if len(text) > MAX_INFO_BYTES:
+            raise InvalidModelInfo(f"it is larger than {MAX_INFO_BYTES} bytes")
+        info = validated_info(text.decode("utf-8"))
+        library = load_cached_library(info.library_key, root)
+        if library is None:
+            return None
+        check_against_library(info, library.shape())
+    except OSError:
+        return None  # unreadable (or removed meanwhile): compile again, which writes it anew
+    except (InvalidModelInfo, UnicodeDecodeError) as exc:
+        warnings.warn(CacheWarning(f"damaged cache entry {info_path}: {exc}; it was removed and the model "
+                                   "is compiled again"), stacklevel=3)
+        info_path.unlink(missing_ok=True)
+        return None
+    return info, library
 
 
 MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])
