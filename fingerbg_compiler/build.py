@@ -85,10 +85,11 @@ class Library:
 
     def shape(self) -> "LibraryShape":
         """The sizes and the Jacobian pattern of the library's own model descriptor."""
-        d = self.lib.fbgm_descriptor()
-        cols = [c for c in range(d.n_states) for _ in range(d.jac_colptr[c], d.jac_colptr[c + 1])]
+        d, ffi = self.lib.fbgm_descriptor(), self.ffi
+        colptr = ffi.unpack(d.jac_colptr, d.n_states + 1)
+        cols = [c for c in range(d.n_states) for _ in range(colptr[c], colptr[c + 1])]
         return LibraryShape(d.n_states, d.n_params, d.n_outputs, d.n_modes,
-                            tuple(d.jac_rowind[k] for k in range(d.jac_nnz)), tuple(cols))
+                            tuple(ffi.unpack(d.jac_rowind, d.jac_nnz)), tuple(cols))
 
 
 @dataclass(frozen=True)
@@ -374,7 +375,12 @@ def _discard(folder: Path, cause: str) -> None:
         os.replace(folder, trash)
     except FileNotFoundError:
         return
-    shutil.rmtree(trash, ignore_errors=True)
+    except OSError as exc:
+        raise BuildError(f"cannot remove the damaged cache entry {folder}: {exc}") from None
+    if trash.is_dir() and not trash.is_symlink():
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        trash.unlink(missing_ok=True)
 
 
 @contextmanager

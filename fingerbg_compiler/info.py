@@ -128,8 +128,12 @@ class ModelInfo:
 # what `ModelInfo.of` writes, then against the library's own descriptor.
 
 MAX_INFO_BYTES = 64 << 20  # the 3-D finger's is well under 1 MB
-_STRUCTURAL = {"+", "*"}  # n-ary; "p" and "^" are checked by arity below
-_ARITY = {"atan2": (2, 2), "Min": (1, None), "Max": (1, None), "^": (2, 2)}  # others in _BY_NAME: 1
+# Operand counts of the tree's operators where they are fixed; any other operator the evaluator
+# knows (`_BY_NAME`, read at check time) takes one or more.
+_OPERANDS = {"p": (1, 1), "^": (2, 2), "atan2": (2, 2),
+             **{name: (1, 1) for name in ("sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh",
+                                          "exp", "log", "Abs")}}
+_N_ARY = {"+", "*"}
 
 
 class InvalidModelInfo(ValueError):
@@ -139,7 +143,7 @@ class InvalidModelInfo(ValueError):
 def validated_info(text: str) -> ModelInfo:
     """`ModelInfo.from_json` for a file read from the cache, raising InvalidModelInfo unless every
     field has its type, the lists their lengths, the defaults the tree format (reading only earlier
-    parameters) and `library_key` is a cache key."""
+    parameters, through operators the evaluator knows) and `library_key` is a cache key."""
     try:
         data = json.loads(text)
     except (ValueError, RecursionError) as exc:
@@ -148,7 +152,8 @@ def validated_info(text: str) -> ModelInfo:
         raise InvalidModelInfo("it is not a JSON object")
     fields = ModelInfo.__dataclass_fields__
     unknown = sorted(set(data) - set(fields))
-    missing = [name for name, f in fields.items() if name not in data and f.default is MISSING and f.default_factory is MISSING]
+    missing = [name for name, f in fields.items()
+               if name not in data and f.default is MISSING and f.default_factory is MISSING]
     if unknown or missing:
         raise InvalidModelInfo(f"unknown fields {unknown}" if unknown else f"missing fields {missing}")
     if not is_cache_key(data["library_key"]):
@@ -161,9 +166,7 @@ def validated_info(text: str) -> ModelInfo:
         raise InvalidModelInfo("it is marked as not cacheable")
     _check_jacobian_lists(data)
     _check_defaults(data["defaults"], len(data["parameter_names"]))
-    info = ModelInfo.from_json(text)
-    _check_defaults_evaluate(info)
-    return info
+    return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # as from_json
 
 
 def check_against_library(info: ModelInfo, shape: LibraryShape) -> None:
@@ -179,17 +182,19 @@ def check_against_library(info: ModelInfo, shape: LibraryShape) -> None:
         raise InvalidModelInfo("its Jacobian pattern differs from its library's")
 
 
-def _is_int(value) -> bool:
-    return type(value) is int
-
-
 def _is_number(value) -> bool:
-    return type(value) in (int, float) and math.isfinite(value)
+    return (type(value) is float or type(value) is int) and math.isfinite(value)
+
+
+def _are_indices(items, end: int) -> bool:
+    """Whether `items` is a list of ints in 0..end-1 (bool is no int here)."""
+    return isinstance(items, list) and (not items or ({type(i) for i in items} == {int}
+                                                      and min(items) >= 0 and max(items) < end))
 
 
 def _check_strings(data: dict, name: str, unique: bool) -> None:
     items = data[name]
-    if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
+    if not isinstance(items, list) or not {type(s) for s in items} <= {str}:
         raise InvalidModelInfo(f"{name} is not a list of strings")
     if unique and len(set(items)) != len(items):
         raise InvalidModelInfo(f"{name} has a name twice")
@@ -198,7 +203,7 @@ def _check_strings(data: dict, name: str, unique: bool) -> None:
 def _check_jacobian_lists(data: dict) -> None:
     rows, cols, n = data["jacobian_rows"], data["jacobian_cols"], len(data["state_names"])
     for name, items in (("jacobian_rows", rows), ("jacobian_cols", cols)):
-        if not isinstance(items, list) or not all(_is_int(i) and 0 <= i < n for i in items):
+        if not _are_indices(items, n):
             raise InvalidModelInfo(f"{name} is not a list of state indices (0..{n - 1})")
     if len(rows) != len(cols):
         raise InvalidModelInfo(f"jacobian_rows has {len(rows)} entries, jacobian_cols {len(cols)}")
@@ -209,52 +214,36 @@ def _check_defaults(defaults, n_params: int) -> None:
     below its own (a default reads only earlier parameters); the tree reads only those."""
     if not isinstance(defaults, list) or len(defaults) != n_params:
         raise InvalidModelInfo(f"defaults is not a list of {n_params} entries, one per parameter")
+    operators = _N_ARY | set(_OPERANDS) | set(_BY_NAME)
     for i, d in enumerate(defaults):
         if _is_number(d):
             continue
-        if not (isinstance(d, list) and len(d) == 2 and isinstance(d[1], list)
-                and all(_is_int(j) and 0 <= j < i for j in d[1]) and d[1] == sorted(set(d[1]))):
+        if not (isinstance(d, list) and len(d) == 2 and _are_indices(d[1], i)
+                and all(a < b for a, b in zip(d[1], d[1][1:]))):
             raise InvalidModelInfo(f"the default of parameter {i} is neither a number nor [tree, "
                                    "[earlier parameters it reads]]")
-        fault = _tree_fault(d[0], set(d[1]))
+        fault = _tree_fault(d[0], set(d[1]), operators)
         if fault:
             raise InvalidModelInfo(f"the default of parameter {i}: {fault}")
 
 
-def _tree_fault(tree, readable: set) -> str | None:
+def _tree_fault(tree, readable: set, operators: set) -> str | None:
     """What is wrong with a default's tree (walked without recursion), or None."""
     pending = [tree]
     while pending:
         node = pending.pop()
-        if _is_number(node):
-            continue
-        if not (isinstance(node, list) and node and isinstance(node[0], str)):
+        if type(node) is list and node and type(node[0]) is str:
+            op = node[0]
+            if op not in operators:
+                return f"{op[:40]!r} is not an operator of default trees"
+            low, high = _OPERANDS.get(op, (1, None))
+            if not low <= len(node) - 1 <= (high or len(node)):
+                return f"{op!r} has {len(node) - 1} operands"
+            if op == "p":
+                if type(node[1]) is not int or node[1] not in readable:
+                    return f"{json.dumps(node)[:60]} reads a parameter it does not list"
+            else:
+                pending.extend(node[1:])
+        elif not _is_number(node):
             return f"{json.dumps(node)[:60]} is not a number or [operator, operands...]"
-        op, args = node[0], node[1:]
-        if op == "p":
-            if len(args) != 1 or not _is_int(args[0]) or args[0] not in readable:
-                return f"{json.dumps(node)[:60]} reads a parameter it does not list"
-            continue
-        low, high = _ARITY.get(op, (1, None) if op in _STRUCTURAL or op not in _BY_NAME else (1, 1))
-        if len(args) < low or (high is not None and len(args) > high):
-            return f"{op!r} has {len(args)} operands"
-        pending.extend(args)
     return None
-
-
-def _check_defaults_evaluate(info: ModelInfo) -> None:
-    """Evaluate every default once at the defaults: an operator the evaluator does not know fails
-    here (a value outside a function's domain does not: a fresh compile gives the same)."""
-    values: list = []
-    for name, d in zip(info.parameter_names, info.default_functions()):
-        if not isinstance(d, tuple):
-            values.append(d)
-            continue
-        function, used = d
-        try:
-            values.append(function(*(values[j] for j in used)))
-        except (ArithmeticError, ValueError, TypeError):  # e.g. log(0), or a complex power
-            values.append(math.nan)
-        except (KeyError, IndexError, RecursionError) as exc:
-            raise InvalidModelInfo(f"the default of parameter {name!r} cannot be evaluated "
-                                   f"({type(exc).__name__}: {exc})") from None

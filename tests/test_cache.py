@@ -132,7 +132,14 @@ def deleted_record(cache):
     (library_of(cache).parent / build.MANIFEST).unlink()
 
 
+def entry_is_a_file(cache):
+    entry = library_of(cache).parent
+    shutil.rmtree(entry)
+    entry.write_bytes(b"not a folder")
+
+
 LIBRARY_DAMAGE = {
+    "entry_is_a_file": (entry_is_a_file, "unreadable"),
     "truncated": (truncate, "bytes long"),
     "zero_length": (zero_length, "bytes long"),
     "random_bytes": (random_bytes, "sha256"),
@@ -235,12 +242,24 @@ output x = spring.q
 """
 
 
+# Every function of the language in a default: a default the tree cannot carry makes the model
+# uncacheable today; once it can, the checks must accept the new tree (this test then says so).
+EVERY_FUNCTION_DEFAULT = EXPRESSION_DEFAULTS.replace("param c =", """\
+param d = asinh(a) + acosh(1 + a) + atanh(a/4) + sign(a - 1) + step(a) + ramp(a - 1) + if(a < 1, a, 2*a)
+param g = sqrt(a) + abs(-a) + min(a, 1, d) + tan(a/4) + asin(a/4) + acos(a/4) + atan(a) + sinh(a) + cosh(a) + tanh(a) + log(a)
+param c =""")
+
+
 def test_every_example_model_info_passes_the_checks(tmp_path):
     (tmp_path / "expr.bg").write_text(EXPRESSION_DEFAULTS)
-    for path in sorted((REPO / "models" / "examples").glob("*.bg")) + [tmp_path / "expr.bg"]:
+    (tmp_path / "every_function.bg").write_text(EVERY_FUNCTION_DEFAULT)
+    checked = []
+    for path in sorted((REPO / "models" / "examples").glob("*.bg")) + sorted(tmp_path.glob("*.bg")):
         info = ModelInfo.of(analyse(path), "0123456789abcdef" * 4)
         if info.cacheable:
             assert validated_info(info.to_json()) == info, path.name
+            checked.append(path.stem)
+    assert "expr" in checked and len(checked) >= 10, checked
 
 
 BAD_FIELDS = [
@@ -251,7 +270,9 @@ BAD_FIELDS = [
     (lambda d: d["defaults"].__setitem__(1, [["p", 0], []]), "reads a parameter it does not list"),
     (lambda d: d["defaults"].__setitem__(1, [["sin", ["p", 0], 2.0], [0]]), "'sin' has 2 operands"),
     (lambda d: d["defaults"].__setitem__(1, [["^", ["p", 0]], [0]]), "'^' has 1 operands"),
-    (lambda d: d["defaults"].__setitem__(1, [["evil", ["p", 0]], [0]]), "cannot be evaluated"),
+    (lambda d: d["defaults"].__setitem__(1, [["evil", ["p", 0]], [0]]), "'evil' is not an operator"),
+    (lambda d: d["defaults"].__setitem__(1, [["p", True], [0]]), "reads a parameter it does not list"),
+    (lambda d: d["defaults"].__setitem__(2, [["p", 0], [1, 0]]), "neither a number"),  # not ascending
     (lambda d: d["defaults"].__setitem__(1, [{"p": 0}, [0]]), "is not a number or [operator"),
     (lambda d: d["defaults"].__setitem__(1, [["+", "os.system('x')"], [0]]), "is not a number or [operator"),
     (lambda d: d.update(jacobian_rows=[0, 1, 0, 2]), "jacobian_rows is not a list of state indices"),
@@ -288,8 +309,8 @@ def test_a_deep_default_tree_is_checked_without_recursion():
     tree = ["p", 0]
     for _ in range(100_000):  # far deeper than Python's recursion limit
         tree = ["+", tree, 1.0]
-    assert _tree_fault(tree, {0}) is None
-    assert "reads a parameter it does not list" in _tree_fault(tree, {1})
+    assert _tree_fault(tree, {0}, {"+", "p"}) is None
+    assert "reads a parameter it does not list" in _tree_fault(tree, {1}, {"+", "p"})
 
 
 def test_info_against_the_library_shape(msd_info):
