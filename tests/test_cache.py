@@ -166,6 +166,24 @@ def test_a_damaged_library_is_removed_and_built_again(cache, damage):
     assert not [p for p in cache.rglob("trash-*")] and not [p for p in cache.rglob("build-*")]
 
 
+def test_two_processes_heal_the_same_entry_at_once(cache):
+    # The lock file of the entry lets one of them remove and rebuild it; the other waits and
+    # loads what the first built (it must not remove that in turn).
+    truncate(cache)
+    env = dict(os.environ, FINGERBG_CACHE=str(cache), PYTHONPATH=str(REPO))
+    procs = [subprocess.Popen([sys.executable, "-c", COMPILE, str(MSD)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    runs = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+    assert sorted(len(r["warnings"]) for r in runs) == [0, 1]
+    assert sorted(r["from_cache"] for r in runs) == [False, True]
+    for run in runs:
+        assert_closed_form(run)
+    library_of(cache)  # exactly one library
+    assert not list(cache.rglob("trash-*")) and not list(cache.rglob("build-*"))
+
+
 def test_a_library_whose_record_matches_but_fails_to_load_is_built_again(cache):
     # A foreign ELF with a record written for it: it passes the size and hash check, and the
     # loader's own failure is what is caught.  (libc loads; /bin/true does not: a PIE executable.)
