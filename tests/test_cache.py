@@ -277,7 +277,7 @@ def test_every_example_model_info_passes_the_checks(tmp_path):
         if info.cacheable:
             assert validated_info(info.to_json()) == info, path.name
             checked.append(path.stem)
-    assert "expr" in checked and len(checked) >= 10, checked
+    assert {"expr", "every_function"} <= set(checked) and len(checked) >= 10, checked
 
 
 BAD_FIELDS = [
@@ -327,8 +327,8 @@ def test_a_deep_default_tree_is_checked_without_recursion():
     tree = ["p", 0]
     for _ in range(100_000):  # far deeper than Python's recursion limit
         tree = ["+", tree, 1.0]
-    assert _tree_fault(tree, {0}, {"+", "p"}) is None
-    assert "reads a parameter it does not list" in _tree_fault(tree, {1}, {"+", "p"})
+    assert _tree_fault(tree, {0}) is None
+    assert "reads a parameter it does not list" in _tree_fault(tree, {1})
 
 
 def test_info_against_the_library_shape(msd_info):
