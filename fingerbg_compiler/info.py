@@ -22,10 +22,11 @@ from __future__ import annotations
 import json
 import math
 import operator
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass
 
 import sympy as sp
 
+from .build import LibraryShape, is_cache_key
 from .sequence import NewtonSolve
 
 
@@ -244,3 +245,125 @@ class ModelInfo:
                     raise ValueError(f"malformed default {d!r}")
                 check_tree(d[0], set(d[1]))
         return info
+
+
+# --------------------------------------------------------------------------- checking a cached ModelInfo
+# A ModelInfo read back from the cache sizes the arrays handed to C and chooses the library to
+# load, so a damaged or edited file must not reach `Model`: it is checked against the schema of
+# what `ModelInfo.of` writes, then against the library's own descriptor.
+
+MAX_INFO_BYTES = 64 << 20  # the 3-D finger's is well under 1 MB
+
+
+class InvalidModelInfo(ValueError):
+    """A cached ModelInfo that is not one `ModelInfo.of` writes; the message is the first fault."""
+
+
+def validated_info(text: str) -> ModelInfo:
+    """`ModelInfo.from_json` for a file read from the cache, raising InvalidModelInfo unless every
+    field has its type, the lists their lengths, the defaults the tree format (reading only earlier
+    parameters, through the operators of `_ARITY`) and `library_key` is a cache key.  Unlike
+    `from_json` it walks the trees without recursion and names the fault for the warning."""
+    try:
+        data = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise InvalidModelInfo(f"it is not JSON ({str(exc)[:80]})") from None
+    if not isinstance(data, dict):
+        raise InvalidModelInfo("it is not a JSON object")
+    fields = ModelInfo.__dataclass_fields__
+    unknown = sorted(set(data) - set(fields))
+    missing = [name for name, f in fields.items()
+               if name not in data and f.default is MISSING and f.default_factory is MISSING]
+    if unknown or missing:
+        raise InvalidModelInfo(f"unknown fields {unknown}" if unknown else f"missing fields {missing}")
+    if not is_cache_key(data["library_key"]):
+        raise InvalidModelInfo(f"library_key {str(data['library_key'])[:80]!r} is not 64 lowercase hex digits")
+    for name in ("state_names", "parameter_names", "output_names"):
+        _check_strings(data, name, unique=True)
+    for name in ("surfaces", "newton_loops", "warnings"):
+        _check_strings(data, name, unique=False)
+    if data.get("cacheable", True) is not True:
+        raise InvalidModelInfo("it is marked as not cacheable")
+    _check_jacobian_lists(data)
+    _check_defaults(data["defaults"], len(data["parameter_names"]))
+    return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # as from_json
+
+
+def check_against_library(info: ModelInfo, shape: LibraryShape) -> None:
+    """Raise InvalidModelInfo unless `info` has the sizes and Jacobian pattern of its library."""
+    for what, listed, built in (("states", len(info.state_names), shape.n_states),
+                                ("parameters", len(info.parameter_names), shape.n_params),
+                                ("outputs", len(info.output_names), shape.n_outputs),
+                                ("switching surfaces", len(info.surfaces), shape.n_modes),
+                                ("Jacobian entries", len(info.jacobian_rows), len(shape.jacobian_rows))):
+        if listed != built:
+            raise InvalidModelInfo(f"it lists {listed} {what}, its library has {built}")
+    if (tuple(info.jacobian_rows), tuple(info.jacobian_cols)) != (shape.jacobian_rows, shape.jacobian_cols):
+        raise InvalidModelInfo("its Jacobian pattern differs from its library's")
+
+
+def _is_number(value) -> bool:
+    return (type(value) is float or type(value) is int) and math.isfinite(value)
+
+
+def _are_indices(items, end: int) -> bool:
+    """Whether `items` is a list of ints in 0..end-1 (bool is no int here)."""
+    return isinstance(items, list) and (not items or ({type(i) for i in items} == {int}
+                                                      and min(items) >= 0 and max(items) < end))
+
+
+def _check_strings(data: dict, name: str, unique: bool) -> None:
+    items = data[name]
+    if not isinstance(items, list) or not {type(s) for s in items} <= {str}:
+        raise InvalidModelInfo(f"{name} is not a list of strings")
+    if unique and len(set(items)) != len(items):
+        raise InvalidModelInfo(f"{name} has a name twice")
+
+
+def _check_jacobian_lists(data: dict) -> None:
+    rows, cols, n = data["jacobian_rows"], data["jacobian_cols"], len(data["state_names"])
+    for name, items in (("jacobian_rows", rows), ("jacobian_cols", cols)):
+        if not _are_indices(items, n):
+            raise InvalidModelInfo(f"{name} is not a list of state indices (0..{n - 1})")
+    if len(rows) != len(cols):
+        raise InvalidModelInfo(f"jacobian_rows has {len(rows)} entries, jacobian_cols {len(cols)}")
+
+
+def _check_defaults(defaults, n_params: int) -> None:
+    """Each default is a finite number or [tree, [indices it reads]], the indices ascending and
+    below its own (a default reads only earlier parameters); the tree reads only those."""
+    if not isinstance(defaults, list) or len(defaults) != n_params:
+        raise InvalidModelInfo(f"defaults is not a list of {n_params} entries, one per parameter")
+    for i, d in enumerate(defaults):
+        if _is_number(d):
+            continue
+        if not (isinstance(d, list) and len(d) == 2 and _are_indices(d[1], i)
+                and all(a < b for a, b in zip(d[1], d[1][1:]))):
+            raise InvalidModelInfo(f"the default of parameter {i} is neither a number nor [tree, "
+                                   "[earlier parameters it reads]]")
+        fault = _tree_fault(d[0], set(d[1]))
+        if fault:
+            raise InvalidModelInfo(f"the default of parameter {i}: {fault}")
+
+
+def _tree_fault(tree, readable: set) -> str | None:
+    """What is wrong with a default's tree, or None: the rules of `check_tree`, walked without
+    recursion (a file can nest deeper than Python's stack)."""
+    pending = [tree]
+    while pending:
+        node = pending.pop()
+        if type(node) is list and node and type(node[0]) is str:
+            op, n_args = node[0], len(node) - 1
+            if op == "p":
+                if n_args != 1 or type(node[1]) is not int or node[1] not in readable:
+                    return f"{json.dumps(node)[:60]} reads a parameter it does not list"
+                continue
+            if op not in _ARITY:
+                return f"{op[:40]!r} is not an operator of default trees"
+            low, high = _ARITY[op]
+            if n_args < low or (high is not None and n_args > high) or (op == "piecewise" and n_args % 2):
+                return f"{op!r} has {n_args} operands"
+            pending.extend(node[1:])
+        elif not (_is_number(node) or type(node) is bool):  # true, false: conditions
+            return f"{json.dumps(node)[:60]} is not a number or [operator, operands...]"
+    return None
