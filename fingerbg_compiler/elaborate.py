@@ -716,7 +716,38 @@ class _Scope:
                                                          arguments=arguments))
 
     def arguments(self, arguments, env) -> tuple:
-        return tuple(dataclasses.replace(a, value=self.sub.expr(a.value, env)) for a in arguments)
+        return tuple(dataclasses.replace(a, value=self.sub.expr(a.value, inner))
+                     for a, inner in self.argument_bindings(arguments, env))
+
+    def argument_bindings(self, arguments, env):
+        """(argument, environment of its value) with groups `(x{i} = ... for i in 1:N)` expanded."""
+        for a in arguments:
+            if not isinstance(a, ast.ArgumentGroup):
+                yield a, env
+                continue
+            for inner in bindings(a.iterators, env, self.sub):
+                for b in a.arguments:
+                    yield dataclasses.replace(b, name=self.template(b.name, inner, b.location)), inner
+
+    def ports(self, ports) -> tuple:
+        """A definition's ports with groups `(p{i}x for i in 0:n+1)` expanded, each once."""
+        out, seen = [], {}
+        for p in ports:
+            if isinstance(p, ast.Port):
+                group = [(p, self.env)]
+            elif p.condition is not None:
+                group = [(q, self.env) for q in p.ports] \
+                    if self.sub.truth(self.sub.value(p.condition, self.env), p.condition.location) else []
+            else:
+                group = [(q, inner) for inner in bindings(p.iterators, self.env, self.sub) for q in p.ports]
+            for q, inner in group:
+                name = self.template(q.name, inner, q.location) if "{" in q.name else q.name
+                if name in seen:
+                    self.errors.error(f"port '{name}' is declared twice in {self.where}", q.location,
+                                      notes=[("first declared here", seen[name])])
+                seen.setdefault(name, q.location)
+                out.append(dataclasses.replace(q, name=name))
+        return tuple(out)
 
     def st_BondDecl(self, st: ast.BondDecl, env) -> None:
         ends = [self.end(text, ref, loc, env) for text, ref, loc in
@@ -781,12 +812,12 @@ class _Elaboration:
         definition, path = self.library.definitions[st.kind]
         structural = {d.name for d in definition.structure if isinstance(d, ast.StructuralDecl)}
         overrides, rest = {}, []
-        for a in st.arguments:
+        for a, inner in scope.argument_bindings(st.arguments, env):
             if a.name in structural:
-                overrides[a.name] = (scope.sub.value(a.value, env), a.location)
+                overrides[a.name] = (scope.sub.value(a.value, inner), a.location)
             else:
-                rest.append(a)
-        return self.specialise(definition, overrides), scope.arguments(rest, env)
+                rest.append(dataclasses.replace(a, value=scope.sub.expr(a.value, inner)))
+        return self.specialise(definition, overrides), tuple(rest)
 
     def specialise(self, definition: ast.Definition, overrides: dict) -> str:
         decls = [d for d in definition.structure if isinstance(d, (ast.StructuralDecl, ast.TableDecl))]
@@ -811,8 +842,13 @@ class _Elaboration:
             name, definition, env = self.pending.pop()
             scope = _Scope(self, _statements_of(definition), env, f"definition {definition.name}")
             body = scope.expand()
+            try:
+                ports = scope.ports(definition.ports)
+            except ModelError as exc:
+                self.errors.diagnostics.extend(exc.diagnostics)
+                ports = ()
             self.output[name] = ast.Definition(
-                name, definition.ports, tuple(body.params), tuple(body.elements), tuple(body.bonds),
+                name, ports, tuple(body.params), tuple(body.elements), tuple(body.bonds),
                 tuple(body.outputs), definition.location, tuple(body.signals), tuple(body.states),
                 tuple(body.ders), tuple(body.options), tuple(body.inputs))
 

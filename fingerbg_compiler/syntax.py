@@ -141,6 +141,16 @@ class Argument:
 
 
 @dataclass(frozen=True)
+class ArgumentGroup:
+    """`(x{i} = B[i].r3x for i in 1:N)` in an instance's arguments: one argument per name and
+    iteration (expanded by elaborate.py)."""
+
+    arguments: tuple[Argument, ...]  # names with templates
+    iterators: tuple["Iterator", ...]
+    location: Location
+
+
+@dataclass(frozen=True)
 class ParamDecl:
     name: str
     default: Expr
@@ -246,11 +256,22 @@ class Port:
 
 
 @dataclass(frozen=True)
+class PortGroup:
+    """`(p{i}x, p{i}y for i in 0:n+1)` in a definition's ports: one port per name and iteration
+    (expanded by elaborate.py)."""
+
+    ports: tuple[Port, ...]  # names with templates
+    iterators: tuple["Iterator", ...]
+    location: Location
+    condition: "Expr | None" = None  # `(s if pulled)`: the ports only where it holds
+
+
+@dataclass(frozen=True)
 class Definition:
     """A word bond graph object: `model Name(port, ...) ... end`."""
 
     name: str
-    ports: tuple[Port, ...]
+    ports: tuple  # Port, or PortGroup until elaborated
     params: tuple[ParamDecl, ...]
     elements: tuple[ElementDecl, ...]  # elements and instances of other definitions
     bonds: tuple[BondDecl, ...]
@@ -662,11 +683,12 @@ class _Builder:
 
     def definition(self, st: lark.Tree) -> Definition:
         name, *rest = st.children
-        ports = [c for c in rest if isinstance(c, lark.Token)]
+        ports = tuple(Port(str(c), self.src.of_token(c)) if isinstance(c, lark.Token) else self.port_group(c)
+                      for c in rest if isinstance(c, lark.Token) or (c is not None and c.data == "port_group"))
         self.in_definition = True
-        body = self.statements([c for c in rest if isinstance(c, lark.Tree)])
+        body = self.statements([c for c in rest if isinstance(c, lark.Tree) and c.data != "port_group"])
         self.in_definition = False
-        return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
+        return Definition(str(name), ports,
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
                           body["signals"], body["states"], body["ders"], body["options"], body["inputs"],
                           body["structure"])
@@ -679,8 +701,24 @@ class _Builder:
     def arguments(self, args) -> tuple[Argument, ...]:
         if args is None:
             return ()
-        return tuple(Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
+        return tuple(self.argument_group(a) if a.data == "argument_group" else self.argument(a)
                      for a in args.children if a is not None)
+
+    def argument(self, a: lark.Tree) -> Argument:
+        return Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
+
+    def argument_group(self, node: lark.Tree) -> ArgumentGroup:
+        arguments = tuple(self.argument(c) for c in node.children if c.data == "group_argument")
+        iterators = tuple(self.iterator(c) for c in node.children if c.data == "iterator")
+        return ArgumentGroup(arguments, iterators, arguments[0].location)
+
+    def port_group(self, node: lark.Tree) -> PortGroup:
+        names = [c for c in node.children if isinstance(c, lark.Token)]
+        ports = tuple(Port(str(c), self.src.of_token(c)) for c in names)
+        trees = [c for c in node.children if isinstance(c, lark.Tree)]
+        if trees and trees[0].data != "iterator":
+            return PortGroup(ports, (), ports[0].location, self.expr(trees[0]))
+        return PortGroup(ports, tuple(self.iterator(c) for c in trees), ports[0].location)
 
     def element(self, st: lark.Tree) -> ElementDecl:
         kind, dimension, declared, args = st.children

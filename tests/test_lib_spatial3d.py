@@ -161,8 +161,10 @@ A0 = np.array([0.05, -0.04, -0.3])
 
 
 def hanging(kind: str, b: float = 1.0, drag: float = 2.0) -> str:
-    """A point mass (Body, gravity -z, with air drag) on a string from a fixed anchor P0 over fixed hooks."""
-    if kind == "FPulled1":
+    """A point mass (Body, gravity -z, with air drag) on a string from a fixed anchor P0 over fixed hooks
+    (kind: the old generated name, FPulled1 or FString2)."""
+    hooks = {"FPulled1": "n = 1, pulled = true", "FString2": "n = 2"}
+    if kind == "FPulled1":  # FString over one hook, pulled at P0
         pts = f"x0_0 = {H0[0]}, y0_0 = {H0[1]}, z0_0 = {H0[2]}, x1_0 = 0, y1_0 = 0, z1_0 = 0, x2_0 = {A0[0]}, y2_0 = {A0[1]}, z2_0 = {A0[2]}"
         fixed, end = ["p0", "p1"], "p2"
         extra = "Se drive(e = F)\ndrive -> str.s\nstate Win = 0\nder(Win) = str.power_in\n"
@@ -179,7 +181,7 @@ param F = 1.8
 param mu = 0.3
 param drag = {drag}
 Body b(m = m, J1 = 1, J2 = 1, J3 = 1, rx_0 = {A0[0]}, ry_0 = {A0[1]}, rz_0 = {A0[2]})
-{kind} str({pts}, {args})
+FString str({hooks[kind]}, {pts}, {args})
 R dx(damping = drag)
 R dy(damping = drag)
 R dz(damping = drag)

@@ -1,4 +1,4 @@
-"""The input variants of the 3-D library (HingeIn, FPulled1In, Node3In): the same models as
+"""The input variants of the 3-D library (HingeIn, FString(inputs = true), Node3In): the same models as
 test_lib_spatial3d.py with the other bodies' quaternions / point positions / pose bound as inputs instead
 of integrated copies.  Each must reproduce its copy-integrating original (the copies equal the bodies to
 the integration error) with fewer states, and keep the original's physical checks.
@@ -40,7 +40,7 @@ def test_pulled_string_in_matches_the_copies_with_nine_states_less():
     text = hanging("FPulled1", b=0.01, drag=10.0)
     copies = fb.compile(text)
     binds = f"x0 = {H0[0]}, y0 = {H0[1]}, z0 = {H0[2]}, x1 = 0, y1 = 0, z1 = 0, x2 = b.rx, y2 = b.ry, z2 = b.rz, "
-    inputs = fb.compile(text.replace("FPulled1 str(", "FPulled1In str(" + binds))
+    inputs = fb.compile(text.replace("FString str(", "FString str(inputs = true, " + binds))
     assert len(copies.state_names) - len(inputs.state_names) == 9
     r = inputs.simulate(t_end=0.5, dt=0.01, **RUN)
     rc = copies.simulate(t_end=0.5, dt=0.01, **RUN)
