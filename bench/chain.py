@@ -1,21 +1,13 @@
 """Compile time against model size (issue 6, section 2): a chain of N spatial bodies with a hook-string.
 
-The family: N rigid bodies `Body3` (models/lib/spatial/body.bg) hung from ground, gravity along
--(gx, gy, gz) = -x, the chain along -x, every body frame {0} at t = 0.  Body i has its proximal
-joint point p1 at (L/2, 0, 0) and its distal joint point p2 at (-L/2, 0, 0) in body axes, a hook p3
-at (0, h, 0); the last body's p2 is the string's insertion at (-L/2, h, 0) instead.  Consecutive
-bodies (and the first with ground) are joined by a `Translation3` at their joint points and a
-rotational coupling with the two bodies' quaternions bound as inputs (coupling.bg: `Joint2In` at
-ground, `HingeIn` along the chain, flexion about body axis 3).  A string with capstan friction runs
-from a fixed point at ground over one hook per body to the insertion on the last body, pulled at
-the ground end by a ramped force F: the library's own N-hook form `FPulled{N}In`, made by the
-generator of models/lib/spatial/string.bg (scripts/gen_spatial3d.py: the library holds it for
-N <= 4 only; for N = 4 the text is the library's), with the hook and insertion positions bound as
-inputs.  States: 13 per body, 3 + 3 per joint, 1 per string segment beyond the pulled one, and the
-two work integrals W_diss, W_in: 20 N + 2.  Output `balance` = kinetic + potential + stored energy
-+ W_diss - W_in is constant up to the integration error.
+The family is bench/chain3d.bg, one model file with a structural N (arrays and loops over the
+bodies, joints and hooks; the library's `FString(n = N, pulled = true, inputs = true)`), compiled
+with define={"N": n}: N rigid bodies `Body3` hung from ground along -x, joined by `Translation3`
+and `Joint2In`/`HingeIn`, one string with capstan friction over one hook per body, pulled by a
+ramped force.  States: 20 N + 2.  Output `balance` = kinetic + potential + stored energy +
+W_diss - W_in is constant up to the integration error.
 
-For each N the script writes the model, compiles it cold (empty cache directory, fresh process)
+For each N the script compiles the model cold (empty cache directory, fresh process)
 with the time of each stage (front end: parse, flatten, causality, equations, analytic Jacobian;
 C generation; the C compiler), the size of the generated C and the Jacobian, then compiles it
 warm in another fresh process (a cache hit) and simulates it for 0.05 s.  Times are CPU times of
@@ -24,13 +16,12 @@ models (models/finger/index_finger.bg, index_finger_planar.bg) as they are at th
 Results: bench/results/compile_scaling.md and .json.
 
     python bench/chain.py [N ...] [--no-finger] [--t-end T]        (default N = 1 2 4 8 16 32 64)
-    python bench/chain.py --one MODEL.bg OUT.json [--t-end T]      (one cold compile; used internally)
+    python bench/chain.py --one MODEL.bg OUT.json [--t-end T] [--define N=n]   (one cold compile; used internally)
 """
 from __future__ import annotations
 
 import functools
 import hashlib
-import importlib.util
 import json
 import math
 import os
@@ -44,89 +35,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "results"
-LIB = ROOT / "models" / "lib" / "spatial"
 FINGERS = [ROOT / "models" / "finger" / "index_finger.bg", ROOT / "models" / "finger" / "index_finger_planar.bg"]
 PYTHON = sys.executable
 
-L = 0.05    # body length [m]
-HOOK = 0.005  # hook and insertion offset from the body axis [m]
-ANCHOR = 0.02  # the string's fixed ground point is at x = ANCHOR, y = HOOK
-
-
-def string_definition(n: int) -> str:
-    """`FPulled{n}In`: the library's driven string with capstan friction over n hooks, positions as inputs."""
-    spec = importlib.util.spec_from_file_location("gen_spatial3d", ROOT / "scripts" / "gen_spatial3d.py")
-    generator = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(generator)
-    return generator.string_friction(n, driven=True, inputs=True)
-
-
-def chain_model(n: int) -> str:
-    """The model text of the chain of n bodies (self-contained: absolute imports)."""
-    lines = ["fingerbg 1",
-             f"# Chain of {n} spatial bodies with a hook-string (bench/chain.py; generated).",
-             f'import "{LIB / "body.bg"}"', f'import "{LIB / "coupling.bg"}"',
-             string_definition(n),
-             f"param L = {L} [m]", "param m = 0.01 [kg]", "param r = 0.005 [m]",
-             "param g = 9.81 [m/s^2]", "param gx = 1", "param gy = 0", "param gz = 0",
-             "param k_t = 1e6 [N/m]", "param c_t = 5 [N*s/m]",
-             "param k_j = 0.05 [N*m/rad]", "param b_j = 1e-3 [N*m*s/rad]",
-             "param F = 1 [N]", "param t_ramp = 0.02 [s]", "param mu = 0.1", "param EA = 1e4 [N]",
-             "", "# ---- bodies"]
-    for i in range(1, n + 1):
-        last = i == n
-        lines.append(f"Body3 B{i}(m = m, J1 = m*r^2/2, J2 = m*L^2/12, J3 = m*L^2/12, g = g, gx = gx, gy = gy, gz = gz, "
-                     f"rx_0 = -L*({i} - 0.5), a1 = L/2, b1 = 0, c1 = 0, a2 = -L/2, b2 = {'HOOK' if last else '0'}, c2 = 0, "
-                     f"a3 = 0, b3 = HOOK, c3 = 0)".replace("HOOK", repr(HOOK)))
-        for c in "xyz":
-            lines += [f"Se free_B{i}_v{c}(e = 0)", f"free_B{i}_v{c} -> B{i}.v{c}"]
-    lines += ["", "# ---- joints: Translation3 at the joint point, rotation coupling with the quaternions as inputs"]
-    for i in range(1, n + 1):
-        qb = ", ".join(f"qb{k} = B{i}.core.q{k}" for k in range(4))
-        lines.append(f"Translation3 t{i}(k = k_t, c = c_t)")
-        if i == 1:
-            lines.append(f"Joint2In j1(sgn = -1, k_theta = k_j, b_theta = b_j, k_psi = k_j, b_psi = b_j, {qb})")
-            for c in "xyz":
-                lines += [f"Sf gnd_t_{c}(f = 0)", f"t1.a{c} -> gnd_t_{c}", f"Sf gnd_w_{c}(f = 0)", f"j1.wa{c} -> gnd_w_{c}"]
-        else:
-            qa = ", ".join(f"qa{k} = B{i - 1}.core.q{k}" for k in range(4))
-            lines.append(f"HingeIn j{i}(sgn = -1, k_theta = k_j, b_theta = b_j, {qa}, {qb})")
-            lines += [f"t{i}.a{c} -> B{i - 1}.p2{c}" for c in "xyz"]
-        lines += [f"t{i}.b{c} -> B{i}.p1{c}" for c in "xyz"]
-    lines += ["", "# ---- angular velocity of each body: the couplings on either side"]
-    for i in range(1, n + 1):
-        for c in "xyz":
-            if i < n:
-                lines += [f"1 G{i}_w{c}", f"j{i}.wb{c} -> G{i}_w{c}", f"j{i + 1}.wa{c} -> G{i}_w{c}", f"G{i}_w{c} -> B{i}.w{c}"]
-            else:
-                lines.append(f"j{i}.wb{c} -> B{i}.w{c}")
-    # the string: P0 fixed at ground, P1 .. Pn the hooks, P{n+1} the insertion on the last body
-    points = [(ANCHOR, HOOK)] + [(-L * (i - 0.5), HOOK) for i in range(1, n + 1)] + [(-L * n, HOOK)]
-    init = ", ".join(f"x{i}_0 = {x!r}, y{i}_0 = {y!r}, z{i}_0 = 0" for i, (x, y) in enumerate(points))
-    bind = [f"x0 = {ANCHOR!r}, y0 = {HOOK!r}, z0 = 0"]
-    bind += [f"x{i} = B{i}.r3x, y{i} = B{i}.r3y, z{i} = B{i}.r3z" for i in range(1, n + 1)]
-    bind.append(f"x{n + 1} = B{n}.r2x, y{n + 1} = B{n}.r2y, z{n + 1} = B{n}.r2z")
-    lines += ["", "# ---- the string over one hook per body, pulled at the ground end",
-              f"FPulled{n}In s({init},\n    EA = EA, mu = mu,\n    {', '.join(bind)})",
-              "Se pull(e = F*min(t/t_ramp, 1))", "pull -> s.s"]
-    for c in "xyz":
-        lines += [f"Sf gnd_s_{c}(f = 0)", f"s.p0{c} -> gnd_s_{c}"]
-    for i in range(1, n + 1):
-        lines += [f"s.p{i}{c} -> B{i}.p3{c}" for c in "xyz"]
-    lines += [f"s.p{n + 1}{c} -> B{n}.p2{c}" for c in "xyz"]
-    # energy and work
-    bodies = " + ".join(f"(B{i}.core.px.p^2 + B{i}.core.py.p^2 + B{i}.core.pz.p^2)/(2*m)"
-                        f" + 0.5*(B{i}.core.hx.p*B{i}.core.Wx.f + B{i}.core.hy.p*B{i}.core.Wy.f + B{i}.core.hz.p*B{i}.core.Wz.f)"
-                        f" + m*g*(gx*B{i}.core.rx + gy*B{i}.core.ry + gz*B{i}.core.rz)" for i in range(1, n + 1))
-    stored = " + ".join([f"t{i}.energy + j{i}.energy" for i in range(1, n + 1)] + ["s.energy"])
-    diss = " + ".join([f"t{i}.power_diss + j{i}.power_diss" for i in range(1, n + 1)] + ["s.power_diss"])
-    lines += ["", "# ---- energy and work", f"signal E_bodies = {bodies}", f"signal E_springs = {stored}",
-              "state W_diss = 0 [J]", "state W_in = 0 [J]", f"der(W_diss) = {diss}", "der(W_in) = pull.e*pull.f",
-              "output E_total = E_bodies + E_springs", "output W_dissipated = W_diss", "output W_input = W_in",
-              "output balance = E_bodies + E_springs + W_diss - W_in",
-              f"output tip_x = B{n}.r2x", f"output tip_y = B{n}.r2y", "output T_pull = s.Z0.e",
-              f"output T_ins = s.Z{n}.e", f"output theta_last = j{n}.th.q"]
-    return "\n".join(lines) + "\n"
+CHAIN = ROOT / "bench" / "chain3d.bg"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -138,7 +50,7 @@ def cpu() -> float:
     return time.process_time() + children.ru_utime + children.ru_stime
 
 
-STAGES = [("parse", "parse"), ("flatten", "flatten"), ("vectors", "vectors"), ("bond_graph", "bond graph"),
+STAGES = [("parse", "parse + elaborate"), ("flatten", "flatten"), ("vectors", "vectors"), ("bond_graph", "bond graph"),
           ("causality", "causality"), ("equations", "equations"), ("jacobian", "Jacobian"),
           ("codegen", "C generation"), ("c_compile", "C compiler")]
 
@@ -158,7 +70,7 @@ def instrument(spent: dict) -> None:
                 spent[label + "_wall_s"] += time.perf_counter() - w0
         return wrapper
 
-    for name, label in [("parse_model", "parse"), ("flatten", "flatten"), ("expand_vectors", "vectors"),
+    for name, label in [("parse_model", "parse"), ("elaborate", "parse"), ("flatten", "flatten"), ("expand_vectors", "vectors"),
                         ("build_bond_graph", "bond_graph"), ("assign_causality", "causality"),
                         ("derive_equations", "equations"), ("generate_c", "codegen"), ("build_library", "c_compile")]:
         setattr(model, name, timed(label, getattr(model, name)))
@@ -166,14 +78,14 @@ def instrument(spent: dict) -> None:
     equations.derive_jacobian = timed("jacobian", equations.derive_jacobian)
 
 
-def measure_one(path: Path, t_end: float) -> dict:
+def measure_one(path: Path, t_end: float, define: dict | None = None) -> dict:
     spent: dict = defaultdict(float)
     instrument(spent)
     import fingerbg_compiler as fb
 
     cache = Path(tempfile.mkdtemp(prefix="fbg-cold-"))
     c0, w0 = cpu(), time.perf_counter()
-    model = fb.compile(path, cache_dir=cache)
+    model = fb.compile(path, cache_dir=cache, define=define)
     row = {"cold_cpu_s": cpu() - c0, "cold_wall_s": time.perf_counter() - w0}
     for kind in ("cpu", "wall"):
         spent[f"equations_{kind}_s"] -= spent[f"jacobian_{kind}_s"]
@@ -209,12 +121,13 @@ def measure_one(path: Path, t_end: float) -> dict:
 
 WARM = """
 import json, resource, sys, time
+define = json.loads(sys.argv[3])
 def cpu():
     c = resource.getrusage(resource.RUSAGE_CHILDREN)
     return time.process_time() + c.ru_utime + c.ru_stime
 import fingerbg_compiler as fb
 c0, w0 = cpu(), time.perf_counter()
-m = fb.compile(sys.argv[1], cache_dir=sys.argv[2])
+m = fb.compile(sys.argv[1], cache_dir=sys.argv[2], define=define)
 print(json.dumps({"warm_cpu_s": cpu() - c0, "warm_wall_s": time.perf_counter() - w0, "warm_hit": m.library.from_cache}))
 """
 
@@ -227,11 +140,13 @@ def run(args: list[str]) -> str:
     return done.stdout
 
 
-def measure(path: Path, t_end: float, out: Path) -> dict:
+def measure(path: Path, t_end: float, out: Path, define: dict | None = None) -> dict:
     """Cold compile and simulation in one fresh process, then a warm compile in another."""
-    run([str(Path(__file__).resolve()), "--one", str(path), str(out), "--t-end", str(t_end)])
+    defines = [a for k, v in (define or {}).items() for a in ("--define", f"{k}={v}")]
+    run([str(Path(__file__).resolve()), "--one", str(path), str(out), "--t-end", str(t_end), *defines])
     row = json.loads(out.read_text())
-    row.update(json.loads(run(["-c", WARM, str(path), row["cache_dir"]]).strip().splitlines()[-1]))
+    row.update(json.loads(run(["-c", WARM, str(path), row["cache_dir"], json.dumps(define or {})])
+                          .strip().splitlines()[-1]))
     return row
 
 
@@ -274,7 +189,7 @@ def markdown(data: dict) -> str:
     lines = ["# Compile time against model size (chain of N spatial bodies with a hook-string)", "",
              "Generated by `python bench/chain.py` (issue 6, section 2).  The family: N `Body3` (spatial rigid bodies) hung",
              "from ground, joined by `Translation3` + `Joint2In`/`HingeIn` (quaternions bound as inputs), and one string",
-             "with capstan friction (`FPulled{N}In`, the library generator's N-hook form) from a fixed ground point over",
+             "with capstan friction (`FString(n = N, pulled = true, inputs = true)`; bench/chain3d.bg) from a fixed ground point over",
              "one hook per body to an insertion on the last body, pulled by a ramped force: 20 N + 2 states.",
              "Cold compile = model file to loaded library with an empty cache directory, in a fresh process; warm = the",
              "same in another fresh process (cache hit).  Times are CPU seconds of the process and its children (gcc;",
@@ -330,17 +245,21 @@ def main() -> None:
         i = argv.index("--t-end")
         t_end = float(argv[i + 1])
         del argv[i:i + 2]
+    define = {}
+    while "--define" in argv:
+        i = argv.index("--define")
+        name, _, value = argv[i + 1].partition("=")
+        define[name] = int(value)
+        del argv[i:i + 2]
     if argv and argv[0] == "--one":
-        Path(argv[2]).write_text(json.dumps(measure_one(Path(argv[1]), t_end)))
+        Path(argv[2]).write_text(json.dumps(measure_one(Path(argv[1]), t_end, define or None)))
         return
     finger = "--no-finger" not in argv
     sizes = [int(a) for a in argv if not a.startswith("--")] or [1, 2, 4, 8, 16, 32, 64]
     rows, fingers = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            path = Path(tmp) / f"chain_{n}.bg"
-            path.write_text(chain_model(n))
-            row = {"N": n, **measure(path, t_end, path.with_suffix(".json"))}
+            row = {"N": n, **measure(CHAIN, t_end, Path(tmp) / f"chain_{n}.json", {"N": n})}
             rows.append(row)
             print(json.dumps(row), flush=True)
         if finger:

@@ -723,7 +723,7 @@ class _Scope:
         """(argument, environment of its value) with groups `(x{i} = ... for i in 1:N)` expanded."""
         for a in arguments:
             if not isinstance(a, ast.ArgumentGroup):
-                yield a, env
+                yield (dataclasses.replace(a, name=self.template(a.name, env, a.location)) if "{" in a.name else a), env
                 continue
             for inner in bindings(a.iterators, env, self.sub):
                 for b in a.arguments:

@@ -708,7 +708,7 @@ class _Builder:
         return Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
 
     def argument_group(self, node: lark.Tree) -> ArgumentGroup:
-        arguments = tuple(self.argument(c) for c in node.children if c.data == "group_argument")
+        arguments = tuple(self.argument(c.children[0]) for c in node.children if c.data == "group_argument")
         iterators = tuple(self.iterator(c) for c in node.children if c.data == "iterator")
         return ArgumentGroup(arguments, iterators, arguments[0].location)
 
