@@ -271,3 +271,46 @@ def test_cli_define(tmp_path, capsys):
     assert "m[3].p" in header
     assert cli_main(["check", str(EXAMPLES / "mass_chain.bg"), "--define", "N"]) != 0
     assert "--define expects name=value" in capsys.readouterr().err
+
+
+GROUPED = """fingerbg 1
+model Ladder((a{i} for i in 1:n), (drive if driven))
+    structural n = 2
+    structural driven = false
+    1 J[n]
+    for i in 1:n
+        param q{i} = 0
+        a{i} -> J[i]
+        C c{i}(stiffness = 1, q0 = q{i})
+        J[i] -> c{i}
+    end
+    if driven
+        drive -> J[1]
+    end
+end
+Ladder l(n = 3, driven = true, (q{i} = 0.1*i for i in 1:2), q{1+2} = 0.5)
+for i in 1:3
+    Sf s{i}(f = 1)
+    s{i} -> l.a{i}
+end
+Se e(e = 0)
+e -> l.drive
+"""
+
+
+def test_port_and_argument_groups_follow_the_structural_values():
+    model = elaborated(GROUPED)
+    (ladder,) = model.definitions
+    assert [p.name for p in ladder.ports] == ["a1", "a2", "a3", "drive"]
+    (inst,) = [e for e in model.elements if e.name == "l"]
+    assert {a.name: a.value.dotted if hasattr(a.value, "dotted") else None for a in inst.arguments}.keys() \
+        == {"q1", "q2", "q3"}
+    r = fb.compile(GROUPED).simulate(t_end=0.1, dt=0.1)   # q_i(t) = q_i(0) + t (the flow sources)
+    np.testing.assert_allclose([r[f"l.c{i}.q"][-1] for i in (1, 2, 3)], [0.2, 0.3, 0.6], rtol=1e-9)
+    # without the condition the port is not there, and connecting it is an error
+    assert "drive" in error_of(GROUPED.replace("driven = true", "driven = false"))
+
+
+def test_a_port_declared_twice_by_a_group_is_an_error():
+    text = "fingerbg 1\nmodel M((a{i} for i in 1:2), a1)\n    1 j\nend\nM m\n"
+    assert "port 'a1' is declared twice in definition M" in error_of(text)
