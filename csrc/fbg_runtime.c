@@ -109,7 +109,24 @@ typedef struct fbg_run {
     /* Last error message reported by SUNDIALS (bounded, NUL-terminated). */
     int have_cv_msg;
     char cv_msg[320];
+
+    /* Switching (models with n_modes > 0): CVODE's root flags, the surfaces being settled, probe
+     * space for settle_modes (2 n + 2 n_modes), the modes before a switch; for the surfaces of time
+     * alone their derivatives (4 n_timed) and which of them the scan has given up on. */
+    int *rootsfound, *on_surface;
+    double *work, *modes_before;
+    double *timed_d;
+    int *timed_off;
 } fbg_run;
+
+/* The switching events of one output interval, for the chatter guard and its message. */
+typedef struct fbg_interval {
+    double t_start, t_end;  /* the output times around it */
+    long events;
+    double first_t, last_t; /* first and last event in it */
+    double last_gap;        /* time between the last two events */
+    int last_surface;
+} fbg_interval;
 
 /* ------------------------------------------------------------------ */
 /* Small helpers                                                        */
@@ -745,6 +762,226 @@ static int write_outputs(const fbg_model *model, const double *params,
     return FBG_OK;
 }
 
+/* More than `limit` events in one output interval.  Regular switching (a PWM source faster than
+ * the output grid) keeps the time between its events; Zeno-like accumulation (a ball bouncing to
+ * rest, a stiff contact) shrinks it towards a point, so the last gap is far below the mean. */
+static void report_chatter(fbg_stats *st, const fbg_interval *iv, long limit)
+{
+    double mean_gap = (iv->last_t - iv->first_t) / (double)(iv->events > 1 ? iv->events - 1 : 1);
+    int accumulating = iv->last_gap < 1e-3 * mean_gap;
+
+    set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
+    st->t_solver = iv->last_t;
+    set_message(st, "more than %ld switching events between the output times t = %.15g and t = %.15g "
+                "(the last on surface %d at t = %.15g, %.3g after the one before; %.3g apart on average): %s",
+                limit, iv->t_start, iv->t_end, iv->last_surface, iv->last_t, iv->last_gap, mean_gap,
+                accumulating ? "the events accumulate towards one time (Zeno-like chattering); smooth this "
+                               "law (argument smooth = width) or add damping"
+                             : "the switching is regular, only faster than the output times; raise "
+                               "max_events_per_interval or choose a smaller dt");
+}
+
+/* ------------------------------------------------------------------ */
+/* Switching: surfaces of time alone, and the switch at an event        */
+/* ------------------------------------------------------------------ */
+
+/* The scan of a surface of time alone samples g ahead of the integrator this fraction of the
+ * surface's time scale 1/omega apart (timed_spacing). */
+#define FBG_TIMED_FRACTION 0.5
+/* At most this many samples per scan: a longer one stops CVODE where it got to and goes on from
+ * there (a slow surface over a long interval costs no more than its own time scale asks for). */
+#define FBG_TIMED_MAX_SAMPLES 100000L
+/* This many samples in a row at the smallest spacing (timed_floor): the surface moves faster than
+ * the scan can follow.  It is left to CVODE's own root finding and reported (stats.unresolved_*). */
+#define FBG_TIMED_STUCK 1000
+
+/* The smallest sample spacing at time t: far above the roundoff of t, far below any time scale a
+ * model of a physical system has. */
+static double timed_floor(double t)
+{
+    return 1e-12 * fmax(1.0, fabs(t));
+}
+
+/* The spacing of the samples of one surface of time alone at t, from d = (g, g', g'', g''').
+ * omega^2 = max(|g''/g|, |g'''/g'|) is the local frequency: for A sin(w t + phi) both ratios are
+ * w^2 everywhere (the first where g != 0, the second where g' != 0), so the samples are at most
+ * half a radian of phase apart and two crossings, pi / w apart, cannot fall between two samples.
+ * A carrier with an offset, sin(w t) - c (a PWM comparator), has crossings closer than pi / w
+ * near its peaks; there |g''/g| = w^2 sin / (sin - c) grows as g approaches zero, and the spacing
+ * shrinks with the gap.  A polynomial's spacing is of the order of its distance to its roots. */
+static double timed_spacing(const double *d, double t)
+{
+    double w2 = 0.0;
+    if (d[0] == 0.0 && d[1] == 0.0)
+        return timed_floor(t); /* on a double root: move off it */
+    if (d[0] != 0.0)
+        w2 = fabs(d[2] / d[0]);
+    if (d[1] != 0.0)
+        w2 = fmax(w2, fabs(d[3] / d[1]));
+    if (!isfinite(w2))
+        return timed_floor(t);
+    if (w2 == 0.0)
+        return INFINITY; /* no curvature at all: at most one crossing ahead, CVODE finds it */
+    return fmax(FBG_TIMED_FRACTION / sqrt(w2), timed_floor(t));
+}
+
+/* Does surface k's value g disagree with its frozen mode (mode 1 is g > 0 or g >= 0)? */
+static int disagrees(const fbg_run *run, int k, double g)
+{
+    return run->pbuf[run->model->n_params + k] != 0.0 ? g < 0.0 : g > 0.0;
+}
+
+/* Scan the surfaces of time alone from t_from towards t_to for the first sample where one of them
+ * disagrees with its mode.  *t_stop is that sample's time (CVODE is stopped there, so that its
+ * last step holds one crossing, which its root finding then locates), or t_to, or where a long scan
+ * got to.  *due is the surface that already disagrees at t_from (CVODE stopped past a crossing it
+ * did not report: the switch is made there), else -1.  Returns 0, or the model function's code. */
+static int scan_timed_surfaces(fbg_run *run, fbg_stats *st, double t_from, double t_to,
+                               double *t_stop, int *due)
+{
+    const fbg_model *m = run->model;
+    double a = t_from, *d = run->timed_d;
+    long samples;
+    int stuck = 0, j, rc;
+
+    *t_stop = t_to;
+    *due = -1;
+    for (samples = 0;; samples++) {
+        double spacing = INFINITY;
+        int narrowest = -1;
+        if ((rc = m->timed_derivatives(a, run->pbuf, d)) != 0)
+            return rc;
+        for (j = 0; j < m->n_timed; j++) {
+            int k = m->timed_surfaces[j];
+            double step;
+            if (run->timed_off[j])
+                continue;
+            if (disagrees(run, k, d[4 * j])) {
+                /* at t_from a value within CVODE's root tolerance of zero is the switch just made */
+                if (samples > 0 || fabs(d[4 * j]) > fabs(d[4 * j + 1]) * timed_floor(a)) {
+                    if (samples == 0)
+                        *due = k;
+                    *t_stop = a;
+                    return 0;
+                }
+            }
+            step = timed_spacing(d + 4 * j, a);
+            if (step < spacing) {
+                spacing = step;
+                narrowest = j;
+            }
+        }
+        if (a >= t_to)
+            return 0;
+        if (samples >= FBG_TIMED_MAX_SAMPLES) {
+            *t_stop = a;
+            return 0;
+        }
+        stuck = narrowest >= 0 && spacing <= timed_floor(a) ? stuck + 1 : 0;
+        if (stuck > FBG_TIMED_STUCK) {
+            run->timed_off[narrowest] = 1;
+            st->unresolved_surface = m->timed_surfaces[narrowest];
+            st->unresolved_t = a;
+            stuck = 0;
+        }
+        a = fmin(a + spacing, t_to);
+    }
+}
+
+/* Before each CVode call of a model with surfaces of time alone: scan from where the integrator is
+ * towards the output time ti, and stop CVODE at the scan's stop (*target).  Returns 0; k + 1 when
+ * surface k is due where the integrator is (y is then the state there, for the caller to switch);
+ * -1 with st->flag set. */
+static int advance_timed_stop(fbg_run *run, fbg_stats *st, void *mem, N_Vector y, double ti, double *target)
+{
+    sunrealtype tn = 0.0;
+    double t_stop;
+    int due, flag;
+
+    *target = ti;
+    if (CVodeGetCurrentTime(mem, &tn) != CV_SUCCESS || (double)tn >= ti)
+        return 0; /* (past ti only within a step already taken: CVODE interpolates) */
+    if (scan_timed_surfaces(run, st, (double)tn, ti, &t_stop, &due) != 0) {
+        set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+        set_message(st, "the switching surfaces of time alone could not be evaluated after t = %.15g", (double)tn);
+        return -1;
+    }
+    if (due >= 0) {
+        flag = CVodeGetDky(mem, tn, 0, y);
+        if (flag < 0) {
+            report_setup_failure(st, run, "CVodeGetDky", flag);
+            return -1;
+        }
+        return due + 1;
+    }
+    flag = CVodeSetStopTime(mem, t_stop);
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeSetStopTime", flag);
+        return -1;
+    }
+    *target = t_stop;
+    return 0;
+}
+
+/* A switch at tret: the crossed surfaces (rootsfound[k] = +1 rising, -1 falling) take the side
+ * they cross to, every surface the state sits on is settled (the restart must not keep a side the
+ * trajectory is about to leave), the net mode changes are recorded as events, and CVODE restarts
+ * at tret, so that no step spans the switch.  Returns 0, or 1 with st->flag set. */
+static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void *mem, double tret,
+                        N_Vector y, fbg_interval *interval, long max_interval_events)
+{
+    const fbg_model *m = run->model;
+    double *x = N_VGetArrayPointer(y), *mode = run->pbuf + m->n_params;
+    int k, rc, flag;
+
+    if (m->roots(tret, x, run->pbuf, run->work) != 0) {
+        set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+        set_message(st, "the switching surfaces could not be evaluated at t = %.15g", tret);
+        return 1;
+    }
+    memcpy(run->modes_before, mode, (size_t)m->n_modes * sizeof(double));
+    for (k = 0; k < m->n_modes; k++) {
+        run->on_surface[k] = run->rootsfound[k] != 0 || fabs(run->work[k]) <= 1e-14;
+        if (run->rootsfound[k] != 0)
+            mode[k] = run->rootsfound[k] > 0 ? 1.0 : 0.0;
+    }
+    /* The crossing direction gives the new side; check that the dynamics agree. */
+    rc = settle_modes(run, st, o, tret, x, run->on_surface, run->work, 0);
+    /* The events are the net mode changes: a crossing that settling undoes, or one that only finds
+     * again the side a switch an instant before already took (the state a hair past the surface
+     * after the restart), changes nothing and is no event; the Python reference records the same. */
+    for (k = 0; k < m->n_modes; k++) {
+        if (mode[k] == run->modes_before[k])
+            continue;
+        record_event(st, o, tret, mode[k] > 0.0 ? k : -k - 1);
+        if (interval->events++ == 0)
+            interval->first_t = tret;
+        else
+            interval->last_gap = tret - interval->last_t;
+        interval->last_t = tret;
+        interval->last_surface = k;
+        st->last_surface = k;
+    }
+    if (rc != 0) {
+        if (rc < 0) {
+            set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+            set_message(st, "the model could not be evaluated at the switch at t = %.15g", tret);
+        }
+        return 1;
+    }
+    if (interval->events > max_interval_events) {
+        report_chatter(st, interval, max_interval_events);
+        return 1;
+    }
+    collect_stats(mem, st); /* ReInit zeroes CVODE's counters */
+    flag = CVodeReInit(mem, tret, y);
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeReInit", flag);
+        return 1;
+    }
+    return 0;
+}
+
 /* ------------------------------------------------------------------ */
 /* fbg_simulate                                                         */
 /* ------------------------------------------------------------------ */
@@ -764,8 +1001,6 @@ int fbg_simulate(const fbg_model *model, const double *params,
     SUNLinearSolver LS = NULL;
     void *mem = NULL;
     double *xdot0 = NULL;
-    int *rootsfound = NULL, *on_surface = NULL;
-    double *work = NULL, *modes_before = NULL;
     long max_interval_events;
     double started_at;
     int n, i, k, rc, flag, started;
@@ -773,6 +1008,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
 
     memset(st, 0, sizeof *st);
     st->band_upper = st->band_lower = -1;
+    st->last_surface = st->unresolved_surface = -1;
+    st->unresolved_t = -1.0;
     st->t_reached = t0;
     st->t_solver = t0;
     set_flag(st, FBG_OK, "FBG_OK");
@@ -836,22 +1073,26 @@ int fbg_simulate(const fbg_model *model, const double *params,
         run.params = run.pbuf;
         /* Starting exactly on a surface: choose the side the trajectory moves to. */
         /* settle_modes' probes (2 n + 2 n_modes), then the modes before a switch (n_modes) */
-        work = (double *)malloc((size_t)(2 * n + 3 * model->n_modes) * sizeof(double));
-        on_surface = (int *)calloc((size_t)model->n_modes, sizeof(int));
-        if (work == NULL || on_surface == NULL) {
+        run.work = (double *)malloc((size_t)(2 * n + 3 * model->n_modes) * sizeof(double));
+        run.on_surface = (int *)calloc((size_t)model->n_modes, sizeof(int));
+        run.rootsfound = (int *)calloc((size_t)model->n_modes, sizeof(int));
+        run.timed_d = (double *)malloc((size_t)(4 * model->n_timed + 1) * sizeof(double));
+        run.timed_off = (int *)calloc((size_t)model->n_timed + 1, sizeof(int));
+        if (run.work == NULL || run.on_surface == NULL || run.rootsfound == NULL || run.timed_d == NULL ||
+            run.timed_off == NULL) {
             set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
             set_message(st, "could not allocate the switching buffers");
             goto cleanup;
         }
-        modes_before = work + 2 * n + 2 * model->n_modes;
-        if (model->roots(t0, x0, run.pbuf, work) != 0) {
+        run.modes_before = run.work + 2 * n + 2 * model->n_modes;
+        if (model->roots(t0, x0, run.pbuf, run.work) != 0) {
             set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
             set_message(st, "the switching surfaces could not be evaluated at t0 = %.15g", t0);
             goto cleanup;
         }
         for (k = 0; k < model->n_modes; k++)
-            on_surface[k] = fabs(work[k]) <= 1e-14;
-        rc = settle_modes(&run, st, options, t0, x0, on_surface, work, 1);
+            run.on_surface[k] = fabs(run.work[k]) <= 1e-14;
+        rc = settle_modes(&run, st, options, t0, x0, run.on_surface, run.work, 1);
         if (rc != 0) {
             if (rc < 0) {
                 set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
@@ -968,12 +1209,6 @@ int fbg_simulate(const fbg_model *model, const double *params,
         FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(mem, fbg_cvode_jac));
     if (model->n_modes > 0) {
         FBG_SETUP("CVodeRootInit", CVodeRootInit(mem, model->n_modes, fbg_cvode_roots));
-        rootsfound = (int *)calloc((size_t)model->n_modes, sizeof(int));
-        if (rootsfound == NULL) {
-            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-            set_message(st, "could not allocate the root buffer");
-            goto cleanup;
-        }
     }
     /* A negative value would disable CVODE's work limit altogether; keep a
      * limit so a runaway model cannot hang the caller. */
@@ -999,64 +1234,43 @@ int fbg_simulate(const fbg_model *model, const double *params,
             memcpy(xrow, x0, row_bytes);
         } else {
             sunrealtype tret = t0;
-            long interval_events = 0;
+            fbg_interval interval;
+            memset(&interval, 0, sizeof interval);
+            interval.t_start = i > 0 ? t_out[i - 1] : t0;
+            interval.t_end = ti;
             reset_interval_diagnostics(&run);
             run.have_cv_msg = 0;
             for (;;) {
-                flag = CVode(mem, ti, y, &tret, CV_NORMAL);
+                double target = ti;
+                if (model->n_timed > 0) {
+                    /* Stop CVODE just past the next crossing of a surface of time alone. */
+                    rc = advance_timed_stop(&run, st, mem, y, ti, &target);
+                    if (rc > 0) { /* CVODE stopped past a crossing it did not report: switch here */
+                        memset(run.rootsfound, 0, (size_t)model->n_modes * sizeof(int));
+                        run.rootsfound[rc - 1] = run.pbuf[model->n_params + rc - 1] != 0.0 ? -1 : 1;
+                        CVodeGetCurrentTime(mem, &tret);
+                        if (switch_modes(&run, st, options, mem, (double)tret, y, &interval, max_interval_events))
+                            goto cleanup;
+                        continue;
+                    }
+                    if (rc < 0)
+                        goto cleanup;
+                }
+                flag = CVode(mem, target, y, &tret, CV_NORMAL);
                 started = 1;
                 if (flag < 0) {
                     report_cvode_failure(st, &run, mem, flag, ti);
                     goto cleanup;
                 }
-                if (flag != CV_ROOT_RETURN)
+                if (flag != CV_ROOT_RETURN) {
+                    if (target < ti)
+                        continue; /* at a scan's stop: scan on from there */
                     break;
-                /* A switching surface was crossed: flip its mode and restart the
-                 * integrator there, so that no step spans the switch. */
-                FBG_SETUP("CVodeGetRootInfo", CVodeGetRootInfo(mem, rootsfound));
-                /* Surfaces the state sits exactly on (not only the crossed ones) are settled
-                 * too: the restart must not keep a side the trajectory is about to leave. */
-                if (model->roots((double)tret, N_VGetArrayPointer(y), run.pbuf, work) != 0) {
-                    set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
-                    set_message(st, "the switching surfaces could not be evaluated at t = %.15g", (double)tret);
+                }
+                /* A switching surface was crossed: flip its mode and restart the integrator there. */
+                FBG_SETUP("CVodeGetRootInfo", CVodeGetRootInfo(mem, run.rootsfound));
+                if (switch_modes(&run, st, options, mem, (double)tret, y, &interval, max_interval_events))
                     goto cleanup;
-                }
-                memcpy(modes_before, run.pbuf + model->n_params, (size_t)model->n_modes * sizeof(double));
-                for (k = 0; k < model->n_modes; k++) {
-                    on_surface[k] = rootsfound[k] != 0 || fabs(work[k]) <= 1e-14;
-                    if (rootsfound[k] != 0)
-                        run.pbuf[model->n_params + k] = rootsfound[k] > 0 ? 1.0 : 0.0;
-                }
-                /* The crossing direction gives the new side; check that the dynamics agree. */
-                rc = settle_modes(&run, st, options, (double)tret, N_VGetArrayPointer(y), on_surface, work, 0);
-                /* The events are the net mode changes: a crossing that settling undoes, or one that
-                 * only finds again the side a switch an instant before already took (the state a
-                 * hair past the surface after the restart), changes nothing and is no event; the
-                 * Python reference records the same. */
-                for (k = 0; k < model->n_modes; k++) {
-                    if (run.pbuf[model->n_params + k] == modes_before[k])
-                        continue;
-                    record_event(st, options, (double)tret, run.pbuf[model->n_params + k] > 0.0 ? k : -k - 1);
-                    interval_events++;
-                }
-                if (rc != 0) {
-                    if (rc < 0) {
-                        set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
-                        set_message(st, "the model could not be evaluated at the switch at t = %.15g", (double)tret);
-                    }
-                    goto cleanup;
-                }
-                if (interval_events > max_interval_events) {
-                    set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
-                    st->t_solver = (double)tret;
-                    set_message(st, "more than %ld switching events between two output times, the last at "
-                                "t = %.15g (surface %d): the switching chatters (Zeno behaviour); smooth "
-                                "this law (argument smooth = width) or add damping", max_interval_events,
-                                (double)tret, k);
-                    goto cleanup;
-                }
-                collect_stats(mem, st); /* ReInit zeroes CVODE's counters */
-                FBG_SETUP("CVodeReInit", CVodeReInit(mem, tret, y));
                 if (is_initial_time(ti, (double)tret))
                     break; /* the switch fell on the output time itself */
             }
@@ -1094,9 +1308,11 @@ cleanup:
     free(xdot0);
     free(run.jx);
     free(run.pbuf);
-    free(rootsfound);
-    free(on_surface);
-    free(work);
+    free(run.rootsfound);
+    free(run.on_surface);
+    free(run.work);
+    free(run.timed_d);
+    free(run.timed_off);
     return st->flag;
 }
 

@@ -30,6 +30,9 @@ typedef int (*fbg_jacobian_fn)(double t, const double *x, const double *p,
  * (1.0 or 0.0); init_modes writes the modes' values at (t, x) from the live conditions. */
 typedef int (*fbg_roots_fn)(double t, const double *x, const double *p, double *g);
 typedef int (*fbg_modes_fn)(double t, const double *x, const double *p, double *modes);
+/* Surfaces of time alone: for the j-th of timed_surfaces, g and its first three time derivatives
+ * into d[4 j .. 4 j + 3] (p: the parameters followed by the modes). */
+typedef int (*fbg_timed_fn)(double t, const double *p, double *d);
 
 typedef struct fbg_model {
     int n_states;
@@ -44,6 +47,11 @@ typedef struct fbg_model {
     int n_modes;                /* switching surfaces; 0: the model is smooth */
     fbg_roots_fn roots;
     fbg_modes_fn init_modes;
+    /* Surfaces that depend on time alone, and not linearly (a PWM carrier, sign(sin(w t))): CVODE
+     * would miss two crossings inside one step, so the runtime scans them ahead of it (0: none). */
+    int n_timed;
+    const int *timed_surfaces;  /* their indices among the n_modes surfaces */
+    fbg_timed_fn timed_derivatives;
 } fbg_model;
 
 /* Linear solvers (fbg_options.linear_solver). */
@@ -65,7 +73,8 @@ typedef struct fbg_options {
     double *event_times;  /* optional buffers for up to max_events events: */
     int *event_surfaces;  /* time and surface (k >= 0: g_k rose through 0, -k-1: fell) */
     int max_events;
-    long max_events_per_interval;  /* chattering guard, 0 = default 10000 */
+    long max_events_per_interval;  /* chatter guard: more events between two output times stop the
+                                    * run with FBG_ERR_CHATTER; 0 = default 10000 */
     int profile;          /* nonzero: time the RHS and Jacobian callbacks (stats.time_*) */
 } fbg_options;
 
@@ -81,6 +90,9 @@ typedef struct fbg_stats {
     int band_upper;          /* half-bandwidths of the Jacobian's pattern: entry (i, j) only */
     int band_lower;          /* for -band_lower <= j - i <= band_upper (-1: no analytic Jacobian) */
     long n_events;           /* switching events (all, also those not stored) */
+    int last_surface;        /* the surface of the last event (-1: none) */
+    int unresolved_surface;  /* a surface of time alone whose crossings the scan could not follow */
+    double unresolved_t;     /* (from this time on; -1: none) */
     int last_order;
     double last_step;
     double t_reached;        /* last time for which output was written */

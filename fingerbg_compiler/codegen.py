@@ -20,6 +20,7 @@ from . import __version__
 from .equations import StateEquations
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
+from .timescales import surface_timescales
 from .errors import BuildError
 from .resources import resource_dir
 
@@ -261,6 +262,8 @@ def generate_c(equations: StateEquations) -> CSource:
     jac, jac_printer = _body(jacobian.assignments, base, [e for _, _, e in jacobian.entries])
     roots_body, root_printer = _body(equations.root_assignments, base, equations.roots)
     modes_body, mode_printer = _body(equations.mode_assignments, base, equations.mode_values)
+    timescales = surface_timescales(equations)
+    timed_printer = _Printer(base)
 
     context = {
         "compiler_version": __version__,
@@ -282,6 +285,9 @@ def generate_c(equations: StateEquations) -> CSource:
         "roots": [root_printer.doprint(g) for g in equations.roots],
         "modes_body": modes_body,
         "mode_values": [mode_printer.doprint(m) for m in equations.mode_values],
+        "surface_kinds": timescales.kinds,
+        "timed": [{"surface": k, "codes": [timed_printer.doprint(d) for d in ds]}
+                  for k, ds in zip(timescales.timed, timescales.derivatives)],
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),
         "jac_bandwidths": jacobian.bandwidths(),

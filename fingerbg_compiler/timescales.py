@@ -1,0 +1,75 @@
+"""The time scales of switching surfaces that depend on time, for the runtime's crossing search.
+
+CVODE looks for a root of g_k only at the ends of each step: a step over which g_k changes sign
+twice shows no change and the two switches are lost.  With the modes frozen, the right-hand side
+of a model driven by a fast switch (a PWM source, `sign(sin(w*t))`) is often constant, so CVODE's
+steps grow far past the switching period.  The states do not tell the integrator how fast such a
+surface moves; the surface itself does.
+
+Each surface is classified:
+
+* TIMED: g depends on t (and parameters and modes) only, and not linearly.  The generated C gives
+  dg/dt, d2g/dt2 and d3g/dt3 in closed form, and the runtime scans g ahead of the integrator with
+  a spacing taken from them (see timed_spacing in csrc/fbg_runtime.c), then stops CVODE just past
+  the first crossing it finds, so no step spans two.
+* MIXED: g depends on the states and, not linearly, on t.  Its crossings are only as well resolved
+  as the states; Python reports it in `result.warnings` (unless the step is bounded by h_max).
+* OTHER: g depends on the states only, or is linear in t: at most one crossing of the t part, and
+  the states' own error control resolves the rest.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .sequence import Assignment
+
+OTHER, TIMED, MIXED = 0, 1, 2
+DERIVATIVE_OPS_LIMIT = 2000  # a larger third derivative is not emitted: the surface counts as MIXED
+
+
+@dataclass(frozen=True)
+class SurfaceTimescales:
+    """kinds[k] for every surface; for the TIMED ones (in `timed` order), g and its first three
+    time derivatives as expressions of t, the parameters and the modes."""
+
+    kinds: tuple[int, ...]
+    timed: tuple[int, ...]
+    derivatives: tuple[tuple[sp.Expr, sp.Expr, sp.Expr, sp.Expr], ...]
+
+
+def _expanded_roots(equations) -> list[sp.Expr]:
+    """The root functions with the plain assignments before them substituted; a loop's unknowns
+    (LinearSolve, NewtonSolve) stay symbols, so a surface reading them is never TIMED."""
+    values: dict[sp.Symbol, sp.Expr] = {}
+    for step in equations.root_assignments:
+        if isinstance(step, Assignment):
+            values[step.target] = step.expr.xreplace(values)
+    return [g.xreplace(values) for g in equations.roots]
+
+
+def surface_timescales(equations) -> SurfaceTimescales:
+    t = equations.time
+    constants = {p.symbol for p in equations.parameters}
+    kinds, timed, derivatives = [], [], []
+    for g in _expanded_roots(equations):
+        symbols = g.free_symbols
+        others = {s for s in symbols - constants - {t} if not s.name.startswith("mode[")}
+        linear_in_t = t not in symbols or sp.diff(g, t, 2) == 0
+        if linear_in_t:
+            kinds.append(OTHER)
+            continue
+        if others:
+            kinds.append(MIXED)
+            continue
+        d1 = sp.diff(g, t)
+        d2 = sp.diff(d1, t)
+        d3 = sp.diff(d2, t)
+        if d3.has(sp.Derivative, sp.Subs) or sp.count_ops(d3) > DERIVATIVE_OPS_LIMIT:
+            kinds.append(MIXED)  # no closed form to give the runtime
+            continue
+        kinds.append(TIMED)
+        timed.append(len(kinds) - 1)
+        derivatives.append((g, d1, d2, d3))
+    return SurfaceTimescales(tuple(kinds), tuple(timed), tuple(derivatives))
