@@ -123,8 +123,9 @@ typedef struct fbg_run {
 typedef struct fbg_interval {
     double t_start, t_end;  /* the output times around it */
     long events;
+    long instants;          /* distinct times of its events (surfaces may switch together) */
     double first_t, last_t; /* first and last event in it */
-    double last_gap;        /* time between the last two events */
+    double last_gap;        /* time between the last two of those instants */
     int last_surface;
 } fbg_interval;
 
@@ -341,6 +342,7 @@ static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, doubl
         if (rc == 1) {
             set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
             st->t_solver = t;
+            st->last_surface = k;
             set_message(st, "sliding on switching surface %d at t = %.15g: neither side of the switch is "
                         "consistent, so the law chatters (a stuck Coulomb friction, say); smooth this law "
                         "(argument smooth = width) or model the stick phase", k, t);
@@ -767,7 +769,7 @@ static int write_outputs(const fbg_model *model, const double *params,
  * rest, a stiff contact) shrinks it towards a point, so the last gap is far below the mean. */
 static void report_chatter(fbg_stats *st, const fbg_interval *iv, long limit)
 {
-    double mean_gap = (iv->last_t - iv->first_t) / (double)(iv->events > 1 ? iv->events - 1 : 1);
+    double mean_gap = (iv->last_t - iv->first_t) / (double)(iv->instants > 1 ? iv->instants - 1 : 1);
     int accumulating = iv->last_gap < 1e-3 * mean_gap;
 
     set_flag(st, FBG_ERR_CHATTER, "FBG_ERR_CHATTER");
@@ -954,10 +956,13 @@ static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void 
         if (mode[k] == run->modes_before[k])
             continue;
         record_event(st, o, tret, mode[k] > 0.0 ? k : -k - 1);
-        if (interval->events++ == 0)
+        if (interval->events++ == 0) {
             interval->first_t = tret;
-        else
+            interval->instants = 1;
+        } else if (tret != interval->last_t) {
             interval->last_gap = tret - interval->last_t;
+            interval->instants++;
+        }
         interval->last_t = tret;
         interval->last_surface = k;
         st->last_surface = k;

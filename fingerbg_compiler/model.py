@@ -28,6 +28,7 @@ from .equations import StateEquations, derive_equations
 from .flatten import flatten
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
+from .timescales import MIXED as MIXED_SURFACE
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
 
@@ -300,6 +301,26 @@ class Model(Simulator):
             "share_cvode_rest": max(0.0, 1 - (s["time_rhs"] + s["time_jac"] + linear) / total) if total else 0.0,
         }
 
+    def _switching_warnings(self, stats, options: SolverOptions, stored: int) -> list[str]:
+        """What `result.warnings` says about the switching: events not kept, and surfaces whose
+        crossings may have been missed (see fingerbg_compiler/timescales.py)."""
+        notes = []
+        if stats.n_events > stored and stored:
+            notes.append(f"result.events holds the first {stored} of {stats.n_events} switching events "
+                         f"(result.events_truncated); stats['n_events'] counts them all")
+        if stats.unresolved_surface >= 0:
+            k = stats.unresolved_surface
+            notes.append(f"switching surface {k} ({self.info.surfaces[k]}) changes faster than its crossings can "
+                         f"be followed from t = {stats.unresolved_t:.9g} on; crossings closer together than one "
+                         f"solver step may have been missed")
+        if not options.h_max:
+            for k, description in enumerate(self.info.surfaces):
+                if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE:
+                    notes.append(f"switching surface {k} ({description}) depends on the states and, not linearly, on "
+                                 f"t: two of its crossings within one solver step would go unseen; bound the step "
+                                 f"with h_max below its time scale to be sure")
+        return notes
+
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
         ffi, lib = self._ffi, self._lib
         n = len(times)
@@ -322,6 +343,7 @@ class Model(Simulator):
         opts.event_times = ffi.from_buffer("double[]", event_times)
         opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
         opts.max_events = event_times.size if n_surfaces else 0
+        opts.max_events_per_interval = options.max_events_per_interval
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
         flag = lib.fbgm_simulate(
@@ -336,11 +358,15 @@ class Model(Simulator):
                                 self.info.surfaces[c if c >= 0 else -c - 1])
                           for t, c in zip(event_times[:stored], event_codes[:stored])]
         info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
+        info["warnings"] = self._switching_warnings(stats, options, stored)
         if flag != 0:
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
             message = ffi.string(stats.message).decode(errors="replace")
+            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < n_surfaces:
+                k = stats.last_surface
+                message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)
             loop = stats.rhs_fail_code - NEWTON_FAILURE
             if 0 <= loop < len(self.info.newton_loops):
                 message = f"Newton's method did not converge in the {self.info.newton_loops[loop]}; " + message

@@ -140,6 +140,32 @@ def _newton(stage, t, x, p, values) -> list[float]:
     raise FingerbgError(f"Newton's method did not converge in the {origin.split('; ')[0]} at t = {t}")
 
 
+def _cause(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _recoverable_rhs(f, plist, failure: dict):
+    """The CVODE right-hand side callback of scikits.odes.  A law that cannot be evaluated at a trial
+    point (math.sqrt of a negative value inside a Newton iteration, an overflow, a singular algebraic
+    loop) or gives a non-finite value returns 1, CVODE's recoverable failure: it retries with a
+    smaller step, as it does when the C right-hand side gives NaN.  Any other exception is fatal (-1).
+    The last failure is kept in `failure` (t, cause) for the message if CVODE gives up."""
+    def rhs(t, x, xdot):
+        try:
+            xdot[:] = f(t, list(x), plist)
+        except (ArithmeticError, ValueError, FingerbgError) as exc:
+            failure.update(t=t, cause=f"the right-hand side could not be evaluated ({_cause(exc)})")
+            return 1
+        except Exception as exc:  # (escaping the callback, it would become an opaque SystemError)
+            failure.update(t=t, cause=f"the right-hand side raised {_cause(exc)}")
+            return -1
+        if not np.isfinite(xdot).all():
+            failure.update(t=t, cause="the right-hand side produced a non-finite value")
+            return 1
+        return 0
+    return rhs
+
+
 class ReferenceModel(Simulator):
     def __init__(self, equations: StateEquations, method: str = "cvode") -> None:
         super().__init__(equations.state_names, equations.parameter_names, equations.output_names,
@@ -260,11 +286,9 @@ class ReferenceModel(Simulator):
         """One segment with scikits.odes CVODE: up to the last time, or to the first switching event."""
         from scikits.odes import ode
 
-        f, n = self._rhs, len(x0)
-
-        def rhs(t, x, xdot):
-            xdot[:] = f(t, list(x), plist)
-            return 0
+        n = len(x0)
+        failure: dict = {}
+        rhs = _recoverable_rhs(self._rhs, plist, failure)
 
         atol = options.atol[0] if options.atol.size == 1 else options.atol
         extra = {}
@@ -276,12 +300,20 @@ class ReferenceModel(Simulator):
             extra["max_order_bdf"] = options.max_order
         if self.n_surfaces:
             def roots(t, x, g):
-                g[:] = self._surface_values(t, x, plist)
+                try:
+                    g[:] = self._surface_values(t, x, plist)
+                except Exception as exc:  # (an exception inside the callback would be a SystemError)
+                    failure.update(t=t, cause=f"the switching surfaces could not be evaluated: {_cause(exc)}")
+                    return -1
                 return 0
             extra.update(rootfn=roots, nr_rootfns=self.n_surfaces)
         solver = ode("cvode", rhs, old_api=False, lmm_type="BDF", nonlinsolver="newton", linsolver="dense",
                      rtol=options.rtol, atol=atol, max_steps=options.max_steps, **extra)
-        sol = solver.solve(np.concatenate([[t0], times]), np.array(x0, dtype=float))
+        try:
+            sol = solver.solve(np.concatenate([[t0], times]), np.array(x0, dtype=float))
+        except SystemError as exc:  # a Python exception that escaped a callback all the same
+            raise SimulationError(f"a model function raised {_cause(exc.__context__ or exc)}", -1, "CVODE",
+                                  float(failure.get("t", t0))) from None
         values = np.asarray(sol.values.y, dtype=float).reshape(-1, n)[1:]
         stats = {"solver": "scikits.odes CVODE BDF, Newton, dense (Python RHS)"}
         try:
@@ -297,7 +329,10 @@ class ReferenceModel(Simulator):
             return values[times[: len(values)] < t_root], (t_root, x_root, crossed), stats
         if sol.flag < 0:
             t_reached = float(sol.errors.t) if sol.errors.t is not None else float(t0)
-            raise SimulationError(str(sol.message), int(sol.flag), "CVODE", t_reached)
+            message = str(sol.message)
+            if failure:
+                message = f"{failure['cause']} at t = {failure['t']:.17g} (the last failure); {message}"
+            raise SimulationError(message, int(sol.flag), "CVODE", t_reached)
         return values, None, stats
 
     def _scipy(self, times, t0, x0, plist, options: SolverOptions):
@@ -325,8 +360,17 @@ class ReferenceModel(Simulator):
             event.terminal = True
             event.direction = -1 if on else 1
             events.append(event)
-        sol = solve_ivp(lambda t, x: f(t, list(x), plist), (t0, float(times[-1])), np.array(x0, dtype=float),
-                        method="BDF", t_eval=times, rtol=options.rtol, atol=atol, events=events or None, **extra)
+        last = {"t": t0}
+
+        def rhs(t, x):
+            last["t"] = t
+            return f(t, list(x), plist)
+        try:
+            sol = solve_ivp(rhs, (t0, float(times[-1])), np.array(x0, dtype=float), method="BDF", t_eval=times,
+                            rtol=options.rtol, atol=atol, events=events or None, **extra)
+        except (ArithmeticError, ValueError, FingerbgError) as exc:  # scipy has no recoverable failure
+            raise SimulationError(f"the right-hand side could not be evaluated at t = {last['t']:.17g}: "
+                                  f"{_cause(exc)}", -1, "solve_ivp", float(last["t"])) from None
         stats = {"solver": "scipy solve_ivp BDF (Python RHS" + (", analytic Jacobian)" if "jac" in extra else ")"),
                  "rhs_evals": int(sol.nfev), "jac_evals": int(sol.njev)}
         if sol.status == -1:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +31,11 @@ class SolverOptions:
     h_max: float
     max_order: int
     linear_solver: str  # one of LINEAR_SOLVERS
+    max_events_per_interval: int = 10_000  # more switching events between two output times: FBG_ERR_CHATTER
+
+
+class SimulationWarning(UserWarning):
+    """A simulation finished, but something in it may not be what was asked for (`result.warnings`)."""
 
 
 # In the order of the runtime's FBG_LINSOL_* codes.  "auto": chosen in C by size, density and
@@ -60,6 +66,7 @@ class Result:
     outputs: np.ndarray  # (len(t), n_outputs)
     stats: dict = field(default_factory=dict)
     parameters: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)  # texts, also issued as SimulationWarning
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
@@ -84,6 +91,11 @@ class Result:
     def events(self) -> list[Event]:
         """Switching events in time order (exact switching only)."""
         return self.stats.get("events", [])
+
+    @property
+    def events_truncated(self) -> bool:
+        """True when there were more events than `events` keeps (all are counted in stats["n_events"])."""
+        return self.stats.get("n_events", 0) > len(self.events)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -292,7 +304,7 @@ class Simulator:
         return x0
 
     def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0,
-                       linear_solver="auto") -> SolverOptions:
+                       linear_solver="auto", max_events_per_interval=10_000) -> SolverOptions:
         if linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {linear_solver!r}")
         rtol = float(rtol)
@@ -312,7 +324,11 @@ class Simulator:
             raise ArgumentError(f"max_steps must be positive, got {max_steps}")
         if not 0 <= int(max_order) <= 5:
             raise ArgumentError(f"max_order must be in 0..5 (0: the default 5), got {max_order}")
-        return SolverOptions(rtol, a, int(max_steps), float(h_init), float(h_max), int(max_order), linear_solver)
+        if isinstance(max_events_per_interval, bool) or not isinstance(max_events_per_interval, (int, np.integer)) \
+                or not 0 < max_events_per_interval < 2**62:
+            raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
+        return SolverOptions(rtol, a, int(max_steps), float(h_init), float(h_max), int(max_order), linear_solver,
+                             int(max_events_per_interval))
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -324,11 +340,17 @@ class Simulator:
     def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
                  initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
-                 linear_solver: str = "auto") -> Result:
+                 linear_solver: str = "auto", max_events_per_interval: int = 10_000) -> Result:
+        """`max_events_per_interval`: more switching events than this between two output times stop the
+        run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed."""
         times = time_grid(t_end, dt, t_eval, float(t0))
         p = self.parameter_vector(params)
         x0 = self.apply_initial(self.initial_state(p), initial)
-        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver)
+        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
+                                      max_events_per_interval)
         states, outputs, stats = self._integrate(times, x0, p, options, float(t0))
+        notes = stats.pop("warnings", [])
+        for note in notes:
+            warnings.warn(note, SimulationWarning, stacklevel=2)
         return Result(times, self.state_names, self.output_names, states, outputs, stats,
-                      dict(zip(self.parameter_names, p.tolist())))
+                      dict(zip(self.parameter_names, p.tolist())), notes)
