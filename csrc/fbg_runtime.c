@@ -117,6 +117,8 @@ typedef struct fbg_run {
     double *work, *modes_before;
     double *timed_d;
     int *timed_off;
+    int *timed_slot;     /* for each surface its index among timed_surfaces, or -1 */
+    long *timed_counts;  /* per timed surface: samples, and samples at the smallest spacing */
 } fbg_run;
 
 /* The switching events of one output interval, for the chatter guard and its message. */
@@ -793,8 +795,10 @@ static void report_chatter(fbg_stats *st, const fbg_interval *iv, long limit)
 /* At most this many samples per scan: a longer one stops CVODE where it got to and goes on from
  * there (a slow surface over a long interval costs no more than its own time scale asks for). */
 #define FBG_TIMED_MAX_SAMPLES 100000L
-/* This many samples in a row at the smallest spacing (timed_floor): the surface moves faster than
- * the scan can follow.  It is left to CVODE's own root finding and reported (stats.unresolved_*). */
+/* More than this many samples of one surface at the smallest spacing (timed_floor), and more than
+ * half of its samples: the surface moves faster than the scan can follow.  It is left to CVODE's own
+ * root finding and reported (stats.unresolved_*).  (Right after a crossing of a surface whose
+ * curvature does not vanish there, one or two samples at the floor are normal.) */
 #define FBG_TIMED_STUCK 1000
 
 /* The smallest sample spacing at time t: far above the roundoff of t, far below any time scale a
@@ -844,7 +848,7 @@ static int scan_timed_surfaces(fbg_run *run, fbg_stats *st, double t_from, doubl
     const fbg_model *m = run->model;
     double a = t_from, *d = run->timed_d;
     long samples;
-    int stuck = 0, j, rc;
+    int j, rc;
 
     *t_stop = t_to;
     *due = -1;
@@ -879,12 +883,15 @@ static int scan_timed_surfaces(fbg_run *run, fbg_stats *st, double t_from, doubl
             *t_stop = a;
             return 0;
         }
-        stuck = narrowest >= 0 && spacing <= timed_floor(a) ? stuck + 1 : 0;
-        if (stuck > FBG_TIMED_STUCK) {
-            run->timed_off[narrowest] = 1;
-            st->unresolved_surface = m->timed_surfaces[narrowest];
-            st->unresolved_t = a;
-            stuck = 0;
+        if (narrowest >= 0) {
+            long *count = run->timed_counts + 2 * narrowest;
+            count[0]++;
+            count[1] += spacing <= timed_floor(a);
+            if (count[1] > FBG_TIMED_STUCK && 2 * count[1] > count[0]) {
+                run->timed_off[narrowest] = 1;
+                st->unresolved_surface = m->timed_surfaces[narrowest];
+                st->unresolved_t = a;
+            }
         }
         a = fmin(a + spacing, t_to);
     }
@@ -943,7 +950,9 @@ static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void 
     }
     memcpy(run->modes_before, mode, (size_t)m->n_modes * sizeof(double));
     for (k = 0; k < m->n_modes; k++) {
-        run->on_surface[k] = run->rootsfound[k] != 0 || fabs(run->work[k]) <= 1e-14;
+        /* A surface of time alone goes where its own sign goes, whatever the dynamics: no probe (a
+         * probe step could land past its next crossing when it switches fast). */
+        run->on_surface[k] = (run->rootsfound[k] != 0 || fabs(run->work[k]) <= 1e-14) && run->timed_slot[k] < 0;
         if (run->rootsfound[k] != 0)
             mode[k] = run->rootsfound[k] > 0 ? 1.0 : 0.0;
     }
@@ -1083,13 +1092,19 @@ int fbg_simulate(const fbg_model *model, const double *params,
         run.rootsfound = (int *)calloc((size_t)model->n_modes, sizeof(int));
         run.timed_d = (double *)malloc((size_t)(4 * model->n_timed + 1) * sizeof(double));
         run.timed_off = (int *)calloc((size_t)model->n_timed + 1, sizeof(int));
+        run.timed_slot = (int *)malloc((size_t)model->n_modes * sizeof(int));
+        run.timed_counts = (long *)calloc((size_t)(2 * model->n_timed + 1), sizeof(long));
         if (run.work == NULL || run.on_surface == NULL || run.rootsfound == NULL || run.timed_d == NULL ||
-            run.timed_off == NULL) {
+            run.timed_off == NULL || run.timed_slot == NULL || run.timed_counts == NULL) {
             set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
             set_message(st, "could not allocate the switching buffers");
             goto cleanup;
         }
         run.modes_before = run.work + 2 * n + 2 * model->n_modes;
+        for (k = 0; k < model->n_modes; k++)
+            run.timed_slot[k] = -1;
+        for (k = 0; k < model->n_timed; k++)
+            run.timed_slot[model->timed_surfaces[k]] = k;
         if (model->roots(t0, x0, run.pbuf, run.work) != 0) {
             set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
             set_message(st, "the switching surfaces could not be evaluated at t0 = %.15g", t0);
@@ -1318,6 +1333,8 @@ cleanup:
     free(run.work);
     free(run.timed_d);
     free(run.timed_off);
+    free(run.timed_slot);
+    free(run.timed_counts);
     return st->flag;
 }
 
