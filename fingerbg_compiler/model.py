@@ -316,8 +316,8 @@ class Model(Simulator):
         if not options.h_max:
             for k, description in enumerate(self.info.surfaces):
                 if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE:
-                    notes.append(f"switching surface {k} ({description}) depends on the states and, not linearly, on "
-                                 f"t: two of its crossings within one solver step would go unseen; bound the step "
+                    notes.append(f"switching surface {k} ({description}) depends on the states and on t, not as a rational "
+                                 f"function of t: two of its crossings within one solver step would go unseen; bound the step "
                                  f"with h_max below its time scale to be sure")
         return notes
 

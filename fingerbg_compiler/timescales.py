@@ -12,10 +12,12 @@ Each surface is classified:
   dg/dt, d2g/dt2 and d3g/dt3 in closed form, and the runtime scans g ahead of the integrator with
   a spacing taken from them (see timed_spacing in csrc/fbg_runtime.c), then stops CVODE just past
   the first crossing it finds, so no step spans two.
-* MIXED: g depends on the states and, not linearly, on t.  Its crossings are only as well resolved
-  as the states; Python reports it in `result.warnings` (unless the step is bounded by h_max).
-* OTHER: g depends on the states only, or is linear in t: at most one crossing of the t part, and
-  the states' own error control resolves the rest.
+* MIXED: g depends on the states and on t, not as a rational function of t.  Its crossings are
+  only as well resolved as the states; Python reports it in `result.warnings` (unless the step is
+  bounded by h_max).
+* OTHER: g depends on the states only, or is linear in t, or depends on the states and is a
+  rational function of t (a ramped muscle activation): a bounded number of crossings of the t
+  part, and the states' own error control resolves the rest.
 """
 from __future__ import annotations
 
@@ -49,6 +51,17 @@ def _expanded_roots(equations) -> list[sp.Expr]:
     return [g.xreplace(values) for g in equations.roots]
 
 
+def _rational_in(g: sp.Expr, t: sp.Symbol) -> bool:
+    """Is g a rational function of t (a bounded number of crossings) for every choice of the modes?
+    A piecewise law whose conditions are
+    modes (frozen between switches) is each of its branches in turn."""
+    def branches(*pairs):
+        if any(t in sp.sympify(c).free_symbols for _, c in pairs):
+            return sp.Piecewise(*pairs)
+        return sp.Add(*[value * sp.Dummy("branch") for value, _ in pairs])
+    return g.replace(sp.Piecewise, branches).is_rational_function(t)
+
+
 def surface_timescales(equations) -> SurfaceTimescales:
     t = equations.time
     constants = {p.symbol for p in equations.parameters}
@@ -61,7 +74,9 @@ def surface_timescales(equations) -> SurfaceTimescales:
             kinds.append(OTHER)
             continue
         if others:
-            kinds.append(MIXED)
+            # A rational function of t (a ramped activation and the states) has a bounded number of
+            # crossings through its t part; a transcendental one (sin(w t) - x) can switch at any rate.
+            kinds.append(OTHER if _rational_in(g, t) else MIXED)
             continue
         d1 = sp.diff(g, t)
         d2 = sp.diff(d1, t)

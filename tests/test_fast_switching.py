@@ -63,6 +63,8 @@ def test_surfaces_are_classified(square):
     assert set(surface_timescales(step_only.equations).kinds) == {OTHER}  # linear in t, or states only
     mixed = fb.compile(SQUARE.format(law="sign(sin(w*t) - x)"))
     assert set(surface_timescales(mixed.equations).kinds) == {MIXED}
+    ramped = fb.compile(SQUARE.format(law="step(t^2*x - 1)"))  # a polynomial in t: bounded crossings
+    assert set(surface_timescales(ramped.equations).kinds) == {OTHER}
 
 
 PWM = """fingerbg 1
@@ -154,7 +156,7 @@ def test_a_surface_of_t_and_the_states_is_reported():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = model.simulate(t_end=0.01, dt=0.001)
-    notes = [w for w in r.warnings if "depends on the states and, not linearly, on t" in w]
+    notes = [w for w in r.warnings if "depends on the states and on t, not as a rational function" in w]
     assert len(notes) == 2 and "switching surface 0 (-x + sin(t*w) > 0" in notes[0]
     bounded = model.simulate(t_end=0.01, dt=0.001, h_max=1e-4)
     assert bounded.warnings == []
