@@ -10,7 +10,7 @@ import pytest
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.errors import SimulationError
-from fingerbg_compiler.simulation import SimulationWarning
+from fingerbg_compiler.simulation import ArgumentError, SimulationWarning
 from fingerbg_compiler.timescales import MIXED, OTHER, TIMED, surface_timescales
 
 # An auxiliary state integrating a square wave; the RC pair only makes the file a bond graph.
@@ -136,8 +136,7 @@ def test_max_events_per_interval_is_an_argument(square):
         square.simulate(t_end=2, dt=1, max_events_per_interval=100)
     r = square.simulate(t_end=2, dt=1, max_events_per_interval=2000)
     assert abs(r["x"][-1] - square_wave_integral(1000.0, 2.0)) <= 1e-6
-    with pytest.raises(fb.ArgumentError if hasattr(fb, "ArgumentError") else ValueError,
-                       match="max_events_per_interval"):
+    with pytest.raises(ArgumentError, match="max_events_per_interval"):
         square.simulate(t_end=1, max_events_per_interval=0)
 
 
