@@ -30,11 +30,23 @@ from .codegen import CSource
 from .errors import BuildError
 from .resources import resource_dir
 
-# SUNDIALS 6.4 also bundles the dense and band matrices and solvers into libsundials_cvode, 7 does
-# not promise it: each module used is linked by name (Debian 12 ships them all with libsundials-dev).
-SUNDIALS_LIBRARIES = ["sundials_cvode", "sundials_nvecserial", "sundials_sunmatrixdense", "sundials_sunlinsoldense",
+# Every model links CVODES, a superset of CVODE's API (the runtime calls only the common part): CVODE and
+# CVODES export the same symbols, so one process can hold only one of them per library tree, and the
+# sensitivity work needs CVODES.  It comes first, so that the model's symbols resolve in it even when
+# the process already holds Debian's libsundials_nvecserial.so.6 & co. (scikits.odes, the reference,
+# links those; the loader shares a library by its soname).  SUNDIALS 6.4 also bundles the serial
+# vector and the dense, band and sparse matrices and solvers into libsundials_cvodes, 7 does not
+# promise it: each module used is linked by name (Debian 12 ships them all with libsundials-dev).
+SUNDIALS_LIBRARIES = ["sundials_cvodes", "sundials_nvecserial", "sundials_sunmatrixdense", "sundials_sunlinsoldense",
                       "sundials_sunmatrixband", "sundials_sunlinsolband",
                       "sundials_sunmatrixsparse", "sundials_sunlinsolklu", "klu"]
+# The optimised SUNDIALS that scripts/build_sundials.sh (run by scripts/setup.sh) builds from Debian's
+# source package, in ${XDG_CACHE_HOME:-~/.cache}/fingerbg-sundials/sundials-<version>-release; complete
+# once its stamp file exists.  Not under $FINGERBG_CACHE: the CI points that at a fresh folder.
+OPTIMISED_SUNDIALS_VERSION = "6.4.1"
+OPTIMISED_SUNDIALS_STAMP = ".fingerbg-stamp"
+UNOPTIMISED_WARNING = ("fingerbg: using Debian's unoptimised SUNDIALS 6.4 (about 1.7-2x slower per step); "
+                       "run scripts/setup.sh to build an optimised one")
 SUITESPARSE_INCLUDE = ["/usr/include/suitesparse"]  # Debian's klu.h, included by sunlinsol_klu.h
 # Appended after Python's own CFLAGS (e.g. "-g -O3"), so these win: -O2, no debug info.
 COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
@@ -79,13 +91,45 @@ def cache_root() -> Path:
     return Path(base) / "fingerbg"
 
 
-def _sundials_dirs() -> tuple[list[str], list[str]]:
-    """Include and library folders: $SUNDIALS_DIR if set (e.g. a SUNDIALS 7 build), else the system's."""
+def optimised_sundials_prefix() -> Path:
+    """Where scripts/build_sundials.sh installs the optimised SUNDIALS (whether or not it is there)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "fingerbg-sundials" / f"sundials-{OPTIMISED_SUNDIALS_VERSION}-release"
+
+
+def sundials_prefix() -> str:
+    """The SUNDIALS installation models build against: $SUNDIALS_DIR if set (e.g. a SUNDIALS 7 build),
+    else the optimised build of scripts/setup.sh when it is complete, else "" (the system's, Debian's)."""
     prefix = os.environ.get("SUNDIALS_DIR")
+    if prefix:
+        return prefix
+    optimised = optimised_sundials_prefix()
+    if (optimised / OPTIMISED_SUNDIALS_STAMP).is_file():
+        return str(optimised)
+    return ""
+
+
+def _sundials_dirs() -> tuple[list[str], list[str]]:
+    """Include and library folders of sundials_prefix() (none for the system's)."""
+    prefix = sundials_prefix()
     if not prefix:
         return [], []
     lib = [str(Path(prefix) / d) for d in ("lib", "lib64") if (Path(prefix) / d).is_dir()]
     return [str(Path(prefix) / "include")], lib
+
+
+_warned_unoptimised = threading.Event()
+
+
+def sundials_libraries() -> list[str]:
+    """The libraries a model links, in link order; warns once per process when that is Debian's build."""
+    if not sundials_prefix() and not _warned_unoptimised.is_set():
+        _warned_unoptimised.set()
+        print(UNOPTIMISED_WARNING, file=sys.stderr)
+    libraries = list(SUNDIALS_LIBRARIES)
+    if int(sundials_version().split(".")[0]) >= 7:
+        libraries.insert(1, "sundials_core")  # SUNContext & co. moved there; the model calls them itself
+    return libraries
 
 
 def sundials_version() -> str:
@@ -132,7 +176,7 @@ def _key(source: CSource) -> str:
         "flags": compile_flags(source),
         "libraries": SUNDIALS_LIBRARIES,
         "sundials": sundials_version(),
-        "sundials_dir": os.environ.get("SUNDIALS_DIR", ""),
+        "sundials_dir": sundials_prefix(),
         "cffi": cffi.__version__,
         "python": sys.version,
         "abi": sysconfig.get_config_var("EXT_SUFFIX"),
@@ -243,7 +287,7 @@ def _compile(source: CSource, module_name: str, work: Path) -> Path:
         include_dirs=include_dirs,
         library_dirs=libdirs,
         runtime_library_dirs=libdirs,
-        libraries=SUNDIALS_LIBRARIES + ["m"],
+        libraries=sundials_libraries() + ["m"],
         extra_compile_args=compile_flags(source),
         extra_objects=objects,
     )

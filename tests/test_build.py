@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
+from fingerbg_compiler import build
 from fingerbg_compiler.errors import BuildError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -414,3 +415,94 @@ def test_a_model_compiled_before_loads_without_the_front_end(tmp_path):
     lib.write_text(lib.read_text().replace("param k = 100", "param k = 50"))
     third = run()
     assert third["front"]
+
+
+# --------------------------------------------------------------------------- which SUNDIALS a model links
+
+# Loads scikits.odes (the reference, linked to Debian's libsundials_cvode at /usr) before the model
+# (linked to libsundials_cvodes of the SUNDIALS that build.py picks), runs both, and reports which files
+# the process maps and where the loader bound the model's and the reference's calls (LD_DEBUG).
+LINKING_SCRIPT = r"""
+import json, sys
+import scikits.odes.sundials.cvode  # Debian's libsundials_cvode, nvecserial, sunmatrixdense/band first
+import fingerbg_compiler as fb
+m = fb.compile(sys.argv[1])
+ours = m.simulate(t_end=2.0, dt=0.25, linear_solver="klu")
+reference = m.reference().simulate(t_end=2.0, dt=0.25)
+maps = sorted({line.split()[-1] for line in open("/proc/self/maps") if "libsundials" in line})
+print(json.dumps({"maps": maps, "ours": ours["spring.q"].tolist(), "reference": reference["spring.q"].tolist()}))
+"""
+
+
+def run_linking_script(model: Path, tmp_path: Path, **env_changes) -> tuple[dict, str, dict]:
+    """(the script's report, its stderr, {(calling file, symbol): file bound to}) for a fresh process."""
+    env = {k: v for k, v in os.environ.items() if k != "SUNDIALS_DIR"}
+    env.update(FINGERBG_CACHE=str(tmp_path / "cache"), LD_DEBUG="bindings", LD_DEBUG_OUTPUT=str(tmp_path / "ld"),
+               **env_changes)
+    proc = subprocess.run([sys.executable, "-c", LINKING_SCRIPT, str(model)], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    bindings = {}
+    for log in tmp_path.glob("ld.*"):
+        for m in re.finditer(r"binding file (\S+) \[\d+\] to (\S+) \[\d+\]: normal symbol `(\w+)'", log.read_text()):
+            bindings[(m.group(1), m.group(3))] = m.group(2)
+    return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr, bindings
+
+
+def bound(bindings: dict, caller: str, symbol: str) -> str:
+    found = [to for (who, sym), to in bindings.items() if sym == symbol and caller in who]
+    assert len(set(found)) == 1, (caller, symbol, found)
+    return found[0]
+
+
+def test_sundials_dir_overrides_and_an_unstamped_prefix_is_not_used(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.delenv("SUNDIALS_DIR", raising=False)
+    prefix = build.optimised_sundials_prefix()
+    assert prefix == tmp_path / "fingerbg-sundials" / f"sundials-{build.OPTIMISED_SUNDIALS_VERSION}-release"
+    (prefix / "lib").mkdir(parents=True)  # an interrupted build: no stamp yet
+    assert build.sundials_prefix() == ""
+    (prefix / build.OPTIMISED_SUNDIALS_STAMP).write_text("sundials 6.4.1 ...")
+    assert build.sundials_prefix() == str(prefix)
+    monkeypatch.setenv("SUNDIALS_DIR", "/opt/sundials-7")
+    assert build.sundials_prefix() == "/opt/sundials-7"
+
+
+def test_debian_fallback_warns_once_naming_the_cost(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no optimised build there
+    monkeypatch.delenv("SUNDIALS_DIR", raising=False)
+    monkeypatch.setattr(build, "_warned_unoptimised", threading.Event())
+    first, second = build.sundials_libraries(), build.sundials_libraries()
+    assert first == second and first[0] == "sundials_cvodes" and "sundials_cvode" not in first
+    lines = [line for line in capsys.readouterr().err.splitlines() if "SUNDIALS" in line]
+    assert lines == [build.UNOPTIMISED_WARNING]
+    assert "unoptimised" in lines[0] and "slower per step" in lines[0] and "scripts/setup.sh" in lines[0]
+
+
+def test_the_optimised_sundials_is_linked_by_default_beside_the_reference(tmp_path, files):
+    """With scripts/setup.sh's build present, a model links its CVODES (not Debian's CVODE) and, in the same
+    process as scikits.odes on Debian's CVODE, every SUNDIALS call of the model binds into that prefix
+    while the reference's bind into Debian's library; both answer the same."""
+    prefix = build.optimised_sundials_prefix()
+    if not (prefix / build.OPTIMISED_SUNDIALS_STAMP).is_file():
+        pytest.skip(f"no optimised SUNDIALS at {prefix} (scripts/setup.sh could not build it)")
+    report, stderr, bindings = run_linking_script(files["msd"], tmp_path)
+    assert build.UNOPTIMISED_WARNING not in stderr
+    ours = [p for p in report["maps"] if p.startswith(str(prefix))]
+    assert any(Path(p).name.startswith("libsundials_cvodes.so") for p in ours), report["maps"]
+    assert not any(Path(p).name.startswith("libsundials_cvode.so") for p in ours)  # CVODES only
+    assert any(p.startswith("/usr/") and "libsundials_cvode.so" in p for p in report["maps"])  # the reference's
+    for symbol in ("CVodeCreate", "CVodeInit", "SUNContext_Create", "N_VNew_Serial", "SUNSparseMatrix",
+                   "SUNLinSol_KLU"):
+        assert bound(bindings, "_fbg_", symbol).startswith(str(prefix)), symbol
+    for symbol in ("CVodeCreate", "N_VNew_Serial"):
+        assert not bound(bindings, "scikits/odes", symbol).startswith(str(prefix)), symbol
+    np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
+
+
+def test_without_the_optimised_build_models_link_debians_cvodes(tmp_path, files):
+    report, stderr, bindings = run_linking_script(files["msd"], tmp_path, XDG_CACHE_HOME=str(tmp_path / "empty"))
+    assert stderr.count(build.UNOPTIMISED_WARNING) == 1
+    assert all(p.startswith("/usr/") for p in report["maps"]), report["maps"]
+    assert "libsundials_cvodes.so" in bound(bindings, "_fbg_", "CVodeCreate")
+    np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
