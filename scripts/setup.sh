@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One-time set-up on a fresh Debian 12 machine (idempotent; fast when all is there):
-# system packages (SUNDIALS, a C compiler, Python headers), then a virtual environment
-# .venv with this project installed in editable mode with its test dependencies.
+# system packages (SUNDIALS, a C compiler, Python headers), an optimised SUNDIALS built once from
+# Debian's source package (scripts/build_sundials.sh: about 40 s on 2 cores, cached outside the work
+# tree), then a virtual environment .venv with this project installed in editable mode with its test
+# dependencies.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,6 +19,14 @@ if [ ${#need[@]} -gt 0 ]; then
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO=sudo
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+
+# Models link this build by default (fingerbg_compiler/build.py); Debian's unoptimised package, which
+# scikits.odes (the reference) links, stays the fallback: a failure here (it installs CMake, dpkg-dev
+# and libsuitesparse-dev if missing, then fetches the source) only warns.
+if ! bash scripts/build_sundials.sh 6.4.1 >/dev/null; then
+    echo "setup: WARNING: could not build the optimised SUNDIALS; models use Debian's unoptimised" \
+         "SUNDIALS 6.4 (about 1.7-2x slower per step)" >&2
 fi
 
 if [ ! -x .venv/bin/python ]; then
