@@ -146,6 +146,15 @@ def sundials_version() -> str:
     )
 
 
+def sundials_identity() -> str:
+    """Which SUNDIALS models build against now (prefix and version), for keys of cached models: a
+    model compiled against Debian's SUNDIALS is compiled again once the optimised one is there."""
+    try:
+        return f"{sundials_prefix()}|{sundials_version()}"
+    except BuildError:
+        return sundials_prefix()  # no headers: compiling will say so
+
+
 def runtime_cdef() -> str:
     """The runtime header as cffi declarations: types and integer constants, no preprocessor logic."""
     header = (resource_dir("csrc") / "fbg_runtime.h").read_text()

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .bondgraph import build_bond_graph
-from .build import Library, build_library, cache_root, load_cached_library
+from .build import Library, build_library, cache_root, load_cached_library, sundials_identity
 from .info import ModelInfo
 from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
@@ -76,9 +76,10 @@ _FINGERPRINT: str | None = None
 
 
 def _source_key(text: str, name: str) -> str | None:
-    """A hash of the compiler, the model text and every file it imports (found by their import
-    lines), or None when an import cannot be read (the pipeline then reports it)."""
-    digest = hashlib.sha256(_compiler_fingerprint().encode())
+    """A hash of the compiler, the SUNDIALS it builds against, the model text and every file it
+    imports (found by their import lines), or None when an import cannot be read (the pipeline
+    then reports it)."""
+    digest = hashlib.sha256(_compiler_fingerprint().encode() + b"\0" + sundials_identity().encode())
     seen: set[Path] = set()
 
     def add(text: str, name: str) -> bool:

@@ -506,3 +506,20 @@ def test_without_the_optimised_build_models_link_debians_cvodes(tmp_path, files)
     assert all(p.startswith("/usr/") for p in report["maps"]), report["maps"]
     assert "libsundials_cvodes.so" in bound(bindings, "_fbg_", "CVodeCreate")
     np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
+
+
+def test_a_model_cached_against_debians_sundials_is_rebuilt_once_the_optimised_one_is_there(tmp_path, files):
+    prefix = build.optimised_sundials_prefix()
+    if not (prefix / build.OPTIMISED_SUNDIALS_STAMP).is_file():
+        pytest.skip(f"no optimised SUNDIALS at {prefix} (scripts/setup.sh could not build it)")
+    script = ("import sys, fingerbg_compiler as fb\n"
+              "m = fb.compile(sys.argv[1]); m.simulate(t_end=0.1)\n"
+              "print(sorted({l.split()[-1] for l in open('/proc/self/maps') if 'libsundials_cvodes' in l}))\n")
+    env = {k: v for k, v in os.environ.items() if k != "SUNDIALS_DIR"}
+    env["FINGERBG_CACHE"] = str(tmp_path / "cache")  # one cache for both runs
+
+    def mapped(**changes):
+        return subprocess.run([sys.executable, "-c", script, str(files["msd"])], env={**env, **changes},
+                              capture_output=True, text=True, check=True, timeout=300).stdout
+    assert "/usr/lib" in mapped(XDG_CACHE_HOME=str(tmp_path / "empty"))  # Debian's, and now cached
+    assert str(prefix) in mapped()
