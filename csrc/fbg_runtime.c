@@ -376,6 +376,41 @@ int fbg_linear_solve(int n, double *A, double *b)
     return 0;
 }
 
+/* KLU across CVodeReInit.  CVODE initialises its linear solver again after every restart (every
+ * switching event), and SUNDIALS' KLU answers by analysing the matrix afresh (ordering, block
+ * triangular form) before it factors.  The pattern is the model's fixed Jacobian pattern, so that
+ * analysis is the same every time: these two operations keep it.  The first setup after a restart
+ * still factors from scratch (new pivots) -- the same numbers as before, without the analysis.
+ * A restart is marked by a kept symbolic analysis and no numeric factorisation.  0 is success
+ * (SUNLS_SUCCESS in SUNDIALS 6, SUN_SUCCESS in 7). */
+static int fbg_klu_initialize(SUNLinearSolver S)
+{
+    SUNLinearSolverContent_KLU klu = (SUNLinearSolverContent_KLU)S->content;
+    if (klu->symbolic == NULL)
+        return SUNLinSolInitialize_KLU(S); /* the very first time: analyse */
+    if (klu->numeric != NULL)
+        sun_klu_free_numeric(&klu->numeric, &klu->common);
+    klu->first_factorize = 0;
+    klu->last_flag = 0;
+    return 0;
+}
+
+static int fbg_klu_setup(SUNLinearSolver S, SUNMatrix A)
+{
+    SUNLinearSolverContent_KLU klu = (SUNLinearSolverContent_KLU)S->content;
+    if (klu->symbolic != NULL && klu->numeric == NULL && !klu->first_factorize) {
+        klu->numeric = sun_klu_factor((sunindextype *)SUNSparseMatrix_IndexPointers(A),
+                                      (sunindextype *)SUNSparseMatrix_IndexValues(A),
+                                      SUNSparseMatrix_Data(A), klu->symbolic, &klu->common);
+        if (klu->numeric != NULL) {
+            klu->last_flag = 0;
+            return 0;
+        }
+        klu->first_factorize = 1; /* failed (e.g. singular): SUNDIALS' own path reports it */
+    }
+    return SUNLinSolSetup_KLU(S, A);
+}
+
 /* The matrix and linear solver of run->linear_solver (and, for the dense and band paths, the
  * buffer of Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever
  * was created is left in *A / *LS / run->jx for the caller to free. */
@@ -393,6 +428,10 @@ static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMat
         if (*LS != NULL && SUNLinSol_KLUSetOrdering(*LS, 0) != 0) {
             SUNLinSolFree(*LS);
             *LS = NULL;
+        }
+        if (*LS != NULL) {
+            (*LS)->ops->initialize = fbg_klu_initialize;
+            (*LS)->ops->setup = fbg_klu_setup;
         }
     } else if (run->linear_solver == FBG_LINSOL_BAND) {
         /* SUNBandMatrix itself keeps the extra upper diagonals the LU factors fill in. */

@@ -116,3 +116,18 @@ def test_solver_statistics_add_up_over_the_restarts_at_switches():
     after = model.simulate(t_end=1.0, dt=0.05, rtol=1e-8, atol=1e-10).stats
     assert after["n_events"] == 1
     assert after["steps"] > before["steps"] and after["rhs_evals"] > before["rhs_evals"]
+
+
+def test_klu_keeps_its_analysis_across_the_restarts_at_switches():
+    """The runtime keeps KLU's symbolic analysis across CVodeReInit (the pattern never changes) and
+    factors afresh after each restart: through many restarts the bouncing mass on KLU still hits the
+    analytic contact times and conserves energy, as on the dense solver."""
+    model = fb.compile(SLACK)
+    klu = model.simulate(t_end=0.4, dt=0.01, rtol=1e-10, atol=1e-12, linear_solver="klu")
+    dense = model.simulate(t_end=0.4, dt=0.01, rtol=1e-10, atol=1e-12, linear_solver="dense")
+    assert klu.stats["linear_solver"] == "klu" and klu.stats["n_events"] >= 6
+    t_fall, t_contact = contact_times()
+    expected = [t_fall, t_fall + t_contact, 3 * t_fall + t_contact, 3 * t_fall + 2 * t_contact]
+    assert np.allclose([e.t for e in klu.events][:4], expected, rtol=0, atol=1e-7)
+    assert np.ptp(klu["E"]) < 1e-6 * M * G * DROP
+    np.testing.assert_allclose(klu.states, dense.states, rtol=1e-6, atol=1e-9)
