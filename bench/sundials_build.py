@@ -6,7 +6,7 @@ model cache.  A child compiles the planar finger and the examples, runs scenario
 (F_EDC 4 N, F_EIP 3 N ramped over 0.2 s, t = 0..0.6 s, dt 2 ms, rtol 1e-6, atol 1e-9, KLU: as
 models/finger/scenarios/scenario1_extensors.py) and each example over 0..10 s, and saves the
 trajectories.  The parent compares them (largest difference relative to each series' largest
-magnitude) and the finger's time per step (the best of three simulate() calls, CPU time).
+magnitude) and the finger's time per step (the best of ten simulate() calls, CPU time).
 
     nice .venv/bin/python bench/sundials_build.py [--optimised PREFIX] [--debian /usr]
 
@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 FINGER = ROOT / "models" / "finger" / "index_finger_planar.bg"
 FORCES = ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")  # scenario_common.FORCES
 SCENARIO_1 = {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2}
-REPEATS = 3
+REPEATS = 10  # the best of these: the machine is shared (2 cores), and the minimum is the least disturbed run
 
 
 def child(out: Path) -> None:
@@ -99,7 +99,7 @@ def main(argv=None) -> None:
     (results / "sundials_build.json").write_text(json.dumps(result, indent=1))
     lines = [f"# Optimised SUNDIALS against Debian's ({result['date']})", "",
              "`nice .venv/bin/python bench/sundials_build.py` (bench/sundials_build.py's docstring says what runs).", "",
-             "| SUNDIALS | prefix | steps | CPU s (best of 3) | us per step |", "|---|---|---:|---:|---:|"]
+             "| SUNDIALS | prefix | steps | CPU s (best of 10) | us per step |", "|---|---|---:|---:|---:|"]
     for label, info in (("optimised", opt_info), ("Debian", deb_info)):
         f = info["finger"]
         lines.append(f"| {label} {info['version']} | `{info['sundials_dir']}` | {f['steps']} | {f['cpu_s']:.4f} | "
