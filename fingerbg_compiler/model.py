@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .bondgraph import build_bond_graph
-from .build import CacheWarning, Library, build_library, cache_root, load_cached_library
+from .build import CacheWarning, Library, build_library, cache_root, load_cached_library, sundials_identity
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
@@ -76,13 +76,13 @@ _FINGERPRINT: str | None = None
 
 
 def _source_key(text: str, name: str, define: dict | None = None) -> str | None:
-    """A hash of the compiler, the defines, the model text and every file it imports or includes
-    (found by their import lines, on the library path), or None when one cannot be read (the
-    pipeline then reports it)."""
+    """A hash of the compiler, the SUNDIALS it builds against, the defines, the model text and every
+    file it imports or includes (found by their import lines, on the library path), or None when
+    one cannot be read (the pipeline then reports it)."""
     files = source_files(text, name)
     if files is None:
         return None
-    digest = hashlib.sha256(_compiler_fingerprint().encode())
+    digest = hashlib.sha256(_compiler_fingerprint().encode() + b"\0" + sundials_identity().encode())
     digest.update(repr(sorted((k, repr(v)) for k, v in normalise_define(define).items())).encode() + b"\0")
     for path, body in files:
         digest.update(path.encode() + b"\0" + body.encode() + b"\0")
