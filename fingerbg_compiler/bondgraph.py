@@ -25,11 +25,11 @@ EFFORT = sp.Symbol("<e>", real=True)
 FLOW = sp.Symbol("<f>", real=True)
 DISPLACEMENT = sp.Symbol("<q>", real=True)
 MOMENTUM = sp.Symbol("<p>", real=True)
-_LOCAL = {"e": EFFORT, "f": FLOW, "q": DISPLACEMENT, "p": MOMENTUM}
+LAW_VARIABLES = {"e": EFFORT, "f": FLOW, "q": DISPLACEMENT, "p": MOMENTUM}
 
 RESERVED = {"t", *CONSTANTS}
 # A parameter may not take the name of a law variable: `C c(e = k*q)` must mean the state.
-RESERVED_FOR_PARAMETERS = set(_LOCAL)
+RESERVED_FOR_PARAMETERS = set(LAW_VARIABLES)
 AUTOMATIC_BOND_NAME = re.compile(r"b[1-9][0-9]*")
 
 
@@ -526,8 +526,8 @@ def _build_element(decl: ast.ElementDecl, spec: ElementKind, resolver: _Resolver
 
         def lookup(name: ast.Name):
             if len(name.parts) == 1 and name.parts[0] in local_names:
-                return _LOCAL[name.parts[0]]
-            if len(name.parts) == 1 and name.parts[0] in _LOCAL and name.parts[0] not in local_names:
+                return LAW_VARIABLES[name.parts[0]]
+            if len(name.parts) == 1 and name.parts[0] in LAW_VARIABLES and name.parts[0] not in local_names:
                 usable = f"{', '.join(local_names)}, parameters and t" if local_names else "only parameters and t"
                 raise ModelError(
                     f"the law '{arg.name} = ...' of {spec.name} '{decl.name}' cannot use '{name.parts[0]}'"

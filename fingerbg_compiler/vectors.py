@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import sympy as sp
 
 from . import syntax as ast
-from .bondgraph import _LOCAL, KIND_ALIASES as _ALIASES, KINDS
+from .bondgraph import LAW_VARIABLES, KIND_ALIASES as _ALIASES, KINDS
 from .errors import ErrorCollector, Location, ModelError
 
 # The one-port elements a multibond may be made of, and the variables their laws may use (from
@@ -51,7 +51,7 @@ def _shorthand(kind: str, argument: str):
     if names or not placeholders:
         return None  # a law written out (e = k*q), or a source's value (Se e = ...)
     (placeholder,) = placeholders
-    by_placeholder = {v: k for k, v in _LOCAL.items()}
+    by_placeholder = {v: k for k, v in LAW_VARIABLES.items()}
     return law_variable, by_placeholder[placeholder], coefficient in sp.denom(law).free_symbols
 
 
