@@ -1194,3 +1194,48 @@ done:
     free(xdot);
     return rc;
 }
+
+
+/* ---------------------------------------------------------------- invariants */
+
+/* How far row r exceeds the invariant's limit (<= 0: it holds; +inf: not finite). */
+static double invariant_excess(const fbg_invariant *inv, const double *y, int r, int n_outputs)
+{
+    const double *row = y + (size_t)r * n_outputs;
+    double value = row[inv->value], excess;
+    if (inv->kind == 0) {
+        double tol = row[inv->tol];
+        excess = fabs(value - y[inv->value]) - tol;  /* y[...] is row 0: the first value */
+        if (!isfinite(value) || !isfinite(tol))
+            return INFINITY;
+    } else {
+        excess = -value;
+        if (!isfinite(value))
+            return INFINITY;
+    }
+    return excess;
+}
+
+int fbg_check_invariants(const fbg_invariant *invariants, int n_invariants, const double *y,
+                         int n_rows, int n_outputs, int *count, int *first, int *worst, double *excess)
+{
+    int violated = 0;
+    for (int k = 0; k < n_invariants; k++) {
+        count[k] = 0;
+        first[k] = worst[k] = -1;
+        excess[k] = 0.0;
+        for (int r = 0; r < n_rows; r++) {
+            double e = invariant_excess(&invariants[k], y, r, n_outputs);
+            if (e <= 0.0)
+                continue;
+            if (count[k]++ == 0)
+                first[k] = r;
+            if (worst[k] < 0 || e > excess[k]) {
+                worst[k] = r;
+                excess[k] = e;
+            }
+        }
+        violated += count[k] > 0;
+    }
+    return violated;
+}

@@ -117,6 +117,22 @@ int fbg_linear_solve(int n, double *A, double *b);
 int fbg_profile_kernels(const fbg_model *model, const double *params, double t, const double *x,
                         int linear_solver, long repeats, double out[4]);
 
+/* An invariant of the model, checked on the output rows (ModelInfo.invariants).  kind 0:
+ * output `value` stays within output `tol` of its first row's value; kind 1: output `value`
+ * is >= 0. */
+typedef struct fbg_invariant {
+    int kind;
+    int value;  /* index among the outputs */
+    int tol;    /* index among the outputs (kind 0), or -1 */
+} fbg_invariant;
+
+/* Check each invariant on the n_rows output rows y[r*n_outputs ...]: for invariant k,
+ * count[k] rows violate it (a non-finite value counts), first[k] and worst[k] are the rows
+ * of its first and its largest violation (-1 if none), excess[k] by how much the worst
+ * exceeds its limit.  Returns the number of invariants violated. */
+int fbg_check_invariants(const fbg_invariant *invariants, int n_invariants, const double *y,
+                         int n_rows, int n_outputs, int *count, int *first, int *worst, double *excess);
+
 /* Integrate from t0 (state x0) and write, for each t_out[i] (increasing,
  * >= t0), the states into x_out[i*n_states ...] and the outputs into
  * y_out[i*n_outputs ...].  Returns stats->flag. */

@@ -500,6 +500,24 @@ def _dotted_parts(text: str) -> tuple[str, ...]:
     return tuple(parts + [current])
 
 
+_COMPARISONS = {">=": False, ">": False, "<=": True, "<": True}  # whether the residual is b - a
+
+
+def invariant_kind(value: ast.Expr) -> str:
+    return "constant" if isinstance(value, ast.Call) else "condition"
+
+
+def invariant_outputs(name: str, value: ast.Expr, location: Location) -> list[tuple[str, ast.Expr]]:
+    """The outputs an invariant is checked on: `constant(v, tol)` gives `name` = v (which must stay
+    within tol of its first value) and `name.tol` = tol; `a >= b` gives `name` = a - b (>= 0)."""
+    if isinstance(value, ast.Call) and value.function == "constant" and len(value.args) == 2:
+        return [(name, value.args[0]), (name + ".tol", value.args[1])]
+    if isinstance(value, ast.Binary) and value.op in _COMPARISONS:
+        a, b = (value.right, value.left) if _COMPARISONS[value.op] else (value.left, value.right)
+        return [(name, ast.Binary("-", a, b, value.location))]
+    raise ModelError("an invariant is constant(value, tolerance) or a comparison (a >= b, a <= b)", location)
+
+
 def element_name(name: str, indices) -> str:
     return f"{name}[{','.join(str(i) for i in indices)}]"
 
@@ -531,7 +549,7 @@ def _balanced(function: str, terms: list, location: Location) -> ast.Expr:
 # ---------------------------------------------------------------- statements
 
 
-_PLAIN = ("params", "inputs", "elements", "bonds", "outputs", "signals", "states", "ders", "options")
+_PLAIN = ("params", "inputs", "elements", "bonds", "outputs", "signals", "states", "ders", "options", "invariants")
 
 
 @dataclass
@@ -547,6 +565,7 @@ class _Body:
     states: list = field(default_factory=list)
     ders: list = field(default_factory=list)
     options: list = field(default_factory=list)
+    invariants: list = field(default_factory=list)
     declared: dict = field(default_factory=dict)  # (kind group, name) -> location, for duplicates
 
 
@@ -677,6 +696,16 @@ class _Scope:
         for name, inner in self.names(st, env):
             self.declare("output", name, st.location)
             self.out.outputs.append(dataclasses.replace(st, name=name, array=(), value=self.sub.expr(st.value, inner)))
+
+    def st_InvariantDecl(self, st, env) -> None:
+        """An invariant becomes outputs (its value, and for constant() its tolerance `name.tol`),
+        which the runtime checks at every output time; the declaration stays as their description."""
+        for name, inner in self.names(st, env):
+            self.declare("output", name, st.location)
+            value = self.sub.expr(st.value, inner)
+            for output_name, expr in invariant_outputs(name, value, st.location):
+                self.out.outputs.append(ast.OutputDecl(output_name, expr, st.location))
+            self.out.invariants.append(dataclasses.replace(st, name=name, array=(), value=value))
 
     def st_SignalDecl(self, st, env) -> None:
         for name, inner in self.names(st, env):
@@ -814,7 +843,7 @@ class _Elaboration:
             self.output[name] = ast.Definition(
                 name, definition.ports, tuple(body.params), tuple(body.elements), tuple(body.bonds),
                 tuple(body.outputs), definition.location, tuple(body.signals), tuple(body.states),
-                tuple(body.ders), tuple(body.options), tuple(body.inputs))
+                tuple(body.ders), tuple(body.options), tuple(body.inputs), invariants=tuple(body.invariants))
 
 
 def _show(value) -> str:
@@ -880,7 +909,7 @@ def elaborate(model: ast.ModelFile, define: dict | None = None) -> ast.ModelFile
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(top.params), tuple(top.elements), tuple(top.bonds),
                          tuple(top.outputs), tuple(work.output.values()), (), tuple(top.signals),
-                         tuple(top.states), tuple(top.ders), tuple(top.options))
+                         tuple(top.states), tuple(top.ders), tuple(top.options), invariants=tuple(top.invariants))
 
 
 def _included(model: ast.ModelFile, work: _Elaboration) -> list[tuple[ast.ModelFile, dict]]:

@@ -63,6 +63,7 @@ class _Output:
     elements: list = field(default_factory=list)
     bonds: list = field(default_factory=list)
     outputs: list = field(default_factory=list)
+    invariants: list = field(default_factory=list)
     signals: list = field(default_factory=list)
     states: list = field(default_factory=list)
     ders: list = field(default_factory=list)
@@ -86,13 +87,14 @@ def flatten(model: ast.ModelFile) -> ast.ModelFile:
         return model
     out = _Output()
     top = ast.Definition("<top>", (), model.params, model.elements, model.bonds, model.outputs,
-                         Location(model.path, 1, 1), model.signals, model.states, model.ders)
+                         Location(model.path, 1, 1), model.signals, model.states, model.ders,
+                         invariants=model.invariants)
     _expand(top, "", {}, (), definitions, out, errors, stack=())
     bonds = _join_ports(out, errors)
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(out.params), tuple(out.elements), tuple(bonds),
                          tuple(out.outputs), signals=tuple(out.signals), states=tuple(out.states),
-                         ders=tuple(out.ders), options=model.options)
+                         ders=tuple(out.ders), options=model.options, invariants=tuple(out.invariants))
 
 
 def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple, definitions, out: _Output,
@@ -155,6 +157,8 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
 
     for o in scope.outputs:
         out.outputs.append(here(dataclasses.replace(o, name=prefix + o.name, value=_rename(o.value, rename))))
+    for x in scope.invariants:  # their outputs are among the outputs above
+        out.invariants.append(here(dataclasses.replace(x, name=prefix + x.name, value=_rename(x.value, rename))))
     for x in scope.signals:
         out.signals.append(here(dataclasses.replace(x, name=prefix + x.name, value=_rename(x.value, rename))))
     for x in scope.states:

@@ -210,6 +210,9 @@ class ModelInfo:
     jacobian_rows: tuple
     jacobian_cols: tuple
     cacheable: bool = True
+    # Checked at every output time: [name, "constant" | "condition", index of its value among the
+    # outputs, index of its tolerance (constant) or -1, "file:line"].
+    invariants: tuple = ()
 
     @classmethod
     def of(cls, front, library_key: str) -> "ModelInfo":
@@ -221,7 +224,7 @@ class ModelInfo:
                    tuple(s.describe() for s in eq.surfaces), tuple(newton),
                    tuple(d.format() for d in front.causal.warnings),
                    tuple(r for r, _, _ in eq.jacobian.entries), tuple(c for _, c, _ in eq.jacobian.entries),
-                   cacheable)
+                   cacheable, invariant_table(front.invariants, eq.output_names))
 
     def default_functions(self) -> list:
         """The defaults in the form `Simulator` takes: numbers, or (function, indices)."""
@@ -285,8 +288,33 @@ def validated_info(text: str) -> ModelInfo:
     if data.get("cacheable", True) is not True:
         raise InvalidModelInfo("it is marked as not cacheable")
     _check_jacobian_lists(data)
+    _check_invariants(data.get("invariants", []), len(data["output_names"]))
     _check_defaults(data["defaults"], len(data["parameter_names"]))
     return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # as from_json
+
+
+def invariant_table(invariants, output_names) -> tuple:
+    """ModelInfo.invariants from the model's declarations (elaborate.py made their outputs)."""
+    from .elaborate import invariant_kind
+
+    index = {name: k for k, name in enumerate(output_names)}
+    table = []
+    for inv in invariants:
+        kind = invariant_kind(inv.value)
+        tol = index[inv.name + ".tol"] if kind == "constant" else -1
+        table.append([inv.name, kind, index[inv.name], tol, f"{inv.location.file}:{inv.location.line}"])
+    return tuple(table)
+
+
+def _check_invariants(table, n_outputs: int) -> None:
+    if not isinstance(table, list):
+        raise InvalidModelInfo("invariants is not a list")
+    for row in table:
+        ok = (isinstance(row, list) and len(row) == 5 and isinstance(row[0], str) and row[1] in ("constant", "condition")
+              and all(type(k) is int for k in row[2:4]) and 0 <= row[2] < n_outputs
+              and (-1 if row[1] == "condition" else 0) <= row[3] < n_outputs and isinstance(row[4], str))
+        if not ok:
+            raise InvalidModelInfo(f"malformed invariant {str(row)[:80]}")
 
 
 def check_against_library(info: ModelInfo, shape: LibraryShape) -> None:

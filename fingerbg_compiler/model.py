@@ -42,6 +42,7 @@ class Frontend:
 
     causal: CausalBondGraph
     equations: StateEquations
+    invariants: tuple = ()  # the model's InvariantDecls (flat names), checked on the outputs
 
 
 def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
@@ -101,9 +102,9 @@ def _analysed(text: str, name: str, key: str | None, define: dict | None = None)
     if key is not None and key in _FRONTENDS:
         _FRONTENDS.move_to_end(key)
         return _FRONTENDS[key]
-    elaborated = elaborate(parse_model(text, name), define)
-    causal = assign_causality(build_bond_graph(expand_vectors(flatten(elaborated))))
-    front = Frontend(causal, derive_equations(causal))
+    flat = flatten(elaborate(parse_model(text, name), define))
+    causal = assign_causality(build_bond_graph(expand_vectors(flat)))
+    front = Frontend(causal, derive_equations(causal), flat.invariants)
     if key is not None:
         _FRONTENDS[key] = front
         while len(_FRONTENDS) > _FRONTENDS_KEPT:
@@ -236,7 +237,26 @@ class Model(Simulator):
         """The pure-Python simulator of the same equations (`method` "cvode" or "scipy")."""
         from .reference import ReferenceModel
 
-        return ReferenceModel(self.equations, method=method)
+        reference = ReferenceModel(self.equations, method=method)
+        reference.invariants = self.invariants
+        return reference
+
+    @property
+    def invariants(self) -> tuple:
+        return self.info.invariants
+
+    def invariant_check(self, y: np.ndarray):
+        """The C runtime's check of the invariants on the output rows (fbg_check_invariants)."""
+        ffi, n = self._ffi, len(self.info.invariants)
+        table = ffi.new("fbg_invariant[]", [(0 if kind == "constant" else 1, value, tol)
+                                            for _, kind, value, tol, _ in self.info.invariants])
+        y = np.ascontiguousarray(y, dtype=float)
+        counts, first, worst = (np.zeros(n, dtype=np.intc) for _ in range(3))
+        excess = np.zeros(n)
+        self._lib.fbg_check_invariants(table, n, ffi.from_buffer("double[]", y), y.shape[0], y.shape[1],
+                                       *(ffi.from_buffer("int[]", a) for a in (counts, first, worst)),
+                                       ffi.from_buffer("double[]", excess))
+        return counts, first, worst, excess
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         x0 = np.zeros(len(self.state_names))

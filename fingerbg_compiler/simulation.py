@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import sympy as sp
 
 from .equations import StateEquations
-from .errors import FingerbgError
+from .errors import FingerbgError, SimulationError
 
 
 class ArgumentError(FingerbgError, ValueError):
@@ -49,6 +50,36 @@ class Event:
     description: str
 
 
+class InvariantWarning(UserWarning):
+    """An invariant of the model was violated at some output times (result.violations)."""
+
+
+@dataclass(frozen=True)
+class Violation:
+    """An invariant that did not hold: at `rows` output times, first at `t_first`; at `t_worst` it
+    exceeded its limit by `excess` (for constant(): |value - first value| - tolerance)."""
+
+    invariant: str
+    where: str  # file:line of the declaration
+    rows: int
+    t_first: float
+    t_worst: float
+    excess: float
+
+    def __str__(self) -> str:
+        return (f"{self.where}: invariant '{self.invariant}' violated at {self.rows} output time"
+                f"{'s' if self.rows != 1 else ''}, first at t = {self.t_first:.9g}; worst at t = "
+                f"{self.t_worst:.9g}, by {self.excess:.3g} beyond its limit")
+
+
+class InvariantError(SimulationError):
+    """simulate(strict=True) and an invariant was violated; `.result` holds the whole run."""
+
+    def __init__(self, violations, result) -> None:
+        self.violations = violations
+        super().__init__("; ".join(str(v) for v in violations), 0, "FBG_INVARIANT", float(result.t[-1]), result)
+
+
 @dataclass
 class Result:
     """Time series of one simulation: `result.t`, `result["spring.q"]`, `result.stats`."""
@@ -60,6 +91,7 @@ class Result:
     outputs: np.ndarray  # (len(t), n_outputs)
     stats: dict = field(default_factory=dict)
     parameters: dict = field(default_factory=dict)
+    violations: list = field(default_factory=list)  # Violation, one per invariant that did not hold
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
@@ -324,11 +356,48 @@ class Simulator:
     def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
                  initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
-                 linear_solver: str = "auto") -> Result:
+                 linear_solver: str = "auto", strict: bool = False) -> Result:
+        """`strict`: an invariant of the model that is violated raises InvariantError (by default
+        it is reported in `result.violations` with an InvariantWarning)."""
         times = time_grid(t_end, dt, t_eval, float(t0))
         p = self.parameter_vector(params)
         x0 = self.apply_initial(self.initial_state(p), initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver)
         states, outputs, stats = self._integrate(times, x0, p, options, float(t0))
-        return Result(times, self.state_names, self.output_names, states, outputs, stats,
-                      dict(zip(self.parameter_names, p.tolist())))
+        result = Result(times, self.state_names, self.output_names, states, outputs, stats,
+                        dict(zip(self.parameter_names, p.tolist())))
+        return self.checked(result, strict)
+
+    invariants: tuple = ()  # ModelInfo.invariants: [name, kind, value index, tolerance index, where]
+
+    def checked(self, result: Result, strict: bool) -> Result:
+        """The result with the invariants checked on its output rows."""
+        if not self.invariants or not len(result.t):
+            return result
+        counts, first, worst, excess = self.invariant_check(result.outputs)
+        result.violations = [Violation(name, where, int(counts[k]), float(result.t[first[k]]),
+                                       float(result.t[worst[k]]), float(excess[k]))
+                             for k, (name, _, _, _, where) in enumerate(self.invariants) if counts[k]]
+        if result.violations and strict:
+            raise InvariantError(result.violations, result)
+        for violation in result.violations:
+            warnings.warn(str(violation), InvariantWarning, stacklevel=3)
+        return result
+
+    def invariant_check(self, y: np.ndarray):
+        """Per invariant: rows violated, first and worst row, the worst excess (numpy; the compiled
+        model does this in C, fbg_check_invariants, with the same rule)."""
+        n = len(self.invariants)
+        counts, first, worst, excess = np.zeros(n, int), np.full(n, -1), np.full(n, -1), np.zeros(n)
+        for k, (_, kind, value, tol, _) in enumerate(self.invariants):
+            if kind == "constant":
+                e = np.abs(y[:, value] - y[0, value]) - y[:, tol]
+                bad = ~np.isfinite(y[:, value]) | ~np.isfinite(y[:, tol])
+            else:
+                e, bad = -y[:, value], ~np.isfinite(y[:, value])
+            e = np.where(bad, np.inf, e)
+            rows = np.flatnonzero(e > 0)
+            if rows.size:
+                counts[k], first[k], worst[k] = rows.size, rows[0], rows[np.argmax(e[rows])]
+                excess[k] = e[worst[k]]
+        return counts, first, worst, excess

@@ -169,6 +169,16 @@ class OutputDecl:
 
 
 @dataclass(frozen=True)
+class InvariantDecl:
+    """`invariant name = constant(value, tolerance)` or `invariant name = a >= b`."""
+
+    name: str
+    value: Expr
+    location: Location
+    array: tuple = ()
+
+
+@dataclass(frozen=True)
 class SignalDecl:
     name: str
     value: Expr
@@ -262,6 +272,7 @@ class Definition:
     options: tuple[OptionDecl, ...] = ()
     inputs: tuple[InputDecl, ...] = ()
     structure: tuple = ()  # structural parameters, tables, loops and conditionals, in order
+    invariants: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -328,6 +339,7 @@ class ModelFile:
     options: tuple[OptionDecl, ...] = ()
     structure: tuple = ()  # as in Definition; empty once elaborated
     includes: tuple[IncludeDecl, ...] = ()
+    invariants: tuple[InvariantDecl, ...] = ()
 
 
 # ---------------------------------------------------------------- parsing
@@ -478,7 +490,8 @@ def parse_model(text: str, path: str = "<string>") -> ModelFile:
     return _Builder(source).model(tree)
 
 
-_PLAIN_KINDS = ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options", "inputs")
+_PLAIN_KINDS = ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options", "inputs",
+                "invariants")
 
 
 class _FixedSource(_Source):
@@ -531,7 +544,7 @@ class _Builder:
         body = self.statements(statements)
         return ModelFile(self.src.path, version, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
-                         body["options"], body["structure"], tuple(includes))
+                         body["options"], body["structure"], tuple(includes), body["invariants"])
 
     def statements(self, statements) -> dict[str, tuple]:
         """Plain statements by kind; structural ones (and blocks) in order under "structure"."""
@@ -555,7 +568,7 @@ class _Builder:
                 raise ModelError("an input belongs to a definition (model Name(...) ... end); at the top "
                                  "level write a signal", decl.location)
             return [InputDecl(decl.name, decl.default, decl.unit, decl.location, decl.array)]
-        if kind in ("output", "signal", "option"):
+        if kind in ("output", "signal", "option", "invariant"):
             return [self.named_value(st)]
         if kind == "der":
             return [self.der(st)]
@@ -574,7 +587,7 @@ class _Builder:
         if st.data == "option":
             return OptionDecl(str(target), self.expr(value), self.src.of_token(target))
         name, array, loc = self.declared(target)
-        kind = OutputDecl if st.data == "output" else SignalDecl
+        kind = {"output": OutputDecl, "signal": SignalDecl, "invariant": InvariantDecl}[st.data]
         return kind(name, self.expr(value), loc, array=array)
 
     def der(self, st: lark.Tree) -> DerDecl:
@@ -669,7 +682,7 @@ class _Builder:
         return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
                           body["signals"], body["states"], body["ders"], body["options"], body["inputs"],
-                          body["structure"])
+                          body["structure"], body["invariants"])
 
     def param(self, st: lark.Tree) -> ParamDecl:
         declared, value, unit = st.children
@@ -836,7 +849,7 @@ _EXPRESSION_BUILDERS = {
 
 _KIND_OF = {ParamDecl: "params", InputDecl: "inputs", ElementDecl: "elements", BondDecl: "bonds",
             OutputDecl: "outputs", SignalDecl: "signals", StateDecl: "states", DerDecl: "ders",
-            OptionDecl: "options"}
+            OptionDecl: "options", InvariantDecl: "invariants"}
 
 
 def _kind_of(statement) -> str:

@@ -1,0 +1,97 @@
+"""Invariants (`invariant name = constant(value, tolerance)`, `invariant name = a >= b`): checked by
+the C runtime on every output row (fbg_check_invariants), reported in result.violations with an
+InvariantWarning, or raised with strict=True.  Checked against models whose conservation holds or
+is broken on purpose, and against the reference's numpy check of the same rule."""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fingerbg_compiler as fb
+from fingerbg_compiler.errors import ModelError
+from fingerbg_compiler.simulation import InvariantError, InvariantWarning
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
+
+OSCILLATOR = """fingerbg 1
+param k = 4
+param c = 0
+C spring(stiffness = k, q0 = 1)
+I m(mass = 1)
+R r(resistance = c)
+1 v
+spring -> v -> m, r
+output E = m.p^2/2 + k*spring.q^2/2
+invariant energy = constant(E, 1e-6*2)
+invariant above = spring.q >= -0.5
+"""
+
+
+def test_a_conserved_energy_holds_and_a_damped_one_is_flagged():
+    model = fb.compile(OSCILLATOR)
+    assert model.output_names == ("E", "energy", "energy.tol", "above")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        quiet = model.simulate(t_end=0.5, dt=0.01, rtol=1e-10, atol=1e-12)  # q = cos(2t) > 0.5 up to 0.52
+    assert quiet.violations == []
+    with pytest.warns(InvariantWarning, match=r"<string>:10: invariant 'energy' violated"):
+        damped = model.simulate(t_end=2, dt=0.01, params={"c": 0.5}, rtol=1e-10, atol=1e-12)
+    energy = {v.invariant: v for v in damped.violations}["energy"]
+    assert energy.rows == 200 and energy.t_first == pytest.approx(0.01)  # every row after the first
+    drift = np.abs(damped["E"] - damped["E"][0]) - 2e-6
+    assert energy.excess == pytest.approx(drift.max()) and energy.t_worst == pytest.approx(damped.t[drift.argmax()])
+
+
+def test_a_condition_is_flagged_where_it_fails_against_the_closed_form():
+    model = fb.compile(OSCILLATOR)
+    with pytest.warns(InvariantWarning):
+        result = model.simulate(t_eval=np.linspace(0, np.pi, 3001), rtol=1e-10, atol=1e-12)
+    above = {v.invariant: v for v in result.violations}["above"]
+    # q = cos(2 t) < -0.5 for t in (pi/3, 2 pi/3): the closed form's count of grid points
+    t = result.t
+    assert above.rows == int(np.sum(np.cos(2 * t) + 0.5 < -1e-9))
+    assert above.t_first == pytest.approx(np.pi / 3, abs=2e-3) and above.excess == pytest.approx(0.5, abs=1e-6)
+
+
+def test_strict_raises_with_the_whole_result():
+    model = fb.compile(OSCILLATOR)
+    with pytest.raises(InvariantError) as info:
+        model.simulate(t_end=2, dt=0.01, params={"c": 0.5}, strict=True)
+    assert info.value.result.t[-1] == 2.0 and {v.invariant for v in info.value.violations} == {"energy", "above"}
+
+
+def test_the_c_check_and_the_reference_check_agree():
+    model = fb.compile(OSCILLATOR)
+    with pytest.warns(InvariantWarning):
+        c = model.simulate(t_end=2, dt=0.01, params={"c": 0.5}, rtol=1e-10, atol=1e-12)
+    with pytest.warns(InvariantWarning):
+        ref = model.reference().simulate(t_end=2, dt=0.01, params={"c": 0.5}, rtol=1e-10, atol=1e-12)
+    for a, b in zip(c.violations, ref.violations):
+        assert (a.invariant, a.rows, a.t_first, a.t_worst) == (b.invariant, b.rows, b.t_first, b.t_worst)
+        assert a.excess == pytest.approx(b.excess, rel=1e-6)
+    y = c.outputs.copy()
+    y[5, 1] = np.nan  # a value that is not finite violates
+    assert model.invariant_check(y)[0][0] == 200
+
+
+@pytest.mark.parametrize("name", ["lc_undamped", "tumbling_body", "tumbling_body_multibond", "string_over_hooks"])
+def test_the_examples_declare_their_conservation_laws_and_keep_them(name):
+    model = fb.compile(EXAMPLES / f"{name}.bg")
+    assert model.invariants
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InvariantWarning)
+        assert model.simulate(t_end=2.0, dt=0.01, rtol=1e-9, atol=1e-12).violations == []
+
+
+def test_invariant_arrays_and_errors():
+    text = ("fingerbg 1\nstructural N = 3\nC c[i in 1:N](stiffness = 1, q0 = i)\nR r[N](resistance = 1)\n"
+            "1 j[N]\nfor i in 1:N\n    c[i] -> j[i] -> r[i]\nend\n"
+            "invariant positive[i in 1:N] = c[i].q > 0\n")
+    model = fb.compile(text)
+    assert [row[0] for row in model.invariants] == ["positive[1]", "positive[2]", "positive[3]"]
+    assert model.simulate(t_end=1, dt=0.1).violations == []
+    with pytest.raises(ModelError, match="an invariant is constant"):
+        fb.compile("fingerbg 1\nSe s(e = 1)\nR r(resistance = 1)\ns -> r\ninvariant bad = r.f\n")
