@@ -570,9 +570,10 @@ class _Body:
 
 
 def _statements_of(scope) -> list:
-    """A ModelFile's or Definition's statements: the plain ones, then the structured ones in order."""
-    plain = [s for kind in _PLAIN for s in getattr(scope, kind, ())]
-    return plain + list(scope.structure)
+    """A ModelFile's or Definition's statements in the order written (a parameter's default may use
+    the parameters written before it, whether in a loop or not)."""
+    statements = [s for kind in _PLAIN for s in getattr(scope, kind, ())] + list(scope.structure)
+    return sorted(statements, key=lambda s: (s.location.line, s.location.column))
 
 
 def _array_names(statements) -> frozenset:

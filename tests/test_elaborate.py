@@ -314,3 +314,9 @@ def test_port_and_argument_groups_follow_the_structural_values():
 def test_a_port_declared_twice_by_a_group_is_an_error():
     text = "fingerbg 1\nmodel M((a{i} for i in 1:2), a1)\n    1 j\nend\nM m\n"
     assert "port 'a1' is declared twice in definition M" in error_of(text)
+
+
+def test_statements_keep_the_order_written_across_loops():
+    text = ("fingerbg 1\nstructural N = 3\nfor i in 1:N\n    param k{i} = i\nend\nparam total = k1 + k2 + k3\n"
+            "Se s(e = total)\nR r(resistance = 1)\ns -> r\noutput i = r.f\n")
+    assert fb.compile(text).simulate(t_end=0.1, dt=0.1)["i"][-1] == pytest.approx(6.0)
