@@ -1,7 +1,7 @@
 # fingerbg_compiler -- every target sets itself up first (scripts/setup.sh).
 PY := .venv/bin/python
 
-.PHONY: setup demo test test-c bench clean
+.PHONY: setup demo test test-fast test-c bench clean
 
 setup:
 	@bash scripts/setup.sh
@@ -14,6 +14,11 @@ demo: setup
 ## The test suite (Python stages, compiled models, the C runtime's own test).
 test: setup
 	@$(PY) -m pytest -q
+
+## The fast loop for contributors: everything but the finger models (markers finger, slow_finger).
+## Set FINGERBG_CACHE to a folder of your own so that reruns load the compiled models from it.
+test-fast: setup
+	@$(PY) -m pytest -q -m "not finger and not slow_finger"
 
 ## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
 ## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), then
