@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
+import mpmath
 import sympy as sp
 
 from .errors import ModelError
@@ -128,8 +129,40 @@ def to_sympy(node: ast.Expr, scope: Scope) -> sp.Basic:
                 raise ModelError("division by zero", node.location)
             return left / right
         if node.op == "^":
-            return left**right
+            return _power(left, right, node)
     raise ModelError("unsupported expression", getattr(node, "location", None))
+
+
+# A power of two numbers is evaluated by sympy at once, exactly when both are exact:
+# 10^10^10 would be an integer of ten billion digits.  Such a power is checked first.
+MAX_EXACT_DIGITS = 1000  # beyond this an exact power is computed in floating point
+_LOG10_DOUBLE_MAX = math.log10(1.7976931348623157e308)
+
+
+def _power(base, exponent, node):
+    if not (isinstance(base, sp.Number) and isinstance(exponent, sp.Number)) or base == 0:
+        return base**exponent
+    size = _mp(exponent) * mpmath.log10(abs(_mp(base)))  # log10 of the result's magnitude
+    if size > _LOG10_DOUBLE_MAX:
+        raise ModelError(f"{_short(base)}^{_short(exponent)} is out of the range of double precision (about "
+                         f"10^{mpmath.nstr(size, 3)})", node.location)
+    if isinstance(base, sp.Rational) and isinstance(exponent, sp.Rational):
+        digits = abs(_mp(exponent)) * mpmath.log10(max(abs(base.p), base.q))
+        if digits > MAX_EXACT_DIGITS:  # e.g. (1000000001/1000000000)^1000000000, near e
+            return sp.Float(base, 17) ** sp.Float(exponent, 17)
+    return base**exponent
+
+
+def _mp(x: sp.Number) -> mpmath.mpf:
+    """A sympy number as an mpmath float, without going through a double (which may overflow)."""
+    return mpmath.mpf(x.p) / x.q if isinstance(x, sp.Rational) else mpmath.mpf(x)
+
+
+def _short(x: sp.Number) -> str:
+    """A number for a message: 10, (1/3), 1.5e+9, (-2)."""
+    text = str(x) if isinstance(x, sp.Integer) and abs(x) < 10**15 else mpmath.nstr(_mp(x), 6)
+    return f"({x})" if isinstance(x, sp.Rational) and not isinstance(x, sp.Integer) else (
+        f"({text})" if text.startswith("-") else text)
 
 
 def _is_condition(value) -> bool:

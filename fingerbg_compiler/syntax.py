@@ -7,6 +7,7 @@ by the next stage (`bondgraph.build_bond_graph`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -17,6 +18,13 @@ from .errors import Location, ModelError
 
 LANGUAGE_VERSION = 1
 _GRAMMAR = Path(__file__).with_name("grammar.lark")
+
+# Limits of the language, checked where the text is read so that no input can exhaust the
+# stack, the memory or the time of a later stage (docs/language.md, "Limits").
+MAX_NESTING = 100  # levels of operators and function calls in one expression (brackets are free)
+MAX_VECTOR_ENTRIES = 10_000  # entries of one vector or matrix, and the dimension of a multibond
+MAX_MODEL_BYTES = 16 * 1024 * 1024  # the size of one model file (the 3-D finger is 80 kB)
+_BALANCE_ABOVE = 16  # operand chains longer than this are built as balanced trees
 
 # ---------------------------------------------------------------- expressions
 
@@ -380,10 +388,10 @@ class _Builder:
     def model(self, tree: lark.Tree) -> ModelFile:
         version_tree = tree.children[0]
         version_token = version_tree.children[0]
-        version = int(version_token)
-        if version != LANGUAGE_VERSION:
+        if str(version_token).lstrip("0") != str(LANGUAGE_VERSION):
             raise ModelError(
-                f"unsupported language version {version}; this compiler reads version {LANGUAGE_VERSION}",
+                f"unsupported language version {_abbreviated(version_token)}; this compiler reads version "
+                f"{LANGUAGE_VERSION}",
                 self.src.of_token(version_token),
             )
         definitions, imports, statements = [], [], []
@@ -396,7 +404,7 @@ class _Builder:
             else:
                 statements.append(st)
         body = self.statements(statements)
-        return ModelFile(self.src.path, version, body["params"], body["elements"], body["bonds"], body["outputs"],
+        return ModelFile(self.src.path, LANGUAGE_VERSION, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
                          body["options"])
 
@@ -446,9 +454,13 @@ class _Builder:
         size = None
         if dimension is not None:
             token = dimension.children[0]
-            size = int(token)
-            if size < 1:
+            digits = str(token).lstrip("0")
+            if not digits:
                 raise ModelError("the dimension of a multibond element is a positive integer", self.src.of_token(token))
+            if len(digits) > 9 or int(digits) > MAX_VECTOR_ENTRIES:
+                raise ModelError(f"dimension {_abbreviated(token)} is too large: a multibond has at most "
+                                 f"{MAX_VECTOR_ENTRIES} bonds", self.src.of_token(token))
+            size = int(digits)
         arguments = ()
         if args is not None:
             arguments = tuple(
@@ -504,56 +516,149 @@ class _Builder:
                           last.end_column, last.end_pos)
 
     # expressions
+    #
+    # The lark tree of an expression is walked with an explicit stack, not by recursion, so that
+    # no text can exhaust Python's stack here; the tree we build is at most MAX_NESTING deep, so
+    # the later stages' recursive walks (and sympy's) are bounded.  A chain of more than
+    # _BALANCE_ABOVE operands (`a + b + ... `) is built as a balanced tree of depth log2(n)
+    # rather than as a left-leaning one of depth n; shorter chains keep the order as written.
+
     def expr(self, node) -> Expr:
-        src = self.src
         if isinstance(node, lark.Token):  # should not happen with the grammar's aliases
-            raise ModelError(f"unexpected {node!s}", src.of_token(node))
-        kind = node.data
+            raise ModelError(f"unexpected {node!s}", self.src.of_token(node))
+        built: dict[int, tuple[Expr, int]] = {}  # id(lark subtree) -> (expression, its depth)
+        stack = [(node, False)]
+        while stack:
+            tree, children_done = stack.pop()
+            if children_done:
+                subs = [built.pop(id(c)) for c in tree.children if isinstance(c, lark.Tree)]
+                built[id(tree)] = self._checked_depth(*self._expression(tree, subs))
+                continue
+            stack.append((tree, True))
+            stack.extend((c, False) for c in reversed(tree.children) if isinstance(c, lark.Tree))
+        return built[id(node)][0]
+
+    def _checked_depth(self, expression: Expr, depth: int) -> tuple[Expr, int]:
+        if depth > MAX_NESTING:
+            raise ModelError(f"expression nested too deeply: more than {MAX_NESTING} levels of operators and "
+                             "function calls", expression.location)
+        return expression, depth
+
+    def _expression(self, node: lark.Tree, subs: list[tuple[Expr, int]]) -> tuple[Expr, int]:
+        """One lark node -> (expression, depth), given its sub-expressions (in order) already built."""
+        src, kind = self.src, node.data
+        deepest = max((d for _, d in subs), default=0) + 1
         if kind == "number":
-            tok = node.children[0]
-            return Number(str(tok), src.of_token(tok))
+            return self._number(node.children[0]), 1
         if kind == "qualified":
-            toks = node.children
-            loc = src.of_meta(node.meta)
-            return Name(tuple(str(t) for t in toks), loc)
+            return Name(tuple(str(t) for t in node.children), src.of_meta(node.meta)), 1
         if kind == "call":
-            fname, *args = node.children
-            return Call(str(fname), tuple(self.expr(a) for a in args if a is not None), src.of_token(fname))
+            fname = node.children[0]
+            return Call(str(fname), tuple(e for e, _ in subs), src.of_token(fname)), deepest
         if kind == "matrix":
-            items = [self.expr(c) for c in node.children]
-            loc = src.of_meta(node.meta)
-            if all(isinstance(i, Matrix) and all(len(r) == 1 for r in i.rows) for i in items):
-                rows = tuple(tuple(r[0] for r in i.rows) for i in items)  # [[a, b], [c, d]]: rows
-                if len({len(r) for r in rows}) > 1:
-                    raise ModelError("the rows of a matrix must have the same length", loc)
-                return Matrix(rows, loc)
-            if any(isinstance(i, Matrix) for i in items):
-                raise ModelError("a matrix is written by rows, [[a, b], [c, d]]: every item a row, or none",
-                                 loc)
-            return Matrix(tuple((i,) for i in items), loc)
+            return self._matrix([e for e, _ in subs], src.of_meta(node.meta)), deepest
         if kind == "index":
-            base, *indices = node.children
+            indices = node.children[1:]
             for tok in indices:
-                if int(tok) < 1:
+                digits = str(tok).lstrip("0")
+                if not digits:
                     raise ModelError("indices count from 1", src.of_token(tok))
-            return Index(self.expr(base), tuple(int(t) for t in indices), src.of_token(indices[0]))
+                if len(digits) > 9 or int(digits) > MAX_VECTOR_ENTRIES:
+                    raise ModelError(f"index {_abbreviated(tok)} is out of range: a vector or matrix has at most "
+                                     f"{MAX_VECTOR_ENTRIES} entries", src.of_token(tok))
+            return Index(subs[0][0], tuple(int(t) for t in indices), src.of_token(indices[0])), deepest
         if kind == "unary":
-            op, operand = node.children
-            return Unary(str(op), self.expr(operand), src.of_token(op))
+            op = node.children[0]
+            return Unary(str(op), subs[0][0], src.of_token(op)), deepest
         if kind == "not_":
-            return Unary("not", self.expr(node.children[0]), src.of_meta(node.meta))
+            return Unary("not", subs[0][0], src.of_meta(node.meta)), deepest
         if kind in ("or_", "and_"):
             op = "or" if kind == "or_" else "and"
-            items = [self.expr(c) for c in node.children]
-            result = items[0]
-            for item in items[1:]:
-                result = Binary(op, result, item, src.of_meta(node.meta))
-            return result
+            loc = src.of_meta(node.meta)
+            return self._chain(subs, [op] * (len(subs) - 1), [loc] * (len(subs) - 1))
         if kind in ("sum", "product", "power", "comparison"):
-            children = node.children
-            result = self.expr(children[0])
-            for op, rhs in zip(children[1::2], children[2::2]):
-                opname = "^" if str(op) in ("^", "**") else str(op)
-                result = Binary(opname, result, self.expr(rhs), src.of_token(op))
-            return result
+            tokens = node.children[1::2]
+            ops = ["^" if str(op) in ("^", "**") else str(op) for op in tokens]
+            return self._chain(subs, ops, [src.of_token(op) for op in tokens])
         raise ModelError(f"unsupported expression {kind}", src.of_meta(node.meta))
+
+    def _number(self, token: lark.Token) -> Number:
+        location = self.src.of_token(token)
+        try:
+            finite = math.isfinite(float(token))
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise ModelError(f"number {_abbreviated(token)} is out of the range of double precision", location)
+        return Number(str(token), location)
+
+    @staticmethod
+    def _matrix(items: list[Expr], loc: Location) -> Matrix:
+        if all(isinstance(i, Matrix) and all(len(r) == 1 for r in i.rows) for i in items):
+            rows = tuple(tuple(r[0] for r in i.rows) for i in items)  # [[a, b], [c, d]]: rows
+            if len({len(r) for r in rows}) > 1:
+                raise ModelError("the rows of a matrix must have the same length", loc)
+            return Matrix(rows, loc)
+        if any(isinstance(i, Matrix) for i in items):
+            raise ModelError("a matrix is written by rows, [[a, b], [c, d]]: every item a row, or none", loc)
+        return Matrix(tuple((i,) for i in items), loc)
+
+    @staticmethod
+    def _chain(subs: list[tuple[Expr, int]], ops: list[str], locs: list[Location]) -> tuple[Expr, int]:
+        """`x0 op1 x1 op2 x2 ...` (one grammar level: all of + -, or * /, or one of and, or),
+        evaluated from the left, as a tree with its depth; locs[k] is where ops[k] is written."""
+        if len(subs) > _BALANCE_ABOVE and ops[0] in ("and", "or"):
+            return _balanced(subs, ops[0], locs)
+        if len(subs) > _BALANCE_ABOVE and ops[0] in ("+", "-"):
+            signs = [1] + [1 if op == "+" else -1 for op in ops]
+            return _balanced_sum(subs, signs, [locs[0]] + locs, 0, len(subs), 1)
+        if len(subs) > _BALANCE_ABOVE and ops[0] in ("*", "/"):
+            return _balanced_product(subs, ops, locs)
+        result, depth = subs[0]
+        for (rhs, rhs_depth), op, loc in zip(subs[1:], ops, locs):
+            result, depth = Binary(op, result, rhs, loc), max(depth, rhs_depth) + 1
+        return result, depth
+
+
+def _balanced(subs, op: str, locs) -> tuple[Expr, int]:
+    """x0 op x1 op ... for an associative op, as a balanced tree (the recursion is log2(n) deep);
+    locs[k] is where the op before subs[k + 1] is written."""
+    if len(subs) == 1:
+        return subs[0]
+    mid = len(subs) // 2
+    left, left_depth = _balanced(subs[:mid], op, locs[:mid - 1])
+    right, right_depth = _balanced(subs[mid:], op, locs[mid:])
+    return Binary(op, left, right, locs[mid - 1]), max(left_depth, right_depth) + 1
+
+
+def _balanced_sum(subs, signs, locs, lo: int, hi: int, flip: int) -> tuple[Expr, int]:
+    """The sum of flip * signs[k] * subs[k] for k in lo..hi-1, whose first term's sign is +, as a
+    balanced tree: a - b + c - d = (a - b) - (c - d), the signs of a right half taken relative to
+    its own first term; locs[k] is where the sign of subs[k] is written."""
+    if hi - lo == 1:
+        return subs[lo]
+    mid = (lo + hi) // 2
+    left, left_depth = _balanced_sum(subs, signs, locs, lo, mid, flip)
+    sign = signs[mid] * flip
+    right, right_depth = _balanced_sum(subs, signs, locs, mid, hi, flip * sign)
+    return Binary("+" if sign > 0 else "-", left, right, locs[mid]), max(left_depth, right_depth) + 1
+
+
+def _balanced_product(subs, ops, locs) -> tuple[Expr, int]:
+    """x0 * x1 / x2 * x3 ... as (x0 * x1 * x3 ...) / (x2 * ...), each product balanced, the
+    factors kept in their order: division is by scalars (vectors.py checks it), and a scalar
+    commutes with any product of matrices."""
+    numerators = [subs[0]] + [s for s, op in zip(subs[1:], ops) if op == "*"]
+    top = _balanced(numerators, "*", [loc for loc, op in zip(locs, ops) if op == "*"])
+    divisors = [s for s, op in zip(subs[1:], ops) if op == "/"]
+    if not divisors:
+        return top
+    over = [loc for loc, op in zip(locs, ops) if op == "/"]
+    bottom = _balanced(divisors, "*", over[1:])
+    return Binary("/", top[0], bottom[0], over[0]), max(top[1], bottom[1]) + 1
+
+
+def _abbreviated(text: str) -> str:
+    """A long literal shortened for a message: 1234...7890 (5000 digits)."""
+    text = str(text)
+    return text if len(text) <= 24 else f"{text[:10]}...{text[-10:]} ({len(text)} characters)"

@@ -148,10 +148,28 @@ def _div(a, b, loc):
 
 
 def _sum(terms, loc):
-    total = _number("0", loc)
-    for t in terms:
-        total = _add(total, t, loc)
-    return total
+    """The sum of `terms` without its zeros, from the left, or, of more than 16 terms, as a
+    balanced tree: a dot product of long vectors stays log2(n) deep, so that the recursive walks
+    of later stages are not exhausted (as syntax.py builds a long sum written out)."""
+    terms = [t for t in terms if not _is(t, 0)]
+    if not terms:
+        return _number("0", loc)
+    if len(terms) <= 16:
+        total = terms[0]
+        for t in terms[1:]:
+            total = ast.Binary("+", total, t, loc)
+        return total
+    while len(terms) > 1:
+        pairs = [ast.Binary("+", a, b, loc) for a, b in zip(terms[0::2], terms[1::2])]
+        terms = pairs + ([terms[-1]] if len(terms) % 2 else [])
+    return terms[0]
+
+
+def _checked_size(rows: int, cols: int, loc) -> None:
+    """A vector or matrix is refused before it is built when it has too many entries."""
+    if rows * cols > ast.MAX_VECTOR_ENTRIES:
+        raise ModelError(f"a {rows}x{cols} matrix has {rows * cols} entries, more than the limit of "
+                         f"{ast.MAX_VECTOR_ENTRIES}", loc)
 
 
 def _has_vectors(node, vector_names) -> bool:
@@ -215,6 +233,7 @@ def _product(a: Value, b: Value, loc) -> Value:
         return Value(a.rows, a.cols, tuple(_mul(x, b.items[0], loc) for x in a.items))
     if a.cols != b.rows:
         raise ModelError(f"matrix product of {a.shape} and {b.shape}: the inner dimensions differ", loc)
+    _checked_size(a.rows, b.cols, loc)
     items = tuple(_sum([_mul(a.at(i, k), b.at(k, j), loc) for k in range(a.cols)], loc)
                   for i in range(a.rows) for j in range(b.cols))
     return Value(a.rows, b.cols, items)
@@ -410,6 +429,7 @@ class _Expander:
         if name in ("eye", "zeros"):
             sizes = [self._size(a) for a in node.args]
             rows, cols = sizes[0], sizes[-1] if name == "zeros" and len(sizes) == 2 else (sizes[0] if name == "eye" else 1)
+            _checked_size(rows, cols, loc)
             one, zero = _number("1", loc), _number("0", loc)
             return Value(rows, cols, tuple(one if name == "eye" and i == j else zero
                                            for i in range(rows) for j in range(cols)))
@@ -461,6 +481,9 @@ class _Expander:
 
     def _size(self, node) -> int:
         if isinstance(node, ast.Number) and node.text.isdigit() and int(node.text) >= 1:
+            if int(node.text) > ast.MAX_VECTOR_ENTRIES:
+                raise ModelError(f"size {node.text} is more than the limit of {ast.MAX_VECTOR_ENTRIES} entries",
+                                 node.location)
             return int(node.text)
         raise ModelError("a size is a positive integer literal", getattr(node, "location", None))
 
