@@ -99,8 +99,12 @@ def load_definitions(model: ast.ModelFile, errors: ErrorCollector) -> dict[str, 
                     text = ast.read_model_text(target)
                     imported = ast.parse_model(text, str(target))
                 except ModelError as exc:
-                    errors.error(f"cannot import '{imp.path}'", imp.location)
-                    errors.diagnostics.extend(exc.diagnostics)
+                    # A cause without a place of its own (no such file, not a regular file, too
+                    # large) is told at the import line; a syntax error in the file, after it.
+                    placed = [d for d in exc.diagnostics if d.location is not None]
+                    causes = "; ".join(d.message for d in exc.diagnostics if d.location is None)
+                    errors.error(f"cannot import '{imp.path}'" + (f": {causes}" if causes else ""), imp.location)
+                    errors.diagnostics.extend(placed)
                     continue
                 statements = imported.params + imported.elements + imported.bonds + imported.outputs
                 if statements:

@@ -26,7 +26,7 @@ from . import codegen
 from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
-from .errors import SimulationError
+from .errors import ModelError, SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
@@ -89,9 +89,9 @@ def _source_key(text: str, name: str) -> str | None:
             if target in seen:
                 continue
             seen.add(target)
-            try:
-                imported = target.read_text(encoding="utf-8")
-            except (OSError, UnicodeDecodeError):
+            try:  # (the reader the pipeline uses: regular files of a bounded size only)
+                imported = read_model_text(target)
+            except ModelError:
                 return False
             if not add(imported, str(target)):
                 return False

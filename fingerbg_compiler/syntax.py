@@ -8,6 +8,8 @@ by the next stage (`bondgraph.build_bond_graph`).
 from __future__ import annotations
 
 import math
+import os
+import stat
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -338,16 +340,11 @@ def _syntax_error(source: _Source, exc: lark.exceptions.UnexpectedInput) -> Mode
 
 
 def read_model_text(path: str | Path) -> str:
-    """Read a model file as UTF-8 text; binary or unreadable files are model errors."""
+    """Read a model file as UTF-8 text.  Only a regular file of at most MAX_MODEL_BYTES is read (a
+    device such as /dev/zero never ends, a FIFO blocks); binary or unreadable files are model errors."""
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ModelError(f"no such model file: {p}") from None
-    except IsADirectoryError:
-        raise ModelError(f"{p} is a directory, not a model file") from None
-    except OSError as exc:
-        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    data = _read_regular_file(p)
+
     def place(offset: int) -> Location:
         line_start = data.rfind(b"\n", 0, offset) + 1
         return Location(str(p), data.count(b"\n", 0, offset) + 1, offset - line_start + 1)
@@ -359,6 +356,39 @@ def read_model_text(path: str | Path) -> str:
     except UnicodeDecodeError as exc:
         raise ModelError(f"not a UTF-8 text file (invalid byte 0x{data[exc.start]:02x})", place(exc.start)) from None
     return text.removeprefix("\ufeff")  # a byte-order mark some editors write
+
+
+def _read_regular_file(p: Path) -> bytes:
+    try:  # (non-blocking: opening a FIFO for reading would wait for a writer)
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise ModelError(f"no such model file: {p}") from None
+    except IsADirectoryError:
+        raise ModelError(f"{p} is a directory, not a model file") from None
+    except OSError as exc:
+        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    try:
+        mode, size = os.fstat(fd).st_mode, os.fstat(fd).st_size
+        if stat.S_ISDIR(mode):
+            raise ModelError(f"{p} is a directory, not a model file")
+        if not stat.S_ISREG(mode):
+            raise ModelError(f"{p} is not a regular file (a device, FIFO or socket); a model is read from a file")
+        chunks, total = [], 0
+        while size <= MAX_MODEL_BYTES and total <= MAX_MODEL_BYTES:  # (a file may grow while read)
+            chunk = os.read(fd, MAX_MODEL_BYTES + 1 - total)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+        data = b"".join(chunks)
+    except OSError as exc:
+        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if size > MAX_MODEL_BYTES or len(data) > MAX_MODEL_BYTES:
+        raise ModelError(f"{p} has {max(size, len(data))} bytes, more than the limit of {MAX_MODEL_BYTES} "
+                         f"({MAX_MODEL_BYTES // 2**20} MiB) for a model file")
+    return data
 
 
 def parse_model(text: str, path: str = "<string>") -> ModelFile:
