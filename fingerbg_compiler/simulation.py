@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +107,36 @@ class Result:
 
 
 MAX_OUTPUT_TIMES = 10_000_000  # rows of results kept in memory by one simulation
+# The bytes of one simulation's results (times, states and outputs as doubles); simulate() refuses
+# more before allocating anything (its argument `max_result_bytes` raises or lowers the limit).
+MAX_RESULT_BYTES = 2 * 2**30
+
+
+def real_number(name: str, value, *, finite: bool = True) -> float:
+    """`value` as a float, or an ArgumentError naming the argument (a string is not a number)."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ArgumentError(f"{name} must be a number, got {brief(value)}") from None
+    if finite and not math.isfinite(number):
+        raise ArgumentError(f"{name} must be a finite number, got {number}")
+    return number
+
+
+def brief(value) -> str:
+    """repr(value), shortened for a message."""
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:28]}...{text[-28:]} ({len(text)} characters)"
+
+
+def whole_number(name: str, value, low: int, high: int) -> int:
+    """`value` as an int in low..high, or an ArgumentError naming the argument."""
+    number = real_number(name, value)
+    if not number.is_integer() or not low <= number <= high:
+        raise ArgumentError(f"{name} must be an integer from {low} to {high}, got {brief(value)}")
+    return int(number)
 
 
 def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None:
@@ -131,38 +162,67 @@ def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None
 
 
 def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
+    t0 = real_number("t0", t0)
     if t_eval is not None:
         if t_end is not None or dt is not None:
             raise ArgumentError("give either t_eval or t_end (with dt), not both")
-        times = np.asarray(t_eval, dtype=float).ravel()
-        if times.size == 0:
-            raise ArgumentError("t_eval is empty")
-        # (array methods, not np.all/np.diff: this is most of simulate()'s own cost on a short call)
-        if not np.isfinite(times).all():
-            raise ArgumentError("t_eval contains NaN or infinite times")
-        if (times[1:] < times[:-1]).any():
-            raise ArgumentError("t_eval must be non-decreasing")
-        if times[0] < t0:
-            raise ArgumentError(f"t_eval starts at {times[0]} before t0 = {t0}")
-        return times
+        return _given_times(t_eval, t0)
     if t_end is None:
         raise ArgumentError("give t_end (and optionally dt) or t_eval")
-    t_end = float(t_end)
+    t_end = real_number("t_end", t_end, finite=False)
     if not math.isfinite(t_end) or t_end <= t0:
         raise ArgumentError(f"t_end must be a finite time after t0 = {t0}, got {t_end}")
-    if dt is None:
-        dt = (t_end - t0) / 100
-    dt = float(dt)
+    dt = (t_end - t0) / 100 if dt is None else real_number("dt", dt, finite=False)
     if not math.isfinite(dt) or dt <= 0:
         raise ArgumentError(f"dt must be positive and finite, got {dt}")
-    n = int(math.floor((t_end - t0) / dt + 1e-9)) + 1
-    if n > MAX_OUTPUT_TIMES:
-        raise ArgumentError(f"dt = {dt:g} gives {n} output times from {t0:g} to {t_end:g}, more than "
+    count = (t_end - t0) / dt  # (may overflow to inf for a tiny dt: compared, never converted)
+    if not count < MAX_OUTPUT_TIMES:
+        many = f"{count + 1:.4g}" if math.isfinite(count) else "too many"
+        raise ArgumentError(f"dt = {dt:g} gives {many} output times from {t0:g} to {t_end:g}, more than "
                             f"{MAX_OUTPUT_TIMES}; choose a larger dt (the solver's own steps do not depend on it)")
+    n = int(math.floor(count + 1e-9)) + 1
     times = t0 + dt * np.arange(n)
     if times[-1] < t_end - 1e-12 * max(1.0, abs(t_end)):
         times = np.append(times, t_end)
     return times
+
+
+def _given_times(t_eval, t0: float) -> np.ndarray:
+    try:
+        times = np.asarray(t_eval, dtype=float)
+    except (TypeError, ValueError):  # ragged, or not numbers
+        raise ArgumentError("t_eval must be a one-dimensional sequence of numbers (the output times)") from None
+    if times.ndim > 1:
+        raise ArgumentError(f"t_eval must be one-dimensional, got an array of shape {times.shape}")
+    times = times.reshape(-1)
+    if times.size == 0:
+        raise ArgumentError("t_eval is empty")
+    if times.size > MAX_OUTPUT_TIMES:
+        raise ArgumentError(f"t_eval has {times.size} times, more than {MAX_OUTPUT_TIMES}")
+    # (array methods, not np.all/np.diff: this is most of simulate()'s own cost on a short call)
+    if not np.isfinite(times).all():
+        raise ArgumentError("t_eval contains NaN or infinite times")
+    if (times[1:] < times[:-1]).any():
+        raise ArgumentError("t_eval must be non-decreasing")
+    if times[0] < t0:
+        raise ArgumentError(f"t_eval starts at {times[0]} before t0 = {t0}")
+    return times
+
+
+def _name_table(argument: str, what: str, table) -> dict:
+    """`params` or `initial`: a dict of names (strings) to values; None is an empty one."""
+    if table is None:
+        return {}
+    if not isinstance(table, Mapping):
+        raise ArgumentError(f"{argument} must be a dict of {what} names to values, got {brief(table)}")
+    for name in table:
+        if not isinstance(name, str):
+            raise ArgumentError(f"{argument}: {what} names are strings, got {brief(name)}")
+    return dict(table)
+
+
+def _shape_text(shape: tuple) -> str:
+    return f"a vector of {shape[0]} entries" if len(shape) == 1 else f"a {shape[0]}x{shape[1]} matrix"
 
 
 def default_functions(equations: StateEquations) -> list:
@@ -202,7 +262,7 @@ class Simulator:
         return dict(zip(self.parameter_names, self.parameter_vector(None)))
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
-        params = self._scalar_parameters(dict(params or {}))
+        params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown:
             raise ArgumentError(
@@ -227,8 +287,8 @@ class Simulator:
             if i in given:
                 try:
                     v = float(given[i])
-                except (TypeError, ValueError):
-                    raise ArgumentError(f"parameter {name!r} must be a number, got {given[i]!r}") from None
+                except (TypeError, ValueError, OverflowError):
+                    raise ArgumentError(f"parameter {name!r} must be a number, got {brief(given[i])}") from None
             else:
                 d = self._defaults[i]
                 try:
@@ -262,11 +322,18 @@ class Simulator:
         out = {}
         for name, value in params.items():
             entries = None if name in self.parameter_names else vector_entries(name, self.parameter_names)
-            if entries is None or isinstance(value, (int, float, str)):
+            if entries is None:
                 out[name] = value
                 continue
             shape, _ = entries
-            array = np.asarray(value, dtype=float)
+            try:
+                array = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise ArgumentError(f"parameter {name!r} is {_shape_text(shape)}; give an array of numbers of "
+                                    f"shape {shape}, got {brief(value)}") from None
+            if array.ndim == 0:
+                raise ArgumentError(f"parameter {name!r} is {_shape_text(shape)}; give an array of shape {shape}, "
+                                    f"not the single number {brief(value)}")
             if array.shape != shape and not (len(shape) == 1 and array.shape == (shape[0], 1)):
                 raise ArgumentError(f"parameter {name!r} has shape {shape}, got an array of shape {array.shape}")
             for index, v in np.ndenumerate(array.reshape(shape)):
@@ -279,13 +346,17 @@ class Simulator:
         return out
 
     def apply_initial(self, x0: np.ndarray, initial: dict | None) -> np.ndarray:
-        for name, value in (initial or {}).items():
+        for name, value in _name_table("initial", "state", initial).items():
+            entries = None if name in self.state_names else vector_entries(name, self.state_names)
+            if entries is not None:
+                raise ArgumentError(f"state {name!r} is {_shape_text(entries[0])}; set its entries one by one: "
+                                    f"{', '.join(entries[1][:3])}{', ...' if len(entries[1]) > 3 else ''}")
             if name not in self.state_names:
                 raise ArgumentError(f"unknown state {name!r}; the model's states are: {', '.join(self.state_names)}")
             try:
                 x0[self.state_names.index(name)] = float(value)
             except (TypeError, ValueError):
-                raise ArgumentError(f"initial value of {name!r} must be a number, got {value!r}") from None
+                raise ArgumentError(f"initial value of {name!r} must be a number, got {brief(value)}") from None
         bad = [n for n, v in zip(self.state_names, x0) if not math.isfinite(v)]
         if bad:
             raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
@@ -293,9 +364,9 @@ class Simulator:
 
     def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0,
                        linear_solver="auto") -> SolverOptions:
-        if linear_solver not in LINEAR_SOLVERS:
-            raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {linear_solver!r}")
-        rtol = float(rtol)
+        if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
+            raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
+        rtol = real_number("rtol", rtol, finite=False)
         if not (math.isfinite(rtol) and rtol >= 0):
             raise ArgumentError(f"rtol must be a non-negative number, got {rtol}")
         if isinstance(atol, (int, float)):  # the common case, without numpy's overhead
@@ -303,16 +374,34 @@ class Simulator:
                 raise ArgumentError("atol must be non-negative and finite")
             a = np.array([float(atol)])
         else:
-            a = np.atleast_1d(np.asarray(atol, dtype=float)).ravel().copy()
+            try:
+                a = np.atleast_1d(np.asarray(atol, dtype=float)).ravel().copy()
+            except (TypeError, ValueError):
+                raise ArgumentError(f"atol must be a number or one number per state, got {brief(atol)}") from None
             if a.size not in (1, len(self.state_names)):
                 raise ArgumentError(f"atol must be one number or one per state ({len(self.state_names)}), got {a.size}")
             if not np.isfinite(a).all() or (a < 0).any():
                 raise ArgumentError("atol must be non-negative and finite")
-        if int(max_steps) <= 0:
+        if real_number("max_steps", max_steps, finite=False) <= 0:
             raise ArgumentError(f"max_steps must be positive, got {max_steps}")
-        if not 0 <= int(max_order) <= 5:
-            raise ArgumentError(f"max_order must be in 0..5 (0: the default 5), got {max_order}")
-        return SolverOptions(rtol, a, int(max_steps), float(h_init), float(h_max), int(max_order), linear_solver)
+        steps = whole_number("max_steps", max_steps, 1, 2**63 - 1)  # (a C long)
+        order = whole_number("max_order", max_order, 0, 5)
+        h_first, h_largest = real_number("h_init", h_init), real_number("h_max", h_max)
+        for name, h in (("h_init", h_first), ("h_max", h_largest)):
+            if h < 0:
+                raise ArgumentError(f"{name} must be 0 (the solver's choice) or positive, got {h}")
+        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver)
+
+    def check_result_size(self, rows: int, max_result_bytes) -> None:
+        """Refuse, before anything is allocated, results larger than `max_result_bytes`."""
+        limit = real_number("max_result_bytes", max_result_bytes, finite=False)
+        size = rows * (1 + len(self.state_names) + len(self.output_names)) * 8
+        if size > limit:
+            raise ArgumentError(
+                f"the results would take {size / 2**30:.3g} GiB ({rows} output times x (t, "
+                f"{len(self.state_names)} states, {len(self.output_names)} outputs) x 8 bytes), more than "
+                f"max_result_bytes = {limit:.4g} ({limit / 2**30:.3g} GiB); choose fewer output times (a larger "
+                "dt) or raise max_result_bytes")
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -324,11 +413,14 @@ class Simulator:
     def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
                  initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
-                 linear_solver: str = "auto") -> Result:
-        times = time_grid(t_end, dt, t_eval, float(t0))
+                 linear_solver: str = "auto",
+                 max_result_bytes: float = MAX_RESULT_BYTES) -> Result:
+        t0 = real_number("t0", t0)
+        times = time_grid(t_end, dt, t_eval, t0)
+        self.check_result_size(len(times), max_result_bytes)
         p = self.parameter_vector(params)
         x0 = self.apply_initial(self.initial_state(p), initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver)
-        states, outputs, stats = self._integrate(times, x0, p, options, float(t0))
+        states, outputs, stats = self._integrate(times, x0, p, options, t0)
         return Result(times, self.state_names, self.output_names, states, outputs, stats,
                       dict(zip(self.parameter_names, p.tolist())))
