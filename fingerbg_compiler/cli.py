@@ -1,25 +1,72 @@
-"""The `fingerbg` command: check, equations, compile, simulate."""
+"""The `fingerbg` command: check, equations, compile, simulate.
+
+Exit status: 0 on success, 2 for a usage error or an error in the model (or in the arguments
+of a simulation), 1 when a simulation, a build or writing a file fails.  No error prints a
+Python traceback; an unexpected one (a bug) is reported in one line as an internal error.
+"""
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import sys
 from pathlib import Path
 
-from .errors import FingerbgError
+from .errors import BuildError, FingerbgError, SimulationError
+
+EXIT_FAILURE = 1  # the simulation, the build or an output file failed
+EXIT_USAGE = 2  # bad command line, bad model, bad arguments (as argparse itself exits)
 
 
-def _parse_sets(items: list[str]) -> dict[str, float]:
+class UsageError(FingerbgError):
+    """A bad value on the command line."""
+
+
+def _parse_assignments(option: str, items: list[str]) -> dict[str, float]:
+    """`--set k=60 --set m=2` -> {"k": 60.0, "m": 2.0}."""
     values = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
-            raise FingerbgError(f"--set expects name=value, got {item!r}")
+            raise UsageError(f"{option} expects name=value, got {item!r}")
         try:
             values[name.strip()] = float(value)
         except ValueError:
-            raise FingerbgError(f"--set {name.strip()}: {value!r} is not a number") from None
+            raise UsageError(f"{option} {name.strip()}: {value!r} is not a number") from None
     return values
+
+
+def _parse_sets(items: list[str]) -> dict[str, float]:
+    return _parse_assignments("--set", items)
+
+
+def parse_times(text: str) -> list[float]:
+    """`--t-eval`: comma-separated times `0,0.5,2`, or `start:stop:step`, the times start,
+    start + step, ... up to and including stop."""
+    from .simulation import MAX_OUTPUT_TIMES
+
+    def number(item: str) -> float:
+        try:
+            value = float(item)
+        except ValueError:
+            raise UsageError(f"--t-eval: {item.strip()!r} is not a number (give times as 0,0.5,1 or "
+                             "start:stop:step)") from None
+        if not math.isfinite(value):
+            raise UsageError(f"--t-eval: {item.strip()!r} is not a finite time")
+        return value
+
+    if ":" not in text:
+        return [number(item) for item in text.split(",")]
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise UsageError(f"--t-eval: expected start:stop:step, got {text!r}")
+    start, stop, step = (number(item) for item in parts)
+    if step <= 0 or stop < start:
+        raise UsageError(f"--t-eval {text}: the step must be positive and stop at least start")
+    count = (stop - start) / step
+    if not count < MAX_OUTPUT_TIMES:
+        raise UsageError(f"--t-eval {text} gives more than {MAX_OUTPUT_TIMES} times")
+    return [start + step * k for k in range(int(math.floor(count + 1e-9)) + 1)]
 
 
 def _print_warnings(model) -> None:
@@ -75,13 +122,22 @@ def _simulate(args) -> int:
     from .model import compile as compile_model, load_equations
     from .reference import ReferenceModel
 
+    # The command line is checked before the model is compiled.
+    if (args.t_end is None) == (args.t_eval is None):
+        raise UsageError("give --t-end (with --dt) or --t-eval" if args.t_end is None else
+                         "give either --t-eval or --t-end (with --dt), not both")
+    if args.t_eval is not None and args.dt is not None:
+        raise UsageError("--dt goes with --t-end; --t-eval gives the output times itself")
+    t_eval = parse_times(args.t_eval) if args.t_eval is not None else None
+    params, initial = _parse_sets(args.set), _parse_assignments("--initial", args.initial)
     if args.reference:
         sim = ReferenceModel(load_equations(args.model), method=args.reference)
     else:
         sim = compile_model(args.model)
         _print_warnings(sim)
-    result = sim.simulate(t_end=args.t_end, dt=args.dt, params=_parse_sets(args.set), rtol=args.rtol,
-                          atol=args.atol, max_steps=args.max_steps)
+    result = sim.simulate(t_end=args.t_end, dt=args.dt, t_eval=t_eval, params=params, initial=initial,
+                          rtol=args.rtol, atol=args.atol, max_steps=args.max_steps,
+                          linear_solver=args.linear_solver)
     if args.output and args.output != "-":
         result.write_csv(args.output)
         print(f"wrote {args.output} ({len(result.t)} rows)", file=sys.stderr)
@@ -91,8 +147,16 @@ def _simulate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fingerbg", description="Compile bond-graph models to C simulators.")
+    from . import __version__
+    from .syntax import LANGUAGE_VERSION
+
+    parser = argparse.ArgumentParser(prog="fingerbg", description="Compile bond-graph models to C simulators.",
+                                     epilog="Exit status: 0 success, 1 the simulation or build failed, 2 a usage "
+                                            "error or an error in the model.")
+    parser.add_argument("--version", action="version",
+                        version=f"fingerbg {__version__} (model language version {LANGUAGE_VERSION})")
     sub = parser.add_subparsers(dest="command", required=True)
+    from .simulation import LINEAR_SOLVERS
 
     p = sub.add_parser("check", help="assign causality and print it as a table")
     p.add_argument("model")
@@ -111,12 +175,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="simulate and write CSV (t, states, outputs)")
     p.add_argument("model")
-    p.add_argument("--t-end", type=float, required=True)
-    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--t-end", type=float, default=None, help="simulate from 0 to this time (or give --t-eval)")
+    p.add_argument("--dt", type=float, default=None, help="output interval (default: t_end / 100)")
+    p.add_argument("--t-eval", metavar="TIMES", default=None,
+                   help="the output times instead of --t-end/--dt: comma-separated (0,0.5,2) or start:stop:step "
+                        "(0:10:0.1, stop included)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="set a parameter")
+    p.add_argument("--initial", action="append", default=[], metavar="NAME=VALUE",
+                   help="set the initial value of a state (e.g. spring.q=0.1)")
     p.add_argument("--rtol", type=float, default=1e-6)
     p.add_argument("--atol", type=float, default=1e-8)
     p.add_argument("--max-steps", type=int, default=10000)
+    p.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="auto",
+                   help="CVODE's linear solver (default auto: chosen by size and sparsity)")
     p.add_argument("--reference", nargs="?", const="cvode", choices=["cvode", "scipy"],
                    help="use the pure-Python reference instead of the compiled C")
     p.add_argument("-o", "--output", help="CSV file (default: standard output)")
@@ -125,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)  # (exits with status 2 on a usage error, as argparse does)
     try:
         return args.run(args)
     except FingerbgError as exc:
@@ -133,15 +204,19 @@ def main(argv: list[str] | None = None) -> int:
         if not message.startswith("error:") and ": error:" not in message.split("\n", 1)[0]:
             message = f"error: {message}"
         print(message, file=sys.stderr)
-        return 1
+        return EXIT_FAILURE if isinstance(exc, (SimulationError, BuildError)) else EXIT_USAGE
+    except BrokenPipeError:  # (before OSError: the reader of standard output went away)
+        return 0
     except OSError as exc:  # an output file or folder that cannot be written
         where = f" {exc.filename}" if exc.filename else ""
         print(f"error: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
-    except BrokenPipeError:
-        return 0
+        return EXIT_FAILURE
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # a bug: one line, not a traceback, and how to report it
+        print(f"error: internal error ({type(exc).__name__}: {str(exc)[:500]}); please report it with the model",
+              file=sys.stderr)
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":

@@ -173,7 +173,7 @@ def test_cli_reports_submodel_errors_without_traceback(tmp_path):
                                    "A x(zz = 3)\ns -> x.a\n")
     proc = subprocess.run([sys.executable, "-m", "fingerbg_compiler.cli", "check", "m.bg"], cwd=tmp_path,
                           capture_output=True, text=True)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.startswith("m.bg:7:5: error: A has no parameter or input 'zz'")
 
 
