@@ -357,3 +357,73 @@ def test_zero_ratio_points_at_the_transformer(env, tmp_path):
     err = assert_user_error(fingerbg(["check", "tf0.bg"], env, tmp_path))
     assert err.startswith("tf0.bg:3:4: error:")
     assert "zoo" not in err
+
+
+# --------------------------------------------------------------------------- exit status, new options
+
+def test_version(env, work):
+    import fingerbg_compiler
+
+    proc = fingerbg(["--version"], env, work)
+    assert proc.returncode == 0
+    assert proc.stdout.strip() == f"fingerbg {fingerbg_compiler.__version__} (model language version 1)"
+
+
+def test_exit_status_model_error_2_simulation_failure_1(env, work):
+    (work / "bad.bg").write_text(BAD["name"][0])
+    proc = fingerbg(["simulate", "bad.bg", "--t-end", "1"], env, work)
+    assert proc.returncode == 2 and proc.stderr.startswith(BAD["name"][1]) and "Traceback" not in proc.stderr
+    proc = fingerbg(["simulate", "blow.bg", "--t-end", "10"], env, work)
+    assert proc.returncode == 1 and proc.stderr.startswith("error: simulation failed at t = 0.49")
+    proc = fingerbg(["simulate", "msd.bg", "--t-end", "-1"], env, work)  # an argument of simulate()
+    assert proc.returncode == 2 and proc.stderr.startswith("error: t_end must be a finite time after t0 = 0.0")
+
+
+def test_t_eval_initial_and_linear_solver(env, work):
+    """--t-eval as a list and as start:stop:step (stop included) give the same rows as --t-end/--dt;
+    --initial sets a state; the rows agree with the Python API's."""
+    import fingerbg_compiler as fb
+
+    by_list = fingerbg(["simulate", "msd.bg", "--t-eval", "0,0.25,0.5,0.75,1", "--initial", "spring.q=0.1",
+                        "--linear-solver", "dense"], env, work)
+    by_range = fingerbg(["simulate", "msd.bg", "--t-eval", "0:1:0.25", "--initial", "spring.q=0.1"], env, work)
+    assert by_list.returncode == 0 and by_range.returncode == 0, by_list.stderr + by_range.stderr
+    table = rows(by_list.stdout)
+    assert [float(r[0]) for r in table[1:]] == [0, 0.25, 0.5, 0.75, 1]
+    expected = fb.compile(MSD).simulate(t_eval=[0, 0.25, 0.5, 0.75, 1], initial={"spring.q": 0.1})
+    assert float(table[1][2]) == 0.1
+    for row, q in zip(table[1:], expected["spring.q"]):
+        assert float(row[2]) == pytest.approx(q, rel=1e-9, abs=1e-12)
+    for a, b in zip(rows(by_range.stdout)[1:], table[1:]):
+        assert [float(v) for v in a] == pytest.approx([float(v) for v in b], rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--t-eval", "0,a,1"], "error: --t-eval: 'a' is not a number (give times as 0,0.5,1 or start:stop:step)"),
+    (["--t-eval", "0:1"], "error: --t-eval: expected start:stop:step, got '0:1'"),
+    (["--t-eval", "0:1:-0.1"], "error: --t-eval 0:1:-0.1: the step must be positive and stop at least start"),
+    (["--t-eval", "0:1:1e-300"], "error: --t-eval 0:1:1e-300 gives more than 10000000 times"),
+    (["--t-eval", "0,1", "--t-end", "1"], "error: give either --t-eval or --t-end (with --dt), not both"),
+    (["--t-eval", "0,1", "--dt", "0.1"], "error: --dt goes with --t-end; --t-eval gives the output times itself"),
+    (["--t-end", "1", "--initial", "q"], "error: --initial expects name=value, got 'q'"),
+    (["--t-end", "1", "--initial", "nope=1"], "error: unknown state 'nope'; the model's states are: mass.p, spring.q"),
+    (["--t-end", "1", "--t-eval", "2,1"], "error: give either --t-eval or --t-end (with --dt), not both"),
+    (["--t-eval", "2,1"], "error: t_eval must be non-decreasing"),
+])
+def test_bad_new_options_exit_2(env, work, args, message):
+    proc = fingerbg(["simulate", "msd.bg", *args], env, work)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith(message), proc.stderr
+
+
+def test_an_unexpected_error_is_one_line_not_a_traceback(monkeypatch, capsys):
+    from fingerbg_compiler import cli
+
+    def broken(args):
+        raise RecursionError("maximum recursion depth exceeded")
+
+    monkeypatch.setattr(cli, "_check", broken)  # (build_parser binds the subcommand by name when called)
+    assert cli.main(["check", "whatever.bg"]) == 1
+    err = capsys.readouterr().err
+    assert err == ("error: internal error (RecursionError: maximum recursion depth exceeded); please report it "
+                   "with the model\n")
