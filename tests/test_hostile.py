@@ -274,3 +274,35 @@ def test_output_size_is_checked_in_bytes_before_allocating():
     assert str(info.value).startswith("the results would take 4.62 GiB (10000000 output times x (t, 1 states, "
                                       "60 outputs) x 8 bytes), more than max_result_bytes = 2.147e+09 (2 GiB)")
     assert len(model.simulate(t_end=1, dt=1e-3, max_result_bytes=1e6).t) == 1001  # 0.5 MB: allowed
+
+
+def test_nesting_at_the_limit_compiles_through_every_stage():
+    """100 levels in a definition inside a definition, and in a state's derivative (so in the
+    Jacobian): the C code, the reference and an independent quadrature agree."""
+    from scipy.integrate import quad
+
+    model = fb.compile(f"""fingerbg 1
+model Inner(a)
+    param g = 1
+    Se s(e = {"sin(" * 98 + "g*t" + ")" * 98})
+    s -> a
+end
+model Outer(a)
+    Inner i
+    i.a -> a
+end
+Outer o
+I m(mass = 1)
+o.a -> m
+state x = 0.5
+der(x) = -{"sin(" * 98 + "x" + ")" * 98}
+""")
+
+    def nested_sine(t):
+        for _ in range(98):
+            t = math.sin(t)
+        return t
+
+    c, ref = (sim.simulate(t_end=1, rtol=1e-10, atol=1e-12) for sim in (model, model.reference()))
+    assert c["m.p"][-1] == pytest.approx(quad(nested_sine, 0, 1, epsabs=1e-13)[0], abs=1e-8)
+    assert c["x"][-1] == pytest.approx(ref["x"][-1], abs=1e-8)
