@@ -133,14 +133,14 @@ def test_long_integer_literal_is_a_located_error():
 @pytest.mark.parametrize("text, expected", [
     (HEAD + "der(x) = 1e400\n", f"<string>:{DER_LINE}:10: error: number 1e400 is out of the range of double"),
     (HEAD + "param v = [1, 2]\nder(x) = v[" + "9" * 5000 + "]\n",
-     "<string>:7:12: error: index 9999999999...9999999999 (5000 characters) is out of range: a vector or matrix "
-     "has at most 10000 entries"),
+     "<string>:7:12: error: number 9999999999...9999999999 (5000 characters) is out of the range of double"),
+    (HEAD + "param v = [1, 2]\nder(x) = v[99999999999]\n",
+     "<string>:7:12: error: index 99999999999 is out of range: a vector or matrix has at most 10000 entries"),
     ("fingerbg " + "1" * 5000 + "\nSe s(e = 1)\n",
      "<string>:1:10: error: unsupported language version 1111111111...1111111111 (5000 characters)"),
     ("fingerbg 1\nSe s(e = 1)\nC[" + "3" * 5000 + "] k(stiffness = 1)\ns -> k\n",
-     "<string>:3:3: error: dimension 3333333333...3333333333 (5000 characters) is too large: a multibond has at "
-     "most 10000 bonds"),
-])
+     "<string>:3:3: error: number 3333333333...3333333333 (5000 characters) is out of the range of double"),
+], ids=["float literal", "long index", "large index", "long version", "long dimension"])
 def test_huge_integers_elsewhere_are_located_errors(text, expected):
     assert error_of(text).startswith(expected)
 
