@@ -249,6 +249,10 @@ class _Expander:
             for d in items:
                 self.declarations.setdefault(d.name, (kind, d))
         self.elements = {e.name: e for e in model.elements}
+        for e in model.elements:  # (a structural dimension, C[N], is known only now)
+            if (e.dimension or 1) > ast.MAX_VECTOR_ENTRIES:
+                raise ModelError(f"dimension {e.dimension} is too large: a multibond has at most "
+                                 f"{ast.MAX_VECTOR_ENTRIES} bonds", e.kind_location)
         self.labels = {b.label: b for b in model.bonds if b.label}
         self.values: dict[str, Value] = {}  # declaration name -> its value (entries in scalar trees)
         self.computing: set[str] = set()

@@ -306,3 +306,9 @@ der(x) = -{"sin(" * 98 + "x" + ")" * 98}
     c, ref = (sim.simulate(t_end=1, rtol=1e-10, atol=1e-12) for sim in (model, model.reference()))
     assert c["m.p"][-1] == pytest.approx(quad(nested_sine, 0, 1, epsabs=1e-13)[0], abs=1e-8)
     assert c["x"][-1] == pytest.approx(ref["x"][-1], abs=1e-8)
+
+
+def test_a_huge_structural_dimension_is_refused_before_it_is_built(tmp_path):
+    proc = check_in_subprocess(tmp_path, "fingerbg 1\nstructural N = 1000000000\nSe[2] s(e = 1)\n"
+                                         "C[N] k(stiffness = 1)\ns -> k\n")
+    assert_model_error(proc, "m.bg:4:1: error: dimension 1000000000 is too large: a multibond has at most 10000 bonds")
