@@ -30,6 +30,9 @@ typedef int (*fbg_jacobian_fn)(double t, const double *x, const double *p,
  * (1.0 or 0.0); init_modes writes the modes' values at (t, x) from the live conditions. */
 typedef int (*fbg_roots_fn)(double t, const double *x, const double *p, double *g);
 typedef int (*fbg_modes_fn)(double t, const double *x, const double *p, double *modes);
+/* Surfaces of time alone: for the j-th of timed_surfaces, g and its first three time derivatives
+ * into d[4 j .. 4 j + 3] (p: the parameters followed by the modes). */
+typedef int (*fbg_timed_fn)(double t, const double *p, double *d);
 
 typedef struct fbg_model {
     int n_states;
@@ -44,6 +47,11 @@ typedef struct fbg_model {
     int n_modes;                /* switching surfaces; 0: the model is smooth */
     fbg_roots_fn roots;
     fbg_modes_fn init_modes;
+    /* Surfaces that depend on time alone, and not linearly (a PWM carrier, sign(sin(w t))): CVODE
+     * would miss two crossings inside one step, so the runtime scans them ahead of it (0: none). */
+    int n_timed;
+    const int *timed_surfaces;  /* their indices among the n_modes surfaces */
+    fbg_timed_fn timed_derivatives;
 } fbg_model;
 
 /* Linear solvers (fbg_options.linear_solver). */
@@ -65,7 +73,8 @@ typedef struct fbg_options {
     double *event_times;  /* optional buffers for up to max_events events: */
     int *event_surfaces;  /* time and surface (k >= 0: g_k rose through 0, -k-1: fell) */
     int max_events;
-    long max_events_per_interval;  /* chattering guard, 0 = default 10000 */
+    long max_events_per_interval;  /* chatter guard: more events between two output times stop the
+                                    * run with FBG_ERR_CHATTER; 0 = default 10000 */
     int profile;          /* nonzero: time the RHS and Jacobian callbacks (stats.time_*) */
 } fbg_options;
 
@@ -81,6 +90,9 @@ typedef struct fbg_stats {
     int band_upper;          /* half-bandwidths of the Jacobian's pattern: entry (i, j) only */
     int band_lower;          /* for -band_lower <= j - i <= band_upper (-1: no analytic Jacobian) */
     long n_events;           /* switching events (all, also those not stored) */
+    int last_surface;        /* the surface of the last event (-1: none) */
+    int unresolved_surface;  /* a surface of time alone whose crossings the scan could not follow */
+    double unresolved_t;     /* (from this time on; -1: none) */
     int last_order;
     double last_step;
     double t_reached;        /* last time for which output was written */
@@ -116,6 +128,22 @@ int fbg_linear_solve(int n, double *A, double *b);
  * FBG_ERR_* code. */
 int fbg_profile_kernels(const fbg_model *model, const double *params, double t, const double *x,
                         int linear_solver, long repeats, double out[4]);
+
+/* An invariant of the model, checked on the output rows (ModelInfo.invariants).  kind 0:
+ * output `value` stays within output `tol` of its first row's value; kind 1: output `value`
+ * is >= 0. */
+typedef struct fbg_invariant {
+    int kind;
+    int value;  /* index among the outputs */
+    int tol;    /* index among the outputs (kind 0), or -1 */
+} fbg_invariant;
+
+/* Check each invariant on the n_rows output rows y[r*n_outputs ...]: for invariant k,
+ * count[k] rows violate it (a non-finite value counts), first[k] and worst[k] are the rows
+ * of its first and its largest violation (-1 if none), excess[k] by how much the worst
+ * exceeds its limit.  Returns the number of invariants violated. */
+int fbg_check_invariants(const fbg_invariant *invariants, int n_invariants, const double *y,
+                         int n_rows, int n_outputs, int *count, int *first, int *worst, double *excess);
 
 /* Integrate from t0 (state x0) and write, for each t_out[i] (increasing,
  * >= t0), the states into x_out[i*n_states ...] and the outputs into

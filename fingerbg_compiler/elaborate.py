@@ -504,6 +504,24 @@ def _dotted_parts(text: str) -> tuple[str, ...]:
     return tuple(parts + [current])
 
 
+_COMPARISONS = {">=": False, ">": False, "<=": True, "<": True}  # whether the residual is b - a
+
+
+def invariant_kind(value: ast.Expr) -> str:
+    return "constant" if isinstance(value, ast.Call) else "condition"
+
+
+def invariant_outputs(name: str, value: ast.Expr, location: Location) -> list[tuple[str, ast.Expr]]:
+    """The outputs an invariant is checked on: `constant(v, tol)` gives `name` = v (which must stay
+    within tol of its first value) and `name.tol` = tol; `a >= b` gives `name` = a - b (>= 0)."""
+    if isinstance(value, ast.Call) and value.function == "constant" and len(value.args) == 2:
+        return [(name, value.args[0]), (name + ".tol", value.args[1])]
+    if isinstance(value, ast.Binary) and value.op in _COMPARISONS:
+        a, b = (value.right, value.left) if _COMPARISONS[value.op] else (value.left, value.right)
+        return [(name, ast.Binary("-", a, b, value.location))]
+    raise ModelError("an invariant is constant(value, tolerance) or a comparison (a >= b, a <= b)", location)
+
+
 def element_name(name: str, indices) -> str:
     return f"{name}[{','.join(str(i) for i in indices)}]"
 
@@ -535,7 +553,7 @@ def _balanced(function: str, terms: list, location: Location) -> ast.Expr:
 # ---------------------------------------------------------------- statements
 
 
-_PLAIN = ("params", "inputs", "elements", "bonds", "outputs", "signals", "states", "ders", "options")
+_PLAIN = ("params", "inputs", "elements", "bonds", "outputs", "signals", "states", "ders", "options", "invariants")
 
 
 @dataclass
@@ -551,13 +569,15 @@ class _Body:
     states: list = field(default_factory=list)
     ders: list = field(default_factory=list)
     options: list = field(default_factory=list)
+    invariants: list = field(default_factory=list)
     declared: dict = field(default_factory=dict)  # (kind group, name) -> location, for duplicates
 
 
 def _statements_of(scope) -> list:
-    """A ModelFile's or Definition's statements: the plain ones, then the structured ones in order."""
-    plain = [s for kind in _PLAIN for s in getattr(scope, kind, ())]
-    return plain + list(scope.structure)
+    """A ModelFile's or Definition's statements in the order written (a parameter's default may use
+    the parameters written before it, whether in a loop or not)."""
+    statements = [s for kind in _PLAIN for s in getattr(scope, kind, ())] + list(scope.structure)
+    return sorted(statements, key=lambda s: (s.location.line, s.location.column))
 
 
 def _array_names(statements) -> frozenset:
@@ -682,6 +702,16 @@ class _Scope:
             self.declare("output", name, st.location)
             self.out.outputs.append(dataclasses.replace(st, name=name, array=(), value=self.sub.expr(st.value, inner)))
 
+    def st_InvariantDecl(self, st, env) -> None:
+        """An invariant becomes outputs (its value, and for constant() its tolerance `name.tol`),
+        which the runtime checks at every output time; the declaration stays as their description."""
+        for name, inner in self.names(st, env):
+            self.declare("output", name, st.location)
+            value = self.sub.expr(st.value, inner)
+            for output_name, expr in invariant_outputs(name, value, st.location):
+                self.out.outputs.append(ast.OutputDecl(output_name, expr, st.location))
+            self.out.invariants.append(dataclasses.replace(st, name=name, array=(), value=value))
+
     def st_SignalDecl(self, st, env) -> None:
         for name, inner in self.names(st, env):
             self.declare("value", name, st.location)
@@ -720,7 +750,38 @@ class _Scope:
                                                          arguments=arguments))
 
     def arguments(self, arguments, env) -> tuple:
-        return tuple(dataclasses.replace(a, value=self.sub.expr(a.value, env)) for a in arguments)
+        return tuple(dataclasses.replace(a, value=self.sub.expr(a.value, inner))
+                     for a, inner in self.argument_bindings(arguments, env))
+
+    def argument_bindings(self, arguments, env):
+        """(argument, environment of its value) with groups `(x{i} = ... for i in 1:N)` expanded."""
+        for a in arguments:
+            if not isinstance(a, ast.ArgumentGroup):
+                yield (dataclasses.replace(a, name=self.template(a.name, env, a.location)) if "{" in a.name else a), env
+                continue
+            for inner in bindings(a.iterators, env, self.sub):
+                for b in a.arguments:
+                    yield dataclasses.replace(b, name=self.template(b.name, inner, b.location)), inner
+
+    def ports(self, ports) -> tuple:
+        """A definition's ports with groups `(p{i}x for i in 0:n+1)` expanded, each once."""
+        out, seen = [], {}
+        for p in ports:
+            if isinstance(p, ast.Port):
+                group = [(p, self.env)]
+            elif p.condition is not None:
+                group = [(q, self.env) for q in p.ports] \
+                    if self.sub.truth(self.sub.value(p.condition, self.env), p.condition.location) else []
+            else:
+                group = [(q, inner) for inner in bindings(p.iterators, self.env, self.sub) for q in p.ports]
+            for q, inner in group:
+                name = self.template(q.name, inner, q.location) if "{" in q.name else q.name
+                if name in seen:
+                    self.errors.error(f"port '{name}' is declared twice in {self.where}", q.location,
+                                      notes=[("first declared here", seen[name])])
+                seen.setdefault(name, q.location)
+                out.append(dataclasses.replace(q, name=name))
+        return tuple(out)
 
     def st_BondDecl(self, st: ast.BondDecl, env) -> None:
         ends = [self.end(text, ref, loc, env) for text, ref, loc in
@@ -785,12 +846,12 @@ class _Elaboration:
         definition, path = self.library.definitions[st.kind]
         structural = {d.name for d in definition.structure if isinstance(d, ast.StructuralDecl)}
         overrides, rest = {}, []
-        for a in st.arguments:
+        for a, inner in scope.argument_bindings(st.arguments, env):
             if a.name in structural:
-                overrides[a.name] = (scope.sub.value(a.value, env), a.location)
+                overrides[a.name] = (scope.sub.value(a.value, inner), a.location)
             else:
-                rest.append(a)
-        return self.specialise(definition, overrides), scope.arguments(rest, env)
+                rest.append(dataclasses.replace(a, value=scope.sub.expr(a.value, inner)))
+        return self.specialise(definition, overrides), tuple(rest)
 
     def specialise(self, definition: ast.Definition, overrides: dict) -> str:
         decls = [d for d in definition.structure if isinstance(d, (ast.StructuralDecl, ast.TableDecl))]
@@ -815,10 +876,15 @@ class _Elaboration:
             name, definition, env = self.pending.pop()
             scope = _Scope(self, _statements_of(definition), env, f"definition {definition.name}")
             body = scope.expand()
+            try:
+                ports = scope.ports(definition.ports)
+            except ModelError as exc:
+                self.errors.diagnostics.extend(exc.diagnostics)
+                ports = ()
             self.output[name] = ast.Definition(
-                name, definition.ports, tuple(body.params), tuple(body.elements), tuple(body.bonds),
+                name, ports, tuple(body.params), tuple(body.elements), tuple(body.bonds),
                 tuple(body.outputs), definition.location, tuple(body.signals), tuple(body.states),
-                tuple(body.ders), tuple(body.options), tuple(body.inputs))
+                tuple(body.ders), tuple(body.options), tuple(body.inputs), invariants=tuple(body.invariants))
 
 
 def _show(value) -> str:
@@ -884,7 +950,7 @@ def elaborate(model: ast.ModelFile, define: dict | None = None) -> ast.ModelFile
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(top.params), tuple(top.elements), tuple(top.bonds),
                          tuple(top.outputs), tuple(work.output.values()), (), tuple(top.signals),
-                         tuple(top.states), tuple(top.ders), tuple(top.options))
+                         tuple(top.states), tuple(top.ders), tuple(top.options), invariants=tuple(top.invariants))
 
 
 def _included(model: ast.ModelFile, work: _Elaboration) -> list[tuple[ast.ModelFile, dict]]:

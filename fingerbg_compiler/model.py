@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .bondgraph import build_bond_graph
-from .build import CacheWarning, Library, build_library, cache_root, load_cached_library
+from .build import CacheWarning, Library, build_library, cache_root, load_cached_library, sundials_identity
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
@@ -28,6 +28,7 @@ from .flatten import flatten
 from .errors import SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .elaborate import elaborate, normalise_define, source_files
+from .timescales import MIXED as MIXED_SURFACE
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
 
@@ -42,6 +43,7 @@ class Frontend:
 
     causal: CausalBondGraph
     equations: StateEquations
+    invariants: tuple = ()  # the model's InvariantDecls (flat names), checked on the outputs
 
 
 def _read(path_or_text: str | os.PathLike) -> tuple[str, str]:
@@ -75,13 +77,13 @@ _FINGERPRINT: str | None = None
 
 
 def _source_key(text: str, name: str, define: dict | None = None) -> str | None:
-    """A hash of the compiler, the defines, the model text and every file it imports or includes
-    (found by their import lines, on the library path), or None when one cannot be read (the
-    pipeline then reports it)."""
+    """A hash of the compiler, the SUNDIALS it builds against, the defines, the model text and every
+    file it imports or includes (found by their import lines, on the library path), or None when
+    one cannot be read (the pipeline then reports it)."""
     files = source_files(text, name)
     if files is None:
         return None
-    digest = hashlib.sha256(_compiler_fingerprint().encode())
+    digest = hashlib.sha256(_compiler_fingerprint().encode() + b"\0" + sundials_identity().encode())
     digest.update(repr(sorted((k, repr(v)) for k, v in normalise_define(define).items())).encode() + b"\0")
     for path, body in files:
         digest.update(path.encode() + b"\0" + body.encode() + b"\0")
@@ -101,9 +103,9 @@ def _analysed(text: str, name: str, key: str | None, define: dict | None = None)
     if key is not None and key in _FRONTENDS:
         _FRONTENDS.move_to_end(key)
         return _FRONTENDS[key]
-    elaborated = elaborate(parse_model(text, name), define)
-    causal = assign_causality(build_bond_graph(expand_vectors(flatten(elaborated))))
-    front = Frontend(causal, derive_equations(causal))
+    flat = flatten(elaborate(parse_model(text, name), define))
+    causal = assign_causality(build_bond_graph(expand_vectors(flat)))
+    front = Frontend(causal, derive_equations(causal), flat.invariants)
     if key is not None:
         _FRONTENDS[key] = front
         while len(_FRONTENDS) > _FRONTENDS_KEPT:
@@ -236,7 +238,26 @@ class Model(Simulator):
         """The pure-Python simulator of the same equations (`method` "cvode" or "scipy")."""
         from .reference import ReferenceModel
 
-        return ReferenceModel(self.equations, method=method)
+        reference = ReferenceModel(self.equations, method=method)
+        reference.invariants = self.invariants
+        return reference
+
+    @property
+    def invariants(self) -> tuple:
+        return self.info.invariants
+
+    def invariant_check(self, y: np.ndarray):
+        """The C runtime's check of the invariants on the output rows (fbg_check_invariants)."""
+        ffi, n = self._ffi, len(self.info.invariants)
+        table = ffi.new("fbg_invariant[]", [(0 if kind == "constant" else 1, value, tol)
+                                            for _, kind, value, tol, _ in self.info.invariants])
+        y = np.ascontiguousarray(y, dtype=float)
+        counts, first, worst = (np.zeros(n, dtype=np.intc) for _ in range(3))
+        excess = np.zeros(n)
+        self._lib.fbg_check_invariants(table, n, ffi.from_buffer("double[]", y), y.shape[0], y.shape[1],
+                                       *(ffi.from_buffer("int[]", a) for a in (counts, first, worst)),
+                                       ffi.from_buffer("double[]", excess))
+        return counts, first, worst, excess
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         x0 = np.zeros(len(self.state_names))
@@ -314,6 +335,26 @@ class Model(Simulator):
             "share_cvode_rest": max(0.0, 1 - (s["time_rhs"] + s["time_jac"] + linear) / total) if total else 0.0,
         }
 
+    def _switching_warnings(self, stats, options: SolverOptions, stored: int) -> list[str]:
+        """What `result.warnings` says about the switching: events not kept, and surfaces whose
+        crossings may have been missed (see fingerbg_compiler/timescales.py)."""
+        notes = []
+        if stats.n_events > stored and stored:
+            notes.append(f"result.events holds the first {stored} of {stats.n_events} switching events "
+                         f"(result.events_truncated); stats['n_events'] counts them all")
+        if stats.unresolved_surface >= 0:
+            k = stats.unresolved_surface
+            notes.append(f"switching surface {k} ({self.info.surfaces[k]}) changes faster than its crossings can "
+                         f"be followed from t = {stats.unresolved_t:.9g} on; crossings closer together than one "
+                         f"solver step may have been missed")
+        if not options.h_max:
+            for k, description in enumerate(self.info.surfaces):
+                if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE:
+                    notes.append(f"switching surface {k} ({description}) depends on the states and on t, not as a rational "
+                                 f"function of t: two of its crossings within one solver step would go unseen; bound the step "
+                                 f"with h_max below its time scale to be sure")
+        return notes
+
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
         ffi, lib = self._ffi, self._lib
         n = len(times)
@@ -336,6 +377,7 @@ class Model(Simulator):
         opts.event_times = ffi.from_buffer("double[]", event_times)
         opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
         opts.max_events = event_times.size if n_surfaces else 0
+        opts.max_events_per_interval = options.max_events_per_interval
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
         flag = lib.fbgm_simulate(
@@ -350,11 +392,15 @@ class Model(Simulator):
                                 self.info.surfaces[c if c >= 0 else -c - 1])
                           for t, c in zip(event_times[:stored], event_codes[:stored])]
         info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
+        info["warnings"] = self._switching_warnings(stats, options, stored)
         if flag != 0:
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
             message = ffi.string(stats.message).decode(errors="replace")
+            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < n_surfaces:
+                k = stats.last_surface
+                message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)
             loop = stats.rhs_fail_code - NEWTON_FAILURE
             if 0 <= loop < len(self.info.newton_loops):
                 message = f"Newton's method did not converge in the {self.info.newton_loops[loop]}; " + message

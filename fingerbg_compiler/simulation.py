@@ -9,13 +9,14 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Mapping
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import sympy as sp
 
 from .equations import StateEquations
-from .errors import FingerbgError
+from .errors import FingerbgError, SimulationError
 
 
 class ArgumentError(FingerbgError, ValueError):
@@ -31,6 +32,11 @@ class SolverOptions:
     h_max: float
     max_order: int
     linear_solver: str  # one of LINEAR_SOLVERS
+    max_events_per_interval: int = 10_000  # more switching events between two output times: FBG_ERR_CHATTER
+
+
+class SimulationWarning(UserWarning):
+    """A simulation finished, but something in it may not be what was asked for (`result.warnings`)."""
 
 
 # In the order of the runtime's FBG_LINSOL_* codes.  "auto": chosen in C by size, density and
@@ -50,6 +56,36 @@ class Event:
     description: str
 
 
+class InvariantWarning(UserWarning):
+    """An invariant of the model was violated at some output times (result.violations)."""
+
+
+@dataclass(frozen=True)
+class Violation:
+    """An invariant that did not hold: at `rows` output times, first at `t_first`; at `t_worst` it
+    exceeded its limit by `excess` (for constant(): |value - first value| - tolerance)."""
+
+    invariant: str
+    where: str  # file:line of the declaration
+    rows: int
+    t_first: float
+    t_worst: float
+    excess: float
+
+    def __str__(self) -> str:
+        return (f"{self.where}: invariant '{self.invariant}' violated at {self.rows} output time"
+                f"{'s' if self.rows != 1 else ''}, first at t = {self.t_first:.9g}; worst at t = "
+                f"{self.t_worst:.9g}, by {self.excess:.3g} beyond its limit")
+
+
+class InvariantError(SimulationError):
+    """simulate(strict=True) and an invariant was violated; `.result` holds the whole run."""
+
+    def __init__(self, violations, result) -> None:
+        self.violations = violations
+        super().__init__("; ".join(str(v) for v in violations), 0, "FBG_INVARIANT", float(result.t[-1]), result)
+
+
 @dataclass
 class Result:
     """Time series of one simulation: `result.t`, `result["spring.q"]`, `result.stats`."""
@@ -61,6 +97,8 @@ class Result:
     outputs: np.ndarray  # (len(t), n_outputs)
     stats: dict = field(default_factory=dict)
     parameters: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)  # texts, also issued as SimulationWarning
+    violations: list = field(default_factory=list)  # Violation, one per invariant that did not hold
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
@@ -85,6 +123,11 @@ class Result:
     def events(self) -> list[Event]:
         """Switching events in time order (exact switching only)."""
         return self.stats.get("events", [])
+
+    @property
+    def events_truncated(self) -> bool:
+        """True when there were more events than `events` keeps (all are counted in stats["n_events"])."""
+        return self.stats.get("n_events", 0) > len(self.events)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -363,7 +406,7 @@ class Simulator:
         return x0
 
     def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0,
-                       linear_solver="auto") -> SolverOptions:
+                       linear_solver="auto", max_events_per_interval=10_000) -> SolverOptions:
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -390,7 +433,10 @@ class Simulator:
         for name, h in (("h_init", h_first), ("h_max", h_largest)):
             if h < 0:
                 raise ArgumentError(f"{name} must be 0 (the solver's choice) or positive, got {h}")
-        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver)
+        if isinstance(max_events_per_interval, bool) or not isinstance(max_events_per_interval, (int, np.integer)) \
+                or not 0 < max_events_per_interval < 2**62:
+            raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
+        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval))
 
     def check_result_size(self, rows: int, max_result_bytes) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes`."""
@@ -413,14 +459,58 @@ class Simulator:
     def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
                  initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
-                 linear_solver: str = "auto",
-                 max_result_bytes: float = MAX_RESULT_BYTES) -> Result:
+                 linear_solver: str = "auto", max_events_per_interval: int = 10_000,
+                 strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES) -> Result:
+        """`max_events_per_interval`: more switching events than this between two output times stop the
+        run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed.  `strict`: an
+        invariant of the model that is violated raises InvariantError (by default it is reported in
+        `result.violations` with an InvariantWarning).  `max_result_bytes`: larger results (times,
+        states and outputs, 8 bytes each) are refused before anything is allocated."""
         t0 = real_number("t0", t0)
         times = time_grid(t_end, dt, t_eval, t0)
         self.check_result_size(len(times), max_result_bytes)
         p = self.parameter_vector(params)
         x0 = self.apply_initial(self.initial_state(p), initial)
-        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver)
+        options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
+                                      max_events_per_interval)
         states, outputs, stats = self._integrate(times, x0, p, options, t0)
-        return Result(times, self.state_names, self.output_names, states, outputs, stats,
-                      dict(zip(self.parameter_names, p.tolist())))
+        notes = stats.pop("warnings", [])
+        for note in notes:
+            warnings.warn(note, SimulationWarning, stacklevel=2)
+        result = Result(times, self.state_names, self.output_names, states, outputs, stats,
+                        dict(zip(self.parameter_names, p.tolist())), notes)
+        return self.checked(result, strict)
+
+    invariants: tuple = ()  # ModelInfo.invariants: [name, kind, value index, tolerance index, where]
+
+    def checked(self, result: Result, strict: bool) -> Result:
+        """The result with the invariants checked on its output rows."""
+        if not self.invariants or not len(result.t):
+            return result
+        counts, first, worst, excess = self.invariant_check(result.outputs)
+        result.violations = [Violation(name, where, int(counts[k]), float(result.t[first[k]]),
+                                       float(result.t[worst[k]]), float(excess[k]))
+                             for k, (name, _, _, _, where) in enumerate(self.invariants) if counts[k]]
+        if result.violations and strict:
+            raise InvariantError(result.violations, result)
+        for violation in result.violations:
+            warnings.warn(str(violation), InvariantWarning, stacklevel=3)
+        return result
+
+    def invariant_check(self, y: np.ndarray):
+        """Per invariant: rows violated, first and worst row, the worst excess (numpy; the compiled
+        model does this in C, fbg_check_invariants, with the same rule)."""
+        n = len(self.invariants)
+        counts, first, worst, excess = np.zeros(n, int), np.full(n, -1), np.full(n, -1), np.zeros(n)
+        for k, (_, kind, value, tol, _) in enumerate(self.invariants):
+            if kind == "constant":
+                e = np.abs(y[:, value] - y[0, value]) - y[:, tol]
+                bad = ~np.isfinite(y[:, value]) | ~np.isfinite(y[:, tol])
+            else:
+                e, bad = -y[:, value], ~np.isfinite(y[:, value])
+            e = np.where(bad, np.inf, e)
+            rows = np.flatnonzero(e > 0)
+            if rows.size:
+                counts[k], first[k], worst[k] = rows.size, rows[0], rows[np.argmax(e[rows])]
+                excess[k] = e[worst[k]]
+        return counts, first, worst, excess

@@ -152,6 +152,16 @@ class Argument:
 
 
 @dataclass(frozen=True)
+class ArgumentGroup:
+    """`(x{i} = B[i].r3x for i in 1:N)` in an instance's arguments: one argument per name and
+    iteration (expanded by elaborate.py)."""
+
+    arguments: tuple[Argument, ...]  # names with templates
+    iterators: tuple["Iterator", ...]
+    location: Location
+
+
+@dataclass(frozen=True)
 class ParamDecl:
     name: str
     default: Expr
@@ -173,6 +183,16 @@ class InputDecl:
 
 @dataclass(frozen=True)
 class OutputDecl:
+    name: str
+    value: Expr
+    location: Location
+    array: tuple = ()
+
+
+@dataclass(frozen=True)
+class InvariantDecl:
+    """`invariant name = constant(value, tolerance)` or `invariant name = a >= b`."""
+
     name: str
     value: Expr
     location: Location
@@ -257,11 +277,22 @@ class Port:
 
 
 @dataclass(frozen=True)
+class PortGroup:
+    """`(p{i}x, p{i}y for i in 0:n+1)` in a definition's ports: one port per name and iteration
+    (expanded by elaborate.py)."""
+
+    ports: tuple[Port, ...]  # names with templates
+    iterators: tuple["Iterator", ...]
+    location: Location
+    condition: "Expr | None" = None  # `(s if pulled)`: the ports only where it holds
+
+
+@dataclass(frozen=True)
 class Definition:
     """A word bond graph object: `model Name(port, ...) ... end`."""
 
     name: str
-    ports: tuple[Port, ...]
+    ports: tuple  # Port, or PortGroup until elaborated
     params: tuple[ParamDecl, ...]
     elements: tuple[ElementDecl, ...]  # elements and instances of other definitions
     bonds: tuple[BondDecl, ...]
@@ -273,6 +304,7 @@ class Definition:
     options: tuple[OptionDecl, ...] = ()
     inputs: tuple[InputDecl, ...] = ()
     structure: tuple = ()  # structural parameters, tables, loops and conditionals, in order
+    invariants: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -339,6 +371,7 @@ class ModelFile:
     options: tuple[OptionDecl, ...] = ()
     structure: tuple = ()  # as in Definition; empty once elaborated
     includes: tuple[IncludeDecl, ...] = ()
+    invariants: tuple[InvariantDecl, ...] = ()
 
 
 # ---------------------------------------------------------------- parsing
@@ -517,7 +550,8 @@ def parse_model(text: str, path: str = "<string>") -> ModelFile:
     return _Builder(source).model(tree)
 
 
-_PLAIN_KINDS = ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options", "inputs")
+_PLAIN_KINDS = ("params", "elements", "bonds", "outputs", "signals", "states", "ders", "options", "inputs",
+                "invariants")
 
 
 class _FixedSource(_Source):
@@ -571,7 +605,7 @@ class _Builder:
         body = self.statements(statements)
         return ModelFile(self.src.path, LANGUAGE_VERSION, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
-                         body["options"], body["structure"], tuple(includes))
+                         body["options"], body["structure"], tuple(includes), body["invariants"])
 
     def statements(self, statements) -> dict[str, tuple]:
         """Plain statements by kind; structural ones (and blocks) in order under "structure"."""
@@ -595,7 +629,7 @@ class _Builder:
                 raise ModelError("an input belongs to a definition (model Name(...) ... end); at the top "
                                  "level write a signal", decl.location)
             return [InputDecl(decl.name, decl.default, decl.unit, decl.location, decl.array)]
-        if kind in ("output", "signal", "option"):
+        if kind in ("output", "signal", "option", "invariant"):
             return [self.named_value(st)]
         if kind == "der":
             return [self.der(st)]
@@ -614,7 +648,7 @@ class _Builder:
         if st.data == "option":
             return OptionDecl(str(target), self.expr(value), self.src.of_token(target))
         name, array, loc = self.declared(target)
-        kind = OutputDecl if st.data == "output" else SignalDecl
+        kind = {"output": OutputDecl, "signal": SignalDecl, "invariant": InvariantDecl}[st.data]
         return kind(name, self.expr(value), loc, array=array)
 
     def der(self, st: lark.Tree) -> DerDecl:
@@ -702,14 +736,15 @@ class _Builder:
 
     def definition(self, st: lark.Tree) -> Definition:
         name, *rest = st.children
-        ports = [c for c in rest if isinstance(c, lark.Token)]
+        ports = tuple(Port(str(c), self.src.of_token(c)) if isinstance(c, lark.Token) else self.port_group(c)
+                      for c in rest if isinstance(c, lark.Token) or (c is not None and c.data == "port_group"))
         self.in_definition = True
-        body = self.statements([c for c in rest if isinstance(c, lark.Tree)])
+        body = self.statements([c for c in rest if isinstance(c, lark.Tree) and c.data != "port_group"])
         self.in_definition = False
-        return Definition(str(name), tuple(Port(str(p), self.src.of_token(p)) for p in ports),
+        return Definition(str(name), ports,
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
                           body["signals"], body["states"], body["ders"], body["options"], body["inputs"],
-                          body["structure"])
+                          body["structure"], body["invariants"])
 
     def param(self, st: lark.Tree) -> ParamDecl:
         declared, value, unit = st.children
@@ -719,8 +754,24 @@ class _Builder:
     def arguments(self, args) -> tuple[Argument, ...]:
         if args is None:
             return ()
-        return tuple(Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
+        return tuple(self.argument_group(a) if a.data == "argument_group" else self.argument(a)
                      for a in args.children if a is not None)
+
+    def argument(self, a: lark.Tree) -> Argument:
+        return Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
+
+    def argument_group(self, node: lark.Tree) -> ArgumentGroup:
+        arguments = tuple(self.argument(c.children[0]) for c in node.children if c.data == "group_argument")
+        iterators = tuple(self.iterator(c) for c in node.children if c.data == "iterator")
+        return ArgumentGroup(arguments, iterators, arguments[0].location)
+
+    def port_group(self, node: lark.Tree) -> PortGroup:
+        names = [c for c in node.children if isinstance(c, lark.Token)]
+        ports = tuple(Port(str(c), self.src.of_token(c)) for c in names)
+        trees = [c for c in node.children if isinstance(c, lark.Tree)]
+        if trees and trees[0].data != "iterator":
+            return PortGroup(ports, (), ports[0].location, self.expr(trees[0]))
+        return PortGroup(ports, tuple(self.iterator(c) for c in trees), ports[0].location)
 
     def element(self, st: lark.Tree) -> ElementDecl:
         kind, dimension, declared, args = st.children
@@ -936,7 +987,7 @@ def _depth_of(node) -> int:
 
 _KIND_OF = {ParamDecl: "params", InputDecl: "inputs", ElementDecl: "elements", BondDecl: "bonds",
             OutputDecl: "outputs", SignalDecl: "signals", StateDecl: "states", DerDecl: "ders",
-            OptionDecl: "options"}
+            OptionDecl: "options", InvariantDecl: "invariants"}
 
 
 def _kind_of(statement) -> str:
