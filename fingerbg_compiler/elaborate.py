@@ -309,16 +309,20 @@ class Library:
 
     def load(self, written: str, base: Path, location: Location, what: str) -> ast.ModelFile | None:
         target = find_import(written, base)
-        if target is None:
+        if target is None and not (base / written).exists():
             looked = ", ".join(str(p) for p in library_path(base))
             self.errors.error(f"cannot {what} '{written}': no such model file (looked in {looked})", location)
             return None
+        target = target or (base / written)  # a directory, a device, a FIFO: the reader says which
         if target not in self.files:
             try:
                 self.files[target] = ast.parse_model(ast.read_model_text(target), str(target))
             except ModelError as exc:
-                self.errors.error(f"cannot {what} '{written}'", location)
-                self.errors.diagnostics.extend(exc.diagnostics)
+                # A cause without a place of its own (not a regular file, too large) is told at
+                # the import line; a syntax error in the file, after it.
+                causes = "; ".join(d.message for d in exc.diagnostics if d.location is None)
+                self.errors.error(f"cannot {what} '{written}'" + (f": {causes}" if causes else ""), location)
+                self.errors.diagnostics.extend(d for d in exc.diagnostics if d.location is not None)
                 return None
         return self.files[target]
 
@@ -374,9 +378,9 @@ def source_files(text: str, name: str) -> list[tuple[str, str]] | None:
             if target in seen:
                 continue
             seen.add(target)
-            try:
-                imported = target.read_text(encoding="utf-8")
-            except (OSError, UnicodeDecodeError):
+            try:  # (the reader the pipeline uses: regular files of a bounded size only)
+                imported = ast.read_model_text(target)
+            except ModelError:
                 return None
             out.append((str(target), imported))
             todo.append((imported, str(target)))

@@ -7,6 +7,10 @@ by the next stage (`bondgraph.build_bond_graph`).
 """
 from __future__ import annotations
 
+import dataclasses
+import math
+import os
+import stat
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -17,6 +21,13 @@ from .errors import Location, ModelError
 
 LANGUAGE_VERSION = 1
 _GRAMMAR = Path(__file__).with_name("grammar.lark")
+
+# Limits of the language, checked where the text is read so that no input can exhaust the
+# stack, the memory or the time of a later stage (docs/language.md, "Limits").
+MAX_NESTING = 100  # levels of operators and function calls in one expression (brackets are free)
+MAX_VECTOR_ENTRIES = 10_000  # entries of one vector or matrix, and the dimension of a multibond
+MAX_MODEL_BYTES = 16 * 1024 * 1024  # the size of one model file (the 3-D finger is 80 kB)
+_BALANCE_ABOVE = 16  # operand chains longer than this are built as balanced trees
 
 # ---------------------------------------------------------------- expressions
 
@@ -471,16 +482,11 @@ def _syntax_error(source: _Source, exc: lark.exceptions.UnexpectedInput) -> Mode
 
 
 def read_model_text(path: str | Path) -> str:
-    """Read a model file as UTF-8 text; binary or unreadable files are model errors."""
+    """Read a model file as UTF-8 text.  Only a regular file of at most MAX_MODEL_BYTES is read (a
+    device such as /dev/zero never ends, a FIFO blocks); binary or unreadable files are model errors."""
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ModelError(f"no such model file: {p}") from None
-    except IsADirectoryError:
-        raise ModelError(f"{p} is a directory, not a model file") from None
-    except OSError as exc:
-        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    data = _read_regular_file(p)
+
     def place(offset: int) -> Location:
         line_start = data.rfind(b"\n", 0, offset) + 1
         return Location(str(p), data.count(b"\n", 0, offset) + 1, offset - line_start + 1)
@@ -492,6 +498,39 @@ def read_model_text(path: str | Path) -> str:
     except UnicodeDecodeError as exc:
         raise ModelError(f"not a UTF-8 text file (invalid byte 0x{data[exc.start]:02x})", place(exc.start)) from None
     return text.removeprefix("\ufeff")  # a byte-order mark some editors write
+
+
+def _read_regular_file(p: Path) -> bytes:
+    try:  # (non-blocking: opening a FIFO for reading would wait for a writer)
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise ModelError(f"no such model file: {p}") from None
+    except IsADirectoryError:
+        raise ModelError(f"{p} is a directory, not a model file") from None
+    except OSError as exc:
+        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    try:
+        mode, size = os.fstat(fd).st_mode, os.fstat(fd).st_size
+        if stat.S_ISDIR(mode):
+            raise ModelError(f"{p} is a directory, not a model file")
+        if not stat.S_ISREG(mode):
+            raise ModelError(f"{p} is not a regular file (a device, FIFO or socket); a model is read from a file")
+        chunks, total = [], 0
+        while size <= MAX_MODEL_BYTES and total <= MAX_MODEL_BYTES:  # (a file may grow while read)
+            chunk = os.read(fd, MAX_MODEL_BYTES + 1 - total)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+        data = b"".join(chunks)
+    except OSError as exc:
+        raise ModelError(f"cannot read {p}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if size > MAX_MODEL_BYTES or len(data) > MAX_MODEL_BYTES:
+        raise ModelError(f"{p} has {max(size, len(data))} bytes, more than the limit of {MAX_MODEL_BYTES} "
+                         f"({MAX_MODEL_BYTES // 2**20} MiB) for a model file")
+    return data
 
 
 def parse_model(text: str, path: str = "<string>") -> ModelFile:
@@ -541,13 +580,14 @@ class _Builder:
     def __init__(self, source: _Source) -> None:
         self.src = source
         self.in_definition = False
+        self.level = 0  # expr() calls inside expr() (subscripted names, reductions): bounded too
 
     def model(self, tree: lark.Tree) -> ModelFile:
         version_token = tree.children[0].children[0]
-        version = int(version_token)
-        if version != LANGUAGE_VERSION:
+        if str(version_token).lstrip("0") != str(LANGUAGE_VERSION):
             raise ModelError(
-                f"unsupported language version {version}; this compiler reads version {LANGUAGE_VERSION}",
+                f"unsupported language version {_abbreviated(version_token)}; this compiler reads version "
+                f"{LANGUAGE_VERSION}",
                 self.src.of_token(version_token),
             )
         definitions, imports, includes, statements = [], [], [], []
@@ -563,7 +603,7 @@ class _Builder:
             else:
                 statements.append(st)
         body = self.statements(statements)
-        return ModelFile(self.src.path, version, body["params"], body["elements"], body["bonds"], body["outputs"],
+        return ModelFile(self.src.path, LANGUAGE_VERSION, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
                          body["options"], body["structure"], tuple(includes), body["invariants"])
 
@@ -741,6 +781,9 @@ class _Builder:
             if isinstance(size, Number) and size.text.isdigit():
                 if int(size.text) < 1:
                     raise ModelError("the dimension of a multibond element is a positive integer", size.location)
+                if int(size.text) > MAX_VECTOR_ENTRIES:
+                    raise ModelError(f"dimension {_abbreviated(size.text)} is too large: a multibond has at most "
+                                     f"{MAX_VECTOR_ENTRIES} bonds", size.location)
                 size = int(size.text) if int(size.text) != 1 else None
         name, array, loc = self.declared(declared)
         return ElementDecl(str(kind), name, self.arguments(args), loc, self.src.of_token(kind), size, array)
@@ -789,17 +832,61 @@ class _Builder:
         return NamePart(str(token), tuple(self.expr(i) for i in indices if i is not None))
 
     # expressions
+    #
+    # The lark tree of an expression is walked with an explicit stack, not by recursion, so that
+    # no text can exhaust Python's stack here; the tree we build is at most MAX_NESTING deep, so
+    # the later stages' recursive walks (and sympy's) are bounded.  A chain of more than
+    # _BALANCE_ABOVE operands (`a + b + ... `) is built as a balanced tree of depth log2(n)
+    # rather than as a left-leaning one of depth n; shorter chains keep the order as written.
+    # Each builder takes the lark node and its sub-expressions, built, with their depths.
+
     def expr(self, node) -> Expr:
         if isinstance(node, lark.Token):  # should not happen with the grammar's aliases
             raise ModelError(f"unexpected {node!s}", self.src.of_token(node))
-        handler = _EXPRESSION_BUILDERS.get(node.data)
-        if handler is None:
-            raise ModelError(f"unsupported expression {node.data}", self.src.of_meta(node.meta))
-        return handler(self, node)
+        self.level += 1
+        try:
+            if self.level > MAX_NESTING:
+                raise ModelError(_TOO_DEEP, self.src.of_meta(node.meta))
+            return self._walk(node)
+        finally:
+            self.level -= 1
 
-    def number(self, node) -> Expr:
-        tok = node.children[0]
-        return Number(str(tok), self.src.of_token(tok))
+    def _walk(self, node: lark.Tree) -> Expr:
+        built: dict[int, tuple[Expr, int]] = {}  # id(lark subtree) -> (expression, its depth)
+        stack = [(node, False)]
+        while stack:
+            tree, children_done = stack.pop()
+            if tree.data in _WHOLE_BUILDERS:  # a name or a reduction: it builds its own parts
+                expression = _WHOLE_BUILDERS[tree.data](self, tree)
+                built[id(tree)] = self._checked_depth(expression, _depth_of(expression))
+                continue
+            builder = _EXPRESSION_BUILDERS.get(tree.data)
+            if builder is None:
+                raise ModelError(f"unsupported expression {tree.data}", self.src.of_meta(tree.meta))
+            if children_done:
+                subs = [built.pop(id(c)) for c in tree.children if isinstance(c, lark.Tree)]
+                built[id(tree)] = self._checked_depth(*builder(self, tree, subs))
+                continue
+            stack.append((tree, True))
+            stack.extend((c, False) for c in reversed(tree.children) if isinstance(c, lark.Tree))
+        return built[id(node)][0]
+
+    @staticmethod
+    def _checked_depth(expression: Expr, depth: int) -> tuple[Expr, int]:
+        if depth > MAX_NESTING:
+            raise ModelError(_TOO_DEEP, expression.location)
+        return expression, depth
+
+    def number(self, node, subs) -> tuple[Expr, int]:
+        token = node.children[0]
+        location = self.src.of_token(token)
+        try:
+            finite = math.isfinite(float(token))
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise ModelError(f"number {_abbreviated(token)} is out of the range of double precision", location)
+        return Number(str(token), location), 1
 
     def qualified(self, node) -> Expr:
         parts = tuple(self.name_part(p) for p in node.children)
@@ -819,11 +906,14 @@ class _Builder:
         for i in indices:
             if int(i.text) < 1:
                 raise ModelError("indices count from 1", i.location)
+            if int(i.text) > MAX_VECTOR_ENTRIES:
+                raise ModelError(f"index {_abbreviated(i.text)} is out of range: a vector or matrix has at most "
+                                 f"{MAX_VECTOR_ENTRIES} entries", i.location)
         return Index(base, tuple(int(i.text) for i in indices), indices[0].location)
 
-    def call(self, node) -> Expr:
-        fname, *args = node.children
-        return Call(str(fname), tuple(self.expr(a) for a in args if a is not None), self.src.of_token(fname))
+    def call(self, node, subs) -> tuple[Expr, int]:
+        return Call(str(node.children[0]), tuple(e for e, _ in subs), self.src.of_token(node.children[0])), \
+            _deeper(subs)
 
     def reduction(self, node) -> Expr:
         fname, body, *iterators = node.children
@@ -833,57 +923,67 @@ class _Builder:
         return Reduction(str(fname), self.expr(body), tuple(self.iterator(i) for i in iterators),
                          self.src.of_token(fname))
 
-    def matrix(self, node) -> Expr:
-        items = [self.expr(c) for c in node.children]
+    def matrix(self, node, subs) -> tuple[Expr, int]:
+        items = [e for e, _ in subs]
         loc = self.src.of_meta(node.meta)
         if all(isinstance(i, Matrix) and all(len(r) == 1 for r in i.rows) for i in items):
             rows = tuple(tuple(r[0] for r in i.rows) for i in items)  # [[a, b], [c, d]]: rows
             if len({len(r) for r in rows}) > 1:
                 raise ModelError("the rows of a matrix must have the same length", loc)
-            return Matrix(rows, loc)
+            return Matrix(rows, loc), _deeper(subs)
         if any(isinstance(i, Matrix) for i in items):
             raise ModelError("a matrix is written by rows, [[a, b], [c, d]]: every item a row, or none", loc)
-        return Matrix(tuple((i,) for i in items), loc)
+        return Matrix(tuple((i,) for i in items), loc), _deeper(subs)
 
-    def index(self, node) -> Expr:
-        base, *indices = node.children
-        built = [self.expr(i) for i in indices]
+    def index(self, node, subs) -> tuple[Expr, int]:
+        base, built = subs[0][0], [e for e, _ in subs[1:]]
         if all(isinstance(i, Number) and i.text.isdigit() for i in built):
-            return self.literal_index(self.expr(base), built)
-        return Subscript(self.expr(base), tuple(built), built[0].location)
+            return self.literal_index(base, built), _deeper(subs)
+        return Subscript(base, tuple(built), built[0].location), _deeper(subs)
 
-    def unary(self, node) -> Expr:
-        op, operand = node.children
-        return Unary(str(op), self.expr(operand), self.src.of_token(op))
+    def unary(self, node, subs) -> tuple[Expr, int]:
+        return Unary(str(node.children[0]), subs[0][0], self.src.of_token(node.children[0])), _deeper(subs)
 
-    def not_(self, node) -> Expr:
-        return Unary("not", self.expr(node.children[0]), self.src.of_meta(node.meta))
+    def not_(self, node, subs) -> tuple[Expr, int]:
+        return Unary("not", subs[0][0], self.src.of_meta(node.meta)), _deeper(subs)
 
-    def logical(self, node) -> Expr:
+    def logical(self, node, subs) -> tuple[Expr, int]:
         op = "or" if node.data == "or_" else "and"
-        items = [self.expr(c) for c in node.children]
-        result = items[0]
-        for item in items[1:]:
-            result = Binary(op, result, item, self.src.of_meta(node.meta))
-        return result
+        return _chain(subs, [op] * (len(subs) - 1), [self.src.of_meta(node.meta)] * (len(subs) - 1))
 
-    def binary(self, node) -> Expr:
-        children = node.children
-        result = self.expr(children[0])
-        for op, rhs in zip(children[1::2], children[2::2]):
-            opname = "^" if str(op) in ("^", "**") else str(op)
-            result = Binary(opname, result, self.expr(rhs), self.src.of_token(op))
-        return result
+    def binary(self, node, subs) -> tuple[Expr, int]:
+        tokens = node.children[1::2]
+        ops = ["^" if str(op) in ("^", "**") else str(op) for op in tokens]
+        return _chain(subs, ops, [self.src.of_token(op) for op in tokens])
 
 
 REDUCTIONS = ("sum", "product", "min", "max")
 
 _EXPRESSION_BUILDERS = {
-    "number": _Builder.number, "qualified": _Builder.qualified, "call": _Builder.call,
-    "reduction": _Builder.reduction, "matrix": _Builder.matrix, "index": _Builder.index,
+    "number": _Builder.number, "call": _Builder.call, "matrix": _Builder.matrix, "index": _Builder.index,
     "unary": _Builder.unary, "not_": _Builder.not_, "or_": _Builder.logical, "and_": _Builder.logical,
     "sum": _Builder.binary, "product": _Builder.binary, "power": _Builder.binary, "comparison": _Builder.binary,
 }
+_WHOLE_BUILDERS = {"qualified": _Builder.qualified, "reduction": _Builder.reduction}
+_TOO_DEEP = f"expression nested too deeply: more than {MAX_NESTING} levels of operators and function calls"
+
+
+def _deeper(subs) -> int:
+    return max((d for _, d in subs), default=0) + 1
+
+
+def _depth_of(node) -> int:
+    """The depth of a built expression (a name with subscripts, a reduction), without recursion."""
+    deepest, todo = 0, [(node, 1)]
+    while todo:
+        item, depth = todo.pop()
+        if isinstance(item, tuple):
+            todo += [(x, depth) for x in item]
+        elif dataclasses.is_dataclass(item) and not isinstance(item, (type, Location)):
+            deepest = max(deepest, depth)
+            todo += [(getattr(item, f.name), depth + 1) for f in dataclasses.fields(item)]
+    return deepest
+
 
 _KIND_OF = {ParamDecl: "params", InputDecl: "inputs", ElementDecl: "elements", BondDecl: "bonds",
             OutputDecl: "outputs", SignalDecl: "signals", StateDecl: "states", DerDecl: "ders",
@@ -908,3 +1008,63 @@ def is_structured(node) -> bool:
     """Whether a statement still carries structure (arrays, subscripts) for elaborate.py."""
     return bool(getattr(node, "array", ()) or getattr(node, "target", None) or getattr(node, "source_ref", None)
                 or getattr(node, "target_ref", None))
+
+
+def _chain(subs: list[tuple[Expr, int]], ops: list[str], locs: list[Location]) -> tuple[Expr, int]:
+    """`x0 op1 x1 op2 x2 ...` (one grammar level: all of + -, or * /, or one of and, or),
+    evaluated from the left, as a tree with its depth; locs[k] is where ops[k] is written."""
+    if len(subs) > _BALANCE_ABOVE and ops[0] in ("and", "or"):
+        return _balanced(subs, ops[0], locs)
+    if len(subs) > _BALANCE_ABOVE and ops[0] in ("+", "-"):
+        signs = [1] + [1 if op == "+" else -1 for op in ops]
+        return _balanced_sum(subs, signs, [locs[0]] + locs, 0, len(subs), 1)
+    if len(subs) > _BALANCE_ABOVE and ops[0] in ("*", "/"):
+        return _balanced_product(subs, ops, locs)
+    result, depth = subs[0]
+    for (rhs, rhs_depth), op, loc in zip(subs[1:], ops, locs):
+        result, depth = Binary(op, result, rhs, loc), max(depth, rhs_depth) + 1
+    return result, depth
+
+
+def _balanced(subs, op: str, locs) -> tuple[Expr, int]:
+    """x0 op x1 op ... for an associative op, as a balanced tree (the recursion is log2(n) deep);
+    locs[k] is where the op before subs[k + 1] is written."""
+    if len(subs) == 1:
+        return subs[0]
+    mid = len(subs) // 2
+    left, left_depth = _balanced(subs[:mid], op, locs[:mid - 1])
+    right, right_depth = _balanced(subs[mid:], op, locs[mid:])
+    return Binary(op, left, right, locs[mid - 1]), max(left_depth, right_depth) + 1
+
+
+def _balanced_sum(subs, signs, locs, lo: int, hi: int, flip: int) -> tuple[Expr, int]:
+    """The sum of flip * signs[k] * subs[k] for k in lo..hi-1, whose first term's sign is +, as a
+    balanced tree: a - b + c - d = (a - b) - (c - d), the signs of a right half taken relative to
+    its own first term; locs[k] is where the sign of subs[k] is written."""
+    if hi - lo == 1:
+        return subs[lo]
+    mid = (lo + hi) // 2
+    left, left_depth = _balanced_sum(subs, signs, locs, lo, mid, flip)
+    sign = signs[mid] * flip
+    right, right_depth = _balanced_sum(subs, signs, locs, mid, hi, flip * sign)
+    return Binary("+" if sign > 0 else "-", left, right, locs[mid]), max(left_depth, right_depth) + 1
+
+
+def _balanced_product(subs, ops, locs) -> tuple[Expr, int]:
+    """x0 * x1 / x2 * x3 ... as (x0 * x1 * x3 ...) / (x2 * ...), each product balanced, the
+    factors kept in their order: division is by scalars (vectors.py checks it), and a scalar
+    commutes with any product of matrices."""
+    numerators = [subs[0]] + [s for s, op in zip(subs[1:], ops) if op == "*"]
+    top = _balanced(numerators, "*", [loc for loc, op in zip(locs, ops) if op == "*"])
+    divisors = [s for s, op in zip(subs[1:], ops) if op == "/"]
+    if not divisors:
+        return top
+    over = [loc for loc, op in zip(locs, ops) if op == "/"]
+    bottom = _balanced(divisors, "*", over[1:])
+    return Binary("/", top[0], bottom[0], over[0]), max(top[1], bottom[1]) + 1
+
+
+def _abbreviated(text: str) -> str:
+    """A long literal shortened for a message: 1234...7890 (5000 digits)."""
+    text = str(text)
+    return text if len(text) <= 24 else f"{text[:10]}...{text[-10:]} ({len(text)} characters)"
