@@ -13,9 +13,7 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-import sympy as sp
 
-from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
 
 
@@ -266,23 +264,6 @@ def _name_table(argument: str, what: str, table) -> dict:
 
 def _shape_text(shape: tuple) -> str:
     return f"a vector of {shape[0]} entries" if len(shape) == 1 else f"a {shape[0]}x{shape[1]} matrix"
-
-
-def default_functions(equations: StateEquations) -> list:
-    """The parameter defaults of `equations` in the form `Simulator` takes, lambdified.  Each
-    function takes only the parameters its expression uses: lambdify's cost grows with its
-    argument list, so passing all earlier parameters made this quadratic in their number (33 s of
-    CPU for the 1178 parameters of chain_model(32), now 0.2 s)."""
-    symbols = [p.symbol for p in equations.parameters]
-    index = {s: j for j, s in enumerate(symbols)}
-    out = []
-    for i, p in enumerate(equations.parameters):
-        if p.default.free_symbols:
-            used = sorted(index[s] for s in p.default.free_symbols if index.get(s, i) < i)
-            out.append((sp.lambdify([symbols[j] for j in used], p.default, modules="math"), used))
-        else:
-            out.append(float(p.default))
-    return out
 
 
 class Simulator:
