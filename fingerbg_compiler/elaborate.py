@@ -551,9 +551,10 @@ class _Body:
 
 
 def _statements_of(scope) -> list:
-    """A ModelFile's or Definition's statements: the plain ones, then the structured ones in order."""
+    """A ModelFile's or Definition's statements in the order written (the parser files them by
+    kind), so that a parameter may use one declared above it in a loop or a conditional."""
     plain = [s for kind in _PLAIN for s in getattr(scope, kind, ())]
-    return plain + list(scope.structure)
+    return sorted(plain + list(scope.structure), key=lambda s: (s.location.line, s.location.column))
 
 
 def _array_names(statements) -> frozenset:

@@ -271,3 +271,16 @@ def test_cli_define(tmp_path, capsys):
     assert "m[3].p" in header
     assert cli_main(["check", str(EXAMPLES / "mass_chain.bg"), "--define", "N"]) != 0
     assert "--define expects name=value" in capsys.readouterr().err
+
+
+def test_statements_keep_the_order_written():
+    """A parameter may use one declared above it inside a loop or a conditional (the parser files
+    statements by kind; the elaboration restores the order of the file)."""
+    model = elaborated("fingerbg 1\nstructural N = 2\nfor i in 1:N\n    param L{i} = 0.1*i\nend\n"
+                       "param total = L1 + L2\nif N > 1\n    param k = 3\nend\nparam twice = 2*k\n"
+                       "C c(stiffness = twice)\nSe s(e = total)\ns -> c\n")
+    assert [p.name for p in model.params] == ["L1", "L2", "total", "k", "twice"]
+    equations = fb.load_equations(_write("fingerbg 1\nstructural N = 2\nfor i in 1:N\n    param L{i} = 0.1*i\n"
+                                         "end\nparam total = L1 + L2\nC c(stiffness = total)\nR r(damping = 1)\n"
+                                         "c -> r\n", "order.bg"))
+    assert [p.name for p in equations.parameters][:3] == ["L1", "L2", "total"]
