@@ -1,6 +1,6 @@
 """The index-finger extensor-mechanism models (issue #5): every test runs on both variants,
-models/finger/index_finger_planar.bg and models/finger/index_finger.bg (3-D), which
-models/finger/make_finger.py generates from the same tables and parameters.
+models/finger/index_finger_planar.bg and models/finger/index_finger.bg (3-D), the two entry files
+of the one hand-written source models/finger/finger.bg (tables and parameters shared).
 
 What is checked, against things the compiler does not produce itself:
   * the interface the scenario scripts rely on (parameter and output names, topology.json points
@@ -76,6 +76,25 @@ def first_time_above(result, baseline, name, threshold):
 # =====================================================================================================
 # Interface
 # =====================================================================================================
+
+def test_topology_file_is_the_models_own_routing():
+    """topology.json (the drawing paths the scenarios read) is the routing of the tables `segments`
+    of models/finger/finger.bg, read with the compiler's parser: each string from the proximal end
+    of its first segment through the distal end of each of its segments, in the table's order."""
+    from fingerbg_compiler.syntax import parse_model, read_model_text
+
+    source = ROOT / "models" / "finger" / "finger.bg"
+    tables = {t.name: t for t in parse_model(read_model_text(source), str(source)).structure
+              if type(t).__name__ == "TableDecl"}
+    segments = tables["segments"]
+    column = {name: k for k, name in enumerate(segments.columns)}
+    paths: dict[str, list[str]] = {}
+    for row in segments.rows:
+        path = paths.setdefault(row[column["string"]], [row[column["a"]]])
+        assert path[-1] == row[column["a"]], row  # the segments of a string are consecutive
+        path.append(row[column["b"]])
+    assert json.loads(TOPOLOGY.read_text()) == {**paths, "bones": ["MCP", "PIP", "DIP", "tip"]}
+
 
 def test_interface_names_and_topology(finger):
     params = set(finger.parameter_names)

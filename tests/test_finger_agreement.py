@@ -1,6 +1,6 @@
 """The 3-D finger kept in its sagittal plane agrees with the planar finger (issue #5).
 
-models/finger/make_finger.py writes both models from the same tables and parameters; the 3-D variant's
+models/finger/finger.bg writes both variants with the same tables and parameters; the 3-D variant's
 parameter `lateral` scales every lateral (z) offset.  With lateral = 0 every point, force and surface
 normal lies in the plane z = 0, so the out-of-plane velocities and rotations stay exactly zero and the
 3-D model must reproduce the planar one: the same joint angles, tensions, node paths, energies and

@@ -195,7 +195,7 @@ def setup(args: argparse.Namespace) -> Finger:
     elif args.model is not None:
         topology_file = path.parent / "topology.json"
     else:
-        topology_file = TOPOLOGY_FILE  # both variants share it (make_finger.py writes it)
+        topology_file = TOPOLOGY_FILE  # both variants share it (the routing of finger.bg's tables)
     topology = load_topology(topology_file)
     log(f"model {path.name} ({variant}), output to {out}")
     return Finger(model, path, variant, topology, out, args)
