@@ -41,8 +41,8 @@ def test_same_interface(pair):
     assert set(new.output_names) == set(ref.output_names)
     # every parameter of the reference, with its default (the rewrite adds the initial positions
     # <hook>_x0 .. of the fixed hooks, derived from their coordinates)
-    new_defaults = new.defaults()
-    for name, value in ref.defaults().items():
+    new_defaults = new.defaults
+    for name, value in ref.defaults.items():
         assert new_defaults[name] == pytest.approx(value, rel=1e-14, abs=0), name
 
 
