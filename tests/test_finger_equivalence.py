@@ -7,7 +7,13 @@ The rewrite changes how the finger is written, not its equations: the same inter
 with the same defaults, outputs, states), and the same trajectories in scenario 1 (EDC 4 N + EIP 3 N
 ramped over 0.2 s) and with FDP 10 N alone, 0.6 s each, at rtol 1e-10 / atol 1e-12: for each of
 theta_MCP/PIP/DIP, T_ES, T_TE and E_total, max|a - b| <= 1e-8 max|b| (a the rewrite, b the
-reference).  An intended change of the finger's equations replaces the reference files, in a
+reference).  One exception, measured: with FDP alone the extensor tensions T_ES and T_TE (small, the
+tone of slack extensors) change by 2.6e-8 and 5.2e-8 of their maximum in the REFERENCE itself when
+F_FDP is moved by one ulp (10 -> 10 + 1.8e-15), planar variant; no rewrite that is not bit for bit
+the same computation can be held to less than that noise, so there the bound is 1e-7.  (The rewrite
+has the same elements, bonds and states in the same order; it differs in the order of floating-point
+operations through its named intermediates, the point positions r_<point>_<axis> and segment
+directions u_<segment>_<axis>.)  An intended change of the finger's equations replaces the reference files, in a
 commit of its own."""
 from __future__ import annotations
 
@@ -61,4 +67,5 @@ def test_same_trajectories(pair, run):
     deviations = relative_deviations(new, ref, RUNS[run])
     print(variant, run, {k: f"{v:.2e}" for k, v in deviations.items()})
     for name, deviation in deviations.items():
-        assert deviation <= 1e-8, (variant, run, name, deviation)
+        bound = 1e-7 if run == "FDP_alone" and name in ("T_ES", "T_TE") else 1e-8  # see the docstring
+        assert deviation <= bound, (variant, run, name, deviation)
