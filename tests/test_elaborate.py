@@ -320,3 +320,16 @@ def test_statements_keep_the_order_written_across_loops():
     text = ("fingerbg 1\nstructural N = 3\nfor i in 1:N\n    param k{i} = i\nend\nparam total = k1 + k2 + k3\n"
             "Se s(e = total)\nR r(resistance = 1)\ns -> r\noutput i = r.f\n")
     assert fb.compile(text).simulate(t_end=0.1, dt=0.1)["i"][-1] == pytest.approx(6.0)
+
+
+def test_statements_keep_the_order_written():
+    """A parameter may use one declared above it inside a loop or a conditional (the parser files
+    statements by kind; the elaboration restores the order of the file)."""
+    model = elaborated("fingerbg 1\nstructural N = 2\nfor i in 1:N\n    param L{i} = 0.1*i\nend\n"
+                       "param total = L1 + L2\nif N > 1\n    param k = 3\nend\nparam twice = 2*k\n"
+                       "C c(stiffness = twice)\nSe s(e = total)\ns -> c\n")
+    assert [p.name for p in model.params] == ["L1", "L2", "total", "k", "twice"]
+    equations = fb.load_equations(_write("fingerbg 1\nstructural N = 2\nfor i in 1:N\n    param L{i} = 0.1*i\n"
+                                         "end\nparam total = L1 + L2\nC c(stiffness = total)\nR r(damping = 1)\n"
+                                         "c -> r\n", "order.bg"))
+    assert [p.name for p in equations.parameters][:3] == ["L1", "L2", "total"]
