@@ -44,7 +44,8 @@ def test_same_interface(pair):
     _, new, ref = pair
     assert len(new.state_names) == len(ref.state_names)
     assert sorted(new.state_names) == sorted(ref.state_names)
-    assert set(new.output_names) == set(ref.output_names)
+    invariant_outputs = {"energy_balance", "energy_balance.tol"}  # the declared energy invariant (issue 13)
+    assert set(new.output_names) - invariant_outputs == set(ref.output_names)
     # every parameter of the reference, with its default (the rewrite adds the initial positions
     # <hook>_x0 .. of the fixed hooks, derived from their coordinates)
     new_defaults = new.defaults

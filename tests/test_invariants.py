@@ -95,3 +95,28 @@ def test_invariant_arrays_and_errors():
     assert model.simulate(t_end=1, dt=0.1).violations == []
     with pytest.raises(ModelError, match="an invariant is constant"):
         fb.compile("fingerbg 1\nSe s(e = 1)\nR r(resistance = 1)\ns -> r\ninvariant bad = r.f\n")
+
+
+FINGER = Path(__file__).resolve().parent.parent / "models" / "finger" / "index_finger_planar.bg"
+PHANTOM = Path(__file__).resolve().parent / "fixtures" / "phantom_run_203dcb1.csv"
+
+
+@pytest.mark.finger
+def test_the_fingers_energy_invariant_flags_the_phantom_run_and_not_a_sound_one():
+    """The phantom-tension run of issue 13 as the 203dcb1 runtime computed it (fixture) violates the
+    finger's declared energy invariant; today's run of the same call keeps it."""
+    model = fb.compile(FINGER)
+    (name, kind, value, tol, where) = model.invariants[0]
+    assert (name, kind) == ("energy_balance", "constant") and where.endswith("finger.bg:" + where.split(":")[-1])
+    data = np.loadtxt(PHANTOM, delimiter=",", skiprows=1)
+    t, balance, w_in = data[:, 0], data[:, 1], data[:, 2]
+    y = np.zeros((len(t), len(model.output_names)))
+    y[:, value] = balance
+    y[:, tol] = 1e-5 * w_in + 1e-9  # the declaration's tolerance, on the fixture's own W_in
+    counts, first, worst, excess = model.invariant_check(y)
+    assert counts[0] > 900 and excess[0] == pytest.approx(41.6, abs=0.1)
+    assert t[worst[0]] == 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InvariantWarning)
+        sound = model.simulate(t_end=1, dt=1e-3, params={"F_FDS": 14.4}, rtol=1e-6, atol=1e-9)
+    assert sound.violations == [] and np.ptp(sound["E_balance"]) < 1e-5 * sound["W_in"][-1]
