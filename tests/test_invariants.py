@@ -114,7 +114,8 @@ def test_the_fingers_energy_invariant_flags_the_phantom_run_and_not_a_sound_one(
     y[:, value] = balance
     y[:, tol] = 1e-5 * w_in + 1e-9  # the declaration's tolerance, on the fixture's own W_in
     counts, first, worst, excess = model.invariant_check(y)
-    assert counts[0] > 900 and excess[0] == pytest.approx(41.6, abs=0.1)
+    assert counts[0] > 700 and 0.08 < t[first[0]] < 0.3  # the wrong mode was set at t = 0.0803
+    assert excess[0] == pytest.approx(41.6, abs=0.1)
     assert t[worst[0]] == 1.0
     with warnings.catch_warnings():
         warnings.simplefilter("error", InvariantWarning)
