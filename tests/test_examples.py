@@ -457,3 +457,15 @@ def test_two_tanks_matrix_exponential(compiled, params):
     x = np.array([x_ss + expm(A * t) @ (x0 - x_ss) for t in r.t])
     assert_rel(r["tank1.q"], x[:, 0], CLOSED_FORM_REL, "tank1.q")
     assert_rel(r["tank2.q"], x[:, 1], CLOSED_FORM_REL, "tank2.q")
+
+
+@pytest.mark.parametrize("hooks", [3, 2])
+def test_tendon_over_n_hooks_at_rest_carries_the_weight(hooks):
+    """The tutorial's tendon over N hooks (N structural): frictionless, at rest every segment carries
+    one tension, and with the mass straight under the last hook that tension is m g; the energy
+    balance holds (it is also a declared invariant)."""
+    model = fb.compile(EXAMPLES / "tendon_over_hooks.bg", define={"N": hooks})
+    r = model.simulate(t_end=3, dt=0.01, params={"mu": 0}, rtol=1e-9, atol=1e-12, max_steps=10**6)
+    assert r["T_max"][-1] == pytest.approx(0.1 * 9.81, rel=1e-6)
+    assert r["T_min"][-1] == pytest.approx(r["T_max"][-1], rel=1e-6)
+    assert r.violations == [] and np.ptp(r["balance"]) < 1e-8
