@@ -350,160 +350,193 @@ class _Resolver:
 
 
 def build_bond_graph(model: ast.ModelFile) -> BondGraph:
-    errors = ErrorCollector()
-    declared: dict[str, Location] = {}
+    """Resolve every name of a flat scalar model and check the graph; all errors at once."""
+    build = _GraphBuilder(model)
+    build.parameters()
+    build.resolver.element_kinds = {d.name: KINDS[KIND_ALIASES.get(d.kind, d.kind)] for d in model.elements
+                                    if KIND_ALIASES.get(d.kind, d.kind) in KINDS}
+    # What laws may refer to, wherever it is declared (a law may read an element declared later).
+    build.resolver.labels = {d.label for d in model.bonds if d.label}
+    build.resolver.signals = {d.name for d in model.signals}
+    build.resolver.aux_states = {d.name for d in model.states}
+    elements = build.elements()
+    bonds = build.bonds(elements)
+    outputs = build.outputs()
+    signals = build.signals()
+    aux_states = build.aux_states()
+    smoothing = build.smoothing()
+    build.errors.raise_if_any()
+    if not elements:
+        raise ModelError("the model has no elements", Location(model.path, 1, 1))
+    return BondGraph(model.path, tuple(build.params.values()), tuple(elements), tuple(bonds), tuple(outputs),
+                     tuple(signals), tuple(aux_states), smoothing)
 
-    def declare(name: str, loc: Location, what: str, bond_index: int | None = None) -> bool:
+
+class _GraphBuilder:
+    """The sections of build_bond_graph, sharing the names declared so far and the resolver."""
+
+    def __init__(self, model: ast.ModelFile) -> None:
+        self.model = model
+        self.errors = ErrorCollector()
+        self.declared: dict[str, Location] = {}
+        self.params: dict[str, Parameter] = {}
+        # Names whose declaration failed, so that their uses are not reported again as unknown.
+        self.broken: set[str] = set()
+        self.resolver = _Resolver(self.params, self.errors, self.broken)
+
+    def declare(self, name: str, loc: Location, what: str, bond_index: int | None = None) -> bool:
+        errors = self.errors
         article = "an" if what[0] in "aeiou" else "a"
         if name in RESERVED or (what == "parameter" and name in RESERVED_FOR_PARAMETERS):
             errors.error(f"'{name}' is reserved and cannot name {article} {what}", loc)
             return False
         if (what == "bond" and AUTOMATIC_BOND_NAME.fullmatch(name) and name != f"b{bond_index}"
-                and 1 <= int(name[1:]) <= len(model.bonds)):
+                and 1 <= int(name[1:]) <= len(self.model.bonds)):
             errors.error(f"bond label '{name}' is the automatic name of bond {name[1:]} (unlabelled bonds "
                          "are b1, b2, ... in order); choose another label", loc)
             return False
-        if name in declared:
-            errors.error(f"duplicate name '{name}'", loc, notes=[("first declared here", declared[name])])
+        if name in self.declared:
+            errors.error(f"duplicate name '{name}'", loc, notes=[("first declared here", self.declared[name])])
             return False
-        declared[name] = loc
+        self.declared[name] = loc
         return True
 
-    # --- parameters, in order: a default may use earlier parameters.  Names whose declaration
-    # failed are remembered, so that their uses are not reported again as unknown.
-    params: dict[str, Parameter] = {}
-    broken: set[str] = set()
-    resolver = _Resolver(params, errors, broken)
-    for decl in model.params:
-        if not declare(decl.name, decl.location, "parameter"):
-            continue
-        value = resolver.convert(
-            decl.default,
-            lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
-            f"the default of parameter '{decl.name}' (it may use earlier parameters only)",
-        )
-        if value is not None:
-            _check_finite_constant(value, decl.default.location, errors)
-            params[decl.name] = Parameter(decl.name, value, decl.unit, decl.location)
-        else:
-            broken.add(decl.name)
+    def parameter_only(self, name: ast.Name):
+        return self.resolver.parameter(name) if name.parts != ("t",) else None
 
-    # --- what laws may refer to, wherever it is declared (a law may read an element declared later)
-    resolver.element_kinds = {d.name: KINDS[KIND_ALIASES.get(d.kind, d.kind)] for d in model.elements
-                              if KIND_ALIASES.get(d.kind, d.kind) in KINDS}
-    resolver.labels = {d.label for d in model.bonds if d.label}
-    resolver.signals = {d.name for d in model.signals}
-    resolver.aux_states = {d.name for d in model.states}
-
-    # --- elements
-    elements: list[Element] = []
-    for decl in model.elements:
-        spec = KINDS.get(KIND_ALIASES.get(decl.kind, decl.kind))
-        if spec is None:
-            known = ", ".join(KINDS)
-            errors.error(f"unknown element kind '{decl.kind}' (known kinds: {known})", decl.kind_location)
-            declare(decl.name, decl.location, "element")
-            broken.add(decl.name)
-            continue
-        if not declare(decl.name, decl.location, "element"):
-            continue
-        element = _build_element(decl, spec, resolver, errors)
-        if element is not None:
-            elements.append(element)
-        else:
-            broken.add(decl.name)
-    by_name = {e.name: e for e in elements}
-
-    # --- bonds
-    bonds: list[Bond] = []
-    for i, decl in enumerate(model.bonds, start=1):
-        if decl.label is not None and not declare(decl.label, decl.label_location or decl.location, "bond", i):
-            continue
-        ok = True
-        for end, loc in ((decl.source, decl.source_location), (decl.target, decl.target_location)):
-            if end not in by_name:
-                ok = False
-                if end in broken:
-                    pass  # already reported at its declaration
-                elif end in params:
-                    errors.error(f"'{end}' is a parameter, not an element; a bond joins two elements", loc)
-                elif end not in declared:
-                    errors.error(f"bond to undeclared element '{end}'", loc)
-        if ok and decl.source == decl.target:
-            errors.error(f"bond from element '{decl.source}' to itself", decl.location)
-            ok = False
-        if ok:
-            bonds.append(Bond(i, decl.label, decl.source, decl.target, decl.stroke, decl.location))
-
-    # Count every bond written, even one whose other end is in error, so that one mistake
-    # does not also make its neighbour look unconnected.
-    written = [Bond(i, d.label, d.source, d.target, d.stroke, d.location) for i, d in enumerate(model.bonds, 1)]
-    _check_bond_counts(elements, written, errors)
-
-    # --- outputs: expressions of element variables, parameters, time and earlier outputs
-    outputs: list[Output] = []
-    earlier: dict[str, sp.Symbol] = {}
-
-    def output_lookup(name: ast.Name):
-        if name.dotted in earlier:
-            return earlier[name.dotted]
-        return resolver.variable(name)
-
-    for decl in model.outputs:
-        if not declare(decl.name, decl.location, "output"):
-            continue
-        value = resolver.convert(decl.value, output_lookup, f"output '{decl.name}'")
-        if value is not None:
-            outputs.append(Output(decl.name, value, decl.location))
-            earlier[decl.name] = output_symbol(decl.name)
-
-    # --- signals and auxiliary states
-    signals = []
-    for decl in model.signals:
-        if declare(decl.name, decl.location, "signal"):
-            value = resolver.convert(decl.value, resolver.variable, f"signal '{decl.name}'")
+    def parameters(self) -> None:
+        """In order: a default may use earlier parameters."""
+        for decl in self.model.params:
+            if not self.declare(decl.name, decl.location, "parameter"):
+                continue
+            value = self.resolver.convert(
+                decl.default, self.parameter_only,
+                f"the default of parameter '{decl.name}' (it may use earlier parameters only)")
             if value is not None:
-                signals.append(Signal(decl.name, value, decl.location, decl.system))
-    ders = {}
-    for decl in model.ders:
-        if decl.name not in resolver.aux_states:
-            errors.error(f"der({decl.name}): '{decl.name}' is not declared as an auxiliary state "
-                         f"(declare it with 'state {decl.name} = <initial value>')", decl.location)
-        elif decl.name in ders:
-            errors.error(f"der({decl.name}) given twice", decl.location,
-                         notes=[("first given here", ders[decl.name].location)])
-        else:
-            ders[decl.name] = decl
-    aux_states = []
-    for decl in model.states:
-        if not declare(decl.name, decl.location, "state"):
-            continue
-        initial = resolver.convert(decl.initial, lambda n: resolver.parameter(n) if n.parts != ("t",) else None,
-                                   f"the initial value of state '{decl.name}' (it may use parameters only)")
-        if decl.name not in ders:
-            errors.error(f"auxiliary state '{decl.name}' has no differential equation; add 'der({decl.name}) = ...'",
-                         decl.location)
-            continue
-        derivative = resolver.convert(ders[decl.name].value, resolver.variable, f"der({decl.name})")
-        if initial is not None and derivative is not None:
-            aux_states.append(AuxState(decl.name, initial, derivative, decl.unit, decl.location))
+                _check_finite_constant(value, decl.default.location, self.errors)
+                self.params[decl.name] = Parameter(decl.name, value, decl.unit, decl.location)
+            else:
+                self.broken.add(decl.name)
 
-    smoothing = None
-    for decl in model.options:
-        if decl.name != "switching":
-            errors.error(f"unknown option '{decl.name}' (known: switching)", decl.location)
-        elif isinstance(decl.value, ast.Name) and decl.value.parts == ("events",):
-            smoothing = None
-        elif isinstance(decl.value, ast.Call) and decl.value.function == "smooth" and len(decl.value.args) == 1:
-            smoothing = resolver.width(decl.value.args[0], "the smoothing width")
-        else:
-            errors.error("option switching is 'events' (exact, the default) or 'smooth(width)'", decl.value.location)
+    def elements(self) -> list[Element]:
+        elements: list[Element] = []
+        for decl in self.model.elements:
+            spec = KINDS.get(KIND_ALIASES.get(decl.kind, decl.kind))
+            if spec is None:
+                known = ", ".join(KINDS)
+                self.errors.error(f"unknown element kind '{decl.kind}' (known kinds: {known})", decl.kind_location)
+                self.declare(decl.name, decl.location, "element")
+                self.broken.add(decl.name)
+                continue
+            if not self.declare(decl.name, decl.location, "element"):
+                continue
+            element = _build_element(decl, spec, self.resolver, self.errors)
+            if element is not None:
+                elements.append(element)
+            else:
+                self.broken.add(decl.name)
+        return elements
 
-    errors.raise_if_any()
-    if not elements:
-        raise ModelError("the model has no elements", Location(model.path, 1, 1))
-    return BondGraph(model.path, tuple(params.values()), tuple(elements), tuple(bonds), tuple(outputs),
-                     tuple(signals), tuple(aux_states), smoothing)
+    def bonds(self, elements: list[Element]) -> list[Bond]:
+        by_name = {e.name: e for e in elements}
+        bonds: list[Bond] = []
+        for i, decl in enumerate(self.model.bonds, start=1):
+            if decl.label is not None and not self.declare(decl.label, decl.label_location or decl.location,
+                                                           "bond", i):
+                continue
+            ok = all([self.bond_end(end, loc, by_name) for end, loc in
+                      ((decl.source, decl.source_location), (decl.target, decl.target_location))])
+            if ok and decl.source == decl.target:
+                self.errors.error(f"bond from element '{decl.source}' to itself", decl.location)
+                ok = False
+            if ok:
+                bonds.append(Bond(i, decl.label, decl.source, decl.target, decl.stroke, decl.location))
+        # Count every bond written, even one whose other end is in error, so that one mistake
+        # does not also make its neighbour look unconnected.
+        written = [Bond(i, d.label, d.source, d.target, d.stroke, d.location)
+                   for i, d in enumerate(self.model.bonds, 1)]
+        _check_bond_counts(elements, written, self.errors)
+        return bonds
+
+    def bond_end(self, end: str, loc: Location, by_name: dict) -> bool:
+        if end in by_name:
+            return True
+        if end in self.broken:
+            pass  # already reported at its declaration
+        elif end in self.params:
+            self.errors.error(f"'{end}' is a parameter, not an element; a bond joins two elements", loc)
+        elif end not in self.declared:
+            self.errors.error(f"bond to undeclared element '{end}'", loc)
+        return False
+
+    def outputs(self) -> list[Output]:
+        """Expressions of element variables, parameters, time and earlier outputs."""
+        outputs: list[Output] = []
+        earlier: dict[str, sp.Symbol] = {}
+
+        def output_lookup(name: ast.Name):
+            if name.dotted in earlier:
+                return earlier[name.dotted]
+            return self.resolver.variable(name)
+
+        for decl in self.model.outputs:
+            if not self.declare(decl.name, decl.location, "output"):
+                continue
+            value = self.resolver.convert(decl.value, output_lookup, f"output '{decl.name}'")
+            if value is not None:
+                outputs.append(Output(decl.name, value, decl.location))
+                earlier[decl.name] = output_symbol(decl.name)
+        return outputs
+
+    def signals(self) -> list[Signal]:
+        signals = []
+        for decl in self.model.signals:
+            if self.declare(decl.name, decl.location, "signal"):
+                value = self.resolver.convert(decl.value, self.resolver.variable, f"signal '{decl.name}'")
+                if value is not None:
+                    signals.append(Signal(decl.name, value, decl.location, decl.system))
+        return signals
+
+    def aux_states(self) -> list[AuxState]:
+        errors, resolver = self.errors, self.resolver
+        ders = {}
+        for decl in self.model.ders:
+            if decl.name not in resolver.aux_states:
+                errors.error(f"der({decl.name}): '{decl.name}' is not declared as an auxiliary state "
+                             f"(declare it with 'state {decl.name} = <initial value>')", decl.location)
+            elif decl.name in ders:
+                errors.error(f"der({decl.name}) given twice", decl.location,
+                             notes=[("first given here", ders[decl.name].location)])
+            else:
+                ders[decl.name] = decl
+        aux_states = []
+        for decl in self.model.states:
+            if not self.declare(decl.name, decl.location, "state"):
+                continue
+            initial = resolver.convert(decl.initial, self.parameter_only,
+                                       f"the initial value of state '{decl.name}' (it may use parameters only)")
+            if decl.name not in ders:
+                errors.error(f"auxiliary state '{decl.name}' has no differential equation; add "
+                             f"'der({decl.name}) = ...'", decl.location)
+                continue
+            derivative = resolver.convert(ders[decl.name].value, resolver.variable, f"der({decl.name})")
+            if initial is not None and derivative is not None:
+                aux_states.append(AuxState(decl.name, initial, derivative, decl.unit, decl.location))
+        return aux_states
+
+    def smoothing(self):
+        smoothing = None
+        for decl in self.model.options:
+            if decl.name != "switching":
+                self.errors.error(f"unknown option '{decl.name}' (known: switching)", decl.location)
+            elif isinstance(decl.value, ast.Name) and decl.value.parts == ("events",):
+                smoothing = None
+            elif isinstance(decl.value, ast.Call) and decl.value.function == "smooth" and len(decl.value.args) == 1:
+                smoothing = self.resolver.width(decl.value.args[0], "the smoothing width")
+            else:
+                self.errors.error("option switching is 'events' (exact, the default) or 'smooth(width)'",
+                                  decl.value.location)
+        return smoothing
 
 
 def _check_finite_constant(value: sp.Expr, loc: Location, errors: ErrorCollector) -> None:
