@@ -176,6 +176,42 @@ def _is_trivial(expr: sp.Expr) -> bool:
 
 def derive_equations(causal: CausalBondGraph) -> StateEquations:
     graph = causal.graph
+    states, state_of = _states(causal)
+    # Laws of modulated elements and signals read other elements' variables: as bond variables.
+    raw_ports = _port_definitions(graph, state_of, lambda symbol: symbol)
+    sequence, alias, dependents = _causal_sequence(causal, state_of, raw_ports)
+    derivatives = _derivatives(graph, states, alias, raw_ports)
+    if dependents:
+        dependents = [dataclasses.replace(d, driver=d.driver.xreplace(alias)) for d in dependents]
+        sequence = solve_dependent(sequence, derivatives, states, TIME, dependents) + sequence
+    if graph.smoothing is not None:
+        sequence = [a.with_exprs([smooth(e, graph.smoothing) for e in a.exprs]) for a in sequence]
+        derivatives = [smooth(d, graph.smoothing) for d in derivatives]
+    moded, derivatives, surfaces = extract_modes(sequence, derivatives)
+    # A Newton step's Jacobian must be that of its residuals as they now read (smoothed, moded).
+    moded = [_rederive_newton(a) for a in moded]
+    rhs, derivatives = share_subexpressions(prune(moded, derivatives), derivatives, "w")
+    switching = _switching(sequence, moded, surfaces)
+    out_assign, outputs = _outputs(causal, state_of, alias, sequence)
+    return StateEquations(
+        source=graph.path,
+        time=TIME,
+        states=tuple(states),
+        parameters=graph.parameters,
+        assignments=tuple(rhs),
+        derivatives=tuple(derivatives),
+        output_assignments=tuple(out_assign),
+        outputs=tuple(outputs),
+        jacobian=derive_jacobian(tuple(states), tuple(rhs), tuple(derivatives)),
+        surfaces=surfaces,
+        **switching,
+    )
+
+
+def _states(causal: CausalBondGraph) -> tuple[list[StateVariable], dict[str, sp.Symbol]]:
+    """One state per storage in integral causality (dependent ones have none), then the auxiliary
+    states; and each storage's state symbol by element name."""
+    graph = causal.graph
     states: list[StateVariable] = []
     state_of: dict[str, sp.Symbol] = {}
     dependent_names = {d.element for d in causal.dependent}
@@ -187,11 +223,15 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
             states.append(StateVariable(symbol, element.name, var, element.initial, _origin(element)))
     for aux in graph.aux_states:
         states.append(StateVariable(aux.symbol, aux.name, "aux", aux.initial, f"state {aux.name} ({_where(aux)})"))
-    # Laws of modulated elements and signals read other elements' variables: as bond variables.
-    raw_ports = _port_definitions(graph, state_of, lambda symbol: symbol)
-    signals = {x.name: x for x in graph.signals}
+    return states, state_of
 
-    # The causal sequence, with copies folded into their uses.
+
+def _causal_sequence(causal: CausalBondGraph, state_of: dict, raw_ports: dict):
+    """The causal equations as assignments in order, with copies folded into their uses (the
+    aliases), algebraic loops solved, and the equations of dependent storages set aside."""
+    graph = causal.graph
+    dependent_names = {d.element for d in causal.dependent}
+    signals = {x.name: x for x in graph.signals}
     alias: dict[sp.Symbol, sp.Expr] = {}
     sequence: list = []
     newton_index = itertools.count()
@@ -227,33 +267,25 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
             alias[target] = expr
         else:
             sequence.append(Assignment(target, expr, origin))
+    return sequence, alias, dependents
 
-    def resolved(symbol: sp.Symbol) -> sp.Expr:
-        return alias.get(symbol, symbol)
 
+def _derivatives(graph: BondGraph, states: list[StateVariable], alias: dict, raw_ports: dict) -> list:
+    """dq/dt = the storage's flow, dp/dt = its effort (oriented), then the auxiliary states' laws."""
     derivatives = []
     for st in states[: len(states) - len(graph.aux_states)]:
         element = graph.element(st.element)
         (bond,) = graph.bonds_of(element.name)
         s = _orientation(graph, element, bond.index)
-        if st.kind == "q":
-            derivatives.append(s * resolved(bond_symbol(graph, (bond.index, "f"))))
-        else:
-            derivatives.append(resolved(bond_symbol(graph, (bond.index, "e"))))
+        variable = bond_symbol(graph, (bond.index, "f" if st.kind == "q" else "e"))
+        derivatives.append((s if st.kind == "q" else 1) * alias.get(variable, variable))
     for aux in graph.aux_states:
         derivatives.append(aux.derivative.xreplace(raw_ports).xreplace(alias))
+    return derivatives
 
-    if dependents:
-        dependents = [dataclasses.replace(d, driver=d.driver.xreplace(alias)) for d in dependents]
-        sequence = solve_dependent(sequence, derivatives, states, TIME, dependents) + sequence
-    if graph.smoothing is not None:
-        sequence = [a.with_exprs([smooth(e, graph.smoothing) for e in a.exprs]) for a in sequence]
-        derivatives = [smooth(d, graph.smoothing) for d in derivatives]
-    moded, derivatives, surfaces = extract_modes(sequence, derivatives)
-    # A Newton step's Jacobian must be that of its residuals as they now read (smoothed, moded).
-    moded = [_rederive_newton(a) for a in moded]
-    rhs_sequence = prune(moded, derivatives)
-    rhs, derivatives = share_subexpressions(rhs_sequence, derivatives, "w")
+
+def _switching(sequence: list, moded: list, surfaces) -> dict:
+    """The root functions of the switching surfaces and the modes' values from the live conditions."""
     gs = [sf.expr for sf in surfaces]
     root_assignments, roots = share_subexpressions(prune(moded, gs), gs, "r")
     live = [(sp.Ge if sf.inclusive else sp.Gt)(sf.expr, 0) for sf in surfaces]
@@ -261,9 +293,14 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     mode_assignments, mode_values = share_subexpressions(prune([_rederive_newton(piecewise_live(a))
                                                                 for a in sequence], gs),
                                                          mode_values, "s")
+    return {"root_assignments": tuple(root_assignments), "roots": tuple(roots),
+            "mode_assignments": tuple(mode_assignments), "mode_values": tuple(mode_values)}
 
-    # Outputs: element variables in terms of bond variables, then the needed assignments.
-    ports = _port_definitions(graph, state_of, resolved)
+
+def _outputs(causal: CausalBondGraph, state_of: dict, alias: dict, sequence: list):
+    """Element variables in terms of bond variables, then the assignments the outputs need."""
+    graph = causal.graph
+    ports = _port_definitions(graph, state_of, lambda symbol: alias.get(symbol, symbol))
     for dep in causal.dependent:  # the eliminated state, from the variable imposed on it
         element = graph.element(dep.element)
         energy = MOMENTUM if element.kind == "I" else DISPLACEMENT
@@ -277,26 +314,9 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         origin = f"output {out.name} ({out.location.file.rsplit('/', 1)[-1]}:{out.location.line})"
         out_assign.append(Assignment(output_symbol(out.name), expr, origin))
         outputs.append(OutputVariable(out.name, output_symbol(out.name), origin))
-    results = [o.expr for o in outputs]
-    out_assign = prune(out_assign, results)
+    out_assign = prune(out_assign, [o.expr for o in outputs])
     out_assign, _ = share_subexpressions(out_assign, [], "u")
-
-    return StateEquations(
-        source=graph.path,
-        time=TIME,
-        states=tuple(states),
-        parameters=graph.parameters,
-        assignments=tuple(rhs),
-        derivatives=tuple(derivatives),
-        output_assignments=tuple(out_assign),
-        outputs=tuple(outputs),
-        jacobian=derive_jacobian(tuple(states), tuple(rhs), tuple(derivatives)),
-        surfaces=surfaces,
-        root_assignments=tuple(root_assignments),
-        roots=tuple(roots),
-        mode_assignments=tuple(mode_assignments),
-        mode_values=tuple(mode_values),
-    )
+    return out_assign, outputs
 
 
 def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:
