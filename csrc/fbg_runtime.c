@@ -1043,6 +1043,302 @@ static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void 
 /* fbg_simulate                                                         */
 /* ------------------------------------------------------------------ */
 
+/* The SUNDIALS objects of one simulation. */
+typedef struct fbg_solver {
+    SUNContext ctx;
+    N_Vector y, abstol;
+    SUNMatrix A;
+    SUNLinearSolver LS;
+    void *mem;
+} fbg_solver;
+
+static int fail_alloc(fbg_stats *st, const char *what)
+{
+    set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
+    set_message(st, "%s", what);
+    return st->flag;
+}
+
+/* Models with switching: the modes live behind the parameters, frozen while CVODE steps and set
+ * here from the live conditions at t0; a state exactly on a surface takes the side the trajectory
+ * moves to.  Allocates the switching buffers of `run`.  Returns 0, or a nonzero code with st set. */
+static int init_switching(fbg_run *run, fbg_stats *st, const fbg_options *options, double t0, const double *x0)
+{
+    const fbg_model *model = run->model;
+    int n = model->n_states, k, rc;
+    run->pbuf = (double *)malloc((size_t)(model->n_params + model->n_modes) * sizeof(double));
+    if (run->pbuf == NULL)
+        return fail_alloc(st, "could not allocate the mode buffer");
+    if (model->n_params > 0)
+        memcpy(run->pbuf, run->params, (size_t)model->n_params * sizeof(double));
+    if (model->init_modes(t0, x0, run->pbuf, run->pbuf + model->n_params) != 0) {
+        set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+        set_message(st, "the switching conditions could not be evaluated at t0 = %.15g", t0);
+        return st->flag;
+    }
+    run->params = run->pbuf;
+    /* settle_modes' probes (2 n + 2 n_modes), then the modes before a switch (n_modes) */
+    run->work = (double *)malloc((size_t)(2 * n + 3 * model->n_modes) * sizeof(double));
+    run->on_surface = (int *)calloc((size_t)model->n_modes, sizeof(int));
+    run->rootsfound = (int *)calloc((size_t)model->n_modes, sizeof(int));
+    run->timed_d = (double *)malloc((size_t)(4 * model->n_timed + 1) * sizeof(double));
+    run->timed_off = (int *)calloc((size_t)model->n_timed + 1, sizeof(int));
+    run->timed_slot = (int *)malloc((size_t)model->n_modes * sizeof(int));
+    run->timed_counts = (long *)calloc((size_t)(2 * model->n_timed + 1), sizeof(long));
+    if (run->work == NULL || run->on_surface == NULL || run->rootsfound == NULL || run->timed_d == NULL ||
+        run->timed_off == NULL || run->timed_slot == NULL || run->timed_counts == NULL)
+        return fail_alloc(st, "could not allocate the switching buffers");
+    run->modes_before = run->work + 2 * n + 2 * model->n_modes;
+    for (k = 0; k < model->n_modes; k++)
+        run->timed_slot[k] = -1;
+    for (k = 0; k < model->n_timed; k++)
+        run->timed_slot[model->timed_surfaces[k]] = k;
+    if (model->roots(t0, x0, run->pbuf, run->work) != 0) {
+        set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+        set_message(st, "the switching surfaces could not be evaluated at t0 = %.15g", t0);
+        return st->flag;
+    }
+    for (k = 0; k < model->n_modes; k++)
+        run->on_surface[k] = fabs(run->work[k]) <= 1e-14;
+    rc = settle_modes(run, st, options, t0, x0, run->on_surface, run->work, 1);
+    if (rc < 0) {
+        set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+        set_message(st, "the model could not be evaluated at t0 = %.15g", t0);
+    }
+    return rc;
+}
+
+/* Evaluate the RHS once at the initial point: a model that cannot be evaluated there deserves a
+ * precise message, not CVODE's generic CV_FIRST_RHSFUNC_ERR. */
+static int check_initial_rhs(fbg_run *run, fbg_stats *st, double t0, const double *x0)
+{
+    int n = run->model->n_states, i, rc;
+    double *xdot0 = (double *)malloc((size_t)n * sizeof(double));
+    if (xdot0 == NULL)
+        return fail_alloc(st, "could not allocate the initial derivatives");
+    rc = run->model->rhs(t0, x0, run->params, xdot0);
+    if (rc != 0) {
+        set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+        st->rhs_fail_code = rc;
+        set_message(st, "right-hand side returned %d at t0 = %.15g", rc, t0);
+    }
+    for (i = 0; rc == 0 && i < n; i++) {
+        if (!isfinite(xdot0[i])) {
+            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
+            set_message(st,
+                        "right-hand side is non-finite at t0 = %.15g: "
+                        "xdot[%d] = %g is the first non-finite derivative",
+                        t0, i, xdot0[i]);
+            rc = 1;
+        }
+    }
+    free(xdot0);
+    return rc;
+}
+
+/* The SUNDIALS context (with our error handler), the state vector at x0, the linear solver. */
+static int create_solver(fbg_run *run, fbg_stats *st, const fbg_options *options, const double *x0,
+                         fbg_solver *sv)
+{
+    const fbg_model *model = run->model;
+    int n = model->n_states;
+    if (SUNContext_Create(FBG_SUN_COMM_NULL, &sv->ctx) != 0 || sv->ctx == NULL) {
+        sv->ctx = NULL;
+        return fail_alloc(st, "SUNContext_Create failed");
+    }
+#if SUNDIALS_VERSION_MAJOR >= 7
+    /* Replace the default handler (which logs to stderr) by ours. */
+    if (SUNContext_ClearErrHandlers(sv->ctx) != SUN_SUCCESS ||
+        SUNContext_PushErrHandler(sv->ctx, fbg_err_handler, run) != SUN_SUCCESS)
+        return fail_alloc(st, "could not install the SUNDIALS error handler");
+    /* In 7, warnings (e.g. "t + h = t") bypass the error handler and go to the logger,
+     * which prints them on stdout; keep the library as quiet as 6 is. */
+    {
+        SUNLogger logger = NULL;
+        if (SUNContext_GetLogger(sv->ctx, &logger) == SUN_SUCCESS && logger != NULL)
+            (void)SUNLogger_SetWarningFilename(logger, "");
+    }
+#endif
+    sv->y = N_VNew_Serial((sunindextype)n, sv->ctx);
+    if (sv->y == NULL)
+        return fail_alloc(st, "N_VNew_Serial failed");
+    memcpy(N_VGetArrayPointer(sv->y), x0, (size_t)n * sizeof(double));
+
+    jacobian_bandwidths(model, &run->band_upper, &run->band_lower);
+    st->band_upper = run->band_upper;
+    st->band_lower = run->band_lower;
+    run->linear_solver = choose_linear_solver(model, options->linear_solver, run->band_upper, run->band_lower);
+    st->linear_solver = run->linear_solver;
+    if (create_linear_solver(run, sv->y, sv->ctx, &sv->A, &sv->LS) != 0) {
+        fail_alloc(st, "");
+        set_message(st, "could not create the %s linear solver for %d states",
+                    run->linear_solver == FBG_LINSOL_KLU ? "KLU"
+                    : run->linear_solver == FBG_LINSOL_BAND ? "band" : "dense", n);
+        return st->flag;
+    }
+    return 0;
+}
+
+/* Each setup call either succeeds or ends the setup with its flag. */
+#define FBG_SETUP(call_name, expr)                          \
+    do {                                                    \
+        int setup_flag_ = (expr);                           \
+        if (setup_flag_ < 0) {                              \
+            report_setup_failure(st, run, call_name, setup_flag_); \
+            return st->flag;                                \
+        }                                                   \
+    } while (0)
+
+/* CVODE (BDF, Newton) on the solver's objects, with the tolerances, limits and root functions. */
+static int configure_cvode(fbg_run *run, fbg_stats *st, const fbg_options *options, double t0, fbg_solver *sv)
+{
+    const fbg_model *model = run->model;
+    int n = model->n_states;
+    sv->mem = CVodeCreate(CV_BDF, sv->ctx);
+    if (sv->mem == NULL)
+        return fail_alloc(st, "CVodeCreate(CV_BDF) failed");
+#if SUNDIALS_VERSION_MAJOR < 7
+    FBG_SETUP("CVodeSetErrHandlerFn", CVodeSetErrHandlerFn(sv->mem, fbg_err_handler, run));
+#endif
+    FBG_SETUP("CVodeInit", CVodeInit(sv->mem, fbg_cvode_rhs, t0, sv->y));
+    FBG_SETUP("CVodeSetUserData", CVodeSetUserData(sv->mem, run));
+    if (options->n_atol == n && n != 1) {
+        sv->abstol = N_VNew_Serial((sunindextype)n, sv->ctx);
+        if (sv->abstol == NULL)
+            return fail_alloc(st, "N_VNew_Serial failed");
+        memcpy(N_VGetArrayPointer(sv->abstol), options->atol, (size_t)n * sizeof(double));
+        /* CVODE keeps its own copy, so abstol can be freed at the end. */
+        FBG_SETUP("CVodeSVtolerances", CVodeSVtolerances(sv->mem, options->rtol, sv->abstol));
+    } else {
+        FBG_SETUP("CVodeSStolerances", CVodeSStolerances(sv->mem, options->rtol, options->atol[0]));
+    }
+    FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(sv->mem, sv->LS, sv->A));
+    if (run->linear_solver != FBG_LINSOL_DENSE_FD)
+        FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(sv->mem, fbg_cvode_jac));
+    if (model->n_modes > 0)
+        FBG_SETUP("CVodeRootInit", CVodeRootInit(sv->mem, model->n_modes, fbg_cvode_roots));
+    /* A negative value would disable CVODE's work limit altogether; keep a
+     * limit so a runaway model cannot hang the caller. */
+    FBG_SETUP("CVodeSetMaxNumSteps",
+              CVodeSetMaxNumSteps(sv->mem, options->max_steps > 0 ? (long int)options->max_steps
+                                                                  : FBG_DEFAULT_MAX_STEPS));
+    if (options->h_init > 0.0)
+        FBG_SETUP("CVodeSetInitStep", CVodeSetInitStep(sv->mem, options->h_init));
+    if (options->h_max > 0.0)
+        FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(sv->mem, options->h_max));
+    if (options->max_order > 0)
+        FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(sv->mem, options->max_order));
+    return 0;
+}
+
+/* Integrate from the last output time (interval.t_start) to ti, switching modes at every
+ * crossing; y holds the state at ti on return.  Returns 0, or nonzero with st set. */
+static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *options, fbg_solver *sv,
+                              double t_start, double ti, long max_interval_events)
+{
+    const fbg_model *model = run->model;
+    void *mem = sv->mem;
+    sunrealtype tret = t_start;
+    fbg_interval interval;
+    int rc, flag;
+    memset(&interval, 0, sizeof interval);
+    interval.t_start = t_start;
+    interval.t_end = ti;
+    reset_interval_diagnostics(run);
+    run->have_cv_msg = 0;
+    for (;;) {
+        double target = ti;
+        if (model->n_timed > 0) {
+            /* Stop CVODE just past the next crossing of a surface of time alone. */
+            rc = advance_timed_stop(run, st, mem, sv->y, ti, &target);
+            if (rc > 0) { /* CVODE stopped past a crossing it did not report: switch here */
+                memset(run->rootsfound, 0, (size_t)model->n_modes * sizeof(int));
+                run->rootsfound[rc - 1] = run->pbuf[model->n_params + rc - 1] != 0.0 ? -1 : 1;
+                CVodeGetCurrentTime(mem, &tret);
+                if (switch_modes(run, st, options, mem, (double)tret, sv->y, &interval, max_interval_events))
+                    return 1;
+                continue;
+            }
+            if (rc < 0)
+                return 1;
+        }
+        flag = CVode(mem, target, sv->y, &tret, CV_NORMAL);
+        if (flag < 0) {
+            report_cvode_failure(st, run, mem, flag, ti);
+            return 1;
+        }
+        if (flag != CV_ROOT_RETURN) {
+            if (target < ti)
+                continue; /* at a scan's stop: scan on from there */
+            return 0;
+        }
+        /* A switching surface was crossed: flip its mode and restart the integrator there. */
+        FBG_SETUP("CVodeGetRootInfo", CVodeGetRootInfo(mem, run->rootsfound));
+        if (switch_modes(run, st, options, mem, (double)tret, sv->y, &interval, max_interval_events))
+            return 1;
+        if (is_initial_time(ti, (double)tret))
+            return 0; /* the switch fell on the output time itself */
+    }
+}
+#undef FBG_SETUP
+
+static void free_solver(fbg_solver *sv, fbg_stats *st)
+{
+    if (sv->mem != NULL) {
+        collect_stats(sv->mem, st);
+        CVodeFree(&sv->mem);
+    }
+    if (sv->LS != NULL)
+        SUNLinSolFree(sv->LS);
+    if (sv->A != NULL)
+        SUNMatDestroy(sv->A);
+    if (sv->abstol != NULL)
+        N_VDestroy(sv->abstol);
+    if (sv->y != NULL)
+        N_VDestroy(sv->y);
+    if (sv->ctx != NULL)
+        SUNContext_Free(&sv->ctx);
+}
+
+static void free_run(fbg_run *run)
+{
+    free(run->jx);
+    free(run->pbuf);
+    free(run->rootsfound);
+    free(run->on_surface);
+    free(run->work);
+    free(run->timed_d);
+    free(run->timed_off);
+    free(run->timed_slot);
+    free(run->timed_counts);
+}
+
+/* A model without storage elements has nothing to integrate: its outputs are algebraic
+ * functions of t and the parameters. */
+static int outputs_only(const fbg_model *model, const double *params, const double *x0, const double *t_out,
+                        int n_out, double *y_out, fbg_stats *st)
+{
+    for (int i = 0; i < n_out; i++) {
+        if (write_outputs(model, params, t_out[i], x0, y_out, i, st) != FBG_OK)
+            return st->flag;
+        st->n_written = i + 1;
+        st->t_reached = t_out[i];
+    }
+    set_message(st, "ok (model has no states)");
+    return st->flag;
+}
+
+static void init_stats(fbg_stats *st, double t0)
+{
+    memset(st, 0, sizeof *st);
+    st->band_upper = st->band_lower = -1;
+    st->last_surface = st->unresolved_surface = -1;
+    st->unresolved_t = -1.0;
+    st->t_reached = t0;
+    st->t_solver = t0;
+    set_flag(st, FBG_OK, "FBG_OK");
+}
+
 int fbg_simulate(const fbg_model *model, const double *params,
                  const double *x0, double t0,
                  const double *t_out, int n_out,
@@ -1052,292 +1348,44 @@ int fbg_simulate(const fbg_model *model, const double *params,
     fbg_stats local_stats;
     fbg_stats *st = stats != NULL ? stats : &local_stats;
     fbg_run run;
-    SUNContext ctx = NULL;
-    N_Vector y = NULL, abstol = NULL;
-    SUNMatrix A = NULL;
-    SUNLinearSolver LS = NULL;
-    void *mem = NULL;
-    double *xdot0 = NULL;
+    fbg_solver sv;
     long max_interval_events;
     double started_at;
-    int n, i, k, rc, flag, started;
-    size_t row_bytes;
+    int n, i, rc, started = 0;
 
-    memset(st, 0, sizeof *st);
-    st->band_upper = st->band_lower = -1;
-    st->last_surface = st->unresolved_surface = -1;
-    st->unresolved_t = -1.0;
-    st->t_reached = t0;
-    st->t_solver = t0;
-    set_flag(st, FBG_OK, "FBG_OK");
-
-    rc = validate_inputs(model, params, x0, t0, t_out, n_out, options, x_out,
-                         y_out, st);
+    init_stats(st, t0);
+    rc = validate_inputs(model, params, x0, t0, t_out, n_out, options, x_out, y_out, st);
     if (rc != FBG_OK) {
         set_flag(st, rc, "FBG_ERR_BAD_INPUT");
         return st->flag;
     }
-
     n = model->n_states;
-    row_bytes = (size_t)n * sizeof(double);
+    if (n == 0)
+        return outputs_only(model, params, x0, t_out, n_out, y_out, st);
 
     memset(&run, 0, sizeof run);
+    memset(&sv, 0, sizeof sv);
     run.model = model;
     run.params = params;
     run.profile = options->profile;
     started_at = run.profile ? now_seconds() : 0.0;
-
-    /* A model without storage elements has nothing to integrate: its outputs
-     * are algebraic functions of t and the parameters. */
-    if (n == 0) {
-        for (i = 0; i < n_out; i++) {
-            if (write_outputs(model, params, t_out[i], x0, y_out, i, st)
-                != FBG_OK)
-                return st->flag;
-            st->n_written = i + 1;
-            st->t_reached = t_out[i];
-        }
-        set_message(st, "ok (model has no states)");
-        return st->flag;
-    }
-
-    /* Evaluate the RHS once at the initial point: a model that cannot be
-     * evaluated there deserves a precise message, not CVODE's generic
-     * CV_FIRST_RHSFUNC_ERR. */
-    xdot0 = (double *)malloc(row_bytes);
-    if (xdot0 == NULL) {
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "could not allocate %d doubles", n);
-        return st->flag;
-    }
-    /* Models with switching: the modes live behind the parameters, frozen while CVODE steps
-     * and set here from the live conditions at t0. */
-    if (model->n_modes > 0) {
-        run.pbuf = (double *)malloc((size_t)(model->n_params + model->n_modes) * sizeof(double));
-        if (run.pbuf == NULL) {
-            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-            set_message(st, "could not allocate the mode buffer");
-            goto cleanup;
-        }
-        if (model->n_params > 0)
-            memcpy(run.pbuf, params, (size_t)model->n_params * sizeof(double));
-        rc = model->init_modes(t0, x0, run.pbuf, run.pbuf + model->n_params);
-        if (rc != 0) {
-            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
-            set_message(st, "the switching conditions could not be evaluated at t0 = %.15g", t0);
-            goto cleanup;
-        }
-        run.params = run.pbuf;
-        /* Starting exactly on a surface: choose the side the trajectory moves to. */
-        /* settle_modes' probes (2 n + 2 n_modes), then the modes before a switch (n_modes) */
-        run.work = (double *)malloc((size_t)(2 * n + 3 * model->n_modes) * sizeof(double));
-        run.on_surface = (int *)calloc((size_t)model->n_modes, sizeof(int));
-        run.rootsfound = (int *)calloc((size_t)model->n_modes, sizeof(int));
-        run.timed_d = (double *)malloc((size_t)(4 * model->n_timed + 1) * sizeof(double));
-        run.timed_off = (int *)calloc((size_t)model->n_timed + 1, sizeof(int));
-        run.timed_slot = (int *)malloc((size_t)model->n_modes * sizeof(int));
-        run.timed_counts = (long *)calloc((size_t)(2 * model->n_timed + 1), sizeof(long));
-        if (run.work == NULL || run.on_surface == NULL || run.rootsfound == NULL || run.timed_d == NULL ||
-            run.timed_off == NULL || run.timed_slot == NULL || run.timed_counts == NULL) {
-            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-            set_message(st, "could not allocate the switching buffers");
-            goto cleanup;
-        }
-        run.modes_before = run.work + 2 * n + 2 * model->n_modes;
-        for (k = 0; k < model->n_modes; k++)
-            run.timed_slot[k] = -1;
-        for (k = 0; k < model->n_timed; k++)
-            run.timed_slot[model->timed_surfaces[k]] = k;
-        if (model->roots(t0, x0, run.pbuf, run.work) != 0) {
-            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
-            set_message(st, "the switching surfaces could not be evaluated at t0 = %.15g", t0);
-            goto cleanup;
-        }
-        for (k = 0; k < model->n_modes; k++)
-            run.on_surface[k] = fabs(run.work[k]) <= 1e-14;
-        rc = settle_modes(&run, st, options, t0, x0, run.on_surface, run.work, 1);
-        if (rc != 0) {
-            if (rc < 0) {
-                set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
-                set_message(st, "the model could not be evaluated at t0 = %.15g", t0);
-            }
-            goto cleanup;
-        }
-    }
-    rc = model->rhs(t0, x0, run.params, xdot0);
-    if (rc != 0) {
-        set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
-        st->rhs_fail_code = rc;
-        set_message(st, "right-hand side returned %d at t0 = %.15g", rc, t0);
+    if ((model->n_modes > 0 && init_switching(&run, st, options, t0, x0) != 0)
+        || check_initial_rhs(&run, st, t0, x0) != 0
+        || create_solver(&run, st, options, x0, &sv) != 0
+        || configure_cvode(&run, st, options, t0, &sv) != 0)
         goto cleanup;
-    }
-    for (i = 0; i < n; i++) {
-        if (!isfinite(xdot0[i])) {
-            set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
-            set_message(st,
-                        "right-hand side is non-finite at t0 = %.15g: "
-                        "xdot[%d] = %g is the first non-finite derivative",
-                        t0, i, xdot0[i]);
-            goto cleanup;
-        }
-    }
 
-    /* --- SUNDIALS objects ------------------------------------------ */
-    if (SUNContext_Create(FBG_SUN_COMM_NULL, &ctx) != 0 || ctx == NULL) {
-        ctx = NULL;
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "SUNContext_Create failed");
-        goto cleanup;
-    }
-#if SUNDIALS_VERSION_MAJOR >= 7
-    /* Replace the default handler (which logs to stderr) by ours. */
-    if (SUNContext_ClearErrHandlers(ctx) != SUN_SUCCESS ||
-        SUNContext_PushErrHandler(ctx, fbg_err_handler, &run) != SUN_SUCCESS) {
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "could not install the SUNDIALS error handler");
-        goto cleanup;
-    }
-    /* In 7, warnings (e.g. "t + h = t") bypass the error handler and go to the logger,
-     * which prints them on stdout; keep the library as quiet as 6 is. */
-    {
-        SUNLogger logger = NULL;
-        if (SUNContext_GetLogger(ctx, &logger) == SUN_SUCCESS && logger != NULL)
-            (void)SUNLogger_SetWarningFilename(logger, "");
-    }
-#endif
-
-    y = N_VNew_Serial((sunindextype)n, ctx);
-    if (y == NULL) {
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "N_VNew_Serial(%d) failed", n);
-        goto cleanup;
-    }
-    memcpy(N_VGetArrayPointer(y), x0, row_bytes);
-
-    jacobian_bandwidths(model, &run.band_upper, &run.band_lower);
-    st->band_upper = run.band_upper;
-    st->band_lower = run.band_lower;
-    run.linear_solver = choose_linear_solver(model, options->linear_solver, run.band_upper, run.band_lower);
-    st->linear_solver = run.linear_solver;
-    if (create_linear_solver(&run, y, ctx, &A, &LS) != 0) {
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "could not create the %s linear solver for %d states",
-                    run.linear_solver == FBG_LINSOL_KLU ? "KLU"
-                    : run.linear_solver == FBG_LINSOL_BAND ? "band" : "dense", n);
-        goto cleanup;
-    }
-    mem = CVodeCreate(CV_BDF, ctx);
-    if (mem == NULL) {
-        set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-        set_message(st, "CVodeCreate(CV_BDF) failed");
-        goto cleanup;
-    }
-#if SUNDIALS_VERSION_MAJOR < 7
-    flag = CVodeSetErrHandlerFn(mem, fbg_err_handler, &run);
-    if (flag < 0) {
-        report_setup_failure(st, &run, "CVodeSetErrHandlerFn", flag);
-        goto cleanup;
-    }
-#endif
-
-/* Each setup call either succeeds or ends the simulation with its flag. */
-#define FBG_SETUP(call_name, expr)                          \
-    do {                                                    \
-        flag = (expr);                                      \
-        if (flag < 0) {                                     \
-            report_setup_failure(st, &run, call_name, flag); \
-            goto cleanup;                                   \
-        }                                                   \
-    } while (0)
-
-    FBG_SETUP("CVodeInit", CVodeInit(mem, fbg_cvode_rhs, t0, y));
-    FBG_SETUP("CVodeSetUserData", CVodeSetUserData(mem, &run));
-    if (options->n_atol == n && n != 1) {
-        abstol = N_VNew_Serial((sunindextype)n, ctx);
-        if (abstol == NULL) {
-            set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
-            set_message(st, "N_VNew_Serial(%d) failed", n);
-            goto cleanup;
-        }
-        memcpy(N_VGetArrayPointer(abstol), options->atol, row_bytes);
-        /* CVODE keeps its own copy, so abstol can be freed at the end. */
-        FBG_SETUP("CVodeSVtolerances",
-                  CVodeSVtolerances(mem, options->rtol, abstol));
-    } else {
-        FBG_SETUP("CVodeSStolerances",
-                  CVodeSStolerances(mem, options->rtol, options->atol[0]));
-    }
-    FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(mem, LS, A));
-    if (run.linear_solver != FBG_LINSOL_DENSE_FD)
-        FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(mem, fbg_cvode_jac));
-    if (model->n_modes > 0) {
-        FBG_SETUP("CVodeRootInit", CVodeRootInit(mem, model->n_modes, fbg_cvode_roots));
-    }
-    /* A negative value would disable CVODE's work limit altogether; keep a
-     * limit so a runaway model cannot hang the caller. */
-    FBG_SETUP("CVodeSetMaxNumSteps",
-              CVodeSetMaxNumSteps(mem, options->max_steps > 0
-                                           ? (long int)options->max_steps
-                                           : FBG_DEFAULT_MAX_STEPS));
-    if (options->h_init > 0.0)
-        FBG_SETUP("CVodeSetInitStep", CVodeSetInitStep(mem, options->h_init));
-    if (options->h_max > 0.0)
-        FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(mem, options->h_max));
-    if (options->max_order > 0)
-        FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(mem, options->max_order));
-
-    /* --- integration loop ------------------------------------------ */
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
-    started = 0;
     for (i = 0; i < n_out; i++) {
         double *xrow = x_out + (size_t)i * (size_t)n;
         double ti = t_out[i];
-
         if (!started && is_initial_time(ti, t0)) {
-            memcpy(xrow, x0, row_bytes);
+            memcpy(xrow, x0, (size_t)n * sizeof(double));
         } else {
-            sunrealtype tret = t0;
-            fbg_interval interval;
-            memset(&interval, 0, sizeof interval);
-            interval.t_start = i > 0 ? t_out[i - 1] : t0;
-            interval.t_end = ti;
-            reset_interval_diagnostics(&run);
-            run.have_cv_msg = 0;
-            for (;;) {
-                double target = ti;
-                if (model->n_timed > 0) {
-                    /* Stop CVODE just past the next crossing of a surface of time alone. */
-                    rc = advance_timed_stop(&run, st, mem, y, ti, &target);
-                    if (rc > 0) { /* CVODE stopped past a crossing it did not report: switch here */
-                        memset(run.rootsfound, 0, (size_t)model->n_modes * sizeof(int));
-                        run.rootsfound[rc - 1] = run.pbuf[model->n_params + rc - 1] != 0.0 ? -1 : 1;
-                        CVodeGetCurrentTime(mem, &tret);
-                        if (switch_modes(&run, st, options, mem, (double)tret, y, &interval, max_interval_events))
-                            goto cleanup;
-                        continue;
-                    }
-                    if (rc < 0)
-                        goto cleanup;
-                }
-                flag = CVode(mem, target, y, &tret, CV_NORMAL);
-                started = 1;
-                if (flag < 0) {
-                    report_cvode_failure(st, &run, mem, flag, ti);
-                    goto cleanup;
-                }
-                if (flag != CV_ROOT_RETURN) {
-                    if (target < ti)
-                        continue; /* at a scan's stop: scan on from there */
-                    break;
-                }
-                /* A switching surface was crossed: flip its mode and restart the integrator there. */
-                FBG_SETUP("CVodeGetRootInfo", CVodeGetRootInfo(mem, run.rootsfound));
-                if (switch_modes(&run, st, options, mem, (double)tret, y, &interval, max_interval_events))
-                    goto cleanup;
-                if (is_initial_time(ti, (double)tret))
-                    break; /* the switch fell on the output time itself */
-            }
-            memcpy(xrow, N_VGetArrayPointer(y), row_bytes);
+            started = 1;
+            if (integrate_interval(&run, st, options, &sv, i > 0 ? t_out[i - 1] : t0, ti, max_interval_events))
+                goto cleanup;
+            memcpy(xrow, N_VGetArrayPointer(sv.y), (size_t)n * sizeof(double));
         }
         if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK)
             goto cleanup;
@@ -1346,38 +1394,15 @@ int fbg_simulate(const fbg_model *model, const double *params,
         st->t_solver = ti;
     }
     set_message(st, "ok");
-#undef FBG_SETUP
 
 cleanup:
-    if (mem != NULL) {
-        collect_stats(mem, st);
-        CVodeFree(&mem);
-    }
-    if (LS != NULL)
-        SUNLinSolFree(LS);
-    if (A != NULL)
-        SUNMatDestroy(A);
-    if (abstol != NULL)
-        N_VDestroy(abstol);
-    if (y != NULL)
-        N_VDestroy(y);
-    if (ctx != NULL)
-        SUNContext_Free(&ctx);
+    free_solver(&sv, st);
     if (run.profile) {
         st->time_total = now_seconds() - started_at;
         st->time_rhs = run.time_rhs;
         st->time_jac = run.time_jac;
     }
-    free(xdot0);
-    free(run.jx);
-    free(run.pbuf);
-    free(run.rootsfound);
-    free(run.on_surface);
-    free(run.work);
-    free(run.timed_d);
-    free(run.timed_off);
-    free(run.timed_slot);
-    free(run.timed_counts);
+    free_run(&run);
     return st->flag;
 }
 
