@@ -225,7 +225,9 @@ class ReferenceModel(Simulator):
         while i < len(times) and times[i] <= t:
             states[i] = x
             i += 1
-        while i < len(times):
+        # (A model without states has nothing to integrate: scikits.odes would crash on a system
+        # of size 0; its outputs are functions of t and the parameters.)
+        while i < len(times) and n > 0:
             values, root, stats = segment(times[i:], t, x, plist, options)
             for key, value in stats.items():
                 info[key] = info.get(key, 0) + value if isinstance(value, (int, np.integer)) else value

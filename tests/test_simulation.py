@@ -64,3 +64,15 @@ def test_a_default_that_becomes_invalid_is_named(model):
         model.parameter_vector({"b": "x"})
     with pytest.raises(ArgumentError, match="unknown parameter 'z'"):
         model.parameter_vector({"z": 1.0})
+
+
+def test_a_model_without_states_runs_in_c_and_in_the_reference():
+    """All storages dependent (an Sf fixes the inertia's flow): nothing to integrate.  The reference
+    used to crash the interpreter here (scikits.odes on a system of size 0; found by test_fuzz)."""
+    model = fb.compile("fingerbg 1\nparam F = 2.0\nSf src(f = F*sin(t))\n0 j0\nsrc -> j0\nI e0(mass = 1.0)\n"
+                       "1 n0\nR r0(resistance = 2.0)\nj0 -> n0 -> e0, r0\noutput y = e0.e\n")
+    assert model.state_names == ()
+    t = np.linspace(0, 1, 5)
+    exact = 2.0 * np.cos(t)  # e = m df/dt with f = F sin(t)
+    np.testing.assert_allclose(model.simulate(t_eval=t)["y"], exact, rtol=1e-12)
+    np.testing.assert_allclose(model.reference().simulate(t_eval=t)["y"], exact, rtol=1e-12)
