@@ -322,11 +322,10 @@ class ReferenceModel(Simulator):
                                   float(failure.get("t", t0))) from None
         values = np.asarray(sol.values.y, dtype=float).reshape(-1, n)[1:]
         stats = {"solver": "scikits.odes CVODE BDF, Newton, dense (Python RHS)"}
-        try:
-            s = solver.get_info()
-            stats.update(steps=s.get("NumSteps"), rhs_evals=s.get("NumRhsEvals"), err_test_fails=s.get("NumErrTestFails"))
-        except Exception:  # statistics are a courtesy; older releases lack get_info
-            pass
+        info = solver.get_info() if hasattr(solver, "get_info") else None  # older releases lack it
+        if info:
+            stats.update(steps=info.get("NumSteps"), rhs_evals=info.get("NumRhsEvals"),
+                         err_test_fails=info.get("NumErrTestFails"))
         if sol.flag == 2:  # ROOT_RETURN: a surface crossed zero
             t_root = float(np.atleast_1d(sol.roots.t)[0])
             x_root = np.asarray(sol.roots.y, dtype=float).reshape(-1, n)[0]

@@ -56,7 +56,8 @@ def _rational_in(g: sp.Expr, t: sp.Symbol) -> bool:
     A piecewise law whose conditions are
     modes (frozen between switches) is each of its branches in turn."""
     def branches(*pairs):
-        if any(t in sp.sympify(c).free_symbols for _, c in pairs):
+        # (the conditions are sympy booleans already; a plain True has no symbols)
+        if any(isinstance(c, sp.Basic) and t in c.free_symbols for _, c in pairs):
             return sp.Piecewise(*pairs)
         return sp.Add(*[value * sp.Dummy("branch") for value, _ in pairs])
     return g.replace(sp.Piecewise, branches).is_rational_function(t)
