@@ -34,7 +34,6 @@ from .errors import ErrorCollector, Location, ModelError
 from .resources import library_dir
 
 MAX_ITERATIONS = 1_000_000  # elements a loop, an array or a reduction may expand to
-MAX_SPECIALISATION_DEPTH = 64  # nesting of definitions with structural values (recursion guard)
 MAX_STRUCTURAL_INT = 10**12
 
 

@@ -1004,11 +1004,6 @@ def _text_of(ref: SubscriptedName) -> str:
     return ".".join(p.name + (f"[{', '.join('…' for _ in p.indices)}]" if p.indices else "") for p in ref.parts)
 
 
-def is_structured(node) -> bool:
-    """Whether a statement still carries structure (arrays, subscripts) for elaborate.py."""
-    return bool(getattr(node, "array", ()) or getattr(node, "target", None) or getattr(node, "source_ref", None)
-                or getattr(node, "target_ref", None))
-
 
 def _chain(subs: list[tuple[Expr, int]], ops: list[str], locs: list[Location]) -> tuple[Expr, int]:
     """`x0 op1 x1 op2 x2 ...` (one grammar level: all of + -, or * /, or one of and, or),
