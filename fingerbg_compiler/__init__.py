@@ -18,8 +18,9 @@ of the same equations.
 __version__ = "0.1.0"
 
 from .build import CacheWarning  # noqa: E402
-from .errors import BuildError, FingerbgError, ModelError, SimulationError  # noqa: E402
+from .errors import BuildError, FingerbgError, Interrupted, ModelError, SimulationError  # noqa: E402
 from .model import Model, Result, compile, load_equations  # noqa: E402
+from .ensemble import Ensemble, grid  # noqa: E402
 
 __all__ = ["compile", "load_equations", "Model", "Result", "ModelError", "SimulationError", "BuildError",
-           "CacheWarning", "FingerbgError", "__version__"]
+           "CacheWarning", "FingerbgError", "Interrupted", "Ensemble", "grid", "__version__"]

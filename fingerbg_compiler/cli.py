@@ -1,4 +1,4 @@
-"""The `fingerbg` command: check, equations, compile, simulate.
+"""The `fingerbg` command: check, equations, compile, simulate, sweep.
 
 Exit status: 0 on success, 2 for a usage error or an error in the model (or in the arguments
 of a simulation), 1 when a simulation, a build or writing a file fails.  No error prints a
@@ -157,6 +157,99 @@ def _simulate(args) -> int:
     return 0
 
 
+def parse_grid(item: str) -> tuple[str, list[float]]:
+    """`--grid F_EDC=1:8:64` (64 values from 1 to 8, both included, as numpy.linspace) or
+    `--grid mu_hook=0,0.1` (the values listed)."""
+    name, sep, text = item.partition("=")
+    if not sep or not name.strip() or not text.strip():
+        raise UsageError(f"--grid expects name=start:stop:count or name=v1,v2,..., got {item!r}")
+    name = name.strip()
+
+    def number(part: str) -> float:
+        try:
+            value = float(part)
+        except ValueError:
+            raise UsageError(f"--grid {name}: {part.strip()!r} is not a number") from None
+        if not math.isfinite(value):
+            raise UsageError(f"--grid {name}: {part.strip()!r} is not a finite number")
+        return value
+
+    if ":" not in text:
+        return name, [number(part) for part in text.split(",")]
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise UsageError(f"--grid {name}: expected start:stop:count, got {text!r}")
+    start, stop = number(parts[0]), number(parts[1])
+    try:
+        count = int(parts[2])
+    except ValueError:
+        raise UsageError(f"--grid {name}: the count {parts[2].strip()!r} is not a whole number") from None
+    if not 1 <= count <= MAX_GRID_VALUES:
+        raise UsageError(f"--grid {name}: the count must be from 1 to {MAX_GRID_VALUES}, got {count}")
+    import numpy as np
+
+    return name, np.linspace(start, stop, count).tolist()
+
+
+MAX_GRID_VALUES = 10_000_000
+SWEEP_FORMATS = {".nc": "xarray", ".csv": "pandas", ".parquet": "pyarrow", ".zarr": "zarr"}
+
+
+def _sweep(args) -> int:
+    from .ensemble import grid, require
+    from .errors import Interrupted
+    from .model import compile as compile_model
+
+    # The command line (and what writing the output needs) is checked before the model is compiled.
+    suffix = Path(args.output).suffix.lower()
+    if suffix not in SWEEP_FORMATS:
+        raise UsageError(f"-o {args.output}: the format is chosen by the suffix: {', '.join(SWEEP_FORMATS)}")
+    if args.workers is not None and args.scheduler is not None:
+        raise UsageError("give --workers (threads here) or --scheduler (a Dask scheduler), not both")
+    require("xarray", f"fingerbg sweep -o {args.output}")
+    require(SWEEP_FORMATS[suffix], f"fingerbg sweep -o {args.output}")
+    axes = dict(parse_grid(item) for item in args.grid)
+    constants = _parse_sets(args.set)
+    both = sorted(set(axes) & set(constants))
+    if both:
+        raise UsageError(f"{both[0]} is given both with --grid and with --set")
+    param_sets = grid(axes) | {name: value for name, value in constants.items()}
+    client = None
+    if args.scheduler is not None:
+        client = require("dask.distributed", "fingerbg sweep --scheduler").Client(args.scheduler)
+    model = compile_model(args.model, define=_parse_defines(args.define))
+    _print_warnings(model)
+    try:
+        ensemble = model.simulate_many(param_sets, t_end=args.t_end, dt=args.dt, rtol=args.rtol, atol=args.atol,
+                                       max_steps=args.max_steps, workers=args.workers, client=client,
+                                       progress=sys.stderr.isatty(), reduce="final" if args.final else None,
+                                       store=args.output if suffix == ".zarr" else None)
+        interrupted = False
+    except Interrupted as stop:
+        ensemble, interrupted = stop.result, True
+        print(f"error: {stop}", file=sys.stderr)
+    finally:
+        if client is not None:
+            client.close()
+    _write_sweep(ensemble, args.output, suffix)
+    failed = len(ensemble.errors)
+    print(f"wrote {args.output} ({len(ensemble)} runs, {failed} failed)", file=sys.stderr)
+    for error in ensemble.errors[:3]:
+        print(f"  run {error.run}: {error.error}", file=sys.stderr)
+    return 130 if interrupted else EXIT_FAILURE if failed else 0
+
+
+def _write_sweep(ensemble, output: str, suffix: str) -> None:
+    if suffix == ".zarr":
+        return  # (written run by run)
+    if suffix == ".nc":
+        ensemble.to_xarray().to_netcdf(output)
+    elif suffix == ".csv":
+        ensemble.to_pandas().to_csv(output, index=False)
+    else:
+        ensemble.to_pandas().to_parquet(output)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .syntax import LANGUAGE_VERSION
@@ -203,6 +296,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use the pure-Python reference instead of the compiled C")
     p.add_argument("-o", "--output", help="CSV file (default: standard output)")
     p.set_defaults(run=_simulate)
+
+    p = sub.add_parser("sweep", help="simulate every combination of parameter values (an ensemble)")
+    p.add_argument("model")
+    p.add_argument("--grid", action="append", default=[], required=True, metavar="NAME=START:STOP:COUNT",
+                   help="a swept parameter: start:stop:count (count values, stop included) or a list v1,v2,...; "
+                        "several --grid give every combination")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a parameter of every run")
+    p.add_argument("--t-end", type=float, required=True, help="simulate each run from 0 to this time")
+    p.add_argument("--dt", type=float, default=None, help="output interval (default: t_end / 100)")
+    p.add_argument("--final", action="store_true", help="keep only the final values of each run")
+    p.add_argument("--rtol", type=float, default=1e-6)
+    p.add_argument("--atol", type=float, default=1e-8)
+    p.add_argument("--max-steps", type=int, default=10000)
+    p.add_argument("--workers", type=int, default=None, help="threads (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run on a Dask cluster (the address of its scheduler, e.g. tcp://host:8786)")
+    p.add_argument("-o", "--output", required=True,
+                   help="out.nc (netCDF), out.csv or out.parquet (long format: one row per run and time), "
+                        "or out.zarr (written run by run)")
+    p.set_defaults(run=_sweep)
     for command in sub.choices.values():
         command.add_argument("--define", action="append", default=[], metavar="NAME=VALUE",
                              help="set a structural parameter (an integer, a real number, true or false)")

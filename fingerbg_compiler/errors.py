@@ -109,3 +109,12 @@ class SimulationError(FingerbgError):
 
 class BuildError(FingerbgError):
     """The C compiler or the loader failed on generated code (a bug or a broken toolchain)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a simulation or an ensemble; `.result` holds what was finished: for
+    `simulate_many`, an Ensemble whose unfinished runs are marked cancelled."""
+
+    def __init__(self, message: str, result=None) -> None:
+        super().__init__(message)
+        self.result = result

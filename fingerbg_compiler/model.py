@@ -209,6 +209,32 @@ class Model(Simulator):
         self._ffi, self._lib = library.ffi, library.lib
         self._front, self._source, self._origin = front, source, origin
 
+    def simulate_many(self, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
+                      store=None, **simulate_kwargs):
+        """Many runs of `simulate(**simulate_kwargs)`, one per parameter set, as an `Ensemble`.
+
+        `param_sets`: a dict of arrays (zipped run by run; a single number is used by every run), a
+        list of dicts (one per run) or `fingerbg_compiler.grid(...)` (every combination).  `initial`:
+        one dict for every run or a list of dicts, one per run.  The runs go to a thread pool with
+        `workers` threads (default one per core), or with `client` (a dask.distributed.Client) to
+        its workers in batches.  A failed run keeps its error in `ensemble.errors` and the others
+        go on.  `reduce="final"` (or a function of the Result returning a dict of numbers) keeps
+        only that of each run; `store="out.zarr"` writes the runs to a Zarr store batch by batch.
+        Ctrl-C raises `fingerbg_compiler.Interrupted` whose `.result` is the Ensemble of the runs
+        finished so far, the others marked cancelled.  See fingerbg_compiler/ensemble.py."""
+        from .ensemble import simulate_many
+        return simulate_many(self, param_sets, initial=initial, workers=workers, client=client, progress=progress,
+                             reduce=reduce, store=store, **simulate_kwargs)
+
+    def __repr__(self) -> str:
+        where = f"{self._origin[1]}: " if self._origin else ""
+        return (f"<Model {where}{len(self.state_names)} states, {len(self.parameter_names)} parameters, "
+                f"{len(self.output_names)} outputs>")
+
+    def _repr_html_(self) -> str:
+        from .ensemble import model_html
+        return model_html(self)
+
     @property
     def front(self) -> Frontend:
         """The causal bond graph and the equations (derived again for a model loaded from the cache)."""

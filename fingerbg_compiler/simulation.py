@@ -134,6 +134,29 @@ class Result:
     def as_dict(self) -> dict[str, np.ndarray]:
         return {"t": self.t, **{n: self[n] for n in self.names}}
 
+    def to_xarray(self):
+        """An xarray Dataset: dim time, one variable per state and output, the stats as attributes."""
+        from .ensemble import result_to_xarray
+        return result_to_xarray(self)
+
+    def to_pandas(self):
+        """A pandas DataFrame indexed by time, one column per state and output."""
+        from .ensemble import result_to_pandas
+        return result_to_pandas(self)
+
+    def plot(self, *names: str, ax=None, units=None):
+        """The named series against time with matplotlib (default: the outputs); returns the Axes."""
+        from .ensemble import plot_result
+        return plot_result(self, names, ax, units)
+
+    def __repr__(self) -> str:
+        from .ensemble import result_summary
+        return result_summary(self)
+
+    def _repr_html_(self) -> str:
+        from .ensemble import result_html
+        return result_html(self)
+
     def write_csv(self, file) -> None:
         """CSV with header t,<states>,<outputs>; `file` is a path or an open text file."""
         if isinstance(file, (str, bytes)) or hasattr(file, "__fspath__"):
