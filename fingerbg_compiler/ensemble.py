@@ -423,38 +423,46 @@ def _progress_bar(progress: bool, total: int):
     try:
         tqdm = require("tqdm", "the progress bar of simulate_many").tqdm
     except MissingDependency as missing:
-        warnings.warn(f"{missing}; simulate_many runs without it (progress=False hides this)", stacklevel=3)
+        warnings.warn(f"{missing}; simulate_many runs without it (progress=False hides this)", stacklevel=4)
         return _NoBar()
     return tqdm(total=total, unit="run", desc="simulate_many", leave=False)
 
 
 def _run_threads(model, plan: Plan, threads: int, sink: "_Sink", bar) -> None:
     """The batches on a thread pool, at most two per thread in flight (the store's memory stays
-    bounded); on Ctrl-C the running batches stop after their current run and are kept."""
-    cancel = threading.Event()
+    bounded).  On Ctrl-C the batches not started are cancelled, the running ones stop after their
+    current run, and every batch that ran is kept: each leaves its result in `delivered` itself,
+    so that none is lost wherever in this loop the KeyboardInterrupt lands."""
+    cancel, delivered = threading.Event(), []
     batches = plan.batches()
     running: set = set()
-    with ThreadPoolExecutor(threads, thread_name_prefix="fingerbg") as pool:
-        try:
-            while True:
-                for part in batches:
-                    running.add(pool.submit(run_batch, model, part, cancel))
-                    if len(running) >= 2 * threads:
-                        break
-                if not running:
-                    return
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in done:
-                    _collect(sink, bar, future.result())
-                    running.discard(future)
-        except BaseException:
-            cancel.set()
-            for future in running:
-                future.cancel()
-            for future in running:
-                if not future.cancelled():
-                    sink.add(future.result())
-            raise
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="fingerbg")
+    try:
+        while True:
+            for part in batches:
+                running.add(pool.submit(_delivering, model, part, cancel, delivered))
+                if len(running) >= 2 * threads:
+                    break
+            if not running:
+                return
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                _collect(sink, bar, future.result())
+                running.discard(future)
+    except BaseException:
+        cancel.set()
+        pool.shutdown(wait=True, cancel_futures=True)
+        for batch in delivered:
+            sink.add(batch)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _delivering(model, plan: Plan, cancel: threading.Event, delivered: list) -> Batch:
+    batch = run_batch(model, plan, cancel)
+    delivered.append(batch)
+    return batch
 
 
 def _collect(sink: "_Sink", bar, batch: Batch) -> None:
@@ -493,7 +501,7 @@ def _summary_warning(ensemble: "Ensemble") -> None:
     if ensemble.warnings:
         notes.append(f"{len(ensemble.warnings)} runs have solver warnings (ensemble.warnings)")
     if notes:
-        warnings.warn("; ".join(notes), SimulationWarning, stacklevel=3)
+        warnings.warn("; ".join(notes), SimulationWarning, stacklevel=4)
 
 
 def _params_text(params: dict) -> str:
@@ -521,13 +529,13 @@ class _Sink:
         self.data = _empty(plan, n, len(self.names)) if self.names is not None and store is None else None
         self.status = np.full(n, CANCELLED, dtype=np.int8)
         self.stats = np.full((n, len(STAT_NAMES)), np.nan)
-        self.errors, self.warnings, self.added = [], {}, set()
+        self.errors, self.warnings, self.added = {}, {}, set()
         self.writer = _StoreWriter(store, self) if store is not None else None
 
     def add(self, batch: Batch) -> None:
-        if batch.first in self.added:  # (collected once more after a Ctrl-C between collecting and noting it)
+        """(Adding a batch again changes nothing: after Ctrl-C the runners add what they have.)"""
+        if batch.first in self.added:
             return
-        self.added.add(batch.first)
         rows = slice(batch.first, batch.first + len(batch.status))
         if batch.names is not None and self.names is None:
             self.names = batch.names
@@ -539,20 +547,21 @@ class _Sink:
             batch.errors += [(batch.first + k, error) for k in np.flatnonzero(batch.status == OK)]
             batch.status[batch.status == OK], batch.data = FAILED, None
         self.status[rows], self.stats[rows] = batch.status, batch.stats
-        self.errors += [RunError(run, self.plan.params.run(run), error) for run, error in batch.errors]
+        self.errors.update({run: RunError(run, self.plan.params.run(run), error) for run, error in batch.errors})
         self.warnings.update(batch.warnings)
         if self.writer is not None:
             self.writer.add(batch)
         elif batch.data is not None:
             self.data[rows] = batch.data
+        self.added.add(batch.first)
 
     def finish(self) -> "Ensemble":
         if self.writer is not None:
             self.writer.finish()
-        self.errors.sort(key=lambda e: e.run)
         states = self.model.state_names if self.plan.reduce is None else ()
         return Ensemble(self.names or (), states, self.plan.times if self.plan.reduce is None else None, self.data,
-                        self.plan.params, self.status, dict(zip(STAT_NAMES, self.stats.T)), self.errors,
+                        self.plan.params, self.status, dict(zip(STAT_NAMES, self.stats.T)),
+                        [self.errors[run] for run in sorted(self.errors)],
                         dict(sorted(self.warnings.items())), _settings(self.plan.kwargs),
                         Path(self.store) if self.store is not None else None)
 
@@ -573,6 +582,8 @@ class _StoreWriter:
         self.next, self.waiting, self.written = 0, {}, False
 
     def add(self, batch: Batch) -> None:
+        if batch.first < self.next:  # (written already)
+            return
         self.waiting[batch.first] = batch
         while self.next in self.waiting and self.sink.names is not None:  # (a reduce names its variables)
             self._write(self.waiting.pop(self.next))
