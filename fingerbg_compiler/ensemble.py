@@ -594,10 +594,8 @@ class _StoreWriter:
             if part.first >= self.next:
                 self._write(self.waiting.pop(part.first, None) or Batch(part.first, None, np.full(len(part), CANCELLED,
                             dtype=np.int8), np.full((len(part), len(STAT_NAMES)), np.nan)))
-        zarr = require("zarr", "simulate_many(store=...)")
-        group = zarr.open_group(str(self.path), mode="a", zarr_format=2)
-        group.attrs.update(_totals(self.sink.status, dict(zip(STAT_NAMES, self.sink.stats.T))))
-        zarr.consolidate_metadata(str(self.path), zarr_format=2)
+        attrs = {**_settings(self.sink.plan.kwargs), **_totals(self.sink.status, dict(zip(STAT_NAMES, self.sink.stats.T)))}
+        self.xr.Dataset(attrs=attrs).to_zarr(self.path, mode="a", zarr_format=2)  # (the group's attributes)
 
     def _write(self, batch: Batch) -> None:
         plan, names, n = self.sink.plan, self.sink.names or (), len(batch.status)
@@ -719,6 +717,21 @@ class Ensemble:
         return ensemble_summary(self)
 
 
+def _plot_across(ensemble: Ensemble, values: np.ndarray, ok: np.ndarray, across: str | None, ax) -> None:
+    """Values against the swept parameter `across`: one line per combination of the other swept parameters."""
+    x = ensemble[across] if across else np.arange(len(ensemble))
+    others = [j for j, n in enumerate(ensemble.params.names) if n != across]
+    groups, which = np.unique(ensemble.params.values[:, others], axis=0, return_inverse=True)
+    for g, combination in enumerate(groups):
+        rows = np.flatnonzero(ok & (which.reshape(-1) == g))
+        rows = rows[np.argsort(x[rows], kind="stable")]
+        label = ", ".join(f"{ensemble.params.names[j]} = {v:.4g}" for j, v in zip(others, combination)) or None
+        ax.plot(x[rows], values[rows], "o-", label=label)
+    if len(groups) > 1:
+        ax.legend()
+    ax.set_xlabel(across or "run")
+
+
 def plot_ensemble(ensemble: Ensemble, name: str, hue: str | None, ax):
     plt = require("matplotlib.pyplot", "Ensemble.plot()")
     if hue is not None and hue not in ensemble.params.names:
@@ -726,11 +739,7 @@ def plot_ensemble(ensemble: Ensemble, name: str, hue: str | None, ax):
     values, ok = ensemble[name], ensemble.ok
     ax = ax if ax is not None else plt.subplots()[1]
     if ensemble.times is None:
-        across = hue or (ensemble.params.names[0] if ensemble.params.names else None)
-        x = ensemble[across] if across else np.arange(len(ensemble))
-        order = np.argsort(x[ok], kind="stable")
-        ax.plot(x[ok][order], values[ok][order], "o-")
-        ax.set_xlabel(across or "run")
+        _plot_across(ensemble, values, ok, hue or (ensemble.params.names[0] if ensemble.params.names else None), ax)
     else:
         collections = require("matplotlib.collections", "Ensemble.plot()")
         lines = collections.LineCollection([np.column_stack([ensemble.times, v]) for v in values[ok]], linewidths=1)

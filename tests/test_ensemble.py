@@ -285,10 +285,12 @@ def test_plot_colours_each_run_by_the_swept_parameter(msd):
     assert np.array_equal(lines.get_array(), SWEEP["k"])
     assert np.array_equal(lines.get_segments()[3][:, 1], ensemble["x"][3])
     assert ax.figure.axes[1].get_ylabel() == "k"  # the colour bar
-    ax2 = ensemble.final().plot("E", hue="k")
-    x, y = ax2.lines[0].get_data()
-    order = np.argsort(SWEEP["k"], kind="stable")
-    assert np.array_equal(x, SWEEP["k"][order]) and np.array_equal(y, ensemble["E"][order, -1])
+    ax2 = ensemble.final().plot("E", hue="k")  # one line per value of b
+    assert [line.get_label() for line in ax2.lines] == ["b = 0.2", "b = 0.8"]
+    for line, b in zip(ax2.lines, (0.2, 0.8)):
+        x, y = line.get_data()
+        rows = np.flatnonzero(SWEEP["b"] == b)
+        assert np.array_equal(x, SWEEP["k"][rows]) and np.array_equal(y, ensemble["E"][rows, -1])
     with pytest.raises(ArgumentError, match="hue must be a swept parameter"):
         ensemble.plot("x", hue="m")
     plt.close("all")

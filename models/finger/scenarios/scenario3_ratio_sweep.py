@@ -6,6 +6,7 @@ The extensor network "computes": how much of the tension reaches the PIP through
 runs from 0 (DI only) to 1 (EDC only) at fixed F_EDC + F_DI.  Writes scenario3_ratio_sweep.csv (one
 row per point: share, ratio F_EDC/F_DI, final tensions and angles), scenario3_ratio_sweep.png and,
 for the first, middle and last point, the time series scenario3_share_<s>.csv and a finger drawing.
+The points run together as one ensemble (`Model.simulate_many`, one thread per core).
 
     python models/finger/scenarios/scenario3_ratio_sweep.py [--variant planar|3d] [--total 6] [--points 9]
 """
@@ -30,16 +31,16 @@ def main(argv=None) -> dict:
         finger = sc.setup(args)
         shares = np.linspace(0.0, 1.0, max(args.points, 2))
         keep = {0, len(shares) // 2, len(shares) - 1}
+        runs = _sweep(finger, shares, args)  # every point at once, one thread per core
+        final = runs.final()
         rows, kept = [], {}
         for i, s in enumerate(shares):
-            params = finger.zero_forces() | {"t_ramp": args.t_ramp, "F_EDC": s * args.total,
-                                             "F_DI": (1 - s) * args.total}
-            r = finger.simulate(args.t_end, params)
+            r = _result(runs, i)
             row = {"share_EDC": float(s), "ratio_EDC_DI": float(s / (1 - s)) if s < 1 else float("inf"),
                    "F_EDC": s * args.total, "F_DI": (1 - s) * args.total}
             ok = not sc.failed(r)  # a failed run: its final values are NaN, t_reached says where it stopped
-            row |= {n: sc.final(r, n) if ok else float("nan") for n in sc.tension_names(r)}
-            row |= {f"theta_{j}_deg": sc.deg(sc.final(r, f"theta_{j}")) if ok else float("nan") for j in sc.JOINTS}
+            row |= {n: float(final[n][i]) if ok else float("nan") for n in sc.tension_names(r)}
+            row |= {f"theta_{j}_deg": sc.deg(float(final[f"theta_{j}"][i])) if ok else float("nan") for j in sc.JOINTS}
             row["t_reached"] = float(r.t[-1])
             rows.append(row)
             if i in keep:
@@ -68,6 +69,31 @@ def main(argv=None) -> dict:
            f"to {es_fraction[-1]:.3f} (EDC only)")
     sc.log(f"  runtime {timer.seconds:.1f} s")
     return summary
+
+
+def _sweep(finger, shares, args):
+    """One run per share with Model.simulate_many; a failed run keeps its rows up to the failure."""
+    params = [finger.check_params(finger.zero_forces() | {"t_ramp": args.t_ramp, "F_EDC": s * args.total,
+                                                          "F_DI": (1 - s) * args.total}) for s in shares]
+    runs = finger.model.simulate_many(params, t_end=args.t_end, dt=min(args.dt, args.t_end / 10), rtol=args.rtol,
+                                      atol=args.atol, max_steps=500_000, progress=False)
+    for error in runs.errors:
+        shown = {k: v for k, v in error.params.items() if v}
+        sc.log(f"WARNING: simulation failed with {shown}: {error.error}; keeping its rows up to the failure")
+    return runs
+
+
+def _result(runs, i: int):
+    """Run i as a Result; a failed one cut at its last row (with stats["failure"], as sc.failed reads)."""
+    r = runs.result(i)
+    if runs.ok[i]:
+        return r
+    rows = int(np.isfinite(r.states).all(axis=1).sum())
+    failure = next(str(e.error) for e in runs.errors if e.run == i)
+    if rows < 2:
+        raise SystemExit(f"error: simulation failed with {runs.params.run(i)}: {failure}")
+    return sc.Result(r.t[:rows], r.state_names, r.output_names, r.states[:rows], r.outputs[:rows],
+                     {"failure": failure}, r.parameters)
 
 
 def _plot(rows, path, total):
