@@ -34,8 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FingerbgError, Interrupted
-from .simulation import (ArgumentError, InvariantWarning, Result, SimulationWarning, brief,
-                         time_grid, whole_number)
+from .simulation import (
+    ArgumentError,
+    InvariantWarning,
+    Result,
+    SimulationWarning,
+    brief,
+    time_grid,
+    whole_number,
+)
 
 OK, FAILED, CANCELLED = 0, 1, 2
 STATUS = ("ok", "failed", "cancelled")  # by code
@@ -108,7 +115,7 @@ class ParamTable:
     def run(self, i: int) -> dict:
         return dict(zip(self.names, self.values[i].tolist()))
 
-    def rows(self, start: int, stop: int) -> "ParamTable":
+    def rows(self, start: int, stop: int) -> ParamTable:
         return ParamTable(self.names, self.values[start:stop])
 
 
@@ -356,7 +363,7 @@ def _reduced(kept) -> dict:
 # ------------------------------------------------------------------------------------ running them
 
 def simulate_many(model, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
-                  store=None, **simulate_kwargs) -> "Ensemble":
+                  store=None, **simulate_kwargs) -> Ensemble:
     """See `Model.simulate_many`."""
     if workers is not None:
         workers = whole_number("workers", workers, 1, 4096)
@@ -428,7 +435,7 @@ def _progress_bar(progress: bool, total: int):
     return tqdm(total=total, unit="run", desc="simulate_many", leave=False)
 
 
-def _run_threads(model, plan: Plan, threads: int, sink: "_Sink", bar) -> None:
+def _run_threads(model, plan: Plan, threads: int, sink: _Sink, bar) -> None:
     """The batches on a thread pool, at most two per thread in flight (the store's memory stays
     bounded).  On Ctrl-C the batches not started are cancelled, the running ones stop after their
     current run, and every batch that ran is kept: each leaves its result in `delivered` itself,
@@ -465,12 +472,12 @@ def _delivering(model, plan: Plan, cancel: threading.Event, delivered: list) -> 
     return batch
 
 
-def _collect(sink: "_Sink", bar, batch: Batch) -> None:
+def _collect(sink: _Sink, bar, batch: Batch) -> None:
     sink.add(batch)
     bar.update(len(batch.status))
 
 
-def _run_dask(client, model, plan: Plan, sink: "_Sink", bar) -> None:
+def _run_dask(client, model, plan: Plan, sink: _Sink, bar) -> None:
     """The batches as Dask tasks; the model goes once to every worker (scatter, broadcast)."""
     distributed = require("dask.distributed", "simulate_many(client=...)")
     try:
@@ -492,7 +499,7 @@ def _run_dask(client, model, plan: Plan, sink: "_Sink", bar) -> None:
         raise
 
 
-def _summary_warning(ensemble: "Ensemble") -> None:
+def _summary_warning(ensemble: Ensemble) -> None:
     notes = []
     if ensemble.errors:
         first = ensemble.errors[0]
@@ -555,7 +562,7 @@ class _Sink:
             self.data[rows] = batch.data
         self.added.add(batch.first)
 
-    def finish(self) -> "Ensemble":
+    def finish(self) -> Ensemble:
         if self.writer is not None:
             self.writer.finish()
         states = self.model.state_names if self.plan.reduce is None else ()
@@ -697,7 +704,7 @@ class Ensemble:
         first = [c for c in ("run", "time", "status") + self.params.names if c in table.columns]
         return table[first + [c for c in table.columns if c not in first]]
 
-    def final(self) -> "Ensemble":
+    def final(self) -> Ensemble:
         """The last values of each run, as an Ensemble without time (NaN for a run that failed)."""
         if self.times is None:
             return self

@@ -18,7 +18,7 @@ import pytest
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.cli import main as cli_main
-from fingerbg_compiler.ensemble import CANCELLED, FAILED, OK, MissingDependency
+from fingerbg_compiler.ensemble import FAILED, OK, MissingDependency
 from fingerbg_compiler.simulation import ArgumentError
 
 REPO = Path(__file__).resolve().parents[1]
