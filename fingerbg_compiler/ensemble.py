@@ -641,7 +641,7 @@ def _dataset(xr, names, times, data, params: ParamTable, status, runs, attrs: di
 
 # ------------------------------------------------------------------------------------ the ensemble
 
-@dataclass
+@dataclass(eq=False)  # (an ensemble is compared by its arrays, not with ==)
 class Ensemble:
     """The runs of `simulate_many`: `data[run, time, variable]` (without time after a reduce),
     the parameters each run set (`params`), `status` per run (0 ok, 1 failed, 2 cancelled, as in

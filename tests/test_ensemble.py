@@ -118,12 +118,19 @@ def test_32_runs_on_threads_equal_serial_runs(msd):
     assert_runs_equal_serial(msd, ensemble, SWEEP, **RUN)
 
 
-def test_32_runs_on_a_dask_client_with_thread_workers_equal_serial_runs(msd):
+def test_32_runs_on_a_dask_client_with_thread_workers_equal_serial_runs(msd, tmp_path, capsys):
     distributed = pytest.importorskip("dask.distributed")
+    xr = pytest.importorskip("xarray")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         ensemble = msd.simulate_many(SWEEP, client=client, progress=False, **RUN)
+        stored = msd.simulate_many(SWEEP, client=client, progress=False, store=str(tmp_path / "d.zarr"), **RUN)
+        command = ["sweep", str(MSD), "--grid", "k=10:80:16", "--grid", "b=0.2,0.8", "--t-end", "2", "--dt", "0.05",
+                   "--scheduler", cluster.scheduler_address, "-o", str(tmp_path / "cli.nc")]
+        assert cli_main(command) == 0
     assert_runs_equal_serial(msd, ensemble, SWEEP, **RUN)
+    assert xr.open_zarr(tmp_path / "d.zarr").identical(ensemble.to_xarray())  # (batches written in run order)
+    assert np.array_equal(xr.open_dataset(tmp_path / "cli.nc")["x"].values, ensemble["x"])
 
 
 def _pickle_failure(model) -> str | None:
