@@ -438,16 +438,16 @@ def _progress_bar(progress: bool, total: int):
 def _run_threads(model, plan: Plan, threads: int, sink: _Sink, bar) -> None:
     """The batches on a thread pool, at most two per thread in flight (the store's memory stays
     bounded).  On Ctrl-C the batches not started are cancelled, the running ones stop after their
-    current run, and every batch that ran is kept: each leaves its result in `delivered` itself,
-    so that none is lost wherever in this loop the KeyboardInterrupt lands."""
-    cancel, delivered = threading.Event(), []
+    current run, and every batch that ran is kept: each hands its result to `deliveries` itself,
+    so that none is lost wherever in this loop (or in the pool's own code) the KeyboardInterrupt lands."""
+    cancel, deliveries = threading.Event(), _Deliveries()
     batches = plan.batches()
     running: set = set()
     pool = ThreadPoolExecutor(threads, thread_name_prefix="fingerbg")
     try:
         while True:
             for part in batches:
-                running.add(pool.submit(_delivering, model, part, cancel, delivered))
+                running.add(pool.submit(deliveries.run, model, part, cancel))
                 if len(running) >= 2 * threads:
                     break
             if not running:
@@ -458,18 +458,37 @@ def _run_threads(model, plan: Plan, threads: int, sink: _Sink, bar) -> None:
                 running.discard(future)
     except BaseException:
         cancel.set()
-        pool.shutdown(wait=True, cancel_futures=True)
-        for batch in delivered:
+        pool.shutdown(wait=False, cancel_futures=True)
+        for batch in deliveries.drained():
             sink.add(batch)
         raise
     finally:
         pool.shutdown(wait=True)
 
 
-def _delivering(model, plan: Plan, cancel: threading.Event, delivered: list) -> Batch:
-    batch = run_batch(model, plan, cancel)
-    delivered.append(batch)
-    return batch
+class _Deliveries:
+    """The batches the pool's threads ran, and how many run now.  Once `cancel` is set, a batch
+    that starts runs nothing, so when none runs every run that was made is here."""
+
+    def __init__(self) -> None:
+        self.done, self.running, self.changed = [], 0, threading.Condition()
+
+    def run(self, model, plan: Plan, cancel: threading.Event) -> Batch:
+        with self.changed:
+            self.running += 1
+        try:
+            batch = run_batch(model, plan, cancel)
+            self.done.append(batch)
+            return batch
+        finally:
+            with self.changed:
+                self.running -= 1
+                self.changed.notify_all()
+
+    def drained(self) -> list:
+        with self.changed:
+            self.changed.wait_for(lambda: self.running == 0)
+        return list(self.done)
 
 
 def _collect(sink: _Sink, bar, batch: Batch) -> None:

@@ -124,7 +124,7 @@ def test_32_runs_on_a_dask_client_with_thread_workers_equal_serial_runs(msd, tmp
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         ensemble = msd.simulate_many(SWEEP, client=client, progress=False, **RUN)
-        stored = msd.simulate_many(SWEEP, client=client, progress=False, store=str(tmp_path / "d.zarr"), **RUN)
+        msd.simulate_many(SWEEP, client=client, progress=False, store=str(tmp_path / "d.zarr"), **RUN)
         command = ["sweep", str(MSD), "--grid", "k=10:80:16", "--grid", "b=0.2,0.8", "--t-end", "2", "--dt", "0.05",
                    "--scheduler", cluster.scheduler_address, "-o", str(tmp_path / "cli.nc")]
         assert cli_main(command) == 0
@@ -324,9 +324,10 @@ def test_a_missing_optional_package_is_named_with_its_extra(msd, monkeypatch):
 # ------------------------------------------------------------------------------------ Ctrl-C
 
 INTERRUPTED_RUN = textwrap.dedent("""
-    import json, sys, threading
+    import json, signal, sys, threading
     import numpy as np
     import fingerbg_compiler as fb
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # (a background job starts with SIGINT ignored)
     model = fb.compile(sys.argv[1])
     started = threading.Event()
     def final_x(result):
