@@ -8,6 +8,8 @@ baseline; the right-hand side runs in Python, once per call.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import sympy as sp
 
@@ -17,6 +19,13 @@ from .info import default_functions
 from .simulation import Event, Simulator, SolverOptions
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .switching import mode_symbol
+from .timescales import surface_timescales
+
+# The scan of the surfaces of time alone, as in the C runtime (csrc/fbg_runtime.c: timed_spacing,
+# timed_floor, FBG_TIMED_STUCK): samples half a radian of the local frequency apart, never closer
+# than 1e-12 max(1, |t|); a surface that keeps the scan at that floor is left to CVODE and reported.
+TIMED_FRACTION = 0.5
+TIMED_STUCK = 1000
 
 
 def _safe_symbols(equations: StateEquations):
@@ -141,6 +150,31 @@ def _newton(stage, t, x, p, values) -> list[float]:
     raise FingerbgError(f"Newton's method did not converge in the {origin.split('; ')[0]} at t = {t}")
 
 
+@dataclass
+class _TimedScan:
+    """The scan's record over one run: samples at the floor spacing per surface of time alone, and
+    the surfaces given up on (surface -> from when)."""
+
+    stuck: list
+    unresolved: dict
+
+
+def _timed_floor(t: float) -> float:
+    return 1e-12 * max(1.0, abs(t))
+
+
+def _timed_spacing(d, t: float) -> float:
+    """The sample spacing of a surface of time alone from g and its first three time derivatives, as
+    timed_spacing in csrc/fbg_runtime.c: half a radian of the local frequency."""
+    g, d1, d2, d3 = (float(v) for v in d)
+    if g == 0.0 and d1 == 0.0:
+        return _timed_floor(t)
+    w2 = max(abs(d2 / g) if g else 0.0, abs(d3 / d1) if d1 else 0.0)
+    if not np.isfinite(w2):
+        return _timed_floor(t)
+    return np.inf if w2 == 0.0 else max(TIMED_FRACTION / np.sqrt(w2), _timed_floor(t))
+
+
 def _cause(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
@@ -187,6 +221,9 @@ class ReferenceModel(Simulator):
         self._roots = _function(args, equations.root_assignments, equations.roots, table, "r")
         self._modes = _function(args, equations.mode_assignments, equations.mode_values, table, "s")
         self.n_surfaces = len(equations.surfaces)
+        scales = surface_timescales(equations)
+        self._timed = [(k, sp.lambdify([t, ps], [d.xreplace(table) for d in ds], modules="math"))
+                       for k, ds in zip(scales.timed, scales.derivatives)]
 
     def _with_modes(self, t: float, x, p) -> list:
         modes = [float(m) for m in self._modes(t, list(x), list(p) + [0.0] * self.n_surfaces)]
@@ -227,8 +264,9 @@ class ReferenceModel(Simulator):
             i += 1
         # (A model without states has nothing to integrate: scikits.odes would crash on a system
         # of size 0; its outputs are functions of t and the parameters.)
+        scan = _TimedScan([0] * len(self._timed), {})
         while i < len(times) and n > 0:
-            values, root, stats = segment(times[i:], t, x, plist, options)
+            values, root, stats = self._segment(segment, times[i:], t, x, plist, options, scan)
             for key, value in stats.items():
                 info[key] = info.get(key, 0) + value if isinstance(value, (int, np.integer)) else value
             states[i:i + len(values)] = values
@@ -250,9 +288,57 @@ class ReferenceModel(Simulator):
                 i += 1
         info["events"] = events
         info["n_events"] = len(events)
+        info["warnings"] = [f"switching surface {k} ({self.equations.surfaces[k].describe()}) changes faster than its "
+                            f"crossings can be followed from t = {t_k:.9g} on; crossings closer together than one "
+                            f"solver step may have been missed" for k, t_k in scan.unresolved.items()]
         outputs = np.array([self._outputs(t, list(x), plist) for t, x in zip(times, states)], dtype=float)
         outputs = outputs.reshape(len(times), len(self.output_names))
         return states, outputs, info
+
+    def _segment(self, segment, times, t, x, plist, options: SolverOptions, scan: "_TimedScan"):
+        """One segment of `segment` (scikits.odes or scipy) from (t, x) over the output `times`, ended
+        early at the next crossing of a surface of time alone: CVODE sees roots only at the ends of its
+        steps and misses two crossings within one (issue 13), so these are found from g itself."""
+        stop = self._next_timed_crossing(t, float(times[-1]), plist, scan) if self._timed else None
+        if stop is None:
+            return segment(times, t, x, plist, options)
+        t_stop, k = stop
+        values, root, stats = segment(np.append(times[times < t_stop], t_stop), t, x, plist, options)
+        if root is not None:  # a surface of the states first (its rows all come before t_stop)
+            return values, root, stats
+        return values[:-1], (t_stop, values[-1], [k]), stats
+
+    def _timed_disagrees(self, j: int, g: float, plist) -> bool:
+        """Has the j-th surface of time alone, at value g, the other sign than its frozen mode says?"""
+        return g < 0.0 if plist[len(plist) - self.n_surfaces + self._timed[j][0]] != 0.0 else g > 0.0
+
+    def _next_timed_crossing(self, t_from: float, t_to: float, plist, scan: "_TimedScan"):
+        """(a time just past the first crossing after t_from, its surface) among the surfaces of time
+        alone, or None before t_to.  Sampled as the C runtime scans, then bracketed by bisection."""
+        previous, a = t_from, t_from + _timed_floor(t_from)
+        while True:
+            samples = [(j, self._timed[j][1](a, plist)) for j, (k, _) in enumerate(self._timed) if k not in scan.unresolved]
+            crossed = [j for j, d in samples if self._timed_disagrees(j, d[0], plist)]
+            if crossed:
+                return min((self._bracket(j, previous, a, plist), self._timed[j][0]) for j in crossed)
+            if a >= t_to or not samples:
+                return None
+            spacing, narrowest = min((_timed_spacing(d, a), j) for j, d in samples)
+            if spacing <= _timed_floor(a):
+                scan.stuck[narrowest] += 1
+                if scan.stuck[narrowest] > TIMED_STUCK:  # left to CVODE's own root finding, and reported
+                    scan.unresolved[self._timed[narrowest][0]] = a
+            previous, a = a, min(a + spacing, t_to)
+
+    def _bracket(self, j: int, agrees: float, disagrees: float, plist) -> float:
+        """A time within 1e-12 max(1, |t|) past the crossing of surface j between the two times."""
+        while disagrees - agrees > _timed_floor(disagrees):
+            middle = 0.5 * (agrees + disagrees)
+            if self._timed_disagrees(j, self._timed[j][1](middle, plist)[0], plist):
+                disagrees = middle
+            else:
+                agrees = middle
+        return disagrees
 
     def _settle(self, t, x, plist, surfaces) -> list[int]:
         """On surface k (|g_k| <= 1e-14) take the side the trajectory moves to, as the C runtime

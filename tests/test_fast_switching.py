@@ -168,6 +168,32 @@ def test_a_surface_too_fast_to_follow_is_reported():
     assert any("switching surface" in w and "may have been missed" in w for w in r.warnings)
 
 
+@pytest.mark.parametrize("method", ["cvode", "scipy"])
+def test_reference_integrates_the_square_wave_exactly(square, method):
+    """The pure-Python reference scans the surfaces of time alone as the C runtime does and brackets
+    each crossing from g itself: against the closed form, at every output time, with the same events."""
+    r = square.reference(method).simulate(t_end=1, dt=0.1)
+    expected = np.array([square_wave_integral(1000.0, t) for t in r.t])
+    assert np.max(np.abs(r["x"] - expected)) <= 1e-9
+    assert r.stats["n_events"] == square.simulate(t_end=1, dt=0.1).stats["n_events"] == 637
+    assert r.warnings == []
+
+
+def test_reference_drives_the_rc_circuit_with_pwm_as_the_closed_form():
+    model = fb.compile(PWM)
+    r = model.reference().simulate(t_end=0.05, dt=0.05, rtol=1e-10, atol=1e-14)
+    exact = pwm_rc_closed_form(0.05)
+    assert abs(r["cap.q"][-1] - exact) <= 1e-7 * exact  # (measured 7.4e-9, as the C path)
+    assert r.stats["n_events"] == 2 * 50
+
+
+def test_reference_reports_a_surface_too_fast_to_follow():
+    model = fb.compile(SQUARE.format(law="sign(sin(w*t))").replace("param w = 1000", "param w = 1e14"))
+    with pytest.warns(SimulationWarning, match="changes faster than its crossings can be followed"):
+        r = model.reference().simulate(t_end=1e-9, dt=1e-10)
+    assert any("switching surface" in w and "may have been missed" in w for w in r.warnings)
+
+
 # The reference (scikits.odes): a law that cannot be evaluated at a Newton trial point.
 DECAY = """fingerbg 1
 param k = 10
