@@ -66,6 +66,9 @@ class StateEquations:
     # The modes' values from the live conditions (at the start, and for checks).
     mode_assignments: tuple[Assignment, ...] = ()
     mode_values: tuple[sp.Expr, ...] = ()
+    # Smoothing widths that read parameters, (description, width): checked when a run overrides
+    # those parameters (at the defaults the bond-graph stage checked them already).
+    widths: tuple[tuple[str, sp.Expr], ...] = ()
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -174,6 +177,13 @@ def _is_trivial(expr: sp.Expr) -> bool:
     return expr.is_Mul and len(expr.args) == 2 and expr.args[0] == -1 and expr.args[1].is_Symbol
 
 
+def _parameter_widths(graph) -> tuple[tuple[str, sp.Expr], ...]:
+    widths = [] if graph.smoothing is None else [("the smoothing width (option switching)", graph.smoothing)]
+    widths += [(f"the smoothing width of {e.kind} '{e.name}' ({e.location.file.rsplit('/', 1)[-1]}:{e.location.line})",
+                e.smooth) for e in graph.elements if e.smooth is not None]
+    return tuple((what, w) for what, w in widths if w.free_symbols)
+
+
 def derive_equations(causal: CausalBondGraph) -> StateEquations:
     graph = causal.graph
     states, state_of = _states(causal)
@@ -204,6 +214,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         outputs=tuple(outputs),
         jacobian=derive_jacobian(tuple(states), tuple(rhs), tuple(derivatives)),
         surfaces=surfaces,
+        widths=_parameter_widths(graph),
         **switching,
     )
 

@@ -163,18 +163,25 @@ def encoded_defaults(equations) -> list:
     """Each parameter's default: a number, [tree, [indices of the parameters it reads]], or, for
     a default outside the tree's vocabulary, (function, indices) evaluating its expression."""
     symbols = [p.symbol for p in equations.parameters]
+    return [_encoded(p.default, symbols) if p.default.free_symbols else float(p.default)
+            for p in equations.parameters]
+
+
+def encoded_widths(equations) -> list:
+    """[description, entry] for each smoothing width that reads parameters, the entry encoded as a
+    default is (see encoded_defaults)."""
+    symbols = [p.symbol for p in equations.parameters]
+    return [[what, _encoded(width, symbols)] for what, width in equations.widths]
+
+
+def _encoded(expr: sp.Expr, symbols: list):
+    """[tree, [indices of the parameters it reads]], or (function, indices) outside the tree's vocabulary."""
     index = {s: j for j, s in enumerate(symbols)}
-    out = []
-    for p in equations.parameters:
-        if not p.default.free_symbols:
-            out.append(float(p.default))
-            continue
-        used = sorted(index[s] for s in p.default.free_symbols if s in index)
-        try:
-            out.append([encode(p.default, index), used])
-        except Unsupported:
-            out.append((_lambdified(p.default, symbols, used), used))
-    return out
+    used = sorted(index[s] for s in expr.free_symbols if s in index)
+    try:
+        return [encode(expr, index), used]
+    except Unsupported:
+        return (_lambdified(expr, symbols, used), used)
 
 
 def simulator_defaults(entries) -> list:
@@ -197,6 +204,11 @@ def default_functions(equations) -> list:
     return simulator_defaults(encoded_defaults(equations))
 
 
+def width_functions(entries) -> list:
+    """Entries of `encoded_widths` in the form `Simulator` takes: (description, (function, indices))."""
+    return [(what, f) for (what, _), f in zip(entries, simulator_defaults([e for _, e in entries]))]
+
+
 @dataclass(frozen=True)
 class ModelInfo:
     library_key: str
@@ -213,22 +225,28 @@ class ModelInfo:
     # Checked at every output time: [name, "constant" | "condition", index of its value among the
     # outputs, index of its tolerance (constant) or -1, "file:line"].
     invariants: tuple = ()
+    # Smoothing widths that read parameters: [description, [tree, [indices]]] (see encoded_widths).
+    widths: tuple = ()
 
     @classmethod
     def of(cls, front, library_key: str) -> "ModelInfo":
         eq = front.equations
-        defaults = encoded_defaults(eq)
-        cacheable = not any(isinstance(d, tuple) for d in defaults)  # a function cannot be written
+        defaults, widths = encoded_defaults(eq), encoded_widths(eq)
+        # a function cannot be written
+        cacheable = not any(isinstance(d, tuple) for d in defaults + [e for _, e in widths])
         newton = [a.origin.split("; ")[0] for a in eq.assignments if isinstance(a, NewtonSolve)]
         return cls(library_key, eq.state_names, eq.parameter_names, eq.output_names, tuple(defaults),
                    tuple(s.describe() for s in eq.surfaces), tuple(newton),
                    tuple(d.format() for d in front.causal.warnings),
                    tuple(r for r, _, _ in eq.jacobian.entries), tuple(c for _, c, _ in eq.jacobian.entries),
-                   cacheable, invariant_table(front.invariants, eq.output_names))
+                   cacheable, invariant_table(front.invariants, eq.output_names), tuple(widths))
 
     def default_functions(self) -> list:
         """The defaults in the form `Simulator` takes: numbers, or (function, indices)."""
         return simulator_defaults(self.defaults)
+
+    def width_functions(self) -> list:
+        return width_functions(self.widths)
 
     def to_json(self) -> str:
         if not self.cacheable:
@@ -290,6 +308,7 @@ def validated_info(text: str) -> ModelInfo:
     _check_jacobian_lists(data)
     _check_invariants(data.get("invariants", []), len(data["output_names"]))
     _check_defaults(data["defaults"], len(data["parameter_names"]))
+    _check_widths(data.get("widths", []), len(data["parameter_names"]))
     return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # as from_json
 
 
@@ -372,6 +391,19 @@ def _check_defaults(defaults, n_params: int) -> None:
         fault = _tree_fault(d[0], set(d[1]))
         if fault:
             raise InvalidModelInfo(f"the default of parameter {i}: {fault}")
+
+
+def _check_widths(widths, n_params: int) -> None:
+    """Each width is [description, [tree, [parameters it reads]]]."""
+    if not isinstance(widths, list):
+        raise InvalidModelInfo("widths is not a list")
+    for k, w in enumerate(widths):
+        if not (isinstance(w, list) and len(w) == 2 and isinstance(w[0], str) and isinstance(w[1], list)
+                and len(w[1]) == 2 and _are_indices(w[1][1], n_params)):
+            raise InvalidModelInfo(f"smoothing width {k} is not [description, [tree, [parameters it reads]]]")
+        fault = _tree_fault(w[1][0], set(w[1][1]))
+        if fault:
+            raise InvalidModelInfo(f"smoothing width {k}: {fault}")
 
 
 def _tree_fault(tree, readable: set) -> str | None:

@@ -203,7 +203,8 @@ class Model(Simulator):
 
     def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
                  source: CSource | None = None, origin: tuple | None = None) -> None:
-        super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions())
+        super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions(),
+                         info.width_functions())
         self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib

@@ -15,7 +15,7 @@ import sympy as sp
 
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
-from .info import default_functions
+from .info import default_functions, encoded_widths, width_functions
 from .simulation import Event, Simulator, SolverOptions
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .switching import mode_symbol
@@ -204,7 +204,7 @@ def _recoverable_rhs(f, plist, failure: dict):
 class ReferenceModel(Simulator):
     def __init__(self, equations: StateEquations, method: str = "cvode") -> None:
         super().__init__(equations.state_names, equations.parameter_names, equations.output_names,
-                         default_functions(equations))
+                         default_functions(equations), width_functions(encoded_widths(equations)))
         self.equations = equations
         if method not in ("cvode", "scipy"):
             raise FingerbgError(f"unknown reference method {method!r}; use 'cvode' or 'scipy'")

@@ -269,13 +269,16 @@ def _shape_text(shape: tuple) -> str:
 class Simulator:
     """Argument handling common to the C path and the reference."""
 
-    def __init__(self, state_names, parameter_names, output_names, defaults) -> None:
+    def __init__(self, state_names, parameter_names, output_names, defaults, widths=()) -> None:
         """`defaults`: for each parameter a number, or (function, indices of the earlier
-        parameters it reads) for a default written as an expression of them."""
+        parameters it reads) for a default written as an expression of them.  `widths`: the
+        smoothing widths that read parameters, (description, (function, indices)), checked
+        whenever a run overrides a parameter they read."""
         self.state_names = tuple(state_names)
         self.parameter_names = tuple(parameter_names)
         self.output_names = tuple(output_names)
         self._defaults = list(defaults)
+        self._widths = list(widths)
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
@@ -302,7 +305,23 @@ class Simulator:
         key = frozenset(given)
         if key not in self._affected:
             self._affected[key] = sorted(self._readers_of(key) | key)
-        return self._evaluate(self._base.copy(), self._affected[key], given)
+        values = self._evaluate(self._base.copy(), self._affected[key], given)
+        self._check_widths(values, set(self._affected[key]))
+        return values
+
+    def _check_widths(self, values: np.ndarray, changed: set) -> None:
+        """A negative smoothing width would flip every switch it smooths and zero divides by zero:
+        the bond-graph stage refuses them at the defaults, this at the parameters of a run."""
+        for what, (function, used) in self._widths:
+            if changed.isdisjoint(used):
+                continue
+            try:
+                width = float(function(*(values[j] for j in used)))
+            except (ArithmeticError, ValueError, TypeError):
+                width = math.nan
+            if not (math.isfinite(width) and width > 0):
+                given = ", ".join(f"{self.parameter_names[j]} = {values[j]:g}" for j in used)
+                raise ArgumentError(f"{what} must be positive and finite, got {width:g} with {given}")
 
     def _evaluate(self, values: np.ndarray, indices, given: dict) -> np.ndarray:
         """Set values[i] for i in `indices` (ascending: a default reads only earlier parameters)."""

@@ -303,6 +303,9 @@ BAD_FIELDS = [
     (lambda d: d.update(library_key=d["library_key"].upper()), "library_key"),
     (lambda d: d.update(state_names="mass.p"), "state_names is not a list of strings"),
     (lambda d: d.update(evil=1), "unknown fields ['evil']"),
+    (lambda d: d.update(widths="w"), "widths is not a list"),
+    (lambda d: d.update(widths=[["w", [["p", 9], [9]]]]), "smoothing width 0 is not [description"),
+    (lambda d: d.update(widths=[["w", [["evil", ["p", 0]], [0]]]]), "smoothing width 0: 'evil' is not an operator"),
 ]
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
+from fingerbg_compiler.simulation import ArgumentError
 
 W = 0.1
 LAWS = {  # the rate of mass m_<name>, and its closed form
@@ -178,3 +179,25 @@ def test_a_literal_below_double_precision_is_a_located_error():
 def test_a_positive_parameter_width_is_accepted():
     model = fb.compile(WIDTH_MODEL.replace("WIDTH", "tiny"))
     assert model.simulate(t_end=1, dt=1)["m.p"][-1] == pytest.approx(1.0)
+
+
+# A width that reads parameters is checked again whenever a run overrides them: the compile-time
+# check saw only the defaults (issue 13: a negative width silently flips every switch it smooths).
+@pytest.mark.parametrize("value, got", [(-1e-3, "got -0.001 with w = -0.001"), (0.0, "got 0 with w = 0")])
+@pytest.mark.parametrize("where", ["element", "option"])
+def test_a_width_overridden_at_run_time_is_checked(tmp_path, where, value, got):
+    text = WIDTH_MODEL.replace("WIDTH", "w").replace("param tiny", "param w = 1e-3\nparam tiny")
+    if where == "element":
+        text = text.replace("option switching = smooth(w)\n", "").replace("sign(x0))", "sign(x0), smooth = w)")
+    what = "the smoothing width of Se 's' (<string>:" if where == "element" else "the smoothing width (option switching)"
+    fresh = fb.compile(text, cache_dir=tmp_path)
+    cached = fb.compile(text, cache_dir=tmp_path)  # from the cache: its ModelInfo carries the width
+    for simulator in (fresh, cached, fresh.reference()):
+        assert simulator.simulate(t_end=1, dt=1, params={"w": 2e-3})["m.p"][-1] == pytest.approx(1.0)
+        with pytest.raises(ArgumentError) as info:
+            simulator.simulate(t_end=1, dt=1, params={"w": value})
+        assert what in str(info.value) and f"must be positive and finite, {got}" in str(info.value)
+    # a width that reads a parameter through another one's default
+    derived = fb.compile(text.replace("param w = 1e-3", "param w0 = 1e-3\nparam w = 2*w0"), cache_dir=tmp_path)
+    with pytest.raises(ArgumentError, match=r"positive and finite, got -0.002 with w = -0.002"):
+        derived.simulate(t_end=1, dt=1, params={"w0": -1e-3})
