@@ -21,11 +21,14 @@ test-fast: setup
 	@$(PY) -m pytest -q -m "not finger and not slow_finger"
 
 ## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
-## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), then
-## compile time against model size (compile_scaling.md).  Development: make bench BENCH_ARGS=--quick
-## (or --only finger, --chain 1,4; see bench/run_bench.py).
+## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), MuJoCo
+## on the FDP task (mujoco.md) and BondGraphTools on the mass-spring-damper chain (bgt.md), then compile
+## time against model size (compile_scaling.md).  Development: make bench BENCH_ARGS=--quick
+## (or --only finger, --only mujoco, --only bgt, --chain 1,4; see bench/run_bench.py).
 bench: setup
 	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
+	@$(PY) -m pip install -q mujoco >> .venv/bench-pip.log 2>&1 || echo "(MuJoCo not installed: its bench is skipped)"
+	@$(PY) bench/bgt_chain.py --setup > .venv/bench-bgt.log 2>&1 || echo "(BondGraphTools' venv not set up: its rows are skipped; .venv/bench-bgt.log)"
 	@$(PY) bench/run_bench.py $(BENCH_ARGS)
 	@$(PY) bench/chain.py
 

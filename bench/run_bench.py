@@ -28,7 +28,9 @@ Writes bench/results/bench.md and bench.json.  Benchmarks only: nothing here is 
     python bench/run_bench.py --render bench/results/bench.json     (bench.md again from the numbers)
 
 --only keeps the models whose family or file name contains one of the words (examples, finger,
-chain, index_finger.bg, ...); --quick is for development: fewer repeats, spans cut to a fifth.
+chain, index_finger.bg, ...); --only mujoco, --only bgt run only those benches (bench/mujoco_finger.py,
+bench/bgt_chain.py; without --only they run after this one); --quick is for development: fewer
+repeats, spans cut to a fifth.
 A full run takes about 27 minutes on the 2-core machine (10 of them JiTCODE builds that run into
 their deadline); `--quick --only finger` about 9.
 """
@@ -69,6 +71,8 @@ FINGER_OUTPUTS = ("theta_MCP", "theta_PIP", "theta_DIP")
 C_SOLVERS = [("C, auto", "auto"), ("C, dense, analytic J", "dense"), ("C, KLU, analytic J", "klu"),
              ("C, band, analytic J", "band"), ("C, dense, CVODE FD J", "dense-fd")]
 BASE = "C, auto"  # every ratio is against this row (same model variant, same span): simulate() as a user calls it
+# benches of their own, run after this one (each writes its own report): --only mujoco / --only bgt runs one alone
+EXTRAS = {"mujoco": "mujoco_finger", "bgt": "bgt_chain"}
 
 
 @dataclass
@@ -583,6 +587,11 @@ def main(argv=None) -> None:
         (args.out / "bench.md").write_text(text)
         print(text)
         return
+    asked = [w.strip() for w in args.only.split(",") if w.strip()]
+    extras = [w for w in asked if w in EXTRAS] if asked else list(EXTRAS)
+    if asked and len(extras) == len(asked):
+        run_extras(extras, args)
+        return
     settings = Settings(foreign=not args.no_foreign)
     if args.quick:
         settings = Settings(repeats=3, slow_repeats=1, budget=1.0, span_scale=0.2, foreign=not args.no_foreign,
@@ -630,6 +639,16 @@ def main(argv=None) -> None:
     text = markdown(meta, models, goals, overhead, notes)
     (args.out / "bench.md").write_text(text)
     print(text)
+    run_extras(extras, args)
+
+
+def run_extras(names: list[str], args) -> None:
+    """The benches of EXTRAS (bench/mujoco_finger.py: MuJoCo on the FDP task; bench/bgt_chain.py:
+    BondGraphTools on the mass-spring-damper chain), with --quick and --out passed on."""
+    import importlib
+
+    for name in names:
+        importlib.import_module(EXTRAS[name]).main((["--quick"] if args.quick else []) + ["--out", str(args.out)])
 
 
 if __name__ == "__main__":
