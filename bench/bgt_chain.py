@@ -11,8 +11,9 @@ Both simulate t = 0..10 s with outputs every 10 ms at rtol 1e-6, atol 1e-8 from 
 state (the first mass displaced by x0): ours `simulate()` (CVODE BDF in C, linear solver auto);
 BondGraphTools its residuals (the reduced constitutive relations lambdified by sympy) with scikits.odes'
 IDA, as its simulate() calls them but with the tolerances set (simulate() has no tolerance argument).
-Reported: the simulation times (wall medians, CPU beside them), the build times (ours: cold compile
-with an empty cache, gcc included; theirs: building the model, the symbolic reduction and lambdify),
+Reported: the simulation times (wall medians, CPU beside them), the build times, wall (CPU) (ours:
+cold compile with an empty cache, gcc included; theirs: building the model, the symbolic reduction
+and lambdify),
 and the answers: the final positions x_i = -(s[1].q + ... + s[i].q) of both against our tight run
 (rtol 1e-10, atol 1e-12).  Writes bench/results/bgt.md and bgt.json.
 
@@ -41,6 +42,7 @@ if str(ROOT) not in sys.path:  # this checkout's compiler
 sys.path.insert(0, str(BENCH))
 
 import fingerbg_compiler as fb  # noqa: E402
+from chain import cpu  # noqa: E402  (CPU of this process and its children: gcc)
 from mujoco_finger import uptime  # noqa: E402
 
 CHAIN = ROOT / "models" / "examples" / "mass_chain.bg"
@@ -103,9 +105,9 @@ def ours(n: int, repeats: int, budget: float) -> tuple[dict, np.ndarray, np.ndar
     """Our C path on the chain: cold compile and timed runs; the final positions, the tight run's
     and the model's parameters."""
     with tempfile.TemporaryDirectory(prefix="fbg-bgt-cold-") as cache:
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0 = time.perf_counter(), cpu()
         model = fb.compile(CHAIN, cache_dir=cache, define={"N": n})
-        compile_s, compile_cpu = time.perf_counter() - w0, time.process_time() - c0
+        compile_s, compile_cpu = time.perf_counter() - w0, cpu() - c0
         walls, cpus, spent = [], [], 0.0
         while not walls or (len(walls) < repeats and spent + statistics.median(walls) < budget):
             w0, c0 = time.perf_counter(), time.process_time()
@@ -157,17 +159,20 @@ def markdown(data: dict) -> str:
              f"t = 0..{GRID['t_end']:g} s, outputs every {1e3 * GRID['dt']:g} ms, rtol {TOL['rtol']:g}, atol {TOL['atol']:g} "
              "for both: ours CVODE BDF in C; BondGraphTools its lambdified residuals with scikits.odes' IDA (as its "
              "simulate() runs them, with the tolerances set). Error: max over the masses of |x_i(t_end) - our tight "
-             f"run's| (rtol {TIGHT['rtol']:g}, atol {TIGHT['atol']:g}), in metres. Times: wall medians, CPU beside them.", ""]
+             f"run's| (rtol {TIGHT['rtol']:g}, atol {TIGHT['atol']:g}), in metres. Times: medians of repeats, wall and CPU "
+             "(read the CPU ratio: on a loaded machine the longer runs also wait for a core).", ""]
     if meta.get("skipped"):
         lines += [f"**BondGraphTools skipped**: {meta['skipped']}.", ""]
-    lines += ["| N | states | ours: compile [s] | ours [ms] | ours CPU [ms] | steps | BGT: build [s] | BGT [ms] | "
+    lines += ["| N | states | ours: compile [s] (CPU) | ours [ms] | ours CPU [ms] | steps | BGT: build [s] (CPU) | BGT [ms] | "
               "BGT CPU [ms] | BGT / ours (wall) | (CPU) | ours error [m] | BGT error [m] | BGT - ours [m] |",
               "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in data["rows"]:
         o, b = r["ours"], r["bgt"]
-        theirs_ = (f"{b['build_seconds']:.3g} | {1e3 * b['seconds']:.4g} | {1e3 * b['cpu_seconds']:.4g}"
+        theirs_ = (f"{b['build_seconds']:.3g} ({b['build_cpu_seconds']:.3g}) | {1e3 * b['seconds']:.4g} | "
+                   f"{1e3 * b['cpu_seconds']:.4g}"
                    if "seconds" in b else f"{b.get('failed') or b.get('skipped')} | - | -")
-        lines.append(f"| {r['N']} | {o['states']} | {o['compile_seconds']:.3g} | {1e3 * o['seconds']:.4g} | "
+        lines.append(f"| {r['N']} | {o['states']} | {o['compile_seconds']:.3g} ({o['compile_cpu_seconds']:.3g}) | "
+                     f"{1e3 * o['seconds']:.4g} | "
                      f"{1e3 * o['cpu_seconds']:.4g} | {o['steps']} | {theirs_} | {_f(r.get('ratio'), '.3g')} | "
                      f"{_f(r.get('cpu_ratio'), '.3g')} | {r['ours_error_m']:.2g} | {_f(r.get('bgt_error_m'), '.2g')} | "
                      f"{_f(r.get('bgt_vs_ours_m'), '.2g')} |")

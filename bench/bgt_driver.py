@@ -76,11 +76,11 @@ def main(argv) -> dict:
     from BondGraphTools.sim_tools import _bondgraph_to_residuals, _fetch_ic
 
     n = int(job["N"])
-    w0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     model = chain(n, job["M"], job["k"], job["c"])
     labels = state_labels(model)
     residual, _ = _bondgraph_to_residuals(model)  # the symbolic reduction and lambdify
-    build_s = time.perf_counter() - w0
+    build_s, build_cpu = time.perf_counter() - w0, time.process_time() - c0
     x0 = np.zeros(len(labels))
     x0[labels.index("s1.q")] = -job["x0"]
     if n >= 2:
@@ -106,7 +106,7 @@ def main(argv) -> dict:
     return {"versions": {"BondGraphTools": version("BondGraphTools"), "sympy": sympy.__version__,
                          "numpy": np.__version__, "scipy": scipy.__version__, "scikits.odes": version("scikits.odes"),
                          "python": sys.version.split()[0]},
-            "N": n, "build_seconds": build_s, "seconds": statistics.median(walls), "min_seconds": min(walls),
+            "N": n, "build_seconds": build_s, "build_cpu_seconds": build_cpu, "seconds": statistics.median(walls), "min_seconds": min(walls),
             "cpu_seconds": statistics.median(cpus), "repeats": len(walls), "states": labels,
             "t_end": float(solution.values.t[-1]), "final": solution.values.y[-1].tolist(),
             "relations": [str(r) for r in model.constitutive_relations] if n == 1 else None}

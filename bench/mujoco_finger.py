@@ -19,7 +19,7 @@ and every number from the compiled model's parameters, so the two models share o
 * Accuracy: each tool against its own reference: ours at rtol 1e-11 (atol 1e-14), MuJoCo at
   dt = 1e-6.  Error = max over the three joint angles and the output times (every 10 ms) of
   |angle - reference|, in degrees.  Sweeps: rtol for CVODE (atol = 1e-3 rtol), dt for MuJoCo.
-  "Time to 0.1 deg" = the fastest setting whose error is at most 0.1 deg.  The two references
+  "Time to 0.1 deg" = the time of the loosest setting whose error is at most 0.1 deg.  The two references
   are compared with each other too (the models' content is the same up to MuJoCo's first-order
   time stepping at dt = 1e-6).
 * Beside it: the full planar finger (models/finger/index_finger_planar.bg, extensor network,
@@ -43,6 +43,7 @@ import statistics
 import subprocess
 import sys
 import time
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,7 @@ if str(ROOT) not in sys.path:  # this checkout's compiler
     sys.path.insert(0, str(ROOT))
 
 import fingerbg_compiler as fb  # noqa: E402
+from fingerbg_compiler.simulation import InvariantWarning  # noqa: E402
 from fingerbg_compiler.syntax import Number, TableDecl, parse_model  # noqa: E402
 
 MODEL = BENCH / "fdp_finger.bg"
@@ -255,16 +257,18 @@ def mujoco_sweep(finger: Finger, dts, budget: float, repeats: int) -> dict:
         _, bare = timed(lambda sim=sim, steps=steps: sim.bare_steps(steps), budget / 4, repeats)
         rows.append({"dt": dt, **times, "steps": steps, "error_deg": error_deg(angles, reference),
                      "us_per_step": 1e6 * times["seconds"] / steps, "bare_seconds": bare["seconds"],
+                     "bare_cpu_seconds": bare["cpu_seconds"],
                      "bare_us_per_step": 1e6 * bare["seconds"] / steps})
     return {"reference": {"dt": DT_REFERENCE, "final_deg": np.degrees(reference[-1]).tolist(),
                           "check": f"dt {2 * DT_REFERENCE:g}", "check_deg": error_deg(check, reference)},
             "rows": rows, "reference_angles": reference}
 
 
-def at_threshold(rows: list[dict]) -> dict | None:
-    """The fastest setting whose error is at most THRESHOLD_DEG."""
+def at_threshold(rows: list[dict], setting: str) -> dict | None:
+    """The loosest setting (largest rtol or dt) whose error is at most THRESHOLD_DEG: chosen by the
+    error, not by the times, which on a shared machine are too noisy to rank neighbours."""
     good = [r for r in rows if r.get("error_deg", math.inf) <= THRESHOLD_DEG]
-    return min(good, key=lambda r: r["seconds"]) if good else None
+    return max(good, key=lambda r: r[setting]) if good else None
 
 
 def c_sweep(model, params: dict, tight: dict, rtols, budget: float, repeats: int) -> dict:
@@ -277,7 +281,9 @@ def c_sweep(model, params: dict, tight: dict, rtols, budget: float, repeats: int
     for rtol in rtols:
         tol = {"rtol": rtol, "atol": rtol * ATOL_PER_RTOL}
         try:
-            result, times = timed(lambda tol=tol: model.simulate(**grid, **tol), budget, repeats)
+            with warnings.catch_warnings():  # a loose run breaking the model's invariants is counted below
+                warnings.simplefilter("ignore", InvariantWarning)
+                result, times = timed(lambda tol=tol: model.simulate(**grid, **tol), budget, repeats)
         except fb.FingerbgError as exc:
             rows.append({"rtol": rtol, "atol": tol["atol"], "failed": f"{type(exc).__name__}: {exc}"[:300]})
             continue
@@ -285,6 +291,7 @@ def c_sweep(model, params: dict, tight: dict, rtols, budget: float, repeats: int
         rows.append({"rtol": rtol, "atol": tol["atol"], **times, "steps": int(stats["steps"]),
                      "rhs_evals": int(stats["rhs_evals"]), "jac_evals": int(stats["jac_evals"]),
                      "events": int(stats.get("n_events", 0)), "linear_solver": stats.get("linear_solver"),
+                     "invariants_violated": len(result.violations),
                      "error_deg": error_deg(angles_of(result), reference),
                      "us_per_step": 1e6 * times["seconds"] / max(int(stats["steps"]), 1)})
     return {"reference": {**tight, "final_deg": np.degrees(reference[-1]).tolist(),
@@ -311,7 +318,7 @@ def summary(data: dict) -> list[dict]:
                                 ("full_c", "ours (C, CVODE BDF), full planar finger", "rtol")):
         if key not in data:
             continue
-        best = at_threshold(data[key]["rows"])
+        best = at_threshold(data[key]["rows"], setting)
         out.append({"what": label, "setting": f"{setting} = {best[setting]:g}" if best else "none reaches it",
                     "seconds": best["seconds"] if best else None, "steps": best["steps"] if best else None,
                     "cpu_seconds": best["cpu_seconds"] if best else None,
@@ -325,21 +332,23 @@ def _f(value, fmt: str) -> str:
 
 
 def sweep_table(rows: list[dict], setting: str, mujoco: bool) -> list[str]:
-    head = f"| {setting} | time [ms] | min [ms] | CPU [ms] | runs | steps | µs/step | error [deg] |"
+    head = f"| {setting} | wall [ms] | wall min [ms] | CPU [ms] | runs | steps | wall µs/step | error [deg] |"
     rule = "|---:|---:|---:|---:|---:|---:|---:|---:|"
-    if mujoco:
-        head, rule = head + " bare mj_step [ms] | bare µs/step |", rule + "---:|---:|"
-    lines = [head, rule]
+    extra = (" bare mj_step wall [ms] | bare CPU [ms] | bare wall µs/step |", "---:|---:|---:|") if mujoco else \
+        (" invariants violated |", "---:|")
+    lines = [head + extra[0], rule + extra[1]]
     for r in rows:
         if "failed" in r:
-            lines.append(f"| {r[setting]:g} | {r['failed']} |" + " |" * (7 + 2 * mujoco))
+            lines.append(f"| {r[setting]:g} | {r['failed']} |" + " |" * (7 + extra[1].count("|")))
             continue
         mark = " **≤ 0.1**" if r["error_deg"] <= THRESHOLD_DEG else ""
         line = (f"| {r[setting]:g} | {1e3 * r['seconds']:.4g} | {1e3 * r['min_seconds']:.4g} | "
                 f"{1e3 * r['cpu_seconds']:.4g} | {r['repeats']} | {r['steps']} | {r['us_per_step']:.3g} | "
                 f"{r['error_deg']:.2g}{mark} |")
         if mujoco:
-            line += f" {1e3 * r['bare_seconds']:.4g} | {r['bare_us_per_step']:.3g} |"
+            line += f" {1e3 * r['bare_seconds']:.4g} | {1e3 * r['bare_cpu_seconds']:.4g} | {r['bare_us_per_step']:.3g} |"
+        else:
+            line += f" {r['invariants_violated']} |"
         lines.append(line)
     return lines
 
@@ -357,14 +366,16 @@ def markdown(data: dict) -> str:
              "output times of |angle - the tool's own reference| in degrees (ours: rtol "
              f"{C_TIGHT['rtol']:g}; MuJoCo: dt {DT_REFERENCE:g}; full finger: rtol {FULL_TIGHT['rtol']:g}). CVODE "
              f"sweeps rtol with atol = {ATOL_PER_RTOL:g} rtol; MuJoCo sweeps dt (implicitfast), with the range-of-"
-             "motion force and the ramped tensions set from Python before each mj_step. Times: wall-clock medians.", "",
+             "motion force and the ramped tensions set from Python before each mj_step. Times: medians of repeats, CPU "
+             "time of this process and wall-clock.", "",
              "## Time to reach 0.1° joint-angle error", "",
-             "| what | setting | time [ms] | CPU [ms] | steps | µs/step | error [deg] |",
+             "| what | setting | CPU [ms] | wall [ms] | steps | CPU µs/step | error [deg] |",
              "|---|---|---:|---:|---:|---:|---:|"]
     for s in data["summary"]:
-        ms = [None if s[k] is None else 1e3 * s[k] for k in ("seconds", "cpu_seconds")]
+        ms = [None if s[k] is None else 1e3 * s[k] for k in ("cpu_seconds", "seconds")]
+        per_step = ms[0] * 1e3 / s["steps"] if s["steps"] else None
         lines.append(f"| {s['what']} | {s['setting']} | {_f(ms[0], '.4g')} | {_f(ms[1], '.4g')} | "
-                     f"{_f(s['steps'], 'd')} | {_f(s['us_per_step'], '.3g')} | {_f(s['error_deg'], '.2g')} |")
+                     f"{_f(s['steps'], 'd')} | {_f(per_step, '.3g')} | {_f(s['error_deg'], '.2g')} |")
     lines += [""] + data["notes"] + [""]
     for key, title, setting, mujoco in (("fdp_c", "Ours on the FDP task (rtol sweep)", "rtol", False),
                                         ("fdp_mujoco", "MuJoCo on the FDP task (dt sweep)", "dt", True),
@@ -383,20 +394,26 @@ def notes_of(data: dict) -> list[str]:
     notes = []
     if "cross_reference_deg" in data:
         notes.append(f"* The two references agree to {data['cross_reference_deg']:.2g}° (max over joints and output "
-                     "times): the two models have the same content.")
+                     "times), which is MuJoCo's own step error at dt 1e-6 (its check against dt 2e-6 below): the two "
+                     "models have the same content.")
     ours, theirs, full = rows.get("fdp_c"), rows.get("fdp_mujoco"), rows.get("full_c")
     if ours and theirs and ours["seconds"] and theirs["seconds"]:
-        notes.append(f"* At 0.1°: MuJoCo takes {theirs['seconds'] / ours['seconds']:.3g}× our wall time on the FDP task, "
-                     f"{theirs['cpu_seconds'] / ours['cpu_seconds']:.3g}× our CPU time (> 1: ours is faster).")
+        notes.append(f"* At 0.1°: MuJoCo takes {theirs['cpu_seconds'] / ours['cpu_seconds']:.3g}× our CPU time on the FDP "
+                     f"task ({theirs['seconds'] / ours['seconds']:.3g}× our wall time; > 1: ours is faster).")
         bare = next(r for r in data["fdp_mujoco"]["rows"] if f"dt = {r['dt']:g}" == theirs["setting"])
         notes.append(f"* Bare mj_step (no range-of-motion force, constant controls, the same number of steps inside "
-                     f"MuJoCo) at that dt: {1e3 * bare['bare_seconds']:.4g} ms wall, {bare['bare_seconds'] / ours['seconds']:.3g}× "
-                     "our wall time: a lower bound on MuJoCo's cost, not the task.")
+                     f"MuJoCo) at that dt: {1e3 * bare['bare_cpu_seconds']:.4g} ms CPU, "
+                     f"{bare['bare_cpu_seconds'] / ours['cpu_seconds']:.3g}× our CPU time: a lower bound on MuJoCo's cost, "
+                     "not the task.")
     if ours and full and ours["seconds"] and full["seconds"]:
-        notes.append(f"* The full planar finger at 0.1° takes {full['seconds'] / ours['seconds']:.3g}× the FDP task's wall "
-                     f"time ({full['cpu_seconds'] / ours['cpu_seconds']:.3g}× its CPU time) on our C path.")
-    notes.append("* On a loaded machine the wall time includes waiting for a core; the CPU time (this process) is the "
-                 "steadier of the two.")
+        notes.append(f"* The full planar finger at 0.1° takes {full['cpu_seconds'] / ours['cpu_seconds']:.3g}× the FDP "
+                     f"task's CPU time on our C path ({full['cpu_seconds'] / theirs['cpu_seconds']:.3g}× MuJoCo's on the FDP "
+                     "task)." if theirs and theirs["cpu_seconds"] else
+                     f"* The full planar finger at 0.1° takes {full['cpu_seconds'] / ours['cpu_seconds']:.3g}× the FDP "
+                     "task's CPU time on our C path.")
+    notes.append("* Read the CPU times (this process): on a loaded machine a run longer than a scheduler slice also "
+                 "waits for a core, so wall time inflates the longer runs (MuJoCo's, the full finger's) more than a "
+                 "run of ours of a few ms.")
     return notes
 
 
