@@ -106,6 +106,8 @@ class Finger:
 
 
 def finger_of(path: Path, params: dict) -> Finger:
+    """The finger of the model file at `path` with `params` set: the structure from its tables, every
+    number from its compiled parameters (finger.bg's names: L1, m1, J1, k_MCP, th_MCP0, ...)."""
     rows = tables(path)
     model = fb.compile(path)
     values = dict(zip(model.parameter_names, model.parameter_vector(params).tolist()))
