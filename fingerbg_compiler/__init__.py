@@ -15,11 +15,14 @@ The compiler is a pipeline, one module per stage::
 `compile()` runs all of it; `Model.reference()` gives the pure-Python simulator
 of the same equations.
 """
+# The one place the version is written: pyproject.toml reads it, and so do `fingerbg --version` and
+# the generated C (codegen.py, which is why it comes before the imports).
 __version__ = "0.1.0"
 
 from .build import CacheWarning  # noqa: E402
+from .builder import ModelBuilder  # noqa: E402
 from .errors import BuildError, FingerbgError, ModelError, SimulationError  # noqa: E402
-from .model import Model, Result, compile, load_equations  # noqa: E402
+from .model import Model, Result, analyse, compile, load_equations  # noqa: E402
 
-__all__ = ["compile", "load_equations", "Model", "Result", "ModelError", "SimulationError", "BuildError",
-           "CacheWarning", "FingerbgError", "__version__"]
+__all__ = ["compile", "analyse", "load_equations", "Model", "Result", "ModelBuilder", "ModelError",
+           "SimulationError", "BuildError", "CacheWarning", "FingerbgError", "__version__"]

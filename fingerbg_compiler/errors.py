@@ -71,7 +71,8 @@ class ModelError(FingerbgError):
 
     diagnostics: list[Diagnostic] = field(default_factory=list)
 
-    def __init__(self, message_or_diagnostics, location: Location | None = None, notes=()):
+    def __init__(self, message_or_diagnostics: str | list[Diagnostic], location: Location | None = None,
+                 notes: tuple | list = ()) -> None:
         if isinstance(message_or_diagnostics, str):
             self.diagnostics = [Diagnostic(message_or_diagnostics, location, notes=tuple(notes))]
         else:
@@ -99,7 +100,7 @@ class ErrorCollector:
 class SimulationError(FingerbgError):
     """The integrator failed; carries the solver flag, the time reached and the partial result."""
 
-    def __init__(self, message: str, flag: int, flag_name: str, t_reached: float, result=None):
+    def __init__(self, message: str, flag: int, flag_name: str, t_reached: float, result: object = None) -> None:
         self.flag = flag
         self.flag_name = flag_name
         self.t_reached = t_reached  # where the integrator stopped; `result` holds the rows written before

@@ -13,8 +13,10 @@ import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .bondgraph import build_bond_graph
 from .build import CacheWarning, Library, build_library, cache_root, load_cached_library, sundials_identity
@@ -31,6 +33,10 @@ from .elaborate import elaborate, normalise_define, source_files
 from .timescales import MIXED as MIXED_SURFACE
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
+
+
+if TYPE_CHECKING:
+    from .reference import ReferenceModel
 
 
 class CausalityWarning(UserWarning):
@@ -117,6 +123,7 @@ def _analysed(text: str, name: str, key: str | None, define: dict | None = None)
 
 
 def load_equations(path_or_text: str | os.PathLike, define: dict | None = None) -> StateEquations:
+    """The state equations of a model file (or text), without generating or building C."""
     return analyse(path_or_text, define).equations
 
 
@@ -218,23 +225,27 @@ class Model(Simulator):
 
     @property
     def equations(self) -> StateEquations:
+        """The symbolic state equations (sympy) the library was generated from."""
         return self.front.equations
 
     @property
     def causal(self) -> CausalBondGraph:
+        """The bond graph with its causal strokes (`fingerbg check` prints it)."""
         return self.front.causal
 
     @property
     def source(self) -> CSource:
+        """The generated C source of the model."""
         if self._source is None:
             self._source = generate_c(self.equations)
         return self._source
 
     @property
-    def warnings(self):
+    def warnings(self) -> tuple:
+        """The causality warnings (causal preferences of the model that could not be honoured)."""
         return self.causal.warnings
 
-    def reference(self, method: str = "cvode"):
+    def reference(self, method: str = "cvode") -> "ReferenceModel":
         """The pure-Python simulator of the same equations (`method` "cvode" or "scipy")."""
         from .reference import ReferenceModel
 
@@ -244,9 +255,10 @@ class Model(Simulator):
 
     @property
     def invariants(self) -> tuple:
+        """The model's invariants: (name, kind, value index, tolerance index, where) each."""
         return self.info.invariants
 
-    def invariant_check(self, y: np.ndarray):
+    def invariant_check(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The C runtime's check of the invariants on the output rows (fbg_check_invariants)."""
         ffi, n = self._ffi, len(self.info.invariants)
         table = ffi.new("fbg_invariant[]", [(0 if kind == "constant" else 1, value, tol)
@@ -260,6 +272,7 @@ class Model(Simulator):
         return counts, first, worst, excess
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
+        """The initial state for the parameter vector `p`, computed in C."""
         x0 = np.zeros(len(self.state_names))
         self._lib.fbgm_initial(self._ffi.from_buffer("double[]", p), self._ffi.from_buffer("double[]", x0))
         return x0
@@ -275,7 +288,7 @@ class Model(Simulator):
                                   ffi.from_buffer("double[]", modes))
         return np.concatenate([p, modes])
 
-    def rhs(self, t: float, x, params: dict | None = None) -> np.ndarray:
+    def rhs(self, t: float, x: ArrayLike, params: dict | None = None) -> np.ndarray:
         """One evaluation of dx/dt in C (for checks and profiling), with the modes of (t, x)."""
         x = np.ascontiguousarray(x, dtype=float)
         p = self._with_modes(t, x, self.parameter_vector(params))
@@ -285,7 +298,7 @@ class Model(Simulator):
                            ffi.from_buffer("double[]", xdot))
         return xdot
 
-    def jacobian(self, t: float, x, params: dict | None = None) -> np.ndarray:
+    def jacobian(self, t: float, x: ArrayLike, params: dict | None = None) -> np.ndarray:
         """The analytic Jacobian df/dx at (t, x), evaluated in C, as a dense array."""
         x = np.ascontiguousarray(x, dtype=float)
         p = self._with_modes(t, x, self.parameter_vector(params))

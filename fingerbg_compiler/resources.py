@@ -6,7 +6,6 @@ In a source checkout (and an editable install) they are the top-level
 """
 from __future__ import annotations
 
-import importlib.resources
 from pathlib import Path
 
 from .errors import BuildError
@@ -16,11 +15,8 @@ def resource_dir(name: str) -> Path:
     checkout = Path(__file__).resolve().parent.parent / name
     if checkout.is_dir():
         return checkout
-    try:
-        installed = Path(str(importlib.resources.files(f"fingerbg_compiler.{name}")))
-    except ModuleNotFoundError:
-        installed = None
-    if installed is not None and installed.is_dir():
+    installed = _installed(name)
+    if installed.is_dir():
         return installed
     raise BuildError(f"cannot find the '{name}' folder of fingerbg_compiler (broken installation?)")
 
@@ -31,7 +27,12 @@ def library_dir() -> Path:
     checkout = Path(__file__).resolve().parent.parent / "models" / "lib"
     if checkout.is_dir():
         return checkout
-    try:
-        return Path(str(importlib.resources.files("fingerbg_compiler.lib")))
-    except ModuleNotFoundError:
-        return checkout  # not installed with its library: nothing is found there
+    installed = _installed("lib")
+    return installed if installed.is_dir() else checkout  # (neither: nothing is found there)
+
+
+def _installed(name: str) -> Path:
+    """The wheel's copy, the folder fingerbg_compiler/<name> beside this module.  (Not through
+    importlib.resources: these folders are namespace packages, for which it gives a
+    MultiplexedPath whose str() is no path: the installed package never found them.)"""
+    return Path(__file__).resolve().parent / name

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Mapping
 import warnings
 from dataclasses import dataclass, field
+from typing import TextIO
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import FingerbgError, SimulationError
 
@@ -129,12 +132,14 @@ class Result:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The states' and the outputs' names, in the order of the columns."""
         return self.state_names + self.output_names
 
     def as_dict(self) -> dict[str, np.ndarray]:
+        """`{"t": times, name: values, ...}` for every state and output."""
         return {"t": self.t, **{n: self[n] for n in self.names}}
 
-    def write_csv(self, file) -> None:
+    def write_csv(self, file: str | os.PathLike | TextIO) -> None:
         """CSV with header t,<states>,<outputs>; `file` is a path or an open text file."""
         if isinstance(file, (str, bytes)) or hasattr(file, "__fspath__"):
             with open(file, "w", newline="") as fh:
@@ -283,9 +288,11 @@ class Simulator:
 
     @property
     def defaults(self) -> dict[str, float]:
+        """Every parameter's default value, by name."""
         return dict(zip(self.parameter_names, self.parameter_vector(None)))
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
+        """The parameter vector of the model: the defaults, with `params` (by name) set."""
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown:
@@ -370,6 +377,7 @@ class Simulator:
         return out
 
     def apply_initial(self, x0: np.ndarray, initial: dict | None) -> np.ndarray:
+        """`x0` with the states named in `initial` set (a vector state by its name, or entry by entry)."""
         for name, value in _name_table("initial", "state", initial).items():
             entries = None if name in self.state_names else vector_entries(name, self.state_names)
             if entries is not None:
@@ -386,8 +394,10 @@ class Simulator:
             raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
         return x0
 
-    def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0,
-                       linear_solver="auto", max_events_per_interval=10_000) -> SolverOptions:
+    def solver_options(self, rtol: float, atol: float | ArrayLike, max_steps: int, h_init: float = 0.0,
+                       h_max: float = 0.0, max_order: int = 0, linear_solver: str = "auto",
+                       max_events_per_interval: int = 10_000) -> SolverOptions:
+        """The solver settings of `simulate`, checked (an ArgumentError names a bad one)."""
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -419,7 +429,7 @@ class Simulator:
             raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
         return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval))
 
-    def check_result_size(self, rows: int, max_result_bytes) -> None:
+    def check_result_size(self, rows: int, max_result_bytes: float) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes`."""
         limit = real_number("max_result_bytes", max_result_bytes, finite=False)
         size = rows * (1 + len(self.state_names) + len(self.output_names)) * 8
@@ -437,8 +447,10 @@ class Simulator:
         """Return (states, outputs, stats) at `times`; raise SimulationError on failure."""
         raise NotImplementedError
 
-    def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
-                 initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
+    def simulate(self, t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None, *,
+                 t0: float = 0.0, params: dict | None = None,
+                 initial: dict | None = None, rtol: float = 1e-6, atol: float | ArrayLike = 1e-8,
+                 max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
                  strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES) -> Result:
