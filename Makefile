@@ -1,7 +1,7 @@
 # fingerbg_compiler -- every target sets itself up first (scripts/setup.sh).
 PY := .venv/bin/python
 
-.PHONY: setup demo test test-fast test-c bench clean
+.PHONY: setup demo test test-fast test-c bench docs clean
 
 setup:
 	@bash scripts/setup.sh
@@ -28,6 +28,12 @@ bench: setup
 	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
 	@$(PY) bench/run_bench.py $(BENCH_ARGS)
 	@$(PY) bench/chain.py
+
+## The API reference, generated from the docstrings with pdoc into build/api/ (open build/api/index.html);
+## tests/test_docs.py builds the same pages. The design and the tutorial are docs/design.md, docs/tutorial.md.
+docs: setup
+	@$(PY) -m pdoc -o build/api fingerbg_compiler fingerbg_compiler.builder fingerbg_compiler.errors
+	@echo "build/api/index.html"
 
 clean:
 	rm -rf build .pytest_cache bench/results/*.tmp

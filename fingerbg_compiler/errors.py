@@ -14,6 +14,9 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class Location:
+    """A place in a source file: file, line and column (from 1), the end column on that line if
+    known, and the source line itself for the excerpt."""
+
     file: str
     line: int
     column: int
@@ -39,12 +42,15 @@ class Location:
 
 @dataclass(frozen=True)
 class Diagnostic:
+    """One message of a ModelError: what is wrong, where, and notes pointing at related places."""
+
     message: str
     location: Location | None = None
     severity: str = "error"
     notes: tuple[tuple[str, Location | None], ...] = ()
 
     def format(self) -> str:
+        """The message as compilers print it: `file:line:col: error: ...`, the excerpt, then the notes."""
         head = f"{self.location}: " if self.location else ""
         lines = [f"{head}{self.severity}: {self.message}"]
         if self.location and self.location.excerpt():
@@ -89,10 +95,12 @@ class ErrorCollector:
     def __init__(self) -> None:
         self.diagnostics: list[Diagnostic] = []
 
-    def error(self, message: str, location: Location | None = None, notes=()) -> None:
+    def error(self, message: str, location: Location | None = None, notes: tuple | list = ()) -> None:
+        """Record one error (the stage goes on, to report the others too)."""
         self.diagnostics.append(Diagnostic(message, location, notes=tuple(notes)))
 
     def raise_if_any(self) -> None:
+        """Raise one ModelError with every error recorded, if there are any."""
         if self.diagnostics:
             raise ModelError(self.diagnostics)
 
