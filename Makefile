@@ -32,7 +32,8 @@ bench: setup
 ## The API reference, generated from the docstrings with pdoc into build/api/ (open build/api/index.html);
 ## tests/test_docs.py builds the same pages. The design and the tutorial are docs/design.md, docs/tutorial.md.
 docs: setup
-	@$(PY) -m pdoc -o build/api fingerbg_compiler fingerbg_compiler.builder fingerbg_compiler.errors
+	@$(PY) -m pdoc -o build/api fingerbg_compiler fingerbg_compiler.builder fingerbg_compiler.errors \
+		fingerbg_compiler.simulation
 	@echo "build/api/index.html"
 
 clean:

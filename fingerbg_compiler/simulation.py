@@ -26,6 +26,8 @@ class ArgumentError(FingerbgError, ValueError):
 
 @dataclass(frozen=True)
 class SolverOptions:
+    """The integrator's settings of one `simulate` call, checked (`Simulator.solver_options`)."""
+
     rtol: float
     atol: np.ndarray  # one value or one per state
     max_steps: int
@@ -207,7 +209,9 @@ def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None
     return (rows, cols), [f"{name}[{i},{j}]" for i in range(1, rows + 1) for j in range(1, cols + 1)]
 
 
-def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
+def time_grid(t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None,
+              t0: float = 0.0) -> np.ndarray:
+    """The output times of `simulate`: `t_eval` as given, or t0, t0 + dt, ... up to `t_end`."""
     t0 = real_number("t0", t0)
     if t_eval is not None:
         if t_end is not None or dt is not None:
@@ -441,6 +445,7 @@ class Simulator:
                 "dt) or raise max_result_bytes")
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
+        """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
         raise NotImplementedError
 
     def _integrate(self, times, x0, p, options: SolverOptions):

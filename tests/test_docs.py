@@ -11,8 +11,9 @@ pdoc = pytest.importorskip("pdoc")
 pdoc_doc = pytest.importorskip("pdoc.doc")
 
 # The public API: the package's exports (compile, analyse, load_equations, Model, Result, ...), the
-# builder, and the error types users catch and read.
-API_MODULES = ("fingerbg_compiler", "fingerbg_compiler.builder", "fingerbg_compiler.errors")
+# builder, the error types users catch and read, and simulation.py, where Model.simulate is defined.
+API_MODULES = ("fingerbg_compiler", "fingerbg_compiler.builder", "fingerbg_compiler.errors",
+               "fingerbg_compiler.simulation")
 
 
 def test_the_api_reference_builds_without_warnings(tmp_path):
@@ -22,7 +23,9 @@ def test_the_api_reference_builds_without_warnings(tmp_path):
     package = (tmp_path / "fingerbg_compiler.html").read_text()
     for name in ("compile", "load_equations", "Model", "Result", "ModelBuilder", "__version__"):
         assert f'id="{name}"' in package, name
-    assert "simulate" in package and (tmp_path / "fingerbg_compiler" / "builder.html").is_file()
+    assert (tmp_path / "fingerbg_compiler" / "builder.html").is_file()
+    simulation = (tmp_path / "fingerbg_compiler" / "simulation.html").read_text()
+    assert 'id="Simulator.simulate"' in simulation and "max_events_per_interval" in simulation
 
 
 def _undocumented(namespace: pdoc_doc.Namespace) -> list[str]:
