@@ -149,7 +149,7 @@ def test_states_signals_and_options():
 
 @pytest.mark.parametrize("call, message", [
     (lambda g: g.add("I", "m2", mass="M +"), "argument mass 'M +': syntax error: unexpected end of file"),
-    (lambda g: g.add("I", "m2", mass="__import__('os')"), "argument mass"),
+    (lambda g: g.add("I", "m2", mass="__import__('os')"), "syntax error: unexpected character"),  # never eval
     (lambda g: g.add("Cx", "q"), "unknown element kind 'Cx'"),
     (lambda g: g.add("I", "m1", mass="M"), "'m1' is declared twice"),
     (lambda g: g.connect("v1", "nowhere"), "no element or port 'nowhere' here"),
