@@ -56,8 +56,8 @@ Free fa
 Free fb
 fa.a -> a.w
 fb.a -> b.w
-String2 str(h1x = 0, h1y = 0, h2x = 0.1, h2y = 0, xa0 = 0, ya0 = -0.3, xb0 = 0.1, yb0 = -0.4,
-            k = k, delta0 = T_star/k)
+String str(n = 2, h1x = 0, h1y = 0, h2x = 0.1, h2y = 0, xa0 = 0, ya0 = -0.3, xb0 = 0.1, yb0 = -0.4,
+           k = k, delta0 = T_star/k)
 str.ax -> a.vx
 str.ay -> a.vy
 str.bx -> b.vx
@@ -67,7 +67,7 @@ output E = a.KE + a.PE + b.KE + b.PE + str.E
 
 
 def test_atwood_machine_over_two_hooks():
-    """Two masses on a String2 over two hooks at the same height, both segments vertical:
+    """Two masses on a String over two hooks at the same height, both segments vertical:
     one tension T, a = g (mA - mB)/(mA + mB), T = 2 mA mB g/(mA + mB).  Started with the stretch
     T/k at rest, the stretch rate -v_A - v_B stays 0, so this is the exact motion."""
     model = fb.compile(ATWOOD)
@@ -88,7 +88,7 @@ def test_atwood_machine_over_two_hooks():
 
 
 # A mass on a frictionless ring (a moving hook) sliding on a string tied at P0 = (-d, 0) and
-# P1 = (d, 0): two AnchoredSegments gathered on the ring's 1-junctions, one Tendon.  Air drag on
+# P1 = (d, 0): two anchored Segments gathered on the ring's 1-junctions, one Tendon.  Air drag on
 # the mass damps the sliding (which does not change the string's length).
 CLOTHESLINE = "fingerbg 1\n" + IMPORTS + """\
 param m = 0.1
@@ -101,8 +101,8 @@ param drag = 0.4
 Body mass(m = m, J = 1, x0 = xm0, y0 = ym0)
 Free spin
 spin.a -> mass.w
-AnchoredSegment s0(xa = -d, ya = 0, xb0 = xm0, yb0 = ym0)
-AnchoredSegment s1(xa = d, ya = 0, xb0 = xm0, yb0 = ym0)
+Segment s0(anchored = true, xa = -d, ya = 0, xb0 = xm0, yb0 = ym0)
+Segment s1(anchored = true, xa = d, ya = 0, xb0 = xm0, yb0 = ym0)
 Tendon tendon(k = k, c = 2, delta0 = sqrt((xm0 + d)^2 + ym0^2) + sqrt((xm0 - d)^2 + ym0^2) - L0)
 0 T
 s0.l -> T
@@ -198,8 +198,8 @@ param slack = 0
 Body mass(m = m, J = 1, x0 = x0, y0 = -0.3)
 Free spin
 spin.a -> mass.w
-PulledString2 str(h1x = 0, h1y = 0, h2x = 0.2, h2y = 0.05, xa0 = x0, ya0 = -0.3, S0 = 0.1,
-                  k = k, c = c, delta0 = m*9.81/k - slack)
+String str(n = 2, pulled = true, h1x = 0, h1y = 0, h2x = 0.2, h2y = 0.05, xa0 = x0, ya0 = -0.3, S0 = 0.1,
+           k = k, c = c, delta0 = m*9.81/k - slack)
 Sf hold(f = 0)
 hold -> str.s
 str.ax -> mass.vx
@@ -259,8 +259,8 @@ param a = (F - m*9.81)/(m + me)
 Body mass(m = m, J = 1, x0 = 0, y0 = -0.3)
 Free spin
 spin.a -> mass.w
-PulledString2 str(h1x = 0, h1y = 0, h2x = 0.2, h2y = 0.05, xa0 = 0, ya0 = -0.3, S0 = 0.1,
-                  k = k, delta0 = m*(9.81 + a)/k)
+String str(n = 2, pulled = true, h1x = 0, h1y = 0, h2x = 0.2, h2y = 0.05, xa0 = 0, ya0 = -0.3, S0 = 0.1,
+           k = k, delta0 = m*(9.81 + a)/k)
 Se muscle(e = F)
 I end(mass = me)
 1 pulled
@@ -393,28 +393,16 @@ def test_compiled_agrees_with_the_reference(example):
 # Compiler bugs met while writing the library (see the report); the library avoids them.
 # ---------------------------------------------------------------------------------------
 
-# CapstanString2 as first written: the segment dampers on the scaled side of the 1/unit
+# CapstanString as first written: the segment dampers on the scaled side of the 1/unit
 # transformers (inside the algebraic loop through dampers and hooks).
 SCALED_DAMPERS_OLD = """\
-    R Rs0(e = tau*k0*unit^2*f*step(Ks0.q))
-    R Rs1(e = tau*k1*unit^2*f*step(Ks1.q))
-    R Rs2(e = tau*k2*unit^2*f*step(Ks2.q))
-    Z0 -> sc0 -> S0j
-    Z1 -> sc1 -> S1j
-    Z2 -> sc2 -> S2j
-    S0j -> Ks0, Rs0
-    S1j -> Ks1, Rs1
-    S2j -> Ks2, Rs2"""
+        R Rs{j}(e = tau*k{j}*unit^2*f*step(Ks{j}.q))
+        Z{j} -> sc{j} -> S{j}j
+        S{j}j -> Ks{j}, Rs{j}"""
 SCALED_DAMPERS_NEW = """\
-    R Rs0(e = tau*k0*f*step(Ks0.q))
-    R Rs1(e = tau*k1*f*step(Ks1.q))
-    R Rs2(e = tau*k2*f*step(Ks2.q))
-    Z0 -> S0j -> sc0 -> Ks0
-    Z1 -> S1j -> sc1 -> Ks1
-    Z2 -> S2j -> sc2 -> Ks2
-    S0j -> Rs0
-    S1j -> Rs1
-    S2j -> Rs2"""
+        R Rs{j}(e = tau*k{j}*f*step(Ks{j}.q))
+        Z{j} -> S{j}j -> sc{j} -> Ks{j}
+        S{j}j -> Rs{j}"""
 
 
 def _lib_text_for_tmp() -> str:
@@ -462,9 +450,9 @@ def test_model_wide_smoothing_of_a_loop():
 
 
 def test_exact_switching_inside_a_loop(tmp_path):
-    """CapstanString2 with exact (event) hook laws at mu = 0: the tensions equalise."""
+    """CapstanString with exact (event) hook laws at mu = 0: the tensions equalise."""
     text = _lib_text_for_tmp()
-    assert text.count(", smooth = w_slip)") == 2
+    assert text.count(", smooth = w_slip)") == 1  # (in the loop over the hooks)
     (tmp_path / "string.bg").write_text(text.replace(", smooth = w_slip)", ")"))
     (tmp_path / "body.bg").write_text((LIB / "body.bg").read_text())
     (tmp_path / "example.bg").write_text(EXAMPLE.read_text().replace('import "../lib/planar/', 'import "'))
