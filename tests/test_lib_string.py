@@ -8,6 +8,7 @@ of the same equations.
 """
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -45,18 +46,24 @@ def example():
 # Frictionless strings
 # ---------------------------------------------------------------------------------------
 
-ATWOOD = "fingerbg 1\n" + IMPORTS + """\
+def atwood(hooks) -> str:
+    """Two masses hanging from the two ends of a String over the given fixed hooks: A straight
+    under the first hook, B under the last (both end segments vertical)."""
+    n = len(hooks)
+    h = ", ".join(f"h{i}x = {x}, h{i}y = {y}" for i, (x, y) in enumerate(hooks, 1))
+    xb = hooks[-1][0]
+    return "fingerbg 1\n" + IMPORTS + f"""\
 param mA = 0.3
 param mB = 0.2
 param k = 1e4
 param T_star = 2*mA*mB*9.81/(mA + mB)
 Body a(m = mA, J = 1, x0 = 0, y0 = -0.3)
-Body b(m = mB, J = 1, x0 = 0.1, y0 = -0.4)
+Body b(m = mB, J = 1, x0 = {xb}, y0 = -0.4)
 Free fa
 Free fb
 fa.a -> a.w
 fb.a -> b.w
-String str(n = 2, h1x = 0, h1y = 0, h2x = 0.1, h2y = 0, xa0 = 0, ya0 = -0.3, xb0 = 0.1, yb0 = -0.4,
+String str(n = {n}, {h}, xa0 = 0, ya0 = -0.3, xb0 = {xb}, yb0 = -0.4,
            k = k, delta0 = T_star/k)
 str.ax -> a.vx
 str.ay -> a.vy
@@ -66,23 +73,32 @@ output E = a.KE + a.PE + b.KE + b.PE + str.E
 """
 
 
-def test_atwood_machine_over_two_hooks():
-    """Two masses on a String over two hooks at the same height, both segments vertical:
-    one tension T, a = g (mA - mB)/(mA + mB), T = 2 mA mB g/(mA + mB).  Started with the stretch
-    T/k at rest, the stretch rate -v_A - v_B stays 0, so this is the exact motion."""
-    model = fb.compile(ATWOOD)
+ATWOOD = atwood([(0, 0), (0.1, 0)])
+
+
+@pytest.mark.parametrize("hooks", [[(0, 0), (0.1, 0)], [(0, 0)], [(0, 0), (0.04, 0.03), (0.1, 0)]],
+                         ids=["two_hooks", "one_hook", "three_hooks"])
+def test_atwood_machine_over_hooks(hooks):
+    """Two masses on a String over fixed hooks, both end segments vertical: one tension T,
+    a = g (mA - mB)/(mA + mB), T = 2 mA mB g/(mA + mB), whatever the hooks between.  Started with
+    the stretch T/k at rest, the stretch rate -v_A - v_B stays 0, so this is the exact motion."""
+    model = fb.compile(atwood(hooks))
     r = model.simulate(t_end=0.3, dt=0.01, **TIGHT)
     mA, mB = 0.3, 0.2
     a = G * (mA - mB) / (mA + mB)
     T_star = 2 * mA * mB * G / (mA + mB)
+    xb = hooks[-1][0]
     assert np.allclose(r["a.r_y"], -0.3 - a * r.t**2 / 2, rtol=0, atol=1e-9)
     assert np.allclose(r["b.r_y"], -0.4 + a * r.t**2 / 2, rtol=0, atol=1e-9)
     np.testing.assert_allclose(r["str.T"], T_star, rtol=1e-9)
     # the same tension in both segments, and in the forces on the two masses
     np.testing.assert_allclose(r["str.sa.T"], r["str.sb.T"], rtol=1e-14)
-    assert np.allclose(r["a.r_x"], 0, atol=1e-12) and np.allclose(r["b.r_x"], 0.1, atol=1e-12)
+    assert np.allclose(r["a.r_x"], 0, atol=1e-12) and np.allclose(r["b.r_x"], xb, atol=1e-12)
     # the string's copies of the end points follow the bodies
     np.testing.assert_allclose(r["str.sa.yb"], r["a.r_y"], rtol=0, atol=1e-10)
+    # the length over the hooks: the two vertical segments plus the polygon of the hooks
+    between = sum(np.hypot(x1 - x0, y1 - y0) for (x0, y0), (x1, y1) in itertools.pairwise(hooks))
+    np.testing.assert_allclose(r["str.length"], -r["a.r_y"] - r["b.r_y"] + between, rtol=1e-12)
     np.testing.assert_allclose(r["str.length"] - r["str.rest_length"], T_star / 1e4, rtol=1e-8)
     assert np.ptp(r["E"]) < 1e-9
 
@@ -125,11 +141,22 @@ output horizontal_sum = -(s0.u_x + s1.u_x)
 """
 
 
-def test_clothesline_equilibrium_balances_gravity():
+# the same with the moving end's position bound as an input (AnchoredSegmentIn before the rewrite)
+CLOTHESLINE_INPUTS = (CLOTHESLINE
+                      .replace("Segment s0(anchored = true, xa = -d, ya = 0, xb0 = xm0, yb0 = ym0)",
+                               "Segment s0(anchored = true, inputs = true, xa = -d, ya = 0, xb = mass.r_x, yb = mass.r_y)")
+                      .replace("Segment s1(anchored = true, xa = d, ya = 0, xb0 = xm0, yb0 = ym0)",
+                               "Segment s1(anchored = true, inputs = true, xa = d, ya = 0, xb = mass.r_x, yb = mass.r_y)"))
+
+
+@pytest.mark.parametrize("inputs", [False, True], ids=["copies", "inputs"])
+def test_clothesline_equilibrium_balances_gravity(inputs):
     """At rest the ring is midway (equal angles: T (u0x + u1x) = 0) and the tension carries the
     weight through the sum of the two segments' vertical direction components:
         T (sin a0 + sin a1) = m g,   T = k (2 l - L0),  l = sqrt(d^2 + h^2),  sin a = h/l."""
-    model = fb.compile(CLOTHESLINE)
+    assert CLOTHESLINE_INPUTS.count("inputs = true") == 2
+    model = fb.compile(CLOTHESLINE_INPUTS if inputs else CLOTHESLINE)
+    assert any(name.startswith(("s0.", "s1.")) for name in model.state_names) != inputs
     r = model.simulate(t_end=15, dt=0.05, **TIGHT)
     m, d, k, L0 = 0.1, 0.2, 1e3, 0.5
 
@@ -173,20 +200,29 @@ seg.by -> b.vy
 """
 
 
-def test_string_between_two_moving_points_spins_them():
+# the same segment with the end positions bound as inputs (no copies): SegmentIn before the rewrite
+SPIN_INPUTS = SPIN.replace("Segment seg(xa0 = r0, ya0 = 0, xb0 = -r0, yb0 = 0)",
+                           "Segment seg(inputs = true, xa = a.r_x, ya = a.r_y, xb = b.r_x, yb = b.r_y)")
+
+
+@pytest.mark.parametrize("inputs", [False, True], ids=["copies", "inputs"])
+def test_string_between_two_moving_points_spins_them(inputs):
     """A Segment between two free masses (no gravity) at a fixed stretch: steady circular motion
-    with the tension as centripetal force, k delta = m w^2 r."""
-    model = fb.compile(SPIN)
+    with the tension as centripetal force, k delta = m w^2 r; with its end positions integrated
+    (copies) or bound as inputs to the bodies' positions (no states of its own)."""
+    model = fb.compile(SPIN_INPUTS if inputs else SPIN)
+    assert any(name.startswith("seg.") for name in model.state_names) != inputs
     r = model.simulate(t_end=1, dt=0.01, **TIGHT)
     w = np.sqrt(1e4 * 1e-3 / (0.1 * 0.1))  # 31.6 rad/s: 5 turns
     assert np.allclose(r["a.r_x"], 0.1 * np.cos(w * r.t), atol=1e-7)
     assert np.allclose(r["a.r_y"], 0.1 * np.sin(w * r.t), atol=1e-7)
     assert np.allclose(r["b.r_x"], -r["a.r_x"], atol=1e-12)
     np.testing.assert_allclose(r["seg.T"], 10.0, rtol=1e-6)
-    # the segment's own copies of the end points drift from the bodies only by the integration
-    # error (rtol 1e-10 over 5 turns, 3 m of path: measured 3e-9 m)
     np.testing.assert_allclose(r["seg.length"], 0.2, rtol=1e-7)
-    assert np.max(np.abs(r["seg.xa"] - r["a.r_x"])) < 1e-8
+    if not inputs:
+        # the segment's own copies of the end points drift from the bodies only by the integration
+        # error (rtol 1e-10 over 5 turns, 3 m of path: measured 3e-9 m)
+        assert np.max(np.abs(r["seg.xa"] - r["a.r_x"])) < 1e-8
 
 
 PENDULUM = "fingerbg 1\n" + IMPORTS + """\
@@ -345,6 +381,57 @@ def test_capstan_ratio_while_slipping(example, b):
     y = b * v
     np.testing.assert_allclose(T1 - E1 * T0, y - w**2 / (4 * y), rtol=1e-3)
     np.testing.assert_allclose(T2 - E2 * T1, y - w**2 / (4 * y), rtol=1e-3)
+
+
+def capstan(hooks) -> str:
+    """The example's mass and puller on a CapstanString over the given hooks (the mass straight
+    under the first, the end pulled straight down from the last; every segment at m g)."""
+    n = len(hooks)
+    h = ", ".join(f"h{i}x = {x}, h{i}y = {y}" for i, (x, y) in enumerate(hooks, 1))
+    return "fingerbg 1\n" + IMPORTS + f"""\
+param v_pull = 0.01
+Body mass(m = {M}, J = 1e-4, g = {G}, x0 = 0, y0 = -{L0})
+Free spin
+CapstanString str(n = {n}, {h}, phi = -pi/2, xa0 = 0, ya0 = -{L0}, S0 = 0.1, EA = {EA}, tau = 5e-3,
+                  b = 0.1, (mu{{i}} = 0.2 for i in 1:{n}), (tension0_{{j}} = {M*G} for j in 0:{n}))
+Sf pull(f = v_pull)
+spin.a -> mass.w
+str.ax -> mass.vx
+str.ay -> mass.vy
+pull -> str.s
+"""
+
+
+@pytest.mark.parametrize("hooks", [[(0.0, 0.0)], [(0.0, 0.0), (0.1, 0.06), (0.2, 0.05)]],
+                         ids=["one_hook", "three_hooks"])
+def test_capstan_ratio_over_any_number_of_hooks(hooks):
+    """CapstanString over n hooks, pulled slowly: in steady slip every hook slips at the pull
+    speed and T_h = E_h T_{h-1} + x (as in test_capstan_ratio_while_slipping), E_h = exp(mu beta_h)
+    with beta_h the wrap angle of the hook geometry (one hook straight up then down: beta = pi), and
+    the measured ratio exceeds the capstan factor by less than b v/(E_h T_{h-1})."""
+    n, v, mu, b, w = len(hooks), 0.01, 0.2, 0.1, 1e-3
+    model = fb.compile(capstan(hooks))
+    r = model.simulate(t_end=2, dt=0.01, **TIGHT)
+    points = [np.array([0.0, -L0])] + [np.array(h) for h in hooks] + [np.array(hooks[-1]) + [0.0, -1.0]]
+    u = [(q - p) / np.linalg.norm(q - p) for p, q in itertools.pairwise(points)]
+    late = r.t > 1.5
+    np.testing.assert_allclose(r["str.T0"][late], M * G, rtol=1e-6)  # the mass rises steadily ...
+    np.testing.assert_allclose(np.diff(r["mass.r_y"][late]) / np.diff(r.t[late]), v, rtol=1e-6)  # ... at v
+    y = b * v  # the slip resistance's share of the tension step
+
+    def smax(x):
+        return (x + np.sqrt(x**2 + w**2)) / 2
+
+    for h in range(1, n + 1):
+        beta = wrap_angle(u[h - 1], u[h])
+        np.testing.assert_allclose(r[f"str.beta_{h}"][late], beta, rtol=1e-9)
+        np.testing.assert_allclose(r[f"str.slip{h}"][late], v, rtol=1e-6)
+        T_in, T_out, E = r[f"str.T{h - 1}"][late], r[f"str.T{h}"][late], np.exp(mu * beta)
+        assert np.all(T_out / T_in > E) and np.all(T_out / T_in / E - 1 < y / (E * T_in))
+        # the smoothed law itself, with both of its max: the slip rate the tensions give is v
+        np.testing.assert_allclose((smax(T_out - E * T_in) - smax(T_in - E * T_out)) / b, v, rtol=1e-6)
+    if n == 1:
+        assert wrap_angle(u[0], u[1]) == pytest.approx(np.pi)
 
 
 def test_energy_balance_with_friction_and_damping(example):
