@@ -1,22 +1,28 @@
 """Stage 6: C source -> loaded shared library.
 
-Each model becomes one CPython extension module built by cffi in API mode,
-with the runtime `csrc/fbg_runtime.c` compiled in and SUNDIALS linked.  The
-library is cached in a folder keyed by a hash of everything that affects the
-binary (generated code, runtime, flags, cffi, Python ABI, SUNDIALS version),
-so compiling the same model again loads it without running the C compiler.
+Each model becomes a plain C shared library (no Python in it), compiled by the C compiler and
+linked to the runtime library: csrc/fbg_runtime.c and csrc/fbg_api.c, built once per SUNDIALS
+installation (and runtime source and flags), not once per model.  The model library finds the
+runtime beside it ($ORIGIN) when it is copied out (`fingerbg compile -o DIR`); in the cache the
+runtime is loaded first, from its own entry, and the model's need of it (by its soname, which
+carries the runtime's key) is met by that.  Python loads both with cffi in ABI mode (ffi.dlopen).
+
+Both kinds of library are cached in folders keyed by a hash of everything that affects the
+binary (generated code, runtime source, flags, SUNDIALS version and prefix), so compiling the
+same model again loads it without running the C compiler.
 
 The cache heals itself: each entry records its library's size and sha256 when it is written
 (`library.json`), and a library is loaded only after both are checked, since loading a damaged
 file can crash the process (a truncated mapped file gives SIGBUS).  An entry that fails the check
 or the load is removed and built again, with a `CacheWarning` naming it and the cause.  A lock file
-per entry keeps other processes out while one checks, removes or installs it.
+per entry keeps other processes out while one checks, removes or installs it.  The runtime's
+entries (under `runtime/` in the cache) are kept by the same code as the models'.
 """
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
-import importlib.util
 import json
 import os
 import re
@@ -33,6 +39,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from collections.abc import Callable
 
 import cffi
 
@@ -75,34 +82,47 @@ _PART_FUNCTION = re.compile(r"^static int (model_\w+_part\d+)(\(double t, const 
 MANIFEST = "library.json"  # in each cache entry: the library's file name, size and sha256
 _CACHE_KEY = re.compile(r"[0-9a-f]{64}")
 
+# The runtime library: its sources (compiled into it) and the headers they and the models include.
+RUNTIME_SOURCES = ("fbg_runtime.c", "fbg_api.c")
+RUNTIME_HEADERS = ("fbg_runtime.h", "fbg_model_api.h")
+# Of the flags Python's CFLAGS gave the cffi builds before, the ones that matter to the code, so that
+# the libraries compute bit for bit what those did (no FMA contraction either way: -std=c99).
+BASE_FLAGS = ["-fPIC", "-fwrapv", "-DNDEBUG"]
+# The generated code reads M_PI & co. of <math.h>, which -std=c99 hides: Python.h used to define
+# _GNU_SOURCE before it (cffi put the model in an extension module); the model library does so itself.
+MODEL_FLAGS = ["-D_GNU_SOURCE"]
+RUNTIME_FOLDER = "runtime"  # the runtime's entries, under the cache root
+
 _loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
-_lock = threading.Lock()
+_runtimes: dict[str, "Runtime"] = {}  # the same for the runtime libraries
+_lock = threading.RLock()  # (a model's load loads its runtime under the same lock)
 
 
 @dataclass(frozen=True)
-class Library:
+class Runtime:
+    """The loaded runtime library of one SUNDIALS installation and runtime source."""
+
     key: str
     path: Path
     from_cache: bool
     build_seconds: float
-    module: object = field(repr=False, compare=False)
+    lib: object = field(repr=False, compare=False)  # cffi's library object of ffi.dlopen
+
+
+@dataclass(frozen=True)
+class Library:
+    """A loaded model library; `lib` calls it (cffi ABI mode), `runtime` is the runtime it links."""
+
+    key: str
+    path: Path
+    from_cache: bool
+    build_seconds: float
+    lib: object = field(repr=False, compare=False)
+    runtime: Runtime | None = field(default=None, repr=False, compare=False)
 
     @property
     def ffi(self):
-        return self.module.ffi
-
-    @property
-    def lib(self):
-        return self.module.lib
-
-    def shape(self) -> "LibraryShape":
-        """The sizes and the Jacobian pattern of the library's own model descriptor."""
-        d, ffi = self.lib.fbgm_descriptor(), self.ffi
-        colptr = ffi.unpack(d.jac_colptr, d.n_states + 1)
-        cols = [c for c in range(d.n_states) for _ in range(colptr[c], colptr[c + 1])]
-        return LibraryShape(d.n_states, d.n_params, d.n_outputs, d.n_modes,
-                            tuple(ffi.unpack(d.jac_rowind, d.jac_nnz)), tuple(cols))
-
+        return api_ffi()
 
 @dataclass(frozen=True)
 class LibraryShape:
@@ -217,58 +237,127 @@ def compile_flags(source: CSource) -> list[str]:
     return list(COMPILE_FLAGS)
 
 
-def _key(source: CSource) -> str:
-    csrc = resource_dir("csrc")
-    parts = {
-        "code": source.code,
-        "cdef": source.cdef,
-        "runtime": (csrc / "fbg_runtime.c").read_text(),
-        "header": (csrc / "fbg_runtime.h").read_text(),
-        "flags": compile_flags(source),
-        "libraries": SUNDIALS_LIBRARIES,
-        "sundials": sundials_version(),
-        "sundials_dir": sundials_prefix(),
-        "cffi": cffi.__version__,
-        "python": sys.version,
-        "abi": sysconfig.get_config_var("EXT_SUFFIX"),
-    }
+def _hash(parts: dict) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
 
-@contextmanager
-def captured_output(path):
-    """Send this process's stdout and stderr (file descriptors 1 and 2) to a file, for the compiler's chatter."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = os.dup(1), os.dup(2)
-    with open(path, "wb") as sink:
-        os.dup2(sink.fileno(), 1)
-        os.dup2(sink.fileno(), 2)
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
+def runtime_key() -> str:
+    """The key of the runtime library: its source and flags, and the SUNDIALS it links."""
+    csrc = resource_dir("csrc")
+    return _hash({
+        "sources": {name: (csrc / name).read_text() for name in RUNTIME_SOURCES + RUNTIME_HEADERS},
+        "flags": BASE_FLAGS + COMPILE_FLAGS,
+        "libraries": sundials_libraries(),
+        "sundials": sundials_version(),
+        "sundials_dir": sundials_prefix(),
+    })
 
 
-def _load(path: Path):
-    """Import the extension module at `path` (already checked against its record)."""
-    module_name = path.name.split(".")[0]
-    spec = importlib.util.spec_from_file_location(module_name, path)
-    if spec is None or spec.loader is None:
-        raise BuildError(f"cannot load the model library {path}")
+def _key(source: CSource, runtime: str) -> str:
+    """The key of a model library: its code and flags, and the key of the runtime it links (the
+    runtime's headers are part of that).  Python is not: the library does not depend on it."""
+    return _hash({"code": source.code, "flags": _model_flags(source), "runtime": runtime})
+
+
+def _model_flags(source: CSource) -> list[str]:
+    return BASE_FLAGS + MODEL_FLAGS + compile_flags(source)
+
+
+def runtime_file_name(key: str) -> str:
+    """The runtime's file name and soname: with its key, so that a process never takes one
+    runtime for another (the loader matches a library's needs by soname)."""
+    return f"libfbgrt-{key[:16]}.so"
+
+
+def model_file_name(key: str) -> str:
+    return f"libfbgm-{key[:24]}.so"
+
+
+@functools.lru_cache(maxsize=1)
+def api_ffi() -> cffi.FFI:
+    """One FFI for every model library and runtime: the runtime header and the model entry points
+    (the same declarations for all models)."""
+    ffi = cffi.FFI()
+    ffi.cdef(runtime_cdef() + "\n" + (resource_dir("templates") / "cdef.h.j2").read_text())
+    return ffi
+
+
+def _compiler() -> list[str]:
+    return (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()  # as setuptools picked it
+
+
+def _run_compiler(cmd: list[str], what: str) -> None:
+    """Run the C compiler; a failure is a BuildError with the end of its output."""
     try:
-        module = importlib.util.module_from_spec(spec)  # (dlopen happens here)
-        spec.loader.exec_module(module)
-    except (ImportError, OSError) as exc:
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, check=False)
+    except OSError as exc:
+        raise BuildError(f"the C compiler failed on {what}: cannot run {cmd[0]!r} ({exc})") from None
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stdout.decode(errors="replace").strip().splitlines()[-30:])
+        raise BuildError(f"the C compiler failed on {what} (exit status {proc.returncode})\n{tail}")
+
+
+def _compile_runtime(key: str, work: Path) -> Path:
+    """Build the runtime library (csrc/fbg_runtime.c and fbg_api.c, linked to SUNDIALS) in `work`."""
+    csrc = resource_dir("csrc")
+    includes, libdirs = _sundials_dirs()
+    include_dirs = [str(csrc)] + includes + [d for d in SUITESPARSE_INCLUDE if Path(d).is_dir()]
+    built = work / runtime_file_name(key)
+    cmd = (_compiler() + ["-shared"] + BASE_FLAGS + COMPILE_FLAGS + [f"-I{d}" for d in include_dirs]
+           + [str(csrc / name) for name in RUNTIME_SOURCES] + ["-o", str(built), f"-Wl,-soname,{built.name}"]
+           + [f"-L{d}" for d in libdirs] + [f"-Wl,-rpath,{d}" for d in libdirs]
+           + [f"-l{name}" for name in sundials_libraries()] + ["-lm"])
+    _run_compiler(cmd, "the runtime library")
+    return built
+
+
+def _compile(source: CSource, name: str, runtime: Runtime, work: Path) -> Path:
+    """Build the model library `name` in `work`: the generated code (large code in parallel
+    translation units), linked to the runtime, which it finds beside itself when copied out."""
+    csrc = resource_dir("csrc")
+    flags = _model_flags(source)
+    (work / "model.c").write_text(source.code)
+    sources = [str(work / "model.c")]
+    if len(source.code) > PARALLEL_SOURCE_BYTES:
+        main, units = split_parts(source.code, os.cpu_count() or 1, main_alongside=True)
+        if units:
+            sources = _compile_units([main] + units, flags, [str(csrc)], work)
+    built = work / name
+    cmd = (_compiler() + ["-shared"] + flags + [f"-I{csrc}"] + sources
+           + ["-o", str(built), f"-Wl,-soname,{name}", f"-L{runtime.path.parent}", f"-l:{runtime.path.name}",
+              "-Wl,-rpath,$ORIGIN", "-Wl,--no-undefined", "-lm"])
+    _run_compiler(cmd, "the generated model")
+    return built
+
+
+def _open_runtime(path: Path) -> object:
+    """dlopen the runtime library at `path` (already checked against its record)."""
+    try:
+        lib = api_ffi().dlopen(str(path))
+        lib.fbg_simulate  # noqa: B018 (looked up: a foreign library has no such symbol)
+    except (OSError, AttributeError) as exc:
+        raise BuildError(f"cannot load the runtime library {path}: {exc}") from None
+    return lib
+
+
+def _open_model(path: Path, root: Path) -> tuple[object, Runtime]:
+    """dlopen the model library at `path` (already checked against its record) after the runtime its
+    record names, which it links."""
+    needed = json.loads((path.parent / MANIFEST).read_text()).get("runtime")
+    if not is_cache_key(needed):
+        raise BuildError(f"its record {MANIFEST} names no runtime library")
+    runtime = _runtime(root, needed)
+    if runtime is None:
+        raise BuildError(f"the runtime library it links ({needed[:16]}) is not in the cache, and this "
+                         "compiler builds another one")
+    try:
+        lib = api_ffi().dlopen(str(path))
+        lib.fbgm_descriptor  # noqa: B018
+    except OSError as exc:
         raise BuildError(f"cannot load the model library {path}: {exc}") from None
-    if not hasattr(getattr(module, "lib", None), "fbgm_descriptor"):
-        raise BuildError(f"cannot load the model library {path}: it is not a fingerbg model library")
-    return module
+    except AttributeError:
+        raise BuildError(f"cannot load the model library {path}: it is not a fingerbg model library") from None
+    return lib, runtime
 
 
 def split_parts(code: str, units: int, main_alongside: bool = False) -> tuple[str, list[str]]:
@@ -301,7 +390,7 @@ def split_parts(code: str, units: int, main_alongside: bool = False) -> tuple[st
 
 def _compile_units(units: list[str], flags: list[str], include_dirs: list[str], work: Path) -> list[str]:
     """Compile translation units to object files, all at once (one process each)."""
-    cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()  # as setuptools picks it
+    cc = _compiler()
     procs = []
     for i, text in enumerate(units):
         c_file, o_file = work / f"model_part{i}.c", work / f"model_part{i}.o"
@@ -319,49 +408,16 @@ def _compile_units(units: list[str], flags: list[str], include_dirs: list[str], 
     return [str(o) for o, _ in procs]
 
 
-def _compile(source: CSource, module_name: str, work: Path) -> Path:
-    csrc = resource_dir("csrc")
-    includes, libdirs = _sundials_dirs()
-    include_dirs = [str(csrc)] + includes + [d for d in SUITESPARSE_INCLUDE if Path(d).is_dir()]
-    ffi = cffi.FFI()
-    ffi.cdef(runtime_cdef() + "\n" + source.cdef)
-    (work / "model.c").write_text(source.code)
-    code, objects = source.code, []
-    if len(source.code) > PARALLEL_SOURCE_BYTES:
-        main, units = split_parts(source.code, os.cpu_count() or 1, main_alongside=True)
-        if units:
-            # The main code is a unit too, compiled with the parts; what cffi compiles itself (its
-            # wrappers and the runtime) then only declares the entry points, and takes a moment.
-            objects = _compile_units([main] + units, compile_flags(source), include_dirs, work)
-            code = '#include "fbg_runtime.h"\n' + source.cdef
-    ffi.set_source(
-        module_name,
-        code,
-        sources=[str(csrc / "fbg_runtime.c")],
-        include_dirs=include_dirs,
-        library_dirs=libdirs,
-        runtime_library_dirs=libdirs,
-        libraries=sundials_libraries() + ["m"],
-        extra_compile_args=compile_flags(source),
-        extra_objects=objects,
-    )
-    log = work / "compiler.log"
-    try:
-        with captured_output(log):
-            built = ffi.compile(tmpdir=str(work / "build"), verbose=False)
-    except Exception as exc:  # cffi raises VerificationError, setuptools CompileError/LinkError
-        text = log.read_text(errors="replace") if log.exists() else ""
-        tail = "\n".join(text.strip().splitlines()[-30:])
-        raise BuildError(f"the C compiler failed on the generated model ({type(exc).__name__}: {exc})\n{tail}") from None
-    return Path(built)
-
-
-def _library_path(key: str, root: Path) -> Path:
-    """Where the library of cache key `key` lives: root/ab/abcd.../_fbg_abcd...<suffix>."""
+def _library_path(key: str, root: Path, name: str | None = None) -> Path:
+    """Where the library of cache key `key` lives: root/ab/abcd.../`name` (by default the model
+    library's name)."""
     if not is_cache_key(key):  # a key read from a file must not lead out of the cache
         raise ValueError(f"not a cache key (64 lowercase hex digits): {key!r}")
-    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-    return root / key[:2] / key / (f"_fbg_{key[:24]}" + suffix)
+    return root / key[:2] / key / (name or model_file_name(key))
+
+
+def _runtime_root(root: Path) -> Path:
+    return root / RUNTIME_FOLDER
 
 
 def _file_sha256(path: Path) -> str:
@@ -372,8 +428,9 @@ def _file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _write_manifest(library: Path) -> None:
-    record = {"library": library.name, "size": library.stat().st_size, "sha256": _file_sha256(library)}
+def _write_manifest(library: Path, **extra) -> None:
+    """Record the library's name, size and sha256 (and `extra`, e.g. the runtime a model links)."""
+    record = {"library": library.name, "size": library.stat().st_size, "sha256": _file_sha256(library), **extra}
     (library.parent / MANIFEST).write_text(json.dumps(record))
 
 
@@ -402,21 +459,20 @@ def _damage(target: Path) -> str | None:
     return None
 
 
-def _load_entry(key: str, target: Path) -> tuple[Library | None, str | None]:
-    """The cached library at `target`, checked and loaded, or None and why not (no cause: there is
-    no entry).  The file is checked before it is loaded, never after."""
+def _load_entry(target: Path, open_library: Callable[[Path], object]) -> tuple[object | None, float, str | None]:
+    """What `open_library` makes of the cached library at `target`, once checked, and the seconds
+    that took; or None and why not (no cause: there is no entry).  The file is checked before it
+    is loaded, never after."""
     if not target.parent.exists():
-        return None, None
+        return None, 0.0, None
     start = time.perf_counter()
     cause = _damage(target)
     if cause is None:
         try:
-            module = _load(target)
+            return open_library(target), time.perf_counter() - start, None
         except BuildError as exc:
             cause = f"it failed to load: {exc}"
-        else:
-            return Library(key, target, True, time.perf_counter() - start, module), None
-    return None, cause
+    return None, 0.0, cause
 
 
 def _discard(folder: Path, cause: str) -> None:
@@ -455,42 +511,23 @@ def _entry_lock(root: Path, key: str):
         os.close(fd)
 
 
-def load_cached_library(key: str, cache_dir: Path | None = None) -> Library | None:
-    """The library of cache key `key` if it was built before and is whole (None otherwise; a
-    damaged entry is removed, with a CacheWarning)."""
-    root = Path(cache_dir) if cache_dir else cache_root()
-    target = _library_path(key, root)
-    with _lock:
-        if key in _loaded:
-            known = _loaded[key]
-            return Library(key, known.path, True, 0.0, known.module)
-        if not target.parent.exists():
-            return None
-        with _entry_lock(root, key):
-            library, cause = _load_entry(key, target)
-            if cause is not None:
-                _discard(target.parent, cause)
-        if library is not None:
-            _loaded[key] = library
-        return library
-
-
-def _install(source: CSource, target: Path) -> None:
-    """Compile the library and publish its cache entry (library, record, C source, cdef) at once."""
-    root, folder = target.parent.parent.parent, target.parent
+def _publish(target: Path, build: Callable[[Path], Path], extra_files: dict[str, str], record: dict) -> None:
+    """Build a library with `build(work folder)` and publish its cache entry at once: the library
+    as target.name, its record (with `record`), and `extra_files` (name -> text)."""
+    root = target.parent.parent.parent
     root.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="build-", dir=root))
     try:
-        built = _compile(source, target.name.split(".")[0], work)
+        built = build(work)
         staged = work / "staged"
         staged.mkdir()
         shutil.copy2(built, staged / target.name)
-        _write_manifest(staged / target.name)
-        shutil.copy2(work / "model.c", staged / "model.c")
-        (staged / "model.h").write_text(runtime_cdef() + "\n" + source.cdef)
-        folder.parent.mkdir(parents=True, exist_ok=True)
+        _write_manifest(staged / target.name, **record)
+        for name, text in extra_files.items():
+            (staged / name).write_text(text)
+        target.parent.parent.mkdir(parents=True, exist_ok=True)
         try:
-            os.replace(staged, folder)  # atomic: a process that does not take the lock may have won
+            os.replace(staged, target.parent)  # atomic: a process that does not take the lock may have won
         except OSError:
             if _damage(target) is not None:
                 raise
@@ -498,27 +535,88 @@ def _install(source: CSource, target: Path) -> None:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
-    """The library of `source`: from the cache when a whole entry is there, else compiled and
-    cached (a damaged entry is removed and built again, with a CacheWarning)."""
-    key = _key(source)
+def _cached(root: Path, key: str, target: Path, open_library, build=None):
+    """The library of an entry: checked and opened; a damaged entry is removed (CacheWarning) and,
+    given `build` (work folder -> nothing: it publishes the entry), built again.  Returns (what
+    `open_library` gave or None, whether it was built, seconds)."""
+    start = time.perf_counter()
+    with _entry_lock(root, key):
+        opened, seconds, cause = _load_entry(target, open_library)
+        if cause is not None:
+            _discard(target.parent, cause)
+        if opened is not None or build is None:
+            return opened, False, seconds
+        build()
+        opened, _, cause = _load_entry(target, open_library)
+        if opened is None:
+            raise BuildError(f"the library just built in {target.parent} cannot be used: {cause}")
+        return opened, True, time.perf_counter() - start
+
+
+def _runtime(root: Path, key: str | None = None) -> Runtime | None:
+    """The runtime library of `key` (by default this compiler's): loaded once per process; from the
+    cache under `root`, else built there when it is this compiler's (None when it is not)."""
+    with _lock:
+        if key in _runtimes:
+            return _runtimes[key]
+        current = runtime_key()
+        key = key or current
+        if key in _runtimes:
+            return _runtimes[key]
+        rroot = _runtime_root(root)
+        target = _library_path(key, rroot, runtime_file_name(key))
+
+        def build():
+            _publish(target, lambda work: _compile_runtime(key, work), {}, {})
+
+        lib, built, seconds = _cached(rroot, key, target, _open_runtime, build if key == current else None)
+        if lib is None:
+            return None
+        _runtimes[key] = Runtime(key, target, not built, seconds, lib)
+        return _runtimes[key]
+
+
+def runtime_library(cache_dir: Path | None = None) -> Runtime:
+    """This compiler's runtime library: from the cache when a whole entry is there, else built."""
+    return _runtime(Path(cache_dir) if cache_dir else cache_root())
+
+
+def _library(key: str, root: Path, opened, built: bool, seconds: float) -> Library:
+    lib, runtime = opened
+    library = Library(key, _library_path(key, root), not built, seconds, lib, runtime)
+    _loaded[key] = library
+    return library
+
+
+def load_cached_library(key: str, cache_dir: Path | None = None) -> Library | None:
+    """The library of cache key `key` if it was built before and is whole (None otherwise; a
+    damaged entry is removed, with a CacheWarning)."""
     root = Path(cache_dir) if cache_dir else cache_root()
     target = _library_path(key, root)
     with _lock:
         if key in _loaded:
-            known = _loaded[key]
-            return Library(key, known.path, True, 0.0, known.module)
-        start = time.perf_counter()
+            return replace(_loaded[key], from_cache=True, build_seconds=0.0)
+        if not target.parent.exists():
+            return None
+        opened, _, seconds = _cached(root, key, target, lambda path: _open_model(path, root))
+        return _library(key, root, opened, False, seconds) if opened is not None else None
+
+
+def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
+    """The library of `source`: from the cache when a whole entry is there, else compiled and
+    cached (a damaged entry is removed and built again, with a CacheWarning)."""
+    root = Path(cache_dir) if cache_dir else cache_root()
+    with _lock:
+        runtime = runtime_library(root)
+        key = _key(source, runtime.key)
+        if key in _loaded:
+            return replace(_loaded[key], from_cache=True, build_seconds=0.0)
+        target = _library_path(key, root)
+        files = {"model.c": source.code, "model.h": source.header}
+
+        def build():
+            _publish(target, lambda work: _compile(source, target.name, runtime, work), files, {"runtime": runtime.key})
+
         # Concurrent compiles of one model: the first builds, the others wait and load its library.
-        with _entry_lock(root, key):
-            library, cause = _load_entry(key, target)
-            if cause is not None:
-                _discard(target.parent, cause)
-            if library is None:
-                _install(source, target)
-                library, cause = _load_entry(key, target)
-                if library is None:
-                    raise BuildError(f"the library just built in {target.parent} cannot be used: {cause}")
-                library = replace(library, from_cache=False, build_seconds=time.perf_counter() - start)
-        _loaded[key] = library
-        return library
+        opened, built, seconds = _cached(root, key, target, lambda path: _open_model(path, root), build)
+        return _library(key, root, opened, built, seconds)

@@ -27,13 +27,14 @@ from .resources import resource_dir
 
 @dataclass(frozen=True)
 class CSource:
-    """The generated translation unit of one model and its cffi declarations."""
+    """The generated translation unit of one model, its cffi declarations and its C API header."""
 
     code: str
     cdef: str
     n_states: int
     n_params: int
     n_outputs: int
+    header: str = ""  # the model's header for programs using its C API (templates/model.h.j2)
 
 
 class _Printer(C99CodePrinter):
@@ -83,6 +84,29 @@ def c_comment(text: object) -> str:
     return s.replace("*/", "* /").replace("/*", "/ *")
 
 
+def c_string(text: object) -> str:
+    """A C string literal of `text` (a model's name, for the C API): printable ASCII as it is, except
+    the quote, the backslash and the question mark (no trigraph under -std=c99); anything else as
+    octal escapes of its UTF-8 bytes."""
+    out = []
+    for byte in str(text).encode("utf-8"):
+        char = chr(byte)
+        out.append("\\" + char if char in '"\\?' else char if 0x20 <= byte < 0x7f else f"\\{byte:03o}")
+    return '"' + "".join(out) + '"'
+
+
+def _default_code(default, printer) -> str:
+    """A parameter default as C; NAN (a run then reports the parameter as not finite) for one the
+    printer cannot write (it reads something that is not a parameter)."""
+    try:
+        if not default.free_symbols:
+            return repr(float(default))  # exactly the double Python's default is
+        # pi and the like as the doubles they are in Python (the printer's M_PI is not C99)
+        return printer.doprint(default.xreplace({c: sp.Float(float(c)) for c in default.atoms(sp.NumberSymbol)}))
+    except (BuildError, TypeError, ValueError):
+        return "NAN"
+
+
 @lru_cache(maxsize=1)
 def _environment() -> jinja2.Environment:
     env = jinja2.Environment(
@@ -93,6 +117,7 @@ def _environment() -> jinja2.Environment:
         autoescape=False,
     )
     env.filters["c_comment"] = c_comment
+    env.filters["c_string"] = c_string
     return env
 
 
@@ -278,6 +303,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "outputs_body": outputs_body,
         "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
+        "defaults": [{"name": p.name, "code": _default_code(p.default, init_printer)} for p in equations.parameters],
         "jac": jac,
         **_jacobian_entries(jacobian, jac, jac_printer),
         "surfaces": equations.surfaces,
@@ -297,4 +323,5 @@ def generate_c(equations: StateEquations) -> CSource:
     sizes = {"n_states": len(equations.states), "n_params": len(equations.parameters),
              "n_outputs": len(equations.outputs)}
     cdef = env.get_template("cdef.h.j2").render(sizes)
-    return CSource(code, cdef, **sizes)
+    header = env.get_template("model.h.j2").render(context)
+    return CSource(code, cdef, **sizes, header=header)

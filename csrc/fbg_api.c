@@ -1,0 +1,193 @@
+/* fbg_api.c -- the instances of the model C API (fbg_model_api.h), in the runtime library.
+ *
+ * A generated model exports the fbgm_* functions of fbg_model_api.h as one-line calls of these,
+ * with its fbg_model_api.  An instance owns its parameters, initial state, settings, last
+ * statistics and error text; nothing is global, so instances may run in several threads.
+ */
+#include "fbg_model_api.h"
+
+#include <math.h>
+#include <stddef.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+struct fbgm_instance {
+    const fbg_model_api *api;
+    double *params;           /* n_params values; the defaults of those not given are refreshed per run */
+    unsigned char *given;     /* per parameter: set by fbgm_set_param */
+    double *initial;          /* n_states values set by fbgm_set_initial ... */
+    unsigned char *initial_given; /* ... where this is nonzero */
+    double *x0;               /* scratch: the initial state of a run */
+    fbg_settings settings;
+    fbg_stats stats;          /* of the last run, with its error text */
+};
+
+static size_t at_least_one(int n)
+{
+    return n > 0 ? (size_t)n : 1;
+}
+
+static void say(fbgm_instance *m, int flag, const char *name, const char *text, int index)
+{
+    memset(&m->stats, 0, sizeof m->stats);
+    m->stats.flag = flag;
+    snprintf(m->stats.flag_name, sizeof m->stats.flag_name, "%s", name);
+    snprintf(m->stats.message, sizeof m->stats.message, text, index);
+}
+
+void fbg_instance_default_settings(fbg_settings *s)
+{
+    memset(s, 0, sizeof *s);
+    s->size = (unsigned int)sizeof *s;
+    s->version = FBGM_API_VERSION;
+    s->rtol = 1e-6;
+    s->atol = 1e-8;
+    s->max_steps = 10000;
+    s->linear_solver = FBG_LINSOL_AUTO;
+    s->max_events_per_interval = 10000;
+}
+
+fbgm_instance *fbg_instance_new(const fbg_model_api *api)
+{
+    const fbg_model *model = api->model;
+    fbgm_instance *m = calloc(1, sizeof *m);
+    if (m == NULL)
+        return NULL;
+    m->api = api;
+    m->params = calloc(at_least_one(model->n_params), sizeof(double));
+    m->given = calloc(at_least_one(model->n_params), 1);
+    m->initial = calloc(at_least_one(model->n_states), sizeof(double));
+    m->initial_given = calloc(at_least_one(model->n_states), 1);
+    m->x0 = calloc(at_least_one(model->n_states), sizeof(double));
+    if (m->params == NULL || m->given == NULL || m->initial == NULL || m->initial_given == NULL || m->x0 == NULL) {
+        fbg_instance_free(m);
+        return NULL;
+    }
+    api->defaults(m->given, m->params);
+    fbg_instance_default_settings(&m->settings);
+    say(m, FBG_OK, "FBG_OK", "ok (nothing run yet)", 0);
+    return m;
+}
+
+void fbg_instance_free(fbgm_instance *m)
+{
+    if (m == NULL)
+        return;
+    free(m->params);
+    free(m->given);
+    free(m->initial);
+    free(m->initial_given);
+    free(m->x0);
+    free(m);
+}
+
+int fbg_instance_find(const char *const *names, int n, const char *name)
+{
+    if (name == NULL)
+        return -1;
+    for (int i = 0; i < n; i++)
+        if (strcmp(names[i], name) == 0)
+            return i;
+    return -1;
+}
+
+int fbg_instance_set_param(fbgm_instance *m, int i, double value)
+{
+    if (i < 0 || i >= m->api->model->n_params) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_param: no parameter %d", i);
+        return FBG_ERR_BAD_INPUT;
+    }
+    if (!isfinite(value)) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_param: the value of parameter %d is not finite", i);
+        return FBG_ERR_BAD_INPUT;
+    }
+    m->params[i] = value;
+    m->given[i] = 1;
+    return FBG_OK;
+}
+
+double fbg_instance_get_param(fbgm_instance *m, int i)
+{
+    if (i < 0 || i >= m->api->model->n_params)
+        return NAN;
+    m->api->defaults(m->given, m->params);
+    return m->params[i];
+}
+
+int fbg_instance_set_initial(fbgm_instance *m, int i, double value)
+{
+    if (i < 0 || i >= m->api->model->n_states) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_initial: no state %d", i);
+        return FBG_ERR_BAD_INPUT;
+    }
+    if (!isfinite(value)) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_initial: the value of state %d is not finite", i);
+        return FBG_ERR_BAD_INPUT;
+    }
+    m->initial[i] = value;
+    m->initial_given[i] = 1;
+    return FBG_OK;
+}
+
+/* The settings of version 1 end with max_events_per_interval: a caller must give at least those. */
+#define FBG_SETTINGS_V1_SIZE (offsetof(fbg_settings, max_events_per_interval) + sizeof(long))
+
+int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
+{
+    fbg_settings copy;
+    size_t size;
+    if (s == NULL || s->version != FBGM_API_VERSION || s->size < FBG_SETTINGS_V1_SIZE) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
+            "fbgm_set_settings: settings of an unknown version or size (fill them with fbgm_default_settings; "
+            "this library knows version %d)", FBGM_API_VERSION);
+        return FBG_ERR_BAD_INPUT;
+    }
+    fbg_instance_default_settings(&copy);
+    size = s->size < sizeof copy ? s->size : sizeof copy;
+    memcpy(&copy, s, size);
+    for (int k = 0; k < 8; k++)
+        if (copy.reserved_pointers[k] != NULL || (k < 4 && (copy.reserved_reals[k] != 0.0 || copy.reserved_integers[k] != 0))) {
+            say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
+                "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
+                FBGM_API_VERSION);
+            return FBG_ERR_BAD_INPUT;
+        }
+    copy.size = (unsigned int)sizeof copy;
+    m->settings = copy;
+    return FBG_OK;
+}
+
+int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out, double *x_out, double *y_out)
+{
+    const fbg_model *model = m->api->model;
+    const fbg_settings *s = &m->settings;
+    fbg_options options;
+
+    m->api->defaults(m->given, m->params);
+    m->api->initial(m->params, m->x0);
+    for (int i = 0; i < model->n_states; i++)
+        if (m->initial_given[i])
+            m->x0[i] = m->initial[i];
+    memset(&options, 0, sizeof options);
+    options.rtol = s->rtol;
+    options.atol = &s->atol;
+    options.n_atol = 1;
+    options.max_steps = s->max_steps;
+    options.h_init = s->h_init;
+    options.h_max = s->h_max;
+    options.max_order = s->max_order;
+    options.linear_solver = s->linear_solver;
+    options.max_events_per_interval = s->max_events_per_interval;
+    return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);
+}
+
+const char *fbg_instance_error(const fbgm_instance *m)
+{
+    return m->stats.message;
+}
+
+const fbg_stats *fbg_instance_stats(const fbgm_instance *m)
+{
+    return &m->stats;
+}
