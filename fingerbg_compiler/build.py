@@ -91,6 +91,9 @@ BASE_FLAGS = ["-fPIC", "-fwrapv", "-DNDEBUG"]
 # The generated code reads M_PI & co. of <math.h>, which -std=c99 hides: Python.h used to define
 # _GNU_SOURCE before it (cffi put the model in an extension module); the model library does so itself.
 MODEL_FLAGS = ["-D_GNU_SOURCE"]
+# How a model library is linked (besides the runtime): it finds the runtime beside itself when copied
+# out; it has no soname, so that a program linked with -l<name> needs lib<name>.so by that name.
+MODEL_LINK_FLAGS = ["-Wl,-rpath,$ORIGIN", "-Wl,--no-undefined", "-lm"]
 RUNTIME_FOLDER = "runtime"  # the runtime's entries, under the cache root
 
 _loaded: dict[str, "Library"] = {}  # key -> library, so one process loads each library once
@@ -123,6 +126,14 @@ class Library:
     @property
     def ffi(self):
         return api_ffi()
+
+    def shape(self) -> "LibraryShape":
+        """The sizes and the Jacobian pattern of the library's own model descriptor."""
+        d, ffi = self.lib.fbgm_descriptor(), self.ffi
+        colptr = ffi.unpack(d.jac_colptr, d.n_states + 1)
+        cols = [c for c in range(d.n_states) for _ in range(colptr[c], colptr[c + 1])]
+        return LibraryShape(d.n_states, d.n_params, d.n_outputs, d.n_modes,
+                            tuple(ffi.unpack(d.jac_rowind, d.jac_nnz)), tuple(cols))
 
 @dataclass(frozen=True)
 class LibraryShape:
@@ -256,7 +267,7 @@ def runtime_key() -> str:
 def _key(source: CSource, runtime: str) -> str:
     """The key of a model library: its code and flags, and the key of the runtime it links (the
     runtime's headers are part of that).  Python is not: the library does not depend on it."""
-    return _hash({"code": source.code, "flags": _model_flags(source), "runtime": runtime})
+    return _hash({"code": source.code, "flags": _model_flags(source), "link": MODEL_LINK_FLAGS, "runtime": runtime})
 
 
 def _model_flags(source: CSource) -> list[str]:
@@ -324,10 +335,27 @@ def _compile(source: CSource, name: str, runtime: Runtime, work: Path) -> Path:
             sources = _compile_units([main] + units, flags, [str(csrc)], work)
     built = work / name
     cmd = (_compiler() + ["-shared"] + flags + [f"-I{csrc}"] + sources
-           + ["-o", str(built), f"-Wl,-soname,{name}", f"-L{runtime.path.parent}", f"-l:{runtime.path.name}",
-              "-Wl,-rpath,$ORIGIN", "-Wl,--no-undefined", "-lm"])
+           + ["-o", str(built), f"-L{runtime.path.parent}", f"-l:{runtime.path.name}"] + MODEL_LINK_FLAGS)
     _run_compiler(cmd, "the generated model")
     return built
+
+
+def export_library(library: Library, source: CSource, directory: Path, name: str) -> list[Path]:
+    """Copy a model library out of the cache into `directory` as lib<name>.so, with the runtime it
+    links (found there through its $ORIGIN run path) and the headers of its C API; the files written."""
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+        raise ValueError(f"not a library name (a C identifier): {name!r}")
+    directory.mkdir(parents=True, exist_ok=True)
+    csrc = resource_dir("csrc")
+    copies = {directory / f"lib{name}.so": library.path, directory / library.runtime.path.name: library.runtime.path}
+    copies.update({directory / header: csrc / header for header in RUNTIME_HEADERS})
+    for target, origin in copies.items():
+        shutil.copyfile(origin, target)
+    texts = {directory / f"{name}.h": source.header, directory / "model.c": source.code,
+             directory / "model_cdef.h": source.cdef}
+    for target, text in texts.items():
+        target.write_text(text)
+    return list(copies) + list(texts)
 
 
 def _open_runtime(path: Path) -> object:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import shutil
+import re
 import sys
 from pathlib import Path
 
@@ -112,20 +112,19 @@ def _equations(args) -> int:
 
 
 def _compile(args) -> int:
+    from .build import export_library
     from .model import compile as compile_model
 
     model = compile_model(args.model, define=_parse_defines(args.define))
     _print_warnings(model)
     out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "model.c").write_text(model.source.code)
-    (out / "model_cdef.h").write_text(model.source.cdef)
-    lib = out / model.library.path.name
-    shutil.copy2(model.library.path, lib)
+    name = re.sub(r"\W", "_", Path(args.model).stem, flags=re.ASCII).lstrip("0123456789") or "model"
+    written = export_library(model.library, model.source, out, name)
     state = "loaded from cache" if model.library.from_cache else f"built in {model.library.build_seconds:.2f} s"
     print(f"{args.model}: {len(model.state_names)} states, {len(model.parameter_names)} parameters, "
           f"{len(model.output_names)} outputs; library {state}")
-    print(f"wrote {out / 'model.c'}, {out / 'model_cdef.h'}, {lib}")
+    print(f"wrote {', '.join(str(p) for p in written)}")
+    print(f"link a C program with: cc prog.c -I{out} -L{out} -l{name} -Wl,-rpath,{out.resolve()}")
     return 0
 
 
@@ -179,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["text", "latex", "both"], default="both")
     p.set_defaults(run=_equations)
 
-    p = sub.add_parser("compile", help="write the generated C and the shared library to a folder")
+    p = sub.add_parser("compile", help="write the model as a C shared library (with its runtime library and the "
+                                       "headers of its C API, fbg_model_api.h) and the generated C to a folder")
     p.add_argument("model")
     p.add_argument("-o", "--output-dir", default="build/fingerbg")
     p.set_defaults(run=_compile)

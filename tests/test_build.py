@@ -209,7 +209,7 @@ def test_same_model_twice_in_one_process_is_the_same_library(msd, files):
     again = fb.compile(files["msd"])
     assert again.library.from_cache is True
     assert again.library.key == msd.library.key
-    assert again.library.module is msd.library.module
+    assert again.library.lib is msd.library.lib
 
 
 # --------------------------------------------------------------------------- generated C
@@ -312,7 +312,7 @@ def test_two_processes_building_the_same_model_at_once(tmp_path, files):
     assert [p.returncode for p in procs] == [0, 0], outs
     a, b = (json.loads(o.strip().splitlines()[-1]) for o, _ in outs)
     assert a["key"] == b["key"] and a["path"] == b["path"] and a["q"] == b["q"]
-    assert len(list(cache.rglob("*.so"))) == 1
+    assert len(list(cache.rglob("libfbgm-*.so"))) == 1 and len(list(cache.rglob("libfbgrt-*.so"))) == 1
     assert not [p for p in cache.iterdir() if p.name.startswith("build-")]  # no leftover work folders
 
 
@@ -420,7 +420,7 @@ def test_a_model_compiled_before_loads_without_the_front_end(tmp_path):
 # --------------------------------------------------------------------------- which SUNDIALS a model links
 
 # Loads scikits.odes (the reference, linked to Debian's libsundials_cvode at /usr) before the model
-# (linked to libsundials_cvodes of the SUNDIALS that build.py picks), runs both, and reports which files
+# (whose runtime library links libsundials_cvodes of the SUNDIALS that build.py picks), runs both, and reports which files
 # the process maps and where the loader bound the model's and the reference's calls (LD_DEBUG).
 LINKING_SCRIPT = r"""
 import json, sys
@@ -494,7 +494,7 @@ def test_the_optimised_sundials_is_linked_by_default_beside_the_reference(tmp_pa
     assert any(p.startswith("/usr/") and "libsundials_cvode.so" in p for p in report["maps"])  # the reference's
     for symbol in ("CVodeCreate", "CVodeInit", "SUNContext_Create", "N_VNew_Serial", "SUNSparseMatrix",
                    "SUNLinSol_KLU"):
-        assert bound(bindings, "_fbg_", symbol).startswith(str(prefix)), symbol
+        assert bound(bindings, "libfbgrt-", symbol).startswith(str(prefix)), symbol
     for symbol in ("CVodeCreate", "N_VNew_Serial"):
         assert not bound(bindings, "scikits/odes", symbol).startswith(str(prefix)), symbol
     np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
@@ -504,7 +504,7 @@ def test_without_the_optimised_build_models_link_debians_cvodes(tmp_path, files)
     report, stderr, bindings = run_linking_script(files["msd"], tmp_path, XDG_CACHE_HOME=str(tmp_path / "empty"))
     assert stderr.count(build.UNOPTIMISED_WARNING) == 1
     assert all(p.startswith("/usr/") for p in report["maps"]), report["maps"]
-    assert "libsundials_cvodes.so" in bound(bindings, "_fbg_", "CVodeCreate")
+    assert "libsundials_cvodes.so" in bound(bindings, "libfbgrt-", "CVodeCreate")
     np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
 
 

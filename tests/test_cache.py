@@ -14,7 +14,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import sysconfig
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +82,7 @@ def cache(whole_cache, tmp_path) -> Path:
 
 
 def library_of(cache: Path) -> Path:
-    (path,) = cache.rglob("_fbg_*" + sysconfig.get_config_var("EXT_SUFFIX"))
+    (path,) = cache.rglob("libfbgm-*.so")
     return path
 
 
@@ -164,6 +163,36 @@ def test_a_damaged_library_is_removed_and_built_again(cache, damage):
     assert again["warnings"] == [] and again["from_cache"] is True
     assert_closed_form(again)
     assert not [p for p in cache.rglob("trash-*")] and not [p for p in cache.rglob("build-*")]
+
+
+def runtime_of(cache: Path) -> Path:
+    (path,) = (cache / build.RUNTIME_FOLDER).rglob("libfbgrt-*.so")
+    return path
+
+
+RUNTIME_DAMAGE = {
+    "truncated": (lambda path: os.truncate(path, path.stat().st_size // 2), "bytes long"),
+    "foreign_elf_true": (lambda path: shutil.copyfile("/bin/true", path), "bytes long"),
+    "deleted": (lambda path: path.unlink(), "is missing"),
+}
+
+
+@pytest.mark.parametrize("damage", RUNTIME_DAMAGE, ids=str)
+def test_a_damaged_runtime_library_is_removed_and_built_again(cache, damage):
+    # The runtime is checked before the model that links it is loaded: the model's own entry is
+    # whole and stays (it is loaded from the cache once the runtime is built again).
+    make, cause = RUNTIME_DAMAGE[damage]
+    runtime = runtime_of(cache)
+    make(runtime)
+    healed = run_compile(cache)
+    (warning,) = healed["warnings"]
+    assert f"damaged cache entry {runtime.parent}" in warning and cause in warning, warning
+    assert healed["from_cache"] is True  # the model library was whole
+    assert_closed_form(healed)
+    assert build._damage(runtime_of(cache)) is None
+    again = run_compile(cache)
+    assert again["warnings"] == [] and again["from_cache"] is True
+    assert_closed_form(again)
 
 
 def test_two_processes_heal_the_same_entry_at_once(cache):

@@ -1,0 +1,98 @@
+/* run_model.c -- a program that uses a compiled model through its C API only (fbg_model_api.h),
+ * for tests/test_c_api.py: no Python, no fingerbg_compiler.
+ *
+ *   run_model T_END N_OUT RTOL ATOL [name=value ...] [x:state=value ...]
+ *
+ * sets the parameters and initial values named, simulates from 0 to T_END at N_OUT + 1 evenly
+ * spaced output times and prints the state names, the output names and one line per output time
+ * (t, states, outputs; %.17g).  A failure prints "error <code>: <text>" and exits with 1.  It
+ * first checks what the API promises for bad input, and exits with 2 if that is not so.
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include MODEL_HEADER /* e.g. -DMODEL_HEADER='"msd.h"': the header fingerbg compile writes */
+
+static int api_refuses_bad_input(void)
+{
+    fbgm_instance *m = fbgm_new();
+    fbg_settings s;
+    int ok = m != NULL;
+    ok = ok && fbgm_find_param("no such parameter") == -1 && fbgm_state_name(FBGM_N_STATES) == NULL;
+    ok = ok && fbgm_n_states() == FBGM_N_STATES && fbgm_n_outputs() == FBGM_N_OUTPUTS;
+    ok = ok && fbgm_set_param(m, FBGM_N_PARAMS, 1.0) == FBG_ERR_BAD_INPUT && strstr(fbgm_error(m), "no parameter");
+    fbgm_default_settings(&s);
+    s.version = FBGM_API_VERSION + 1;
+    ok = ok && fbgm_set_settings(m, &s) == FBG_ERR_BAD_INPUT && strstr(fbgm_error(m), "version");
+    fbgm_default_settings(&s);
+    s.reserved_pointers[0] = &s;
+    ok = ok && fbgm_set_settings(m, &s) == FBG_ERR_BAD_INPUT && strstr(fbgm_error(m), "reserved");
+    fbgm_free(m);
+    return ok;
+}
+
+static int set_named(fbgm_instance *m, const char *arg)
+{
+    const char *eq = strchr(arg, '=');
+    char name[256];
+    int is_state = strncmp(arg, "x:", 2) == 0;
+    const char *start = is_state ? arg + 2 : arg;
+    if (eq == NULL || (size_t)(eq - start) >= sizeof name)
+        return -1;
+    memcpy(name, start, (size_t)(eq - start));
+    name[eq - start] = '\0';
+    if (is_state)
+        return fbgm_set_initial(m, fbgm_find_state(name), atof(eq + 1));
+    return fbgm_set_param(m, fbgm_find_param(name), atof(eq + 1));
+}
+
+int main(int argc, char **argv)
+{
+    if (argc < 5 || !api_refuses_bad_input())
+        return 2;
+    double t_end = atof(argv[1]);
+    int n = atoi(argv[2]) + 1;
+    fbgm_instance *m = fbgm_new();
+    fbg_settings s;
+    fbgm_default_settings(&s);
+    s.rtol = atof(argv[3]);
+    s.atol = atof(argv[4]);
+    if (fbgm_set_settings(m, &s) != 0)
+        return 2;
+    for (int a = 5; a < argc; a++)
+        if (set_named(m, argv[a]) != 0) {
+            printf("error: %s: %s\n", argv[a], fbgm_error(m));
+            return 1;
+        }
+    double *t = malloc(sizeof(double) * (size_t)n);
+    double *x = malloc(sizeof(double) * (size_t)n * (FBGM_N_STATES + 1));
+    double *y = malloc(sizeof(double) * (size_t)n * (FBGM_N_OUTPUTS + 1));
+    for (int i = 0; i < n; i++)
+        t[i] = t_end * i / (n - 1);
+    int rc = fbgm_run(m, 0.0, t, n, x, y);
+    if (rc != 0) {
+        printf("error %d: %s\n", rc, fbgm_error(m));
+        return 1;
+    }
+    for (int j = 0; j < fbgm_n_states(); j++)
+        printf("%s%s", j ? "," : "", fbgm_state_name(j));
+    printf("\n");
+    for (int j = 0; j < fbgm_n_outputs(); j++)
+        printf("%s%s", j ? "," : "", fbgm_output_name(j));
+    printf("\n");
+    for (int i = 0; i < n; i++) {
+        printf("%.17g", t[i]);
+        for (int j = 0; j < FBGM_N_STATES; j++)
+            printf(",%.17g", x[i * FBGM_N_STATES + j]);
+        for (int j = 0; j < FBGM_N_OUTPUTS; j++)
+            printf(",%.17g", y[i * FBGM_N_OUTPUTS + j]);
+        printf("\n");
+    }
+    printf("steps %ld events %ld\n", fbgm_last_stats(m)->steps, fbgm_last_stats(m)->n_events);
+    free(t);
+    free(x);
+    free(y);
+    fbgm_free(m);
+    return 0;
+}
