@@ -14,6 +14,7 @@
 
 struct fbgm_instance {
     const fbg_model_api *api;
+    fbgm_defaults_fn defaults; /* NULL: none (every parameter is set by the caller) */
     double *params;           /* n_params values; the defaults of those not given are refreshed per run */
     unsigned char *given;     /* per parameter: set by fbgm_set_param */
     double *initial;          /* n_states values set by fbgm_set_initial ... */
@@ -36,6 +37,12 @@ static void say(fbgm_instance *m, int flag, const char *name, const char *text, 
     snprintf(m->stats.message, sizeof m->stats.message, text, index);
 }
 
+static void refresh_defaults(fbgm_instance *m)
+{
+    if (m->defaults != NULL)
+        m->defaults(m->given, m->params);
+}
+
 void fbg_instance_default_settings(fbg_settings *s)
 {
     memset(s, 0, sizeof *s);
@@ -48,13 +55,14 @@ void fbg_instance_default_settings(fbg_settings *s)
     s->max_events_per_interval = 10000;
 }
 
-fbgm_instance *fbg_instance_new(const fbg_model_api *api)
+fbgm_instance *fbg_instance_new(const fbg_model_api *api, fbgm_defaults_fn defaults)
 {
     const fbg_model *model = api->model;
     fbgm_instance *m = calloc(1, sizeof *m);
     if (m == NULL)
         return NULL;
     m->api = api;
+    m->defaults = defaults;
     m->params = calloc(at_least_one(model->n_params), sizeof(double));
     m->given = calloc(at_least_one(model->n_params), 1);
     m->initial = calloc(at_least_one(model->n_states), sizeof(double));
@@ -64,7 +72,9 @@ fbgm_instance *fbg_instance_new(const fbg_model_api *api)
         fbg_instance_free(m);
         return NULL;
     }
-    api->defaults(m->given, m->params);
+    for (int i = 0; i < model->n_params; i++)
+        m->params[i] = NAN;  /* until set, when there are no defaults (a run names the parameter) */
+    refresh_defaults(m);
     fbg_instance_default_settings(&m->settings);
     say(m, FBG_OK, "FBG_OK", "ok (nothing run yet)", 0);
     return m;
@@ -111,7 +121,7 @@ double fbg_instance_get_param(fbgm_instance *m, int i)
 {
     if (i < 0 || i >= m->api->model->n_params)
         return NAN;
-    m->api->defaults(m->given, m->params);
+    refresh_defaults(m);
     return m->params[i];
 }
 
@@ -164,7 +174,7 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     const fbg_settings *s = &m->settings;
     fbg_options options;
 
-    m->api->defaults(m->given, m->params);
+    refresh_defaults(m);
     m->api->initial(m->params, m->x0);
     for (int i = 0; i < model->n_states; i++)
         if (m->initial_given[i])

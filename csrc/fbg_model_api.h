@@ -5,15 +5,15 @@
  * fbg_runtime.h (the types) and <model>.h (the model's sizes and names, as comments).  A C program
  * needs neither Python nor the compiler:
  *
- *     #include "fbg_model_api.h"
- *     fbgm_instance *m = fbgm_new();                      NULL: out of memory
+ *     #include "<model>.h"                                (includes this header)
+ *     fbgm_instance *m = fbgm_new(fbgm_model_defaults);   NULL: out of memory
  *     fbgm_set_param(m, fbgm_find_param("k"), 55.0);      the other parameters keep their defaults
  *     fbgm_set_initial(m, 1, 0.1);                        the others start from the model's initial values
  *     double t[3] = {0, 0.5, 1}, x[3 * FBGM_N_STATES], y[3 * FBGM_N_OUTPUTS];
  *     if (fbgm_run(m, 0.0, t, 3, x, y) != 0) fprintf(stderr, "%s\n", fbgm_error(m));
  *     fbgm_free(m);
  *
- *     cc prog.c -IDIR -LDIR -l<model> -Wl,-rpath,DIR -o prog
+ *     cc prog.c -IDIR -LDIR -l<model> -Wl,-rpath,DIR -lm -o prog     (-lm: the defaults in <model>.h)
  *
  * Sizes and names come from the library itself (fbgm_n_states(), fbgm_state_name(i), ...);
  * <model>.h also #defines them as FBGM_N_STATES etc.  Row i of x_out holds the states at
@@ -69,9 +69,14 @@ int fbgm_find_state(const char *name);
 int fbgm_find_param(const char *name);
 int fbgm_find_output(const char *name);
 
-/* An instance: the parameters at their defaults, the model's own initial state, default settings.
- * NULL when out of memory. */
-fbgm_instance *fbgm_new(void);
+/* Writes into p the default of each parameter not given (given[i] == 0), in index order.  <model>.h
+ * defines fbgm_model_defaults, the model file's defaults (kept out of the library: a new default
+ * needs no new library). */
+typedef void (*fbgm_defaults_fn)(const unsigned char *given, double *p);
+
+/* An instance: the parameters at `defaults` (NULL: none, every parameter must then be set), the
+ * model's own initial state, default settings.  NULL when out of memory. */
+fbgm_instance *fbgm_new(fbgm_defaults_fn defaults);
 void fbgm_free(fbgm_instance *m);
 
 /* Set parameter i: a default written as an expression of other parameters follows them, unless it
@@ -96,12 +101,10 @@ const fbg_stats *fbgm_last_stats(const fbgm_instance *m);
 typedef struct fbg_model_api {
     const fbg_model *model;
     const char *const *state_names, *const *param_names, *const *output_names;
-    /* Write into p the defaults of the parameters not given (given[i] == 0), in index order. */
-    void (*defaults)(const unsigned char *given, double *p);
     void (*initial)(const double *p, double *x0);
 } fbg_model_api;
 
-fbgm_instance *fbg_instance_new(const fbg_model_api *api);
+fbgm_instance *fbg_instance_new(const fbg_model_api *api, fbgm_defaults_fn defaults);
 void fbg_instance_free(fbgm_instance *m);
 int fbg_instance_find(const char *const *names, int n, const char *name);
 int fbg_instance_set_param(fbgm_instance *m, int i, double value);

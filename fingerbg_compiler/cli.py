@@ -124,7 +124,7 @@ def _compile(args) -> int:
     print(f"{args.model}: {len(model.state_names)} states, {len(model.parameter_names)} parameters, "
           f"{len(model.output_names)} outputs; library {state}")
     print(f"wrote {', '.join(str(p) for p in written)}")
-    print(f"link a C program with: cc prog.c -I{out} -L{out} -l{name} -Wl,-rpath,{out.resolve()}")
+    print(f"link a C program with: cc prog.c -I{out} -L{out} -l{name} -Wl,-rpath,{out.resolve()} -lm")
     return 0
 
 

@@ -13,6 +13,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +115,8 @@ def tfgy(cache, files):
 
 
 def strip_comments(code: str) -> str:
-    return re.sub(r"/\*.*?\*/", "", code, flags=re.S)
+    """The code without its comments and string literals (the names of the C API's tables)."""
+    return re.sub(r'"(?:\\.|[^"\\])*"', '""', re.sub(r"/\*.*?\*/", "", code, flags=re.S))
 
 
 # --------------------------------------------------------------------------- cache, seen from outside
@@ -240,6 +242,9 @@ def test_no_model_identifier_in_c_code(cache, files, msd):
     plain = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", strip_comments(msd.source.code)))
     assert identifiers == plain
     assert "int evil" not in code
+    # the names are in the C API's string tables, escaped: they cannot end the literal or form a trigraph
+    assert '{ "printf.p", "return.q", }' in hostile.source.code
+    assert '"*/ int evil; /*"' not in hostile.source.code
     # ... and it works, with the same answer
     a = hostile.simulate(t_end=3.0, dt=0.1)
     b = msd.simulate(t_end=3.0, dt=0.1)
@@ -298,6 +303,48 @@ def test_threads_simulate_at_once(msd, tfgy):
     # the jobs really are different
     assert not np.allclose(serial[0].states, serial[2].states)
     assert not np.allclose(serial[1].states, serial[3].states)
+
+
+def test_simulate_releases_the_gil_so_two_threads_simulate_at_once(msd):
+    # With a switch interval of an hour the interpreter does not take the GIL from a thread that
+    # holds it: the main thread runs again while the other simulates only if simulate() gives
+    # the GIL up inside its C call.  The main thread then checks where the other one is (in
+    # the C call of Model._integrate, not finished) and runs a second simulation meanwhile;
+    # both must be what the closed form says.
+    from test_examples import msd_closed_form
+
+    params = {"k": 10.0, "b": 0.05}
+    kwargs = dict(t_end=3000.0, dt=0.01, params=params, rtol=1e-10, atol=1e-12)
+    started, done, results = threading.Event(), threading.Event(), {}
+
+    def long_run():
+        started.set()
+        results["thread"] = msd.simulate(**kwargs)
+        done.set()
+
+    saved = sys.getswitchinterval()
+    sys.setswitchinterval(3600.0)
+    try:
+        worker = threading.Thread(target=long_run)
+        worker.start()
+        started.wait()
+        # Each sleep gives the GIL up; the main thread has it back only when the worker gives it up
+        # too (numpy does for large arrays), until the worker is in the C call of _integrate.
+        where = None
+        while where != "_integrate" and not done.is_set():
+            time.sleep(1e-4)
+            frame = sys._current_frames().get(worker.ident)
+            where = frame.f_code.co_name if frame is not None else None
+        finished = done.is_set()
+        results["main"] = msd.simulate(**{**kwargs, "t_end": 30.0})
+    finally:
+        sys.setswitchinterval(saved)
+        worker.join()
+    assert where == "_integrate" and not finished
+    for r in results.values():
+        x, v = msd_closed_form(r.t, m=1.0, k=10.0, b=0.05, F0=2.0, omega=3.0, x0=0.05)
+        np.testing.assert_allclose(r["x"], x, rtol=0, atol=1e-6 * np.abs(x).max())
+    np.testing.assert_array_equal(results["main"].states, results["thread"].states[:len(results["main"].t)])
 
 
 def test_two_processes_building_the_same_model_at_once(tmp_path, files):

@@ -48,7 +48,7 @@ def built(tmp_path_factory):
         first.rename(folder)  # nothing may point at the folder it was written to
         exe = folder / "run_model"
         cmd = ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", f"-DMODEL_HEADER=\"{stem}.h\"", f"-I{folder}",
-               str(PROGRAM), f"-L{folder}", f"-l{stem}", f"-Wl,-rpath,{folder}", "-o", str(exe)]
+               str(PROGRAM), f"-L{folder}", f"-l{stem}", f"-Wl,-rpath,{folder}", "-lm", "-o", str(exe)]
         link = subprocess.run(cmd, capture_output=True, text=True)
         assert link.returncode == 0, link.stderr
         programs[stem] = folder, exe

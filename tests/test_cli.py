@@ -163,8 +163,9 @@ def test_compile_writes_c_and_library(env, work, tmp_path):
     proc = fingerbg(["compile", "msd.bg", "-o", out], env, work)
     assert proc.returncode == 0, proc.stderr
     assert (out / "model.c").is_file() and (out / "model_cdef.h").is_file()
-    (lib,) = list(out.glob("*.so"))
-    assert lib.stat().st_size > 0
+    assert (out / "msd.h").is_file() and (out / "fbg_model_api.h").is_file() and (out / "fbg_runtime.h").is_file()
+    lib, runtime = out / "libmsd.so", list(out.glob("libfbgrt-*.so"))  # the model library and the runtime it links
+    assert lib.stat().st_size > 0 and len(runtime) == 1 and runtime[0].stat().st_size > 0
     code = (out / "model.c").read_text()
     assert "Se drive (msd.bg:10)" in code and "fbgm_simulate" in code
     assert "msd.bg: 2 states, 6 parameters, 2 outputs" in proc.stdout
@@ -314,7 +315,7 @@ def test_solver_failure_headline_time(env, work):
 def test_build_error_is_reported_cleanly(env, work, tmp_path):
     proc = fingerbg(["simulate", "msd.bg", "--t-end", "1"], dict(env, FINGERBG_CACHE=str(tmp_path / "empty")),
                     work, CC="/bin/false", LDSHARED="/bin/false")
-    assert_user_error(proc, "the C compiler failed on the generated model")
+    assert_user_error(proc, "the C compiler failed on the runtime library")  # (built first, once)
 
 
 def test_usage_errors_are_argparse_errors(env, work):

@@ -16,7 +16,7 @@
 
 static int api_refuses_bad_input(void)
 {
-    fbgm_instance *m = fbgm_new();
+    fbgm_instance *m = fbgm_new(fbgm_model_defaults);
     fbg_settings s;
     int ok = m != NULL;
     ok = ok && fbgm_find_param("no such parameter") == -1 && fbgm_state_name(FBGM_N_STATES) == NULL;
@@ -53,7 +53,7 @@ int main(int argc, char **argv)
         return 2;
     double t_end = atof(argv[1]);
     int n = atoi(argv[2]) + 1;
-    fbgm_instance *m = fbgm_new();
+    fbgm_instance *m = fbgm_new(fbgm_model_defaults);
     fbg_settings s;
     fbgm_default_settings(&s);
     s.rtol = atof(argv[3]);
