@@ -19,7 +19,7 @@ __version__ = "0.1.0"
 
 from .build import CacheWarning  # noqa: E402
 from .errors import BuildError, FingerbgError, ModelError, SimulationError  # noqa: E402
-from .model import Model, Result, compile, load_equations  # noqa: E402
+from .model import Model, Result, compile, load, load_equations  # noqa: E402
 
-__all__ = ["compile", "load_equations", "Model", "Result", "ModelError", "SimulationError", "BuildError",
+__all__ = ["compile", "load", "load_equations", "Model", "Result", "ModelError", "SimulationError", "BuildError",
            "CacheWarning", "FingerbgError", "__version__"]

@@ -375,9 +375,6 @@ def _open_model(path: Path, root: Path) -> tuple[object, Runtime]:
     if not is_cache_key(needed):
         raise BuildError(f"its record {MANIFEST} names no runtime library")
     runtime = _runtime(root, needed)
-    if runtime is None:
-        raise BuildError(f"the runtime library it links ({needed[:16]}) is not in the cache, and this "
-                         "compiler builds another one")
     try:
         lib = api_ffi().dlopen(str(path))
         lib.fbgm_descriptor  # noqa: B018
@@ -581,25 +578,38 @@ def _cached(root: Path, key: str, target: Path, open_library, build=None):
         return opened, True, time.perf_counter() - start
 
 
-def _runtime(root: Path, key: str | None = None) -> Runtime | None:
-    """The runtime library of `key` (by default this compiler's): loaded once per process; from the
-    cache under `root`, else built there when it is this compiler's (None when it is not)."""
+def _written(data: bytes, name: str) -> Callable[[Path], Path]:
+    """A build step that writes a library's bytes (from a pickled model) instead of compiling it."""
+    def write(work: Path) -> Path:
+        (work / name).write_bytes(data)
+        return work / name
+    return write
+
+
+def _runtime(root: Path, key: str | None = None, image: bytes | None = None) -> Runtime:
+    """The runtime library of `key` (by default this compiler's), loaded once per process: from the
+    cache under `root`; else installed there from `image` (its bytes), or built when it is this
+    compiler's (a BuildError when it is not)."""
     with _lock:
         if key in _runtimes:
             return _runtimes[key]
-        current = runtime_key()
-        key = key or current
+        current = key is None
+        key = key or runtime_key()
         if key in _runtimes:
             return _runtimes[key]
         rroot = _runtime_root(root)
         target = _library_path(key, rroot, runtime_file_name(key))
 
         def build():
-            _publish(target, lambda work: _compile_runtime(key, work), {}, {})
+            if image is not None:
+                _publish(target, _written(image, target.name), {}, {})
+            elif current or key == runtime_key():
+                _publish(target, lambda work: _compile_runtime(key, work), {}, {})
+            else:
+                raise BuildError(f"the runtime library {key[:16]} is not in the cache, and this compiler builds "
+                                 "another one")
 
-        lib, built, seconds = _cached(rroot, key, target, _open_runtime, build if key == current else None)
-        if lib is None:
-            return None
+        lib, built, seconds = _cached(rroot, key, target, _open_runtime, build)
         _runtimes[key] = Runtime(key, target, not built, seconds, lib)
         return _runtimes[key]
 
@@ -646,5 +656,33 @@ def build_library(source: CSource, cache_dir: Path | None = None) -> Library:
             _publish(target, lambda work: _compile(source, target.name, runtime, work), files, {"runtime": runtime.key})
 
         # Concurrent compiles of one model: the first builds, the others wait and load its library.
+        opened, built, seconds = _cached(root, key, target, lambda path: _open_model(path, root), build)
+        return _library(key, root, opened, built, seconds)
+
+
+def library_image(library: Library) -> dict:
+    """What a pickled model carries of its library: the keys and bytes of the model and runtime libraries."""
+    return {"key": library.key, "model": library.path.read_bytes(),
+            "runtime_key": library.runtime.key, "runtime": library.runtime.path.read_bytes()}
+
+
+def install_library(image: dict, cache_dir: Path | None = None) -> Library:
+    """The library of a `library_image`: from this process or the cache when it is there (whole),
+    else installed into the cache from its bytes, runtime first, and loaded: no compiler runs."""
+    root = Path(cache_dir) if cache_dir else cache_root()
+    key, runtime_key_ = image["key"], image["runtime_key"]
+    for k in (key, runtime_key_):
+        if not is_cache_key(k):
+            raise BuildError(f"not a cache key (64 lowercase hex digits): {k!r}")
+    with _lock:
+        library = load_cached_library(key, root)
+        if library is not None:
+            return library
+        runtime = _runtime(root, runtime_key_, image["runtime"])
+        target = _library_path(key, root)
+
+        def build():
+            _publish(target, _written(image["model"], target.name), {}, {"runtime": runtime.key})
+
         opened, built, seconds = _cached(root, key, target, lambda path: _open_model(path, root), build)
         return _library(key, root, opened, built, seconds)

@@ -8,8 +8,11 @@ directly in numpy arrays.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import pickle
 import warnings
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .bondgraph import build_bond_graph
-from .build import CacheWarning, Library, build_library, cache_root, load_cached_library, sundials_identity
+from .build import (CacheWarning, Library, build_library, cache_root, install_library, library_image,
+                    load_cached_library, sundials_identity)
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
@@ -25,7 +29,7 @@ from . import codegen
 from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
-from .errors import SimulationError
+from .errors import BuildError, SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .elaborate import elaborate, normalise_define, source_files
 from .timescales import MIXED as MIXED_SURFACE
@@ -191,6 +195,41 @@ def _cached_model(info_path: Path, root: Path) -> tuple[ModelInfo, Library] | No
     return info, library
 
 
+PORTABLE_FORMAT = 1  # of a pickled or saved model
+SAVED_MANIFEST = "fingerbg-model.json"  # in the file Model.save writes, beside model.so and runtime.so
+
+
+def _restore(state: dict) -> "Model":
+    """The model of `Model._portable()`: its libraries from this process or the local cache when there,
+    else installed into the cache from their bytes (no compiler runs)."""
+    if not isinstance(state, dict) or state.get("format") != PORTABLE_FORMAT:
+        raise BuildError(f"not a saved fingerbg model of format {PORTABLE_FORMAT}")
+    here = sundials_identity()
+    if state["sundials"] != here:
+        raise BuildError(f"this model was compiled against SUNDIALS {state['sundials']!r} (prefix|version), and "
+                         f"this machine builds against {here!r}: compile the model here instead")
+    try:
+        info = validated_info(state["info"])
+        if info.library_key != state["key"]:
+            raise InvalidModelInfo("it belongs to another library")
+        library = install_library(state)
+        check_against_library(info, library.shape())
+    except InvalidModelInfo as exc:
+        raise BuildError(f"the saved model's information is damaged: {exc}") from None
+    return Model(info, library, origin=tuple(state["origin"]) if state.get("origin") else None)
+
+
+def load(path: str | os.PathLike) -> "Model":
+    """A model written by `Model.save` (loads, like a pickle, native code: only open files you trust)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            state = json.loads(archive.read(SAVED_MANIFEST))
+            state["model"], state["runtime"] = archive.read("model.so"), archive.read("runtime.so")
+    except (zipfile.BadZipFile, KeyError, ValueError) as exc:
+        raise BuildError(f"{path} is not a model saved by Model.save ({exc})") from None
+    return _restore(state)
+
+
 MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])
 
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
@@ -213,8 +252,31 @@ class Model(Simulator):
     def front(self) -> Frontend:
         """The causal bond graph and the equations (derived again for a model loaded from the cache)."""
         if self._front is None:
+            if self._origin is None:
+                raise BuildError("this model was loaded without its model text: its equations are not known here")
             self._front = _analysed(*self._origin)  # the text the library was built from
         return self._front
+
+    def __reduce__(self):
+        """A model pickles as its libraries' keys and bytes, its ModelInfo, the SUNDIALS it was built
+        against and its model text: unpickled elsewhere it needs neither the compiler nor the files."""
+        return _restore, (self._portable(),)
+
+    def _portable(self) -> dict:
+        if not self.info.cacheable:
+            raise pickle.PicklingError("this model cannot be pickled: a parameter default is an expression "
+                                       "the model information cannot write (see info.encoded_defaults)")
+        return {"format": PORTABLE_FORMAT, "sundials": sundials_identity(), "info": self.info.to_json(),
+                "origin": list(self._origin) if self._origin else None, **library_image(self.library)}
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the model as one self-contained file (a zip of its libraries and information) for
+        `fingerbg_compiler.load`, on this machine or another with the same SUNDIALS."""
+        state = self._portable()
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.writestr("model.so", state.pop("model"))
+            archive.writestr("runtime.so", state.pop("runtime"))
+            archive.writestr(SAVED_MANIFEST, json.dumps(state))
 
     @property
     def equations(self) -> StateEquations:
