@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_examples import msd_closed_form
 
 import fingerbg_compiler as fb
-from test_examples import msd_closed_form
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLES = REPO / "models" / "examples"
