@@ -22,7 +22,7 @@ __version__ = "0.1.0"
 from .build import CacheWarning  # noqa: E402
 from .builder import ModelBuilder  # noqa: E402
 from .errors import BuildError, FingerbgError, ModelError, SimulationError  # noqa: E402
-from .model import Model, Result, analyse, compile, load_equations  # noqa: E402
+from .model import Model, Result, analyse, compile, load, load_equations  # noqa: E402
 
-__all__ = ["compile", "analyse", "load_equations", "Model", "Result", "ModelBuilder", "ModelError",
+__all__ = ["compile", "analyse", "load", "load_equations", "Model", "Result", "ModelBuilder", "ModelError",
            "SimulationError", "BuildError", "CacheWarning", "FingerbgError", "__version__"]
