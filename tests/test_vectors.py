@@ -286,6 +286,25 @@ output E = dot(mass.p, mass.p)/(2*m) + m*g*r[3] + k*(norm(r) - L0)^2/2
     assert np.ptp(r["E"]) < 1e-6 * np.abs(r["E"]).max()
 
 
+def test_a_scalar_ratio_may_read_a_vector_component(tmp_path):
+    """`MTF lever(ratio = -u[1])` of a vector signal u: once refused deep in the bond-graph stage.
+    A force F through the lever into a mass: dp/dt = F/ratio = -F/cos(t), so that
+    p(t) = -F atanh(sin t), and the mass's effort is the force over the ratio."""
+    model = compile_text(tmp_path, """fingerbg 1
+param F = 3
+signal u = [cos(t), sin(t), 0]
+Se force(e = F)
+MTF lever(ratio = -u[1])
+I mass(mass = 2)
+force -> lever -> mass
+output p = mass.p
+output e2 = mass.e
+""")
+    r = model.simulate(t_end=1, dt=0.01, rtol=1e-11, atol=1e-12)
+    assert np.allclose(r["p"], -3 * np.arctanh(np.sin(r.t)), rtol=1e-8, atol=1e-10)
+    assert np.allclose(r["e2"], -3 / np.cos(r.t), rtol=1e-12)
+
+
 # ---------------------------------------------------------------- errors, each at its place
 
 @pytest.mark.parametrize("body, where, words", [
