@@ -29,6 +29,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import connectors as points
 from . import syntax as ast
 from .errors import ErrorCollector, Location, ModelError
 from .resources import library_dir
@@ -305,6 +306,7 @@ class Library:
         self.errors = errors
         self.files: dict[Path, ast.ModelFile] = {}
         self.definitions: dict[str, tuple[ast.Definition, str]] = {}
+        self.connectors: dict[str, ast.ConnectorDecl] = {}
 
     def load(self, written: str, base: Path, location: Location, what: str) -> ast.ModelFile | None:
         target = find_import(written, base)
@@ -329,6 +331,11 @@ class Library:
         """The definitions of a file and, transitively, of its imports."""
         for d in file.definitions:
             self.add_definition(d, file.path)
+        for c in file.connectors:
+            first = self.connectors.setdefault(c.name, c)
+            if first.location != c.location:
+                self.errors.error(f"duplicate connector '{c.name}'", c.location,
+                                  notes=[("first declared here", first.location)])
         for imp in file.imports:
             target = find_import(imp.path, _base_of(file.path))
             if target is not None and target in chain:
@@ -947,9 +954,25 @@ def elaborate(model: ast.ModelFile, define: dict | None = None) -> ast.ModelFile
     top = _Scope(work, statements, env, "the model").expand()
     work.definitions()
     errors.raise_if_any()
-    return ast.ModelFile(model.path, model.version, tuple(top.params), tuple(top.elements), tuple(top.bonds),
-                         tuple(top.outputs), tuple(work.output.values()), (), tuple(top.signals),
+    definitions, elements = _connected(work, top)
+    errors.raise_if_any()
+    return ast.ModelFile(model.path, model.version, tuple(top.params), elements, tuple(top.bonds),
+                         tuple(top.outputs), definitions, (), tuple(top.signals),
                          tuple(top.states), tuple(top.ders), tuple(top.options), invariants=tuple(top.invariants))
+
+
+def _connected(work: _Elaboration, top: _Body) -> tuple[tuple, tuple]:
+    """The definitions and the top-level elements with their typed ports bound (connectors.py)."""
+    connectors, errors = work.library.connectors, work.errors
+    types = {name: points.port_types(d, connectors, errors) for name, d in work.output.items()}
+    definitions = []
+    for name, d in work.output.items():
+        untyped = frozenset(p.name for p in d.ports if p.connector is None)
+        elements = points.bind_points(d.elements, d.bonds, types, types[name], untyped, f"definition {name}", errors)
+        definitions.append(dataclasses.replace(points.with_inputs(d, types[name]), elements=elements))
+    points.dotted_signals_at_top(top.signals, errors)
+    elements = points.bind_points(top.elements, top.bonds, types, {}, frozenset(), "the model", errors)
+    return tuple(definitions), elements
 
 
 def _included(model: ast.ModelFile, work: _Elaboration) -> list[tuple[ast.ModelFile, dict]]:

@@ -274,6 +274,18 @@ class BondDecl:
 class Port:
     name: str
     location: Location
+    connector: str | None = None  # `Point a`: the connector type whose signals travel with the bond
+
+
+@dataclass(frozen=True)
+class ConnectorDecl:
+    """`connector Point[3](r[3])`: a port type, a bond of `dimension` with signals (members) that
+    travel with it; each member is (name, size), size 1 for a scalar."""
+
+    name: str
+    dimension: int
+    members: tuple[tuple[str, int], ...]
+    location: Location
 
 
 @dataclass(frozen=True)
@@ -372,6 +384,7 @@ class ModelFile:
     structure: tuple = ()  # as in Definition; empty once elaborated
     includes: tuple[IncludeDecl, ...] = ()
     invariants: tuple[InvariantDecl, ...] = ()
+    connectors: tuple[ConnectorDecl, ...] = ()
 
 
 # ---------------------------------------------------------------- parsing
@@ -590,10 +603,12 @@ class _Builder:
                 f"{LANGUAGE_VERSION}",
                 self.src.of_token(version_token),
             )
-        definitions, imports, includes, statements = [], [], [], []
+        definitions, imports, includes, statements, connectors = [], [], [], [], []
         for st in tree.children[1:]:
             if st.data == "definition":
                 definitions.append(self.definition(st))
+            elif st.data == "connector":
+                connectors.append(self.connector(st))
             elif st.data == "import_":
                 token = st.children[0]
                 imports.append(ImportDecl(str(token)[1:-1], self.src.of_token(token)))
@@ -605,7 +620,22 @@ class _Builder:
         body = self.statements(statements)
         return ModelFile(self.src.path, LANGUAGE_VERSION, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
-                         body["options"], body["structure"], tuple(includes), body["invariants"])
+                         body["options"], body["structure"], tuple(includes), body["invariants"],
+                         tuple(connectors))
+
+    def connector(self, st: lark.Tree) -> ConnectorDecl:
+        name, dimension, *members = st.children
+        sizes = []
+        for m in members:
+            member, size = m.children
+            n = int(size) if size is not None else 1
+            if not 1 <= n <= MAX_VECTOR_ENTRIES or not 1 <= int(dimension) <= MAX_VECTOR_ENTRIES:
+                raise ModelError(f"a size is an integer in 1..{MAX_VECTOR_ENTRIES}",
+                                 self.src.of_token(size if size is not None else dimension))
+            if any(str(member) == other for other, _ in sizes):
+                raise ModelError(f"connector {name} names the member '{member}' twice", self.src.of_token(member))
+            sizes.append((str(member), n))
+        return ConnectorDecl(str(name), int(dimension), tuple(sizes), self.src.of_token(name))
 
     def statements(self, statements) -> dict[str, tuple]:
         """Plain statements by kind; structural ones (and blocks) in order under "structure"."""
@@ -630,11 +660,14 @@ class _Builder:
                                  "level write a signal", decl.location)
             return [InputDecl(decl.name, decl.default, decl.unit, decl.location, decl.array)]
         if kind in ("output", "signal", "option", "invariant"):
+            if kind != "signal" and kind != "option":
+                self.undotted(st.children[0])
             return [self.named_value(st)]
         if kind == "der":
             return [self.der(st)]
         if kind == "state":
             declared, value, unit = st.children
+            self.undotted(declared)
             name, array, loc = self.declared(declared)
             return [StateDecl(name, self.expr(value), _unit(unit), loc, array)]
         if kind == "element":
@@ -728,18 +761,28 @@ class _Builder:
         return Iterator(str(name), Range(self.expr(start), self.expr(stop), self.src.of_meta(over.meta)), loc)
 
     def declared(self, node: lark.Tree) -> tuple[str, tuple, Location]:
-        """A declared name: (text, array sizes or iterators, location)."""
-        token, *ranges = node.children
+        """A declared name: (text, array sizes or iterators, location); `p.r` for a port's member."""
+        token, member, *ranges = node.children
         array = tuple(self.iterator(r) if isinstance(r, lark.Tree) and r.data == "iterator" else self.expr(r)
                       for r in ranges if r is not None)
-        return str(token), array, self.src.of_token(token)
+        name = str(token) + (f".{member.children[0]}" if member is not None else "")
+        return name, array, self.src.of_token(token)
+
+    def undotted(self, node: lark.Tree) -> None:
+        """Only a signal declares a typed port's member (`signal p.r = ...`)."""
+        member = node.children[1] if isinstance(node, lark.Tree) and node.data == "declared" else None
+        if member is not None:
+            raise ModelError("a dotted name is declared only by a signal, for a member of a typed port "
+                             "(signal p.r = ...)", self.src.of_token(node.children[0]))
 
     def definition(self, st: lark.Tree) -> Definition:
         name, *rest = st.children
-        ports = tuple(Port(str(c), self.src.of_token(c)) if isinstance(c, lark.Token) else self.port_group(c)
-                      for c in rest if isinstance(c, lark.Token) or (c is not None and c.data == "port_group"))
+        port_kinds = ("port_group", "typed_port")
+        ports = tuple(Port(str(c), self.src.of_token(c)) if isinstance(c, lark.Token) else
+                      self.port_group(c) if c.data == "port_group" else self.typed_port(c.children)
+                      for c in rest if isinstance(c, lark.Token) or (c is not None and c.data in port_kinds))
         self.in_definition = True
-        body = self.statements([c for c in rest if isinstance(c, lark.Tree) and c.data != "port_group"])
+        body = self.statements([c for c in rest if isinstance(c, lark.Tree) and c.data not in port_kinds])
         self.in_definition = False
         return Definition(str(name), ports,
                           body["params"], body["elements"], body["bonds"], body["outputs"], self.src.of_token(name),
@@ -748,6 +791,7 @@ class _Builder:
 
     def param(self, st: lark.Tree) -> ParamDecl:
         declared, value, unit = st.children
+        self.undotted(declared)
         name, array, loc = self.declared(declared)
         return ParamDecl(name, self.expr(value), _unit(unit), loc, array)
 
@@ -758,23 +802,31 @@ class _Builder:
                      for a in args.children if a is not None)
 
     def argument(self, a: lark.Tree) -> Argument:
-        return Argument(str(a.children[0]), self.expr(a.children[1]), self.src.of_token(a.children[0]))
+        name, member, value = a.children
+        text = str(name) + (f".{member.children[0]}" if member is not None else "")
+        return Argument(text, self.expr(value), self.src.of_token(name))
 
     def argument_group(self, node: lark.Tree) -> ArgumentGroup:
         arguments = tuple(self.argument(c.children[0]) for c in node.children if c.data == "group_argument")
         iterators = tuple(self.iterator(c) for c in node.children if c.data == "iterator")
         return ArgumentGroup(arguments, iterators, arguments[0].location)
 
+    def typed_port(self, children) -> Port:
+        connector, name = children
+        if connector is None:
+            return Port(str(name), self.src.of_token(name))
+        return Port(str(name), self.src.of_token(name), str(connector))
+
     def port_group(self, node: lark.Tree) -> PortGroup:
-        names = [c for c in node.children if isinstance(c, lark.Token)]
-        ports = tuple(Port(str(c), self.src.of_token(c)) for c in names)
-        trees = [c for c in node.children if isinstance(c, lark.Tree)]
+        ports = tuple(self.typed_port(c.children) for c in node.children if c.data == "group_port")
+        trees = [c for c in node.children if c.data != "group_port"]
         if trees and trees[0].data != "iterator":
             return PortGroup(ports, (), ports[0].location, self.expr(trees[0]))
         return PortGroup(ports, tuple(self.iterator(c) for c in trees), ports[0].location)
 
     def element(self, st: lark.Tree) -> ElementDecl:
         kind, dimension, declared, args = st.children
+        self.undotted(declared)
         size = None
         if dimension is not None:
             size = self.expr(dimension.children[0])

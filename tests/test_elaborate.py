@@ -333,3 +333,92 @@ def test_statements_keep_the_order_written():
                                          "end\nparam total = L1 + L2\nC c(stiffness = total)\nR r(damping = 1)\n"
                                          "c -> r\n", "order.bg"))
     assert [p.name for p in equations.parameters][:3] == ["L1", "L2", "total"]
+
+
+# ---------------------------------------------------------------- connectors (point ports)
+
+POINTS = """fingerbg 1
+connector Point[3](r[3])
+model Mass(Point p)
+    param m = 1
+    param r0 = [0, 0, -1]
+    I[3] mass(mass = m)
+    Se[3] w(e = [0, 0, -9.81*m])
+    1[3] v
+    state x = r0
+    der(x) = v.f
+    signal p.r = x            # the mass gives its point's position
+    p -> v
+    w -> v -> mass
+end
+model Spring(Point a, Point b)
+    param k = 100
+    param L0 = 0.5
+    signal d = b.r - a.r      # and the spring reads the positions of its ends
+    signal u = d/norm(d)
+    1[3] A
+    1[3] B
+    0 L
+    TF ta(ratio = -transpose(u))
+    TF tb(ratio = transpose(u))
+    A -> ta -> L
+    B -> tb -> L
+    A -> a
+    B -> b
+    C s(e = k*(norm(d) - L0))
+    L -> s
+end
+Mass body(m = 2)
+Spring sp(a.r = [0, 0, 0])
+Sf[3] fix(f = 0)
+1[3] P
+sp.a -> fix
+sp.b -> P
+P -> body.p
+output z = body.x[3]
+output y = body.x[2]
+"""
+
+
+def test_a_point_port_carries_its_position_with_its_multibond():
+    """A mass hanging on a spring from a fixed point, the spring reading both end positions through
+    its point ports (one bound explicitly, one through the 1-junction P from the mass): the
+    vertical oscillation z(t) = z_eq + (z0 - z_eq) cos(w t), w = sqrt(k/m), z_eq = -(L0 + m g/k)."""
+    model = fb.compile(_write(POINTS, "points.bg"))
+    r = model.simulate(t_end=2, dt=0.01, rtol=1e-11, atol=1e-12)
+    z_eq = -(0.5 + 2 * 9.81 / 100)
+    assert np.allclose(r["z"], z_eq + (-1 - z_eq) * np.cos(np.sqrt(100 / 2) * r.t), rtol=0, atol=1e-8)
+    assert np.all(r["y"] == 0)
+    flat = {a.name: a for e in elaborated(POINTS).elements if e.name == "sp" for a in e.arguments}
+    assert flat["b.r"].value.parts == ("body", "p", "r")  # the binding one would write by hand
+
+
+@pytest.mark.parametrize("change, where, words", [
+    (("sp.b -> P\n", "1 Q\nsp.b -> Q\n"), ":38:6:",
+     "bond sp.b -> Q joins the Point port 'sp.b' (a bond of dimension 3) to 1 'Q' of dimension 1 (in the model)"),
+    (("Spring sp(a.r = [0, 0, 0])", "Spring sp()"), ":36:6:",
+     "the r of the port 'sp.a' is given by nothing it is connected to (no port that gives it shares its "
+     "1-junctions, in the model); connect it to one, or set it: sp(a.r = ...)"),
+    (("P -> body.p\n", "P -> body.p\nMass other()\nP -> other.p\n"), ":40:3:",
+     "the r of the ports joined here is given twice, by 'body.p' and 'other.p'"),
+    (("Spring sp(a.r = [0, 0, 0])", "Spring sp(a.r = [0, 0, 0], b.r = [1, 2, 3])"), ":37:6:",
+     "the r of the port 'sp.b' is given twice: by 'body.p', which it is connected to, and by the argument b.r"),
+    (("model Spring(Point a, Point b)", "model Spring(Pnt a, Point b)"), ":15:18:",
+     "port 'a' of Spring: unknown connector 'Pnt' (connectors: Point)"),
+    (("signal p.r = x ", "signal p.q = x "), ":11:12:",
+     "signal 'p.q': a dotted signal declares a member of a typed port; connector Point has no member 'q'"),
+    (("param r0 = [0, 0, -1]", "param r0.z = 1"), ":5:11:", "a dotted name is declared only by a signal"),
+])
+def test_point_port_errors_name_the_place_and_the_cause(change, where, words):
+    text = POINTS.replace(*change)
+    assert text != POINTS
+    message = error_of(text)
+    assert f"m.bg{where} error: {words}" in message, message
+
+
+def test_a_point_port_joins_only_a_port_of_its_connector():
+    text = POINTS.replace("P -> body.p\n", "P -> body.p\nPull pl()\nbody.p -> pl.q\n") \
+        + "model Pull(q)\n    Se[3] f(e = 0)\n    q -> f\nend\n"
+    message = error_of(text)
+    assert "error: bond body.p -> pl.q joins the Point port 'body.p' (a bond of dimension 3) to 'pl.q', which is " \
+           "not a Point port (in the model)" in message, message
