@@ -802,8 +802,13 @@ class _Scope:
         if ref is None and "{" not in text:
             return text
         name = self.sub.expr(ref if ref is not None else ast.Name(_dotted_parts(text), location), env)
+        if isinstance(name, ast.Index) and isinstance(name.base, ast.Name) and len(name.indices) == 1:
+            # `V[2]`: a scalar bond to component 2 of the multibond junction (or element) V, which
+            # vectors.py names V[2] when it expands V
+            return element_name(name.base.dotted, name.indices)
         if not isinstance(name, ast.Name):
-            raise ModelError("a bond end is an element or a port (seg[i].a), not a vector component", location)
+            raise ModelError("a bond end is an element, a port (seg[i].a) or a component of a multibond (V[2]), "
+                             "not a matrix entry", location)
         return name.dotted
 
 

@@ -345,3 +345,25 @@ def test_vectors_from_python_parameters_and_results(tmp_path):
         model.simulate(t_end=1, params={"K": [[100, 10, 1], [10, 200, 0], [0, 0, 50]]})
     with pytest.raises(fb.FingerbgError, match=r"parameter 'K' has shape \(3, 3\)"):
         model.simulate(t_end=1, params={"K": [1, 2, 3]})
+
+
+def test_a_scalar_bond_may_end_at_a_component_of_a_multibond(tmp_path):
+    """`push -> v[2]`: a scalar bond to component 2 of the 3-D junction v (the scalar and the vector
+    parts of a model meet there).  A push F on component 2, a damper r on component 1:
+    p2 = F t, p1 = p1(0) exp(-r t/m)."""
+    model = compile_text(tmp_path, """fingerbg 1
+I[3] mass(mass = 2, p0 = [0.5, 0, 0])
+1[3] v
+v -> mass
+Se push(e = 3)
+R drag(damping = 4)
+Se zero(e = 0)
+push -> v[2]
+v[1] -> drag
+zero -> v[3]
+output p1 = mass[1].p
+output p2 = mass[2].p
+""")
+    r = model.simulate(t_end=1, dt=0.1, rtol=1e-11, atol=1e-13)
+    assert np.allclose(r["p1"], 0.5 * np.exp(-2 * r.t), rtol=1e-8, atol=0)
+    assert np.allclose(r["p2"], 3 * r.t, rtol=1e-12, atol=1e-14)
