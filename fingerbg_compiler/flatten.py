@@ -148,7 +148,7 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
         ends = []
         for end, loc in ((b.source, b.source_location), (b.target, b.target_location)):
             first = end.split(".", 1)[0]
-            if inside and first not in local:
+            if inside and first not in local and first.rpartition("[")[0] not in local:  # (V[2]: a component)
                 errors.error(f"bond to '{end}', which is not declared in definition {scope.name}", here(loc))
             ends.append(prefix + end)
         decl = dataclasses.replace(b, source=ends[0], target=ends[1],

@@ -106,14 +106,15 @@ def test_free_body_with_gravity_falls_on_a_parabola(tumbling):
 
 
 def test_points_transmit_force_and_torque_and_move_with_the_body():
-    """Body2: dh/dt = sum rho x F, dp/dt = sum F + m g, v_P = v + omega x rho (rho = R rho_B)."""
+    """BodyPoints(n = 2): dh/dt = sum rho x F, dp/dt = sum F + m g, v_P = v + omega x rho (rho = R rho_B)."""
     rho_b = np.array([[0.1, -0.2, 0.3], [-0.4, 0.5, 0.25]])
     forces = np.array([[0.3, -0.7, 1.1], [-1.4, -1.1, 0.15]])
-    sources = "".join(f"Se F{k + 1}{c}(e = {forces[k, i]})\nF{k + 1}{c} -> b.p{k + 1}{c}\n"
-                      for k in range(2) for i, c in enumerate("xyz"))
-    outputs = "".join(f"output v{k}{c} = b.P{k}{c}.f\n" for k in (1, 2) for c in "xyz")
+    sources = "".join(f"Se[3] F{k + 1}(e = [{', '.join(map(str, forces[k]))}])\nF{k + 1} -> b.p{k + 1}\n"
+                      for k in range(2))
+    outputs = "".join(f"output v{k}{c} = b.pt{k}.P[{i}].f\n" for k in (1, 2) for i, c in enumerate("xyz", 1))
     text = (f'fingerbg 1\nimport "{LIBRARY}"\n'
-            "Body2 b(m = 2, J1 = 1, J2 = 2, J3 = 3, a1 = 0.1, b1 = -0.2, c1 = 0.3, a2 = -0.4, b2 = 0.5, c2 = 0.25)\n"
+            "BodyPoints b(n = 2, m = 2, J1 = 1, J2 = 2, J3 = 3, a1 = 0.1, b1 = -0.2, c1 = 0.3, a2 = -0.4, b2 = 0.5,"
+            " c2 = 0.25)\n"
             + closed("b", ["vx", "vy", "vz", "wx", "wy", "wz"]) + sources + outputs)
     model = fb.compile(text)
     names = model.state_names
@@ -139,25 +140,28 @@ def test_points_transmit_force_and_torque_and_move_with_the_body():
 
 
 def test_body_hanging_from_a_point_on_springs_conserves_energy():
-    """A spatial compound pendulum: Body1's point P1 held near the origin by three stiff springs."""
+    """A spatial compound pendulum: the point P1 of a BodyPoints held near the origin by three stiff
+    springs (scalar, on the components of the point's 3-D junction J)."""
     K, m, g = 2e3, 0.5, 9.81
     a = (0.0, 0.0, 0.2)  # the point, 0.2 m along body axis 3 from the centre of mass
     # start: centre of mass below the anchor, tilted, spinning; P1 at (0, 0, 0) stretched slightly
     text = f'''fingerbg 1
 import "{LIBRARY}"
-Body1 b(m = {m}, J1 = 2e-3, J2 = 3e-3, J3 = 1e-3, g = {g}, a1 = {a[0]}, b1 = {a[1]}, c1 = {a[2]},
+BodyPoints b(m = {m}, J1 = 2e-3, J2 = 3e-3, J3 = 1e-3, g = {g}, a1 = {a[0]}, b1 = {a[1]}, c1 = {a[2]},
         q0_0 = 0.95, q1_0 = 0.3, q2_0 = 0.1, q3_0 = 0, w1_0 = 1, w2_0 = -2, w3_0 = 5, vx_0 = 0.2)
 C kx(stiffness = {K}, q0 = 0.001)
 C ky(stiffness = {K}, q0 = -0.002)
 C kz(stiffness = {K}, q0 = 0.0)
-kx -> b.p1x
-ky -> b.p1y
-kz -> b.p1z
+1[3] J
+J -> b.p1
+kx -> J[1]
+ky -> J[2]
+kz -> J[3]
 ''' + closed("b", ["vx", "vy", "vz", "wx", "wy", "wz"]) + f'''
 output E = b.energy + (kx.q^2 + ky.q^2 + kz.q^2)*{K}/2 + {m}*{g}*b.core.rz
-output sx = kx.q + b.r1x
-output sy = ky.q + b.r1y
-output sz = kz.q + b.r1z
+output sx = kx.q + b.p1.r[1]
+output sy = ky.q + b.p1.r[2]
+output sz = kz.q + b.p1.r[3]
 '''
     model = fb.compile(text)
     # put the centre of mass so that P1 = r + R rho_B starts at the origin

@@ -42,7 +42,7 @@ M_P, D_P, J3_P = 0.05, 0.03, 3e-5
 
 
 def pendulum(theta0: float, joint: str = "Hinge", extra: str = "") -> str:
-    """Body1 hung at its point P1 (distance d from the centre of mass along body axis 1) from a
+    """BodyPoints (n = 1) hung at its point P1 (distance d from the centre of mass along body axis 1) from a
     ground point through Translation3 + a rotation coupling about z; gravity along -y."""
     c, s = float(np.cos(theta0 / 2)), float(np.sin(theta0 / 2))
     rx, ry = float(D_P * np.cos(theta0)), float(D_P * np.sin(theta0))
@@ -51,14 +51,16 @@ def pendulum(theta0: float, joint: str = "Hinge", extra: str = "") -> str:
 param b_theta = 0
 param b_al = 0
 param c = 0
-Body1 b(m = {M_P}, J1 = 1e-5, J2 = 2e-5, J3 = {J3_P}, gx = 0, gy = 1, gz = 0, a1 = -{D_P},
+BodyPoints b(m = {M_P}, J1 = 1e-5, J2 = 2e-5, J3 = {J3_P}, gx = 0, gy = 1, gz = 0, a1 = -{D_P},
         rx_0 = {rx!r}, ry_0 = {ry!r}, q0_0 = {c!r}, q3_0 = {s!r})
 Translation3 tr(k = 1e5, c = c)
 {joint} h(k_theta = 0, A1 = 0, A2 = 0, b_theta = b_theta, b_al = b_al, theta_init = {theta0!r},
         qb0_0 = {c!r}, qb3_0 = {s!r} {extra})
-tr.bx -> b.p1x
-tr.by -> b.p1y
-tr.bz -> b.p1z
+1[3] P1
+P1 -> b.p1
+tr.bx -> P1[1]
+tr.by -> P1[2]
+tr.bz -> P1[3]
 h.wbx -> b.wx
 h.wby -> b.wy
 h.wbz -> b.wz
@@ -122,13 +124,15 @@ def test_two_axis_joint_gives_two_independent_angles():
     k_psi psi = -cos(theta) Ty (virtual work on the universal joint Rz(theta) Ry(-psi))."""
     k_t, k_p, Ty, Tz = 0.1, 0.2, 0.01, 0.03
     text = ("fingerbg 1\n" + IMPORTS + f"""
-Body1 b(m = 0.02, J1 = 1e-6, J2 = 3e-6, J3 = 3e-6, g = 0, a1 = -0.02, rx_0 = 0.02)
+BodyPoints b(m = 0.02, J1 = 1e-6, J2 = 3e-6, J3 = 3e-6, g = 0, a1 = -0.02, rx_0 = 0.02)
 Translation3 tr(k = 1e5, c = 20)
 Joint2 h(k_theta = {k_t}, b_theta = 2e-3, A1 = 0, A2 = 0, k_psi = {k_p}, b_psi = 2e-3, A1p = 0, A2p = 0,
          k_al = 10, b_al = 2e-3)
-tr.bx -> b.p1x
-tr.by -> b.p1y
-tr.bz -> b.p1z
+1[3] P1
+P1 -> b.p1
+tr.bx -> P1[1]
+tr.by -> P1[2]
+tr.bz -> P1[3]
 1 jy
 1 jz
 h.wbx -> b.wx

@@ -1,11 +1,14 @@
 """The hand-written 3-D strings (models/lib/spatial/string.bg: String, FString over n hooks, pulled
-or anchored, positions integrated or inputs) against the generated definitions they replace
-(String1 .. FPulled4In, kept in tests/fixtures/old_spatial_string/string.bg).
+or anchored, each point one port of the connector Point) against the generated definitions they
+replace (String1In .. FPulled4In, with x/y/z ports and position inputs, kept in
+tests/fixtures/old_spatial_string/string.bg).
 
 For each n, one model hangs a point mass (Body, gravity -z, air drag) on every kind of string the
 old file had for n hooks at once: the rewrite changes how the strings are written, not their
 equations, so the trajectories agree to the integration error of tight tolerances:
-max|a - b| <= 1e-8 max|b| for every output and every state the two models share.
+max|a - b| <= 1e-8 max|b| for every output and every state the two models share, and the
+right-hand sides agree to rounding.  The positions are set by arguments (`p1.r = [...]`), as the old
+strings' inputs were.
 """
 from __future__ import annotations
 
@@ -31,12 +34,12 @@ def points(n: int) -> list[tuple[float, float, float]]:
 
 
 def kinds(n: int) -> list[tuple[str, bool, bool]]:
-    """(family, pulled, inputs) of every old definition with n hooks."""
-    out = [("FString", False, inputs) for inputs in (False, True)]
+    """(family, pulled, inputs) of every old definition with n hooks that reads its positions."""
+    out = [("FString", False, True)]
     if n >= 1:
-        out += [("FString", True, inputs) for inputs in (False, True)]
+        out += [("FString", True, True)]
     if 1 <= n <= 2:
-        out += [("String", pulled, inputs) for pulled in (False, True) for inputs in (False, True)]
+        out += [("String", pulled, True) for pulled in (False, True)]
     return out
 
 
@@ -48,25 +51,33 @@ def old_name(family: str, n: int, pulled: bool, inputs: bool) -> str:
 
 def instance(new: bool, family: str, n: int, pulled: bool, inputs: bool, name: str) -> str:
     pts = points(n)
-    args = [f"{c}{i}_0 = {v!r}" for i, p in enumerate(pts) for c, v in zip("xyz", p)]
-    if inputs:
+    if new:
+        args = [f"n = {n}", f"pulled = {str(pulled).lower()}"]
+        args += [f"r{i}_0 = [{', '.join(map(repr, p))}]" for i, p in enumerate(pts)]
+        args += [f"p{i}.r = [{', '.join(map(repr, p))}]" for i, p in enumerate(pts[:-1])]
+        args += [f"p{n + 1}.r = [b.rx, b.ry, b.rz]"]
+        kind = family
+    else:
+        args = [f"{c}{i}_0 = {v!r}" for i, p in enumerate(pts) for c, v in zip("xyz", p)]
         args += [f"{c}{i} = {v!r}" for i, p in enumerate(pts[:-1]) for c, v in zip("xyz", p)]
         args += [f"{c}{n + 1} = b.r{c}" for c in "xyz"]
-    kind = old_name(family, n, pulled, inputs)
-    if new:
-        args = [f"n = {n}", f"pulled = {str(pulled).lower()}", f"inputs = {str(inputs).lower()}", *args]
-        kind = family
+        kind = old_name(family, n, pulled, inputs)
     args.append("EA = 1e3")
     if family == "FString":
         args += ["mu = 0.3", "b = 0.2"]
     lines = [f"{kind} {name}({', '.join(args)})"]
     if pulled:
         lines += [f"Se F_{name}(e = 0.15)", f"F_{name} -> {name}.s"]
-    fixed = range(0, n + 1)
-    for i in fixed:
-        for c in "xyz":
-            lines += [f"Sf g_{name}_{i}{c}(f = 0)", f"{name}.p{i}{c} -> g_{name}_{i}{c}"]
-    lines += [f"{name}.p{n + 1}{c} -> j{c}" for c in "xyz"]
+    for i in range(0, n + 1):
+        if new:
+            lines += [f"Sf[3] g_{name}_{i}(f = 0)", f"{name}.p{i} -> g_{name}_{i}"]
+        else:
+            lines += [line for c in "xyz" for line in (f"Sf g_{name}_{i}{c}(f = 0)", f"{name}.p{i}{c} -> g_{name}_{i}{c}")]
+    if new:  # (a junction per string: the forces on the mass add up in the old order, to the bit)
+        lines += [f"1[3] J_{name}", f"{name}.p{n + 1} -> J_{name}"]
+        lines += [f"J_{name}[{k}] -> j{c}" for k, c in enumerate("xyz", 1)]
+    else:
+        lines += [f"{name}.p{n + 1}{c} -> j{c}" for c in "xyz"]
     return "\n".join(lines)
 
 
