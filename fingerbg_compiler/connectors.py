@@ -70,8 +70,18 @@ def with_inputs(definition: ast.Definition, typed: dict[str, TypedPort]) -> ast.
             if member not in port.gives:
                 default = ast.Number("0", location) if size == 1 else \
                     ast.Call("zeros", (ast.Number(str(size), location),), location)
-                inputs.append(ast.InputDecl(f"{name}.{member}", default, None, location))
-    return dataclasses.replace(definition, inputs=definition.inputs + tuple(inputs)) if inputs else definition
+                inputs.append(ast.InputDecl(f"{name}.{member}", default, None, location,
+                                            member=(port.connector.name, size)))
+    signals = tuple(_sized(s, typed) for s in definition.signals)
+    return dataclasses.replace(definition, inputs=definition.inputs + tuple(inputs), signals=signals)
+
+
+def _sized(signal: ast.SignalDecl, typed: dict[str, TypedPort]) -> ast.SignalDecl:
+    """A signal that gives a member, marked with the member's size (vectors.py checks it)."""
+    port, _, member = signal.name.partition(".")
+    if port not in typed or member not in typed[port].gives:
+        return signal
+    return dataclasses.replace(signal, member=(typed[port].connector.name, dict(typed[port].connector.members)[member]))
 
 
 def dotted_signals_at_top(signals, errors: ErrorCollector) -> None:

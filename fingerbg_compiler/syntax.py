@@ -179,6 +179,7 @@ class InputDecl:
     unit: str | None
     location: Location
     array: tuple = ()
+    member: "tuple[str, int] | None" = None  # a typed port's member `a.r`: (its connector, its size)
 
 
 @dataclass(frozen=True)
@@ -208,6 +209,7 @@ class SignalDecl:
     # the signals of one system are solved together, and that is not reported as a loop.
     system: str | None = None
     array: tuple = ()
+    member: "tuple[str, int] | None" = None  # a typed port's member (`p.r`): (its connector, its size)
 
 
 @dataclass(frozen=True)

@@ -596,6 +596,16 @@ def _expand_declaration(model: _Model, decl, kind: str, field: str) -> list:
     return out
 
 
+def _check_member(model: _Model, decl: ast.SignalDecl) -> list:
+    """A typed port's member (connectors.py) has the size its connector declares."""
+    value, (connector, size) = model.declaration_value(decl.name), decl.member
+    if value.rows * value.cols != size or min(value.rows, value.cols) != 1:
+        want = "a scalar" if size == 1 else f"a {size}-vector"
+        raise ModelError(f"'{decl.name}' is a member of a {connector} port, {want}; this is {value.shape}",
+                         decl.location)
+    return []
+
+
 def _expand_ders(model: _Model) -> list:
     """der(x) = value, one per component of a vector state (checked against the state's shape)."""
     out = []
@@ -769,6 +779,7 @@ def expand_vectors(model: ast.ModelFile) -> ast.ModelFile:
                 errors.diagnostics.extend(exc.diagnostics)
         return out
 
+    each(_check_member, [s for s in model.signals if s.member is not None])  # (first: the cause of later errors)
     params = each(_expand_declaration, model.params, "param", "default")
     elements = each(_expand_element, model.elements)
     bonds = each(_expand_bond, model.bonds)

@@ -408,6 +408,10 @@ def test_a_point_port_carries_its_position_with_its_multibond():
     (("signal p.r = x ", "signal p.q = x "), ":11:12:",
      "signal 'p.q': a dotted signal declares a member of a typed port; connector Point has no member 'q'"),
     (("param r0 = [0, 0, -1]", "param r0.z = 1"), ":5:11:", "a dotted name is declared only by a signal"),
+    (("Spring sp(a.r = [0, 0, 0])", "Spring sp(a.r = [0, 0])"), ":15:20:",
+     "'sp.a.r' is a member of a Point port, a 3-vector; this is a 2x1 vector"),
+    (("signal p.r = x ", "signal p.r = [x[1], x[2]] "), ":11:12:",
+     "'body.p.r' is a member of a Point port, a 3-vector; this is a 2x1 vector"),
 ])
 def test_point_port_errors_name_the_place_and_the_cause(change, where, words):
     text = POINTS.replace(*change)

@@ -164,48 +164,46 @@ H0, H1, H2 = np.array([0.3, 0.1, 0.2]), np.array([0.0, 0.0, 0.0]), np.array([-0.
 A0 = np.array([0.05, -0.04, -0.3])
 
 
+def vector(p) -> str:
+    return "[" + ", ".join(repr(float(c)) for c in p) + "]"
+
+
 def hanging(kind: str, b: float = 1.0, drag: float = 2.0) -> str:
     """A point mass (Body, gravity -z, with air drag) on a string from a fixed anchor P0 over fixed hooks
-    (kind: the old generated name, FPulled1 or FString2)."""
+    (kind: the old generated name, FPulled1 or FString2); the fixed points are Fixed3 points (they give
+    the string their positions), the mass's point the 3-D junction J, its position set by argument."""
     hooks = {"FPulled1": "n = 1, pulled = true", "FString2": "n = 2"}
     if kind == "FPulled1":  # FString over one hook, pulled at P0
-        pts = f"x0_0 = {H0[0]}, y0_0 = {H0[1]}, z0_0 = {H0[2]}, x1_0 = 0, y1_0 = 0, z1_0 = 0, x2_0 = {A0[0]}, y2_0 = {A0[1]}, z2_0 = {A0[2]}"
-        fixed, end = ["p0", "p1"], "p2"
+        pts = [H0, H1, A0]
         extra = "Se drive(e = F)\ndrive -> str.s\nstate Win = 0\nder(Win) = str.power_in\n"
         args = f"mu = mu, b = {b}, EA = 1e3, tension0_1 = m*9.81"
     else:
-        pts = (f"x0_0 = {H0[0]}, y0_0 = {H0[1]}, z0_0 = {H0[2]}, x1_0 = 0, y1_0 = 0, z1_0 = 0, "
-               f"x2_0 = {H2[0]}, y2_0 = {H2[1]}, z2_0 = {H2[2]}, x3_0 = {A0[0]}, y3_0 = {A0[1]}, z3_0 = {A0[2]}")
-        fixed, end = ["p0", "p1", "p2"], "p3"
+        pts = [H0, H1, H2, A0]
         extra = "state Win = 0\nder(Win) = 0\n"
         args = f"mu = mu, b = {b}, EA = 1e3"
+    end = len(pts) - 1
+    initial = ", ".join(f"r{i}_0 = {vector(p)}" for i, p in enumerate(pts))
+    fixed = "".join(f"Fixed3 fix{i}(r0 = {vector(p)})\nstr.p{i} -> fix{i}.p\n" for i, p in enumerate(pts[:-1]))
     text = "fingerbg 1\n" + IMPORTS + f"""
 param m = 0.1
 param F = 1.8
 param mu = 0.3
 param drag = {drag}
 Body b(m = m, J1 = 1, J2 = 1, J3 = 1, rx_0 = {A0[0]}, ry_0 = {A0[1]}, rz_0 = {A0[2]})
-FString str({hooks[kind]}, {pts}, {args})
+FString str({hooks[kind]}, {initial}, p{end}.r = [b.rx, b.ry, b.rz], {args})
 R dx(damping = drag)
 R dy(damping = drag)
 R dz(damping = drag)
-1 jx
-1 jy
-1 jz
-str.{end}x -> jx
-str.{end}y -> jy
-str.{end}z -> jz
-jx -> b.vx
-jy -> b.vy
-jz -> b.vz
-jx -> dx
-jy -> dy
-jz -> dz
+1[3] J
+str.p{end} -> J
+J[1] -> b.vx, dx
+J[2] -> b.vy, dy
+J[3] -> b.vz, dz
 state W = 0
 der(W) = str.power_diss + dx.e*dx.f + dy.e*dy.f + dz.e*dz.f
 output balance = b.energy + b.PE + str.energy + W - Win
-""" + extra
-    text += ground([f"str.{p}{c}" for p in fixed for c in "xyz"], "gnd") + free(xyz("b.w"), "fw")
+""" + extra + fixed
+    text += free(xyz("b.w"), "fw")
     return text
 
 

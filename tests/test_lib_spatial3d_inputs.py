@@ -1,6 +1,6 @@
-"""The input variants of the 3-D library (HingeIn, FString(inputs = true), Node3In): the same models as
-test_lib_spatial3d.py with the other bodies' quaternions / point positions / pose bound as inputs instead
-of integrated copies.  Each must reproduce its copy-integrating original (the copies equal the bodies to
+"""The input variants of the 3-D library (HingeIn, Node3In; FString reads its points through its Point
+ports): the same models as test_lib_spatial3d.py with the other bodies' quaternions / pose bound as
+inputs instead of integrated copies.  Each must reproduce its copy-integrating original (the copies equal the bodies to
 the integration error) with fewer states, and keep the original's physical checks.
 """
 from __future__ import annotations
@@ -36,18 +36,13 @@ def test_hinge_in_pendulum_matches_hinge_with_eight_states_less():
     assert np.ptp(r["E"]) < 1e-7 * M_P * G * D_P
 
 
-def test_pulled_string_in_matches_the_copies_with_nine_states_less():
-    text = hanging("FPulled1", b=0.01, drag=10.0)
-    copies = fb.compile(text)
-    binds = f"x0 = {H0[0]}, y0 = {H0[1]}, z0 = {H0[2]}, x1 = 0, y1 = 0, z1 = 0, x2 = b.rx, y2 = b.ry, z2 = b.rz, "
-    inputs = fb.compile(text.replace("FString str(", "FString str(inputs = true, " + binds))
-    assert len(copies.state_names) - len(inputs.state_names) == 9
-    r = inputs.simulate(t_end=0.5, dt=0.01, **RUN)
-    rc = copies.simulate(t_end=0.5, dt=0.01, **RUN)
-    for c in "xyz":
-        assert np.max(np.abs(r[f"b.r{c}"] - rc[f"b.r{c}"])) < 1e-7
-    assert r["str.T0"][-1] == pytest.approx(rc["str.T0"][-1], rel=1e-5)
-    assert r["str.beta_1"][-1] == pytest.approx(rc["str.beta_1"][-1], rel=1e-6)
+def test_pulled_string_reads_its_points_and_has_no_states_of_its_own_but_its_springs():
+    """FString with Point ports reads the positions of its points (no copies of them): a pulled
+    string over one hook has one state, the spring of segment 1; the mass is pulled up, the string
+    slips over the hook, and the energy balance holds."""
+    model = fb.compile(hanging("FPulled1", b=0.01, drag=10.0))
+    assert [s for s in model.state_names if s.startswith("str.")] == ["str.K1.q"]
+    r = model.simulate(t_end=0.5, dt=0.01, **RUN)
     assert r["str.slip1"][-1] < -1e-3
     assert np.ptp(r["balance"]) < 1e-8
     assert r["b.rz"][-1] > A0[2]                                     # pulled up
