@@ -628,12 +628,13 @@ class _Builder:
     def connector(self, st: lark.Tree) -> ConnectorDecl:
         name, dimension, *members = st.children
         sizes = []
-        for m in members:
-            member, size = m.children
+        for m in [None, *members]:
+            member, size = m.children if m is not None else (None, dimension)
             n = int(size) if size is not None else 1
-            if not 1 <= n <= MAX_VECTOR_ENTRIES or not 1 <= int(dimension) <= MAX_VECTOR_ENTRIES:
-                raise ModelError(f"a size is an integer in 1..{MAX_VECTOR_ENTRIES}",
-                                 self.src.of_token(size if size is not None else dimension))
+            if not 1 <= n <= MAX_VECTOR_ENTRIES:
+                raise ModelError(f"a size is an integer in 1..{MAX_VECTOR_ENTRIES}", self.src.of_token(size))
+            if member is None:
+                continue
             if any(str(member) == other for other, _ in sizes):
                 raise ModelError(f"connector {name} names the member '{member}' twice", self.src.of_token(member))
             sizes.append((str(member), n))

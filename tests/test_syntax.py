@@ -429,3 +429,27 @@ def test_model_text_is_never_evaluated_as_python():
     exc = parse_error("fingerbg 1\nparam a = __import__('os').system('false')\n")
     first = str(exc).splitlines()[0]
     assert first.startswith("m.bg:2:") and "error: syntax error" in first
+
+
+def test_connectors_typed_ports_and_port_members():
+    m = parse_model("fingerbg 1\nconnector Point[3](r[3], s)\n"
+                    "model Seg(Point a, (Point p{i}, x{i} for i in 0:2), l)\n    signal a.r = 1\nend\n"
+                    "Seg g(a.r = [1, 2, 3], (p{i}.r = 0 for i in 1:2))\n", "m.bg")
+    (c,) = m.connectors
+    assert (c.name, c.dimension, c.members) == ("Point", 3, (("r", 3), ("s", 1)))
+    a, group, l = m.definitions[0].ports
+    assert (a.name, a.connector, l.name, l.connector) == ("a", "Point", "l", None)
+    assert [(p.name, p.connector) for p in group.ports] == [("p{i}", "Point"), ("x{i}", None)]
+    assert m.definitions[0].signals[0].name == "a.r"
+    first, rest = m.elements[0].arguments
+    assert first.name == "a.r" and rest.arguments[0].name == "p{i}.r"
+
+
+@pytest.mark.parametrize("text, where", [
+    ("connector Point[3](r[3], r)\n", "m.bg:2:26: error: connector Point names the member 'r' twice"),
+    ("connector Point[0](r[3])\n", "m.bg:2:17: error: a size is an integer in 1.."),
+    ("param a.r = 1\n", "m.bg:2:7: error: a dotted name is declared only by a signal"),
+    ("C c.q(stiffness = 1)\n", "m.bg:2:3: error: a dotted name is declared only by a signal"),
+])
+def test_connector_syntax_errors(text, where):
+    assert where in str(parse_error("fingerbg 1\n" + text))
