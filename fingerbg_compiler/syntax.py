@@ -292,7 +292,7 @@ class ConnectorDecl:
 
 @dataclass(frozen=True)
 class PortGroup:
-    """`(p{i}x, p{i}y for i in 0:n+1)` in a definition's ports: one port per name and iteration
+    """`(Point p{i}, s{i} for i in 0:n+1)` in a definition's ports: one port per name and iteration
     (expanded by elaborate.py)."""
 
     ports: tuple[Port, ...]  # names with templates
