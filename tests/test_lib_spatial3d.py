@@ -42,7 +42,7 @@ M_P, D_P, J3_P = 0.05, 0.03, 3e-5
 
 
 def pendulum(theta0: float, joint: str = "Hinge", extra: str = "") -> str:
-    """Body1 hung at its point P1 (distance d from the centre of mass along body axis 1) from a
+    """BodyPoints (n = 1) hung at its point P1 (distance d from the centre of mass along body axis 1) from a
     ground point through Translation3 + a rotation coupling about z; gravity along -y."""
     c, s = float(np.cos(theta0 / 2)), float(np.sin(theta0 / 2))
     rx, ry = float(D_P * np.cos(theta0)), float(D_P * np.sin(theta0))
@@ -51,14 +51,16 @@ def pendulum(theta0: float, joint: str = "Hinge", extra: str = "") -> str:
 param b_theta = 0
 param b_al = 0
 param c = 0
-Body1 b(m = {M_P}, J1 = 1e-5, J2 = 2e-5, J3 = {J3_P}, gx = 0, gy = 1, gz = 0, a1 = -{D_P},
+BodyPoints b(m = {M_P}, J1 = 1e-5, J2 = 2e-5, J3 = {J3_P}, gx = 0, gy = 1, gz = 0, a1 = -{D_P},
         rx_0 = {rx!r}, ry_0 = {ry!r}, q0_0 = {c!r}, q3_0 = {s!r})
 Translation3 tr(k = 1e5, c = c)
 {joint} h(k_theta = 0, A1 = 0, A2 = 0, b_theta = b_theta, b_al = b_al, theta_init = {theta0!r},
         qb0_0 = {c!r}, qb3_0 = {s!r} {extra})
-tr.bx -> b.p1x
-tr.by -> b.p1y
-tr.bz -> b.p1z
+1[3] P1
+P1 -> b.p1
+tr.bx -> P1[1]
+tr.by -> P1[2]
+tr.bz -> P1[3]
 h.wbx -> b.wx
 h.wby -> b.wy
 h.wbz -> b.wz
@@ -122,13 +124,15 @@ def test_two_axis_joint_gives_two_independent_angles():
     k_psi psi = -cos(theta) Ty (virtual work on the universal joint Rz(theta) Ry(-psi))."""
     k_t, k_p, Ty, Tz = 0.1, 0.2, 0.01, 0.03
     text = ("fingerbg 1\n" + IMPORTS + f"""
-Body1 b(m = 0.02, J1 = 1e-6, J2 = 3e-6, J3 = 3e-6, g = 0, a1 = -0.02, rx_0 = 0.02)
+BodyPoints b(m = 0.02, J1 = 1e-6, J2 = 3e-6, J3 = 3e-6, g = 0, a1 = -0.02, rx_0 = 0.02)
 Translation3 tr(k = 1e5, c = 20)
 Joint2 h(k_theta = {k_t}, b_theta = 2e-3, A1 = 0, A2 = 0, k_psi = {k_p}, b_psi = 2e-3, A1p = 0, A2p = 0,
          k_al = 10, b_al = 2e-3)
-tr.bx -> b.p1x
-tr.by -> b.p1y
-tr.bz -> b.p1z
+1[3] P1
+P1 -> b.p1
+tr.bx -> P1[1]
+tr.by -> P1[2]
+tr.bz -> P1[3]
 1 jy
 1 jz
 h.wbx -> b.wx
@@ -160,48 +164,46 @@ H0, H1, H2 = np.array([0.3, 0.1, 0.2]), np.array([0.0, 0.0, 0.0]), np.array([-0.
 A0 = np.array([0.05, -0.04, -0.3])
 
 
+def vector(p) -> str:
+    return "[" + ", ".join(repr(float(c)) for c in p) + "]"
+
+
 def hanging(kind: str, b: float = 1.0, drag: float = 2.0) -> str:
     """A point mass (Body, gravity -z, with air drag) on a string from a fixed anchor P0 over fixed hooks
-    (kind: the old generated name, FPulled1 or FString2)."""
+    (kind: the old generated name, FPulled1 or FString2); the fixed points are Fixed3 points (they give
+    the string their positions), the mass's point the 3-D junction J, its position set by argument."""
     hooks = {"FPulled1": "n = 1, pulled = true", "FString2": "n = 2"}
     if kind == "FPulled1":  # FString over one hook, pulled at P0
-        pts = f"x0_0 = {H0[0]}, y0_0 = {H0[1]}, z0_0 = {H0[2]}, x1_0 = 0, y1_0 = 0, z1_0 = 0, x2_0 = {A0[0]}, y2_0 = {A0[1]}, z2_0 = {A0[2]}"
-        fixed, end = ["p0", "p1"], "p2"
+        pts = [H0, H1, A0]
         extra = "Se drive(e = F)\ndrive -> str.s\nstate Win = 0\nder(Win) = str.power_in\n"
         args = f"mu = mu, b = {b}, EA = 1e3, tension0_1 = m*9.81"
     else:
-        pts = (f"x0_0 = {H0[0]}, y0_0 = {H0[1]}, z0_0 = {H0[2]}, x1_0 = 0, y1_0 = 0, z1_0 = 0, "
-               f"x2_0 = {H2[0]}, y2_0 = {H2[1]}, z2_0 = {H2[2]}, x3_0 = {A0[0]}, y3_0 = {A0[1]}, z3_0 = {A0[2]}")
-        fixed, end = ["p0", "p1", "p2"], "p3"
+        pts = [H0, H1, H2, A0]
         extra = "state Win = 0\nder(Win) = 0\n"
         args = f"mu = mu, b = {b}, EA = 1e3"
+    end = len(pts) - 1
+    initial = ", ".join(f"r{i}_0 = {vector(p)}" for i, p in enumerate(pts))
+    fixed = "".join(f"Fixed3 fix{i}(r0 = {vector(p)})\nstr.p{i} -> fix{i}.p\n" for i, p in enumerate(pts[:-1]))
     text = "fingerbg 1\n" + IMPORTS + f"""
 param m = 0.1
 param F = 1.8
 param mu = 0.3
 param drag = {drag}
 Body b(m = m, J1 = 1, J2 = 1, J3 = 1, rx_0 = {A0[0]}, ry_0 = {A0[1]}, rz_0 = {A0[2]})
-FString str({hooks[kind]}, {pts}, {args})
+FString str({hooks[kind]}, {initial}, p{end}.r = [b.rx, b.ry, b.rz], {args})
 R dx(damping = drag)
 R dy(damping = drag)
 R dz(damping = drag)
-1 jx
-1 jy
-1 jz
-str.{end}x -> jx
-str.{end}y -> jy
-str.{end}z -> jz
-jx -> b.vx
-jy -> b.vy
-jz -> b.vz
-jx -> dx
-jy -> dy
-jz -> dz
+1[3] J
+str.p{end} -> J
+J[1] -> b.vx, dx
+J[2] -> b.vy, dy
+J[3] -> b.vz, dz
 state W = 0
 der(W) = str.power_diss + dx.e*dx.f + dy.e*dy.f + dz.e*dz.f
 output balance = b.energy + b.PE + str.energy + W - Win
-""" + extra
-    text += ground([f"str.{p}{c}" for p in fixed for c in "xyz"], "gnd") + free(xyz("b.w"), "fw")
+""" + extra + fixed
+    text += free(xyz("b.w"), "fw")
     return text
 
 

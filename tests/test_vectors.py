@@ -286,6 +286,25 @@ output E = dot(mass.p, mass.p)/(2*m) + m*g*r[3] + k*(norm(r) - L0)^2/2
     assert np.ptp(r["E"]) < 1e-6 * np.abs(r["E"]).max()
 
 
+def test_a_scalar_ratio_may_read_a_vector_component(tmp_path):
+    """`MTF lever(ratio = -u[1])` of a vector signal u: once refused deep in the bond-graph stage.
+    A force F through the lever into a mass: dp/dt = F/ratio = -F/cos(t), so that
+    p(t) = -F atanh(sin t), and the mass's effort is the force over the ratio."""
+    model = compile_text(tmp_path, """fingerbg 1
+param F = 3
+signal u = [cos(t), sin(t), 0]
+Se force(e = F)
+MTF lever(ratio = -u[1])
+I mass(mass = 2)
+force -> lever -> mass
+output p = mass.p
+output e2 = mass.e
+""")
+    r = model.simulate(t_end=1, dt=0.01, rtol=1e-11, atol=1e-12)
+    assert np.allclose(r["p"], -3 * np.arctanh(np.sin(r.t)), rtol=1e-8, atol=1e-10)
+    assert np.allclose(r["e2"], -3 / np.cos(r.t), rtol=1e-12)
+
+
 # ---------------------------------------------------------------- errors, each at its place
 
 @pytest.mark.parametrize("body, where, words", [
@@ -326,3 +345,25 @@ def test_vectors_from_python_parameters_and_results(tmp_path):
         model.simulate(t_end=1, params={"K": [[100, 10, 1], [10, 200, 0], [0, 0, 50]]})
     with pytest.raises(fb.FingerbgError, match=r"parameter 'K' has shape \(3, 3\)"):
         model.simulate(t_end=1, params={"K": [1, 2, 3]})
+
+
+def test_a_scalar_bond_may_end_at_a_component_of_a_multibond(tmp_path):
+    """`push -> v[2]`: a scalar bond to component 2 of the 3-D junction v (the scalar and the vector
+    parts of a model meet there).  A push F on component 2, a damper r on component 1:
+    p2 = F t, p1 = p1(0) exp(-r t/m)."""
+    model = compile_text(tmp_path, """fingerbg 1
+I[3] mass(mass = 2, p0 = [0.5, 0, 0])
+1[3] v
+v -> mass
+Se push(e = 3)
+R drag(damping = 4)
+Se zero(e = 0)
+push -> v[2]
+v[1] -> drag
+zero -> v[3]
+output p1 = mass[1].p
+output p2 = mass[2].p
+""")
+    r = model.simulate(t_end=1, dt=0.1, rtol=1e-11, atol=1e-13)
+    assert np.allclose(r["p1"], 0.5 * np.exp(-2 * r.t), rtol=1e-8, atol=0)
+    assert np.allclose(r["p2"], 3 * r.t, rtol=1e-12, atol=1e-14)
