@@ -483,3 +483,47 @@ class Model(Simulator):
             raise SimulationError(message, flag,
                                   ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info
+
+    # ---- analysis about a point (fingerbg_compiler/analysis.py); `pm`: parameters then modes ----
+
+    def mode_vector(self, t: float, x, p: np.ndarray) -> np.ndarray:
+        """The modes of the switching surfaces at (t, x) from their live conditions (fbgm_init_modes)."""
+        return self._with_modes(t, np.ascontiguousarray(x, dtype=float), p)[len(p):].copy()
+
+    def _at_point(self, entry, size: int, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """One generated function of (t, x, params and modes), its failure code as NaN."""
+        x = np.ascontiguousarray(x, dtype=float)
+        pm = np.ascontiguousarray(pm, dtype=float)
+        out = np.zeros(max(size, 1))
+        ffi = self._ffi
+        rc = entry(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", pm),
+                   ffi.from_buffer("double[]", out))
+        return np.full(size, np.nan) if rc else out[:size]
+
+    def rhs_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """dx/dt with the switching modes given (after the parameters), not those of (t, x)."""
+        return self._at_point(self._lib.fbgm_rhs, len(self.state_names), t, x, pm)
+
+    def outputs_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        return self._at_point(self._lib.fbgm_outputs, len(self.output_names), t, x, pm)
+
+    def jacobian_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """df/dx (dense) with the switching modes given."""
+        rows, cols = self.info.jacobian_rows, self.info.jacobian_cols
+        values = self._at_point(self._lib.fbgm_jacobian, len(rows), t, x, pm)
+        n = len(self.state_names)
+        dense = np.zeros((n, n))
+        dense[list(rows), list(cols)] = values
+        return dense
+
+    def linearize(self, x=None, u=None, params: dict | None = None, t: float = 0.0, outputs=None):
+        """A, B, C, D about (x, u, params, t): see fingerbg_compiler/analysis.py."""
+        from .analysis import linearize
+
+        return linearize(self, x, u, params, t, outputs)
+
+    def steady_state(self, params: dict | None = None, guess=None, fixed: dict | None = None, **options):
+        """An equilibrium near `guess`, `fixed` states held: see fingerbg_compiler/analysis.py."""
+        from .analysis import steady_state
+
+        return steady_state(self, params, guess, fixed, **options)

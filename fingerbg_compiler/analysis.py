@@ -1,0 +1,472 @@
+"""Analysis about an operating point: linearisation and steady states of a compiled model.
+
+`linearize` gives the state-space matrices of dx/dt = f(x, u, p, t), y = g(x, u, p, t) about a point:
+A = df/dx is the generated analytic Jacobian evaluated in C (`Model.jacobian`, with the switching
+modes of the point); C = dg/dx is derived here, analytically, by the same forward differentiation
+of the output program (`jacobian.forward_gradients`, SymEngine) that gives the Jacobian, lambdified
+like the reference simulator and evaluated at the point.  (Finite differences of the outputs in C
+would need no front end, but they carry truncation error, and an output that switches, a max() or
+a slack tendon, would be differenced across its kink.)  The model has no inputs yet, so B and D have
+no columns; they are there so that code written against `Linearization` keeps working when
+top-level inputs arrive.
+
+`steady_state` solves f(x) = 0 with the analytic Jacobian by Levenberg-Marquardt (scipy's MINPACK),
+with the switching modes frozen in each solve and solved again until the modes at the solution are
+the modes it was solved with.  Two things a plain Newton solve gets wrong are handled:
+
+* Conserved quantities.  A bond graph with redundant states (a joint angle integrated both by the
+  joint and by its bodies, an energy integral W_diss) has a family of equilibria, not one; a
+  simulation to rest picks the one with the conserved quantities of its start.  Linear conserved
+  quantities are the left null space of A (w^T A = 0, so w^T x is constant along every trajectory);
+  they are found at the guess (SVD of the equilibrated A) and kept at their values there.  A
+  conserved quantity that is nonlinear in the states (a joint gap against the bodies' geometry) is
+  kept to first order only: start from a guess near rest (e.g. a short simulation) for those.
+* Held states.  `fixed={state: value}` holds a state by the variable conjugate to it at its
+  element's port, as a hand or a clamp would: a C's displacement (a joint angle, a spring stretch)
+  by an extra effort at the C's port (a force or moment across it), an I's momentum by an extra
+  flow; the state's equation stays (it must be at rest too) and the held value replaces the state as
+  an unknown by that extra effort or flow, which is reported (`SteadyState.holding`).  An auxiliary
+  state (a `state` declaration) has no port: its own equation is dropped, and what is reported is
+  the rate its equation would have (the holder cancels it).
+"""
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import sympy as sp
+
+from .bondgraph import DISPLACEMENT, MOMENTUM, TIME
+from .errors import FingerbgError
+from .simulation import ArgumentError, brief, real_number
+
+STATE_KINDS = {"q": "effort", "p": "flow", "aux": "rate"}  # what holds a state of each kind
+
+
+class SteadyStateError(FingerbgError):
+    """No steady state was found: the nonlinear solver failed, or the switching modes did not settle.
+    `residual_norm` is the largest |dx/dt| reached (for held states, with the holding force), `x` the
+    point reached (by state), `modes` the modes it was solved with."""
+
+    def __init__(self, message: str, residual_norm: float, x: dict | None = None, modes=None):
+        self.residual_norm = residual_norm
+        self.x = x or {}
+        self.modes = modes
+        super().__init__(f"error: no steady state found: {message} (largest residual {residual_norm:.3g})")
+
+
+class Mode(NamedTuple):
+    """One eigenvalue of A (a complex pair once, with Im > 0) and its shape."""
+
+    eigenvalue: complex
+    natural_frequency: float  # |lambda| [rad/s]
+    damped_frequency: float  # |Im lambda| [rad/s]
+    damping_ratio: float  # -Re lambda / |lambda| (1 for a real negative eigenvalue, nan for 0)
+    time_constant: float  # -1/Re lambda [s] (inf for a purely imaginary or zero one)
+    shape: np.ndarray  # eigenvector, scaled so that its largest entry is 1
+    states: tuple[str, ...]
+
+    def dominant(self, count: int = 3) -> list[tuple[str, complex]]:
+        """The states with the largest share of the mode, largest first."""
+        order = np.argsort(-np.abs(self.shape))[:count]
+        return [(self.states[i], complex(self.shape[i])) for i in order]
+
+
+class Linearization(NamedTuple):
+    """dx/dt = A dx + B du, dy = C dx + D du about an operating point (numpy arrays and the names
+    of their rows and columns; the model's top-level inputs are the columns of B and D)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    states: tuple[str, ...]
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+    def eigenvalues(self) -> np.ndarray:
+        """The eigenvalues of A, by increasing real part."""
+        values = np.linalg.eigvals(self.A) if len(self.states) else np.zeros(0, complex)
+        return values[np.lexsort((values.imag, values.real))]
+
+    def modes(self) -> list[Mode]:
+        """The modes of A, slowest decay first (a complex pair listed once, with Im > 0)."""
+        if not len(self.states):
+            return []
+        values, vectors = np.linalg.eig(self.A)
+        modes = []
+        for k in np.lexsort((values.imag, -values.real)):
+            lam = complex(values[k])
+            if lam.imag < 0 and np.any(np.isclose(values, lam.conjugate(), rtol=1e-12, atol=0)):
+                continue  # the conjugate of a pair already listed
+            vector = vectors[:, k]
+            vector = vector / vector[np.argmax(np.abs(vector))]
+            size = abs(lam)
+            modes.append(Mode(lam, size, abs(lam.imag), -lam.real / size if size else math.nan,
+                              -1 / lam.real if lam.real else math.inf, vector, self.states))
+        return modes
+
+
+# ---------------------------------------------------------------------------------- operating point
+
+def state_point(model, x, p: np.ndarray) -> np.ndarray:
+    """The state vector of an operating point: None (the model's initial state), a dict of some
+    states (the others initial), a SteadyState, or a full array in the model's state order."""
+    if isinstance(x, SteadyState):
+        x = x.x
+    if x is None or isinstance(x, dict):
+        return model.apply_initial(model.initial_state(p), x)
+    try:
+        array = np.array(x, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ArgumentError(f"x must be a dict of state names to values or an array of {len(model.state_names)} "
+                            f"numbers, got {brief(x)}") from None
+    if array.size != len(model.state_names):
+        raise ArgumentError(f"x has {array.size} entries; the model has {len(model.state_names)} states")
+    bad = np.flatnonzero(~np.isfinite(array))
+    if bad.size:
+        raise ArgumentError(f"the value of state {model.state_names[bad[0]]!r} in x is not finite ({array[bad[0]]})")
+    return array
+
+
+def _check_inputs(u) -> None:
+    if u is not None and (not hasattr(u, "__len__") or len(u)):
+        raise ArgumentError(f"u: this model has no inputs (top-level inputs are not in the language yet), got {brief(u)}")
+
+
+def linearize(model, x=None, u=None, params: dict | None = None, t: float = 0.0, outputs=None) -> Linearization:
+    """The linearisation of `model` about (x, u, params, t); `outputs` names the rows of C (outputs
+    or states; None: every output of the model)."""
+    _check_inputs(u)
+    t = real_number("t", t)
+    p = model.parameter_vector(params)
+    x0 = state_point(model, x, p)
+    pm = np.concatenate([p, model.mode_vector(t, x0, p)])
+    A = model.jacobian_with_modes(t, x0, pm)
+    names = tuple(model.output_names if outputs is None else _names("outputs", outputs))
+    C = output_jacobian(model, names, t, x0, pm)
+    n = len(model.state_names)
+    return Linearization(A, np.zeros((n, 0)), C, np.zeros((len(names), 0)), model.state_names, (), names)
+
+
+def _names(argument: str, names) -> list[str]:
+    if isinstance(names, str):
+        return [names]
+    try:
+        names = list(names)
+    except TypeError:
+        raise ArgumentError(f"{argument} must be a list of names, got {brief(names)}") from None
+    for name in names:
+        if not isinstance(name, str):
+            raise ArgumentError(f"{argument}: names are strings, got {brief(name)}")
+    return names
+
+
+# ---------------------------------------------------------------------------------- dy/dx
+
+_OUTPUT_GRADIENTS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # model -> {names: function}
+
+
+def output_jacobian(model, names: tuple[str, ...], t: float, x: np.ndarray, pm: np.ndarray) -> np.ndarray:
+    """dy/dx of the named outputs (a state's row is a unit row) at (t, x), analytically."""
+    n = len(model.state_names)
+    rows = np.zeros((len(names), n))
+    wanted = []
+    for i, name in enumerate(names):
+        if name in model.state_names:
+            rows[i, model.state_names.index(name)] = 1.0
+        elif name in model.output_names:
+            wanted.append((i, name))
+        else:
+            raise ArgumentError(f"unknown output {name!r}; the model's outputs are: {', '.join(model.output_names) or 'none'}"
+                                f" (a state's name gives its unit row)")
+    if wanted:
+        key = tuple(name for _, name in wanted)
+        memo = _OUTPUT_GRADIENTS.setdefault(model, {})
+        if key not in memo:
+            memo[key] = _output_gradient_function(model.equations, key)
+        evaluate, entries = memo[key]
+        values = np.asarray(evaluate(float(t), list(x), list(pm)), dtype=float).reshape(-1)
+        for (row, col), value in zip(entries, values):
+            rows[wanted[row][0], col] = value
+    return rows
+
+
+def _output_gradient_function(equations, names: tuple[str, ...]):
+    """The output program differentiated by the states, as a function (t, x, p) -> the nonzero
+    entries, and their (row among `names`, state column)."""
+    from .jacobian import forward_gradients
+    from .reference import _function, _safe_symbols
+    from .sequence import prune
+
+    exprs = [o.expr for o in equations.outputs if o.name in names]
+    order = {o.name: k for k, o in enumerate(o for o in equations.outputs if o.name in names)}
+    program = prune(list(equations.output_assignments), exprs)
+    added, gradient = forward_gradients([s.symbol for s in equations.states], list(equations.state_names), program)
+    entries, values = [], []
+    for name in names:
+        for col, value in sorted(gradient(exprs[order[name]]).items()):
+            entries.append((names.index(name), col))
+            values.append(value)
+    t, xs, ps, table = _safe_symbols(equations)
+    return _function([t, xs, ps], program + added, values, table, "g"), entries
+
+
+# ---------------------------------------------------------------------------------- steady states
+
+@dataclass
+class SteadyState:
+    """An equilibrium: `x` (in the model's state order; `state["name"]` by name), the outputs there,
+    the efforts, flows or rates that hold the `fixed` states (`holding`), and its stability."""
+
+    x: np.ndarray
+    state_names: tuple[str, ...]
+    outputs: dict
+    holding: dict  # held state -> the effort (C), flow (I) or rate (aux) its holder adds
+    holding_kind: dict  # held state -> "effort" | "flow" | "rate"
+    modes: np.ndarray  # the switching modes at the solution
+    residual_norm: float  # max |dx/dt| at the solution (with the holders)
+    eigenvalues: np.ndarray  # of A at the solution (of the free model; empty with held states)
+    stable: bool | None  # all eigenvalues but the conserved quantities' zeros in Re < 0; None when held
+    conserved: int  # conserved quantities kept at their values at the guess
+    iterations: int  # Jacobian evaluations, over all mode rounds
+    mode_rounds: int
+    t: float  # the time the laws were taken at
+    params: dict = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> float:
+        if name in self.state_names:
+            return float(self.x[self.state_names.index(name)])
+        if name in self.outputs:
+            return float(self.outputs[name])
+        raise KeyError(f"no state or output named {name!r}")
+
+    def as_dict(self) -> dict[str, float]:
+        return {**dict(zip(self.state_names, map(float, self.x))), **self.outputs}
+
+
+@dataclass(frozen=True)
+class _Held:
+    index: int
+    value: float
+    kind: str  # "effort" | "flow" | "rate"
+    slope: float  # d(effort)/dq of a C, d(flow)/dp of an I at the held value (1 for a rate)
+
+
+def _held_states(model, fixed, p: np.ndarray, t: float) -> list[_Held]:
+    if fixed is None:
+        return []
+    if not isinstance(fixed, dict):
+        raise ArgumentError(f"fixed must be a dict of state names to values, got {brief(fixed)}")
+    held = []
+    for name, value in fixed.items():
+        if name not in model.state_names:
+            raise ArgumentError(f"fixed: unknown state {name!r}; the model's states are: {', '.join(model.state_names)}")
+        value = real_number(f"fixed[{name!r}]", value)
+        kind, slope = _holder(model, name, value, p, t)
+        held.append(_Held(model.state_names.index(name), value, kind, slope))
+    return held
+
+
+def _holder(model, name: str, value: float, p: np.ndarray, t: float) -> tuple[str, float]:
+    """What holds state `name` (an effort, flow or rate) and the slope of its element's law there:
+    the holder's effort on a C enters the equations as A[:, i] / slope."""
+    state = model.equations.states[model.state_names.index(name)]
+    kind = STATE_KINDS[state.kind]
+    if state.kind == "aux":
+        return kind, 1.0
+    element = model.causal.graph.element(state.element)
+    energy = DISPLACEMENT if state.kind == "q" else MOMENTUM
+    values = {q.symbol: sp.Float(float(v)) for q, v in zip(model.equations.parameters, p)}
+    values.update({energy: sp.Float(value), TIME: sp.Float(t)})
+    slope = sp.sympify(sp.diff(element.law, energy).xreplace(values))
+    if slope.free_symbols or not slope.is_number:
+        raise ArgumentError(f"fixed: state {name!r} cannot be held: the law of {element.kind} {element.name} "
+                            f"({element.law_text}) reads more than its own state and the parameters")
+    slope = float(slope)
+    if slope == 0 or not math.isfinite(slope):
+        raise ArgumentError(f"fixed: state {name!r} cannot be held at {value}: the slope of its law "
+                            f"({element.law_text}) is {slope} there, so an {kind} at its port does not act")
+    return kind, slope
+
+
+def conserved_directions(A: np.ndarray, tol: float = 1e-10) -> np.ndarray:
+    """The directions w (orthonormal columns) of the linear conserved quantities w^T x of
+    dx/dt = f near a point with Jacobian A: the left null space of A (w^T A = 0), which also holds
+    the quantities an equilibrium leaves free (an energy integral, the position of a free mass).  A
+    is equilibrated first (rows and columns scaled to unit max), so that the stiff and the slow
+    parts of a model do not pass for a rank defect of each other."""
+    n = A.shape[0]
+    if n == 0:
+        return np.zeros((0, 0))
+    rows = np.ones(n)
+    scaled = A.copy()
+    for _ in range(4):
+        r = np.max(np.abs(scaled), axis=1)
+        r[r == 0] = 1.0
+        scaled /= r[:, None]
+        rows /= r
+        c = np.max(np.abs(scaled), axis=0)
+        c[c == 0] = 1.0
+        scaled /= c[None, :]
+    u, s, _ = np.linalg.svd(scaled)
+    null = u[:, s <= tol * max(s[0], 1e-300)]
+    if not null.shape[1]:
+        return null
+    w, _ = np.linalg.qr(rows[:, None] * null)  # (scaled = D_r A D_c: a left null vector v of it is D_r v of A)
+    return w
+
+
+MAX_MODE_ROUNDS = 20  # solves with the modes of the last solution before the modes are said not to settle
+
+
+def steady_state(model, params: dict | None = None, guess=None, fixed: dict | None = None, *, t: float = 0.0,
+                 settle: float = 0.0, tol: float = 1e-9, max_iterations: int = 100) -> SteadyState:
+    """An equilibrium of `model` near `guess` (None: the initial state; a dict of some states, an
+    array, a SteadyState, or a Result, whose last row is taken), with the states in `fixed` held at
+    their values; laws that vary in time are taken at t.  `settle` > 0 first simulates that long
+    from the guess (from t; the equilibrium is then solved for at t + settle), which brings a far
+    guess near rest with its conserved quantities kept exactly (see the module docstring).
+    Converged when max |dx/dt| <= tol * max(1, max |dx/dt| at the guess)."""
+    t = real_number("t", t)
+    p = model.parameter_vector(params)
+    x = state_point(model, _last_row(guess, model), p)
+    if real_number("settle", settle) < 0:
+        raise ArgumentError(f"settle must be a non-negative time, got {settle}")
+    if settle and fixed:
+        raise ArgumentError("settle simulates the free model: it cannot be combined with fixed (give a guess instead)")
+    if settle:
+        run = model.simulate(t_eval=[t, t + settle], t0=t, params=params, initial=dict(zip(model.state_names, x)),
+                             rtol=1e-8, atol=1e-10, max_steps=10**7)
+        x, t = run.states[-1].copy(), t + settle
+    held = _held_states(model, fixed, p, t)
+    for h in held:
+        x[h.index] = h.value
+    modes = model.mode_vector(t, x, p)
+    f0 = model.rhs_with_modes(t, x, np.concatenate([p, modes]))
+    if not np.isfinite(f0).all():
+        bad = model.state_names[int(np.flatnonzero(~np.isfinite(f0))[0])]
+        raise ArgumentError(f"the equations cannot be evaluated at the guess: d({bad})/dt is {f0[model.state_names.index(bad)]}")
+    W = conserved_directions(model.jacobian_with_modes(t, x, np.concatenate([p, modes])))
+    limit = tol * max(1.0, float(np.max(np.abs(f0), initial=0.0)))
+    problem = _Problem(model, p, t, held, W, x.copy())
+    seen, iterations = [], 0
+    for round_ in range(1, MAX_MODE_ROUNDS + 1):
+        x, lam, norm, evaluations = problem.solve(x, modes, limit, max_iterations)
+        iterations += evaluations
+        settled = model.mode_vector(t, x, p)
+        if norm <= limit and np.array_equal(settled, modes):
+            return _steady_result(model, p, t, x, lam, held, modes, norm, W.shape[1], iterations, round_)
+        seen.append(modes)
+        if norm > limit and (np.array_equal(settled, modes) or any(np.array_equal(settled, s) for s in seen)):
+            worst = model.state_names[int(np.argmax(np.abs(problem.residual(x, lam, modes)[:len(x)])))]
+            raise SteadyStateError(f"the solver stopped {norm:.3g} from rest (tolerance {limit:.3g}), worst in "
+                                   f"d({worst})/dt; try another guess (a state nearer rest, e.g. the end of a "
+                                   "short simulation: settle=...)", norm, dict(zip(model.state_names, x)), modes)
+        if any(np.array_equal(settled, s) for s in seen):
+            flipping = [model.info.surfaces[k] for k in np.flatnonzero(settled != modes)]
+            raise SteadyStateError("the switching modes do not settle: at the solution for one mode set the "
+                                   f"switches {'; '.join(flipping)} are on the other side, and back again",
+                                   norm, dict(zip(model.state_names, x)), modes)
+        modes = settled
+    raise SteadyStateError(f"the switching modes changed in each of {MAX_MODE_ROUNDS} solves", norm,
+                           dict(zip(model.state_names, x)), modes)
+
+
+def _last_row(guess, model):
+    """A simulation result as a guess: its last states."""
+    if hasattr(guess, "states") and hasattr(guess, "state_names") and not isinstance(guess, SteadyState):
+        if tuple(guess.state_names) != model.state_names:
+            raise ArgumentError("guess is a result of another model (its states differ)")
+        return np.asarray(guess.states[-1], dtype=float)
+    return guess
+
+
+class _Problem:
+    """f(x) + sum_k G_k lambda_k = 0 and W^T (x - x_ref) = 0 in the unknowns (free states, lambda)."""
+
+    def __init__(self, model, p, t, held, W, x_ref) -> None:
+        self.model, self.p, self.t, self.held = model, p, t, held
+        n = len(model.state_names)
+        self.free = np.array([i for i in range(n) if i not in {h.index for h in held}], dtype=int)
+        # a conserved quantity of held states alone cannot be kept (the holder sets it)
+        W = W[:, np.linalg.norm(W[self.free], axis=0) > 1e-8] if W.size else W
+        self.W, self.x_ref = W, x_ref
+
+    def _parts(self, z, modes):
+        x = self.x_ref.copy()
+        for h in self.held:
+            x[h.index] = h.value
+        x[self.free] = z[:len(self.free)]
+        return x, z[len(self.free):], np.concatenate([self.p, modes])
+
+    def _directions(self, A):
+        n = A.shape[0]
+        columns = [np.eye(n)[:, h.index] if h.kind == "rate" else A[:, h.index] / h.slope for h in self.held]
+        return np.column_stack(columns) if columns else np.zeros((n, 0))
+
+    def residual(self, x, lam, modes):
+        pm = np.concatenate([self.p, modes])
+        f = self.model.rhs_with_modes(self.t, x, pm)
+        if self.held:
+            f = f + self._directions(self.model.jacobian_with_modes(self.t, x, pm)) @ lam
+        return np.concatenate([f, self.W.T @ (x - self.x_ref)])
+
+    def solve(self, x, modes, limit, max_iterations):
+        from scipy.optimize import least_squares
+
+        counter = {"jac": 0}
+
+        def fun(z):
+            x, lam, _ = self._parts(z, modes)
+            r = self.residual(x, lam, modes)
+            return np.where(np.isfinite(r), r, 1e300)  # (MINPACK cannot take NaN: a huge residual rejects the step)
+
+        def jac(z):
+            counter["jac"] += 1
+            x, _, pm = self._parts(z, modes)
+            A = self.model.jacobian_with_modes(self.t, x, pm)
+            top = np.hstack([A[:, self.free], self._directions(A)])
+            bottom = np.hstack([self.W[self.free].T, np.zeros((self.W.shape[1], len(self.held)))])
+            return np.vstack([top, bottom])
+
+        z0 = np.concatenate([x[self.free], np.zeros(len(self.held))])
+        n_rows = len(x) + self.W.shape[1]
+        if not len(z0):
+            solution = z0
+        elif n_rows < len(z0):  # (cannot happen: every held state has its holder)
+            raise SteadyStateError("more unknowns than equations", math.inf)
+        else:
+            fit = least_squares(fun, z0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                                max_nfev=max_iterations)
+            solution = fit.x
+        x, lam, _ = self._parts(solution, modes)
+        norm = float(np.max(np.abs(self.residual(x, lam, modes)), initial=0.0))
+        return x, lam, norm, counter["jac"]
+
+
+def _steady_result(model, p, t, x, lam, held, modes, norm, conserved, iterations, rounds) -> SteadyState:
+    pm = np.concatenate([p, modes])
+    outputs = dict(zip(model.output_names, map(float, model.outputs_with_modes(t, x, pm))))
+    holding = {model.state_names[h.index]: float(v) for h, v in zip(held, lam)}
+    kinds = {model.state_names[h.index]: h.kind for h in held}
+    eigenvalues, stable = np.zeros(0, complex), None
+    if not held:
+        A = model.jacobian_with_modes(t, x, pm)
+        eigenvalues = Linearization(A, None, None, None, model.state_names, (), ()).eigenvalues()
+        stable = _asymptotically_stable(eigenvalues, conserved_directions(A).shape[1])
+    return SteadyState(x, model.state_names, outputs, holding, kinds, modes, norm, eigenvalues, stable, conserved,
+                       iterations, rounds, t, dict(zip(model.parameter_names, p.tolist())))
+
+
+def _asymptotically_stable(eigenvalues: np.ndarray, conserved: int) -> bool:
+    """Every eigenvalue in the open left half-plane, but for the zeros of the conserved quantities
+    (the `conserved` eigenvalues nearest zero)."""
+    if not eigenvalues.size:
+        return True
+    rest = eigenvalues[np.argsort(np.abs(eigenvalues))[conserved:]]
+    scale = float(np.max(np.abs(eigenvalues)))
+    return bool(np.all(rest.real < -1e-12 * scale)) if rest.size else True

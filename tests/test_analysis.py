@@ -1,0 +1,254 @@
+"""Linearisation and steady states (fingerbg_compiler/analysis.py) against closed forms: hand-written
+A and C matrices, eigenvalues from characteristic polynomials, statics F = k x, the momentum a free
+pair of masses keeps, and the planar finger's rest found by a long simulation."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fingerbg_compiler as fb
+from fingerbg_compiler.simulation import ArgumentError
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "models" / "examples"
+
+# A mass pushed by a constant force onto a spring (law given), with a damper.
+LOADED_SPRING = """fingerbg 1
+param m = 2.0
+param k = 50.0
+param k3 = 0.0
+param b = 3.0
+param F = 4.0
+Se push(e = F)
+I mass(mass = m)
+C spring(e = k*q + k3*q^3)
+R damper(resistance = b)
+1 v
+push -> v -> mass, spring, damper
+output x = spring.q
+output T = spring.e
+"""
+
+# Two masses joined by a spring and a damper, nothing else: their total momentum is conserved.
+FREE_PAIR = """fingerbg 1
+param M1 = 1.0
+param M2 = 3.0
+param k = 50.0
+param c = 2.0
+param p10 = 1.5
+param q0 = 0.1
+I m1(mass = M1, p0 = p10)
+I m2(mass = M2)
+C s(stiffness = k, q0 = q0)
+R d(resistance = c)
+1 v1
+1 v2
+0 link
+1 rel
+v1 -> m1
+v2 -> m2
+v1 -> link -> v2
+link -> rel -> s, d
+"""
+
+
+def spring_with_law(law: str) -> str:
+    return LOADED_SPRING.replace("C spring(e = k*q + k3*q^3)", f"C spring(e = {law})")
+
+
+@pytest.fixture(scope="module")
+def msd():
+    return fb.compile(EXAMPLES / "mass_spring_damper.bg")
+
+
+def test_mass_spring_damper_matrices(msd):
+    m, k, b = 1.3, 40.0, 0.8
+    p, q = 0.3, 0.02
+    lin = msd.linearize(x={"mass.p": p, "spring.q": q}, params={"m": m, "k": k, "b": b})
+    assert lin.states == ("mass.p", "spring.q")
+    # dp/dt = F(t) - k q - b p/m,  dq/dt = p/m
+    np.testing.assert_allclose(lin.A, [[-b / m, -k], [1 / m, 0]], rtol=1e-14)
+    # x = q, vel = p/m, P_damp = b (p/m)^2, E = p^2/(2m) + k q^2/2
+    assert lin.outputs == ("x", "vel", "P_damp", "E")
+    np.testing.assert_allclose(lin.C, [[0, 1], [1 / m, 0], [2 * b * p / m**2, 0], [p / m, k * q]], rtol=1e-13)
+    assert lin.B.shape == (2, 0) and lin.D.shape == (4, 0) and lin.inputs == ()
+    # eigenvalues: the roots of m s^2 + b s + k
+    np.testing.assert_allclose(np.sort_complex(lin.eigenvalues()), np.sort_complex(np.roots([m, b, k])), rtol=1e-12)
+    (mode,) = lin.modes()  # one complex pair, listed once
+    assert mode.natural_frequency == pytest.approx(np.sqrt(k / m), rel=1e-12)
+    assert mode.damping_ratio == pytest.approx(b / (2 * np.sqrt(k * m)), rel=1e-12)
+    assert mode.time_constant == pytest.approx(2 * m / b, rel=1e-12)
+
+
+def test_outputs_and_state_rows(msd):
+    lin = msd.linearize(outputs=["E", "spring.q"])
+    x0 = 0.05  # the initial stretch, p = 0
+    np.testing.assert_allclose(lin.C, [[0, 40.0 * x0], [0, 1]], rtol=1e-13)
+    with pytest.raises(ArgumentError, match="unknown output 'Q'"):
+        msd.linearize(outputs=["Q"])
+    with pytest.raises(ArgumentError, match="unknown parameter 'kk'"):
+        msd.linearize(params={"kk": 1})
+    with pytest.raises(ArgumentError, match="no inputs"):
+        msd.linearize(u=[1.0])
+    with pytest.raises(ArgumentError, match="x has 3 entries"):
+        msd.linearize(x=[0, 0, 0])
+
+
+def test_rlc_matrices():
+    model = fb.compile(EXAMPLES / "rlc_series.bg")
+    R, L, C = 2.0, 0.5, 0.02
+    q, flux = 0.01, 0.2
+    lin = model.linearize(x={"cap.q": q, "coil.p": flux}, t=1.0, outputs=["i", "v_C", "v_L", "E", "P_R"])
+    jq, jp = model.state_names.index("cap.q"), model.state_names.index("coil.p")
+    A = np.zeros((2, 2))
+    A[jq, jp] = 1 / L  # dq/dt = i = p/L
+    A[jp, jq], A[jp, jp] = -1 / C, -R / L  # dp/dt = V0 - R p/L - q/C
+    np.testing.assert_allclose(lin.A, A, rtol=1e-14)
+    i = flux / L
+    rows = {"i": (0, 1 / L), "v_C": (1 / C, 0), "v_L": (-1 / C, -R / L), "E": (q / C, flux / L), "P_R": (0, 2 * R * i / L)}
+    expected = np.zeros((5, 2))
+    for r, name in enumerate(lin.outputs):
+        expected[r, jq], expected[r, jp] = rows[name]
+    np.testing.assert_allclose(lin.C, expected, rtol=1e-13)
+    # omega0 = 1/sqrt(L C) = 10, alpha = R/(2L) = 2: s = -2 +- i sqrt(96)
+    np.testing.assert_allclose(lin.eigenvalues(), [-2 - 1j * np.sqrt(96), -2 + 1j * np.sqrt(96)], rtol=1e-12)
+
+
+def test_two_mass_chain_matrices():
+    model = fb.compile(EXAMPLES / "mass_chain.bg", define={"N": 2})
+    M, k, c = 1.0, 100.0, 0.5
+    i = {name: model.state_names.index(name) for name in ("m[1].p", "m[2].p", "s[1].q", "s[2].q")}
+    # s[1].q = -x1, s[2].q = x1 - x2 (mass_chain.bg); M x1'' = -k x1 - k (x1 - x2) - c x1' - c (x1' - x2'),
+    # M x2'' = -k (x2 - x1) - c (x2' - x1')
+    A = np.zeros((4, 4))
+    A[i["s[1].q"], i["m[1].p"]] = -1 / M
+    A[i["s[2].q"], i["m[1].p"]], A[i["s[2].q"], i["m[2].p"]] = 1 / M, -1 / M
+    A[i["m[1].p"], [i["s[1].q"], i["s[2].q"], i["m[1].p"], i["m[2].p"]]] = [k, -k, -2 * c / M, c / M]
+    A[i["m[2].p"], [i["s[2].q"], i["m[1].p"], i["m[2].p"]]] = [k, c / M, -c / M]
+    lin = model.linearize()
+    np.testing.assert_allclose(lin.A, A, rtol=1e-14, atol=1e-14)
+    # undamped: omega^2 = (k/M)(3 -+ sqrt 5)/2
+    undamped = model.linearize(params={"c": 0.0})
+    omega = np.sqrt(k / M * (3 - np.sqrt(5)) / 2), np.sqrt(k / M * (3 + np.sqrt(5)) / 2)
+    np.testing.assert_allclose(np.sort(undamped.eigenvalues().imag), [-omega[1], -omega[0], omega[0], omega[1]],
+                               rtol=1e-12)
+    np.testing.assert_allclose(undamped.eigenvalues().real, 0, atol=1e-12)
+    modes = undamped.modes()
+    assert [m.natural_frequency for m in sorted(modes, key=lambda m: m.natural_frequency)] == \
+        pytest.approx(list(omega), rel=1e-12)
+    # damped: det(M s^2 + C s + K) = (M s^2 + 2c s + 2k)(M s^2 + c s + k) - (c s + k)^2
+    poly = np.polysub(np.polymul([M, 2 * c, 2 * k], [M, c, k]), np.polymul([c, k], [c, k]))
+    np.testing.assert_allclose(np.sort_complex(lin.eigenvalues()), np.sort_complex(np.roots(poly)), rtol=1e-10)
+
+
+def test_steady_state_of_a_loaded_spring():
+    model = fb.compile(LOADED_SPRING)
+    m, k, b, F = 2.0, 50.0, 3.0, 4.0
+    ss = model.steady_state()
+    assert ss["spring.q"] == pytest.approx(F / k, rel=1e-12)
+    assert ss["mass.p"] == pytest.approx(0, abs=1e-12)
+    assert ss["T"] == pytest.approx(F, rel=1e-12)
+    assert ss.stable is True and ss.conserved == 0
+    np.testing.assert_allclose(np.sort_complex(ss.eigenvalues), np.sort_complex(np.roots([m, b, k])), rtol=1e-12)
+    # stability follows the eigenvalues: a negative damper makes it unstable
+    assert model.steady_state(params={"b": -3.0}).stable is False
+    # a cubic spring: k q + k3 q^3 = F, the real root
+    cubic = fb.compile(spring_with_law("k*q + k3*q^3")).steady_state(params={"k3": 2e4}, guess={"spring.q": 0.1})
+    roots = np.roots([2e4, 0, k, -F])
+    assert cubic["spring.q"] == pytest.approx(float(roots[np.isreal(roots)].real[0]), rel=1e-10)
+
+
+def test_held_state_reports_its_holding_effort():
+    model = fb.compile(LOADED_SPRING)
+    k, F, k3 = 50.0, 4.0, 2e4
+    # the spring held at c by an effort at its port: the holder adds F - (k c + k3 c^3) to the spring's force
+    for c in (0.02, 0.1, -0.05):
+        ss = model.steady_state(params={"k3": k3}, fixed={"spring.q": c})
+        assert ss["spring.q"] == c
+        assert ss["mass.p"] == pytest.approx(0, abs=1e-12)  # held means at rest
+        assert ss.holding_kind == {"spring.q": "effort"}
+        assert ss.holding["spring.q"] == pytest.approx(F - (k * c + k3 * c**3), rel=1e-10)
+        assert ss.stable is None
+    # the mass held at momentum P by a flow at its port: the junction's flow P/m + holding must be zero
+    # (the spring at rest), so the holder's flow is -P/m, and the spring balances F
+    held = model.steady_state(fixed={"mass.p": 1.0})
+    assert held.holding_kind == {"mass.p": "flow"}
+    assert held.holding["mass.p"] == pytest.approx(-1.0 / 2.0, rel=1e-12)
+    assert held["spring.q"] == pytest.approx(F / k, rel=1e-12)
+    with pytest.raises(ArgumentError, match="unknown state 'spring.x'"):
+        model.steady_state(fixed={"spring.x": 0.1})
+    with pytest.raises(ArgumentError, match=r"fixed\['spring.q'\] must be a finite number"):
+        model.steady_state(fixed={"spring.q": float("nan")})
+
+
+def test_conserved_momentum_is_kept():
+    """The free pair comes to rest relative to each other, moving together with the momentum it
+    started with: p1 + p2 = P0 and p1/M1 = p2/M2, the spring relaxed."""
+    model = fb.compile(FREE_PAIR)
+    M1, M2, P0 = 1.0, 3.0, 1.5
+    ss = model.steady_state()
+    assert ss.conserved == 1 and ss.stable is True  # the zero eigenvalue is the conserved momentum's
+    V = P0 / (M1 + M2)
+    assert ss["m1.p"] == pytest.approx(M1 * V, rel=1e-12)
+    assert ss["m2.p"] == pytest.approx(M2 * V, rel=1e-12)
+    assert ss["s.q"] == pytest.approx(0, abs=1e-12)
+    # the same rest as a long simulation
+    run = model.simulate(t_end=60.0, dt=60.0, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(ss.x, run.states[-1], atol=1e-9)
+
+
+def test_switching_modes_are_consistent_at_the_solution():
+    """A spring that stiffens past q1 (k1 q + k2 max(q - q1, 0)): solved first with the soft mode of
+    the guess, whose solution F/k1 lies past q1, then with the stiff mode."""
+    k1, k2, q1, F = 50.0, 150.0, 0.05, 4.0
+    model = fb.compile(spring_with_law(f"k*q + {k2}*max(q - {q1}, 0)"))
+    ss = model.steady_state(params={"k": k1}, guess={"spring.q": 0.0})
+    assert ss.mode_rounds == 2
+    assert ss["spring.q"] == pytest.approx((F + k2 * q1) / (k1 + k2), rel=1e-12)
+    # below the kink, one round
+    soft = model.steady_state(params={"k": k1, "F": 1.0}, guess={"spring.q": 0.0})
+    assert soft.mode_rounds == 1 and soft["spring.q"] == pytest.approx(1.0 / k1, rel=1e-12)
+
+
+def test_modes_that_do_not_settle_are_reported():
+    """A force that jumps by J at q1: with the mode below, the rest F/k is above q1; with the mode
+    above, (F - J)/k is below: no equilibrium (the mass sits on the jump)."""
+    model = fb.compile(spring_with_law("k*q + 3*step(q - 0.05)"))
+    with pytest.raises(fb.SteadyStateError, match="do not settle") as info:
+        model.steady_state(guess={"spring.q": 0.0})
+    assert info.value.residual_norm < 1e-6  # each mode's own solve converged
+
+
+def test_solver_failure_names_the_residual():
+    """F = 4 N on a spring that cannot carry more than 1 N: no equilibrium."""
+    model = fb.compile(spring_with_law("tanh(q)"))
+    with pytest.raises(fb.SteadyStateError, match=r"stopped .* from rest .* worst in d\(") as info:
+        model.steady_state()
+    assert info.value.residual_norm > 0.5  # (least squares shares the 3 N it cannot carry between the equations)
+
+
+@pytest.mark.finger
+def test_planar_finger_statics_against_rest(fingerbg_cache):
+    """The planar finger without friction (mu_hook = mu_bone = 0) under EDC and FDP: the steady state
+    (after a short settle) agrees with the end of a long simulation, and is nearer rest than it."""
+    finger = fb.compile(ROOT / "models" / "finger" / "index_finger_planar.bg")
+    params = dict(mu_hook=0, mu_bone=0, F_EDC=2.0, F_FDP=1.0)
+    ss = finger.steady_state(params=params, settle=2.0)
+    long = finger.simulate(t_eval=[0, 10.0], params=params, rtol=1e-10, atol=1e-12, max_steps=10**7)
+    rest = long.states[-1]
+    assert ss.residual_norm < 1e-9 and ss.stable is True and ss.conserved > 0
+    assert np.max(np.abs(finger.rhs(10.0, rest, params))) > 100 * ss.residual_norm
+    # the bristle states of the (frictionless) hooks and nodes creep on in the simulation and move nothing
+    # else; the energy integrals keep their values at the guess
+    compared = [i for i, n in enumerate(finger.state_names) if not n.split(".")[-1].startswith("w_")
+                and not n.startswith("w_") and n not in ("W_in", "W_diss")]
+    for joint in ("MCP", "PIP", "DIP"):
+        name = f"{joint}_r.spring.q"
+        assert ss[name] == pytest.approx(rest[finger.state_names.index(name)], abs=1e-9)
+    np.testing.assert_allclose(ss.x[compared], rest[compared], rtol=1e-7, atol=1e-8)
+    tensions = [n for n in finger.output_names if n.endswith(".T")][:6]
+    end = long.outputs[-1]
+    for name in tensions:
+        assert ss[name] == pytest.approx(end[finger.output_names.index(name)], rel=1e-6, abs=1e-9)
