@@ -24,7 +24,9 @@ from .builder import ModelBuilder  # noqa: E402
 from .errors import BuildError, FingerbgError, ModelError, SimulationError  # noqa: E402
 from .model import Model, Result, analyse, compile, load, load_equations  # noqa: E402
 from .analysis import Linearization, SteadyState, SteadyStateError  # noqa: E402
+from .fitting import FitError, FitResult, fit  # noqa: E402
 
 __all__ = ["compile", "analyse", "load", "load_equations", "Model", "Result", "ModelBuilder", "ModelError",
            "SimulationError", "BuildError", "CacheWarning", "FingerbgError", "__version__"]
 __all__ += ["Linearization", "SteadyState", "SteadyStateError"]  # analysis.py
+__all__ += ["fit", "FitResult", "FitError"]  # fitting.py

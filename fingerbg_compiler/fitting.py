@@ -1,0 +1,308 @@
+"""Parameter estimation: `fit(model, data, params={"k": (lo, hi)}, ...)`.
+
+Weighted nonlinear least squares with scipy.optimize.least_squares (trust-region reflective, within
+the bounds) on the residuals w (model - data) of one or more experiments: simulated trajectories
+(`kind="trajectory"`) or steady states (`kind="steady_state"`, `Model.steady_state`).  The Jacobian
+of the residuals is taken by finite differences of the simulations; `jacobian=` is where forward
+sensitivities (CVODES, issue 16 item 4) will plug in.  The covariance is the Gauss-Newton one,
+(J^T J)^-1 scaled by the residual variance (or not, `absolute_sigma=True`, when the weights are
+1/sigma of a known noise), with t-distribution confidence intervals.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FingerbgError
+from .simulation import ArgumentError, brief, real_number
+
+KINDS = ("trajectory", "steady_state")
+JACOBIANS = ("finite-differences", "sensitivities")
+# Defaults for the simulations of a fit (tighter than simulate's: a finite difference divides their error by
+# the parameter step): overridden by the caller's own simulate keywords.
+FIT_SIMULATION = {"rtol": 1e-10, "atol": 1e-12, "max_steps": 10**6}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment: its conditions (fixed parameters, initial states or held states), its
+    times (trajectory) and the observed values by name."""
+
+    conditions: dict
+    initial: dict | None
+    fixed: dict | None
+    t: np.ndarray | None
+    observed: dict  # name -> array (trajectory: one per time; steady state: one value)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The estimate, its covariance and confidence intervals, and how well the model fits."""
+
+    names: tuple[str, ...]
+    estimate: dict
+    covariance: np.ndarray
+    stderr: dict
+    confidence_intervals: dict  # name -> (low, high) at `level`
+    level: float
+    correlation: np.ndarray
+    residuals: np.ndarray  # weighted, model - data, all experiments
+    report: dict  # per observed name: n, rms, max_abs (unweighted), weighted_rms
+    cost: float  # sum of squared weighted residuals / 2
+    chi2: float
+    dof: int
+    nfev: int
+    njev: int
+    success: bool
+    message: str
+    at_bounds: tuple[str, ...]  # parameters the estimate sits on a bound of (their intervals are not reliable)
+    seconds: float
+
+    def __str__(self) -> str:
+        lines = [f"fit: {self.message} ({self.nfev} evaluations, {self.seconds:.3g} s); chi2 = {self.chi2:.4g}, "
+                 f"dof = {self.dof}"]
+        for n in self.names:
+            low, high = self.confidence_intervals[n]
+            lines.append(f"  {n} = {self.estimate[n]:.6g} +- {self.stderr[n]:.3g}  ({self.level:.0%}: {low:.6g} .. "
+                         f"{high:.6g}){'  at a bound' if n in self.at_bounds else ''}")
+        for n, r in self.report.items():
+            lines.append(f"  residual {n}: rms {r['rms']:.3g}, max {r['max_abs']:.3g} over {r['n']} points")
+        return "\n".join(lines)
+
+
+def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str = "trajectory",
+        jacobian: str = "finite-differences", absolute_sigma: bool = False, level: float = 0.95,
+        diff_step: float = 1e-5, tolerance: float = 1e-10, max_nfev: int | None = None,
+        **simulate_kwargs) -> FitResult:
+    """Estimate `params` ({name: (low, high)} or {name: (low, high, start)}; the start defaults to
+    the model's value, or the middle of the bounds) from `data`.
+
+    `data`: one experiment or a list of them.  A trajectory experiment is a Result, or a mapping with
+    "t" (the times) and observed series by name (states or outputs; NaN: not observed), plus optional
+    "params" (the experiment's own fixed parameter values) and "initial" (initial states).  A steady-state
+    experiment is a mapping of observed values by name, plus optional "params", "fixed" (held states,
+    `Model.steady_state`) and "guess".  `outputs`: the names fitted (default: every name observed).
+    `weights`: 1/sigma, one number, or by name a number or an array like the data.  The remaining
+    keywords go to `simulate` (trajectory) or `steady_state`.  `diff_step`: the relative parameter
+    step of the finite differences; `tolerance`: least_squares' ftol, xtol and gtol."""
+    if kind not in KINDS:
+        raise ArgumentError(f"kind must be one of {', '.join(KINDS)}, got {brief(kind)}")
+    if jacobian not in JACOBIANS:
+        raise ArgumentError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {brief(jacobian)}")
+    if jacobian == "sensitivities":
+        raise ArgumentError("jacobian='sensitivities' needs simulate(sensitivities=...), which this version does not "
+                            "have yet (issue 16, item 4); use jacobian='finite-differences'")
+    level = real_number("level", level)
+    if not 0 < level < 1:
+        raise ArgumentError(f"level must be between 0 and 1, got {level}")
+    names, low, high, start = _parameter_bounds(model, params)
+    experiments = [_experiment(model, e, kind, i) for i, e in enumerate(_experiment_list(data))]
+    fitted = _fitted_names(model, experiments, outputs)
+    weight_of = _weights(weights, fitted, experiments)
+    options = {**FIT_SIMULATION, **simulate_kwargs} if kind == "trajectory" else dict(simulate_kwargs)
+    problem = _Residuals(model, kind, names, experiments, fitted, weight_of, options)
+    scale = np.where(start != 0, np.abs(start), np.where(np.isfinite(high - low), high - low, 1.0))
+    began = time.perf_counter()
+    from scipy.optimize import least_squares
+
+    solution = least_squares(problem, start, jac="2-point", bounds=(low, high), method="trf", x_scale=scale,
+                             diff_step=diff_step, ftol=tolerance, xtol=tolerance, gtol=tolerance, max_nfev=max_nfev)
+    seconds = time.perf_counter() - began
+    return _result(names, solution, problem, low, high, absolute_sigma, level, seconds)
+
+
+def _parameter_bounds(model, params):
+    if not isinstance(params, Mapping) or not params:
+        raise ArgumentError(f"params must be a dict of parameter names to (low, high) bounds, got {brief(params)}")
+    defaults = model.defaults
+    names, low, high, start = [], [], [], []
+    for name, spec in params.items():
+        if name not in defaults:
+            raise ArgumentError(f"params: unknown parameter {name!r}; the model's parameters are: "
+                                f"{', '.join(model.parameter_names) or 'none'}")
+        if not isinstance(spec, Sequence) or isinstance(spec, str) or len(spec) not in (2, 3):
+            raise ArgumentError(f"params[{name!r}] must be (low, high) or (low, high, start), got {brief(spec)}")
+        lo = real_number(f"the low bound of {name!r}", spec[0], finite=False)
+        hi = real_number(f"the high bound of {name!r}", spec[1], finite=False)
+        if not lo < hi or math.isnan(lo) or math.isnan(hi):
+            raise ArgumentError(f"params[{name!r}]: the bounds must have low < high, got {spec[0]}, {spec[1]}")
+        if len(spec) == 3:
+            x0 = real_number(f"the start of {name!r}", spec[2])
+        else:
+            x0 = defaults[name] if lo <= defaults[name] <= hi else (lo + hi) / 2 if math.isfinite(hi - lo) else None
+        if x0 is None or not lo <= x0 <= hi:
+            raise ArgumentError(f"params[{name!r}]: give a start within the bounds ({lo}, {hi}, start)")
+        names.append(name)
+        low.append(lo)
+        high.append(hi)
+        start.append(x0)
+    return tuple(names), np.array(low), np.array(high), np.array(start, dtype=float)
+
+
+def _experiment_list(data) -> list:
+    if isinstance(data, Mapping) or hasattr(data, "state_names"):
+        return [data]
+    if isinstance(data, Sequence) and data and not isinstance(data, str):
+        return list(data)
+    raise ArgumentError(f"data must be an experiment (a Result or a dict of observed values) or a list of them, "
+                        f"got {brief(data)}")
+
+
+def _experiment(model, data, kind: str, index: int) -> Experiment:
+    where = f"data[{index}]"
+    if hasattr(data, "state_names") and hasattr(data, "t"):  # a Result: every series it holds
+        if kind != "trajectory":
+            raise ArgumentError(f"{where}: a simulation result is a trajectory, but kind is {kind!r}")
+        observed = {n: np.asarray(data[n], dtype=float) for n in data.names}
+        defaults = model.defaults  # (its own conditions: the parameters it was run with that are not defaults)
+        conditions = {k: v for k, v in data.parameters.items() if k in defaults and v != defaults[k]}
+        initial = dict(zip(data.state_names, data.states[0]))
+        return Experiment(conditions, initial, None, np.asarray(data.t, dtype=float), observed)
+    if not isinstance(data, Mapping):
+        raise ArgumentError(f"{where} must be a dict of observed values (or a Result), got {brief(data)}")
+    conditions = data.get("params") or {}
+    if not isinstance(conditions, Mapping):
+        raise ArgumentError(f"{where}['params'] must be a dict of parameter values, got {brief(conditions)}")
+    special = {"t", "params", "initial", "fixed", "guess"}
+    observed = {}
+    for name, values in data.items():
+        if name in special:
+            continue
+        try:
+            observed[name] = np.asarray(values, dtype=float)
+        except (TypeError, ValueError):
+            raise ArgumentError(f"{where}[{name!r}] must be numbers, got {brief(values)}") from None
+    if kind == "steady_state":
+        for name, values in observed.items():
+            if values.ndim:
+                raise ArgumentError(f"{where}[{name!r}]: a steady state is observed as one number, got {values.shape}")
+        return Experiment(dict(conditions), data.get("guess"), data.get("fixed"), None, observed)
+    if "t" not in data:
+        raise ArgumentError(f"{where}: a trajectory needs its times, data['t']")
+    t = np.asarray(data["t"], dtype=float).reshape(-1)
+    for name, values in observed.items():
+        if values.shape != t.shape:
+            raise ArgumentError(f"{where}[{name!r}] has shape {values.shape}; the times have {t.shape}")
+    return Experiment(dict(conditions), data.get("initial"), None, t, observed)
+
+
+def _fitted_names(model, experiments, outputs) -> tuple[str, ...]:
+    known = set(model.state_names) | set(model.output_names)
+    observed = [n for e in experiments for n in e.observed]
+    if outputs is None:
+        names = [n for n in dict.fromkeys(observed) if n in known]
+        if not names:
+            raise ArgumentError(f"the data observe no state or output of the model (they have {', '.join(observed) or 'nothing'})")
+        return tuple(names)
+    names = [outputs] if isinstance(outputs, str) else list(outputs)
+    for name in names:
+        if name not in known:
+            raise ArgumentError(f"outputs: {name!r} is no state or output of the model")
+        if name not in observed:
+            raise ArgumentError(f"outputs: {name!r} is not in the data")
+    return tuple(names)
+
+
+def _weights(weights, names, experiments) -> dict:
+    """1/sigma by name, as given (a number, or an array the shape of each experiment's data)."""
+    if weights is None:
+        return {n: 1.0 for n in names}
+    if not isinstance(weights, Mapping):
+        w = real_number("weights", weights)
+        if w <= 0:
+            raise ArgumentError(f"weights must be positive (1/sigma), got {w}")
+        return {n: w for n in names}
+    unknown = [n for n in weights if n not in names]
+    if unknown:
+        raise ArgumentError(f"weights: {unknown[0]!r} is not among the fitted names ({', '.join(names)})")
+    out = {}
+    for n in names:
+        w = np.asarray(weights.get(n, 1.0), dtype=float)
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ArgumentError(f"weights[{n!r}] must be non-negative and finite (1/sigma)")
+        out[n] = w
+    return out
+
+
+class _Residuals:
+    """theta -> the weighted residuals of every experiment (a failed simulation is a FitError)."""
+
+    def __init__(self, model, kind, names, experiments, fitted, weights, options) -> None:
+        self.model, self.kind, self.names = model, kind, names
+        self.experiments, self.fitted, self.weights, self.options = experiments, fitted, weights, options
+        self.guesses: dict[int, object] = {}  # steady states: warm starts, by experiment
+
+    def predictions(self, theta) -> list[dict]:
+        values = dict(zip(self.names, map(float, theta)))
+        out = []
+        for k, e in enumerate(self.experiments):
+            params = {**e.conditions, **values}
+            try:
+                if self.kind == "trajectory":
+                    run = self.model.simulate(t_eval=e.t, t0=min(0.0, float(e.t[0])), params=params,
+                                              initial=e.initial, **self.options)
+                    out.append({n: run[n] for n in self.fitted if n in e.observed})
+                else:
+                    ss = self.model.steady_state(params=params, guess=self.guesses.get(k, e.initial), fixed=e.fixed,
+                                                 **self.options)
+                    self.guesses[k] = ss
+                    out.append({n: np.asarray(ss[n]) for n in self.fitted if n in e.observed})
+            except FingerbgError as exc:
+                raise FitError(f"experiment {k} failed at {values}: {exc}") from exc
+        return out
+
+    def split(self, predictions):
+        """Per experiment and name: (model - data, weight), NaN data left out."""
+        for e, predicted in zip(self.experiments, predictions):
+            for n, y in predicted.items():
+                data = e.observed[n]
+                w = np.broadcast_to(self.weights[n], data.shape)
+                mask = np.isfinite(data)
+                yield n, (y - data)[mask], w[mask]
+
+    def __call__(self, theta) -> np.ndarray:
+        parts = [w * r for _, r, w in self.split(self.predictions(theta))]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+
+class FitError(FingerbgError):
+    """A simulation or steady state inside a fit failed."""
+
+
+def _result(names, solution, problem, low, high, absolute_sigma, level, seconds) -> FitResult:
+    from scipy import stats
+
+    J, r = solution.jac, solution.fun
+    m, n = J.shape
+    dof = max(m - n, 0)
+    chi2 = float(r @ r)
+    JtJ = J.T @ J
+    covariance = np.linalg.pinv(JtJ, rcond=1e-12, hermitian=True)
+    if not absolute_sigma:
+        covariance = covariance * (chi2 / dof if dof else np.inf)
+    stderr = np.sqrt(np.clip(np.diag(covariance), 0, None))
+    quantile = stats.norm.ppf((1 + level) / 2) if absolute_sigma or not dof else stats.t.ppf((1 + level) / 2, dof)
+    estimate = solution.x
+    with np.errstate(invalid="ignore", divide="ignore"):
+        correlation = covariance / np.outer(stderr, stderr)
+    report: dict = {}
+    for name, res, w in problem.split(problem.predictions(estimate)):
+        entry = report.setdefault(name, {"n": 0, "sum2": 0.0, "max_abs": 0.0, "wsum2": 0.0})
+        entry["n"] += res.size
+        entry["sum2"] += float(res @ res)
+        entry["wsum2"] += float((w * res) @ (w * res))
+        entry["max_abs"] = max(entry["max_abs"], float(np.max(np.abs(res), initial=0.0)))
+    report = {k: {"n": v["n"], "rms": math.sqrt(v["sum2"] / v["n"]) if v["n"] else math.nan,
+                  "max_abs": v["max_abs"], "weighted_rms": math.sqrt(v["wsum2"] / v["n"]) if v["n"] else math.nan}
+              for k, v in report.items()}
+    span = np.where(np.isfinite(high - low), high - low, np.maximum(np.abs(estimate), 1.0))
+    at_bounds = tuple(nm for nm, x, lo, hi, s in zip(names, estimate, low, high, span)
+                      if x - lo <= 1e-8 * s or hi - x <= 1e-8 * s)
+    return FitResult(names, dict(zip(names, map(float, estimate))), covariance, dict(zip(names, map(float, stderr))),
+                     {nm: (float(x - quantile * s), float(x + quantile * s)) for nm, x, s in zip(names, estimate, stderr)},
+                     level, correlation, r, report, float(solution.cost), chi2, dof, int(solution.nfev),
+                     int(solution.njev or 0), bool(solution.success), str(solution.message), at_bounds, seconds)

@@ -1,0 +1,107 @@
+"""fit() (fingerbg_compiler/fitting.py): known parameters recovered from synthetic noisy data of two
+models within the reported confidence intervals, and a linear steady-state fit against the closed-form
+least-squares estimate and its standard error."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import fingerbg_compiler as fb
+from fingerbg_compiler.simulation import ArgumentError
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
+
+# A spring of compliance c under a load F, with a damper: at rest x = c F (linear in c).
+COMPLIANT = """fingerbg 1
+param c = 0.02
+param F = 1.0
+param b = 1.0
+Se load(e = F)
+I mass(mass = 0.1)
+C spring(compliance = c)
+R damper(resistance = b)
+1 v
+load -> v -> mass, spring, damper
+output x = spring.q
+"""
+
+
+def noisy(result, names, sigma, seed):
+    rng = np.random.default_rng(seed)
+    return {"t": result.t, **{n: result[n] + sigma * rng.standard_normal(result.t.size) for n in names}}
+
+
+def check_recovered(fit, truth):
+    """The true values inside the reported intervals (the trajectory fits ask for 99 %: two parameters
+    at 95 % each would miss one seed in ten)."""
+    for name, value in truth.items():
+        low, high = fit.confidence_intervals[name]
+        assert low < value < high, f"{name}: {value} outside {low} .. {high} ({fit})"
+        assert fit.stderr[name] > 0
+
+
+def test_mass_spring_damper_trajectory():
+    model = fb.compile(EXAMPLES / "mass_spring_damper.bg")
+    truth = {"k": 40.0, "b": 0.8}
+    sigma = 2e-3
+    data = noisy(model.simulate(t_end=6.0, dt=0.02, params=truth, rtol=1e-10, atol=1e-12), ["x"], sigma, seed=7)
+    fit = fb.fit(model, data, {"k": (10.0, 100.0, 30.0), "b": (0.05, 5.0, 2.0)}, weights=1 / sigma, level=0.99)
+    assert fit.success and fit.names == ("k", "b") and fit.at_bounds == ()
+    check_recovered(fit, truth)
+    # the noise level is what the residuals say: chi2/dof within 4 standard deviations of 1
+    assert abs(fit.chi2 / fit.dof - 1) < 4 * np.sqrt(2 / fit.dof)
+    assert fit.report["x"]["n"] == data["t"].size and fit.report["x"]["rms"] == pytest.approx(sigma, rel=0.2)
+    assert fit.covariance.shape == (2, 2) and np.allclose(np.diag(fit.correlation), 1)
+
+
+def test_rlc_trajectory_two_outputs():
+    model = fb.compile(EXAMPLES / "rlc_series.bg")
+    truth = {"R": 2.0, "L": 0.5}
+    run = model.simulate(t_end=2.0, dt=0.01, params=truth, rtol=1e-10, atol=1e-12)
+    data = noisy(run, ["i", "v_C"], 1e-3, seed=11)
+    fit = fb.fit(model, data, {"R": (0.5, 10.0, 1.0), "L": (0.1, 2.0, 0.8)}, outputs=["i", "v_C"],
+                 weights={"i": 1e3, "v_C": 1e3}, absolute_sigma=True, level=0.99)
+    assert fit.success
+    check_recovered(fit, truth)
+    assert set(fit.report) == {"i", "v_C"}
+    # without noise the estimate is the truth, to the simulations' tolerance
+    exact = fb.fit(model, {"t": run.t, "i": run["i"], "v_C": run["v_C"]}, {"R": (0.5, 10.0, 1.0), "L": (0.1, 2.0, 0.8)})
+    assert exact.estimate == pytest.approx(truth, rel=1e-8)
+    assert exact.chi2 < 1e-12
+
+
+def test_linear_steady_state_fit_matches_closed_form():
+    """x_j = c F_j + noise: the least-squares c = sum F x / sum F^2, its standard error s / sqrt(sum F^2)."""
+    model = fb.compile(COMPLIANT)
+    loads = np.array([0.5, 1.0, 2.0, 3.0, 4.0, 6.0])
+    rng = np.random.default_rng(3)
+    x = 0.02 * loads + 1e-3 * rng.standard_normal(loads.size)
+    data = [{"params": {"F": F}, "x": xj} for F, xj in zip(loads, x)]
+    fit = fb.fit(model, data, {"c": (1e-3, 1.0, 0.05)}, kind="steady_state")
+    c_hat = loads @ x / (loads @ loads)
+    s = np.sqrt(np.sum((x - c_hat * loads) ** 2) / (loads.size - 1))
+    assert fit.estimate["c"] == pytest.approx(c_hat, rel=1e-7)
+    assert fit.stderr["c"] == pytest.approx(s / np.sqrt(loads @ loads), rel=1e-5)
+    half = stats.t.ppf(0.975, loads.size - 1) * fit.stderr["c"]
+    assert fit.confidence_intervals["c"] == pytest.approx((c_hat - half, c_hat + half), rel=1e-6)
+    check_recovered(fit, {"c": 0.02})
+
+
+def test_bad_arguments():
+    model = fb.compile(COMPLIANT)
+    data = {"params": {"F": 1.0}, "x": 0.02}
+    with pytest.raises(ArgumentError, match="unknown parameter 'kk'"):
+        fb.fit(model, data, {"kk": (0, 1)}, kind="steady_state")
+    with pytest.raises(ArgumentError, match="low < high"):
+        fb.fit(model, data, {"c": (1, 0)}, kind="steady_state")
+    with pytest.raises(ArgumentError, match="'y' is no state or output"):
+        fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", outputs=["y"])
+    with pytest.raises(ArgumentError, match=r"needs its times, data\['t'\]"):
+        fb.fit(model, {"x": [0.0, 0.1]}, {"c": (0, 1)})
+    with pytest.raises(ArgumentError, match="item 4"):
+        fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", jacobian="sensitivities")
+    with pytest.raises(ArgumentError, match="kind must be one of"):
+        fb.fit(model, data, {"c": (0, 1)}, kind="static")
