@@ -137,11 +137,16 @@ def _check_inputs(u) -> None:
         raise ArgumentError(f"u: this model has no inputs (top-level inputs are not in the language yet), got {brief(u)}")
 
 
-def linearize(model, x=None, u=None, params: dict | None = None, t: float = 0.0, outputs=None) -> Linearization:
+def linearize(model, x=None, u=None, params: dict | None = None, t: float | None = None,
+              outputs=None) -> Linearization:
     """The linearisation of `model` about (x, u, params, t); `outputs` names the rows of C (outputs
-    or states; None: every output of the model)."""
+    or states; None: every output of the model, () none).  About a SteadyState, params and t
+    default to its own; otherwise t defaults to 0."""
     _check_inputs(u)
-    t = real_number("t", t)
+    if isinstance(x, SteadyState):
+        params = x.params if params is None else params
+        t = x.t if t is None else t
+    t = real_number("t", 0.0 if t is None else t)
     p = model.parameter_vector(params)
     x0 = state_point(model, x, p)
     pm = np.concatenate([p, model.mode_vector(t, x0, p)])
@@ -206,13 +211,23 @@ def _output_gradient_function(equations, names: tuple[str, ...]):
     order = {o.name: k for k, o in enumerate(o for o in equations.outputs if o.name in names)}
     program = prune(list(equations.output_assignments), exprs)
     added, gradient = forward_gradients([s.symbol for s in equations.states], list(equations.state_names), program)
+    # The output program's shared subexpressions may be conditions (q > 0 of a switch), whose derivative
+    # sympy leaves unevaluated: it is zero wherever the condition does not change.
+    added = [a.with_exprs([_without_condition_derivatives(e) for e in a.exprs]) for a in added]
     entries, values = [], []
     for name in names:
         for col, value in sorted(gradient(exprs[order[name]]).items()):
             entries.append((names.index(name), col))
-            values.append(value)
+            values.append(_without_condition_derivatives(value))
     t, xs, ps, table = _safe_symbols(equations)
     return _function([t, xs, ps], program + added, values, table, "g"), entries
+
+
+def _without_condition_derivatives(expr: sp.Expr) -> sp.Expr:
+    if not expr.has(sp.Derivative):
+        return expr
+    return expr.replace(lambda d: isinstance(d, sp.Derivative) and isinstance(d.expr, sp.logic.boolalg.Boolean),
+                        lambda d: sp.Integer(0))
 
 
 # ---------------------------------------------------------------------------------- steady states
@@ -293,25 +308,33 @@ def _holder(model, name: str, value: float, p: np.ndarray, t: float) -> tuple[st
     return kind, slope
 
 
+def equilibrated(M: np.ndarray, passes: int = 4):
+    """D_r M D_c with rows and columns scaled to unit max (a few alternating passes), and the diagonals
+    of D_r and D_c: the finger's Jacobian spans 1e-6 to 1e10, beyond what an unscaled rank decision or
+    least-squares solve can tell from round-off."""
+    rows, cols = np.ones(M.shape[0]), np.ones(M.shape[1])
+    scaled = M.copy()
+    for _ in range(passes):
+        r = np.max(np.abs(scaled), axis=1, initial=0.0)
+        r[r == 0] = 1.0
+        scaled /= r[:, None]
+        rows /= r
+        c = np.max(np.abs(scaled), axis=0, initial=0.0)
+        c[c == 0] = 1.0
+        scaled /= c[None, :]
+        cols /= c
+    return scaled, rows, cols
+
+
 def conserved_directions(A: np.ndarray, tol: float = 1e-10) -> np.ndarray:
     """The directions w (orthonormal columns) of the linear conserved quantities w^T x of
     dx/dt = f near a point with Jacobian A: the left null space of A (w^T A = 0), which also holds
     the quantities an equilibrium leaves free (an energy integral, the position of a free mass).  A
     is equilibrated first (rows and columns scaled to unit max), so that the stiff and the slow
     parts of a model do not pass for a rank defect of each other."""
-    n = A.shape[0]
-    if n == 0:
+    if A.shape[0] == 0:
         return np.zeros((0, 0))
-    rows = np.ones(n)
-    scaled = A.copy()
-    for _ in range(4):
-        r = np.max(np.abs(scaled), axis=1)
-        r[r == 0] = 1.0
-        scaled /= r[:, None]
-        rows /= r
-        c = np.max(np.abs(scaled), axis=0)
-        c[c == 0] = 1.0
-        scaled /= c[None, :]
+    scaled, rows, _ = equilibrated(A)
     u, s, _ = np.linalg.svd(scaled)
     null = u[:, s <= tol * max(s[0], 1e-300)]
     if not null.shape[1]:
@@ -324,12 +347,15 @@ MAX_MODE_ROUNDS = 20  # solves with the modes of the last solution before the mo
 
 
 def steady_state(model, params: dict | None = None, guess=None, fixed: dict | None = None, *, t: float = 0.0,
-                 settle: float = 0.0, tol: float = 1e-9, max_iterations: int = 100) -> SteadyState:
+                 settle: float = 0.0, steps: int = 1, tol: float = 1e-9, max_iterations: int = 100) -> SteadyState:
     """An equilibrium of `model` near `guess` (None: the initial state; a dict of some states, an
     array, a SteadyState, or a Result, whose last row is taken), with the states in `fixed` held at
     their values; laws that vary in time are taken at t.  `settle` > 0 first simulates that long
     from the guess (from t; the equilibrium is then solved for at t + settle), which brings a far
-    guess near rest with its conserved quantities kept exactly (see the module docstring).
+    guess near rest with its conserved quantities kept exactly (see the module docstring).  `steps`
+    > 1 moves the held states from their values at the guess to `fixed` in that many equal steps,
+    each solved from the last, with the conserved quantities taken again at each equilibrium (a
+    nonlinear one is then kept to O(step), not O(distance)).
     Converged when max |dx/dt| <= tol * max(1, max |dx/dt| at the guess)."""
     t = real_number("t", t)
     p = model.parameter_vector(params)
@@ -338,34 +364,64 @@ def steady_state(model, params: dict | None = None, guess=None, fixed: dict | No
         raise ArgumentError(f"settle must be a non-negative time, got {settle}")
     if settle and fixed:
         raise ArgumentError("settle simulates the free model: it cannot be combined with fixed (give a guess instead)")
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ArgumentError(f"steps must be a positive integer, got {brief(steps)}")
     if settle:
         run = model.simulate(t_eval=[t, t + settle], t0=t, params=params, initial=dict(zip(model.state_names, x)),
                              rtol=1e-8, atol=1e-10, max_steps=10**7)
         x, t = run.states[-1].copy(), t + settle
-    held = _held_states(model, fixed, p, t)
+    targets = _held_states(model, fixed, p, t)
+    iterations = rounds = 0
+    for step in range(1, steps + 1):
+        held = [_partway(model, h, x[h.index], steps - step + 1, p, t) for h in targets]
+        x, lam, modes, norm, conserved, count, round_ = _equilibrium(model, p, t, x, held, tol, max_iterations)
+        iterations, rounds = iterations + count, rounds + round_
+    return _steady_result(model, p, t, x, lam, targets, modes, norm, conserved, iterations, rounds)
+
+
+def _partway(model, h: _Held, current: float, remaining: int, p, t) -> _Held:
+    """A held state moved 1/remaining of the way from `current` to its target."""
+    if remaining == 1:
+        return h
+    value = current + (h.value - current) / remaining
+    slope = 1.0 if h.kind == "rate" else _holder(model, model.state_names[h.index], value, p, t)[1]
+    return _Held(h.index, value, h.kind, slope)
+
+
+def _equilibrium(model, p, t, x, held, tol, max_iterations):
+    """One equilibrium from x with `held` held, its modes consistent: (x, holding, modes, residual,
+    conserved quantities kept, Jacobian evaluations, mode rounds)."""
+    reference = x.copy()  # the conserved quantities' values are those here, before any state is moved to be held
+    x = x.copy()
     for h in held:
         x[h.index] = h.value
     modes = model.mode_vector(t, x, p)
     f0 = model.rhs_with_modes(t, x, np.concatenate([p, modes]))
     if not np.isfinite(f0).all():
-        bad = model.state_names[int(np.flatnonzero(~np.isfinite(f0))[0])]
-        raise ArgumentError(f"the equations cannot be evaluated at the guess: d({bad})/dt is {f0[model.state_names.index(bad)]}")
-    W = conserved_directions(model.jacobian_with_modes(t, x, np.concatenate([p, modes])))
+        bad = int(np.flatnonzero(~np.isfinite(f0))[0])
+        raise ArgumentError(f"the equations cannot be evaluated at the guess: d({model.state_names[bad]})/dt is {f0[bad]}")
+    W = conserved_directions(model.jacobian_with_modes(t, reference, np.concatenate([p, modes])))
     limit = tol * max(1.0, float(np.max(np.abs(f0), initial=0.0)))
-    problem = _Problem(model, p, t, held, W, x.copy())
+    problem = _Problem(model, p, t, held, W, reference)
     seen, iterations = [], 0
     for round_ in range(1, MAX_MODE_ROUNDS + 1):
         x, lam, norm, evaluations = problem.solve(x, modes, limit, max_iterations)
         iterations += evaluations
         settled = model.mode_vector(t, x, p)
+        if norm <= limit and not np.array_equal(settled, modes):
+            # on a switch (a velocity-sign switch at rest): the point is an equilibrium with its own modes too
+            norm_settled = float(np.max(np.abs(problem.residual(x, lam, settled)), initial=0.0))
+            if norm_settled <= limit:
+                modes, norm = settled, norm_settled
         if norm <= limit and np.array_equal(settled, modes):
-            return _steady_result(model, p, t, x, lam, held, modes, norm, W.shape[1], iterations, round_)
+            return x, lam, modes, norm, problem.W.shape[1], iterations, round_
         seen.append(modes)
         if norm > limit and (np.array_equal(settled, modes) or any(np.array_equal(settled, s) for s in seen)):
             worst = model.state_names[int(np.argmax(np.abs(problem.residual(x, lam, modes)[:len(x)])))]
             raise SteadyStateError(f"the solver stopped {norm:.3g} from rest (tolerance {limit:.3g}), worst in "
                                    f"d({worst})/dt; try another guess (a state nearer rest, e.g. the end of a "
-                                   "short simulation: settle=...)", norm, dict(zip(model.state_names, x)), modes)
+                                   "short simulation: settle=...; or hold in steps=...)", norm,
+                                   dict(zip(model.state_names, x)), modes)
         if any(np.array_equal(settled, s) for s in seen):
             flipping = [model.info.surfaces[k] for k in np.flatnonzero(settled != modes)]
             raise SteadyStateError("the switching modes do not settle: at the solution for one mode set the "
@@ -415,37 +471,56 @@ class _Problem:
             f = f + self._directions(self.model.jacobian_with_modes(self.t, x, pm)) @ lam
         return np.concatenate([f, self.W.T @ (x - self.x_ref)])
 
+    def jacobian(self, z, modes) -> np.ndarray:
+        x, _, pm = self._parts(z, modes)
+        A = self.model.jacobian_with_modes(self.t, x, pm)
+        top = np.hstack([A[:, self.free], self._directions(A)])
+        bottom = np.hstack([self.W[self.free].T, np.zeros((self.W.shape[1], len(self.held)))])
+        return np.vstack([top, bottom])
+
+    def fun(self, z, modes) -> np.ndarray:
+        x, lam, _ = self._parts(z, modes)
+        r = self.residual(x, lam, modes)
+        return np.where(np.isfinite(r), r, 1e300)  # (a huge residual rejects the step: MINPACK cannot take NaN)
+
+    def newton(self, z, modes, limit, iterations: int):
+        """Gauss-Newton steps (least squares: the system is overdetermined by the conserved quantities)
+        halved until the residual falls; (z, its residual, Jacobian evaluations)."""
+        r = self.fun(z, modes)
+        norm = float(np.max(np.abs(r), initial=0.0))
+        for count in range(1, iterations + 1):
+            if norm <= limit:
+                return z, norm, count - 1
+            scaled, rows, cols = equilibrated(self.jacobian(z, modes))
+            step = cols * np.linalg.lstsq(scaled, -rows * r, rcond=None)[0]
+            for _ in range(30):
+                trial = self.fun(z + step, modes)
+                trial_norm = float(np.max(np.abs(trial), initial=0.0))
+                if trial_norm < norm:
+                    break
+                step = step / 2
+            else:
+                return z, norm, count
+            z, r, norm = z + step, trial, trial_norm
+        return z, norm, iterations
+
     def solve(self, x, modes, limit, max_iterations):
+        """Newton, then (if it stalls) Levenberg-Marquardt from where it stopped: (x, holding, residual,
+        Jacobian evaluations)."""
         from scipy.optimize import least_squares
 
-        counter = {"jac": 0}
-
-        def fun(z):
-            x, lam, _ = self._parts(z, modes)
-            r = self.residual(x, lam, modes)
-            return np.where(np.isfinite(r), r, 1e300)  # (MINPACK cannot take NaN: a huge residual rejects the step)
-
-        def jac(z):
-            counter["jac"] += 1
-            x, _, pm = self._parts(z, modes)
-            A = self.model.jacobian_with_modes(self.t, x, pm)
-            top = np.hstack([A[:, self.free], self._directions(A)])
-            bottom = np.hstack([self.W[self.free].T, np.zeros((self.W.shape[1], len(self.held)))])
-            return np.vstack([top, bottom])
-
-        z0 = np.concatenate([x[self.free], np.zeros(len(self.held))])
-        n_rows = len(x) + self.W.shape[1]
-        if not len(z0):
-            solution = z0
-        elif n_rows < len(z0):  # (cannot happen: every held state has its holder)
-            raise SteadyStateError("more unknowns than equations", math.inf)
-        else:
-            fit = least_squares(fun, z0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                                max_nfev=max_iterations)
-            solution = fit.x
-        x, lam, _ = self._parts(solution, modes)
+        z = np.concatenate([x[self.free], np.zeros(len(self.held))])
+        count = 0
+        if len(z):
+            z, norm, count = self.newton(z, modes, limit, min(max_iterations, 30))
+            if norm > limit:
+                fit = least_squares(lambda v: self.fun(v, modes), z, jac=lambda v: self.jacobian(v, modes),
+                                    method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                                    max_nfev=max_iterations)
+                z, count = fit.x, count + fit.njev
+        x, lam, _ = self._parts(z, modes)
         norm = float(np.max(np.abs(self.residual(x, lam, modes)), initial=0.0))
-        return x, lam, norm, counter["jac"]
+        return x, lam, norm, count
 
 
 def _steady_result(model, p, t, x, lam, held, modes, norm, conserved, iterations, rounds) -> SteadyState:

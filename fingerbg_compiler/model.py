@@ -516,7 +516,7 @@ class Model(Simulator):
         dense[list(rows), list(cols)] = values
         return dense
 
-    def linearize(self, x=None, u=None, params: dict | None = None, t: float = 0.0, outputs=None):
+    def linearize(self, x=None, u=None, params: dict | None = None, t: float | None = None, outputs=None):
         """A, B, C, D about (x, u, params, t): see fingerbg_compiler/analysis.py."""
         from .analysis import linearize
 

@@ -143,6 +143,27 @@ def test_two_mass_chain_matrices():
     np.testing.assert_allclose(np.sort_complex(lin.eigenvalues()), np.sort_complex(np.roots(poly)), rtol=1e-10)
 
 
+def test_output_rows_of_a_nonlinear_model_against_differences():
+    """The compliant pendulum's outputs (energies, forces: nonlinear in the states) differentiated
+    analytically, against central differences of the outputs computed in C."""
+    model = fb.compile(EXAMPLES / "pendulum_compliant.bg")
+    run = model.simulate(t_end=0.3, dt=0.3)
+    x, t = run.states[-1], float(run.t[-1])
+    lin = model.linearize(x=x, t=t)
+    p = model.parameter_vector(None)
+    pm = np.concatenate([p, model.mode_vector(t, x, p)])
+    differences = np.zeros_like(lin.C)
+    for j in range(len(x)):
+        h = 1e-6 * max(1.0, abs(x[j]))
+        up, down = x.copy(), x.copy()
+        up[j] += h
+        down[j] -= h
+        differences[:, j] = (model.outputs_with_modes(t, up, pm) - model.outputs_with_modes(t, down, pm)) / (2 * h)
+    scale = np.max(np.abs(lin.C), axis=1, keepdims=True) + 1e-12
+    np.testing.assert_allclose(lin.C / scale, differences / scale, atol=1e-6)
+    np.testing.assert_allclose(lin.A, model.jacobian(t, x), rtol=0, atol=0)
+
+
 def test_steady_state_of_a_loaded_spring():
     model = fb.compile(LOADED_SPRING)
     m, k, b, F = 2.0, 50.0, 3.0, 4.0
@@ -177,6 +198,9 @@ def test_held_state_reports_its_holding_effort():
     assert held.holding_kind == {"mass.p": "flow"}
     assert held.holding["mass.p"] == pytest.approx(-1.0 / 2.0, rel=1e-12)
     assert held["spring.q"] == pytest.approx(F / k, rel=1e-12)
+    # in steps from the guess (continuation): the same equilibrium for a model without conserved quantities
+    stepped = model.steady_state(params={"k3": k3}, fixed={"spring.q": 0.1}, steps=4)
+    assert stepped.holding["spring.q"] == pytest.approx(F - (k * 0.1 + k3 * 0.1**3), rel=1e-10)
     with pytest.raises(ArgumentError, match="unknown state 'spring.x'"):
         model.steady_state(fixed={"spring.x": 0.1})
     with pytest.raises(ArgumentError, match=r"fixed\['spring.q'\] must be a finite number"):
