@@ -201,6 +201,11 @@ def test_held_state_reports_its_holding_effort():
     # in steps from the guess (continuation): the same equilibrium for a model without conserved quantities
     stepped = model.steady_state(params={"k3": k3}, fixed={"spring.q": 0.1}, steps=4)
     assert stepped.holding["spring.q"] == pytest.approx(F - (k * 0.1 + k3 * 0.1**3), rel=1e-10)
+    # an auxiliary state (no port) held: its equation dropped, the rate it would have cancelled
+    follower = fb.compile(LOADED_SPRING + "state z = 0\nder(z) = spring.q - z\n")
+    aux = follower.steady_state(fixed={"z": 0.5})
+    assert aux.holding_kind == {"z": "rate"} and aux["spring.q"] == pytest.approx(F / k, rel=1e-12)
+    assert aux.holding["z"] == pytest.approx(-(F / k - 0.5), rel=1e-12)
     with pytest.raises(ArgumentError, match="unknown state 'spring.x'"):
         model.steady_state(fixed={"spring.x": 0.1})
     with pytest.raises(ArgumentError, match=r"fixed\['spring.q'\] must be a finite number"):
