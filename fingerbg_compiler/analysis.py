@@ -141,7 +141,8 @@ def linearize(model, x=None, u=None, params: dict | None = None, t: float | None
               outputs=None) -> Linearization:
     """The linearisation of `model` about (x, u, params, t); `outputs` names the rows of C (outputs
     or states; None: every output of the model, () none).  About a SteadyState, params and t
-    default to its own; otherwise t defaults to 0."""
+    default to its own, and its modes are used; otherwise t defaults to 0 and the modes are those of
+    the point."""
     _check_inputs(u)
     if isinstance(x, SteadyState):
         params = x.params if params is None else params
@@ -149,7 +150,9 @@ def linearize(model, x=None, u=None, params: dict | None = None, t: float | None
     t = real_number("t", 0.0 if t is None else t)
     p = model.parameter_vector(params)
     x0 = state_point(model, x, p)
-    pm = np.concatenate([p, model.mode_vector(t, x0, p)])
+    # (a steady state's own modes: one that lies on a switch was accepted with the mode it was solved with)
+    modes = x.modes if isinstance(x, SteadyState) else model.mode_vector(t, x0, p)
+    pm = np.concatenate([p, modes])
     A = model.jacobian_with_modes(t, x0, pm)
     names = tuple(model.output_names if outputs is None else _names("outputs", outputs))
     C = output_jacobian(model, names, t, x0, pm)
@@ -172,7 +175,7 @@ def _names(argument: str, names) -> list[str]:
 
 # ---------------------------------------------------------------------------------- dy/dx
 
-_OUTPUT_GRADIENTS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # model -> {names: function}
+_OUTPUT_GRADIENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {names: function}
 
 
 def output_jacobian(model, names: tuple[str, ...], t: float, x: np.ndarray, pm: np.ndarray) -> np.ndarray:
@@ -189,14 +192,17 @@ def output_jacobian(model, names: tuple[str, ...], t: float, x: np.ndarray, pm: 
             raise ArgumentError(f"unknown output {name!r}; the model's outputs are: {', '.join(model.output_names) or 'none'}"
                                 f" (a state's name gives its unit row)")
     if wanted:
-        key = tuple(name for _, name in wanted)
+        key = tuple(dict.fromkeys(name for _, name in wanted))
         memo = _OUTPUT_GRADIENTS.setdefault(model, {})
         if key not in memo:
             memo[key] = _output_gradient_function(model.equations, key)
         evaluate, entries = memo[key]
         values = np.asarray(evaluate(float(t), list(x), list(pm)), dtype=float).reshape(-1)
+        gradient = np.zeros((len(key), n))
         for (row, col), value in zip(entries, values):
-            rows[wanted[row][0], col] = value
+            gradient[row, col] = value
+        for i, name in wanted:
+            rows[i] = gradient[key.index(name)]
     return rows
 
 

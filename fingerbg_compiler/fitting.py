@@ -63,8 +63,8 @@ class FitResult:
     seconds: float
 
     def __str__(self) -> str:
-        lines = [f"fit: {self.message} ({self.nfev} evaluations, {self.seconds:.3g} s); chi2 = {self.chi2:.4g}, "
-                 f"dof = {self.dof}"]
+        lines = [(f"fit: {self.message} ({self.nfev} evaluations, {self.seconds:.3g} s); chi2 = {self.chi2:.4g}, "
+                  f"dof = {self.dof}")]
         for n in self.names:
             low, high = self.confidence_intervals[n]
             lines.append(f"  {n} = {self.estimate[n]:.6g} +- {self.stderr[n]:.3g}  ({self.level:.0%}: {low:.6g} .. "

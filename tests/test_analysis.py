@@ -263,7 +263,7 @@ def test_planar_finger_statics_against_rest(fingerbg_cache):
     """The planar finger without friction (mu_hook = mu_bone = 0) under EDC and FDP: the steady state
     (after a short settle) agrees with the end of a long simulation, and is nearer rest than it."""
     finger = fb.compile(ROOT / "models" / "finger" / "index_finger_planar.bg")
-    params = dict(mu_hook=0, mu_bone=0, F_EDC=2.0, F_FDP=1.0)
+    params = {"mu_hook": 0, "mu_bone": 0, "F_EDC": 2.0, "F_FDP": 1.0}
     ss = finger.steady_state(params=params, settle=2.0)
     long = finger.simulate(t_eval=[0, 10.0], params=params, rtol=1e-10, atol=1e-12, max_steps=10**7)
     rest = long.states[-1]
