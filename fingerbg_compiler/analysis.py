@@ -29,7 +29,6 @@ the modes it was solved with.  Two things a plain Newton solve gets wrong are ha
   state (a `state` declaration) has no port: its own equation is dropped, and what is reported is
   the rate its equation would have (the holder cancels it).
 """
-from __future__ import annotations
 
 import math
 import weakref
@@ -266,6 +265,7 @@ class SteadyState:
         raise KeyError(f"no state or output named {name!r}")
 
     def as_dict(self) -> dict[str, float]:
+        """Every state and output by name."""
         return {**dict(zip(self.state_names, map(float, self.x))), **self.outputs}
 
 

@@ -505,6 +505,7 @@ class Model(Simulator):
         return self._at_point(self._lib.fbgm_rhs, len(self.state_names), t, x, pm)
 
     def outputs_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """The outputs at (t, x) with the switching modes given (NaN if they cannot be evaluated)."""
         return self._at_point(self._lib.fbgm_outputs, len(self.output_names), t, x, pm)
 
     def jacobian_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
