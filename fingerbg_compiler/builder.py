@@ -138,10 +138,14 @@ def _cell(cell) -> str:
     return f"({_expr(cell)})"
 
 
+def _typed(port: ast.Port) -> str:
+    return f"{port.connector} {port.name}" if port.connector else port.name
+
+
 def _port(port) -> str:
     if isinstance(port, ast.Port):
-        return port.name
-    names = ", ".join(p.name for p in port.ports)
+        return _typed(port)
+    names = ", ".join(_typed(p) for p in port.ports)
     if port.condition is not None:
         return f"({names} if {_expr(port.condition)})"
     return f"({names} for {', '.join(_iterator(i) for i in port.iterators)})"
@@ -176,6 +180,9 @@ def _statement_line(st) -> str:
         return f'import "{st.path}"'
     if isinstance(st, ast.IncludeDecl):
         return f'include "{st.path}"{_arguments(st.arguments)}'
+    if isinstance(st, ast.ConnectorDecl):
+        members = ", ".join(name if size == 1 else f"{name}[{size}]" for name, size in st.members)
+        return f"connector {st.name}[{st.dimension}]({members})"
     raise TypeError(f"not a statement of the syntax tree: {st!r}")
 
 
@@ -273,7 +280,7 @@ class _Writer:
 def _render(tree: ast.ModelFile) -> _Writer:
     writer = _Writer()
     writer.line(f"fingerbg {tree.version}", 0, None)
-    writer.statements(_in_order(tree, tree.imports + tree.includes + tree.definitions), 0)
+    writer.statements(_in_order(tree, tree.imports + tree.includes + tree.definitions + tree.connectors), 0)
     return writer
 
 
@@ -285,7 +292,7 @@ def to_text(tree: ast.ModelFile) -> str:
 
 # ---------------------------------------------------------------- building
 
-_KEYWORDS = frozenset("fingerbg model end import include structural table for in if elif else signal state der "
+_KEYWORDS = frozenset("fingerbg model connector end import include structural table for in if elif else signal state der "
                       "option param input output invariant not and or".split())
 _ELEMENT_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*|[01]")
 
