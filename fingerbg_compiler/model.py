@@ -70,6 +70,12 @@ _INFOS: dict[tuple, ModelInfo] = {}  # their ModelInfo, by (the same key, librar
 _FRONTENDS_KEPT = 32
 
 
+# Modules that only use a compiled model (or write model text for the pipeline to read): a change
+# to them leaves every cached library and ModelInfo valid, so it does not make the cache stale.
+_USERS_OF_MODELS = frozenset({"analysis.py", "fitting.py", "ensemble.py", "builder.py", "report.py", "cli.py",
+                              "reference.py"})
+
+
 def _compiler_fingerprint() -> str:
     """A hash of the compiler's own files: a cached model is stale when the compiler changes."""
     global _FINGERPRINT
@@ -77,6 +83,8 @@ def _compiler_fingerprint() -> str:
         digest = hashlib.sha256()
         for folder in (Path(__file__).resolve().parent, resource_dir("templates"), resource_dir("csrc")):
             for path in sorted(folder.rglob("*")):
+                if path.name in _USERS_OF_MODELS and path.parent == Path(__file__).resolve().parent:
+                    continue
                 if path.suffix in (".py", ".lark", ".j2", ".c", ".h") and "__pycache__" not in path.parts:
                     digest.update(path.name.encode() + b"\0" + path.read_bytes())
         _FINGERPRINT = digest.hexdigest()

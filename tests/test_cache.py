@@ -375,3 +375,28 @@ def test_info_against_the_library_shape(msd_info):
                          (LibraryShape(2, 6, 4, 0, (1, 0, 0, 1), (0, 0, 1, 1)), "Jacobian pattern")):
         with pytest.raises(InvalidModelInfo, match=cause):
             check_against_library(info, other)
+
+
+def test_modules_that_only_use_models_leave_the_cache_valid(tmp_path):
+    """Editing analysis.py or the builder must not make every cached model stale (the finger's front
+    end costs ~35 s); editing a pipeline stage must."""
+    from fingerbg_compiler.model import _USERS_OF_MODELS
+
+    root = Path(__file__).resolve().parent.parent
+    for folder in ("fingerbg_compiler", "templates", "csrc"):
+        shutil.copytree(root / folder, tmp_path / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    assert all((tmp_path / "fingerbg_compiler" / name).is_file() for name in _USERS_OF_MODELS)
+
+    def fingerprint():
+        code = "from fingerbg_compiler.model import _compiler_fingerprint; print(_compiler_fingerprint())"
+        return subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(tmp_path)},
+                              capture_output=True, text=True, check=True).stdout
+
+    before = fingerprint()
+    for name in ("analysis.py", "builder.py"):
+        with open(tmp_path / "fingerbg_compiler" / name, "a") as fh:
+            fh.write("\n# edited\n")
+    assert fingerprint() == before
+    with open(tmp_path / "fingerbg_compiler" / "codegen.py", "a") as fh:
+        fh.write("\n# edited\n")
+    assert fingerprint() != before
