@@ -1,7 +1,7 @@
 # fingerbg_compiler -- every target sets itself up first (scripts/setup.sh).
 PY := .venv/bin/python
 
-.PHONY: setup demo test test-fast test-c bench clean
+.PHONY: setup demo test test-fast test-c bench docs clean
 
 setup:
 	@bash scripts/setup.sh
@@ -21,13 +21,23 @@ test-fast: setup
 	@$(PY) -m pytest -q -m "not finger and not slow_finger"
 
 ## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
-## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), then
-## compile time against model size (compile_scaling.md).  Development: make bench BENCH_ARGS=--quick
-## (or --only finger, --chain 1,4; see bench/run_bench.py).
+## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), MuJoCo
+## on the FDP task (mujoco.md) and BondGraphTools on the mass-spring-damper chain (bgt.md), then compile
+## time against model size (compile_scaling.md).  Development: make bench BENCH_ARGS=--quick
+## (or --only finger, --only mujoco, --only bgt, --chain 1,4; see bench/run_bench.py).
 bench: setup
 	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
+	@$(PY) -m pip install -q mujoco >> .venv/bench-pip.log 2>&1 || echo "(MuJoCo not installed: its bench is skipped)"
+	@$(PY) bench/bgt_chain.py --setup > .venv/bench-bgt.log 2>&1 || echo "(BondGraphTools' venv not set up: its rows are skipped; .venv/bench-bgt.log)"
 	@$(PY) bench/run_bench.py $(BENCH_ARGS)
 	@$(PY) bench/chain.py
+
+## The API reference, generated from the docstrings with pdoc into build/api/ (open build/api/index.html);
+## tests/test_docs.py builds the same pages. The design and the tutorial are docs/design.md, docs/tutorial.md.
+docs: setup
+	@$(PY) -m pdoc -o build/api fingerbg_compiler fingerbg_compiler.builder fingerbg_compiler.errors \
+		fingerbg_compiler.simulation
+	@echo "build/api/index.html"
 
 clean:
 	rm -rf build .pytest_cache bench/results/*.tmp

@@ -694,6 +694,7 @@ class Ensemble:
 
     @property
     def ok(self) -> np.ndarray:
+        """True for each run that finished."""
         return self.status == OK
 
     def result(self, run: int) -> Result:

@@ -122,7 +122,7 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
         out.params.append(here(dataclasses.replace(p, name=prefix + p.name, default=default)))
     for x in scope.inputs:  # a signal, bound by the instance to an outside expression
         value = overrides.pop(x.name).value if x.name in overrides else _rename(x.default, rename)
-        out.signals.append(here(ast.SignalDecl(prefix + x.name, value, x.location)))
+        out.signals.append(here(ast.SignalDecl(prefix + x.name, value, x.location, member=x.member)))
     for name, arg in overrides.items():
         errors.error(f"{scope.name} has no parameter or input '{name}'", arg.location,
                      notes=[(f"{scope.name} is defined here", scope.location)])
@@ -148,7 +148,7 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
         ends = []
         for end, loc in ((b.source, b.source_location), (b.target, b.target_location)):
             first = end.split(".", 1)[0]
-            if inside and first not in local:
+            if inside and first not in local and first.rpartition("[")[0] not in local:  # (V[2]: a component)
                 errors.error(f"bond to '{end}', which is not declared in definition {scope.name}", here(loc))
             ends.append(prefix + end)
         decl = dataclasses.replace(b, source=ends[0], target=ends[1],

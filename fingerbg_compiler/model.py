@@ -8,16 +8,22 @@ directly in numpy arrays.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import pickle
 import warnings
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .bondgraph import build_bond_graph
-from .build import CacheWarning, Library, build_library, cache_root, load_cached_library, sundials_identity
+from .build import (CacheWarning, Library, build_library, cache_root, install_library, library_image,
+                    load_cached_library, sundials_identity)
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .resources import resource_dir
 from .causality import CausalBondGraph, assign_causality
@@ -25,12 +31,16 @@ from . import codegen
 from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .equations import StateEquations, derive_equations
 from .flatten import flatten
-from .errors import SimulationError
+from .errors import BuildError, SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .elaborate import elaborate, normalise_define, source_files
 from .timescales import MIXED as MIXED_SURFACE
 from .syntax import parse_model, read_model_text
 from .vectors import expand_vectors
+
+
+if TYPE_CHECKING:
+    from .reference import ReferenceModel
 
 
 class CausalityWarning(UserWarning):
@@ -60,6 +70,12 @@ _INFOS: dict[tuple, ModelInfo] = {}  # their ModelInfo, by (the same key, librar
 _FRONTENDS_KEPT = 32
 
 
+# Modules that only use a compiled model (or write model text for the pipeline to read): a change
+# to them leaves every cached library and ModelInfo valid, so it does not make the cache stale.
+_USERS_OF_MODELS = frozenset({"analysis.py", "fitting.py", "ensemble.py", "builder.py", "report.py", "cli.py",
+                              "reference.py"})
+
+
 def _compiler_fingerprint() -> str:
     """A hash of the compiler's own files: a cached model is stale when the compiler changes."""
     global _FINGERPRINT
@@ -67,6 +83,8 @@ def _compiler_fingerprint() -> str:
         digest = hashlib.sha256()
         for folder in (Path(__file__).resolve().parent, resource_dir("templates"), resource_dir("csrc")):
             for path in sorted(folder.rglob("*")):
+                if path.name in _USERS_OF_MODELS and path.parent == Path(__file__).resolve().parent:
+                    continue
                 if path.suffix in (".py", ".lark", ".j2", ".c", ".h") and "__pycache__" not in path.parts:
                     digest.update(path.name.encode() + b"\0" + path.read_bytes())
         _FINGERPRINT = digest.hexdigest()
@@ -117,6 +135,7 @@ def _analysed(text: str, name: str, key: str | None, define: dict | None = None)
 
 
 def load_equations(path_or_text: str | os.PathLike, define: dict | None = None) -> StateEquations:
+    """The state equations of a model file (or text), without generating or building C."""
     return analyse(path_or_text, define).equations
 
 
@@ -191,6 +210,41 @@ def _cached_model(info_path: Path, root: Path) -> tuple[ModelInfo, Library] | No
     return info, library
 
 
+PORTABLE_FORMAT = 1  # of a pickled or saved model
+SAVED_MANIFEST = "fingerbg-model.json"  # in the file Model.save writes, beside model.so and runtime.so
+
+
+def _restore(state: dict) -> "Model":
+    """The model of `Model._portable()`: its libraries from this process or the local cache when there,
+    else installed into the cache from their bytes (no compiler runs)."""
+    if not isinstance(state, dict) or state.get("format") != PORTABLE_FORMAT:
+        raise BuildError(f"not a saved fingerbg model of format {PORTABLE_FORMAT}")
+    here = sundials_identity()
+    if state["sundials"] != here:
+        raise BuildError(f"this model was compiled against SUNDIALS {state['sundials']!r} (prefix|version), and "
+                         f"this machine builds against {here!r}: compile the model here instead")
+    try:
+        info = validated_info(state["info"])
+        if info.library_key != state["key"]:
+            raise InvalidModelInfo("it belongs to another library")
+        library = install_library(state)
+        check_against_library(info, library.shape())
+    except InvalidModelInfo as exc:
+        raise BuildError(f"the saved model's information is damaged: {exc}") from None
+    return Model(info, library, origin=tuple(state["origin"]) if state.get("origin") else None)
+
+
+def load(path: str | os.PathLike) -> "Model":
+    """A model written by `Model.save` (loads, like a pickle, native code: only open files you trust)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            state = json.loads(archive.read(SAVED_MANIFEST))
+            state["model"], state["runtime"] = archive.read("model.so"), archive.read("runtime.so")
+    except (zipfile.BadZipFile, KeyError, ValueError) as exc:
+        raise BuildError(f"{path} is not a model saved by Model.save ({exc})") from None
+    return _restore(state)
+
+
 MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])
 
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
@@ -203,7 +257,8 @@ class Model(Simulator):
 
     def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
                  source: CSource | None = None, origin: tuple | None = None) -> None:
-        super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions())
+        super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions(),
+                         info.width_functions())
         self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
@@ -239,28 +294,55 @@ class Model(Simulator):
     def front(self) -> Frontend:
         """The causal bond graph and the equations (derived again for a model loaded from the cache)."""
         if self._front is None:
+            if self._origin is None:
+                raise BuildError("this model was loaded without its model text: its equations are not known here")
             self._front = _analysed(*self._origin)  # the text the library was built from
         return self._front
 
+    def __reduce__(self):
+        """A model pickles as its libraries' keys and bytes, its ModelInfo, the SUNDIALS it was built
+        against and its model text: unpickled elsewhere it needs neither the compiler nor the files."""
+        return _restore, (self._portable(),)
+
+    def _portable(self) -> dict:
+        if not self.info.cacheable:
+            raise pickle.PicklingError("this model cannot be pickled: a parameter default is an expression "
+                                       "the model information cannot write (see info.encoded_defaults)")
+        return {"format": PORTABLE_FORMAT, "sundials": sundials_identity(), "info": self.info.to_json(),
+                "origin": list(self._origin) if self._origin else None, **library_image(self.library)}
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the model as one self-contained file (a zip of its libraries and information) for
+        `fingerbg_compiler.load`, on this machine or another with the same SUNDIALS."""
+        state = self._portable()
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.writestr("model.so", state.pop("model"))
+            archive.writestr("runtime.so", state.pop("runtime"))
+            archive.writestr(SAVED_MANIFEST, json.dumps(state))
+
     @property
     def equations(self) -> StateEquations:
+        """The symbolic state equations (sympy) the library was generated from."""
         return self.front.equations
 
     @property
     def causal(self) -> CausalBondGraph:
+        """The bond graph with its causal strokes (`fingerbg check` prints it)."""
         return self.front.causal
 
     @property
     def source(self) -> CSource:
+        """The generated C source of the model."""
         if self._source is None:
             self._source = generate_c(self.equations)
         return self._source
 
     @property
-    def warnings(self):
+    def warnings(self) -> tuple:
+        """The causality warnings (causal preferences of the model that could not be honoured)."""
         return self.causal.warnings
 
-    def reference(self, method: str = "cvode"):
+    def reference(self, method: str = "cvode") -> "ReferenceModel":
         """The pure-Python simulator of the same equations (`method` "cvode" or "scipy")."""
         from .reference import ReferenceModel
 
@@ -270,9 +352,10 @@ class Model(Simulator):
 
     @property
     def invariants(self) -> tuple:
+        """The model's invariants: (name, kind, value index, tolerance index, where) each."""
         return self.info.invariants
 
-    def invariant_check(self, y: np.ndarray):
+    def invariant_check(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The C runtime's check of the invariants on the output rows (fbg_check_invariants)."""
         ffi, n = self._ffi, len(self.info.invariants)
         table = ffi.new("fbg_invariant[]", [(0 if kind == "constant" else 1, value, tol)
@@ -286,6 +369,7 @@ class Model(Simulator):
         return counts, first, worst, excess
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
+        """The initial state for the parameter vector `p`, computed in C."""
         x0 = np.zeros(len(self.state_names))
         self._lib.fbgm_initial(self._ffi.from_buffer("double[]", p), self._ffi.from_buffer("double[]", x0))
         return x0
@@ -301,7 +385,7 @@ class Model(Simulator):
                                   ffi.from_buffer("double[]", modes))
         return np.concatenate([p, modes])
 
-    def rhs(self, t: float, x, params: dict | None = None) -> np.ndarray:
+    def rhs(self, t: float, x: ArrayLike, params: dict | None = None) -> np.ndarray:
         """One evaluation of dx/dt in C (for checks and profiling), with the modes of (t, x)."""
         x = np.ascontiguousarray(x, dtype=float)
         p = self._with_modes(t, x, self.parameter_vector(params))
@@ -311,7 +395,7 @@ class Model(Simulator):
                            ffi.from_buffer("double[]", xdot))
         return xdot
 
-    def jacobian(self, t: float, x, params: dict | None = None) -> np.ndarray:
+    def jacobian(self, t: float, x: ArrayLike, params: dict | None = None) -> np.ndarray:
         """The analytic Jacobian df/dx at (t, x), evaluated in C, as a dense array."""
         x = np.ascontiguousarray(x, dtype=float)
         p = self._with_modes(t, x, self.parameter_vector(params))
@@ -433,3 +517,48 @@ class Model(Simulator):
             raise SimulationError(message, flag,
                                   ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info
+
+    # ---- analysis about a point (fingerbg_compiler/analysis.py); `pm`: parameters then modes ----
+
+    def mode_vector(self, t: float, x, p: np.ndarray) -> np.ndarray:
+        """The modes of the switching surfaces at (t, x) from their live conditions (fbgm_init_modes)."""
+        return self._with_modes(t, np.ascontiguousarray(x, dtype=float), p)[len(p):].copy()
+
+    def _at_point(self, entry, size: int, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """One generated function of (t, x, params and modes), its failure code as NaN."""
+        x = np.ascontiguousarray(x, dtype=float)
+        pm = np.ascontiguousarray(pm, dtype=float)
+        out = np.zeros(max(size, 1))
+        ffi = self._ffi
+        rc = entry(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", pm),
+                   ffi.from_buffer("double[]", out))
+        return np.full(size, np.nan) if rc else out[:size]
+
+    def rhs_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """dx/dt with the switching modes given (after the parameters), not those of (t, x)."""
+        return self._at_point(self._lib.fbgm_rhs, len(self.state_names), t, x, pm)
+
+    def outputs_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """The outputs at (t, x) with the switching modes given (NaN if they cannot be evaluated)."""
+        return self._at_point(self._lib.fbgm_outputs, len(self.output_names), t, x, pm)
+
+    def jacobian_with_modes(self, t: float, x, pm: np.ndarray) -> np.ndarray:
+        """df/dx (dense) with the switching modes given."""
+        rows, cols = self.info.jacobian_rows, self.info.jacobian_cols
+        values = self._at_point(self._lib.fbgm_jacobian, len(rows), t, x, pm)
+        n = len(self.state_names)
+        dense = np.zeros((n, n))
+        dense[list(rows), list(cols)] = values
+        return dense
+
+    def linearize(self, x=None, u=None, params: dict | None = None, t: float | None = None, outputs=None):
+        """A, B, C, D about (x, u, params, t): see fingerbg_compiler/analysis.py."""
+        from .analysis import linearize
+
+        return linearize(self, x, u, params, t, outputs)
+
+    def steady_state(self, params: dict | None = None, guess=None, fixed: dict | None = None, **options):
+        """An equilibrium near `guess`, `fixed` states held: see fingerbg_compiler/analysis.py."""
+        from .analysis import steady_state
+
+        return steady_state(self, params, guess, fixed, **options)

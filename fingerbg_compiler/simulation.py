@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Mapping
 import warnings
 from dataclasses import dataclass, field
+from typing import TextIO
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import FingerbgError, SimulationError
 
@@ -23,6 +26,8 @@ class ArgumentError(FingerbgError, ValueError):
 
 @dataclass(frozen=True)
 class SolverOptions:
+    """The integrator's settings of one `simulate` call, checked (`Simulator.solver_options`)."""
+
     rtol: float
     atol: np.ndarray  # one value or one per state
     max_steps: int
@@ -129,9 +134,11 @@ class Result:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The states' and the outputs' names, in the order of the columns."""
         return self.state_names + self.output_names
 
     def as_dict(self) -> dict[str, np.ndarray]:
+        """`{"t": times, name: values, ...}` for every state and output."""
         return {"t": self.t, **{n: self[n] for n in self.names}}
 
     def to_xarray(self):
@@ -157,7 +164,7 @@ class Result:
         from .ensemble import result_html
         return result_html(self)
 
-    def write_csv(self, file) -> None:
+    def write_csv(self, file: str | os.PathLike | TextIO) -> None:
         """CSV with header t,<states>,<outputs>; `file` is a path or an open text file."""
         if isinstance(file, (str, bytes)) or hasattr(file, "__fspath__"):
             with open(file, "w", newline="") as fh:
@@ -225,7 +232,9 @@ def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None
     return (rows, cols), [f"{name}[{i},{j}]" for i in range(1, rows + 1) for j in range(1, cols + 1)]
 
 
-def time_grid(t_end=None, dt=None, t_eval=None, t0: float = 0.0) -> np.ndarray:
+def time_grid(t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None,
+              t0: float = 0.0) -> np.ndarray:
+    """The output times of `simulate`: `t_eval` as given, or t0, t0 + dt, ... up to `t_end`."""
     t0 = real_number("t0", t0)
     if t_eval is not None:
         if t_end is not None or dt is not None:
@@ -292,13 +301,16 @@ def _shape_text(shape: tuple) -> str:
 class Simulator:
     """Argument handling common to the C path and the reference."""
 
-    def __init__(self, state_names, parameter_names, output_names, defaults) -> None:
+    def __init__(self, state_names, parameter_names, output_names, defaults, widths=()) -> None:
         """`defaults`: for each parameter a number, or (function, indices of the earlier
-        parameters it reads) for a default written as an expression of them."""
+        parameters it reads) for a default written as an expression of them.  `widths`: the
+        smoothing widths that read parameters, (description, (function, indices)), checked
+        whenever a run overrides a parameter they read."""
         self.state_names = tuple(state_names)
         self.parameter_names = tuple(parameter_names)
         self.output_names = tuple(output_names)
         self._defaults = list(defaults)
+        self._widths = list(widths)
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
@@ -306,9 +318,11 @@ class Simulator:
 
     @property
     def defaults(self) -> dict[str, float]:
+        """Every parameter's default value, by name."""
         return dict(zip(self.parameter_names, self.parameter_vector(None)))
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
+        """The parameter vector of the model: the defaults, with `params` (by name) set."""
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown:
@@ -325,7 +339,23 @@ class Simulator:
         key = frozenset(given)
         if key not in self._affected:
             self._affected[key] = sorted(self._readers_of(key) | key)
-        return self._evaluate(self._base.copy(), self._affected[key], given)
+        values = self._evaluate(self._base.copy(), self._affected[key], given)
+        self._check_widths(values, set(self._affected[key]))
+        return values
+
+    def _check_widths(self, values: np.ndarray, changed: set) -> None:
+        """A negative smoothing width would flip every switch it smooths and zero divides by zero:
+        the bond-graph stage refuses them at the defaults, this at the parameters of a run."""
+        for what, (function, used) in self._widths:
+            if changed.isdisjoint(used):
+                continue
+            try:
+                width = float(function(*(values[j] for j in used)))
+            except (ArithmeticError, ValueError, TypeError):
+                width = math.nan
+            if not (math.isfinite(width) and width > 0):
+                given = ", ".join(f"{self.parameter_names[j]} = {values[j]:g}" for j in used)
+                raise ArgumentError(f"{what} must be positive and finite, got {width:g} with {given}")
 
     def _evaluate(self, values: np.ndarray, indices, given: dict) -> np.ndarray:
         """Set values[i] for i in `indices` (ascending: a default reads only earlier parameters)."""
@@ -393,6 +423,7 @@ class Simulator:
         return out
 
     def apply_initial(self, x0: np.ndarray, initial: dict | None) -> np.ndarray:
+        """`x0` with the states named in `initial` set (a vector state by its name, or entry by entry)."""
         for name, value in _name_table("initial", "state", initial).items():
             entries = None if name in self.state_names else vector_entries(name, self.state_names)
             if entries is not None:
@@ -409,8 +440,10 @@ class Simulator:
             raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
         return x0
 
-    def solver_options(self, rtol, atol, max_steps, h_init=0.0, h_max=0.0, max_order=0,
-                       linear_solver="auto", max_events_per_interval=10_000) -> SolverOptions:
+    def solver_options(self, rtol: float, atol: float | ArrayLike, max_steps: int, h_init: float = 0.0,
+                       h_max: float = 0.0, max_order: int = 0, linear_solver: str = "auto",
+                       max_events_per_interval: int = 10_000) -> SolverOptions:
+        """The solver settings of `simulate`, checked (an ArgumentError names a bad one)."""
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -442,7 +475,7 @@ class Simulator:
             raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
         return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval))
 
-    def check_result_size(self, rows: int, max_result_bytes) -> None:
+    def check_result_size(self, rows: int, max_result_bytes: float) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes`."""
         limit = real_number("max_result_bytes", max_result_bytes, finite=False)
         size = rows * (1 + len(self.state_names) + len(self.output_names)) * 8
@@ -454,14 +487,17 @@ class Simulator:
                 "dt) or raise max_result_bytes")
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
+        """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
         raise NotImplementedError
 
     def _integrate(self, times, x0, p, options: SolverOptions):
         """Return (states, outputs, stats) at `times`; raise SimulationError on failure."""
         raise NotImplementedError
 
-    def simulate(self, t_end=None, dt=None, t_eval=None, *, t0: float = 0.0, params: dict | None = None,
-                 initial: dict | None = None, rtol: float = 1e-6, atol=1e-8, max_steps: int = 10000,
+    def simulate(self, t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None, *,
+                 t0: float = 0.0, params: dict | None = None,
+                 initial: dict | None = None, rtol: float = 1e-6, atol: float | ArrayLike = 1e-8,
+                 max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
                  strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES) -> Result:

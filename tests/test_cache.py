@@ -14,7 +14,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import sysconfig
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +82,7 @@ def cache(whole_cache, tmp_path) -> Path:
 
 
 def library_of(cache: Path) -> Path:
-    (path,) = cache.rglob("_fbg_*" + sysconfig.get_config_var("EXT_SUFFIX"))
+    (path,) = cache.rglob("libfbgm-*.so")
     return path
 
 
@@ -164,6 +163,36 @@ def test_a_damaged_library_is_removed_and_built_again(cache, damage):
     assert again["warnings"] == [] and again["from_cache"] is True
     assert_closed_form(again)
     assert not [p for p in cache.rglob("trash-*")] and not [p for p in cache.rglob("build-*")]
+
+
+def runtime_of(cache: Path) -> Path:
+    (path,) = (cache / build.RUNTIME_FOLDER).rglob("libfbgrt-*.so")
+    return path
+
+
+RUNTIME_DAMAGE = {
+    "truncated": (lambda path: os.truncate(path, path.stat().st_size // 2), "bytes long"),
+    "foreign_elf_true": (lambda path: shutil.copyfile("/bin/true", path), "bytes long"),
+    "deleted": (lambda path: path.unlink(), "is missing"),
+}
+
+
+@pytest.mark.parametrize("damage", RUNTIME_DAMAGE, ids=str)
+def test_a_damaged_runtime_library_is_removed_and_built_again(cache, damage):
+    # The runtime is checked before the model that links it is loaded: the model's own entry is
+    # whole and stays (it is loaded from the cache once the runtime is built again).
+    make, cause = RUNTIME_DAMAGE[damage]
+    runtime = runtime_of(cache)
+    make(runtime)
+    healed = run_compile(cache)
+    (warning,) = healed["warnings"]
+    assert f"damaged cache entry {runtime.parent}" in warning and cause in warning, warning
+    assert healed["from_cache"] is True  # the model library was whole
+    assert_closed_form(healed)
+    assert build._damage(runtime_of(cache)) is None
+    again = run_compile(cache)
+    assert again["warnings"] == [] and again["from_cache"] is True
+    assert_closed_form(again)
 
 
 def test_two_processes_heal_the_same_entry_at_once(cache):
@@ -303,6 +332,9 @@ BAD_FIELDS = [
     (lambda d: d.update(library_key=d["library_key"].upper()), "library_key"),
     (lambda d: d.update(state_names="mass.p"), "state_names is not a list of strings"),
     (lambda d: d.update(evil=1), "unknown fields ['evil']"),
+    (lambda d: d.update(widths="w"), "widths is not a list"),
+    (lambda d: d.update(widths=[["w", [["p", 9], [9]]]]), "smoothing width 0 is not [description"),
+    (lambda d: d.update(widths=[["w", [["evil", ["p", 0]], [0]]]]), "smoothing width 0: 'evil' is not an operator"),
 ]
 
 
@@ -343,3 +375,28 @@ def test_info_against_the_library_shape(msd_info):
                          (LibraryShape(2, 6, 4, 0, (1, 0, 0, 1), (0, 0, 1, 1)), "Jacobian pattern")):
         with pytest.raises(InvalidModelInfo, match=cause):
             check_against_library(info, other)
+
+
+def test_modules_that_only_use_models_leave_the_cache_valid(tmp_path):
+    """Editing analysis.py or the builder must not make every cached model stale (the finger's front
+    end costs ~35 s); editing a pipeline stage must."""
+    from fingerbg_compiler.model import _USERS_OF_MODELS
+
+    root = Path(__file__).resolve().parent.parent
+    for folder in ("fingerbg_compiler", "templates", "csrc"):
+        shutil.copytree(root / folder, tmp_path / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    assert all((tmp_path / "fingerbg_compiler" / name).is_file() for name in _USERS_OF_MODELS)
+
+    def fingerprint():
+        code = "from fingerbg_compiler.model import _compiler_fingerprint; print(_compiler_fingerprint())"
+        return subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(tmp_path)},
+                              capture_output=True, text=True, check=True).stdout
+
+    before = fingerprint()
+    for name in ("analysis.py", "builder.py"):
+        with open(tmp_path / "fingerbg_compiler" / name, "a") as fh:
+            fh.write("\n# edited\n")
+    assert fingerprint() == before
+    with open(tmp_path / "fingerbg_compiler" / "codegen.py", "a") as fh:
+        fh.write("\n# edited\n")
+    assert fingerprint() != before
