@@ -41,9 +41,10 @@ if str(ROOT) not in sys.path:  # this checkout's compiler
     sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(BENCH))
 
-import fingerbg_compiler as fb  # noqa: E402
 from chain import cpu  # noqa: E402  (CPU of this process and its children: gcc)
 from mujoco_finger import uptime  # noqa: E402
+
+import fingerbg_compiler as fb  # noqa: E402
 
 CHAIN = ROOT / "models" / "examples" / "mass_chain.bg"
 DRIVER = BENCH / "bgt_driver.py"

@@ -67,13 +67,13 @@ def state_labels(model) -> list[str]:
 
 def main(argv) -> dict:
     job = json.loads(argv[0])
+    from importlib.metadata import version
+
     import numpy as np
     import scipy
     import sympy
-    from importlib.metadata import version
-    from scikits.odes.dae import dae
-
     from BondGraphTools.sim_tools import _bondgraph_to_residuals, _fetch_ic
+    from scikits.odes.dae import dae
 
     n = int(job["N"])
     w0, c0 = time.perf_counter(), time.process_time()

@@ -354,7 +354,9 @@ def jitcode_ode(equations, x0, p, times, rtol, atol, max_steps, method="LSODA", 
 
     Returns (run, setup_seconds, info)."""
     import symengine as se
-    from jitcode import jitcode, t as jt, y as jy
+    from jitcode import jitcode
+    from jitcode import t as jt
+    from jitcode import y as jy
 
     start = time.perf_counter()
     n = len(equations.states)

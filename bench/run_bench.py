@@ -39,8 +39,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import multiprocessing
+import os
 import platform
 import resource
 import shutil

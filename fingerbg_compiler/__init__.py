@@ -19,13 +19,13 @@ of the same equations.
 # the generated C (codegen.py, which is why it comes before the imports).
 __version__ = "0.1.0"
 
+from .analysis import Linearization, SteadyState, SteadyStateError  # noqa: E402
 from .build import CacheWarning  # noqa: E402
 from .builder import ModelBuilder  # noqa: E402
-from .errors import BuildError, FingerbgError, Interrupted, ModelError, SimulationError  # noqa: E402
-from .model import Model, Result, analyse, compile, load, load_equations  # noqa: E402
-from .analysis import Linearization, SteadyState, SteadyStateError  # noqa: E402
-from .fitting import FitError, FitResult, fit  # noqa: E402
 from .ensemble import Ensemble, grid  # noqa: E402
+from .errors import BuildError, FingerbgError, Interrupted, ModelError, SimulationError  # noqa: E402
+from .fitting import FitError, FitResult, fit  # noqa: E402
+from .model import Model, Result, analyse, compile, load, load_equations  # noqa: E402
 
 __all__ = ["compile", "analyse", "load", "load_equations", "Model", "Result", "ModelBuilder", "ModelError",
            "SimulationError", "BuildError", "CacheWarning", "FingerbgError", "__version__"]

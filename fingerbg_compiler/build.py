@@ -36,10 +36,10 @@ import threading
 import time
 import uuid
 import warnings
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from collections.abc import Callable
 
 import cffi
 

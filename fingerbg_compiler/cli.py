@@ -129,7 +129,8 @@ def _compile(args) -> int:
 
 
 def _simulate(args) -> int:
-    from .model import compile as compile_model, load_equations
+    from .model import compile as compile_model
+    from .model import load_equations
     from .reference import ReferenceModel
 
     # The command line is checked before the model is compiled.

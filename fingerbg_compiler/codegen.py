@@ -18,11 +18,11 @@ from sympy.printing.c import C99CodePrinter
 
 from . import __version__
 from .equations import StateEquations
+from .errors import BuildError
+from .resources import resource_dir
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .timescales import surface_timescales
-from .errors import BuildError
-from .resources import resource_dir
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,19 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .bondgraph import (DISPLACEMENT, EFFORT, FLOW, MOMENTUM, TIME, BondGraph, Element, Parameter,
-                        output_symbol, port_symbol, signal_symbol)
+from .bondgraph import (
+    DISPLACEMENT,
+    EFFORT,
+    FLOW,
+    MOMENTUM,
+    TIME,
+    BondGraph,
+    Element,
+    Parameter,
+    output_symbol,
+    port_symbol,
+    signal_symbol,
+)
 from .causality import SIGNAL, AlgebraicLoop, CausalBondGraph, CausalEquation, Var
 from .dependent import Dependent, solve_dependent
 from .errors import Diagnostic, ModelError

@@ -12,8 +12,8 @@ from typing import Callable
 import mpmath
 import sympy as sp
 
-from .errors import ModelError
 from . import syntax as ast
+from .errors import ModelError
 
 
 def _step(x):

@@ -21,23 +21,30 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
+from . import codegen
 from .bondgraph import build_bond_graph
-from .build import (CacheWarning, Library, build_library, cache_root, install_library, library_image,
-                    load_cached_library, sundials_identity)
+from .build import (
+    CacheWarning,
+    Library,
+    build_library,
+    cache_root,
+    install_library,
+    library_image,
+    load_cached_library,
+    sundials_identity,
+)
+from .causality import CausalBondGraph, assign_causality
+from .codegen import NEWTON_FAILURE, CSource, generate_c
+from .elaborate import elaborate, normalise_define, source_files
+from .equations import StateEquations, derive_equations
+from .errors import BuildError, SimulationError
+from .flatten import flatten
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .resources import resource_dir
-from .causality import CausalBondGraph, assign_causality
-from . import codegen
-from .codegen import NEWTON_FAILURE, CSource, generate_c
-from .equations import StateEquations, derive_equations
-from .flatten import flatten
-from .errors import BuildError, SimulationError
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
-from .elaborate import elaborate, normalise_define, source_files
-from .timescales import MIXED as MIXED_SURFACE
 from .syntax import parse_model, read_model_text
+from .timescales import MIXED as MIXED_SURFACE
 from .vectors import expand_vectors
-
 
 if TYPE_CHECKING:
     from .reference import ReferenceModel

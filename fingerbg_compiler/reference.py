@@ -16,8 +16,8 @@ import sympy as sp
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
 from .info import default_functions, encoded_widths, width_functions
-from .simulation import Event, Simulator, SolverOptions
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
+from .simulation import Event, Simulator, SolverOptions
 from .switching import mode_symbol
 from .timescales import surface_timescales
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import csv
 import math
 import os
-from collections.abc import Mapping
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TextIO
 

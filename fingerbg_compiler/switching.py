@@ -25,7 +25,6 @@ import sympy as sp
 from sympy.core.relational import Relational
 
 
-
 @dataclass(frozen=True)
 class SwitchingSurface:
     """Mode k is `expr > 0` (or `expr >= 0` when `inclusive`); expr is the root function."""

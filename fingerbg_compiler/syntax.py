@@ -551,9 +551,9 @@ def _read_regular_file(p: Path) -> bytes:
 def parse_model(text: str, path: str = "<string>") -> ModelFile:
     """Parse model text into a `ModelFile`; raises `ModelError` on bad input."""
     source = _Source(path, text)
-    if not text.strip() or all(not l.strip() or l.lstrip().startswith("#") for l in source.lines):
+    if not text.strip() or all(not line.strip() or line.lstrip().startswith("#") for line in source.lines):
         raise ModelError("empty model file: expected a version line 'fingerbg 1'", source.at(1, 1))
-    first = next(i for i, l in enumerate(source.lines, 1) if l.strip() and not l.lstrip().startswith("#"))
+    first = next(i for i, line in enumerate(source.lines, 1) if line.strip() and not line.lstrip().startswith("#"))
     if not source.line(first).lstrip().startswith("fingerbg"):
         column = len(source.line(first)) - len(source.line(first).lstrip()) + 1
         raise ModelError(f"missing version line: a model file starts with 'fingerbg {LANGUAGE_VERSION}'",

@@ -32,7 +32,8 @@ from dataclasses import dataclass
 import sympy as sp
 
 from . import syntax as ast
-from .bondgraph import LAW_VARIABLES, KIND_ALIASES as _ALIASES, KINDS
+from .bondgraph import KIND_ALIASES as _ALIASES
+from .bondgraph import KINDS, LAW_VARIABLES
 from .errors import ErrorCollector, Location, ModelError
 
 # The one-port elements a multibond may be made of, and the variables their laws may use (from

@@ -65,9 +65,9 @@ def test_smoothed_model_has_no_surfaces_and_stays_near_the_exact_one(tmp_path, m
 import dataclasses  # noqa: E402
 import importlib.util  # noqa: E402
 
+import mujoco_finger  # noqa: E402
 import pytest  # noqa: E402
 
-import mujoco_finger  # noqa: E402
 from fingerbg_compiler.syntax import Number, parse_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,8 +8,16 @@ from __future__ import annotations
 import pytest
 import sympy as sp
 
-from fingerbg_compiler.bondgraph import (DISPLACEMENT, FLOW, MOMENTUM, TIME, build_bond_graph, output_symbol,
-                                         parameter_symbol, port_symbol)
+from fingerbg_compiler.bondgraph import (
+    DISPLACEMENT,
+    FLOW,
+    MOMENTUM,
+    TIME,
+    build_bond_graph,
+    output_symbol,
+    parameter_symbol,
+    port_symbol,
+)
 from fingerbg_compiler.errors import ModelError
 from fingerbg_compiler.syntax import parse_model
 
@@ -413,7 +421,7 @@ x -> r
     assert (4, 5) in lines   # unknown argument resist
     assert (5, 1) in lines   # unknown kind Qq
     assert (7, 1) in lines   # undeclared element x
-    assert len({l for l, _ in lines}) >= 5
+    assert len({line for line, _ in lines}) >= 5
     # and the CLI-facing text has one "error:" header per diagnostic
     with pytest.raises(ModelError) as info:
         graph(text)

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_examples import msd_closed_form
 
 from fingerbg_compiler import build
 from fingerbg_compiler.build import LibraryShape
 from fingerbg_compiler.info import InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from fingerbg_compiler.model import analyse
-from test_examples import msd_closed_form
 
 REPO = Path(__file__).resolve().parent.parent
 MSD = REPO / "models" / "examples" / "mass_spring_damper.bg"

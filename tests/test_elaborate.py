@@ -6,6 +6,8 @@ decays, series resistances, the matrix exponential of a linear chain), and throu
 messages of the errors it can give."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -15,8 +17,6 @@ from fingerbg_compiler.cli import main as cli_main
 from fingerbg_compiler.elaborate import elaborate
 from fingerbg_compiler.errors import ModelError
 from fingerbg_compiler.syntax import parse_model
-
-from pathlib import Path
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
-from fingerbg_compiler.errors import ModelError
 from fingerbg_compiler.elaborate import elaborate
+from fingerbg_compiler.errors import ModelError
 from fingerbg_compiler.flatten import flatten
 from fingerbg_compiler.syntax import parse_model
 

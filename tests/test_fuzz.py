@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
 
 import fingerbg_compiler as fb  # noqa: E402
 from fingerbg_compiler.elaborate import elaborate  # noqa: E402

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import math
 import os
-from fractions import Fraction
 import subprocess
 import sys
+from fractions import Fraction
 
 import numpy as np
 import pytest

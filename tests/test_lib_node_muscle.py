@@ -415,7 +415,7 @@ def mtu():
 
 
 def see_length(F, P=HAEUFLE):
-    return brentq(lambda l: f_see(l, P) - F, P["l_SEE0"], 2 * P["l_SEE0"], xtol=1e-15)
+    return brentq(lambda length: f_see(length, P) - F, P["l_SEE0"], 2 * P["l_SEE0"], xtol=1e-15)
 
 
 def test_isometric_force_at_full_activation_and_optimal_length(mtu):
@@ -538,10 +538,10 @@ def test_passive_tendon_toe_region_and_damping():
     model = fb.compile(TENDON)
     v, l0, v_d = 0.02, 0.171, 2.76
     r = model.simulate(t_end=1.0, dt=1e-3, **TIGHT)
-    l = l0 + v * r.t
-    np.testing.assert_allclose(r["tnd.l"], l, rtol=0, atol=1e-12)
-    F_el = np.array([f_see(x) for x in l])  # Haeufle's SEE law: slack, toe, linear
-    assert np.all(r["tnd.F"][l < 0.172] == 0.0)  # slack: no force
+    length = l0 + v * r.t
+    np.testing.assert_allclose(r["tnd.l"], length, rtol=0, atol=1e-12)
+    F_el = np.array([f_see(x) for x in length])  # Haeufle's SEE law: slack, toe, linear
+    assert np.all(r["tnd.F"][length < 0.172] == 0.0)  # slack: no force
     np.testing.assert_allclose(r["tnd.F_el"], F_el, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(r["tnd.F"], F_el * (1 + v / v_d), rtol=1e-9, atol=1e-9)
     assert r["tnd.F"][-1] > 568  # into the linear region

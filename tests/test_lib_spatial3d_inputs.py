@@ -9,9 +9,9 @@ import re
 
 import numpy as np
 import pytest
+from test_lib_spatial3d import A0, BOWL, D_P, J3_P, M_P, G, hanging, pendulum
 
 import fingerbg_compiler as fb
-from test_lib_spatial3d import BOWL, D_P, G, H0, J3_P, M_P, A0, hanging, pendulum
 
 RUN = dict(rtol=1e-9, atol=1e-12, max_steps=10**6)
 

@@ -1,10 +1,11 @@
 """Modulated elements, signals and auxiliary states."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.errors import ModelError, SimulationError
-from pathlib import Path
 
 PENDULUM = Path(__file__).resolve().parent.parent / "models" / "examples" / "pendulum_modulated.bg"
 

@@ -34,6 +34,16 @@ def test_the_version_has_one_source():
     assert out.stdout.split()[:2] == ["fingerbg", fb.__version__]
 
 
+def test_ruff_finds_nothing():
+    """The repository passes its own lint configuration ([tool.ruff] in pyproject.toml)."""
+    ruff = Path(sys.executable).parent / "ruff"
+    if not ruff.exists():
+        pytest.skip("ruff is not installed (it comes with the dev extra)")
+    out = subprocess.run([str(ruff), "check", "--output-format", "concise", "."], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-1000:]
+
+
 def test_the_metadata_of_a_released_library():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert project["license"] == "BSD-3-Clause" and project["license-files"] == ["LICENSE"]

@@ -437,8 +437,8 @@ def test_connectors_typed_ports_and_port_members():
                     "Seg g(a.r = [1, 2, 3], (p{i}.r = 0 for i in 1:2))\n", "m.bg")
     (c,) = m.connectors
     assert (c.name, c.dimension, c.members) == ("Point", 3, (("r", 3), ("s", 1)))
-    a, group, l = m.definitions[0].ports
-    assert (a.name, a.connector, l.name, l.connector) == ("a", "Point", "l", None)
+    a, group, last = m.definitions[0].ports
+    assert (a.name, a.connector, last.name, last.connector) == ("a", "Point", "l", None)
     assert [(p.name, p.connector) for p in group.ports] == [("p{i}", "Point"), ("x{i}", None)]
     assert m.definitions[0].signals[0].name == "a.r"
     first, rest = m.elements[0].arguments
