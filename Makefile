@@ -31,6 +31,7 @@ bench: setup
 	@$(PY) bench/bgt_chain.py --setup > .venv/bench-bgt.log 2>&1 || echo "(BondGraphTools' venv not set up: its rows are skipped; .venv/bench-bgt.log)"
 	@$(PY) bench/run_bench.py $(BENCH_ARGS)
 	@$(PY) bench/chain.py
+	@$(PY) bench/ensemble.py
 
 ## The API reference, generated from the docstrings with pdoc into build/api/ (open build/api/index.html);
 ## tests/test_docs.py builds the same pages. The design and the tutorial are docs/design.md, docs/tutorial.md.
