@@ -113,7 +113,20 @@ class SimulationError(FingerbgError):
         self.flag_name = flag_name
         self.t_reached = t_reached  # where the integrator stopped; `result` holds the rows written before
         self.result = result
+        self.cause = message
         super().__init__(f"error: simulation failed at t = {t_reached:.9g}: {flag_name}: {message}")
+
+    def __reduce__(self):
+        # (an error from a process worker of simulate_many comes back as itself, with its partial result)
+        return type(self)._rebuilt, (self.cause, self.flag, self.flag_name, self.t_reached, self.result,
+                                     self.__dict__)
+
+    @classmethod
+    def _rebuilt(cls, message, flag, flag_name, t_reached, result, state):
+        error = SimulationError.__new__(cls)
+        SimulationError.__init__(error, message, flag, flag_name, t_reached, result)
+        error.__dict__.update(state)
+        return error
 
 
 class BuildError(FingerbgError):

@@ -76,3 +76,27 @@ def test_a_model_without_states_runs_in_c_and_in_the_reference():
     exact = 2.0 * np.cos(t)  # e = m df/dt with f = F sin(t)
     np.testing.assert_allclose(model.simulate(t_eval=t)["y"], exact, rtol=1e-12)
     np.testing.assert_allclose(model.reference().simulate(t_eval=t)["y"], exact, rtol=1e-12)
+
+
+def test_a_simulation_error_pickles_with_its_partial_result():
+    """Errors come back from the process workers of simulate_many (and from Dask) as themselves: x' =
+    -10 sqrt(x) reaches x = 0 at t = 0.2 and cannot go on."""
+    import pickle
+
+    from fingerbg_compiler.errors import SimulationError
+    from fingerbg_compiler.simulation import InvariantError
+
+    model = fb.compile("fingerbg 1\nstate x = 1\nder(x) = -10*sqrt(x)\nC c(capacitance = 1)\nR r(resistance = 1)\n"
+                       "1 n\nn -> c, r\n")
+    with pytest.raises(SimulationError) as caught:
+        model.simulate(t_end=1, dt=0.01)
+    error = caught.value
+    again = pickle.loads(pickle.dumps(error))
+    assert type(again) is SimulationError and str(again) == str(error)
+    assert (again.flag, again.flag_name, again.t_reached) == (error.flag, error.flag_name, error.t_reached)
+    assert np.array_equal(again.result.states, error.result.states) and 0.15 < again.t_reached < 0.25
+    invariant = InvariantError.__new__(InvariantError)
+    SimulationError.__init__(invariant, "energy drifted", 0, "FBG_INVARIANT", 1.0, None)
+    invariant.violations = ["energy drifted"]
+    again = pickle.loads(pickle.dumps(invariant))
+    assert type(again) is InvariantError and again.violations == ["energy drifted"] and str(again) == str(invariant)
