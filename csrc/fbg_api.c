@@ -156,8 +156,9 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
     fbg_instance_default_settings(&copy);
     size = s->size < sizeof copy ? s->size : sizeof copy;
     memcpy(&copy, s, size);
-    for (int k = 0; k < 8; k++)
-        if (copy.reserved_pointers[k] != NULL || (k < 4 && (copy.reserved_reals[k] != 0.0 || copy.reserved_integers[k] != 0))) {
+    for (int k = 0; k < 6; k++)
+        if (copy.reserved_pointers[k] != NULL || (k < 3 && copy.reserved_reals[k] != 0.0)
+            || (k < 4 && copy.reserved_integers[k] != 0)) {
             say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
                 "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
                 FBGM_API_VERSION);
@@ -189,6 +190,9 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.max_order = s->max_order;
     options.linear_solver = s->linear_solver;
     options.max_events_per_interval = s->max_events_per_interval;
+    options.progress = s->progress;
+    options.progress_user = s->progress_user;
+    options.progress_interval = s->progress_interval;
     return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);
 }
 

@@ -48,11 +48,19 @@ typedef struct fbg_settings {
     int max_order;            /* BDF order 1..5, 0: 5 */
     int linear_solver;        /* FBG_LINSOL_* (default FBG_LINSOL_AUTO) */
     long max_events_per_interval; /* chatter guard (default 10000) */
+    /* A progress callback at output times, off while NULL (fbg_progress_fn in fbg_runtime.h):
+     * called after an output row is written once progress_interval seconds of wall-clock time
+     * have passed since the last call, and at the last output time; a nonzero return stops the
+     * run with FBG_ERR_INTERRUPTED, the rows written so far kept (fbgm_stats: n_written).
+     * These take the places of the first reserved fields of the first version's settings. */
+    fbg_progress_fn progress;
+    void *progress_user;      /* its first argument */
     /* Reserved for what later versions of the runtime add, each off while zero: invariant
-     * checks on the output rows, a progress callback at output times (function and data),
-     * forward sensitivities, tabulated inputs.  Set them to zero (fbgm_default_settings does). */
-    void *reserved_pointers[8];
-    double reserved_reals[4];
+     * checks on the output rows, forward sensitivities, tabulated inputs.  Set them to zero
+     * (fbgm_default_settings does). */
+    void *reserved_pointers[6];
+    double progress_interval; /* seconds (>= 0) between two calls of progress */
+    double reserved_reals[3];
     long reserved_integers[4];
 } fbg_settings;
 

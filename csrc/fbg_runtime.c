@@ -687,6 +687,9 @@ static int validate_inputs(const fbg_model *model, const double *params,
         FBG_BAD("model->n_modes = %d but its root or mode function is missing", model->n_modes);
     if (opt->max_events < 0)
         FBG_BAD("options->max_events = %d is negative", opt->max_events);
+    if (opt->progress != NULL && (!isfinite(opt->progress_interval) || opt->progress_interval < 0.0))
+        FBG_BAD("options->progress_interval = %g must be finite and >= 0 (0 = at every output time)",
+                opt->progress_interval);
     if (opt->max_order < 0 || opt->max_order > 5)
         FBG_BAD("options->max_order = %d must be in 0..5 (0 = default 5)",
                 opt->max_order);
@@ -1313,16 +1316,41 @@ static void free_run(fbg_run *run)
     free(run->timed_counts);
 }
 
+/* After output row `i`: call the progress callback if its interval has passed since
+ * *last_call (a time of now_seconds()).  Returns nonzero if it asked to stop. */
+static int report_progress(const fbg_options *o, const fbg_solver *sv, fbg_stats *st, double t, double t_end,
+                           double *last_call)
+{
+    long steps = 0;
+    double now;
+    if (o->progress == NULL)
+        return 0;
+    now = now_seconds();
+    if (now - *last_call < o->progress_interval && t < t_end)
+        return 0;
+    *last_call = now;
+    if (sv != NULL && sv->mem != NULL && CVodeGetNumSteps(sv->mem, &steps) != CV_SUCCESS)
+        steps = 0;
+    if (o->progress(o->progress_user, t, t_end, st->steps + steps) == 0)
+        return 0;
+    set_flag(st, FBG_ERR_INTERRUPTED, "FBG_ERR_INTERRUPTED");
+    set_message(st, "interrupted at t = %.15g (the progress callback asked to stop)", t);
+    return 1;
+}
+
 /* A model without storage elements has nothing to integrate: its outputs are algebraic
  * functions of t and the parameters. */
 static int outputs_only(const fbg_model *model, const double *params, const double *x0, const double *t_out,
-                        int n_out, double *y_out, fbg_stats *st)
+                        int n_out, const fbg_options *options, double *y_out, fbg_stats *st)
 {
+    double last_call = now_seconds();
     for (int i = 0; i < n_out; i++) {
         if (write_outputs(model, params, t_out[i], x0, y_out, i, st) != FBG_OK)
             return st->flag;
         st->n_written = i + 1;
         st->t_reached = t_out[i];
+        if (report_progress(options, NULL, st, t_out[i], t_out[n_out - 1], &last_call))
+            return st->flag;
     }
     set_message(st, "ok (model has no states)");
     return st->flag;
@@ -1350,7 +1378,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     fbg_run run;
     fbg_solver sv;
     long max_interval_events;
-    double started_at;
+    double started_at, last_progress;
     int n, i, rc, started = 0;
 
     init_stats(st, t0);
@@ -1361,7 +1389,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     }
     n = model->n_states;
     if (n == 0)
-        return outputs_only(model, params, x0, t_out, n_out, y_out, st);
+        return outputs_only(model, params, x0, t_out, n_out, options, y_out, st);
 
     memset(&run, 0, sizeof run);
     memset(&sv, 0, sizeof sv);
@@ -1376,6 +1404,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
         goto cleanup;
 
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
+    last_progress = now_seconds();
     for (i = 0; i < n_out; i++) {
         double *xrow = x_out + (size_t)i * (size_t)n;
         double ti = t_out[i];
@@ -1392,6 +1421,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
         st->n_written = i + 1;
         st->t_reached = ti;
         st->t_solver = ti;
+        if (report_progress(options, &sv, st, ti, t_out[n_out - 1], &last_progress))
+            goto cleanup;
     }
     set_message(st, "ok");
 

@@ -61,6 +61,11 @@ typedef struct fbg_model {
 #define FBG_LINSOL_KLU 3       /* sparse KLU, analytic Jacobian */
 #define FBG_LINSOL_BAND 4      /* band, analytic Jacobian; half-bandwidths from jac_colptr/jac_rowind */
 
+/* A progress callback (fbg_options.progress): the time of the output row just written, the last
+ * output time and the integrator steps so far.  A nonzero return stops the run with
+ * FBG_ERR_INTERRUPTED, the rows written so far kept. */
+typedef int (*fbg_progress_fn)(void *user, double t, double t_end, long steps);
+
 typedef struct fbg_options {
     double rtol;          /* scalar relative tolerance */
     const double *atol;   /* absolute tolerance: n_atol == 1 (scalar) or n_states */
@@ -76,6 +81,9 @@ typedef struct fbg_options {
     long max_events_per_interval;  /* chatter guard: more events between two output times stop the
                                     * run with FBG_ERR_CHATTER; 0 = default 10000 */
     int profile;          /* nonzero: time the RHS and Jacobian callbacks (stats.time_*) */
+    fbg_progress_fn progress;  /* optional (NULL: none): called after an output row is written, */
+    void *progress_user;       /* with this first argument, when progress_interval seconds of */
+    double progress_interval;  /* wall-clock time (CLOCK_MONOTONIC) passed since the last call */
 } fbg_options;
 
 typedef struct fbg_stats {
@@ -116,6 +124,7 @@ typedef struct fbg_stats {
 #define FBG_ERR_OUTPUTS      -1003  /* the outputs function failed */
 #define FBG_ERR_INITIAL_RHS  -1004  /* the RHS failed or was non-finite at t0 */
 #define FBG_ERR_CHATTER      -1005  /* too many switching events in one output interval */
+#define FBG_ERR_INTERRUPTED  -1006  /* the progress callback asked to stop */
 
 /* Solve the n x n system A u = b in place (A row-major, overwritten by its LU factors; b
  * becomes u), by Gaussian elimination with partial pivoting.  Generated code calls it for
