@@ -309,7 +309,8 @@ def run_batch(model, plan: Plan, cancel: threading.Event | None = None, portable
         if cancel is not None and cancel.is_set():
             break
         try:
-            result = model.simulate(params=plan.params.run(k), initial=plan.initial_of(k), **plan.kwargs)
+            result = model.simulate(params=plan.params.run(k), initial=plan.initial_of(k), progress=False,  # own bar
+                                    **plan.kwargs)
             _keep(batch, k, result, plan.reduce, n)
             batch.status[k] = OK
         except Exception as error:  # noqa: BLE001 (a failed run is kept with its error; the others go on)

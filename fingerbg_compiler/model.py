@@ -37,9 +37,11 @@ from .causality import CausalBondGraph, assign_causality
 from .codegen import NEWTON_FAILURE, CSource, generate_c
 from .elaborate import elaborate, normalise_define, source_files
 from .equations import StateEquations, derive_equations
-from .errors import BuildError, SimulationError
+from .errors import BuildError, Interrupted, SimulationError
 from .flatten import flatten
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
+from .progress import INTERVAL as PROGRESS_INTERVAL
+from .progress import RunProgress
 from .resources import resource_dir
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
@@ -472,7 +474,10 @@ class Model(Simulator):
                                  f"with h_max below its time scale to be sure")
         return notes
 
-    def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float):
+    def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,
+                   progress: bool | None = False):
+        """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
+        start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted."""
         ffi, lib = self._ffi, self._lib
         n = len(times)
         states = np.empty((n, len(self.state_names)))  # the runtime writes every row it reaches
@@ -497,10 +502,17 @@ class Model(Simulator):
         opts.max_events_per_interval = options.max_events_per_interval
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
-        flag = lib.fbgm_simulate(
-            ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
-            ffi.from_buffer("double[]", times), n, opts,
-            ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
+        watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
+        if watch is not None:
+            opts.progress, opts.progress_interval = watch.callback, PROGRESS_INTERVAL
+        try:
+            flag = lib.fbgm_simulate(
+                ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
+                ffi.from_buffer("double[]", times), n, opts,
+                ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
+        finally:
+            if watch is not None:
+                watch.close()
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
         info["n_events"] = stats.n_events
@@ -515,6 +527,9 @@ class Model(Simulator):
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
             message = ffi.string(stats.message).decode(errors="replace")
+            if flag == lib.FBG_ERR_INTERRUPTED:
+                raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial) \
+                    from (watch.interrupted if watch is not None else None)
             if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < n_surfaces:
                 k = stats.last_surface
                 message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)

@@ -246,9 +246,9 @@ class ReferenceModel(Simulator):
         p = self._with_modes(t, x, self.parameter_vector(params))
         return np.array(self._rhs(float(t), list(x), p), dtype=float)
 
-    def _integrate(self, times, x0, p, options: SolverOptions, t0: float):
+    def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False):
         """Integrate segment by segment: each switching event ends a segment, flips its mode
-        and restarts the integrator there (as the C runtime does)."""
+        and restarts the integrator there (as the C runtime does).  `progress` is not shown here."""
         n = len(self.state_names)
         plist = self._with_modes(t0, x0, p)  # the RHS closures read the current modes from here
         segment = self._cvode if self.method == "cvode" else self._scipy

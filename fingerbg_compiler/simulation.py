@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .errors import FingerbgError, SimulationError
+from .progress import checked_progress
 
 
 class ArgumentError(FingerbgError, ValueError):
@@ -490,7 +491,7 @@ class Simulator:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
         raise NotImplementedError
 
-    def _integrate(self, times, x0, p, options: SolverOptions):
+    def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False):
         """Return (states, outputs, stats) at `times`; raise SimulationError on failure."""
         raise NotImplementedError
 
@@ -500,12 +501,17 @@ class Simulator:
                  max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
-                 strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES) -> Result:
+                 strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
+                 progress: bool | None = None) -> Result:
         """`max_events_per_interval`: more switching events than this between two output times stop the
         run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed.  `strict`: an
         invariant of the model that is violated raises InvariantError (by default it is reported in
         `result.violations` with an InvariantWarning).  `max_result_bytes`: larger results (times,
-        states and outputs, 8 bytes each) are refused before anything is allocated."""
+        states and outputs, 8 bytes each) are refused before anything is allocated.  `progress`: a
+        tqdm bar at output times, None (default) for runs that take over 2 s, True from the start,
+        False none; unless False, Ctrl-C raises `Interrupted` whose `.result` holds the rows up to
+        then (fingerbg_compiler/progress.py)."""
+        progress = checked_progress(progress)
         t0 = real_number("t0", t0)
         times = time_grid(t_end, dt, t_eval, t0)
         self.check_result_size(len(times), max_result_bytes)
@@ -513,7 +519,7 @@ class Simulator:
         x0 = self.apply_initial(self.initial_state(p), initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval)
-        states, outputs, stats = self._integrate(times, x0, p, options, t0)
+        states, outputs, stats = self._integrate(times, x0, p, options, t0, progress)
         notes = stats.pop("warnings", [])
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)

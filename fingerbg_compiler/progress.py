@@ -1,0 +1,83 @@
+"""Progress and Ctrl-C for one compiled simulation.
+
+The integration stays in C (fbg_simulate in csrc/fbg_runtime.c).  After each output row the
+runtime looks at a monotonic clock and, once `INTERVAL` seconds have passed since its last call,
+calls back into Python (`fbg_options.progress`), always also at the last output time.  The
+callback moves a tqdm bar, shown only once the run has taken `AUTO_BAR_AFTER` seconds unless the
+caller asked for it from the start, so short runs show nothing.
+
+Ctrl-C: while C runs, Python's SIGINT handler only marks the signal pending; the main thread runs
+it when it next executes Python code, which during the run is this callback.  The handler's
+KeyboardInterrupt then leaves the callback, cffi hands it to `_on_error`, which keeps it and
+returns 1, and the runtime stops with FBG_ERR_INTERRUPTED, the rows written so far kept.  No
+signal handler is replaced, so a program's own SIGINT handler keeps its meaning (one that does not
+raise does not stop the run), and in other threads, where Python runs no signal handlers, nothing
+changes.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+INTERVAL = 0.25  # least seconds of wall-clock time between two callbacks
+AUTO_BAR_AFTER = 2.0  # progress=None: a bar once a run has taken this long
+SIGNATURE = "int(void *, double, double, long)"  # fbg_progress_fn (csrc/fbg_runtime.h)
+
+
+def checked_progress(progress) -> bool | None:
+    """simulate()'s `progress` argument: None (automatic), True or False."""
+    from .simulation import ArgumentError
+
+    if progress is not None and not isinstance(progress, bool):
+        raise ArgumentError(f"progress must be None (a bar for runs over {AUTO_BAR_AFTER:g} s), True or False, "
+                            f"got {progress!r}")
+    return progress
+
+
+class RunProgress:
+    """The progress callback of one fbg_simulate call and its bar; `interrupted` is the
+    KeyboardInterrupt that stopped the run, if one did."""
+
+    def __init__(self, ffi, show: bool | None, t0: float, t_end: float) -> None:
+        self.t0, self.t_end = t0, t_end
+        self.started = time.monotonic()
+        self.show_after = 0.0 if show else AUTO_BAR_AFTER
+        self.warn_missing = bool(show)
+        self.bar = None  # None: not yet shown, False: none to show
+        self.interrupted: KeyboardInterrupt | None = None
+        self.callback = ffi.callback(SIGNATURE, self._call, error=1, onerror=self._on_error)
+        if show:
+            self._open_bar()
+
+    def _open_bar(self) -> None:
+        from .ensemble import MissingDependency, require
+
+        try:
+            tqdm = require("tqdm", "the progress bar of simulate").tqdm
+        except MissingDependency as missing:
+            if self.warn_missing:
+                warnings.warn(f"{missing}; simulate runs without it (Ctrl-C still stops it)", stacklevel=5)
+            self.bar = False
+            return
+        self.bar = tqdm(total=self.t_end - self.t0, unit="s", unit_scale=True, desc="simulate", leave=False)
+
+    def _call(self, user, t: float, t_end: float, steps: int) -> int:
+        if self.bar is None and time.monotonic() - self.started >= self.show_after:
+            self._open_bar()
+        if self.bar:
+            self.bar.set_postfix(steps=steps, refresh=False)
+            self.bar.update(t - self.t0 - self.bar.n)
+        return 0
+
+    def _on_error(self, exc_type, exc, traceback) -> int:
+        if issubclass(exc_type, KeyboardInterrupt):
+            self.interrupted = exc
+            return 1
+        # Anything else is a broken bar, not a reason to stop the run: go on without it.
+        self.bar = False
+        return 0
+
+    def close(self) -> None:
+        if self.bar:
+            self.bar.close()
