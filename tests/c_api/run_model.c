@@ -6,7 +6,8 @@
  * sets the parameters and initial values named, simulates from 0 to T_END at N_OUT + 1 evenly
  * spaced output times and prints the state names, the output names and one line per output time
  * (t, states, outputs; %.17g).  A failure prints "error <code>: <text>" and exits with 1.  It
- * first checks what the API promises for bad input, and exits with 2 if that is not so.
+ * first checks what the API promises for bad input and for a progress callback that asks to stop,
+ * and exits with 2 if that is not so.
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -32,6 +33,34 @@ static int api_refuses_bad_input(void)
     return ok;
 }
 
+/* A progress callback that counts its calls in *user and asks to stop at the third. */
+static int stop_at_third_call(void *user, double t, double t_end, long steps)
+{
+    int *calls = user;
+    (void)t;
+    (void)t_end;
+    (void)steps;
+    return ++*calls == 3;
+}
+
+/* The progress callback of the settings: called at every output time with interval 0, and a
+ * nonzero return stops the run with FBG_ERR_INTERRUPTED, the rows before kept. */
+static int progress_stops_the_run(void)
+{
+    fbgm_instance *m = fbgm_new(fbgm_model_defaults);
+    fbg_settings s;
+    double t[5] = {0.0, 0.25, 0.5, 0.75, 1.0}, x[5 * (FBGM_N_STATES + 1)], y[5 * (FBGM_N_OUTPUTS + 1)];
+    int calls = 0, ok = m != NULL;
+    fbgm_default_settings(&s);
+    s.progress = stop_at_third_call;
+    s.progress_user = &calls;
+    s.progress_interval = 0.0;
+    ok = ok && fbgm_set_settings(m, &s) == 0 && fbgm_run(m, 0.0, t, 5, x, y) == FBG_ERR_INTERRUPTED;
+    ok = ok && calls == 3 && fbgm_last_stats(m)->n_written == 3 && fbgm_last_stats(m)->t_reached == 0.5;
+    fbgm_free(m);
+    return ok;
+}
+
 static int set_named(fbgm_instance *m, const char *arg)
 {
     const char *eq = strchr(arg, '=');
@@ -49,7 +78,7 @@ static int set_named(fbgm_instance *m, const char *arg)
 
 int main(int argc, char **argv)
 {
-    if (argc < 5 || !api_refuses_bad_input())
+    if (argc < 5 || !api_refuses_bad_input() || !progress_stops_the_run())
         return 2;
     double t_end = atof(argv[1]);
     int n = atoi(argv[2]) + 1;
