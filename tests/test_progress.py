@@ -1,7 +1,6 @@
 """Progress of one simulation and Ctrl-C (issue 15, item 5): the runtime's callback at output times
 (fbg_options.progress, csrc/fbg_runtime.c), and simulate()'s bar and Interrupted on top of it
 (fingerbg_compiler/progress.py)."""
-import math
 import os
 import signal
 import subprocess
@@ -11,34 +10,19 @@ import time
 
 import numpy as np
 import pytest
+from test_fast_switching import SQUARE, square_wave_integral
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.simulation import ArgumentError
 
-# An auxiliary state integrating a square wave (as in tests/test_fast_switching.py): thousands of
-# switching events per second of model time make a run long enough to be stopped while it runs.
-SQUARE = """fingerbg 1
-param w = 1000
-state x = 0
-der(x) = sign(sin(w*t))
-C c(capacitance = 1)
-R r(resistance = 1)
-1 n
-n -> c, r
-"""
+# SQUARE: an auxiliary state integrating a square wave; thousands of switching events per second of
+# model time make a run long enough to be stopped while it runs.
 NO_CHATTER_GUARD = 10**9  # the square wave switches regularly: not chatter
-
-
-def square_wave_integral(w, t_end):
-    """The integral of sign(sin(w t)) from 0 to t_end: +1 for the first half of each period."""
-    period = 2 * math.pi / w
-    rest = t_end - math.floor(t_end / period) * period
-    return min(rest, period / 2) - max(0.0, rest - period / 2)
 
 
 @pytest.fixture(scope="module")
 def square():
-    return fb.compile(SQUARE)
+    return fb.compile(SQUARE.format(law="sign(sin(w*t))"))
 
 
 def run_with_callback(model, times, callback, interval):
@@ -146,7 +130,7 @@ print("finished", flush=True)
 def test_sigint_stops_a_long_run_with_its_partial_result(square):
     """Ctrl-C as a terminal sends it: SIGINT to a process in the middle of a run that would take
     minutes.  The child loads the library the fixture compiled (the same FINGERBG_CACHE)."""
-    script = CHILD.format(text=SQUARE, guard=NO_CHATTER_GUARD)
+    script = CHILD.format(text=SQUARE.format(law="sign(sin(w*t))"), guard=NO_CHATTER_GUARD)
     child = subprocess.Popen([sys.executable, "-c", textwrap.dedent(script)], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, env=os.environ.copy())
     try:
