@@ -50,8 +50,9 @@ typedef struct fbg_settings {
     long max_events_per_interval; /* chatter guard (default 10000) */
     /* A progress callback at output times, off while NULL (fbg_progress_fn in fbg_runtime.h):
      * called after an output row is written once progress_interval seconds of wall-clock time
-     * have passed since the last call, and at the last output time; a nonzero return stops the
-     * run with FBG_ERR_INTERRUPTED, the rows written so far kept (fbgm_stats: n_written).
+     * have passed since the last call (or the start), and at the last output time if it has
+     * been called before; a nonzero return stops the run with FBG_ERR_INTERRUPTED, the rows
+     * written so far kept (fbgm_last_stats(m)->n_written).
      * These take the places of the first reserved fields of the first version's settings. */
     fbg_progress_fn progress;
     void *progress_user;      /* its first argument */

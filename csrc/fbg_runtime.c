@@ -1316,19 +1316,27 @@ static void free_run(fbg_run *run)
     free(run->timed_counts);
 }
 
-/* After output row `i`: call the progress callback if its interval has passed since
- * *last_call (a time of now_seconds()).  Returns nonzero if it asked to stop. */
+/* When the progress callback was last called (now_seconds()) and whether it has been. */
+typedef struct fbg_progress_clock {
+    double last_call;
+    int called;
+} fbg_progress_clock;
+
+/* After an output row at t: call the progress callback if its interval has passed since the
+ * last call, and at the last output time if it has been called before (a short run costs no
+ * call, a bar that shows a long one reaches its end).  Returns nonzero if it asked to stop. */
 static int report_progress(const fbg_options *o, const fbg_solver *sv, fbg_stats *st, double t, double t_end,
-                           double *last_call)
+                           fbg_progress_clock *clock)
 {
     long steps = 0;
     double now;
     if (o->progress == NULL)
         return 0;
     now = now_seconds();
-    if (now - *last_call < o->progress_interval && t < t_end)
+    if (now - clock->last_call < o->progress_interval && !(t >= t_end && clock->called))
         return 0;
-    *last_call = now;
+    clock->last_call = now;
+    clock->called = 1;
     if (sv != NULL && sv->mem != NULL && CVodeGetNumSteps(sv->mem, &steps) != CV_SUCCESS)
         steps = 0;
     if (o->progress(o->progress_user, t, t_end, st->steps + steps) == 0)
@@ -1343,13 +1351,13 @@ static int report_progress(const fbg_options *o, const fbg_solver *sv, fbg_stats
 static int outputs_only(const fbg_model *model, const double *params, const double *x0, const double *t_out,
                         int n_out, const fbg_options *options, double *y_out, fbg_stats *st)
 {
-    double last_call = now_seconds();
+    fbg_progress_clock clock = {now_seconds(), 0};
     for (int i = 0; i < n_out; i++) {
         if (write_outputs(model, params, t_out[i], x0, y_out, i, st) != FBG_OK)
             return st->flag;
         st->n_written = i + 1;
         st->t_reached = t_out[i];
-        if (report_progress(options, NULL, st, t_out[i], t_out[n_out - 1], &last_call))
+        if (report_progress(options, NULL, st, t_out[i], t_out[n_out - 1], &clock))
             return st->flag;
     }
     set_message(st, "ok (model has no states)");
@@ -1378,7 +1386,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
     fbg_run run;
     fbg_solver sv;
     long max_interval_events;
-    double started_at, last_progress;
+    double started_at;
+    fbg_progress_clock clock;
     int n, i, rc, started = 0;
 
     init_stats(st, t0);
@@ -1404,7 +1413,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
         goto cleanup;
 
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
-    last_progress = now_seconds();
+    clock.last_call = now_seconds();
+    clock.called = 0;
     for (i = 0; i < n_out; i++) {
         double *xrow = x_out + (size_t)i * (size_t)n;
         double ti = t_out[i];
@@ -1421,7 +1431,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
         st->n_written = i + 1;
         st->t_reached = ti;
         st->t_solver = ti;
-        if (report_progress(options, &sv, st, ti, t_out[n_out - 1], &last_progress))
+        if (report_progress(options, &sv, st, ti, t_out[n_out - 1], &clock))
             goto cleanup;
     }
     set_message(st, "ok");

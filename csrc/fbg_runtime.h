@@ -62,8 +62,10 @@ typedef struct fbg_model {
 #define FBG_LINSOL_BAND 4      /* band, analytic Jacobian; half-bandwidths from jac_colptr/jac_rowind */
 
 /* A progress callback (fbg_options.progress): the time of the output row just written, the last
- * output time and the integrator steps so far.  A nonzero return stops the run with
- * FBG_ERR_INTERRUPTED, the rows written so far kept. */
+ * output time and the integrator steps so far.  Called after an output row once progress_interval
+ * seconds have passed since the last call (or the start), and at the last output time if it has
+ * been called before.  A nonzero return stops the run with FBG_ERR_INTERRUPTED, the rows written
+ * so far kept. */
 typedef int (*fbg_progress_fn)(void *user, double t, double t_end, long steps);
 
 typedef struct fbg_options {

@@ -504,7 +504,7 @@ class Model(Simulator):
         times = np.ascontiguousarray(times)
         watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
         if watch is not None:
-            opts.progress, opts.progress_interval = watch.callback, PROGRESS_INTERVAL
+            opts.progress, opts.progress_user, opts.progress_interval = watch.callback, watch.handle, PROGRESS_INTERVAL
         try:
             flag = lib.fbgm_simulate(
                 ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
@@ -528,8 +528,7 @@ class Model(Simulator):
                              outputs[:written], info)
             message = ffi.string(stats.message).decode(errors="replace")
             if flag == lib.FBG_ERR_INTERRUPTED:
-                raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial) \
-                    from (watch.interrupted if watch is not None else None)
+                raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial)
             if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < n_surfaces:
                 k = stats.last_surface
                 message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)

@@ -2,21 +2,22 @@
 
 The integration stays in C (fbg_simulate in csrc/fbg_runtime.c).  After each output row the
 runtime looks at a monotonic clock and, once `INTERVAL` seconds have passed since its last call,
-calls back into Python (`fbg_options.progress`), always also at the last output time.  The
+calls back into Python (`fbg_options.progress`), and at the last output time if it has before: a
+short run makes no call into Python.  The
 callback moves a tqdm bar, shown only once the run has taken `AUTO_BAR_AFTER` seconds unless the
 caller asked for it from the start, so short runs show nothing.
 
 Ctrl-C: while C runs, Python's SIGINT handler only marks the signal pending; the main thread runs
 it when it next executes Python code, which during the run is this callback.  The handler's
-KeyboardInterrupt then leaves the callback, cffi hands it to `_on_error`, which keeps it and
-returns 1, and the runtime stops with FBG_ERR_INTERRUPTED, the rows written so far kept.  No
-signal handler is replaced, so a program's own SIGINT handler keeps its meaning (one that does not
-raise does not stop the run), and in other threads, where Python runs no signal handlers, nothing
-changes.
+KeyboardInterrupt then leaves the callback, cffi hands it to `on_error`, which returns 1, and the
+runtime stops with FBG_ERR_INTERRUPTED, the rows written so far kept.  No signal handler is
+replaced, so a program's own SIGINT handler keeps its meaning (one that does not raise does not
+stop the run), and in other threads, where Python runs no signal handlers, nothing changes.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 
@@ -35,9 +36,24 @@ def checked_progress(progress) -> bool | None:
     return progress
 
 
+@functools.lru_cache(maxsize=None)
+def trampoline(ffi):
+    """The C callback, one per FFI, that passes each call on to the RunProgress whose handle is its
+    `user` argument (a callback made per run would cost a short run more than all the rest)."""
+
+    def dispatch(user, t: float, t_end: float, steps: int) -> int:
+        ffi.from_handle(user).update(t, steps)
+        return 0
+
+    def on_error(exc_type, exc, traceback) -> int:
+        return 1 if issubclass(exc_type, KeyboardInterrupt) else 0  # stop for Ctrl-C only
+
+    return ffi.callback(SIGNATURE, dispatch, error=1, onerror=on_error)
+
+
 class RunProgress:
-    """The progress callback of one fbg_simulate call and its bar; `interrupted` is the
-    KeyboardInterrupt that stopped the run, if one did."""
+    """The bar of one fbg_simulate call: `callback` and `handle` go to fbg_options.progress and
+    progress_user."""
 
     def __init__(self, ffi, show: bool | None, t0: float, t_end: float) -> None:
         self.t0, self.t_end = t0, t_end
@@ -45,8 +61,7 @@ class RunProgress:
         self.show_after = 0.0 if show else AUTO_BAR_AFTER
         self.warn_missing = bool(show)
         self.bar = None  # None: not yet shown, False: none to show
-        self.interrupted: KeyboardInterrupt | None = None
-        self.callback = ffi.callback(SIGNATURE, self._call, error=1, onerror=self._on_error)
+        self.callback, self.handle = trampoline(ffi), ffi.new_handle(self)
         if show:
             self._open_bar()
 
@@ -62,21 +77,15 @@ class RunProgress:
             return
         self.bar = tqdm(total=self.t_end - self.t0, unit="s", unit_scale=True, desc="simulate", leave=False)
 
-    def _call(self, user, t: float, t_end: float, steps: int) -> int:
-        if self.bar is None and time.monotonic() - self.started >= self.show_after:
-            self._open_bar()
-        if self.bar:
-            self.bar.set_postfix(steps=steps, refresh=False)
-            self.bar.update(t - self.t0 - self.bar.n)
-        return 0
-
-    def _on_error(self, exc_type, exc, traceback) -> int:
-        if issubclass(exc_type, KeyboardInterrupt):
-            self.interrupted = exc
-            return 1
-        # Anything else is a broken bar, not a reason to stop the run: go on without it.
-        self.bar = False
-        return 0
+    def update(self, t: float, steps: int) -> None:
+        try:
+            if self.bar is None and time.monotonic() - self.started >= self.show_after:
+                self._open_bar()
+            if self.bar:
+                self.bar.set_postfix(steps=steps, refresh=False)
+                self.bar.update(t - self.t0 - self.bar.n)
+        except Exception:  # a broken bar is no reason to stop the run: go on without it
+            self.bar = False
 
     def close(self) -> None:
         if self.bar:

@@ -65,11 +65,11 @@ def test_callback_sees_every_output_time_with_interval_zero(square):
     assert states[-1, square.state_names.index("x")] == pytest.approx(square_wave_integral(1000, 2.0), abs=1e-5)
 
 
-def test_a_long_interval_leaves_only_the_last_call(square):
+def test_a_run_shorter_than_the_interval_makes_no_call(square):
     times = np.linspace(0, 1, 11)
     calls = []
     flag, _, _ = run_with_callback(square, times, recorder(calls), 1e9)
-    assert flag == 0 and [c[0] for c in calls] == [1.0]
+    assert flag == 0 and calls == []
 
 
 def test_a_nonzero_return_stops_the_run_with_the_rows_so_far(square):
