@@ -687,6 +687,9 @@ static int validate_inputs(const fbg_model *model, const double *params,
         FBG_BAD("model->n_modes = %d but its root or mode function is missing", model->n_modes);
     if (opt->max_events < 0)
         FBG_BAD("options->max_events = %d is negative", opt->max_events);
+    if (opt->progress != NULL && (!isfinite(opt->progress_interval) || opt->progress_interval < 0.0))
+        FBG_BAD("options->progress_interval = %g must be finite and >= 0 (0 = at every output time)",
+                opt->progress_interval);
     if (opt->max_order < 0 || opt->max_order > 5)
         FBG_BAD("options->max_order = %d must be in 0..5 (0 = default 5)",
                 opt->max_order);
@@ -1313,16 +1316,49 @@ static void free_run(fbg_run *run)
     free(run->timed_counts);
 }
 
+/* When the progress callback was last called (now_seconds()) and whether it has been. */
+typedef struct fbg_progress_clock {
+    double last_call;
+    int called;
+} fbg_progress_clock;
+
+/* After an output row at t: call the progress callback if its interval has passed since the
+ * last call, and at the last output time if it has been called before (a short run costs no
+ * call, a bar that shows a long one reaches its end).  Returns nonzero if it asked to stop. */
+static int report_progress(const fbg_options *o, const fbg_solver *sv, fbg_stats *st, double t, double t_end,
+                           fbg_progress_clock *clock)
+{
+    long steps = 0;
+    double now;
+    if (o->progress == NULL)
+        return 0;
+    now = now_seconds();
+    if (now - clock->last_call < o->progress_interval && !(t >= t_end && clock->called))
+        return 0;
+    clock->last_call = now;
+    clock->called = 1;
+    if (sv != NULL && sv->mem != NULL && CVodeGetNumSteps(sv->mem, &steps) != CV_SUCCESS)
+        steps = 0;
+    if (o->progress(o->progress_user, t, t_end, st->steps + steps) == 0)
+        return 0;
+    set_flag(st, FBG_ERR_INTERRUPTED, "FBG_ERR_INTERRUPTED");
+    set_message(st, "interrupted at t = %.15g (the progress callback asked to stop)", t);
+    return 1;
+}
+
 /* A model without storage elements has nothing to integrate: its outputs are algebraic
  * functions of t and the parameters. */
 static int outputs_only(const fbg_model *model, const double *params, const double *x0, const double *t_out,
-                        int n_out, double *y_out, fbg_stats *st)
+                        int n_out, const fbg_options *options, double *y_out, fbg_stats *st)
 {
+    fbg_progress_clock clock = {now_seconds(), 0};
     for (int i = 0; i < n_out; i++) {
         if (write_outputs(model, params, t_out[i], x0, y_out, i, st) != FBG_OK)
             return st->flag;
         st->n_written = i + 1;
         st->t_reached = t_out[i];
+        if (report_progress(options, NULL, st, t_out[i], t_out[n_out - 1], &clock))
+            return st->flag;
     }
     set_message(st, "ok (model has no states)");
     return st->flag;
@@ -1351,6 +1387,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     fbg_solver sv;
     long max_interval_events;
     double started_at;
+    fbg_progress_clock clock;
     int n, i, rc, started = 0;
 
     init_stats(st, t0);
@@ -1361,7 +1398,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     }
     n = model->n_states;
     if (n == 0)
-        return outputs_only(model, params, x0, t_out, n_out, y_out, st);
+        return outputs_only(model, params, x0, t_out, n_out, options, y_out, st);
 
     memset(&run, 0, sizeof run);
     memset(&sv, 0, sizeof sv);
@@ -1376,6 +1413,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
         goto cleanup;
 
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
+    clock.last_call = now_seconds();
+    clock.called = 0;
     for (i = 0; i < n_out; i++) {
         double *xrow = x_out + (size_t)i * (size_t)n;
         double ti = t_out[i];
@@ -1392,6 +1431,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
         st->n_written = i + 1;
         st->t_reached = ti;
         st->t_solver = ti;
+        if (report_progress(options, &sv, st, ti, t_out[n_out - 1], &clock))
+            goto cleanup;
     }
     set_message(st, "ok");
 
