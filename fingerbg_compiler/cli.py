@@ -18,6 +18,10 @@ EXIT_FAILURE = 1  # the simulation, the build or an output file failed
 EXIT_USAGE = 2  # bad command line, bad model, bad arguments (as argparse itself exits)
 
 
+class OutputError(FingerbgError):
+    """The results could not be written (exit status 1, as for other output files)."""
+
+
 class UsageError(FingerbgError):
     """A bad value on the command line."""
 
@@ -242,12 +246,16 @@ def _sweep(args) -> int:
 def _write_sweep(ensemble, output: str, suffix: str) -> None:
     if suffix == ".zarr":
         return  # (written run by run)
-    if suffix == ".nc":
-        ensemble.to_xarray().to_netcdf(output)
-    elif suffix == ".csv":
-        ensemble.to_pandas().to_csv(output, index=False)
-    else:
-        ensemble.to_pandas().to_parquet(output)
+    try:
+        if suffix == ".nc":
+            ensemble.to_xarray().to_netcdf(output)
+        elif suffix == ".csv":
+            ensemble.to_pandas().to_csv(output, index=False)
+        else:
+            ensemble.to_pandas().to_parquet(output)
+    except (ImportError, ValueError) as exc:  # a writer's backend missing or broken (h5netcdf without h5py)
+        raise OutputError(f"cannot write {output}: {exc} (pip install 'fingerbg_compiler[dask]' installs "
+                          "the writers)") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -332,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         if not message.startswith("error:") and ": error:" not in message.split("\n", 1)[0]:
             message = f"error: {message}"
         print(message, file=sys.stderr)
-        return EXIT_FAILURE if isinstance(exc, (SimulationError, BuildError)) else EXIT_USAGE
+        return EXIT_FAILURE if isinstance(exc, (SimulationError, BuildError, OutputError)) else EXIT_USAGE
     except BrokenPipeError:  # (before OSError: the reader of standard output went away)
         return 0
     except OSError as exc:  # an output file or folder that cannot be written

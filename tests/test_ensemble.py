@@ -407,3 +407,17 @@ def test_sweep_command_unknown_format_and_failed_runs(tmp_path, capsys):
                      "-o", str(tmp_path / "o.csv")])
     assert code == 1
     assert "1 failed" in capsys.readouterr().err
+
+
+def test_sweep_command_names_a_writer_it_cannot_use(tmp_path, capsys, monkeypatch):
+    """A writer whose backend is missing (h5netcdf without h5py gave 'internal error') is a clear error,
+    exit 1 as for any output that cannot be written."""
+    xr = pytest.importorskip("xarray")
+
+    def no_backend(self, *args, **kwargs):
+        raise ImportError("No module named 'h5py', backend not available")
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", no_backend)
+    out = tmp_path / "o.nc"
+    assert cli_main(["sweep", str(MSD), "--grid", "k=1,2", "--t-end", "1", "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert f"error: cannot write {out}: No module named 'h5py'" in err and "internal error" not in err
