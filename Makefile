@@ -15,10 +15,12 @@ demo: setup
 test: setup
 	@$(PY) -m pytest -q
 
-## The fast loop for contributors: everything but the finger models (markers finger, slow_finger).
+## The fast loop for contributors: everything but the finger models (markers finger, slow_finger) and
+## the tests long by nature (marker slow: subprocesses, Dask clusters, wheel and C builds, long runs; the
+## list and reasons are in tests/conftest.py).  `make test` runs them all.
 ## Set FINGERBG_CACHE to a folder of your own so that reruns load the compiled models from it.
 test-fast: setup
-	@$(PY) -m pytest -q -m "not finger and not slow_finger"
+	@$(PY) -m pytest -q -m "not finger and not slow_finger and not slow"
 
 ## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
 ## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), MuJoCo

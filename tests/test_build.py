@@ -143,6 +143,7 @@ def run_compile(model: Path, cache: Path, broken_compiler: bool) -> subprocess.C
                           text=True, timeout=120, cwd=str(model.parent))
 
 
+@pytest.mark.slow
 def test_second_compile_in_another_process_does_not_run_the_compiler(tmp_path, files):
     cache = tmp_path / "cache"
     first = run_compile(files["msd"], cache, broken_compiler=False)
@@ -347,6 +348,7 @@ def test_simulate_releases_the_gil_so_two_threads_simulate_at_once(msd):
     np.testing.assert_array_equal(results["main"].states, results["thread"].states[:len(results["main"].t)])
 
 
+@pytest.mark.slow
 def test_two_processes_building_the_same_model_at_once(tmp_path, files):
     # Both race to publish the same cache entry; both must succeed with the same library.
     cache = tmp_path / "race"
@@ -433,6 +435,7 @@ def test_compile_flags_by_source_size(msd):
     assert build.COMPILE_FLAGS == small  # the default list itself is unchanged
 
 
+@pytest.mark.slow
 def test_a_model_compiled_before_loads_without_the_front_end(tmp_path):
     """Second compile in a fresh process: names, defaults, events and the Jacobian come from the cached
     ModelInfo, the symbolic work is skipped, and the answers are those of a full compile."""
@@ -526,6 +529,7 @@ def test_debian_fallback_warns_once_naming_the_cost(tmp_path, monkeypatch, capsy
     assert "unoptimised" in lines[0] and "slower per step" in lines[0] and "scripts/setup.sh" in lines[0]
 
 
+@pytest.mark.slow
 def test_the_optimised_sundials_is_linked_by_default_beside_the_reference(tmp_path, files):
     """With scripts/setup.sh's build present, a model links its CVODES (not Debian's CVODE) and, in the same
     process as scikits.odes on Debian's CVODE, every SUNDIALS call of the model binds into that prefix
@@ -547,6 +551,7 @@ def test_the_optimised_sundials_is_linked_by_default_beside_the_reference(tmp_pa
     np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_without_the_optimised_build_models_link_debians_cvodes(tmp_path, files):
     report, stderr, bindings = run_linking_script(files["msd"], tmp_path, XDG_CACHE_HOME=str(tmp_path / "empty"))
     assert stderr.count(build.UNOPTIMISED_WARNING) == 1
@@ -555,6 +560,7 @@ def test_without_the_optimised_build_models_link_debians_cvodes(tmp_path, files)
     np.testing.assert_allclose(report["ours"], report["reference"], rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_a_model_cached_against_debians_sundials_is_rebuilt_once_the_optimised_one_is_there(tmp_path, files):
     prefix = build.optimised_sundials_prefix()
     if not (prefix / build.OPTIMISED_SUNDIALS_STAMP).is_file():

@@ -118,6 +118,7 @@ def test_32_runs_on_threads_equal_serial_runs(msd):
     assert_runs_equal_serial(msd, ensemble, SWEEP, **RUN)
 
 
+@pytest.mark.slow
 def test_32_runs_on_a_dask_client_with_thread_workers_equal_serial_runs(msd, tmp_path, capsys):
     distributed = pytest.importorskip("dask.distributed")
     xr = pytest.importorskip("xarray")
@@ -141,6 +142,7 @@ def _pickle_failure(model) -> str | None:
     return None
 
 
+@pytest.mark.slow
 def test_32_runs_on_a_dask_cluster_of_two_processes_equal_serial_runs(msd):
     distributed = pytest.importorskip("dask.distributed")
     why = _pickle_failure(msd)
@@ -232,6 +234,7 @@ def test_reduce_function_keeps_what_it_returns_and_its_errors_per_run(msd):
     assert bad.status.tolist() == [FAILED]
 
 
+@pytest.mark.slow
 def test_zarr_store_round_trip(msd, tmp_path):
     xr = pytest.importorskip("xarray")
     pytest.importorskip("zarr")
@@ -368,6 +371,7 @@ def test_ctrl_c_returns_the_finished_runs_and_marks_the_rest_cancelled(msd, tmp_
 
 # ------------------------------------------------------------------------------------ fingerbg sweep
 
+@pytest.mark.slow
 def test_sweep_command_writes_netcdf_and_csv_with_every_combination(msd, tmp_path, capsys):
     xr = pytest.importorskip("xarray")
     pd = pytest.importorskip("pandas")

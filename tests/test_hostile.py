@@ -93,6 +93,7 @@ def test_long_chains_are_balanced_and_keep_their_value():
 THOUSAND_TERMS = "".join(f" {'+-'[k % 2]} t^{k}/{k}" for k in range(1, 1001))  # 1 + sum (-1)^k t^k / k
 
 
+@pytest.mark.slow
 def test_a_sum_of_1000_terms_compiles_and_simulates_exactly():
     """Through a definition (flatten), the vector stage (a vector parameter), sympy, the C code and
     the reference: x(T) = c T + sum_k (-1)^k T^(k+1) / (k (k+1))."""
@@ -145,6 +146,7 @@ def test_huge_integers_elsewhere_are_located_errors(text, expected):
     assert error_of(text).startswith(expected)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("line, expected", [
     ("der(x) = 10^10^10", "6:12: error: 10^10000000000 is out of the range of double precision (about 10^1.0e+10)"),
     ("der(x) = 10^(10^10/3)", "6:12: error: 10^(10000000000/3) is out of the range of double precision"),

@@ -91,6 +91,7 @@ def test_hinge_pendulum_small_oscillation_period_and_alignment(hinge_pendulum):
     assert np.ptp(r["E"]) < 1e-7 * M_P * G * D_P
 
 
+@pytest.mark.slow
 def test_hinge_keeps_axes_aligned_under_an_off_axis_torque_and_balances_energy():
     """A torque about x (perpendicular to the hinge axis) and a spin about the axis: the misalignment
     stays at torque/k_al, the angle follows the spin, and E + W_diss is constant with damping on."""
@@ -119,6 +120,7 @@ def test_compiled_path_agrees_with_reference(hinge_pendulum):
 # ---------------------------------------------------------------------------------------------
 # Joint2: two independent angles
 # ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_two_axis_joint_gives_two_independent_angles():
     """No gravity, constant torques T = (0, Ty, Tz) on body b: at rest k_theta theta = Tz and
     k_psi psi = -cos(theta) Ty (virtual work on the universal joint Rz(theta) Ry(-psi))."""

@@ -48,6 +48,7 @@ def test_pulled_string_reads_its_points_and_has_no_states_of_its_own_but_its_spr
     assert r["b.rz"][-1] > A0[2]                                     # pulled up
 
 
+@pytest.mark.slow
 def test_node_in_bowl_matches_the_copies_with_seven_states_less():
     copies = fb.compile(BOWL)
     inputs = fb.compile(BOWL.replace("Node3 n(", "Node3In n(o_x = bowl.rx, o_y = bowl.ry, o_z = bowl.rz, "
