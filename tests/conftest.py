@@ -8,6 +8,7 @@ loop: `-m "not finger and not slow_finger and not slow"`.  What it skips, and wh
 * marker `slow_finger`: the long finger runs of tests/test_finger_energy.py;
 * marker `slow`, long by nature:
   - whole files, set below in SLOW_FILES (each with its reason);
+  - single tests and parametrizations, set below in SLOW_TESTS (each with its reason);
   - single tests carrying @pytest.mark.slow: the Dask client and LocalCluster runs, the zarr round trip
     and the netCDF sweep command (tests/test_ensemble.py); compiles in a second process, two processes
     building at once, and the three links against the optimised and Debian's SUNDIALS, each in a fresh
@@ -35,6 +36,33 @@ SLOW_FILES = {
     "test_bench_chain.py": "compiles and simulates the benchmark chain family",
     "test_bench_foreign.py": "runs MuJoCo and BondGraphTools beside the compiled models",
     "test_lib_spatial_string_equivalence.py": "compiles hand-written and generated spatial strings, four sizes",
+    "test_runtime_c.py": "compiles the C runtime and its own test program",
+}
+
+# Single tests (file::name, or file::name[parameter id]) that are slow, with the reason: mostly the
+# pure-Python reference integrated with scipy on the larger examples, and command lines run in a fresh
+# process.  The same comparison on the other examples, and the compiled runs, stay in the fast loop.
+SLOW_TESTS = {
+    "test_examples.py::test_rhs_and_outputs_match_reference[muscle_twitch]": "Python reference, 11 s",
+    "test_examples.py::test_compiled_agrees_with_reference[string_over_hooks-scipy]": "Python reference",
+    "test_examples.py::test_compiled_agrees_with_reference[string_over_hooks-cvode]": "Python reference",
+    "test_examples.py::test_compiled_agrees_with_reference[tendon_over_hooks-scipy]": "Python reference",
+    "test_examples.py::test_compiled_agrees_with_reference[muscle_twitch-scipy]": "Python reference",
+    "test_examples.py::test_compiled_agrees_with_reference[muscle_twitch-cvode]": "Python reference",
+    "test_examples.py::test_rhs_and_outputs_match_reference[string_over_hooks]": "Python reference",
+    "test_examples.py::test_dc_motor_transient_matches_matrix_exponential[defaults]": "long transient",
+    "test_lib_string.py::test_compiled_agrees_with_the_reference": "Python reference of the string",
+    "test_lib_string.py::test_newton_converged_on_the_residual": "long Newton-checked run",
+    "test_fast_switching.py::test_reference_integrates_the_square_wave_exactly[scipy]": "Python reference",
+    "test_flatten.py::test_hierarchical_parameter_from_the_command_line": "command line in a fresh process",
+    "test_flatten.py::test_cli_reports_submodel_errors_without_traceback": "command line in a fresh process",
+    "test_dependent.py::test_check_reports_the_dependent_storage": "command line in a fresh process",
+    "test_hostile.py::test_a_huge_multibond_is_refused_before_it_is_built": "several seconds to refuse",
+    "test_hostile.py::test_a_huge_structural_dimension_is_refused_before_it_is_built": "several seconds",
+    "test_build.py::test_broken_compiler_with_empty_cache_fails": "compiles in a fresh process",
+    "test_lib_spatial3d.py::test_compiled_path_agrees_with_reference": "Python reference in 3-D",
+    "test_loops.py::test_compiled_loops_agree_with_the_reference[diode_clamp.bg]": "Python reference",
+    "test_lib_node_muscle.py::test_twitch_example_c_matches_reference": "Python reference",
 }
 
 
@@ -54,11 +82,20 @@ def fingerbg_cache(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Every test of the finger models carries the marker `finger`, every test of a SLOW_FILES file the
-    marker `slow` (make test-fast skips both)."""
+    """Every test of the finger models carries the marker `finger`, every test of a SLOW_FILES file or
+    in SLOW_TESTS the marker `slow` (make test-fast skips both).  A SLOW_TESTS entry naming a function
+    its collected file does not define is an error, so that a renamed test does not silently return to
+    the fast loop."""
+    modules = {}
     for item in items:
         name = Path(str(item.fspath)).name
+        modules[name] = getattr(item, "module", None)
         if name.startswith("test_finger"):
             item.add_marker(pytest.mark.finger)
-        if name in SLOW_FILES:
+        keys = {f"{name}::{item.name}", f"{name}::{getattr(item, 'originalname', item.name)}"}
+        if name in SLOW_FILES or keys & SLOW_TESTS.keys():
             item.add_marker(pytest.mark.slow)
+    stale = [key for key in SLOW_TESTS if modules.get(key.split("::")[0]) is not None
+             and not hasattr(modules[key.split("::")[0]], key.split("::")[1].split("[")[0])]
+    if stale:
+        raise pytest.UsageError(f"tests/conftest.py SLOW_TESTS names tests that do not exist: {stale}")
