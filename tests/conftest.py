@@ -20,7 +20,7 @@ Every stage keeps quick tests in the fast loop; `make test` runs all of the abov
 Measured 2026-12-17 on the shared 2-core machine (PYTHONDONTWRITEBYTECODE=1 there, so no .pyc is kept):
 `FINGERBG_CACHE=<folder> make test-fast`, 782 tests: 1 min 46 s cold (empty folder, load 2.3 to 1.8),
 50 s warm (load 1.8 to 1.9).  Before the marker `slow`: 973 tests, 8 min 34 s cold (load 1.3 to 3.9)
-and 10 min 37 s warm (load 3.8 to 5).
+and 10 min 37 s warm (load 3.8 to 4.6).
 """
 from __future__ import annotations
 
