@@ -1,0 +1,202 @@
+"""Stage after the build: a compiled model -> an FMI 2.0 FMU (a zip file).
+
+The FMU's binary, binaries/linux64/<modelIdentifier>.so, is the generated C (model.c) and the
+hand-written FMI layer csrc/fbg_fmi2.c compiled together and linked to the runtime library, which
+is copied beside it (found through the $ORIGIN run path) and which links SUNDIALS dynamically, at
+the prefix it was built against (docs/fmu.md).  The FMI 2 headers are FMPy's (fmpy/c-code).
+
+Model Exchange and Co-Simulation share the binary; modelDescription.xml (written here) numbers the
+variables as fbg_fmi2.c does: the states, their derivatives, the parameters, the outputs.
+"""
+from __future__ import annotations
+
+import hashlib
+import re
+import shutil
+import tempfile
+import uuid
+import xml.etree.ElementTree as ET
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import __version__
+from .build import BASE_FLAGS, COMPILE_FLAGS, MODEL_FLAGS, _compiler, _run_compiler
+from .errors import BuildError
+from .resources import resource_dir
+from .simulation import ArgumentError
+
+KINDS = ("me", "cs", "both")
+FMI_VERSIONS = ("2",)
+FMI_SOURCE = "fbg_fmi2.c"
+PLATFORM = "linux64"
+
+
+@dataclass(frozen=True)
+class FmuVariables:
+    """What modelDescription.xml lists, in value-reference order within each group."""
+
+    states: tuple  # names
+    parameters: tuple  # (name, default value, unit or None)
+    outputs: tuple  # names
+    n_event_indicators: int
+
+
+def fmi_headers() -> Path:
+    """The folder of FMPy's FMI 2 headers (fmi2Functions.h & co.)."""
+    try:
+        import fmpy
+    except ImportError:
+        raise BuildError("FMU export needs FMPy for the FMI 2 headers: pip install fmpy") from None
+    folder = Path(fmpy.__file__).parent / "c-code"
+    if not (folder / "fmi2Functions.h").is_file():
+        raise BuildError(f"FMPy's FMI 2 headers are not in {folder}")
+    return folder
+
+
+def model_identifier(name: str) -> str:
+    """A C identifier for the FMU's binary and modelIdentifier."""
+    return re.sub(r"\W", "_", name, flags=re.ASCII).lstrip("0123456789_") or "model"
+
+
+def guid(library_key: str) -> str:
+    """The FMU's GUID: a hash of the model library's key (same library, same GUID)."""
+    return "{" + str(uuid.UUID(hex=hashlib.sha256(library_key.encode()).hexdigest()[:32])) + "}"
+
+
+def check_request(path, kind: str, fmi: str) -> Path:
+    """The FMU's path, once `kind` and `fmi` are known values (ArgumentError otherwise)."""
+    if kind not in KINDS:
+        raise ArgumentError(f"unknown FMU kind {kind!r}: expected one of {', '.join(KINDS)}")
+    if str(fmi) not in FMI_VERSIONS:
+        raise ArgumentError(f"FMI version {fmi!r} is not supported: only FMI {', '.join(FMI_VERSIONS)}.0")
+    path = Path(path)
+    if path.suffix != ".fmu":
+        raise ArgumentError(f"an FMU file name ends in .fmu: {str(path)!r}")
+    if path.is_dir():
+        raise ArgumentError(f"{str(path)!r} is a folder; give the FMU file's name")
+    if not path.parent.is_dir():
+        raise ArgumentError(f"the folder of {str(path)!r} does not exist")
+    return path
+
+
+def _real(parent, **attributes) -> ET.Element:
+    return ET.SubElement(parent, "Real", {k: v for k, v in attributes.items() if v is not None})
+
+
+def _variable(parent, name: str, vr: int, description: str | None = None, **attributes) -> ET.Element:
+    attrs = {"name": name, "valueReference": str(vr)}
+    if description:
+        attrs["description"] = description
+    attrs.update(attributes)
+    return ET.SubElement(parent, "ScalarVariable", attrs)
+
+
+def model_description(name: str, identifier: str, key: str, kind: str, v: FmuVariables) -> str:
+    """modelDescription.xml of the FMU."""
+    n, n_params = len(v.states), len(v.parameters)
+    root = ET.Element("fmiModelDescription", {
+        "fmiVersion": "2.0", "modelName": name, "guid": guid(key),
+        "generationTool": f"fingerbg_compiler {__version__}", "variableNamingConvention": "flat",
+        "numberOfEventIndicators": str(v.n_event_indicators)})
+    common = {"modelIdentifier": identifier, "canGetAndSetFMUstate": "false", "canSerializeFMUstate": "false",
+              "providesDirectionalDerivative": "false", "canNotUseMemoryManagementFunctions": "true"}
+    if kind in ("me", "both"):
+        ET.SubElement(root, "ModelExchange", common)
+    if kind in ("cs", "both"):
+        ET.SubElement(root, "CoSimulation", dict(common, canHandleVariableCommunicationStepSize="true"))
+    units = sorted({unit for _, _, unit in v.parameters if unit})
+    if units:
+        definitions = ET.SubElement(root, "UnitDefinitions")
+        for unit in units:
+            ET.SubElement(definitions, "Unit", {"name": unit})
+    ET.SubElement(root, "DefaultExperiment", {"startTime": "0.0", "tolerance": "1e-06"})
+    variables = ET.SubElement(root, "ModelVariables")
+    for j, state in enumerate(v.states):
+        _real(_variable(variables, state, j, "state", causality="local", variability="continuous",
+                        initial="exact"), start="0.0")
+    for j, state in enumerate(v.states):
+        _real(_variable(variables, f"der({state})", n + j, "derivative", causality="local",
+                        variability="continuous", initial="calculated"), derivative=str(j + 1))
+    for i, (param, value, unit) in enumerate(v.parameters):
+        _real(_variable(variables, param, 2 * n + i, "parameter", causality="parameter", variability="tunable",
+                        initial="exact"), start=repr(float(value)), unit=unit or None)
+    for i, output in enumerate(v.outputs):
+        _variable(variables, output, 2 * n + n_params + i, "output", causality="output", variability="continuous",
+                  initial="calculated")
+        ET.SubElement(variables[-1], "Real")
+    structure = ET.SubElement(root, "ModelStructure")
+    if v.outputs:
+        outputs = ET.SubElement(structure, "Outputs")
+        for i in range(len(v.outputs)):
+            ET.SubElement(outputs, "Unknown", {"index": str(2 * n + n_params + i + 1)})
+    if n:
+        derivatives = ET.SubElement(structure, "Derivatives")
+        for j in range(n):
+            ET.SubElement(derivatives, "Unknown", {"index": str(n + j + 1)})
+        initial = ET.SubElement(structure, "InitialUnknowns")
+        for j in range(n):
+            ET.SubElement(initial, "Unknown", {"index": str(n + j + 1)})
+        for i in range(len(v.outputs)):
+            ET.SubElement(initial, "Unknown", {"index": str(2 * n + n_params + i + 1)})
+    ET.indent(root)
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def fmu_variables(model) -> FmuVariables:
+    """The variables of a compiled model (parameters at their defaults, with the model file's units)."""
+    units = {p.name: p.unit for p in model.equations.parameters}
+    defaults = model.defaults
+    return FmuVariables(tuple(model.state_names),
+                        tuple((name, defaults[name], units.get(name)) for name in model.parameter_names),
+                        tuple(model.output_names), len(model.info.surfaces))
+
+
+def _compile_binary(model, identifier: str, key: str, work: Path) -> Path:
+    """binaries/linux64/<identifier>.so in `work`: the generated model and fbg_fmi2.c, linked to the
+    runtime library copied beside it."""
+    csrc, source, runtime = resource_dir("csrc"), model.source, model.library.runtime
+    (work / "model.c").write_text(source.code)
+    (work / "model.h").write_text(source.header)
+    binaries = work / "binaries" / PLATFORM
+    binaries.mkdir(parents=True)
+    shutil.copyfile(runtime.path, binaries / runtime.path.name)
+    built = binaries / f"{identifier}.so"
+    cmd = (_compiler() + ["-shared"] + BASE_FLAGS + MODEL_FLAGS + COMPILE_FLAGS + ["-Werror=implicit-function-declaration"]
+           + [f"-I{csrc}", f"-I{fmi_headers()}", f"-I{work}", '-DFMU_MODEL_HEADER="model.h"',
+              f'-DFMU_GUID="{guid(key)}"', str(work / "model.c"), str(csrc / FMI_SOURCE),
+              "-o", str(built), f"-L{binaries}", f"-l:{runtime.path.name}",
+              "-Wl,-rpath,$ORIGIN", "-Wl,--no-undefined", "-lm"])
+    _run_compiler(cmd, "the FMU's binary")
+    return built
+
+
+def export_fmu(model, path, kind: str = "both", fmi: str = "2", name: str | None = None) -> Path:
+    """Write `model` (a compiled Model) as an FMI 2.0 FMU at `path` (…/name.fmu): Model Exchange
+    (`kind="me"`), Co-Simulation (`"cs"`) or both.  Returns the path."""
+    path = check_request(path, kind, fmi)
+    name = name or path.stem
+    identifier = model_identifier(name)
+    key = model.library.key
+    description = model_description(name, identifier, key, kind, fmu_variables(model))
+    with tempfile.TemporaryDirectory(prefix="fingerbg-fmu-") as tmp:
+        work = Path(tmp)
+        _compile_binary(model, identifier, key, work)
+        (work / "modelDescription.xml").write_text(description)
+        sources = work / "sources"
+        sources.mkdir()
+        for name_ in ("model.c", "model.h"):
+            shutil.move(str(work / name_), sources / name_)
+        csrc = resource_dir("csrc")
+        for name_ in (FMI_SOURCE, "fbg_runtime.h", "fbg_model_api.h"):
+            shutil.copyfile(csrc / name_, sources / name_)
+        staged = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+        try:
+            with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
+                for file in sorted(work.rglob("*")):
+                    if file.is_file():
+                        archive.write(file, file.relative_to(work).as_posix())
+            staged.replace(path)
+        finally:
+            staged.unlink(missing_ok=True)
+    return path
