@@ -111,6 +111,18 @@ def _equations(args) -> int:
     return 0
 
 
+def _export_fmu(args) -> int:
+    from .model import compile as compile_model
+
+    model = compile_model(args.model, define=_parse_defines(args.define))
+    _print_warnings(model)
+    path = model.export_fmu(args.output or f"{Path(args.model).stem}.fmu", kind=args.kind, fmi=args.fmi)
+    print(f"{args.model}: wrote {path} (FMI {args.fmi}.0, {args.kind}; {len(model.state_names)} states, "
+          f"{len(model.parameter_names)} parameters, {len(model.output_names)} outputs, "
+          f"{len(model.info.surfaces)} event indicators)")
+    return 0
+
+
 def _compile(args) -> int:
     from .build import export_library
     from .model import compile as compile_model
@@ -277,6 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model")
     p.add_argument("-o", "--output-dir", default="build/fingerbg")
     p.set_defaults(run=_compile)
+
+    p = sub.add_parser("export-fmu", help="write the model as an FMI 2.0 FMU (Model Exchange and/or "
+                                          "Co-Simulation; docs/fmu.md)")
+    p.add_argument("model")
+    p.add_argument("-o", "--output", help="the FMU file (default: the model's name.fmu)")
+    p.add_argument("--fmi", choices=["2"], default="2", help="FMI version (only 2)")
+    p.add_argument("--kind", choices=["me", "cs", "both"], default="both")
+    p.set_defaults(run=_export_fmu)
 
     p = sub.add_parser("simulate", help="simulate and write CSV (t, states, outputs)")
     p.add_argument("model")

@@ -569,3 +569,10 @@ class Model(Simulator):
         from .analysis import steady_state
 
         return steady_state(self, params, guess, fixed, **options)
+
+    def export_fmu(self, path: str | os.PathLike, kind: str = "both", fmi: str = "2") -> Path:
+        """Write the model as an FMI 2.0 FMU (`kind` "me", "cs" or "both"): see fingerbg_compiler/fmu.py
+        and docs/fmu.md."""
+        from .fmu import export_fmu
+
+        return export_fmu(self, path, kind=kind, fmi=fmi)
