@@ -36,7 +36,7 @@ PLATFORM = "linux64"
 class FmuVariables:
     """What modelDescription.xml lists, in value-reference order within each group."""
 
-    states: tuple  # names
+    states: tuple  # (name, initial value at the default parameters)
     parameters: tuple  # (name, default value, unit or None)
     outputs: tuple  # names
     n_event_indicators: int
@@ -112,10 +112,10 @@ def model_description(name: str, identifier: str, key: str, kind: str, v: FmuVar
             ET.SubElement(definitions, "Unit", {"name": unit})
     ET.SubElement(root, "DefaultExperiment", {"startTime": "0.0", "tolerance": "1e-06"})
     variables = ET.SubElement(root, "ModelVariables")
-    for j, state in enumerate(v.states):
+    for j, (state, start) in enumerate(v.states):
         _real(_variable(variables, state, j, "state", causality="local", variability="continuous",
-                        initial="exact"), start="0.0")
-    for j, state in enumerate(v.states):
+                        initial="exact"), start=repr(float(start)))
+    for j, (state, _) in enumerate(v.states):
         _real(_variable(variables, f"der({state})", n + j, "derivative", causality="local",
                         variability="continuous", initial="calculated"), derivative=str(j + 1))
     for i, (param, value, unit) in enumerate(v.parameters):
@@ -144,10 +144,13 @@ def model_description(name: str, identifier: str, key: str, kind: str, v: FmuVar
 
 
 def fmu_variables(model) -> FmuVariables:
-    """The variables of a compiled model (parameters at their defaults, with the model file's units)."""
+    """The variables of a compiled model: the start values are the defaults of the parameters and
+    the initial state they give; the units are the parameters' of the model file (the states and
+    outputs have none in the model language)."""
     units = {p.name: p.unit for p in model.equations.parameters}
     defaults = model.defaults
-    return FmuVariables(tuple(model.state_names),
+    x0 = model.initial_state(model.parameter_vector(None))
+    return FmuVariables(tuple(zip(model.state_names, x0)),
                         tuple((name, defaults[name], units.get(name)) for name in model.parameter_names),
                         tuple(model.output_names), len(model.info.surfaces))
 

@@ -97,6 +97,9 @@ def test_model_description_lists_the_model(exported):
     assert [d.variable.name for d in md.derivatives] == [f"der({s})" for s in model.state_names]
     assert [d.variable.derivative.name for d in md.derivatives] == list(model.state_names)
     assert [o.variable.name for o in md.outputs] == list(model.output_names)
+    x0 = model.simulate(t_eval=[0.0])
+    for name in model.state_names:
+        assert float(variables[name].start) == x0[name][0]
     for name, value in model.defaults.items():
         assert variables[name].causality == "parameter" and variables[name].variability == "tunable"
         assert float(variables[name].start) == value
