@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
-from .build import BASE_FLAGS, COMPILE_FLAGS, MODEL_FLAGS, _compiler, _run_compiler
+from .build import BASE_FLAGS, MODEL_FLAGS, _compiler, _run_compiler, compile_flags
 from .errors import BuildError
 from .resources import resource_dir
 from .simulation import ArgumentError
@@ -155,23 +155,49 @@ def fmu_variables(model) -> FmuVariables:
                         tuple(model.output_names), len(model.info.surfaces))
 
 
-def _compile_binary(model, identifier: str, key: str, work: Path) -> Path:
-    """binaries/linux64/<identifier>.so in `work`: the generated model and fbg_fmi2.c, linked to the
-    runtime library copied beside it."""
+def _compile_binary(model, identifier: str, key: str, build: Path, fmu: Path) -> None:
+    """fmu/binaries/linux64/<identifier>.so: the generated model (written to `build`, with its
+    header) and fbg_fmi2.c, linked to the runtime library copied beside it."""
     csrc, source, runtime = resource_dir("csrc"), model.source, model.library.runtime
-    (work / "model.c").write_text(source.code)
-    (work / "model.h").write_text(source.header)
-    binaries = work / "binaries" / PLATFORM
+    (build / "model.c").write_text(source.code)
+    (build / "model.h").write_text(source.header)
+    # Only the fmi2 functions are exported: an importer that loads two of these FMUs with
+    # RTLD_GLOBAL must not bind one model's fbgm_rhs & co. to the other's.
+    (build / "exports.map").write_text("{ global: fmi2*; local: *; };\n")
+    binaries = fmu / "binaries" / PLATFORM
     binaries.mkdir(parents=True)
     shutil.copyfile(runtime.path, binaries / runtime.path.name)
-    built = binaries / f"{identifier}.so"
-    cmd = (_compiler() + ["-shared"] + BASE_FLAGS + MODEL_FLAGS + COMPILE_FLAGS + ["-Werror=implicit-function-declaration"]
-           + [f"-I{csrc}", f"-I{fmi_headers()}", f"-I{work}", '-DFMU_MODEL_HEADER="model.h"',
-              f'-DFMU_GUID="{guid(key)}"', str(work / "model.c"), str(csrc / FMI_SOURCE),
-              "-o", str(built), f"-L{binaries}", f"-l:{runtime.path.name}",
-              "-Wl,-rpath,$ORIGIN", "-Wl,--no-undefined", "-lm"])
+    cmd = (_compiler() + ["-shared"] + BASE_FLAGS + MODEL_FLAGS + compile_flags(source)  # -O1 for large models
+           + ["-Werror=implicit-function-declaration", f"-I{csrc}", f"-I{fmi_headers()}", f"-I{build}",
+              '-DFMU_MODEL_HEADER="model.h"', f'-DFMU_GUID="{guid(key)}"', str(build / "model.c"),
+              str(csrc / FMI_SOURCE), "-o", str(binaries / f"{identifier}.so"), f"-L{binaries}",
+              f"-l:{runtime.path.name}", "-Wl,-rpath,$ORIGIN", "-Wl,--no-undefined",
+              f"-Wl,--version-script={build / 'exports.map'}", "-lm"])
     _run_compiler(cmd, "the FMU's binary")
-    return built
+
+
+def _write_sources(build: Path, fmu: Path) -> None:
+    """fmu/sources: the generated model, the FMI layer and the runtime's headers, for reading."""
+    sources = fmu / "sources"
+    sources.mkdir()
+    for name in ("model.c", "model.h"):
+        shutil.copyfile(build / name, sources / name)
+    csrc = resource_dir("csrc")
+    for name in (FMI_SOURCE, "fbg_runtime.h", "fbg_model_api.h"):
+        shutil.copyfile(csrc / name, sources / name)
+
+
+def _zip(folder: Path, path: Path) -> None:
+    """The files under `folder` as the zip file `path`, which appears whole or not at all."""
+    staged = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
+            for file in sorted(folder.rglob("*")):
+                if file.is_file():
+                    archive.write(file, file.relative_to(folder).as_posix())
+        staged.replace(path)
+    finally:
+        staged.unlink(missing_ok=True)
 
 
 def export_fmu(model, path, kind: str = "both", fmi: str = "2", name: str | None = None) -> Path:
@@ -183,23 +209,11 @@ def export_fmu(model, path, kind: str = "both", fmi: str = "2", name: str | None
     key = model.library.key
     description = model_description(name, identifier, key, kind, fmu_variables(model))
     with tempfile.TemporaryDirectory(prefix="fingerbg-fmu-") as tmp:
-        work = Path(tmp)
-        _compile_binary(model, identifier, key, work)
-        (work / "modelDescription.xml").write_text(description)
-        sources = work / "sources"
-        sources.mkdir()
-        for name_ in ("model.c", "model.h"):
-            shutil.move(str(work / name_), sources / name_)
-        csrc = resource_dir("csrc")
-        for name_ in (FMI_SOURCE, "fbg_runtime.h", "fbg_model_api.h"):
-            shutil.copyfile(csrc / name_, sources / name_)
-        staged = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-        try:
-            with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
-                for file in sorted(work.rglob("*")):
-                    if file.is_file():
-                        archive.write(file, file.relative_to(work).as_posix())
-            staged.replace(path)
-        finally:
-            staged.unlink(missing_ok=True)
+        build, fmu = Path(tmp) / "build", Path(tmp) / "fmu"
+        build.mkdir()
+        fmu.mkdir()
+        _compile_binary(model, identifier, key, build, fmu)
+        (fmu / "modelDescription.xml").write_text(description)
+        _write_sources(build, fmu)
+        _zip(fmu, path)
     return path

@@ -4,6 +4,7 @@ this compiler: its validator reads the FMU, its own CVode solver integrates the 
 what `Model.simulate()` gives, at tight tolerances, on the same output grid."""
 from __future__ import annotations
 
+import ctypes
 import zipfile
 from pathlib import Path
 
@@ -32,15 +33,15 @@ CASES = [("mass_spring_damper.bg", 2.0, 1e-4),
          ("sliding_on_surface.bg", 1.0, 2e-3)]    # contact and friction: three event indicators
 
 
-def compared(model, result, times, params=None):
+def compared(model, result, times, params=None, floor=1e-12):
     """The largest difference of each variable of an FMPy result from simulate(), relative to its
-    largest magnitude in simulate()'s run."""
+    largest magnitude in simulate()'s run plus `floor` (for variables that stay at round-off)."""
     r = model.simulate(t_eval=times, params=params, **REFERENCE)
     errors = {}
     for name in list(model.state_names) + list(model.output_names):
         ours = np.asarray(r[name])
         theirs = np.interp(times, result["time"], result[name])  # (ME results add rows at events)
-        errors[name] = np.max(np.abs(theirs - ours)) / max(np.max(np.abs(ours)), 1e-12)
+        errors[name] = np.max(np.abs(theirs - ours)) / (np.max(np.abs(ours)) + floor)
     return errors
 
 
@@ -119,6 +120,16 @@ def test_kind_selects_the_interfaces(exported, tmp_path):
     assert any(n.startswith("binaries/linux64/libfbgrt-") for n in names)
 
 
+def test_the_binary_exports_only_the_fmi_functions(exported, tmp_path):
+    """Two FMUs loaded with RTLD_GLOBAL must not share the model's own functions (fbgm_rhs & co.)."""
+    _, path = exported["mass_spring_damper.bg"]
+    with zipfile.ZipFile(path) as archive:
+        archive.extractall(tmp_path)
+    binary = ctypes.CDLL(str(tmp_path / "binaries" / "linux64" / "mass_spring_damper.so"))
+    assert hasattr(binary, "fmi2Instantiate") and hasattr(binary, "fmi2DoStep")
+    assert not hasattr(binary, "fbgm_rhs") and not hasattr(binary, "fbgm_descriptor")
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(kind="both-ish"), "unknown FMU kind 'both-ish'"),
     (dict(fmi="3"), "FMI version '3' is not supported"),
@@ -154,17 +165,42 @@ def test_cli_export_fmu(fingerbg_cache, tmp_path, capsys, monkeypatch):
     assert exit_.value.code == 2
 
 
+def test_cli_export_fmu_takes_defines(fingerbg_cache, tmp_path, monkeypatch):
+    """--define N=3 on the chain of masses: 2 N states, as its comment says."""
+    monkeypatch.setenv("FINGERBG_CACHE", str(fingerbg_cache))
+    out = tmp_path / "chain.fmu"
+    assert main(["export-fmu", str(EXAMPLES / "mass_chain.bg"), "-o", str(out), "--define", "N=3"]) == 0
+    md = fmpy.read_model_description(str(out))
+    assert len(md.derivatives) == 6
+    assert validate_fmu(str(out)) == []
+
+
+@pytest.fixture(scope="module")
+def finger_fmu(fingerbg_cache, tmp_path_factory):
+    model = fb.compile(FINGER, cache_dir=fingerbg_cache)
+    return model, model.export_fmu(tmp_path_factory.mktemp("finger") / "finger.fmu")
+
+
+@pytest.mark.finger
+def test_planar_finger_fmu_is_valid(finger_fmu):
+    assert validate_fmu(str(finger_fmu[1])) == []
+
+
 @pytest.mark.finger
 @pytest.mark.parametrize("kind", ["ModelExchange", "CoSimulation"])
-def test_planar_finger_fmu(fingerbg_cache, tmp_path, kind):
-    """The planar finger, FDP force ramped, for 0.05 s: the joint angles and every state and output."""
-    model = fb.compile(FINGER, cache_dir=fingerbg_cache)
-    path = model.export_fmu(tmp_path / "finger.fmu")
-    assert validate_fmu(str(path)) == []
+def test_planar_finger_fmu(finger_fmu, kind):
+    """The planar finger, FDP force ramped, for 0.05 s (the MCP flexes by 0.14 rad): the joint angles
+    to 1e-6 rad (measured: ME 6e-10, CS 2e-8), and every state and output to 2e-3 of its largest
+    magnitude plus 1e-9 (the energy-balance outputs stay at round-off, 1e-15; measured: ME 3e-4,
+    CS 7e-4, both a contact's normal velocity, node_hood.v_N)."""
+    model, path = finger_fmu
     params = {"F_FDP": 1.5, "t_ramp": 0.1}
     times = np.linspace(0.0, 0.05, 101)
-    errors = compared(model, run_fmu(path, model, kind, 0.05, params), times, params)
-    joints = {j: errors[j] for j in ("theta_MCP", "theta_PIP", "theta_DIP")}
-    assert max(joints.values()) < 1e-3, joints
+    result = run_fmu(path, model, kind, 0.05, params)
+    r = model.simulate(t_eval=times, params=params, **REFERENCE)
+    for joint in ("theta_MCP", "theta_PIP", "theta_DIP"):
+        assert np.ptp(r[joint]) > 0.05  # the finger moves
+        assert np.max(np.abs(np.interp(times, result["time"], result[joint]) - r[joint])) < 1e-6, joint
+    errors = compared(model, result, times, params, floor=1e-9)
     worst = max(errors, key=errors.get)
-    assert errors[worst] < 1e-2, (worst, errors[worst])
+    assert errors[worst] < 2e-3, (worst, errors[worst])
