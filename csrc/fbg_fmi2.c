@@ -59,16 +59,25 @@ typedef struct fmu {
     double y[AT_LEAST_ONE(N_OUTPUTS)];
 } fmu;
 
+/* Log a message.  It goes as the logger's format itself, its '%' doubled: loggers that cannot
+ * read C varargs (FMPy's, a ctypes callback) print the format as it is. */
 static void say(fmu *c, fmi2Status status, const char *category, const char *fmt, ...)
 {
-    char text[512];
+    char text[512], escaped[1024];
+    size_t i, j;
     va_list ap;
     if (c->cb.logger == NULL || (status == fmi2OK && !c->logging))
         return;
     va_start(ap, fmt);
     vsnprintf(text, sizeof text, fmt, ap);
     va_end(ap);
-    c->cb.logger(c->cb.componentEnvironment, c->name, status, category, "%s", text);
+    for (i = j = 0; text[i] != '\0' && j + 2 < sizeof escaped; i++) {
+        if (text[i] == '%')
+            escaped[j++] = '%';
+        escaped[j++] = text[i];
+    }
+    escaped[j] = '\0';
+    c->cb.logger(c->cb.componentEnvironment, c->name, status, category, escaped);
 }
 
 /* The parameters as the instance holds them now (defaults of those not set follow the others). */

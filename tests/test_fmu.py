@@ -204,3 +204,20 @@ def test_planar_finger_fmu(finger_fmu, kind):
     errors = compared(model, result, times, params, floor=1e-9)
     worst = max(errors, key=errors.get)
     assert errors[worst] < 2e-3, (worst, errors[worst])
+
+
+@pytest.mark.parametrize("kind", ["ModelExchange", "CoSimulation"])
+def test_a_sliding_mode_is_an_error_with_the_runtimes_message(fingerbg_cache, tmp_path, kind):
+    """Exact Coulomb friction stronger than the push, at rest on its surface (as in
+    tests/test_switching.py): the FMU refuses with the runtime's cause, it does not chatter."""
+    model = fb.compile("fingerbg 1\nSe push(e = 0.5)\nR friction(e = sign(f))\nI m(mass = 1)\n1 v\n"
+                       "push -> v -> m, friction\n", cache_dir=fingerbg_cache)
+    path = model.export_fmu(tmp_path / "stuck.fmu")
+    messages = []
+
+    def logger(component, instance, status, category, message):
+        messages.append(message.decode())
+
+    with pytest.raises(Exception, match="failed with status 3"):
+        fmpy.simulate_fmu(str(path), fmi_type=kind, stop_time=1.0, logger=logger)
+    assert any("sliding on switching surface 0 at t = 0" in m and "smooth" in m for m in messages), messages
