@@ -42,6 +42,7 @@ SLOW_FILES = {
     "test_bench_foreign.py": "runs MuJoCo and BondGraphTools beside the compiled models",
     "test_lib_spatial_string_equivalence.py": "compiles hand-written and generated spatial strings, four sizes",
     "test_runtime_c.py": "compiles the C runtime and its own test program",
+    "test_fmu.py": "builds FMUs with gcc and runs them in FMPy's solvers",
 }
 
 # Single tests (file::name, or file::name[parameter id]) that are slow, with the reason: mostly the
