@@ -100,37 +100,10 @@ static void refresh_initial(fmu *c)
             c->x[j] = x0[j];
 }
 
-/* The runtime's probe for surface k at (t, x): the mode whose dynamics take g_k to its own side
- * after two small explicit steps.  Returns 0 (mode set), 1 (neither side consistent: sliding),
- * < 0 (the model could not be evaluated). */
+/* The runtime's probe for surface k at (t, x) (fbg_settle_mode): 0 (mode set), 1 (sliding), < 0. */
 static int settle_mode(fmu *c, int k)
 {
-    double *mode = c->p + N_PARAMS + k, h = 1e-7 * fmax(1.0, fabs(c->t)), original = *mode, g_after[2];
-    int side, j;
-    for (side = 0; side < 2; side++) {
-        *mode = (double)side;
-        if (fbgm_rhs(c->t, c->x, c->p, c->probe_f) != 0)
-            return -1;
-        for (j = 0; j < N_STATES; j++)
-            c->probe_x[j] = c->x[j] + h * c->probe_f[j];
-        if (fbgm_rhs(c->t + h, c->probe_x, c->p, c->probe_f) != 0)
-            return -1;
-        for (j = 0; j < N_STATES; j++)
-            c->probe_x[j] += h * c->probe_f[j];
-        if (fbgm_roots(c->t + 2.0 * h, c->probe_x, c->p, c->probe_g) != 0)
-            return -1;
-        g_after[side] = c->probe_g[k];
-    }
-    if (g_after[1] > 0.0) {
-        *mode = 1.0;
-        return 0;
-    }
-    if (g_after[0] <= 0.0) {
-        *mode = 0.0;
-        return 0;
-    }
-    *mode = original;
-    return 1;
+    return fbg_settle_mode(c->model, c->p, k, c->t, c->x, c->probe_x, c->probe_f, c->probe_g);
 }
 
 /* Settle the surfaces: all of them at an event (`all`), else those on which the state sits

@@ -294,25 +294,24 @@ static void record_event(fbg_stats *st, const fbg_options *o, double t, int code
  * The Python reference (reference.py, _settle) makes the same probe.  Returns 0 when a
  * consistent mode was set, 1 when neither side is consistent (a sliding mode: the law would
  * chatter), < 0 when the model could not be evaluated. */
-static int settle_mode(fbg_run *run, int k, double t, const double *x, double *probe_x,
-                       double *probe_f, double *g_probe)
+int fbg_settle_mode(const fbg_model *m, double *p, int k, double t, const double *x, double *probe_x,
+                    double *probe_f, double *g_probe)
 {
-    const fbg_model *m = run->model;
-    double *mode = run->pbuf + m->n_params + k;
+    double *mode = p + m->n_params + k;
     double h = 1e-7 * fmax(1.0, fabs(t)), original = *mode, g_after[2];
     int n = m->n_states, j, side, rc;
 
     for (side = 0; side < 2; side++) {
         *mode = (double)side;
-        if ((rc = m->rhs(t, x, run->pbuf, probe_f)) != 0)
+        if ((rc = m->rhs(t, x, p, probe_f)) != 0)
             return rc < 0 ? rc : -1;
         for (j = 0; j < n; j++)
             probe_x[j] = x[j] + h * probe_f[j];
-        if ((rc = m->rhs(t + h, probe_x, run->pbuf, probe_f)) != 0)
+        if ((rc = m->rhs(t + h, probe_x, p, probe_f)) != 0)
             return rc < 0 ? rc : -1;
         for (j = 0; j < n; j++)
             probe_x[j] += h * probe_f[j];
-        if ((rc = m->roots(t + 2.0 * h, probe_x, run->pbuf, g_probe)) != 0)
+        if ((rc = m->roots(t + 2.0 * h, probe_x, p, g_probe)) != 0)
             return rc < 0 ? rc : -1;
         g_after[side] = g_probe[k];
     }
@@ -342,7 +341,7 @@ static int settle_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, doubl
         if (!on_surface[k])
             continue;
         before = run->pbuf[m->n_params + k];
-        rc = settle_mode(run, k, t, x, probe_x, probe_f, g_probe);
+        rc = fbg_settle_mode(run->model, run->pbuf, k, t, x, probe_x, probe_f, g_probe);
         if (rc < 0)
             return rc;
         if (rc == 1) {

@@ -128,6 +128,13 @@ typedef struct fbg_stats {
 #define FBG_ERR_CHATTER      -1005  /* too many switching events in one output interval */
 #define FBG_ERR_INTERRUPTED  -1006  /* the progress callback asked to stop */
 
+/* The mode of switching surface k at (t, x) that the trajectory moves to (see fbg_runtime.c):
+ * p holds the parameters followed by the modes, and mode k is set in it; probe_x and probe_f
+ * have n_states entries, g_probe n_modes.  Returns 0 (set), 1 (neither side is consistent: a
+ * sliding mode) or < 0 (the model could not be evaluated).  The runtime and the FMUs use it. */
+int fbg_settle_mode(const fbg_model *model, double *p, int k, double t, const double *x, double *probe_x,
+                    double *probe_f, double *g_probe);
+
 /* Solve the n x n system A u = b in place (A row-major, overwritten by its LU factors; b
  * becomes u), by Gaussian elimination with partial pivoting.  Generated code calls it for
  * algebraic loops.  Returns 0, or 1 if A is singular or the result is not finite. */
