@@ -303,7 +303,7 @@ def _holder(model, name: str, value: float, p: np.ndarray, t: float) -> tuple[st
     energy = DISPLACEMENT if state.kind == "q" else MOMENTUM
     values = {q.symbol: sp.Float(float(v)) for q, v in zip(model.equations.parameters, p)}
     values.update({energy: sp.Float(value), TIME: sp.Float(t)})
-    slope = sp.sympify(sp.diff(element.law, energy).xreplace(values))
+    slope = sp.diff(element.law, energy).xreplace(values)  # (a sympy expression already: no text is parsed)
     if slope.free_symbols or not slope.is_number:
         raise ArgumentError(f"fixed: state {name!r} cannot be held: the law of {element.kind} {element.name} "
                             f"({element.law_text}) reads more than its own state and the parameters")
