@@ -140,6 +140,31 @@ int fbg_instance_set_initial(fbgm_instance *m, int i, double value)
     return FBG_OK;
 }
 
+static int check_sensitivity_settings(fbgm_instance *m, const fbg_settings *s)
+{
+    int n_params = m->api->model->n_params;
+    if (s->n_sens == 0)
+        return FBG_OK;
+    if (s->n_sens < 0 || s->n_sens > 1000000 || s->sens_params == NULL || s->sens_x_out == NULL
+        || (m->api->model->n_outputs > 0 && s->sens_y_out == NULL)) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_settings: n_sens = %d needs sens_params, "
+            "sens_x_out and (with outputs) sens_y_out", (int)s->n_sens);
+        return FBG_ERR_BAD_INPUT;
+    }
+    if (s->sens_method != FBG_SENS_STAGGERED && s->sens_method != FBG_SENS_SIMULTANEOUS) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_settings: sens_method = %d is not one of FBG_SENS_*",
+            (int)s->sens_method);
+        return FBG_ERR_BAD_INPUT;
+    }
+    for (long k = 0; k < s->n_sens; k++)
+        if (s->sens_params[k] < 0 || s->sens_params[k] >= n_params) {
+            say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_settings: sens_params holds %d, no parameter index",
+                s->sens_params[k]);
+            return FBG_ERR_BAD_INPUT;
+        }
+    return FBG_OK;
+}
+
 /* The settings of version 1 end with max_events_per_interval: a caller must give at least those. */
 #define FBG_SETTINGS_V1_SIZE (offsetof(fbg_settings, max_events_per_interval) + sizeof(long))
 
@@ -156,17 +181,67 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
     fbg_instance_default_settings(&copy);
     size = s->size < sizeof copy ? s->size : sizeof copy;
     memcpy(&copy, s, size);
-    for (int k = 0; k < 6; k++)
-        if (copy.reserved_pointers[k] != NULL || (k < 3 && copy.reserved_reals[k] != 0.0)
-            || (k < 4 && copy.reserved_integers[k] != 0)) {
+    for (int k = 0; k < 3; k++)
+        if (copy.reserved_pointers[k] != NULL || copy.reserved_reals[k] != 0.0
+            || (k < 2 && copy.reserved_integers[k] != 0)) {
             say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
                 "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
                 FBGM_API_VERSION);
             return FBG_ERR_BAD_INPUT;
         }
+    if (check_sensitivity_settings(m, &copy) != FBG_OK)
+        return FBG_ERR_BAD_INPUT;
     copy.size = (unsigned int)sizeof copy;
     m->settings = copy;
     return FBG_OK;
+}
+
+/* A run with the partial sensitivities of fbg_settings: unit directions, the initial ones the
+ * columns of dx0/dp (0 for a state set with fbgm_set_initial), pbar the parameters' magnitudes. */
+static int run_with_sensitivities(fbgm_instance *m, double t0, const double *t_out, int n_out, double *x_out,
+                                  double *y_out, fbg_options *options)
+{
+    const fbg_model *model = m->api->model;
+    const fbg_settings *s = &m->settings;
+    int n = model->n_states, np = model->n_params, ns = (int)s->n_sens, rc;
+    fbg_sensitivity sens;
+    double *directions = calloc((size_t)ns * at_least_one(np), sizeof(double));
+    double *s0 = calloc((size_t)ns * at_least_one(n), sizeof(double));
+    double *scale = calloc((size_t)ns, sizeof(double));
+    double *dx0 = calloc(at_least_one(model->dx0dp.nnz), sizeof(double));
+
+    if (directions == NULL || s0 == NULL || scale == NULL || dx0 == NULL) {
+        say(m, FBG_ERR_ALLOC, "FBG_ERR_ALLOC", "could not allocate the sensitivities of %d parameters", ns);
+        rc = FBG_ERR_ALLOC;
+        goto done;
+    }
+    if (model->dx0dp.values != NULL)
+        model->dx0dp.values(t0, m->x0, m->params, dx0);
+    for (int k = 0; k < ns; k++) {
+        int j = s->sens_params[k];
+        directions[(size_t)k * np + j] = 1.0;
+        scale[k] = fabs(m->params[j]);
+        if (model->dx0dp.values != NULL)
+            for (int e = model->dx0dp.colptr[j]; e < model->dx0dp.colptr[j + 1]; e++)
+                if (!m->initial_given[model->dx0dp.rowind[e]])
+                    s0[(size_t)k * n + model->dx0dp.rowind[e]] = dx0[e];
+    }
+    memset(&sens, 0, sizeof sens);
+    sens.n_sens = ns;
+    sens.directions = directions;
+    sens.s0 = s0;
+    sens.scale = scale;
+    sens.method = (int)s->sens_method;
+    sens.xs_out = s->sens_x_out;
+    sens.ys_out = s->sens_y_out;
+    options->sensitivity = &sens;
+    rc = fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, options, x_out, y_out, &m->stats);
+done:
+    free(directions);
+    free(s0);
+    free(scale);
+    free(dx0);
+    return rc;
 }
 
 int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out, double *x_out, double *y_out)
@@ -193,6 +268,8 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.progress = s->progress;
     options.progress_user = s->progress_user;
     options.progress_interval = s->progress_interval;
+    if (s->n_sens > 0)
+        return run_with_sensitivities(m, t0, t_out, n_out, x_out, y_out, &options);
     return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);
 }
 

@@ -59,10 +59,22 @@ typedef struct fbg_settings {
     /* Reserved for what later versions of the runtime add, each off while zero: invariant
      * checks on the output rows, forward sensitivities, tabulated inputs.  Set them to zero
      * (fbgm_default_settings does). */
-    void *reserved_pointers[6];
+    void *reserved_pointers[3];
+    /* Forward sensitivities, off while n_sens is 0 (the last reserved fields of the first version's
+     * settings; the model library must be compiled with them: `fingerbg compile --sensitivities`).
+     * Sensitivity k is the partial derivative by parameter sens_params[k]: the other parameters,
+     * defaults that read it included, are held at their values.  At output time i the run writes
+     * d x_j / d p into sens_x_out[(i * n_sens + k) * n_states + j] and d y_j / d p into
+     * sens_y_out[(i * n_sens + k) * n_outputs + j].  A state set with fbgm_set_initial has initial
+     * sensitivity 0; the others start from d x0 / d p. */
+    const int *sens_params;
+    double *sens_x_out;
+    double *sens_y_out;
     double progress_interval; /* seconds (>= 0) between two calls of progress */
     double reserved_reals[3];
-    long reserved_integers[4];
+    long reserved_integers[2];
+    long sens_method;         /* FBG_SENS_STAGGERED (0, default) or FBG_SENS_SIMULTANEOUS */
+    long n_sens;
 } fbg_settings;
 
 typedef struct fbgm_instance fbgm_instance;

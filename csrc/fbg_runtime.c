@@ -44,7 +44,7 @@
 #include <sundials/sundials_config.h>
 #include <sundials/sundials_types.h>
 #include <sundials/sundials_context.h>
-#include <cvode/cvode.h>
+#include <cvodes/cvodes.h> /* CVODE with forward sensitivities */
 #include <nvector/nvector_serial.h>
 #include <sunmatrix/sunmatrix_dense.h>
 #include <sunlinsol/sunlinsol_dense.h>
@@ -119,7 +119,13 @@ typedef struct fbg_run {
     int *timed_off;
     int *timed_slot;     /* for each surface its index among timed_surfaces, or -1 */
     long *timed_counts;  /* per timed surface: samples, and samples at the smallest spacing */
+
+    struct fbg_sens_run *sens;  /* forward sensitivities (NULL: none), "Forward sensitivities" below */
 } fbg_run;
+
+/* Forward sensitivities, defined below: where CVODE is, and the restart at a switch. */
+static int sens_fetch(fbg_run *run, fbg_stats *st, void *mem, double t);
+static int sens_restart(fbg_run *run, fbg_stats *st, void *mem, double t, const double *x);
 
 /* The switching events of one output interval, for the chatter guard and its message. */
 typedef struct fbg_interval {
@@ -736,6 +742,10 @@ static void collect_stats(void *mem, fbg_stats *st)
         st->last_step = h;
     if (CVodeGetNumLinSolvSetups(mem, &v) == CV_SUCCESS)
         st->lin_setups += v;
+    if (CVodeGetSensNumRhsEvals(mem, &v) == CV_SUCCESS) /* (CV_NO_SENS without sensitivities) */
+        st->sens_rhs_evals += v;
+    if (CVodeGetSensNumErrTestFails(mem, &v) == CV_SUCCESS)
+        st->sens_err_test_fails += v;
 }
 
 /* Build the message for a failed CVode() call towards t_target.  The
@@ -966,6 +976,8 @@ static int advance_timed_stop(fbg_run *run, fbg_stats *st, void *mem, N_Vector y
             report_setup_failure(st, run, "CVodeGetDky", flag);
             return -1;
         }
+        if (run->sens != NULL && sens_fetch(run, st, mem, (double)tn) != 0)
+            return -1;
         return due + 1;
     }
     flag = CVodeSetStopTime(mem, t_stop);
@@ -1038,6 +1050,8 @@ static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void 
         report_setup_failure(st, run, "CVodeReInit", flag);
         return 1;
     }
+    if (run->sens != NULL && sens_restart(run, st, mem, tret, x) != 0)
+        return 1;
     return 0;
 }
 
@@ -1059,6 +1073,287 @@ static int fail_alloc(fbg_stats *st, const char *what)
     set_flag(st, FBG_ERR_ALLOC, "FBG_ERR_ALLOC");
     set_message(st, "%s", what);
     return st->flag;
+}
+
+/* ------------------------------------------------------------------ */
+/* Forward sensitivities (CVODES)                                       */
+/* ------------------------------------------------------------------ */
+
+/* Design (fbg_sensitivity in fbg_runtime.h; fingerbg_compiler/sensitivity.py for the matrices):
+ *
+ *  - The sensitivity right-hand side is ours (CVodeSensInit with a CVSensRhsFn, all
+ *    sensitivities in one call): ds_k/dt = df/dx s_k + df/dp v_k with the generated df/dx and
+ *    df/dp, evaluated once per call for every k.  CVODES' own difference quotients would perturb
+ *    p itself and could not follow a direction v_k that moves several parameters at once (a
+ *    default that reads the parameter).
+ *  - CV_STAGGERED by default: the states' Newton iteration converges first, then the
+ *    sensitivities' (linear in s) with the same matrix; measured against CV_SIMULTANEOUS in
+ *    bench/fit.py (bench/results/fit.md).
+ *  - Error control: the sensitivities are in the local error test (CVodeSetSensErrCon) with the
+ *    tolerances CVODES derives from the states' (CVodeSensEEtolerances): atol / |pbar_k|, pbar_k
+ *    the parameter's magnitude (fbg_sensitivity.scale).
+ *  - Switches: the state is continuous but f jumps from f- to f+; the sensitivities take the jump
+ *    s+ = s- + (f- - f+) dtau/dtheta of the first surface crossed, with dtau/dtheta =
+ *    -(dg/dx s- + dg/dp v) / (dg/dx f- + dg/dt) (the modes before the switch), then CVODES
+ *    restarts with them (CVodeSensReInit) after CVodeReInit.  A crossing with dg/dt = 0 along the
+ *    trajectory (grazing) has no such jump: the sensitivities go on without it, and it is counted
+ *    (stats.sens_grazing).  Several surfaces crossed at the same instant share the first one's
+ *    dtau. */
+struct fbg_sens_run {
+    const fbg_sensitivity *spec;
+    int ism;                    /* CV_STAGGERED or CV_SIMULTANEOUS */
+    N_Vector *yS;               /* the sensitivities where CVODE is (after each return, and a restart) */
+    double *jx, *px, *gy, *gx;  /* nonzeros of df/dx, df/dp, dy/d[x, p], dg/d[x, p, t] */
+    double *grow;               /* one row of dg/d[x, p, t] */
+    double *fminus, *fplus, *pold;  /* f before and after a switch; p with the modes before it */
+};
+
+/* out += A w, A in compressed columns (n_cols columns) */
+static void csc_multiply_add(const fbg_derivative *a, const double *values, int first_col, int n_cols,
+                             const double *w, double *out)
+{
+    for (int j = 0; j < n_cols; j++) {
+        if (w[j] == 0.0)
+            continue;
+        for (int k = a->colptr[first_col + j]; k < a->colptr[first_col + j + 1]; k++)
+            out[a->rowind[k]] += values[k] * w[j];
+    }
+}
+
+static int fbg_cvode_sens_rhs(int Ns, sunrealtype t, N_Vector y, N_Vector ydot, N_Vector *yS, N_Vector *ySdot,
+                              void *user_data, N_Vector tmp1, N_Vector tmp2)
+{
+    fbg_run *run = (fbg_run *)user_data;
+    const fbg_model *m = run->model;
+    struct fbg_sens_run *sr = run->sens;
+    const double *x = N_VGetArrayPointer(y);
+    fbg_derivative jac = {m->jacobian, m->jac_nnz, m->jac_colptr, m->jac_rowind};
+    int n = m->n_states, rc;
+    (void)ydot; (void)tmp1; (void)tmp2;
+
+    if ((rc = m->jacobian(t, x, run->params, sr->jx)) != 0 || (rc = m->dfdp.values(t, x, run->params, sr->px)) != 0)
+        return rc;
+    for (int k = 0; k < Ns; k++) {
+        double *out = N_VGetArrayPointer(ySdot[k]);
+        memset(out, 0, (size_t)n * sizeof(double));
+        csc_multiply_add(&jac, sr->jx, 0, n, N_VGetArrayPointer(yS[k]), out);
+        csc_multiply_add(&m->dfdp, sr->px, 0, m->n_params, sr->spec->directions + (size_t)k * m->n_params, out);
+        for (int i = 0; i < n; i++)
+            if (!isfinite(out[i]))
+                return 1; /* recoverable: CVODE retries with a smaller step */
+    }
+    return 0;
+}
+
+static int sens_bad(fbg_stats *st, const char *what)
+{
+    set_flag(st, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT");
+    set_message(st, "sensitivities: %s", what);
+    return st->flag;
+}
+
+static int sens_check(const fbg_model *m, const fbg_sensitivity *s, fbg_stats *st)
+{
+    if (m->dfdp.values == NULL || m->dx0dp.values == NULL || m->dydxp.values == NULL || m->dgdxpt.values == NULL)
+        return sens_bad(st, "this model library was compiled without the derivatives they need "
+                            "(compile it with sensitivities: Model.simulate(sensitivities=...) does)");
+    if (m->n_states == 0)
+        return sens_bad(st, "the model has no states");
+    if (s->n_sens <= 0 || s->directions == NULL || s->s0 == NULL || s->xs_out == NULL
+        || (m->n_outputs > 0 && s->ys_out == NULL))
+        return sens_bad(st, "n_sens must be positive, with directions, s0, xs_out (and ys_out for the outputs)");
+    if (s->method != FBG_SENS_STAGGERED && s->method != FBG_SENS_SIMULTANEOUS)
+        return sens_bad(st, "method must be FBG_SENS_STAGGERED or FBG_SENS_SIMULTANEOUS");
+    for (size_t i = 0; i < (size_t)s->n_sens * (size_t)m->n_params; i++)
+        if (!isfinite(s->directions[i]))
+            return sens_bad(st, "a direction is not finite");
+    for (size_t i = 0; i < (size_t)s->n_sens * (size_t)m->n_states; i++)
+        if (!isfinite(s->s0[i]))
+            return sens_bad(st, "an initial sensitivity is not finite");
+    return 0;
+}
+
+static double *sens_buffer(int count)
+{
+    return (double *)calloc((size_t)(count > 0 ? count : 1), sizeof(double));
+}
+
+/* After configure_cvode: the sensitivities at s0, CVODES told about them. */
+static int sens_setup(fbg_run *run, fbg_stats *st, const fbg_sensitivity *spec, void *mem, N_Vector y)
+{
+    const fbg_model *m = run->model;
+    int n = m->n_states, np = m->n_params, ns = spec->n_sens, flag;
+    struct fbg_sens_run *sr;
+    double *pbar;
+
+    if (sens_check(m, spec, st) != 0)
+        return st->flag;
+    sr = run->sens = (struct fbg_sens_run *)calloc(1, sizeof *sr);
+    if (sr == NULL)
+        return fail_alloc(st, "could not allocate the sensitivities");
+    sr->spec = spec;
+    sr->ism = spec->method == FBG_SENS_SIMULTANEOUS ? CV_SIMULTANEOUS : CV_STAGGERED;
+    sr->yS = N_VCloneVectorArray(ns, y);
+    sr->jx = sens_buffer(m->jac_nnz);
+    sr->px = sens_buffer(m->dfdp.nnz);
+    sr->gy = sens_buffer(m->dydxp.nnz);
+    sr->gx = sens_buffer(m->dgdxpt.nnz);
+    sr->grow = sens_buffer(n + np + 1);
+    sr->fminus = sens_buffer(n);
+    sr->fplus = sens_buffer(n);
+    sr->pold = sens_buffer(np + m->n_modes);
+    pbar = sens_buffer(ns);
+    if (sr->yS == NULL || sr->jx == NULL || sr->px == NULL || sr->gy == NULL || sr->gx == NULL || sr->grow == NULL
+        || sr->fminus == NULL || sr->fplus == NULL || sr->pold == NULL || pbar == NULL) {
+        free(pbar);
+        return fail_alloc(st, "could not allocate the sensitivities");
+    }
+    for (int k = 0; k < ns; k++) {
+        memcpy(N_VGetArrayPointer(sr->yS[k]), spec->s0 + (size_t)k * n, (size_t)n * sizeof(double));
+        pbar[k] = spec->scale != NULL && spec->scale[k] > 0.0 && isfinite(spec->scale[k]) ? spec->scale[k] : 1.0;
+    }
+    flag = CVodeSensInit(mem, ns, sr->ism, fbg_cvode_sens_rhs, sr->yS);
+    if (flag >= 0)
+        flag = CVodeSetSensParams(mem, NULL, pbar, NULL); /* (CVODES copies pbar) */
+    if (flag >= 0)
+        flag = CVodeSensEEtolerances(mem);
+    if (flag >= 0)
+        flag = CVodeSetSensErrCon(mem, spec->no_error_control ? SUNFALSE : SUNTRUE);
+    free(pbar);
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeSensInit", flag);
+        return st->flag;
+    }
+    return 0;
+}
+
+/* The sensitivities at t (within CVODE's last step) into run->sens->yS. */
+static int sens_fetch(fbg_run *run, fbg_stats *st, void *mem, double t)
+{
+    int flag = CVodeGetSensDky(mem, t, 0, run->sens->yS);
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeGetSensDky", flag);
+        return 1;
+    }
+    return 0;
+}
+
+/* The jump of the sensitivities where surface k switched at (t, x); run->modes_before holds the
+ * modes before the switch, run->pbuf those after it. */
+static int sens_jump(fbg_run *run, fbg_stats *st, int k, double t, const double *x)
+{
+    const fbg_model *m = run->model;
+    struct fbg_sens_run *sr = run->sens;
+    int n = m->n_states, np = m->n_params, cols = n + np + 1;
+    double gdot = 0.0, size = 0.0;
+
+    memcpy(sr->pold, run->pbuf, (size_t)np * sizeof(double));
+    memcpy(sr->pold + np, run->modes_before, (size_t)m->n_modes * sizeof(double));
+    if (m->rhs(t, x, sr->pold, sr->fminus) != 0 || m->rhs(t, x, run->pbuf, sr->fplus) != 0
+        || m->dgdxpt.values(t, x, sr->pold, sr->gx) != 0)
+        return -1;
+    for (int c = 0; c < cols; c++) {
+        sr->grow[c] = 0.0;
+        for (int e = m->dgdxpt.colptr[c]; e < m->dgdxpt.colptr[c + 1]; e++)
+            if (m->dgdxpt.rowind[e] == k)
+                sr->grow[c] = sr->gx[e];
+    }
+    for (int i = 0; i < n; i++) {
+        gdot += sr->grow[i] * sr->fminus[i];
+        size += fabs(sr->grow[i] * sr->fminus[i]);
+    }
+    gdot += sr->grow[n + np];
+    size += fabs(sr->grow[n + np]);
+    if (!(fabs(gdot) > 1e-10 * size) || !isfinite(gdot)) {
+        if (st->sens_grazing++ == 0) {
+            st->sens_grazing_t = t;
+            st->sens_grazing_surface = k;
+        }
+        return 0;
+    }
+    for (int j = 0; j < sr->spec->n_sens; j++) {
+        double *s = N_VGetArrayPointer(sr->yS[j]), rate = 0.0, dtau;
+        const double *v = sr->spec->directions + (size_t)j * np;
+        for (int i = 0; i < n; i++)
+            rate += sr->grow[i] * s[i];
+        for (int i = 0; i < np; i++)
+            rate += sr->grow[n + i] * v[i];
+        dtau = -rate / gdot;
+        for (int i = 0; i < n; i++)
+            s[i] += (sr->fminus[i] - sr->fplus[i]) * dtau;
+    }
+    st->sens_jumps++;
+    return 0;
+}
+
+/* At a restart (switch_modes, after CVodeReInit at t): the jump of the first surface crossed,
+ * then CVODES restarted with the sensitivities. */
+static int sens_restart(fbg_run *run, fbg_stats *st, void *mem, double t, const double *x)
+{
+    int flag;
+    for (int k = 0; k < run->model->n_modes; k++) {
+        if (run->rootsfound[k] == 0)
+            continue;
+        if (sens_jump(run, st, k, t, x) != 0) {
+            set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+            set_message(st, "the sensitivities' jump at the switch of surface %d at t = %.15g could not be evaluated",
+                        k, t);
+            return 1;
+        }
+        break;
+    }
+    flag = CVodeSensReInit(mem, run->sens->ism, run->sens->yS);
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeSensReInit", flag);
+        return 1;
+    }
+    return 0;
+}
+
+/* Output row `row` at (t, x): the state sensitivities as they are, the outputs' through dy/d[x, p]. */
+static int sens_write_row(fbg_run *run, fbg_stats *st, int row, double t, const double *x)
+{
+    const fbg_model *m = run->model;
+    struct fbg_sens_run *sr = run->sens;
+    const fbg_sensitivity *spec = sr->spec;
+    int n = m->n_states, np = m->n_params, ny = m->n_outputs;
+
+    for (int k = 0; k < spec->n_sens; k++)
+        memcpy(spec->xs_out + ((size_t)row * spec->n_sens + k) * n, N_VGetArrayPointer(sr->yS[k]),
+               (size_t)n * sizeof(double));
+    if (ny == 0)
+        return 0;
+    if (m->dydxp.values(t, x, run->params, sr->gy) != 0) {
+        set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+        set_message(st, "the outputs' derivatives could not be evaluated at t_out[%d] = %.15g", row, t);
+        return 1;
+    }
+    for (int k = 0; k < spec->n_sens; k++) {
+        double *out = spec->ys_out + ((size_t)row * spec->n_sens + k) * ny;
+        memset(out, 0, (size_t)ny * sizeof(double));
+        csc_multiply_add(&m->dydxp, sr->gy, 0, n, N_VGetArrayPointer(sr->yS[k]), out);
+        csc_multiply_add(&m->dydxp, sr->gy, n, np, spec->directions + (size_t)k * np, out);
+    }
+    return 0;
+}
+
+static void sens_free(fbg_run *run)
+{
+    struct fbg_sens_run *sr = run->sens;
+    if (sr == NULL)
+        return;
+    if (sr->yS != NULL)
+        N_VDestroyVectorArray(sr->yS, sr->spec->n_sens);
+    free(sr->jx);
+    free(sr->px);
+    free(sr->gy);
+    free(sr->gx);
+    free(sr->grow);
+    free(sr->fminus);
+    free(sr->fplus);
+    free(sr->pold);
+    free(sr);
+    run->sens = NULL;
 }
 
 /* Models with switching: the modes live behind the parameters, frozen while CVODE steps and set
@@ -1269,6 +1564,8 @@ static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *op
             report_cvode_failure(st, run, mem, flag, ti);
             return 1;
         }
+        if (run->sens != NULL && sens_fetch(run, st, mem, (double)tret) != 0)
+            return 1;
         if (flag != CV_ROOT_RETURN) {
             if (target < ti)
                 continue; /* at a scan's stop: scan on from there */
@@ -1369,6 +1666,8 @@ static void init_stats(fbg_stats *st, double t0)
     st->band_upper = st->band_lower = -1;
     st->last_surface = st->unresolved_surface = -1;
     st->unresolved_t = -1.0;
+    st->sens_grazing_t = -1.0;
+    st->sens_grazing_surface = -1;
     st->t_reached = t0;
     st->t_solver = t0;
     set_flag(st, FBG_OK, "FBG_OK");
@@ -1396,6 +1695,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
         return st->flag;
     }
     n = model->n_states;
+    if (n == 0 && options->sensitivity != NULL)
+        return sens_bad(st, "the model has no states");
     if (n == 0)
         return outputs_only(model, params, x0, t_out, n_out, options, y_out, st);
 
@@ -1408,7 +1709,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
     if ((model->n_modes > 0 && init_switching(&run, st, options, t0, x0) != 0)
         || check_initial_rhs(&run, st, t0, x0) != 0
         || create_solver(&run, st, options, x0, &sv) != 0
-        || configure_cvode(&run, st, options, t0, &sv) != 0)
+        || configure_cvode(&run, st, options, t0, &sv) != 0
+        || (options->sensitivity != NULL && sens_setup(&run, st, options->sensitivity, sv.mem, sv.y) != 0))
         goto cleanup;
 
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
@@ -1425,7 +1727,8 @@ int fbg_simulate(const fbg_model *model, const double *params,
                 goto cleanup;
             memcpy(xrow, N_VGetArrayPointer(sv.y), (size_t)n * sizeof(double));
         }
-        if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK)
+        if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK
+            || (run.sens != NULL && sens_write_row(&run, st, i, ti, xrow) != 0))
             goto cleanup;
         st->n_written = i + 1;
         st->t_reached = ti;
@@ -1436,6 +1739,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
     set_message(st, "ok");
 
 cleanup:
+    sens_free(&run);
     free_solver(&sv, st);
     if (run.profile) {
         st->time_total = now_seconds() - started_at;

@@ -34,6 +34,16 @@ typedef int (*fbg_modes_fn)(double t, const double *x, const double *p, double *
  * into d[4 j .. 4 j + 3] (p: the parameters followed by the modes). */
 typedef int (*fbg_timed_fn)(double t, const double *p, double *d);
 
+/* A sparse derivative of the model, for forward sensitivities (fbg_model.dfdp ...): `values` writes
+ * its nnz nonzeros in compressed-column order, the pattern in colptr (n_cols + 1 entries) and
+ * rowind (nnz).  values == NULL: not generated (the library was compiled without sensitivities). */
+typedef struct fbg_derivative {
+    fbg_jacobian_fn values;
+    int nnz;
+    const int *colptr;
+    const int *rowind;
+} fbg_derivative;
+
 typedef struct fbg_model {
     int n_states;
     int n_params;
@@ -52,6 +62,12 @@ typedef struct fbg_model {
     int n_timed;
     const int *timed_surfaces;  /* their indices among the n_modes surfaces */
     fbg_timed_fn timed_derivatives;
+    /* Forward sensitivities (fingerbg_compiler/sensitivity.py; all zero in a library compiled
+     * without them).  p below is the parameters followed by the modes, as everywhere. */
+    fbg_derivative dfdp;    /* df/dp:         n_states  x n_params */
+    fbg_derivative dx0dp;   /* dx0/dp:        n_states  x n_params (t and x unused) */
+    fbg_derivative dydxp;   /* dy/d[x, p]:    n_outputs x (n_states + n_params) */
+    fbg_derivative dgdxpt;  /* dg/d[x, p, t]: n_modes   x (n_states + n_params + 1) */
 } fbg_model;
 
 /* Linear solvers (fbg_options.linear_solver). */
@@ -67,6 +83,27 @@ typedef struct fbg_model {
  * been called before.  A nonzero return stops the run with FBG_ERR_INTERRUPTED, the rows written
  * so far kept. */
 typedef int (*fbg_progress_fn)(void *user, double t, double t_end, long steps);
+
+/* Forward sensitivities (fbg_options.sensitivity; CVODES).  Sensitivity k is the derivative along
+ * the direction directions[k * n_params ...] of parameter space (a unit vector for the partial
+ * derivative by one parameter; with the derivatives of the defaults that follow it, the total
+ * one).  The runtime integrates ds_k/dt = df/dx s_k + df/dp v_k from s_k(t0) = s0[k * n_states ...]
+ * and writes, at output time i, ds_k into xs_out[(i * n_sens + k) * n_states ...] and
+ * dy/dtheta_k = dy/dx s_k + dy/dp v_k into ys_out[(i * n_sens + k) * n_outputs ...].  At a switch
+ * the sensitivities take the jump (f- - f+) dtau/dtheta_k of the crossed surface (fbg_runtime.c). */
+#define FBG_SENS_STAGGERED 0     /* CV_STAGGERED: the sensitivities corrected after the states */
+#define FBG_SENS_SIMULTANEOUS 1  /* CV_SIMULTANEOUS: states and sensitivities in one Newton system */
+typedef struct fbg_sensitivity {
+    int n_sens;
+    const double *directions;  /* n_sens x n_params */
+    const double *s0;          /* n_sens x n_states: ds_k at t0 */
+    const double *scale;       /* n_sens typical magnitudes of theta_k (CVODES' pbar: the sensitivities'
+                                * absolute tolerances are the states' divided by them); NULL: 1 */
+    int method;                /* FBG_SENS_* */
+    int no_error_control;      /* nonzero: the sensitivities stay out of the local error test */
+    double *xs_out;            /* n_out x n_sens x n_states */
+    double *ys_out;            /* n_out x n_sens x n_outputs (may be NULL without outputs) */
+} fbg_sensitivity;
 
 typedef struct fbg_options {
     double rtol;          /* scalar relative tolerance */
@@ -86,6 +123,7 @@ typedef struct fbg_options {
     fbg_progress_fn progress;  /* optional (NULL: none): called after an output row is written, */
     void *progress_user;       /* with this first argument, when progress_interval seconds of */
     double progress_interval;  /* wall-clock time (CLOCK_MONOTONIC) passed since the last call */
+    const fbg_sensitivity *sensitivity;  /* forward sensitivities, NULL: none */
 } fbg_options;
 
 typedef struct fbg_stats {
@@ -116,6 +154,13 @@ typedef struct fbg_stats {
     int flag;                /* 0 on success, else an FBG_ERR_* or CVODE flag */
     char flag_name[64];      /* e.g. "CV_TOO_MUCH_WORK" */
     char message[512];       /* human-readable cause */
+    /* Forward sensitivities (fbg_options.sensitivity) */
+    long sens_rhs_evals;     /* calls of the sensitivity right-hand side */
+    long sens_err_test_fails;
+    long sens_jumps;         /* switches at which the sensitivities took a jump */
+    long sens_grazing;       /* switches crossed tangentially (dg/dt = 0): no jump could be formed */
+    double sens_grazing_t;   /* the first of those (-1: none) */
+    int sens_grazing_surface;
 } fbg_stats;
 
 /* Runtime errors that are not CVODE flags (CVODE's own flags are negative

@@ -20,6 +20,7 @@ from . import __version__
 from .equations import StateEquations
 from .errors import BuildError
 from .resources import resource_dir
+from .sensitivity import derive_sensitivity_matrices
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .timescales import surface_timescales
@@ -273,7 +274,34 @@ def _jacobian_entries(jacobian, body: dict, printer) -> dict:
                            for entry, value in copies]}
 
 
-def generate_c(equations: StateEquations) -> CSource:
+def _sensitivity_context(equations: StateEquations, base: dict) -> dict:
+    """The derivatives forward sensitivities need (sensitivity.py), as the template's `sens`: for
+    each matrix its body, its entries (named by row and column in the comments) and its pattern."""
+    matrices = derive_sensitivity_matrices(equations)
+    states = [s.name for s in equations.states]
+    params = [p.name for p in equations.parameters]
+    rows = {"parameters": [f"d/dt {n}" for n in states], "initial": [f"{n}(t0)" for n in states],
+            "outputs": [o.name for o in equations.outputs], "roots": [f"g[{k}]" for k in range(len(equations.roots))]}
+    cols = {"parameters": params, "initial": params, "outputs": states + params, "roots": states + params + ["t"]}
+    context = {}
+    for key, matrix in (("parameters", matrices.parameters), ("initial", matrices.initial),
+                        ("outputs", matrices.outputs), ("roots", matrices.roots)):
+        body, printer = _body(matrix.assignments, base, [e for _, _, e in matrix.entries])
+        entries = _jacobian_entries(matrix, body, printer)
+        for group in ("jac_entries", "jac_copies"):
+            for e in entries[group]:
+                e["what"] = f"d({rows[key][e['row']]})/d({cols[key][e['col']]})"
+        context[key] = {"body": body, "entries": entries["jac_entries"], "copies": entries["jac_copies"],
+                        "nnz": matrix.nnz, "colptr": matrix.column_pointers(), "rowind": matrix.row_indices(),
+                        "shape": (matrix.n_rows, matrix.n_cols)}
+    return context
+
+
+def generate_c(equations: StateEquations, sensitivities: bool = False) -> CSource:
+    """The model's C; with `sensitivities`, also the derivatives forward sensitivities need (df/dp,
+    dx0/dp, the outputs' and the switching surfaces' derivatives: sensitivity.py), which cost as
+    much again to generate and compile on a large model, so they go into a library of their own,
+    built when a simulation first asks for sensitivities."""
     base = {equations.time: "t"}
     base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
     base.update({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
@@ -317,6 +345,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),
         "jac_bandwidths": jacobian.bandwidths(),
+        "sens": _sensitivity_context(equations, base) if sensitivities else None,
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)

@@ -124,6 +124,53 @@ def evaluate(tree, values):
     return float(_BY_NAME[op](*items))
 
 
+# d f(a)/da for the functions of one argument, for `slope`
+_SLOPES = {
+    "sin": math.cos, "cos": lambda a: -math.sin(a), "tan": lambda a: 1 + math.tan(a) ** 2,
+    "asin": lambda a: 1 / math.sqrt(1 - a * a), "acos": lambda a: -1 / math.sqrt(1 - a * a),
+    "atan": lambda a: 1 / (1 + a * a), "sinh": math.cosh, "cosh": math.sinh, "tanh": lambda a: 1 - math.tanh(a) ** 2,
+    "asinh": lambda a: 1 / math.sqrt(a * a + 1), "acosh": lambda a: 1 / math.sqrt(a * a - 1),
+    "atanh": lambda a: 1 / (1 - a * a), "exp": math.exp, "log": lambda a: 1 / a, "Abs": _sign,
+    "sign": lambda a: 0.0,
+}
+
+
+def slope(tree, values, tangent) -> tuple[float, float]:
+    """The value of a default's tree and its derivative along `tangent` (`tangent[i]`: d parameter
+    i / d theta, 0 where absent), by forward differentiation of the tree (exact, as the tree is).
+    A piecewise takes its branch's slope; Min and Max the slope of the argument they pick."""
+    if isinstance(tree, (int, float)) and not isinstance(tree, bool):
+        return float(tree), 0.0
+    op, *args = tree
+    if op == "p":
+        return float(values[args[0]]), float(tangent.get(args[0], 0.0))
+    if op == "piecewise":
+        for condition, value in zip(args[::2], args[1::2]):
+            if evaluate(condition, values):
+                return slope(value, values, tangent)
+        return math.nan, math.nan
+    items = [slope(a, values, tangent) for a in args]
+    if op == "+":
+        return math.fsum(v for v, _ in items), math.fsum(d for _, d in items)
+    if op == "*":
+        value, derivative = 1.0, 0.0
+        for v, d in items:
+            value, derivative = value * v, derivative * v + value * d
+        return value, derivative
+    if op == "^":
+        (a, da), (b, db) = items
+        value = a ** b
+        return value, (b * a ** (b - 1) * da if da else 0.0) + (value * math.log(a) * db if db else 0.0)
+    if op == "atan2":
+        (y, dy), (x, dx) = items
+        return math.atan2(y, x), (x * dy - y * dx) / (x * x + y * y)
+    if op in ("Min", "Max"):
+        pick = (min if op == "Min" else max)(items, key=lambda item: item[0])
+        return pick
+    (a, da), = items
+    return float(_BY_NAME[op](a)), (_SLOPES[op](a) * da if da else 0.0)
+
+
 _ARITY = {"+": (1, None), "*": (1, None), "^": (2, 2), "piecewise": (2, None), "and": (1, None),
           "or": (1, None), "not": (1, 1), "atan2": (2, 2), "Min": (1, None), "Max": (1, None),
           **{name: (2, 2) for name in _COMPARE},

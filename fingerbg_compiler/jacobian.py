@@ -29,12 +29,7 @@ class Jacobian:
         return len(self.entries)
 
     def column_pointers(self) -> list[int]:
-        pointers = [0] * (self.n + 1)
-        for _, col, _ in self.entries:
-            pointers[col + 1] += 1
-        for j in range(self.n):
-            pointers[j + 1] += pointers[j]
-        return pointers
+        return _column_pointers(self.entries, self.n)
 
     def row_indices(self) -> list[int]:
         return [row for row, _, _ in self.entries]
@@ -186,22 +181,66 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str 
     return program, gradient
 
 
-def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
-                    derivatives: tuple[sp.Expr, ...]) -> Jacobian:
-    added, gradient = forward_gradients([s.symbol for s in states], [s.name for s in states], assignments)
-    program = list(assignments) + added
+def _column_pointers(entries, n_cols: int) -> list[int]:
+    pointers = [0] * (n_cols + 1)
+    for _, col, _ in entries:
+        pointers[col + 1] += 1
+    for j in range(n_cols):
+        pointers[j + 1] += pointers[j]
+    return pointers
 
+
+def _compressed(assignments, expressions, seeds, seed_names, tag: str, extra=()):
+    """The nonzero d(expressions)/d(seeds) in compressed-column order, with the steps they need
+    (pruned, common subexpressions shared): forward differentiation along `assignments`.  `extra`:
+    (row, column) entries stored even when structurally zero."""
+    added, gradient = forward_gradients(list(seeds), list(seed_names), assignments, tag)
+    program = list(assignments) + added
     entries = {}
-    for row, d in enumerate(derivatives):
+    for row, d in enumerate(expressions):
         for col, e in gradient(d).items():
             entries[(row, col)] = e
-    # The diagonal is always stored (as an explicit zero if need be): CVODE forms I - gamma*J
-    # in place, so a sparse matrix then keeps its pattern.
-    for j in range(len(states)):
-        entries.setdefault((j, j), sp.Integer(0))
-    entries = [(r, c, e) for (r, c), e in entries.items()]
-    entries.sort(key=lambda rce: (rce[1], rce[0]))
+    for rc in extra:
+        entries.setdefault(rc, sp.Integer(0))
+    entries = sorted(((r, c, e) for (r, c), e in entries.items()), key=lambda rce: (rce[1], rce[0]))
     values = [e for _, _, e in entries]
     needed = prune(program, values)
     needed, values = share_subexpressions(needed, values, "z")
-    return Jacobian(tuple(needed), tuple((r, c, v) for (r, c, _), v in zip(entries, values)), len(states))
+    return tuple(needed), tuple((r, c, v) for (r, c, _), v in zip(entries, values))
+
+
+@dataclass(frozen=True)
+class DerivativeMatrix:
+    """d(expressions)/d(seeds), rectangular, as assignments and nonzero entries in compressed-column
+    order: the Jacobian's construction for any columns (parameters, inputs, states and time)."""
+
+    assignments: tuple
+    entries: tuple[tuple[int, int, sp.Expr], ...]  # (row, column, value), sorted by column then row
+    n_rows: int
+    n_cols: int
+
+    @property
+    def nnz(self) -> int:
+        return len(self.entries)
+
+    def column_pointers(self) -> list[int]:
+        return _column_pointers(self.entries, self.n_cols)
+
+    def row_indices(self) -> list[int]:
+        return [row for row, _, _ in self.entries]
+
+
+def derive_matrix(assignments, expressions, seeds, seed_names, tag: str = "") -> DerivativeMatrix:
+    """d(expressions)/d(seeds) along the straight-line program `assignments` (seeds: symbols the
+    program reads: states, parameters, inputs, t)."""
+    needed, entries = _compressed(assignments, expressions, seeds, seed_names, tag)
+    return DerivativeMatrix(needed, entries, len(expressions), len(seeds))
+
+
+def derive_jacobian(states: tuple, assignments: tuple[Assignment, ...],
+                    derivatives: tuple[sp.Expr, ...]) -> Jacobian:
+    # The diagonal is always stored (as an explicit zero if need be): CVODE forms I - gamma*J
+    # in place, so a sparse matrix then keeps its pattern.
+    needed, entries = _compressed(assignments, derivatives, [s.symbol for s in states], [s.name for s in states],
+                                  "", extra=[(j, j) for j in range(len(states))])
+    return Jacobian(needed, entries, len(states))

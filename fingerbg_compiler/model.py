@@ -39,11 +39,11 @@ from .elaborate import elaborate, normalise_define, source_files
 from .equations import StateEquations, derive_equations
 from .errors import BuildError, Interrupted, SimulationError
 from .flatten import flatten
-from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
+from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, slope, validated_info
 from .progress import INTERVAL as PROGRESS_INTERVAL
 from .progress import RunProgress
 from .resources import resource_dir
-from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
+from .simulation import LINEAR_SOLVERS, SENSITIVITY_METHODS, Event, Result, SensitivityRequest, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
 from .timescales import MIXED as MIXED_SURFACE
 from .vectors import expand_vectors
@@ -170,7 +170,9 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
             info, library = cached
             for warning in info.warnings:
                 warnings.warn(warning, CausalityWarning, stacklevel=2)
-            return Model(info, library, origin=(text, name, key, define))
+            model = Model(info, library, origin=(text, name, key, define))
+            model.cache_dir = root
+            return model
     front = _analysed(text, name, key, define)
     for diagnostic in front.causal.warnings:
         warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
@@ -192,7 +194,9 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
             os.replace(staged, info_path)
         if key in _FRONTENDS:
             _INFOS[(key, library.key, info_path)] = info
-    return Model(info, library, front=front, source=source, origin=(text, name, key, define))
+    model = Model(info, library, front=front, source=source, origin=(text, name, key, define))
+    model.cache_dir = root
+    return model
 
 
 def _cached_model(info_path: Path, root: Path) -> tuple[ModelInfo, Library] | None:
@@ -272,6 +276,8 @@ class Model(Simulator):
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
         self._front, self._source, self._origin = front, source, origin
+        self._sensitivity_library: Library | None = None  # built when a run first asks for sensitivities
+        self.cache_dir: Path | None = None  # where compile() keeps the libraries (None: cache_root())
 
     def simulate_many(self, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
                       store=None, **simulate_kwargs):
@@ -474,11 +480,94 @@ class Model(Simulator):
                                  f"with h_max below its time scale to be sure")
         return notes
 
+    # ---- forward sensitivities (docs/analysis.md; the C side in csrc/fbg_runtime.c) ----
+
+    supports_sensitivities = True
+
+    def default_slope(self, i: int, values: np.ndarray, tangent: dict) -> float:
+        """d default_i / d theta, exactly, by forward differentiation of its tree (info.slope)."""
+        entry = self.info.defaults[i]
+        if isinstance(entry, (list, tuple)) and not callable(entry[0]):
+            tree, used = entry
+            return slope(tree, {j: values[j] for j in used}, tangent)[1]
+        return super().default_slope(i, values, tangent)
+
+    def sensitivity_library(self) -> Library:
+        """The model's library with the derivatives forward sensitivities need (codegen.generate_c
+        with sensitivities): built from the equations the first time (derived again for a model
+        loaded from the cache), then found in the cache by the key kept beside the model's."""
+        if self._sensitivity_library is not None:
+            return self._sensitivity_library
+        from .build import is_cache_key
+
+        root = self.cache_dir or cache_root()
+        key = self._origin[2] if self._origin else None
+        pointer = root / "models" / key[:2] / f"{key}.sensitivities" if key else None
+        library = None
+        if pointer is not None and pointer.is_file():
+            kept = pointer.read_text().strip()
+            library = load_cached_library(kept, root) if is_cache_key(kept) else None
+        if library is None:
+            library = build_library(generate_c(self.equations, sensitivities=True), root)
+            if pointer is not None:
+                pointer.parent.mkdir(parents=True, exist_ok=True)
+                staged = pointer.with_suffix(f".{os.getpid()}.tmp")
+                staged.write_text(library.key)
+                os.replace(staged, pointer)
+        d = library.lib.fbgm_descriptor()
+        if (d.n_states, d.n_params, d.n_outputs, d.n_modes) != (
+                len(self.state_names), len(self.parameter_names), len(self.output_names), len(self.info.surfaces)) \
+                or d.dfdp.values == self._ffi.NULL:
+            raise BuildError("the library built for sensitivities does not match the model (compile it again)")
+        self._sensitivity_library = library
+        return library
+
+    def _sensitivity_struct(self, lib, request: SensitivityRequest, x0: np.ndarray, p: np.ndarray, t0: float,
+                            rows: int):
+        """The fbg_sensitivity of a run, the arrays it points to (kept alive by the caller) and the
+        result arrays.  s0 = dx0/dp v_k from the generated dx0/dp, 0 for states given in `initial`."""
+        ffi = self._ffi
+        d = lib.fbgm_descriptor()
+        n, n_sens = len(self.state_names), len(request.names)
+        values = np.zeros(max(d.dx0dp.nnz, 1))
+        d.dx0dp.values(t0, ffi.from_buffer("double[]", x0), ffi.from_buffer("double[]", p),
+                       ffi.from_buffer("double[]", values))
+        colptr = np.array(ffi.unpack(d.dx0dp.colptr, len(p) + 1))
+        rowind = np.array(ffi.unpack(d.dx0dp.rowind, d.dx0dp.nnz), dtype=int)
+        dx0dp = np.zeros((n, len(p)))
+        dx0dp[rowind, np.repeat(np.arange(len(p)), np.diff(colptr))] = values[:d.dx0dp.nnz]
+        s0 = request.directions @ dx0dp.T  # (n_sens, n)
+        s0[:, list(request.held_initial)] = 0.0
+        arrays = [np.ascontiguousarray(request.directions), np.ascontiguousarray(s0),
+                  np.ascontiguousarray(request.scale, dtype=float),
+                  np.zeros((rows, n_sens, n)), np.zeros((rows, n_sens, len(self.output_names)))]
+        spec = ffi.new("fbg_sensitivity *")
+        spec.n_sens = n_sens
+        spec.directions, spec.s0, spec.scale = (ffi.from_buffer("double[]", a) for a in arrays[:3])
+        spec.method = SENSITIVITY_METHODS.index(request.method)
+        spec.no_error_control = 0 if request.error_control else 1
+        spec.xs_out = ffi.from_buffer("double[]", arrays[3])
+        spec.ys_out = ffi.from_buffer("double[]", arrays[4]) if self.output_names else ffi.NULL
+        return spec, arrays
+
+    def _sensitivity_warnings(self, stats) -> list[str]:
+        if not stats.sens_grazing:
+            return []
+        k = stats.sens_grazing_surface
+        return [f"sensitivities: {stats.sens_grazing} switch{'es' if stats.sens_grazing > 1 else ''} crossed tangentially "
+                f"(the first of switching surface {k} ({self.info.surfaces[k]}) at t = {stats.sens_grazing_t:.9g}), "
+                "where the time of the switch has no derivative: the sensitivities went on without a jump there"]
+
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,
-                   progress: bool | None = False):
+                   progress: bool | None = False, sensitivity: SensitivityRequest | None = None):
         """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
-        start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted."""
+        start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted.
+        `sensitivity`: the run goes to the sensitivity library and stats["sensitivities"] holds the
+        state and output sensitivities."""
         ffi, lib = self._ffi, self._lib
+        if sensitivity is not None:
+            lib = self.sensitivity_library().lib
+            sens_spec, sens_arrays = self._sensitivity_struct(lib, sensitivity, x0, p, t0, len(times))
         n = len(times)
         states = np.empty((n, len(self.state_names)))  # the runtime writes every row it reaches
         outputs = np.empty((n, len(self.output_names)))
@@ -505,6 +594,8 @@ class Model(Simulator):
         watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
         if watch is not None:
             opts.progress, opts.progress_user, opts.progress_interval = watch.callback, watch.handle, PROGRESS_INTERVAL
+        if sensitivity is not None:
+            opts.sensitivity = sens_spec
         try:
             flag = lib.fbgm_simulate(
                 ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
@@ -522,6 +613,10 @@ class Model(Simulator):
                           for t, c in zip(event_times[:stored], event_codes[:stored])]
         info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
         info["warnings"] = self._switching_warnings(stats, options, stored)
+        if sensitivity is not None:
+            info.update(sens_rhs_evals=stats.sens_rhs_evals, sens_err_test_fails=stats.sens_err_test_fails,
+                        sens_jumps=stats.sens_jumps, sensitivities=(sens_arrays[3], sens_arrays[4]))
+            info["warnings"] += self._sensitivity_warnings(stats)
         if flag != 0:
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],

@@ -50,6 +50,24 @@ class SimulationWarning(UserWarning):
 LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu", "band")
 
 
+SENSITIVITY_METHODS = ("staggered", "simultaneous")  # in the order of FBG_SENS_*
+
+
+@dataclass(frozen=True)
+class SensitivityRequest:
+    """What `simulate(sensitivities=...)` asks of the integrator, checked: for each named parameter
+    theta_k its direction dp/dtheta_k in parameter space (total: the defaults that read theta_k
+    follow it), its magnitude (the scale of its sensitivities' tolerances), and the states whose
+    initial value was given (their initial sensitivity is 0)."""
+
+    names: tuple[str, ...]
+    directions: np.ndarray  # (n_sens, n_params)
+    scale: np.ndarray  # (n_sens,)
+    held_initial: tuple[int, ...]
+    method: str  # one of SENSITIVITY_METHODS
+    error_control: bool
+
+
 @dataclass(frozen=True)
 class Event:
     """A switching event: surface `surface` crossed zero at time `t` (direction +1 rising, -1 falling)."""
@@ -103,6 +121,11 @@ class Result:
     parameters: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)  # texts, also issued as SimulationWarning
     violations: list = field(default_factory=list)  # Violation, one per invariant that did not hold
+    # simulate(sensitivities=[...]): the parameters, and d(state)/d(parameter), d(output)/d(parameter)
+    # at the output times, shaped (len(t), n_sens, n_states) and (len(t), n_sens, n_outputs)
+    sensitivity_parameters: tuple = ()
+    state_sensitivities: np.ndarray | None = None
+    output_sensitivities: np.ndarray | None = None
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
@@ -117,6 +140,24 @@ class Result:
         if entries:
             shape, names = entries
             return np.stack([self[n] for n in names], axis=-1).reshape((len(self.t),) + shape)
+        raise KeyError(f"no state or output named {name!r}; have {', '.join(self.names)}")
+
+    def sensitivity(self, name: str, param: str) -> np.ndarray:
+        """d name / d param at the output times: `name` a state or output (a vector or matrix of the
+        model as for `result[name]`), `param` one of the parameters of `simulate(sensitivities=...)`.
+        The derivative is total: a parameter whose default reads `param` follows it."""
+        if param not in self.sensitivity_parameters:
+            have = ", ".join(self.sensitivity_parameters) or "none (simulate(..., sensitivities=[...]) computes them)"
+            raise KeyError(f"no sensitivities with respect to {param!r}; this result has them for: {have}")
+        k = self.sensitivity_parameters.index(param)
+        if name in self.state_names:
+            return self.state_sensitivities[:, k, self.state_names.index(name)]
+        if name in self.output_names:
+            return self.output_sensitivities[:, k, self.output_names.index(name)]
+        entries = vector_entries(name, self.names)
+        if entries:
+            shape, names = entries
+            return np.stack([self.sensitivity(n, param) for n in names], axis=-1).reshape((len(self.t),) + shape)
         raise KeyError(f"no state or output named {name!r}; have {', '.join(self.names)}")
 
     def __contains__(self, name: str) -> bool:
@@ -476,20 +517,91 @@ class Simulator:
             raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
         return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval))
 
-    def check_result_size(self, rows: int, max_result_bytes: float) -> None:
-        """Refuse, before anything is allocated, results larger than `max_result_bytes`."""
+    def check_result_size(self, rows: int, max_result_bytes: float, n_sens: int = 0) -> None:
+        """Refuse, before anything is allocated, results larger than `max_result_bytes` (with the
+        sensitivities: n_sens more values per state and output)."""
         limit = real_number("max_result_bytes", max_result_bytes, finite=False)
-        size = rows * (1 + len(self.state_names) + len(self.output_names)) * 8
+        size = rows * (1 + (1 + n_sens) * (len(self.state_names) + len(self.output_names))) * 8
         if size > limit:
             raise ArgumentError(
                 f"the results would take {size / 2**30:.3g} GiB ({rows} output times x (t, "
-                f"{len(self.state_names)} states, {len(self.output_names)} outputs) x 8 bytes), more than "
+                f"{len(self.state_names)} states, {len(self.output_names)} outputs{f', {n_sens} sensitivities of each' if n_sens else ''}) x 8 bytes), more than "
                 f"max_result_bytes = {limit:.4g} ({limit / 2**30:.3g} GiB); choose fewer output times (a larger "
                 "dt) or raise max_result_bytes")
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
         raise NotImplementedError
+
+    supports_sensitivities = False  # the compiled model has them (CVODES); the reference has none
+
+    def sensitivity_names(self, sensitivities) -> tuple[str, ...]:
+        """The parameters of `simulate(sensitivities=...)`, checked: a name or a list of names."""
+        if not self.supports_sensitivities:
+            raise ArgumentError("sensitivities are computed by the compiled model (CVODES, in C); the pure-Python "
+                                "reference does not compute them")
+        names = [sensitivities] if isinstance(sensitivities, str) else sensitivities
+        if isinstance(names, Mapping) or not hasattr(names, "__iter__"):
+            raise ArgumentError(f"sensitivities must be a list of parameter names, got {brief(sensitivities)}")
+        names = list(names)
+        if not names:
+            raise ArgumentError("sensitivities is empty: name the parameters, e.g. sensitivities=['k']")
+        for name in names:
+            if not isinstance(name, str):
+                raise ArgumentError(f"sensitivities: parameter names are strings, got {brief(name)}")
+            if name in self._index:
+                continue
+            entries = vector_entries(name, self.parameter_names)
+            if entries:
+                raise ArgumentError(f"sensitivities: parameter {name!r} is {_shape_text(entries[0])}; name its "
+                                    f"entries: {', '.join(entries[1][:3])}{', ...' if len(entries[1]) > 3 else ''}")
+            raise ArgumentError(f"sensitivities: unknown parameter {name!r}; the model's parameters are: "
+                                f"{', '.join(self.parameter_names) or 'none'}")
+        if len(set(names)) < len(names):
+            twice = next(n for n in names if names.count(n) > 1)
+            raise ArgumentError(f"sensitivities: parameter {twice!r} is named twice")
+        return tuple(names)
+
+    def default_slope(self, i: int, values: np.ndarray, tangent: dict) -> float:
+        """d default_i / d theta along `tangent` ({parameter: d parameter / d theta}): central
+        differences of its function (the compiled model differentiates its tree exactly)."""
+        function, used = self._defaults[i]
+        total = 0.0
+        for position, j in enumerate(used):
+            if not tangent.get(j):
+                continue
+            args = [values[u] for u in used]
+            h = 1e-6 * max(1.0, abs(args[position]))
+            args[position] += h
+            up = function(*args)
+            args[position] -= 2 * h
+            total += (up - function(*args)) / (2 * h) * tangent[j]
+        return float(total)
+
+    def sensitivity_request(self, sensitivities, p: np.ndarray, params: dict | None, initial: dict | None,
+                            method: str = "staggered", error_control: bool = True) -> SensitivityRequest:
+        """The directions dp/dtheta_k of the named parameters at `p`: theta_k itself, and every default
+        that reads it (directly or through others) unless that parameter was given in `params`."""
+        names = self.sensitivity_names(sensitivities)
+        if not isinstance(method, str) or method not in SENSITIVITY_METHODS:
+            raise ArgumentError(f"sensitivity_method must be one of {', '.join(SENSITIVITY_METHODS)}, got {brief(method)}")
+        given = {self._index[k] for k in self._scalar_parameters(_name_table("params", "parameter", params))}
+        directions = np.zeros((len(names), len(p)))
+        for k, name in enumerate(names):
+            j = self._index[name]
+            tangent = {j: 1.0}
+            for i in sorted(self._readers_of(frozenset({j})) - given):
+                d = self.default_slope(i, p, tangent)
+                if not math.isfinite(d):
+                    raise ArgumentError(f"sensitivities: the default of parameter {self.parameter_names[i]!r} cannot be "
+                                        f"differentiated by {name!r} here (its slope is {d})")
+                if d:
+                    tangent[i] = d
+            directions[k, list(tangent)] = list(tangent.values())
+        scale = np.array([abs(p[self._index[n]]) or 1.0 for n in names])
+        held = tuple(sorted(self.state_names.index(n) for n in _name_table("initial", "state", initial)
+                            if n in self.state_names))
+        return SensitivityRequest(names, directions, scale, held, method, bool(error_control))
 
     def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False):
         """Return (states, outputs, stats) at `times`; raise SimulationError on failure."""
@@ -502,7 +614,8 @@ class Simulator:
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
                  strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
-                 progress: bool | None = None) -> Result:
+                 progress: bool | None = None, sensitivities=None, sensitivity_method: str = "staggered",
+                 sensitivity_error_control: bool = True) -> Result:
         """`max_events_per_interval`: more switching events than this between two output times stop the
         run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed.  `strict`: an
         invariant of the model that is violated raises InvariantError (by default it is reported in
@@ -510,21 +623,34 @@ class Simulator:
         states and outputs, 8 bytes each) are refused before anything is allocated.  `progress`: a
         tqdm bar at output times, None (default) for runs that take over 2 s, True from the start,
         False none; unless False, Ctrl-C raises `Interrupted` whose `.result` holds the rows up to
-        then (fingerbg_compiler/progress.py)."""
+        then (fingerbg_compiler/progress.py).  `sensitivities`: parameter names whose forward
+        sensitivities are integrated with the states (CVODES; `result.sensitivity(name, param)`;
+        docs/analysis.md), `sensitivity_method` "staggered" or "simultaneous", and
+        `sensitivity_error_control` whether they are in the local error test."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
         times = time_grid(t_end, dt, t_eval, t0)
-        self.check_result_size(len(times), max_result_bytes)
+        request_names = self.sensitivity_names(sensitivities) if sensitivities is not None else ()
+        self.check_result_size(len(times), max_result_bytes, len(request_names))
         p = self.parameter_vector(params)
         x0 = self.apply_initial(self.initial_state(p), initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval)
-        states, outputs, stats = self._integrate(times, x0, p, options, t0, progress)
+        if request_names:
+            request = self.sensitivity_request(request_names, p, params, initial, sensitivity_method,
+                                               sensitivity_error_control)
+            states, outputs, stats = self._integrate(times, x0, p, options, t0, progress, sensitivity=request)
+        else:
+            states, outputs, stats = self._integrate(times, x0, p, options, t0, progress)
+        sensitivity = stats.pop("sensitivities", None)
         notes = stats.pop("warnings", [])
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
         result = Result(times, self.state_names, self.output_names, states, outputs, stats,
                         dict(zip(self.parameter_names, p.tolist())), notes)
+        if sensitivity is not None:
+            result.sensitivity_parameters = request_names
+            result.state_sensitivities, result.output_sensitivities = sensitivity
         return self.checked(result, strict)
 
     invariants: tuple = ()  # ModelInfo.invariants: [name, kind, value index, tolerance index, where]
