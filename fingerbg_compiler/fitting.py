@@ -3,8 +3,10 @@
 Weighted nonlinear least squares with scipy.optimize.least_squares (trust-region reflective, within
 the bounds) on the residuals w (model - data) of one or more experiments: simulated trajectories
 (`kind="trajectory"`) or steady states (`kind="steady_state"`, `Model.steady_state`).  The Jacobian
-of the residuals is taken by finite differences of the simulations; `jacobian=` is where forward
-sensitivities (CVODES, issue 16 item 4) will plug in.  The covariance is the Gauss-Newton one,
+of the residuals is taken by finite differences of the simulations, or, for trajectories with
+`jacobian="sensitivities"`, from the forward sensitivities integrated with them (CVODES:
+`simulate(sensitivities=...)`), one simulation per Jacobian instead of one per parameter and
+without the finite differences' truncation error.  The covariance is the Gauss-Newton one,
 (J^T J)^-1 scaled by the residual variance (or not, `absolute_sigma=True`, when the weights are
 1/sigma of a known noise), with t-distribution confidence intervals.
 """
@@ -93,9 +95,9 @@ def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str =
         raise ArgumentError(f"kind must be one of {', '.join(KINDS)}, got {brief(kind)}")
     if jacobian not in JACOBIANS:
         raise ArgumentError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {brief(jacobian)}")
-    if jacobian == "sensitivities":
-        raise ArgumentError("jacobian='sensitivities' needs simulate(sensitivities=...), which this version does not "
-                            "have yet (issue 16, item 4); use jacobian='finite-differences'")
+    if jacobian == "sensitivities" and kind != "trajectory":
+        raise ArgumentError("jacobian='sensitivities' is for kind='trajectory' (the sensitivities of a simulation); "
+                            "a steady-state fit takes jacobian='finite-differences'")
     level = real_number("level", level)
     if not 0 < level < 1:
         raise ArgumentError(f"level must be between 0 and 1, got {level}")
@@ -104,12 +106,13 @@ def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str =
     fitted = _fitted_names(model, experiments, outputs)
     weight_of = _weights(weights, fitted, experiments)
     options = {**FIT_SIMULATION, **simulate_kwargs} if kind == "trajectory" else dict(simulate_kwargs)
-    problem = _Residuals(model, kind, names, experiments, fitted, weight_of, options)
+    problem = _Residuals(model, kind, names, experiments, fitted, weight_of, options, jacobian == "sensitivities")
     scale = np.where(start != 0, np.abs(start), np.where(np.isfinite(high - low), high - low, 1.0))
     began = time.perf_counter()
     from scipy.optimize import least_squares
 
-    solution = least_squares(problem, start, jac="2-point", bounds=(low, high), method="trf", x_scale=scale,
+    solution = least_squares(problem, start, jac=problem.jacobian if problem.sensitivities else "2-point",
+                             bounds=(low, high), method="trf", x_scale=scale,
                              diff_step=diff_step, ftol=tolerance, xtol=tolerance, gtol=tolerance, max_nfev=max_nfev)
     seconds = time.perf_counter() - began
     return _result(names, solution, problem, low, high, absolute_sigma, level, seconds)
@@ -231,21 +234,27 @@ def _weights(weights, names, experiments) -> dict:
 class _Residuals:
     """theta -> the weighted residuals of every experiment (a failed simulation is a FitError)."""
 
-    def __init__(self, model, kind, names, experiments, fitted, weights, options) -> None:
+    def __init__(self, model, kind, names, experiments, fitted, weights, options, sensitivities=False) -> None:
         self.model, self.kind, self.names = model, kind, names
         self.experiments, self.fitted, self.weights, self.options = experiments, fitted, weights, options
         self.guesses: dict[int, object] = {}  # steady states: warm starts, by experiment
+        self.sensitivities = sensitivities  # simulate with them: the Jacobian comes with the residuals
+        self.last: tuple | None = None  # (theta, the derivatives of the predictions there)
 
     def predictions(self, theta) -> list[dict]:
         values = dict(zip(self.names, map(float, theta)))
-        out = []
+        out, slopes = [], []
         for k, e in enumerate(self.experiments):
             params = {**e.conditions, **values}
             try:
                 if self.kind == "trajectory":
+                    extra = {"sensitivities": self.names} if self.sensitivities else {}
                     run = self.model.simulate(t_eval=e.t, t0=min(0.0, float(e.t[0])), params=params,
-                                              initial=e.initial, **self.options)
+                                              initial=e.initial, **extra, **self.options)
                     out.append({n: run[n] for n in self.fitted if n in e.observed})
+                    if self.sensitivities:
+                        slopes.append({n: np.stack([run.sensitivity(n, q) for q in self.names], axis=-1)
+                                       for n in self.fitted if n in e.observed})
                 else:
                     ss = self.model.steady_state(params=params, guess=self.guesses.get(k, e.initial), fixed=e.fixed,
                                                  **self.options)
@@ -253,7 +262,23 @@ class _Residuals:
                     out.append({n: np.asarray(ss[n]) for n in self.fitted if n in e.observed})
             except FingerbgError as exc:
                 raise FitError(f"experiment {k} failed at {values}: {exc}") from exc
+        if self.sensitivities:
+            self.last = (np.array(theta, dtype=float), slopes)
         return out
+
+    def jacobian(self, theta) -> np.ndarray:
+        """d residuals / d theta from the sensitivities, in the order of the residuals (least_squares
+        asks at the point it has just evaluated: that simulation's sensitivities are used)."""
+        if self.last is None or not np.array_equal(self.last[0], theta):
+            self.predictions(theta)
+        rows = []
+        for e, slopes in zip(self.experiments, self.last[1]):
+            for n, d in slopes.items():
+                data = e.observed[n]
+                mask = np.isfinite(data)
+                w = np.broadcast_to(self.weights[n], data.shape)[mask]
+                rows.append(w[:, None] * d[mask])
+        return np.concatenate(rows) if rows else np.zeros((0, len(self.names)))
 
     def split(self, predictions):
         """Per experiment and name: (model - data, weight), NaN data left out."""

@@ -101,7 +101,7 @@ def test_bad_arguments():
         fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", outputs=["y"])
     with pytest.raises(ArgumentError, match=r"needs its times, data\['t'\]"):
         fb.fit(model, {"x": [0.0, 0.1]}, {"c": (0, 1)})
-    with pytest.raises(ArgumentError, match="item 4"):
+    with pytest.raises(ArgumentError, match="is for kind='trajectory'"):
         fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", jacobian="sensitivities")
     with pytest.raises(ArgumentError, match="kind must be one of"):
         fb.fit(model, data, {"c": (0, 1)}, kind="static")
