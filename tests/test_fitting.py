@@ -73,6 +73,24 @@ def test_rlc_trajectory_two_outputs():
     assert exact.chi2 < 1e-12
 
 
+@pytest.mark.parametrize("example, truth, start, outputs", [
+    ("mass_spring_damper.bg", {"k": 40.0, "b": 0.8}, {"k": (10.0, 100.0, 30.0), "b": (0.05, 5.0, 2.0)}, ["x"]),
+    ("rlc_series.bg", {"R": 2.0, "L": 0.5}, {"R": (0.5, 10.0, 1.0), "L": (0.1, 2.0, 0.8)}, ["i", "v_C"]),
+])
+def test_sensitivity_jacobian_gives_the_same_fit(example, truth, start, outputs):
+    """jacobian="sensitivities" (CVODES) against the finite differences: the same estimate (the minimum does
+    not depend on the Jacobian) and the same standard errors to the differences' truncation error."""
+    model = fb.compile(EXAMPLES / example)
+    run = model.simulate(t_end=2.0, dt=0.02, params=truth, rtol=1e-10, atol=1e-12)
+    data = noisy(run, outputs, 2e-3, seed=5)
+    by_differences = fb.fit(model, data, start, outputs=outputs, weights=1 / 2e-3)
+    by_sensitivities = fb.fit(model, data, start, outputs=outputs, weights=1 / 2e-3, jacobian="sensitivities")
+    assert by_sensitivities.success
+    assert by_sensitivities.estimate == pytest.approx(by_differences.estimate, rel=1e-6)
+    assert by_sensitivities.stderr == pytest.approx(by_differences.stderr, rel=1e-4)
+    check_recovered(by_sensitivities, truth)
+
+
 def test_linear_steady_state_fit_matches_closed_form():
     """x_j = c F_j + noise: the least-squares c = sum F x / sum F^2, its standard error s / sqrt(sum F^2)."""
     model = fb.compile(COMPLIANT)
