@@ -135,8 +135,15 @@ def _compile(args) -> int:
     _print_warnings(model)
     out = Path(args.output_dir)
     name = re.sub(r"\W", "_", Path(args.model).stem, flags=re.ASCII).lstrip("0123456789") or "model"
-    written = export_library(model.library, model.source, out, name)
-    state = "loaded from cache" if model.library.from_cache else f"built in {model.library.build_seconds:.2f} s"
+    library, source = model.library, model.source
+    if args.sensitivities:  # the library with the derivatives forward sensitivities need
+        from .build import build_library
+        from .codegen import generate_c
+
+        source = generate_c(model.equations, sensitivities=True)
+        library = build_library(source, model.cache_dir)
+    written = export_library(library, source, out, name)
+    state = "loaded from cache" if library.from_cache else f"built in {library.build_seconds:.2f} s"
     print(f"{args.model}: {len(model.state_names)} states, {len(model.parameter_names)} parameters, "
           f"{len(model.output_names)} outputs; library {state}")
     print(f"wrote {', '.join(str(p) for p in written)}")
@@ -296,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
                                        "headers of its C API, fbg_model_api.h) and the generated C to a folder")
     p.add_argument("model")
     p.add_argument("-o", "--output-dir", default="build/fingerbg")
+    p.add_argument("--sensitivities", action="store_true",
+                   help="also generate the derivatives forward sensitivities need (fbg_settings.n_sens; "
+                        "docs/c_api.md)")
     p.set_defaults(run=_compile)
 
     p = sub.add_parser("export-fmu", help="write the model as an FMI 2.0 FMU (Model Exchange and/or "

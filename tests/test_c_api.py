@@ -27,22 +27,22 @@ EXAMPLES = REPO / "models" / "examples"
 PROGRAM = Path(__file__).resolve().parent / "c_api" / "run_model.c"
 
 
-def export(model: Path, out: Path) -> subprocess.CompletedProcess:
+def export(model: Path, out: Path, *flags: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("CC", "LDSHARED")}
     env["PYTHONPATH"] = str(REPO)
-    return subprocess.run([sys.executable, "-m", "fingerbg_compiler.cli", "compile", str(model), "-o", str(out)],
-                          env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run([sys.executable, "-m", "fingerbg_compiler.cli", "compile", str(model), "-o", str(out),
+                           *flags], env=env, capture_output=True, text=True, timeout=600)
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """model stem -> (the folder `fingerbg compile` wrote, moved away from where it was written,
-    and the program linked against it)."""
+    and the program linked against it).  The sliding node's library has the sensitivities' derivatives."""
     programs = {}
-    for stem, path in (("mass_spring_damper", EXAMPLES / "mass_spring_damper.bg"),
-                       ("sliding_on_surface", EXAMPLES / "sliding_on_surface.bg")):
+    for stem, path, flags in (("mass_spring_damper", EXAMPLES / "mass_spring_damper.bg", ()),
+                              ("sliding_on_surface", EXAMPLES / "sliding_on_surface.bg", ("--sensitivities",))):
         first = tmp_path_factory.mktemp(stem) / "out"
-        proc = export(path, first)
+        proc = export(path, first, *flags)
         assert proc.returncode == 0, proc.stderr
         folder = first.parent / "moved"
         first.rename(folder)  # nothing may point at the folder it was written to
@@ -60,11 +60,17 @@ def run_program(exe: Path, t_end: float, n: int, rtol: float, atol: float, *sett
     proc = subprocess.run([str(exe), str(t_end), str(n), repr(rtol), repr(atol), *settings], env=env,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    lines = proc.stdout.strip().splitlines()
+    lines = [line for line in proc.stdout.strip().splitlines() if not line.startswith("d/d ")]
     table = np.array([[float(v) for v in line.split(",")] for line in lines[2:-1]])
+    sensitivities = {}
+    for line in proc.stdout.splitlines():
+        if line.startswith("d/d "):
+            name, *values = line[4:].split(",")
+            sensitivities.setdefault(name, []).append([float(v) for v in values])
     steps, events = re.fullmatch(r"steps (\d+) events (\d+)", lines[-1]).groups()
     return {"states": tuple(lines[0].split(",")), "outputs": tuple(lines[1].split(",")), "table": table,
-            "steps": int(steps), "events": int(events)}
+            "steps": int(steps), "events": int(events),
+            "sensitivities": {name: np.array(rows) for name, rows in sensitivities.items()}}
 
 
 def test_compile_writes_the_library_its_runtime_and_headers(built):
@@ -120,6 +126,26 @@ def test_the_program_reproduces_a_switching_model_with_expression_defaults(built
     np.testing.assert_array_equal(run["table"][:, 1 + n:], r.outputs)
     default = model.simulate(t_eval=t[:2], rtol=1e-8, atol=1e-12)
     assert not np.array_equal(default.states[0], r.states[0])  # the defaults did follow F0
+
+
+def test_the_program_reproduces_the_partial_sensitivities(built):
+    """fbg_settings.n_sens: partial derivatives (every other parameter held, expression defaults too), the
+    same as simulate(sensitivities=...) with every parameter given (so that no default follows), bit for bit."""
+    _, exe = built["sliding_on_surface"]
+    model = fb.compile(EXAMPLES / "sliding_on_surface.bg")
+    run = run_program(exe, 0.5, 20, 1e-8, 1e-12, "mu=0.2", "s:mu", "s:F0")
+    t = run["table"][:, 0]
+    everything = {**model.simulate(t_end=1e-3, params={"mu": 0.2}).parameters}
+    r = model.simulate(t_eval=t, params=everything, sensitivities=["mu", "F0"], rtol=1e-8, atol=1e-12)
+    n = len(model.state_names)
+    np.testing.assert_array_equal(run["table"][:, 1:1 + n], r.states)
+    for k, name in enumerate(("mu", "F0")):
+        rows = run["sensitivities"][name]
+        np.testing.assert_array_equal(rows[:, 0], t)
+        np.testing.assert_array_equal(rows[:, 1:1 + n], r.state_sensitivities[:, k])
+        np.testing.assert_array_equal(rows[:, 1 + n:], r.output_sensitivities[:, k])
+    # F0 moves the node's start only through expression defaults, which the C API holds
+    assert np.all(run["sensitivities"]["F0"][0, 1:1 + n] == 0)
 
 
 def test_a_failing_run_reports_its_error_text(built, tmp_path):

@@ -1,11 +1,12 @@
 /* run_model.c -- a program that uses a compiled model through its C API only (fbg_model_api.h),
  * for tests/test_c_api.py: no Python, no fingerbg_compiler.
  *
- *   run_model T_END N_OUT RTOL ATOL [name=value ...] [x:state=value ...]
+ *   run_model T_END N_OUT RTOL ATOL [name=value ...] [x:state=value ...] [s:parameter ...]
  *
  * sets the parameters and initial values named, simulates from 0 to T_END at N_OUT + 1 evenly
  * spaced output times and prints the state names, the output names and one line per output time
- * (t, states, outputs; %.17g).  A failure prints "error <code>: <text>" and exits with 1.  It
+ * (t, states, outputs; %.17g); with s:parameter (a library compiled with --sensitivities) also a
+ * line "d/d parameter,t,states...,outputs..." of the sensitivities per output time and parameter.  A failure prints "error <code>: <text>" and exits with 1.  It
  * first checks what the API promises for bad input and for a progress callback that asks to stop,
  * and exits with 2 if that is not so.
  */
@@ -89,16 +90,30 @@ int main(int argc, char **argv)
     s.atol = atof(argv[4]);
     if (fbgm_set_settings(m, &s) != 0)
         return 2;
+    int sens_params[16], n_sens = 0;
     for (int a = 5; a < argc; a++)
-        if (set_named(m, argv[a]) != 0) {
+        if (strncmp(argv[a], "s:", 2) == 0 && n_sens < 16)
+            sens_params[n_sens++] = fbgm_find_param(argv[a] + 2);
+    for (int a = 5; a < argc; a++)
+        if (strncmp(argv[a], "s:", 2) != 0 && set_named(m, argv[a]) != 0) {
             printf("error: %s: %s\n", argv[a], fbgm_error(m));
             return 1;
         }
     double *t = malloc(sizeof(double) * (size_t)n);
     double *x = malloc(sizeof(double) * (size_t)n * (FBGM_N_STATES + 1));
     double *y = malloc(sizeof(double) * (size_t)n * (FBGM_N_OUTPUTS + 1));
+    double *xs = malloc(sizeof(double) * (size_t)n * (size_t)(n_sens + 1) * (FBGM_N_STATES + 1));
+    double *ys = malloc(sizeof(double) * (size_t)n * (size_t)(n_sens + 1) * (FBGM_N_OUTPUTS + 1));
     for (int i = 0; i < n; i++)
         t[i] = t_end * i / (n - 1);
+    s.n_sens = n_sens;
+    s.sens_params = sens_params;
+    s.sens_x_out = xs;
+    s.sens_y_out = ys;
+    if (n_sens > 0 && fbgm_set_settings(m, &s) != 0) {
+        printf("error: %s\n", fbgm_error(m));
+        return 1;
+    }
     int rc = fbgm_run(m, 0.0, t, n, x, y);
     if (rc != 0) {
         printf("error %d: %s\n", rc, fbgm_error(m));
@@ -118,10 +133,21 @@ int main(int argc, char **argv)
             printf(",%.17g", y[i * FBGM_N_OUTPUTS + j]);
         printf("\n");
     }
+    for (int i = 0; i < n; i++)
+        for (int k = 0; k < n_sens; k++) {
+            printf("d/d %s,%.17g", fbgm_param_name(sens_params[k]), t[i]);
+            for (int j = 0; j < FBGM_N_STATES; j++)
+                printf(",%.17g", xs[(i * n_sens + k) * FBGM_N_STATES + j]);
+            for (int j = 0; j < FBGM_N_OUTPUTS; j++)
+                printf(",%.17g", ys[(i * n_sens + k) * FBGM_N_OUTPUTS + j]);
+            printf("\n");
+        }
     printf("steps %ld events %ld\n", fbgm_last_stats(m)->steps, fbgm_last_stats(m)->n_events);
     free(t);
     free(x);
     free(y);
+    free(xs);
+    free(ys);
     fbgm_free(m);
     return 0;
 }
