@@ -158,3 +158,23 @@ def test_a_parameter_named_like_a_function(name, function):
     for r in (c, ref):
         assert r["m.p"][-1] == pytest.approx(expected, rel=1e-9)
         assert np.allclose(r["o"], 4 * r["m.p"], rtol=1e-12)
+
+
+def test_slope_of_a_default_is_its_derivative():
+    """info.slope (the total derivative of a default for the sensitivities) against sympy's derivative of the
+    same expression, for every function the tree carries, a piecewise and Min/Max."""
+    a, b = sp.symbols("a b", real=True)
+    index = {a: 0, b: 1}
+    values = {0: 0.3, 1: 1.7}
+    tangent = {0: 1.0, 1: -0.5}  # d a/d theta, d b/d theta
+    expressions = [a * b + 3, a ** b, b ** 2 / a, sp.sin(a) * sp.cos(b), sp.tan(a), sp.asin(a), sp.acos(a),
+                   sp.atan(b), sp.atan2(a, b), sp.sinh(a), sp.cosh(b), sp.tanh(a), sp.asinh(b), sp.acosh(b),
+                   sp.atanh(a), sp.exp(a) * sp.log(b), sp.Abs(a - b), sp.Min(a, b), sp.Max(a, b, 1),
+                   sp.Piecewise((a ** 2, a > 1), (b * a, True)), sp.sqrt(a * b)]
+    theta = sp.Symbol("theta", real=True)
+    path = {a: values[0] + tangent[0] * theta, b: values[1] + tangent[1] * theta}
+    for expr in expressions:
+        value, derivative = info_module.slope(info_module.encode(expr, index), values, tangent)
+        assert value == pytest.approx(float(expr.subs({a: values[0], b: values[1]})), rel=1e-13)
+        exact = float(sp.diff(expr.subs(path), theta).subs(theta, 0))
+        assert derivative == pytest.approx(exact, rel=1e-12, abs=1e-15), expr
