@@ -21,10 +21,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
+
+from ensemble import _best_wall  # (bench/ensemble.py: the best wall time of repeated calls)
 
 import fingerbg_compiler as fb
 
@@ -60,15 +61,6 @@ VARIANTS = [("finite differences", dict(jacobian="finite-differences")),
             ("sensitivities, simultaneous", dict(jacobian="sensitivities", sensitivity_method="simultaneous"))]
 
 
-def best_of(function, repeats):
-    best, value = np.inf, None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        value = function()
-        best = min(best, time.perf_counter() - start)
-    return best, value
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=3)
@@ -78,12 +70,12 @@ def main() -> None:
     for title, model, data, params, options, truth in problems():
         for name, variant in VARIANTS:
             model.simulate(t_end=0.1, sensitivities=list(params))  # (the sensitivity library built before timing)
-            seconds, fit = best_of(lambda: fb.fit(model, data, params, **options, **variant), args.repeats)
+            seconds, fit = _best_wall(lambda: fb.fit(model, data, params, **options, **variant), args.repeats)
             rows.append({"problem": title, "variant": name, "seconds": seconds, "nfev": fit.nfev, "njev": fit.njev,
                          "estimate": fit.estimate, "stderr": fit.stderr, "truth": truth, "success": fit.success})
         t_end = float(data["t"][-1])
-        plain, _ = best_of(lambda: model.simulate(t_eval=data["t"], rtol=1e-10, atol=1e-12), 5 * args.repeats)
-        with_sens, run = best_of(lambda: model.simulate(t_eval=data["t"], rtol=1e-10, atol=1e-12,
+        plain, _ = _best_wall(lambda: model.simulate(t_eval=data["t"], rtol=1e-10, atol=1e-12), 5 * args.repeats)
+        with_sens, run = _best_wall(lambda: model.simulate(t_eval=data["t"], rtol=1e-10, atol=1e-12,
                                                         sensitivities=list(params)), 5 * args.repeats)
         sims.append({"problem": title, "t_end": t_end, "plain_s": plain, "sensitivities_s": with_sens,
                      "steps_with": run.stats["steps"]})

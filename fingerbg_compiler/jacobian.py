@@ -16,8 +16,31 @@ from .engine import Bridge, Unsupported, se
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr, prune, share_subexpressions
 
 
+class _Compressed:
+    """The compressed-column (CSC) view of `entries` (row, column, value), sorted by column then row,
+    in `n_cols` columns."""
+
+    entries: tuple
+    n_cols: int
+
+    @property
+    def nnz(self) -> int:
+        return len(self.entries)
+
+    def column_pointers(self) -> list[int]:
+        pointers = [0] * (self.n_cols + 1)
+        for _, col, _ in self.entries:
+            pointers[col + 1] += 1
+        for j in range(self.n_cols):
+            pointers[j + 1] += pointers[j]
+        return pointers
+
+    def row_indices(self) -> list[int]:
+        return [row for row, _, _ in self.entries]
+
+
 @dataclass(frozen=True)
-class Jacobian:
+class Jacobian(_Compressed):
     """df/dx as assignments and nonzero entries, the entries in compressed-column order."""
 
     assignments: tuple[Assignment, ...]
@@ -25,14 +48,8 @@ class Jacobian:
     n: int
 
     @property
-    def nnz(self) -> int:
-        return len(self.entries)
-
-    def column_pointers(self) -> list[int]:
-        return _column_pointers(self.entries, self.n)
-
-    def row_indices(self) -> list[int]:
-        return [row for row, _, _ in self.entries]
+    def n_cols(self) -> int:
+        return self.n
 
     def bandwidths(self) -> tuple[int, int]:
         """(upper, lower) half-bandwidths of the pattern: entries only where -lower <= col - row <= upper
@@ -181,15 +198,6 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str 
     return program, gradient
 
 
-def _column_pointers(entries, n_cols: int) -> list[int]:
-    pointers = [0] * (n_cols + 1)
-    for _, col, _ in entries:
-        pointers[col + 1] += 1
-    for j in range(n_cols):
-        pointers[j + 1] += pointers[j]
-    return pointers
-
-
 def _compressed(assignments, expressions, seeds, seed_names, tag: str, extra=()):
     """The nonzero d(expressions)/d(seeds) in compressed-column order, with the steps they need
     (pruned, common subexpressions shared): forward differentiation along `assignments`.  `extra`:
@@ -210,7 +218,7 @@ def _compressed(assignments, expressions, seeds, seed_names, tag: str, extra=())
 
 
 @dataclass(frozen=True)
-class DerivativeMatrix:
+class DerivativeMatrix(_Compressed):
     """d(expressions)/d(seeds), rectangular, as assignments and nonzero entries in compressed-column
     order: the Jacobian's construction for any columns (parameters, inputs, states and time)."""
 
@@ -218,16 +226,6 @@ class DerivativeMatrix:
     entries: tuple[tuple[int, int, sp.Expr], ...]  # (row, column, value), sorted by column then row
     n_rows: int
     n_cols: int
-
-    @property
-    def nnz(self) -> int:
-        return len(self.entries)
-
-    def column_pointers(self) -> list[int]:
-        return _column_pointers(self.entries, self.n_cols)
-
-    def row_indices(self) -> list[int]:
-        return [row for row, _, _ in self.entries]
 
 
 def derive_matrix(assignments, expressions, seeds, seed_names, tag: str = "") -> DerivativeMatrix:
