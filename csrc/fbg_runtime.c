@@ -1209,6 +1209,9 @@ static int sens_setup(fbg_run *run, fbg_stats *st, const fbg_sensitivity *spec, 
         return fail_alloc(st, "could not allocate the sensitivities");
     }
     for (int k = 0; k < ns; k++) {
+        /* Fused vector operations for CVODES' arrays of sensitivity vectors (cloned from these):
+         * one call per operation on all of them instead of one per vector. */
+        N_VEnableFusedOps_Serial(sr->yS[k], SUNTRUE);
         memcpy(N_VGetArrayPointer(sr->yS[k]), spec->s0 + (size_t)k * n, (size_t)n * sizeof(double));
         pbar[k] = spec->scale != NULL && spec->scale[k] > 0.0 && isfinite(spec->scale[k]) ? spec->scale[k] : 1.0;
     }
