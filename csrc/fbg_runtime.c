@@ -1156,7 +1156,7 @@ static int sens_check(const fbg_model *m, const fbg_sensitivity *s, fbg_stats *s
 {
     if (m->dfdp.values == NULL || m->dx0dp.values == NULL || m->dydxp.values == NULL || m->dgdxpt.values == NULL)
         return sens_bad(st, "this model library was compiled without the derivatives they need "
-                            "(compile it with sensitivities: Model.simulate(sensitivities=...) does)");
+                            "(fingerbg compile --sensitivities; from Python, simulate(sensitivities=...) builds them)");
     if (m->n_states == 0)
         return sens_bad(st, "the model has no states");
     if (s->n_sens <= 0 || s->directions == NULL || s->s0 == NULL || s->xs_out == NULL

@@ -146,6 +146,12 @@ def test_the_program_reproduces_the_partial_sensitivities(built):
         np.testing.assert_array_equal(rows[:, 1 + n:], r.output_sensitivities[:, k])
     # F0 moves the node's start only through expression defaults, which the C API holds
     assert np.all(run["sensitivities"]["F0"][0, 1:1 + n] == 0)
+    if shutil.which("valgrind") is None:
+        return
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "FINGERBG"))}
+    proc = subprocess.run(["valgrind", "--error-exitcode=9", "--leak-check=full", str(exe), "0.7", "10", "1e-6",
+                           "1e-10", "s:mu", "s:t_turn"], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0 and "d/d t_turn" in proc.stdout, proc.stderr[-3000:]
 
 
 def test_a_failing_run_reports_its_error_text(built, tmp_path):
@@ -155,6 +161,10 @@ def test_a_failing_run_reports_its_error_text(built, tmp_path):
     assert proc.returncode == 1 and "not finite" in proc.stdout
     proc = subprocess.run([str(exe), "5", "10", "1e-6", "1e-8", "no_such=1"], env=env, capture_output=True, text=True)
     assert proc.returncode == 1 and "no parameter -1" in proc.stdout
+    proc = subprocess.run([str(exe), "5", "10", "1e-6", "1e-8", "s:k"], env=env, capture_output=True, text=True)
+    assert proc.returncode == 1 and "compiled without the derivatives" in proc.stdout  # (no --sensitivities)
+    proc = subprocess.run([str(exe), "5", "10", "1e-6", "1e-8", "s:no_such"], env=env, capture_output=True, text=True)
+    assert proc.returncode == 1 and "sens_params holds -1" in proc.stdout
     if shutil.which("valgrind") is None:
         return
     proc = subprocess.run(["valgrind", "--error-exitcode=9", "--leak-check=full", str(exe), "1", "10", "1e-6", "1e-8"],

@@ -197,3 +197,18 @@ def test_vector_parameter_is_named_by_entries():
         pytest.skip("no vector parameter in this model")
     with pytest.raises(ArgumentError, match=r"name its entries: .*\[1\]"):
         model.simulate(t_end=0.1, sensitivities=[vectors[0][:-3]])
+
+
+def test_a_cached_model_finds_its_sensitivity_library(tmp_path, monkeypatch):
+    """The second library's key is kept beside the model's cache entry: a model loaded from the cache (no
+    equations in the process) runs with sensitivities without deriving its equations again."""
+    from fingerbg_compiler import model as model_module
+
+    first = fb.compile(CHAINED, cache_dir=tmp_path)
+    expected = first.simulate(t_end=1.0, sensitivities=["k"])
+    monkeypatch.setattr(model_module, "_FRONTENDS", type(model_module._FRONTENDS)())
+    again = fb.compile(CHAINED, cache_dir=tmp_path)
+    assert again._front is None
+    run = again.simulate(t_end=1.0, sensitivities=["k"])
+    assert again._front is None  # (no equations were derived)
+    np.testing.assert_array_equal(run.state_sensitivities, expected.state_sensitivities)
