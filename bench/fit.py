@@ -24,7 +24,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-
 from ensemble import _best_wall  # (bench/ensemble.py: the best wall time of repeated calls)
 
 import fingerbg_compiler as fb
