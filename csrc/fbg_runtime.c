@@ -31,6 +31,7 @@
 #define _POSIX_C_SOURCE 199309L
 #endif
 #include "fbg_runtime.h"
+#include "fbg_inputs.h"
 
 #include <float.h>
 #include <math.h>
@@ -88,7 +89,8 @@ typedef struct fbg_run {
     int linear_solver;   /* FBG_LINSOL_* in use */
     int band_upper, band_lower; /* half-bandwidths of the Jacobian's pattern (-1: none) */
     double *jx;          /* nonzeros of the analytic Jacobian (dense and band paths) */
-    double *pbuf;        /* parameters followed by the modes (models with switching) */
+    double *pbuf;        /* parameters followed by the modes (models with switching or input tables) */
+    fbg_input_run inputs; /* the input tables and the piece between their breakpoints (fbg_inputs.c) */
     int profile;         /* time the callbacks */
     double time_rhs, time_jac;
 
@@ -173,6 +175,13 @@ static void reset_interval_diagnostics(fbg_run *run)
     run->rhs_fail_count = 0;
 }
 
+/* The tabulated inputs at t, into their slots of pbuf (nothing without tables). */
+static void inputs_at(fbg_run *run, double t)
+{
+    if (run->inputs.n > 0)
+        fbg_inputs_write(&run->inputs, t, run->pbuf);
+}
+
 /* ------------------------------------------------------------------ */
 /* CVODE callbacks                                                      */
 /* ------------------------------------------------------------------ */
@@ -189,8 +198,10 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
     double *xdot = N_VGetArrayPointer(ydot);
     int n = run->model->n_states;
     double start = run->profile ? now_seconds() : 0.0;
-    int rc = run->model->rhs(t, x, run->params, xdot);
-    int i;
+    int rc, i;
+
+    inputs_at(run, t);
+    rc = run->model->rhs(t, x, run->params, xdot);
 
     if (run->profile)
         run->time_rhs += now_seconds() - start;
@@ -226,6 +237,7 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
     int n = m->n_states, nnz = m->jac_nnz, j, k, rc;
     double *values, start = run->profile ? now_seconds() : 0.0;
     (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
+    inputs_at(run, t);
 
     if (run->linear_solver == FBG_LINSOL_KLU) {
         sunindextype *colptr = SUNSparseMatrix_IndexPointers(J);
@@ -268,6 +280,7 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
 static int fbg_cvode_roots(sunrealtype t, N_Vector y, sunrealtype *g, void *user_data)
 {
     fbg_run *run = (fbg_run *)user_data;
+    inputs_at(run, t);
     return run->model->roots(t, N_VGetArrayPointer(y), run->params, g);
 }
 
@@ -592,6 +605,8 @@ static int validate_inputs(const fbg_model *model, const double *params,
         FBG_BAD("model->n_states = %d is negative", n);
     if (model->n_params < 0)
         FBG_BAD("model->n_params = %d is negative", model->n_params);
+    if (model->n_inputs < 0 || model->n_inputs > model->n_params)
+        FBG_BAD("model->n_inputs = %d is not within 0..n_params = %d", model->n_inputs, model->n_params);
     if (model->n_outputs < 0)
         FBG_BAD("model->n_outputs = %d is negative", model->n_outputs);
     if (n > 0 && model->rhs == NULL)
@@ -988,6 +1003,7 @@ static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void 
     double *x = N_VGetArrayPointer(y), *mode = run->pbuf + m->n_params;
     int k, rc, flag;
 
+    inputs_at(run, tret);
     if (m->roots(tret, x, run->pbuf, run->work) != 0) {
         set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
         set_message(st, "the switching surfaces could not be evaluated at t = %.15g", tret);
@@ -1061,6 +1077,34 @@ static int fail_alloc(fbg_stats *st, const char *what)
     return st->flag;
 }
 
+/* The parameters copied into run->pbuf (with room for the modes behind them), the input slots
+ * written at t0; the callbacks read it from then on.  Returns 0, or a nonzero code with st set. */
+static int parameter_buffer(fbg_run *run, fbg_stats *st, double t0)
+{
+    const fbg_model *model = run->model;
+    run->pbuf = (double *)malloc((size_t)(model->n_params + model->n_modes + 1) * sizeof(double));
+    if (run->pbuf == NULL)
+        return fail_alloc(st, "could not allocate the parameter buffer");
+    if (model->n_params > 0)
+        memcpy(run->pbuf, run->params, (size_t)model->n_params * sizeof(double));
+    run->params = run->pbuf;
+    inputs_at(run, t0);
+    return 0;
+}
+
+/* Tabulated inputs: checked, their first piece from t0, and the buffer their values go into.
+ * Returns 0, or a nonzero code with st set. */
+static int init_inputs(fbg_run *run, fbg_stats *st, const fbg_options *options, double t0)
+{
+    if (fbg_inputs_check(run->model, options->inputs, st->message, sizeof st->message) != 0) {
+        set_flag(st, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT");
+        return st->flag;
+    }
+    if (fbg_inputs_begin(&run->inputs, run->model, options->inputs, t0) != 0)
+        return fail_alloc(st, "could not allocate the input pieces");
+    return run->inputs.n > 0 ? parameter_buffer(run, st, t0) : 0;
+}
+
 /* Models with switching: the modes live behind the parameters, frozen while CVODE steps and set
  * here from the live conditions at t0; a state exactly on a surface takes the side the trajectory
  * moves to.  Allocates the switching buffers of `run`.  Returns 0, or a nonzero code with st set. */
@@ -1068,11 +1112,8 @@ static int init_switching(fbg_run *run, fbg_stats *st, const fbg_options *option
 {
     const fbg_model *model = run->model;
     int n = model->n_states, k, rc;
-    run->pbuf = (double *)malloc((size_t)(model->n_params + model->n_modes) * sizeof(double));
-    if (run->pbuf == NULL)
-        return fail_alloc(st, "could not allocate the mode buffer");
-    if (model->n_params > 0)
-        memcpy(run->pbuf, run->params, (size_t)model->n_params * sizeof(double));
+    if (run->pbuf == NULL && parameter_buffer(run, st, t0) != 0)
+        return st->flag;
     if (model->init_modes(t0, x0, run->pbuf, run->pbuf + model->n_params) != 0) {
         set_flag(st, FBG_ERR_INITIAL_RHS, "FBG_ERR_INITIAL_RHS");
         set_message(st, "the switching conditions could not be evaluated at t0 = %.15g", t0);
@@ -1233,6 +1274,59 @@ static int configure_cvode(fbg_run *run, fbg_stats *st, const fbg_options *optio
     return 0;
 }
 
+/* Never step past the next breakpoint of the input tables: CVODE stops there (*target moves to it
+ * if it comes before).  A stop that the scan of the surfaces of time alone set earlier stays.
+ * Returns 0, or 1 with st->flag set. */
+static int stop_at_breakpoint(fbg_run *run, fbg_stats *st, void *mem, double *target)
+{
+    double b = run->inputs.piece_end;
+    if (!isfinite(b))
+        return 0;
+    if (b < *target || run->model->n_timed == 0) {
+        int flag = CVodeSetStopTime(mem, b);
+        if (flag < 0) {
+            report_setup_failure(st, run, "CVodeSetStopTime", flag);
+            return 1;
+        }
+    }
+    if (b < *target)
+        *target = b;
+    return 0;
+}
+
+/* At a breakpoint of the input tables (tret): the next piece starts, and CVODE restarts there, as at
+ * a switch (its history is that of the piece before).  A surface that the input's jump carried across
+ * zero switches here, since CVODE sees no sign change of a root function across a restart.  Returns
+ * 0, or 1 with st->flag set. */
+static int restart_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options *o, void *mem, double tret,
+                                 N_Vector y, fbg_interval *interval, long max_interval_events)
+{
+    const fbg_model *m = run->model;
+    int k, due = 0, flag;
+    fbg_inputs_piece(&run->inputs, tret);
+    inputs_at(run, tret);
+    if (m->n_modes > 0) {
+        if (m->roots(tret, N_VGetArrayPointer(y), run->pbuf, run->work) != 0) {
+            set_flag(st, FBG_ERR_OUTPUTS, "FBG_ERR_OUTPUTS");
+            set_message(st, "the switching surfaces could not be evaluated at t = %.15g", tret);
+            return 1;
+        }
+        for (k = 0; k < m->n_modes; k++) {
+            run->rootsfound[k] = !disagrees(run, k, run->work[k]) ? 0 : run->pbuf[m->n_params + k] != 0.0 ? -1 : 1;
+            due |= run->rootsfound[k] != 0;
+        }
+        if (due)
+            return switch_modes(run, st, o, mem, tret, y, interval, max_interval_events);
+    }
+    collect_stats(mem, st); /* ReInit zeroes CVODE's counters */
+    flag = CVodeReInit(mem, tret, y);
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeReInit", flag);
+        return 1;
+    }
+    return 0;
+}
+
 /* Integrate from the last output time (interval.t_start) to ti, switching modes at every
  * crossing; y holds the state at ti on return.  Returns 0, or nonzero with st set. */
 static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *options, fbg_solver *sv,
@@ -1264,12 +1358,17 @@ static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *op
             if (rc < 0)
                 return 1;
         }
+        if (run->inputs.n > 0 && stop_at_breakpoint(run, st, mem, &target) != 0)
+            return 1;
         flag = CVode(mem, target, sv->y, &tret, CV_NORMAL);
         if (flag < 0) {
             report_cvode_failure(st, run, mem, flag, ti);
             return 1;
         }
         if (flag != CV_ROOT_RETURN) {
+            if (run->inputs.n > 0 && (double)tret >= run->inputs.piece_end
+                && restart_at_breakpoint(run, st, options, mem, (double)tret, sv->y, &interval, max_interval_events))
+                return 1;
             if (target < ti)
                 continue; /* at a scan's stop: scan on from there */
             return 0;
@@ -1313,6 +1412,7 @@ static void free_run(fbg_run *run)
     free(run->timed_off);
     free(run->timed_slot);
     free(run->timed_counts);
+    fbg_inputs_free(&run->inputs);
 }
 
 /* When the progress callback was last called (now_seconds()) and whether it has been. */
@@ -1347,12 +1447,15 @@ static int report_progress(const fbg_options *o, const fbg_solver *sv, fbg_stats
 
 /* A model without storage elements has nothing to integrate: its outputs are algebraic
  * functions of t and the parameters. */
-static int outputs_only(const fbg_model *model, const double *params, const double *x0, const double *t_out,
+static int outputs_only(fbg_run *run, const double *x0, const double *t_out,
                         int n_out, const fbg_options *options, double *y_out, fbg_stats *st)
 {
     fbg_progress_clock clock = {now_seconds(), 0};
     for (int i = 0; i < n_out; i++) {
-        if (write_outputs(model, params, t_out[i], x0, y_out, i, st) != FBG_OK)
+        if (run->inputs.n > 0)
+            fbg_inputs_piece(&run->inputs, t_out[i]);
+        inputs_at(run, t_out[i]);
+        if (write_outputs(run->model, run->params, t_out[i], x0, y_out, i, st) != FBG_OK)
             return st->flag;
         st->n_written = i + 1;
         st->t_reached = t_out[i];
@@ -1396,15 +1499,18 @@ int fbg_simulate(const fbg_model *model, const double *params,
         return st->flag;
     }
     n = model->n_states;
-    if (n == 0)
-        return outputs_only(model, params, x0, t_out, n_out, options, y_out, st);
-
     memset(&run, 0, sizeof run);
     memset(&sv, 0, sizeof sv);
     run.model = model;
     run.params = params;
     run.profile = options->profile;
     started_at = run.profile ? now_seconds() : 0.0;
+    if (init_inputs(&run, st, options, t0) != 0)
+        goto cleanup;
+    if (n == 0) {
+        outputs_only(&run, x0, t_out, n_out, options, y_out, st);
+        goto cleanup;
+    }
     if ((model->n_modes > 0 && init_switching(&run, st, options, t0, x0) != 0)
         || check_initial_rhs(&run, st, t0, x0) != 0
         || create_solver(&run, st, options, x0, &sv) != 0
@@ -1425,6 +1531,7 @@ int fbg_simulate(const fbg_model *model, const double *params,
                 goto cleanup;
             memcpy(xrow, N_VGetArrayPointer(sv.y), (size_t)n * sizeof(double));
         }
+        inputs_at(&run, ti);
         if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK)
             goto cleanup;
         st->n_written = i + 1;

@@ -52,7 +52,27 @@ typedef struct fbg_model {
     int n_timed;
     const int *timed_surfaces;  /* their indices among the n_modes surfaces */
     fbg_timed_fn timed_derivatives;
+    /* Top-level inputs: the last n_inputs of the n_params values of p.  The runtime writes them
+     * from fbg_options.inputs before every evaluation (fbg_inputs.c); without tables they keep the
+     * values in params (their defaults, or constants set by the caller). */
+    int n_inputs;
 } fbg_model;
+
+/* The table of one input (fbg_options.inputs[j]): n breakpoints t[0] < t[1] < ... < t[n-1] (finite,
+ * strictly increasing) and values v[0 .. n-1] (finite).  Between breakpoints the input is linear
+ * (FBG_INPUT_LINEAR) or holds v[k] on [t[k], t[k+1]) (FBG_INPUT_HOLD, zero-order hold); before
+ * t[0] it is v[0], after t[n-1] it is v[n-1].  n == 0: no table, the input keeps its value in
+ * params.  The integrator is stopped and restarted at every breakpoint inside the run, so that no
+ * step spans a jump or a kink. */
+typedef struct fbg_input_table {
+    int n;
+    int interpolation;  /* FBG_INPUT_LINEAR or FBG_INPUT_HOLD */
+    const double *t;
+    const double *v;
+} fbg_input_table;
+
+#define FBG_INPUT_LINEAR 0
+#define FBG_INPUT_HOLD 1
 
 /* Linear solvers (fbg_options.linear_solver). */
 #define FBG_LINSOL_AUTO 0      /* by size, density and bandwidth (choose_linear_solver in the .c) */
@@ -86,6 +106,7 @@ typedef struct fbg_options {
     fbg_progress_fn progress;  /* optional (NULL: none): called after an output row is written, */
     void *progress_user;       /* with this first argument, when progress_interval seconds of */
     double progress_interval;  /* wall-clock time (CLOCK_MONOTONIC) passed since the last call */
+    const fbg_input_table *inputs;  /* model->n_inputs tables, or NULL: the inputs keep their values in params */
 } fbg_options;
 
 typedef struct fbg_stats {

@@ -2,7 +2,7 @@
  * model descriptors.
  *
  * Build (from the repository root):
- *   gcc -O2 -Wall -Wextra -Icsrc -I/usr/include/suitesparse csrc/test_runtime.c csrc/fbg_runtime.c -lsundials_cvode -lsundials_nvecserial -lsundials_sunmatrixdense -lsundials_sunlinsoldense -lsundials_sunmatrixband -lsundials_sunlinsolband -lsundials_sunmatrixsparse -lsundials_sunlinsolklu -lklu -lm -lpthread -o test_runtime
+ *   gcc -O2 -Wall -Wextra -Icsrc -I/usr/include/suitesparse csrc/test_runtime.c csrc/fbg_runtime.c csrc/fbg_inputs.c -lsundials_cvode -lsundials_nvecserial -lsundials_sunmatrixdense -lsundials_sunlinsoldense -lsundials_sunmatrixband -lsundials_sunlinsolband -lsundials_sunmatrixsparse -lsundials_sunlinsolklu -lklu -lm -lpthread -o test_runtime
  *
  * Run:  ./test_runtime              (all tests)
  *       ./test_runtime --no-threads (skip the pthread test, e.g. under valgrind)

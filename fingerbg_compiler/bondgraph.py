@@ -125,6 +125,11 @@ def signal_symbol(name: str) -> sp.Symbol:
     return sp.Symbol(f"{name}@signal", real=True)
 
 
+def input_symbol(name: str) -> sp.Symbol:
+    """A top-level input of the model (`input u = 0`): `u@input`, set by the runtime at each time."""
+    return sp.Symbol(f"{name}@input", real=True)
+
+
 def state_symbol(name: str) -> sp.Symbol:
     """An auxiliary state (declared with `state`), named as in the model."""
     return sp.Symbol(name, real=True)
@@ -161,6 +166,21 @@ class Parameter:
     @property
     def symbol(self) -> sp.Symbol:
         return parameter_symbol(self.name)
+
+
+@dataclass(frozen=True)
+class Input:
+    """A top-level input: a function of time given at run time; `default` (an expression of the
+    parameters) is its value when none is given."""
+
+    name: str
+    default: sp.Expr
+    unit: str | None
+    location: Location
+
+    @property
+    def symbol(self) -> sp.Symbol:
+        return input_symbol(self.name)
 
 
 @dataclass(frozen=True)
@@ -210,6 +230,7 @@ class BondGraph:
     signals: tuple[Signal, ...] = ()
     aux_states: tuple[AuxState, ...] = ()
     smoothing: sp.Expr | None = None  # model-wide smoothing width; None: exact switching with events
+    inputs: tuple[Input, ...] = ()
 
     def element(self, name: str) -> Element:
         return self._elements[name]
@@ -270,6 +291,7 @@ class _Resolver:
         self.labels: set[str] = set()
         self.signals: set[str] = set()
         self.aux_states: set[str] = set()
+        self.inputs: set[str] = set()
 
     def convert(self, node: ast.Expr, lookup, context: str) -> sp.Expr | None:
         def scope(name: ast.Name):
@@ -292,6 +314,8 @@ class _Resolver:
             return value
         if name.dotted in self.signals:
             return signal_symbol(name.dotted)
+        if name.dotted in self.inputs:
+            return input_symbol(name.dotted)
         if name.dotted in self.aux_states:
             return state_symbol(name.dotted)
         if len(name.parts) < 2:
@@ -353,6 +377,7 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
     """Resolve every name of a flat scalar model and check the graph; all errors at once."""
     build = _GraphBuilder(model)
     build.parameters()
+    inputs = build.inputs()
     build.resolver.element_kinds = {d.name: KINDS[KIND_ALIASES.get(d.kind, d.kind)] for d in model.elements
                                     if KIND_ALIASES.get(d.kind, d.kind) in KINDS}
     # What laws may refer to, wherever it is declared (a law may read an element declared later).
@@ -369,7 +394,7 @@ def build_bond_graph(model: ast.ModelFile) -> BondGraph:
     if not elements:
         raise ModelError("the model has no elements", Location(model.path, 1, 1))
     return BondGraph(model.path, tuple(build.params.values()), tuple(elements), tuple(bonds), tuple(outputs),
-                     tuple(signals), tuple(aux_states), smoothing)
+                     tuple(signals), tuple(aux_states), smoothing, tuple(inputs))
 
 
 class _GraphBuilder:
@@ -387,7 +412,7 @@ class _GraphBuilder:
     def declare(self, name: str, loc: Location, what: str, bond_index: int | None = None) -> bool:
         errors = self.errors
         article = "an" if what[0] in "aeiou" else "a"
-        if name in RESERVED or (what == "parameter" and name in RESERVED_FOR_PARAMETERS):
+        if name in RESERVED or (what in ("parameter", "input") and name in RESERVED_FOR_PARAMETERS):
             errors.error(f"'{name}' is reserved and cannot name {article} {what}", loc)
             return False
         if (what == "bond" and AUTOMATIC_BOND_NAME.fullmatch(name) and name != f"b{bond_index}"
@@ -417,6 +442,21 @@ class _GraphBuilder:
                 self.params[decl.name] = Parameter(decl.name, value, decl.unit, decl.location)
             else:
                 self.broken.add(decl.name)
+
+    def inputs(self) -> list[Input]:
+        """The top-level inputs; a default reads parameters only (it is the value while no signal
+        is given, so it cannot follow the states or time)."""
+        inputs = []
+        for decl in self.model.inputs:
+            if not self.declare(decl.name, decl.location, "input"):
+                continue
+            self.resolver.inputs.add(decl.name)
+            value = self.resolver.convert(
+                decl.default, self.parameter_only,
+                f"the default of input '{decl.name}' (it may use parameters only, not states, signals or t)")
+            if value is not None:
+                inputs.append(Input(decl.name, value, decl.unit, decl.location))
+        return inputs
 
     def elements(self) -> list[Element]:
         elements: list[Element] = []

@@ -83,7 +83,8 @@ MANIFEST = "library.json"  # in each cache entry: the library's file name, size 
 _CACHE_KEY = re.compile(r"[0-9a-f]{64}")
 
 # The runtime library: its sources (compiled into it) and the headers they and the models include.
-RUNTIME_SOURCES = ("fbg_runtime.c", "fbg_api.c")
+RUNTIME_SOURCES = ("fbg_runtime.c", "fbg_api.c", "fbg_inputs.c")
+RUNTIME_PRIVATE_HEADERS = ("fbg_inputs.h",)  # used by the runtime's sources only
 RUNTIME_HEADERS = ("fbg_runtime.h", "fbg_model_api.h")
 # Of the flags Python's CFLAGS gave the cffi builds before, the ones that matter to the code, so that
 # the libraries compute bit for bit what those did (no FMA contraction either way: -std=c99).
@@ -256,7 +257,8 @@ def runtime_key() -> str:
     """The key of the runtime library: its source and flags, and the SUNDIALS it links."""
     csrc = resource_dir("csrc")
     return _hash({
-        "sources": {name: (csrc / name).read_text() for name in RUNTIME_SOURCES + RUNTIME_HEADERS},
+        "sources": {name: (csrc / name).read_text() for name in RUNTIME_SOURCES + RUNTIME_HEADERS
+                    + RUNTIME_PRIVATE_HEADERS},
         "flags": BASE_FLAGS + COMPILE_FLAGS,
         "libraries": sundials_libraries(),
         "sundials": sundials_version(),

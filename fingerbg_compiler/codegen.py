@@ -17,6 +17,7 @@ import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
 from . import __version__
+from .bondgraph import Parameter
 from .equations import StateEquations
 from .errors import BuildError
 from .resources import resource_dir
@@ -32,7 +33,7 @@ class CSource:
     code: str
     cdef: str
     n_states: int
-    n_params: int
+    n_params: int  # the parameters and the inputs after them (the vector the generated functions read)
     n_outputs: int
     header: str = ""  # the model's header for programs using its C API (templates/model.h.j2)
 
@@ -276,8 +277,13 @@ def _jacobian_entries(jacobian, body: dict, printer) -> dict:
 def generate_c(equations: StateEquations) -> CSource:
     base = {equations.time: "t"}
     base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
+    # The generated functions read the parameters, then the inputs (their trailing slots, which the
+    # runtime writes from the input tables before each evaluation), then the modes.
+    parameters = equations.parameters + tuple(Parameter(u.name, u.default, u.unit, u.location)
+                                              for u in equations.inputs)
     base.update({p.symbol: f"p[{i}]" for i, p in enumerate(equations.parameters)})
-    n_params = len(equations.parameters)
+    base.update({u.symbol: f"p[{len(equations.parameters) + j}]" for j, u in enumerate(equations.inputs)})
+    n_params = len(parameters)
     base.update({mode_symbol(k): f"(p[{n_params + k}] != 0.0)" for k in range(len(equations.surfaces))})
 
     rhs, rhs_printer = _body(equations.assignments, base, equations.derivatives)
@@ -294,7 +300,8 @@ def generate_c(equations: StateEquations) -> CSource:
         "compiler_version": __version__,
         "source": equations.source.rsplit("/", 1)[-1],
         "states": equations.states,
-        "parameters": equations.parameters,
+        "parameters": parameters,
+        "n_inputs": len(equations.inputs),
         "outputs": equations.outputs,
         "rhs": rhs,
         "derivatives": [
@@ -303,7 +310,7 @@ def generate_c(equations: StateEquations) -> CSource:
         "outputs_body": outputs_body,
         "output_values": [{"name": o.name, "code": out_printer.doprint(o.expr)} for o in equations.outputs],
         "initial": [{"name": s.name, "code": init_printer.doprint(s.initial)} for s in equations.states],
-        "defaults": [{"name": p.name, "code": _default_code(p.default, init_printer)} for p in equations.parameters],
+        "defaults": [{"name": p.name, "code": _default_code(p.default, init_printer)} for p in parameters],
         "jac": jac,
         **_jacobian_entries(jacobian, jac, jac_printer),
         "surfaces": equations.surfaces,
@@ -320,7 +327,7 @@ def generate_c(equations: StateEquations) -> CSource:
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)
-    sizes = {"n_states": len(equations.states), "n_params": len(equations.parameters),
+    sizes = {"n_states": len(equations.states), "n_params": n_params,
              "n_outputs": len(equations.outputs)}
     cdef = env.get_template("cdef.h.j2").render(sizes)
     header = env.get_template("model.h.j2").render(context)

@@ -963,7 +963,8 @@ def elaborate(model: ast.ModelFile, define: dict | None = None) -> ast.ModelFile
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(top.params), elements, tuple(top.bonds),
                          tuple(top.outputs), definitions, (), tuple(top.signals),
-                         tuple(top.states), tuple(top.ders), tuple(top.options), invariants=tuple(top.invariants))
+                         tuple(top.states), tuple(top.ders), tuple(top.options), invariants=tuple(top.invariants),
+                         inputs=tuple(top.inputs))
 
 
 def _connected(work: _Elaboration, top: _Body) -> tuple[tuple, tuple]:

@@ -23,6 +23,7 @@ from .bondgraph import (
     TIME,
     BondGraph,
     Element,
+    Input,
     Parameter,
     output_symbol,
     port_symbol,
@@ -58,7 +59,7 @@ class OutputVariable:
 
 @dataclass(frozen=True)
 class StateEquations:
-    """dx/dt = f(x, p, t) as assignments, and outputs y = g(x, p, t)."""
+    """dx/dt = f(x, u, p, t) as assignments, and outputs y = g(x, u, p, t)."""
 
     source: str
     time: sp.Symbol
@@ -80,6 +81,13 @@ class StateEquations:
     # Smoothing widths that read parameters, (description, width): checked when a run overrides
     # those parameters (at the defaults the bond-graph stage checked them already).
     widths: tuple[tuple[str, sp.Expr], ...] = ()
+    # Top-level inputs u(t): symbols of their own (`u@input`), read by the steps like parameters; the
+    # C code reads input j at p[len(parameters) + j], the modes after them.
+    inputs: tuple[Input, ...] = ()
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(u.name for u in self.inputs)
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -226,6 +234,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
         jacobian=derive_jacobian(tuple(states), tuple(rhs), tuple(derivatives)),
         surfaces=surfaces,
         widths=_parameter_widths(graph),
+        inputs=graph.inputs,
         **switching,
     )
 

@@ -86,6 +86,7 @@ def flatten(model: ast.ModelFile) -> ast.ModelFile:
     if not definitions:
         return model
     out = _Output()
+    # (the top-level inputs stay inputs of the model: they are no signals of an instance)
     top = ast.Definition("<top>", (), model.params, model.elements, model.bonds, model.outputs,
                          Location(model.path, 1, 1), model.signals, model.states, model.ders,
                          invariants=model.invariants)
@@ -94,7 +95,8 @@ def flatten(model: ast.ModelFile) -> ast.ModelFile:
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(out.params), tuple(out.elements), tuple(bonds),
                          tuple(out.outputs), signals=tuple(out.signals), states=tuple(out.states),
-                         ders=tuple(out.ders), options=model.options, invariants=tuple(out.invariants))
+                         ders=tuple(out.ders), options=model.options, invariants=tuple(out.invariants),
+                         inputs=model.inputs)
 
 
 def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple, definitions, out: _Output,

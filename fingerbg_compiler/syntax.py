@@ -172,7 +172,8 @@ class ParamDecl:
 
 @dataclass(frozen=True)
 class InputDecl:
-    """`input x1 = 0 [m]` in a definition: a signal an instance may bind to an outside expression."""
+    """`input x1 = 0 [m]`: in a definition, a signal an instance may bind to an outside expression; at
+    the top level, an input of the model (its value given by simulate(inputs=...), else the default)."""
 
     name: str
     default: Expr
@@ -387,6 +388,7 @@ class ModelFile:
     includes: tuple[IncludeDecl, ...] = ()
     invariants: tuple[InvariantDecl, ...] = ()
     connectors: tuple[ConnectorDecl, ...] = ()
+    inputs: tuple[InputDecl, ...] = ()  # top-level inputs of the model
 
 
 # ---------------------------------------------------------------- parsing
@@ -623,7 +625,7 @@ class _Builder:
         return ModelFile(self.src.path, LANGUAGE_VERSION, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
                          body["options"], body["structure"], tuple(includes), body["invariants"],
-                         tuple(connectors))
+                         tuple(connectors), body["inputs"])
 
     def connector(self, st: lark.Tree) -> ConnectorDecl:
         name, dimension, *members = st.children
@@ -658,9 +660,9 @@ class _Builder:
             return [self.param(st)]
         if kind == "input":
             decl = self.param(st)
-            if not self.in_definition:
-                raise ModelError("an input belongs to a definition (model Name(...) ... end); at the top "
-                                 "level write a signal", decl.location)
+            if not self.in_definition and decl.array:
+                raise ModelError(f"a top-level input is a scalar; declare one input per component instead of "
+                                 f"the array '{decl.name}[...]'", decl.location)
             return [InputDecl(decl.name, decl.default, decl.unit, decl.location, decl.array)]
         if kind in ("output", "signal", "option", "invariant"):
             if kind != "signal" and kind != "option":

@@ -242,8 +242,8 @@ class _Model:
     def __init__(self, model: ast.ModelFile) -> None:
         self.model = model
         self.declarations = {}
-        for kind, items in (("param", model.params), ("signal", model.signals), ("state", model.states),
-                            ("output", model.outputs)):
+        for kind, items in (("param", model.params), ("input", model.inputs), ("signal", model.signals),
+                            ("state", model.states), ("output", model.outputs)):
             for d in items:
                 self.declarations.setdefault(d.name, (kind, d))
         self.elements = {e.name: e for e in model.elements}
@@ -270,7 +270,7 @@ class _Model:
         kind, decl = self.declarations[name]
         self.computing.add(name)
         try:
-            expr = decl.default if kind == "param" else decl.initial if kind == "state" else decl.value
+            expr = decl.default if kind in ("param", "input") else decl.initial if kind == "state" else decl.value
             value = self.evaluate(expr)
         finally:
             self.computing.discard(name)
@@ -597,6 +597,15 @@ def _expand_declaration(model: _Model, decl, kind: str, field: str) -> list:
     return out
 
 
+def _scalar_input(model: _Model, decl: ast.InputDecl) -> list:
+    """A top-level input is one scalar signal of time (its default may not be a vector)."""
+    value = model.declaration_value(decl.name)
+    if not value.is_scalar:
+        raise ModelError(f"input '{decl.name}' is {value.shape}; a top-level input is a scalar (declare one "
+                         "input per component)", decl.location)
+    return _expand_declaration(model, decl, "input", "default")
+
+
 def _check_member(model: _Model, decl: ast.SignalDecl) -> list:
     """A typed port's member (connectors.py) has the size its connector declares."""
     value, (connector, size) = model.declaration_value(decl.name), decl.member
@@ -787,6 +796,7 @@ def expand_vectors(model: ast.ModelFile) -> ast.ModelFile:
     for nodes in names.transformer_nodes.values():
         for (source, target), loc in nodes["internal"]:
             bonds.append(ast.BondDecl(None, source, target, None, loc, loc, loc))
+    inputs = each(_scalar_input, model.inputs)
     outputs = each(_expand_declaration, model.outputs, "output", "value")
     signals = each(_expand_declaration, model.signals, "signal", "value")
     states = each(_expand_declaration, model.states, "state", "initial")
@@ -794,4 +804,4 @@ def expand_vectors(model: ast.ModelFile) -> ast.ModelFile:
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(params), tuple(elements), tuple(bonds),
                          tuple(outputs), signals=tuple(signals + names.extra_signals),
-                         states=tuple(states), ders=tuple(ders), options=model.options)
+                         states=tuple(states), ders=tuple(ders), options=model.options, inputs=tuple(inputs))
