@@ -1274,26 +1274,6 @@ static int configure_cvode(fbg_run *run, fbg_stats *st, const fbg_options *optio
     return 0;
 }
 
-/* Never step past the next breakpoint of the input tables: CVODE stops there (*target moves to it
- * if it comes before).  A stop that the scan of the surfaces of time alone set earlier stays.
- * Returns 0, or 1 with st->flag set. */
-static int stop_at_breakpoint(fbg_run *run, fbg_stats *st, void *mem, double *target)
-{
-    double b = run->inputs.piece_end;
-    if (!isfinite(b))
-        return 0;
-    if (b < *target || run->model->n_timed == 0) {
-        int flag = CVodeSetStopTime(mem, b);
-        if (flag < 0) {
-            report_setup_failure(st, run, "CVodeSetStopTime", flag);
-            return 1;
-        }
-    }
-    if (b < *target)
-        *target = b;
-    return 0;
-}
-
 /* At a breakpoint of the input tables (tret): the next piece starts, and CVODE restarts there, as at
  * a switch (its history is that of the piece before).  A surface that the input's jump carried across
  * zero switches here, since CVODE sees no sign change of a root function across a restart.  Returns
@@ -1315,15 +1295,60 @@ static int restart_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options 
             run->rootsfound[k] = !disagrees(run, k, run->work[k]) ? 0 : run->pbuf[m->n_params + k] != 0.0 ? -1 : 1;
             due |= run->rootsfound[k] != 0;
         }
-        if (due)
-            return switch_modes(run, st, o, mem, tret, y, interval, max_interval_events);
     }
-    collect_stats(mem, st); /* ReInit zeroes CVODE's counters */
-    flag = CVodeReInit(mem, tret, y);
-    if (flag < 0) {
-        report_setup_failure(st, run, "CVodeReInit", flag);
+    if (due) { /* (switch_modes restarts CVODE too) */
+        if (switch_modes(run, st, o, mem, tret, y, interval, max_interval_events))
+            return 1;
+    } else {
+        collect_stats(mem, st); /* ReInit zeroes CVODE's counters */
+        flag = CVodeReInit(mem, tret, y);
+        if (flag < 0) {
+            report_setup_failure(st, run, "CVodeReInit", flag);
+            return 1;
+        }
+    }
+    /* After the last breakpoint: CVODE keeps a stop time across ReInit (SUNDIALS 6 cannot clear it),
+     * and one at tret would refuse the next call. */
+    if (!isfinite(run->inputs.piece_end) && CVodeSetStopTime(mem, DBL_MAX) < 0) {
+        report_setup_failure(st, run, "CVodeSetStopTime", CV_ILL_INPUT);
         return 1;
     }
+    return 0;
+}
+
+/* Never step past the next breakpoint of the input tables: CVODE stops there (*target moves to it
+ * if it comes before).  A stop that the scan of the surfaces of time alone set earlier stays.  If
+ * CVODE's last step already ended on the breakpoint (it returned at an output time a hair before,
+ * by interpolation), the next piece starts there first.  Returns 0, or 1 with st->flag set. */
+static int stop_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options *o, void *mem, N_Vector y,
+                              fbg_interval *interval, long max_interval_events, double *target)
+{
+    double b = run->inputs.piece_end;
+    sunrealtype tn = 0.0;
+    int flag;
+    if (!isfinite(b))
+        return 0;
+    if (CVodeGetCurrentTime(mem, &tn) == CV_SUCCESS && (double)tn >= b - 4.0 * DBL_EPSILON * fabs(b)) {
+        flag = CVodeGetDky(mem, b, 0, y);
+        if (flag < 0) {
+            report_setup_failure(st, run, "CVodeGetDky", flag);
+            return 1;
+        }
+        if (restart_at_breakpoint(run, st, o, mem, b, y, interval, max_interval_events))
+            return 1;
+        b = run->inputs.piece_end;
+        if (!isfinite(b))
+            return 0;
+    }
+    if (b < *target || run->model->n_timed == 0) {
+        flag = CVodeSetStopTime(mem, b);
+        if (flag < 0) {
+            report_setup_failure(st, run, "CVodeSetStopTime", flag);
+            return 1;
+        }
+    }
+    if (b < *target)
+        *target = b;
     return 0;
 }
 
@@ -1358,7 +1383,8 @@ static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *op
             if (rc < 0)
                 return 1;
         }
-        if (run->inputs.n > 0 && stop_at_breakpoint(run, st, mem, &target) != 0)
+        if (run->inputs.n > 0
+            && stop_at_breakpoint(run, st, options, mem, sv->y, &interval, max_interval_events, &target) != 0)
             return 1;
         flag = CVode(mem, target, sv->y, &tret, CV_NORMAL);
         if (flag < 0) {
@@ -1369,7 +1395,7 @@ static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *op
             if (run->inputs.n > 0 && (double)tret >= run->inputs.piece_end
                 && restart_at_breakpoint(run, st, options, mem, (double)tret, sv->y, &interval, max_interval_events))
                 return 1;
-            if (target < ti)
+            if (target < ti && !is_initial_time(ti, (double)tret))
                 continue; /* at a scan's stop: scan on from there */
             return 0;
         }

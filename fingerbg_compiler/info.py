@@ -160,11 +160,11 @@ def _lambdified(expr: sp.Expr, symbols: list, used: list):
 
 
 def encoded_defaults(equations) -> list:
-    """Each parameter's default: a number, [tree, [indices of the parameters it reads]], or, for
+    """Each parameter's default, then each input's (which reads parameters only): a number, [tree, [indices of the parameters it reads]], or, for
     a default outside the tree's vocabulary, (function, indices) evaluating its expression."""
     symbols = [p.symbol for p in equations.parameters]
     return [_encoded(p.default, symbols) if p.default.free_symbols else float(p.default)
-            for p in equations.parameters]
+            for p in equations.parameters + equations.inputs]
 
 
 def encoded_widths(equations) -> list:
@@ -227,6 +227,9 @@ class ModelInfo:
     invariants: tuple = ()
     # Smoothing widths that read parameters: [description, [tree, [indices]]] (see encoded_widths).
     widths: tuple = ()
+    # Top-level inputs, in the order of their slots after the parameters (their defaults follow the
+    # parameters' in `defaults`).
+    input_names: tuple = ()
 
     @classmethod
     def of(cls, front, library_key: str) -> "ModelInfo":
@@ -239,7 +242,7 @@ class ModelInfo:
                    tuple(s.describe() for s in eq.surfaces), tuple(newton),
                    tuple(d.format() for d in front.causal.warnings),
                    tuple(r for r, _, _ in eq.jacobian.entries), tuple(c for _, c, _ in eq.jacobian.entries),
-                   cacheable, invariant_table(front.invariants, eq.output_names), tuple(widths))
+                   cacheable, invariant_table(front.invariants, eq.output_names), tuple(widths), eq.input_names)
 
     def default_functions(self) -> list:
         """The defaults in the form `Simulator` takes: numbers, or (function, indices)."""
@@ -299,7 +302,8 @@ def validated_info(text: str) -> ModelInfo:
         raise InvalidModelInfo(f"unknown fields {unknown}" if unknown else f"missing fields {missing}")
     if not is_cache_key(data["library_key"]):
         raise InvalidModelInfo(f"library_key {str(data['library_key'])[:80]!r} is not 64 lowercase hex digits")
-    for name in ("state_names", "parameter_names", "output_names"):
+    data.setdefault("input_names", [])
+    for name in ("state_names", "parameter_names", "output_names", "input_names"):
         _check_strings(data, name, unique=True)
     for name in ("surfaces", "newton_loops", "warnings"):
         _check_strings(data, name, unique=False)
@@ -307,7 +311,7 @@ def validated_info(text: str) -> ModelInfo:
         raise InvalidModelInfo("it is marked as not cacheable")
     _check_jacobian_lists(data)
     _check_invariants(data.get("invariants", []), len(data["output_names"]))
-    _check_defaults(data["defaults"], len(data["parameter_names"]))
+    _check_defaults(data["defaults"], len(data["parameter_names"]) + len(data["input_names"]))
     _check_widths(data.get("widths", []), len(data["parameter_names"]))
     return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # as from_json
 
@@ -339,7 +343,8 @@ def _check_invariants(table, n_outputs: int) -> None:
 def check_against_library(info: ModelInfo, shape: LibraryShape) -> None:
     """Raise InvalidModelInfo unless `info` has the sizes and Jacobian pattern of its library."""
     for what, listed, built in (("states", len(info.state_names), shape.n_states),
-                                ("parameters", len(info.parameter_names), shape.n_params),
+                                ("parameters and inputs", len(info.parameter_names) + len(info.input_names),
+                                 shape.n_params),
                                 ("outputs", len(info.output_names), shape.n_outputs),
                                 ("switching surfaces", len(info.surfaces), shape.n_modes),
                                 ("Jacobian entries", len(info.jacobian_rows), len(shape.jacobian_rows))):

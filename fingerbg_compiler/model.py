@@ -267,7 +267,7 @@ class Model(Simulator):
     def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
                  source: CSource | None = None, origin: tuple | None = None) -> None:
         super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions(),
-                         info.width_functions())
+                         info.width_functions(), info.input_names)
         self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
@@ -475,7 +475,7 @@ class Model(Simulator):
         return notes
 
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,
-                   progress: bool | None = False):
+                   progress: bool | None = False, inputs: list | None = None):
         """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
         start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted."""
         ffi, lib = self._ffi, self._lib
@@ -500,6 +500,7 @@ class Model(Simulator):
         opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
         opts.max_events = event_times.size if n_surfaces else 0
         opts.max_events_per_interval = options.max_events_per_interval
+        keep = self._input_tables(opts, inputs)  # (the arrays the tables point into, alive through the run)
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
         watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
@@ -538,6 +539,23 @@ class Model(Simulator):
             raise SimulationError(message, flag,
                                   ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info
+
+    def _input_tables(self, opts, inputs: list | None) -> list:
+        """opts.inputs: one fbg_input_table per input (n = 0: it keeps its value in p), or NULL."""
+        if inputs is None:
+            return []
+        ffi = self._ffi
+        tables = ffi.new("fbg_input_table[]", len(inputs))
+        keep = [tables]
+        for table, given in zip(tables, inputs):
+            if given is None:
+                continue
+            t, v = np.ascontiguousarray(given.t), np.ascontiguousarray(given.values)
+            keep += [t, v]
+            table.n, table.interpolation = t.size, self._lib.FBG_INPUT_HOLD if given.hold else self._lib.FBG_INPUT_LINEAR
+            table.t, table.v = ffi.from_buffer("double[]", t), ffi.from_buffer("double[]", v)
+        opts.inputs = tables
+        return keep
 
     # ---- analysis about a point (fingerbg_compiler/analysis.py); `pm`: parameters then modes ----
 

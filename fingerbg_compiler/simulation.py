@@ -302,13 +302,16 @@ def _shape_text(shape: tuple) -> str:
 class Simulator:
     """Argument handling common to the C path and the reference."""
 
-    def __init__(self, state_names, parameter_names, output_names, defaults, widths=()) -> None:
-        """`defaults`: for each parameter a number, or (function, indices of the earlier
-        parameters it reads) for a default written as an expression of them.  `widths`: the
+    def __init__(self, state_names, parameter_names, output_names, defaults, widths=(), input_names=()) -> None:
+        """`defaults`: for each parameter, then each input, a number, or (function, indices of the
+        earlier parameters it reads) for a default written as an expression of them.  `widths`: the
         smoothing widths that read parameters, (description, (function, indices)), checked
-        whenever a run overrides a parameter they read."""
+        whenever a run overrides a parameter they read.  `input_names`: the top-level inputs,
+        whose slots follow the parameters' in the vector the model functions read."""
         self.state_names = tuple(state_names)
         self.parameter_names = tuple(parameter_names)
+        self.input_names = tuple(input_names)
+        self._slot_names = self.parameter_names + self.input_names
         self.output_names = tuple(output_names)
         self._defaults = list(defaults)
         self._widths = list(widths)
@@ -323,14 +326,18 @@ class Simulator:
         return dict(zip(self.parameter_names, self.parameter_vector(None)))
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
-        """The parameter vector of the model: the defaults, with `params` (by name) set."""
+        """The parameter vector of the model: the defaults, with `params` (by name) set, followed by
+        the inputs at their defaults (the vector the model functions read)."""
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
+        if unknown and unknown[0] in self.input_names:
+            raise ArgumentError(f"params: {unknown[0]!r} is an input of the model, not a parameter; give it with "
+                                f"inputs={{{unknown[0]!r}: ...}}")
         if unknown:
             raise ArgumentError(
                 f"unknown parameter {unknown[0]!r}; the model's parameters are: {', '.join(self.parameter_names) or 'none'}")
         if self._base is None:
-            self._base = self._evaluate(np.empty(len(self.parameter_names)), range(len(self.parameter_names)), {})
+            self._base = self._evaluate(np.empty(len(self._slot_names)), range(len(self._slot_names)), {})
         if not params:
             return self._base.copy()
         given = {self._index[k]: v for k, v in params.items()}
@@ -361,7 +368,7 @@ class Simulator:
     def _evaluate(self, values: np.ndarray, indices, given: dict) -> np.ndarray:
         """Set values[i] for i in `indices` (ascending: a default reads only earlier parameters)."""
         for i in indices:
-            name = self.parameter_names[i]
+            name = self._slot_names[i]
             if i in given:
                 try:
                     v = float(given[i])
@@ -491,8 +498,10 @@ class Simulator:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
         raise NotImplementedError
 
-    def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False):
-        """Return (states, outputs, stats) at `times`; raise SimulationError on failure."""
+    def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False,
+                   inputs: list | None = None):
+        """Return (states, outputs, stats) at `times`; raise SimulationError on failure.  `inputs`: per
+        input None or an InputTable (inputs.py; the constants are in p already)."""
         raise NotImplementedError
 
     def simulate(self, t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None, *,
@@ -502,7 +511,7 @@ class Simulator:
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
                  strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
-                 progress: bool | None = None) -> Result:
+                 progress: bool | None = None, inputs: dict | None = None) -> Result:
         """`max_events_per_interval`: more switching events than this between two output times stop the
         run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed.  `strict`: an
         invariant of the model that is violated raises InvariantError (by default it is reported in
@@ -510,22 +519,38 @@ class Simulator:
         states and outputs, 8 bytes each) are refused before anything is allocated.  `progress`: a
         tqdm bar at output times, None (default) for runs that take over 2 s, True from the start,
         False none; unless False, Ctrl-C raises `Interrupted` whose `.result` holds the rows up to
-        then (fingerbg_compiler/progress.py)."""
+        then (fingerbg_compiler/progress.py).  `inputs`: the top-level inputs by name, each a number,
+        `(t, values)` (linear), `(t, values, "zoh")` or an `InputSignal` (fingerbg_compiler/inputs.py);
+        the others keep their defaults."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
         times = time_grid(t_end, dt, t_eval, t0)
         self.check_result_size(len(times), max_result_bytes)
         p = self.parameter_vector(params)
+        tables = self.input_signals(inputs, p)
         x0 = self.apply_initial(self.initial_state(p), initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval)
-        states, outputs, stats = self._integrate(times, x0, p, options, t0, progress)
+        states, outputs, stats = self._integrate(times, x0, p, options, t0, progress,
+                                                 inputs=tables if any(t is not None for t in tables) else None)
         notes = stats.pop("warnings", [])
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
         result = Result(times, self.state_names, self.output_names, states, outputs, stats,
                         dict(zip(self.parameter_names, p.tolist())), notes)
         return self.checked(result, strict)
+
+    def input_signals(self, inputs: dict | None, p: np.ndarray) -> list:
+        """simulate's `inputs`, checked: the constants written into their slots of p (after the
+        parameters), and per input None or its InputTable."""
+        from .inputs import InputTable, input_values
+
+        values = input_values(self.input_names, inputs)
+        first = len(self.parameter_names)
+        for j, value in enumerate(values):
+            if value is not None and not isinstance(value, InputTable):
+                p[first + j] = value
+        return [v if isinstance(v, InputTable) else None for v in values]
 
     invariants: tuple = ()  # ModelInfo.invariants: [name, kind, value index, tolerance index, where]
 
