@@ -16,6 +16,7 @@ import sympy as sp
 from .equations import StateEquations
 from .errors import FingerbgError, SimulationError
 from .info import default_functions, encoded_widths, width_functions
+from .inputs import InputFeed
 from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr
 from .simulation import Event, Simulator, SolverOptions
 from .switching import mode_symbol
@@ -31,14 +32,15 @@ TIMED_STUCK = 1000
 def _safe_symbols(equations: StateEquations):
     """Rename every symbol to a plain identifier (model names like 'spring.q' are not).
 
-    Modes of switching surfaces come after the parameters, as in the C code."""
+    The inputs come after the parameters and the modes of switching surfaces after them, as in the C code."""
     t = sp.Symbol("t", real=True)
     xs = [sp.Symbol(f"x_{i}", real=True) for i in range(len(equations.states))]
-    ps = [sp.Symbol(f"p_{i}", real=True) for i in range(len(equations.parameters) + len(equations.surfaces))]
+    n_slots = len(equations.parameters) + len(equations.inputs)
+    ps = [sp.Symbol(f"p_{i}", real=True) for i in range(n_slots + len(equations.surfaces))]
     table = {equations.time: t}
     table.update({s.symbol: x for s, x in zip(equations.states, xs)})
-    table.update({p.symbol: q for p, q in zip(equations.parameters, ps)})
-    table.update({mode_symbol(k): ps[len(equations.parameters) + k] for k in range(len(equations.surfaces))})
+    table.update({p.symbol: q for p, q in zip(equations.parameters + equations.inputs, ps)})
+    table.update({mode_symbol(k): ps[n_slots + k] for k in range(len(equations.surfaces))})
     return t, xs, ps, table
 
 
@@ -204,26 +206,36 @@ def _recoverable_rhs(f, plist, failure: dict):
 class ReferenceModel(Simulator):
     def __init__(self, equations: StateEquations, method: str = "cvode") -> None:
         super().__init__(equations.state_names, equations.parameter_names, equations.output_names,
-                         default_functions(equations), width_functions(encoded_widths(equations)))
+                         default_functions(equations), width_functions(encoded_widths(equations)),
+                         equations.input_names)
         self.equations = equations
         if method not in ("cvode", "scipy"):
             raise FingerbgError(f"unknown reference method {method!r}; use 'cvode' or 'scipy'")
         self.method = method
         t, xs, ps, table = _safe_symbols(equations)
         args = [t, xs, ps]
-        self._rhs = _function(args, equations.assignments, equations.derivatives, table, "v")
+        self._feed: InputFeed | None = None  # the input tables of the run in progress
+        self._rhs = self._fed(_function(args, equations.assignments, equations.derivatives, table, "v"))
         self._outputs = _function(args, equations.output_assignments, [o.expr for o in equations.outputs], table, "u")
         self._initial = sp.lambdify([ps], [s.initial.xreplace(table) for s in equations.states], modules="math")
         jac = equations.jacobian
-        self._jac_values = _function(args, jac.assignments, [e for _, _, e in jac.entries], table, "z")
+        self._jac_values = self._fed(_function(args, jac.assignments, [e for _, _, e in jac.entries], table, "z"))
         self._jac_rows = np.array([r for r, _, _ in jac.entries], dtype=int)
         self._jac_cols = np.array([c for _, c, _ in jac.entries], dtype=int)
-        self._roots = _function(args, equations.root_assignments, equations.roots, table, "r")
-        self._modes = _function(args, equations.mode_assignments, equations.mode_values, table, "s")
+        self._roots = self._fed(_function(args, equations.root_assignments, equations.roots, table, "r"))
+        self._modes = self._fed(_function(args, equations.mode_assignments, equations.mode_values, table, "s"))
         self.n_surfaces = len(equations.surfaces)
         scales = surface_timescales(equations)
         self._timed = [(k, sp.lambdify([t, ps], [d.xreplace(table) for d in ds], modules="math"))
                        for k, ds in zip(scales.timed, scales.derivatives)]
+
+    def _fed(self, f):
+        """f(t, x, p), the tabulated inputs written into p at t first (during a run with tables)."""
+        def evaluate(t, x, p):
+            if self._feed is not None:
+                self._feed.write(t, p)
+            return f(t, x, p)
+        return evaluate
 
     def _with_modes(self, t: float, x, p) -> list:
         modes = [float(m) for m in self._modes(t, list(x), list(p) + [0.0] * self.n_surfaces)]
@@ -246,9 +258,20 @@ class ReferenceModel(Simulator):
         p = self._with_modes(t, x, self.parameter_vector(params))
         return np.array(self._rhs(float(t), list(x), p), dtype=float)
 
-    def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False):
-        """Integrate segment by segment: each switching event ends a segment, flips its mode
-        and restarts the integrator there (as the C runtime does).  `progress` is not shown here."""
+    def _integrate(self, times, x0, p, options: SolverOptions, t0: float, progress: bool | None = False,
+                   inputs: list | None = None):
+        """Integrate segment by segment: each switching event and each breakpoint of the input tables
+        ends a segment and restarts the integrator there (as the C runtime does).  `progress` is not
+        shown here."""
+        self._feed = InputFeed(inputs, len(self.parameter_names)) if inputs else None
+        try:
+            if self._feed is not None:
+                self._feed.piece(t0)
+            return self._integrate_segments(times, x0, p, options, t0)
+        finally:
+            self._feed = None
+
+    def _integrate_segments(self, times, x0, p, options: SolverOptions, t0: float):
         n = len(self.state_names)
         plist = self._with_modes(t0, x0, p)  # the RHS closures read the current modes from here
         segment = self._cvode if self.method == "cvode" else self._scipy
@@ -274,6 +297,10 @@ class ReferenceModel(Simulator):
             if root is None:
                 break
             t, x, crossed = root
+            if crossed is None:  # a breakpoint of the input tables: the next piece, and the surfaces its jump crossed
+                self._feed.piece(t)
+                g = self._surface_values(t, x, plist) if self.n_surfaces else []
+                crossed = [k for k in range(self.n_surfaces) if ((g[k] < 0) if plist[len(p) + k] else (g[k] > 0))]
             before = plist[len(p):]
             for k in crossed:
                 plist[len(p) + k] = 1.0 - plist[len(p) + k]
@@ -283,7 +310,8 @@ class ReferenceModel(Simulator):
                 if plist[len(p) + k] != before[k]:
                     events.append(Event(float(t), k, 1 if plist[len(p) + k] else -1,
                                         self.equations.surfaces[k].describe()))
-            while i < len(times) and times[i] <= t:  # an output time on the switch itself
+            # an output time on the switch itself, or within roundoff of it (as is_initial_time in C)
+            while i < len(times) and times[i] - t <= 4 * np.finfo(float).eps * max(abs(t), abs(times[i])):
                 states[i] = x
                 i += 1
         info["events"] = events
@@ -291,22 +319,31 @@ class ReferenceModel(Simulator):
         info["warnings"] = [f"switching surface {k} ({self.equations.surfaces[k].describe()}) changes faster than its "
                             f"crossings can be followed from t = {t_k:.9g} on; crossings closer together than one "
                             f"solver step may have been missed" for k, t_k in scan.unresolved.items()]
-        outputs = np.array([self._outputs(t, list(x), plist) for t, x in zip(times, states)], dtype=float)
+        outputs = np.array([self._output_row(t, x, plist) for t, x in zip(times, states)], dtype=float)
         outputs = outputs.reshape(len(times), len(self.output_names))
         return states, outputs, info
+
+    def _output_row(self, t, x, plist) -> list:
+        if self._feed is not None:
+            self._feed.piece(t)
+            self._feed.write(t, plist)
+        return self._outputs(t, list(x), plist)
 
     def _segment(self, segment, times, t, x, plist, options: SolverOptions, scan: "_TimedScan"):
         """One segment of `segment` (scikits.odes or scipy) from (t, x) over the output `times`, ended
         early at the next crossing of a surface of time alone: CVODE sees roots only at the ends of its
         steps and misses two crossings within one (issue 13), so these are found from g itself."""
         stop = self._next_timed_crossing(t, float(times[-1]), plist, scan) if self._timed else None
+        feed = self._feed
+        if feed is not None and feed.piece_end <= float(times[-1]) and (stop is None or feed.piece_end < stop[0]):
+            stop = (feed.piece_end, None)  # a breakpoint: no integrator step spans it
         if stop is None:
             return segment(times, t, x, plist, options)
         t_stop, k = stop
         values, root, stats = segment(np.append(times[times < t_stop], t_stop), t, x, plist, options)
         if root is not None:  # a surface of the states first (its rows all come before t_stop)
             return values, root, stats
-        return values[:-1], (t_stop, values[-1], [k]), stats
+        return values[:-1], (t_stop, values[-1], None if k is None else [k]), stats
 
     def _timed_disagrees(self, j: int, g: float, plist) -> bool:
         """Has the j-th surface of time alone, at value g, the other sign than its frozen mode says?"""
