@@ -6,7 +6,10 @@
  * (templates/model.h.j2: fbgm_model_defaults); the FMI 2 headers come from FMPy.
  *
  * Value references: the states 0 .. n-1, their derivatives n .. 2n-1, the parameters from 2n, the
- * outputs after them (fmu.py writes the same numbering into modelDescription.xml).
+ * outputs after them (fmu.py writes the same numbering into modelDescription.xml).  The model's
+ * top-level inputs are the last FBGM_N_INPUTS of the parameters (causality "input" in the model
+ * description): fmi2SetReal sets them like a parameter, and they hold that value until the next
+ * call (over a whole communication step in Co-Simulation).
  *
  * Model Exchange: the modes of the switching surfaces are frozen between events, as in the
  * runtime; the event indicators are the surfaces (fbgm_roots).  At an event every surface takes

@@ -1383,9 +1383,17 @@ static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *op
             if (rc < 0)
                 return 1;
         }
-        if (run->inputs.n > 0
-            && stop_at_breakpoint(run, st, options, mem, sv->y, &interval, max_interval_events, &target) != 0)
-            return 1;
+        if (run->inputs.n > 0) {
+            long steps = -1;
+            sunrealtype tn = 0.0;
+            if (stop_at_breakpoint(run, st, options, mem, sv->y, &interval, max_interval_events, &target) != 0)
+                return 1;
+            /* Restarted at a breakpoint within roundoff of ti: y is the state there (CVODE would refuse
+             * an output time that close to its start). */
+            if (CVodeGetNumSteps(mem, &steps) == CV_SUCCESS && steps == 0 &&
+                CVodeGetCurrentTime(mem, &tn) == CV_SUCCESS && fabs(ti - (double)tn) <= 4.0 * DBL_EPSILON * fabs(ti))
+                return 0;
+        }
         flag = CVode(mem, target, sv->y, &tret, CV_NORMAL);
         if (flag < 0) {
             report_cvode_failure(st, run, mem, flag, ti);

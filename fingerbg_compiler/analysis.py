@@ -6,9 +6,10 @@ modes of the point); C = dg/dx is derived here, analytically, by the same forwar
 of the output program (`jacobian.forward_gradients`, SymEngine) that gives the Jacobian, lambdified
 like the reference simulator and evaluated at the point.  (Finite differences of the outputs in C
 would need no front end, but they carry truncation error, and an output that switches, a max() or
-a slack tendon, would be differenced across its kink.)  The model has no inputs yet, so B and D have
-no columns; they are there so that code written against `Linearization` keeps working when
-top-level inputs arrive.
+a slack tendon, would be differenced across its kink.)  B = df/du and D = dg/du, the columns of the
+model's top-level inputs (`input u = ...` at the top level of the model file), are derived the same
+way, by forward differentiation of the right-hand side and output programs with respect to the
+inputs' symbols.
 
 `steady_state` solves f(x) = 0 with the analytic Jacobian by Levenberg-Marquardt (scipy's MINPACK),
 with the switching modes frozen in each solve and solved again until the modes at the solution are
@@ -131,9 +132,30 @@ def state_point(model, x, p: np.ndarray) -> np.ndarray:
     return array
 
 
-def _check_inputs(u) -> None:
-    if u is not None and (not hasattr(u, "__len__") or len(u)):
-        raise ArgumentError(f"u: this model has no inputs (top-level inputs are not in the language yet), got {brief(u)}")
+def input_point(model, u, p: np.ndarray) -> None:
+    """Set the inputs of an operating point into their slots of p (after the parameters): u is None
+    (the defaults), a dict of some inputs (the others at their defaults) or an array of all of them."""
+    names, first = model.input_names, len(model.parameter_names)
+    if u is None:
+        return
+    if isinstance(u, dict):
+        for name, value in u.items():
+            if name not in names:
+                raise ArgumentError(f"u: unknown input {name!r}; the model's inputs are: {', '.join(names) or 'none'}")
+            p[first + names.index(name)] = real_number(f"u[{name!r}]", value)
+        return
+    try:
+        array = np.array(u, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ArgumentError(f"u must be a dict of input names to values or an array of {len(names)} numbers, "
+                            f"got {brief(u)}") from None
+    if array.size != len(names):
+        raise ArgumentError(f"u has {array.size} entries; the model has {len(names)} inputs"
+                            + (f" ({', '.join(names)})" if names else ""))
+    bad = np.flatnonzero(~np.isfinite(array))
+    if bad.size:
+        raise ArgumentError(f"the value of input {names[bad[0]]!r} in u is not finite ({array[bad[0]]})")
+    p[first:first + len(names)] = array
 
 
 def linearize(model, x=None, u=None, params: dict | None = None, t: float | None = None,
@@ -141,13 +163,13 @@ def linearize(model, x=None, u=None, params: dict | None = None, t: float | None
     """The linearisation of `model` about (x, u, params, t); `outputs` names the rows of C (outputs
     or states; None: every output of the model, () none).  About a SteadyState, params and t
     default to its own, and its modes are used; otherwise t defaults to 0 and the modes are those of
-    the point."""
-    _check_inputs(u)
+    the point.  `u`: the inputs, a dict by name or an array (None: their defaults)."""
     if isinstance(x, SteadyState):
         params = x.params if params is None else params
         t = x.t if t is None else t
     t = real_number("t", 0.0 if t is None else t)
     p = model.parameter_vector(params)
+    input_point(model, u, p)
     x0 = state_point(model, x, p)
     # (a steady state's own modes: one that lies on a switch was accepted with the mode it was solved with)
     modes = x.modes if isinstance(x, SteadyState) else model.mode_vector(t, x0, p)
@@ -155,8 +177,8 @@ def linearize(model, x=None, u=None, params: dict | None = None, t: float | None
     A = model.jacobian_with_modes(t, x0, pm)
     names = tuple(model.output_names if outputs is None else _names("outputs", outputs))
     C = output_jacobian(model, names, t, x0, pm)
-    n = len(model.state_names)
-    return Linearization(A, np.zeros((n, 0)), C, np.zeros((len(names), 0)), model.state_names, (), names)
+    B, D = input_jacobians(model, names, t, x0, pm)
+    return Linearization(A, B, C, D, model.state_names, model.input_names, names)
 
 
 def _names(argument: str, names) -> list[str]:
@@ -174,7 +196,7 @@ def _names(argument: str, names) -> list[str]:
 
 # ---------------------------------------------------------------------------------- dy/dx
 
-_OUTPUT_GRADIENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {names: function}
+_GRADIENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {names: function}
 
 
 def output_jacobian(model, names: tuple[str, ...], t: float, x: np.ndarray, pm: np.ndarray) -> np.ndarray:
@@ -192,30 +214,60 @@ def output_jacobian(model, names: tuple[str, ...], t: float, x: np.ndarray, pm: 
                                 f" (a state's name gives its unit row)")
     if wanted:
         key = tuple(dict.fromkeys(name for _, name in wanted))
-        memo = _OUTPUT_GRADIENTS.setdefault(model, {})
-        if key not in memo:
-            memo[key] = _output_gradient_function(model.equations, key)
-        evaluate, entries = memo[key]
-        values = np.asarray(evaluate(float(t), list(x), list(pm)), dtype=float).reshape(-1)
-        gradient = np.zeros((len(key), n))
-        for (row, col), value in zip(entries, values):
-            gradient[row, col] = value
+        gradient = _gradient(model, "outputs", "states", key, t, x, pm)
         for i, name in wanted:
             rows[i] = gradient[key.index(name)]
     return rows
 
 
-def _output_gradient_function(equations, names: tuple[str, ...]):
-    """The output program differentiated by the states, as a function (t, x, p) -> the nonzero
-    entries, and their (row among `names`, state column)."""
+def input_jacobians(model, names: tuple[str, ...], t: float, x: np.ndarray, pm: np.ndarray):
+    """B = df/du and D = dy/du of the named outputs (a state's row is zero) at (t, x), analytically."""
+    n, m = len(model.state_names), len(model.input_names)
+    B, D = np.zeros((n, m)), np.zeros((len(names), m))
+    if not m:
+        return B, D
+    B[:] = _gradient(model, "derivatives", "inputs", (), t, x, pm)
+    outputs = tuple(dict.fromkeys(name for name in names if name in model.output_names))
+    if outputs:
+        gradient = _gradient(model, "outputs", "inputs", outputs, t, x, pm)
+        for i, name in enumerate(names):
+            if name in outputs:
+                D[i] = gradient[outputs.index(name)]
+    return B, D
+
+
+def _gradient(model, of: str, by: str, names: tuple[str, ...], t: float, x, pm) -> np.ndarray:
+    """The dense gradient of the derivatives (of="derivatives") or of the named outputs by the
+    states or the inputs (by), at (t, x, pm); the function is derived once per model and request."""
+    memo = _GRADIENTS.setdefault(model, {})
+    key = (of, by, names)
+    if key not in memo:
+        memo[key] = _gradient_function(model.equations, of, by, names)
+    evaluate, entries, shape = memo[key]
+    values = np.asarray(evaluate(float(t), list(x), list(pm)), dtype=float).reshape(-1)
+    gradient = np.zeros(shape)
+    for (row, col), value in zip(entries, values):
+        gradient[row, col] = value
+    return gradient
+
+
+def _gradient_function(equations, of: str, by: str, names: tuple[str, ...]):
+    """The derivative or output program differentiated by the states or the inputs, as a function
+    (t, x, p) -> the nonzero entries, their (row, column), and the gradient's shape."""
     from .jacobian import forward_gradients
     from .reference import _function, _safe_symbols
     from .sequence import prune
 
-    exprs = [o.expr for o in equations.outputs if o.name in names]
-    order = {o.name: k for k, o in enumerate(o for o in equations.outputs if o.name in names)}
-    program = prune(list(equations.output_assignments), exprs)
-    added, gradient = forward_gradients([s.symbol for s in equations.states], list(equations.state_names), program)
+    if of == "derivatives":
+        exprs, names, steps = list(equations.derivatives), equations.state_names, equations.assignments
+        order = {name: k for k, name in enumerate(names)}
+    else:
+        exprs = [o.expr for o in equations.outputs if o.name in names]
+        order = {o.name: k for k, o in enumerate(o for o in equations.outputs if o.name in names)}
+        steps = equations.output_assignments
+    seeds = equations.states if by == "states" else equations.inputs
+    program = prune(list(steps), exprs)
+    added, gradient = forward_gradients([s.symbol for s in seeds], [s.name for s in seeds], program)
     # The output program's shared subexpressions may be conditions (q > 0 of a switch), whose derivative
     # sympy leaves unevaluated: it is zero wherever the condition does not change.
     added = [a.with_exprs([_without_condition_derivatives(e) for e in a.exprs]) for a in added]
@@ -225,7 +277,7 @@ def _output_gradient_function(equations, names: tuple[str, ...]):
             entries.append((names.index(name), col))
             values.append(_without_condition_derivatives(value))
     t, xs, ps, table = _safe_symbols(equations)
-    return _function([t, xs, ps], program + added, values, table, "g"), entries
+    return _function([t, xs, ps], program + added, values, table, "g"), entries, (len(names), len(seeds))
 
 
 def _without_condition_derivatives(expr: sp.Expr) -> sp.Expr:

@@ -6,7 +6,8 @@ is copied beside it (found through the $ORIGIN run path) and which links SUNDIAL
 the prefix it was built against (docs/fmu.md).  The FMI 2 headers are FMPy's (fmpy/c-code).
 
 Model Exchange and Co-Simulation share the binary; modelDescription.xml (written here) numbers the
-variables as fbg_fmi2.c does: the states, their derivatives, the parameters, the outputs.
+variables as fbg_fmi2.c does: the states, their derivatives, the parameters, the top-level inputs
+(the last of the model library's parameters, causality "input"), the outputs.
 """
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ class FmuVariables:
     parameters: tuple  # (name, default value, unit or None)
     outputs: tuple  # names
     n_event_indicators: int
+    inputs: tuple = ()  # (name, default value, unit or None): value references after the parameters
 
 
 def fmi_headers() -> Path:
@@ -94,7 +96,7 @@ def _variable(parent, name: str, vr: int, description: str | None = None, **attr
 
 def model_description(name: str, identifier: str, key: str, kind: str, v: FmuVariables) -> str:
     """modelDescription.xml of the FMU."""
-    n, n_params = len(v.states), len(v.parameters)
+    n, n_params = len(v.states), len(v.parameters) + len(v.inputs)  # (fbg_fmi2.c: inputs are parameter slots)
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0", "modelName": name, "guid": guid(key),
         "generationTool": f"fingerbg_compiler {__version__}", "variableNamingConvention": "flat",
@@ -105,7 +107,7 @@ def model_description(name: str, identifier: str, key: str, kind: str, v: FmuVar
         ET.SubElement(root, "ModelExchange", common)
     if kind in ("cs", "both"):
         ET.SubElement(root, "CoSimulation", dict(common, canHandleVariableCommunicationStepSize="true"))
-    units = sorted({unit for _, _, unit in v.parameters if unit})
+    units = sorted({unit for _, _, unit in v.parameters + v.inputs if unit})
     if units:
         definitions = ET.SubElement(root, "UnitDefinitions")
         for unit in units:
@@ -121,6 +123,9 @@ def model_description(name: str, identifier: str, key: str, kind: str, v: FmuVar
     for i, (param, value, unit) in enumerate(v.parameters):
         _real(_variable(variables, param, 2 * n + i, "parameter", causality="parameter", variability="tunable",
                         initial="exact"), start=repr(float(value)), unit=unit or None)
+    for j, (name, value, unit) in enumerate(v.inputs):  # held constant between two fmi2SetReal calls
+        _real(_variable(variables, name, 2 * n + len(v.parameters) + j, "input", causality="input",
+                        variability="continuous"), start=repr(float(value)), unit=unit or None)
     for i, output in enumerate(v.outputs):
         _variable(variables, output, 2 * n + n_params + i, "output", causality="output", variability="continuous",
                   initial="calculated")
@@ -147,12 +152,15 @@ def fmu_variables(model) -> FmuVariables:
     """The variables of a compiled model: the start values are the defaults of the parameters and
     the initial state they give; the units are the parameters' of the model file (the states and
     outputs have none in the model language)."""
-    units = {p.name: p.unit for p in model.equations.parameters}
+    units = {p.name: p.unit for p in model.equations.parameters + model.equations.inputs}
     defaults = model.defaults
-    x0 = model.initial_state(model.parameter_vector(None))
+    p = model.parameter_vector(None)
+    x0 = model.initial_state(p)
+    inputs = p[len(model.parameter_names):]
     return FmuVariables(tuple(zip(model.state_names, x0)),
                         tuple((name, defaults[name], units.get(name)) for name in model.parameter_names),
-                        tuple(model.output_names), len(model.info.surfaces))
+                        tuple(model.output_names), len(model.info.surfaces),
+                        tuple((name, value, units.get(name)) for name, value in zip(model.input_names, inputs)))
 
 
 def _compile_binary(model, identifier: str, key: str, build: Path, fmu: Path) -> None:
