@@ -156,14 +156,19 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
     fbg_instance_default_settings(&copy);
     size = s->size < sizeof copy ? s->size : sizeof copy;
     memcpy(&copy, s, size);
-    for (int k = 0; k < 6; k++)
+    for (int k = 0; k < 5; k++)
         if (copy.reserved_pointers[k] != NULL || (k < 3 && copy.reserved_reals[k] != 0.0)
-            || (k < 4 && copy.reserved_integers[k] != 0)) {
+            || (k < 3 && copy.reserved_integers[k] != 0)) {
             say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
                 "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
                 FBGM_API_VERSION);
             return FBG_ERR_BAD_INPUT;
         }
+    if (copy.inputs != NULL && copy.n_inputs != m->api->model->n_inputs) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_settings: inputs needs one table per input of the "
+            "model (n_inputs = %d)", m->api->model->n_inputs);
+        return FBG_ERR_BAD_INPUT;
+    }
     copy.size = (unsigned int)sizeof copy;
     m->settings = copy;
     return FBG_OK;
@@ -193,6 +198,7 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.progress = s->progress;
     options.progress_user = s->progress_user;
     options.progress_interval = s->progress_interval;
+    options.inputs = s->inputs;
     return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);
 }
 

@@ -56,13 +56,20 @@ typedef struct fbg_settings {
      * These take the places of the first reserved fields of the first version's settings. */
     fbg_progress_fn progress;
     void *progress_user;      /* its first argument */
+    /* Tabulated inputs (fbg_input_table, fbg_runtime.h), off while NULL: one table per input of
+     * the model (n_inputs == FBGM_N_INPUTS; a table with n == 0 keeps that input's value), the
+     * arrays alive through each fbgm_run.  Without tables an input keeps its value among the
+     * parameters: the inputs are the last FBGM_N_INPUTS of them (fbgm_set_param sets a constant).
+     * These two take the places of the first reserved pointer and the first reserved integer. */
+    const fbg_input_table *inputs;
     /* Reserved for what later versions of the runtime add, each off while zero: invariant
-     * checks on the output rows, forward sensitivities, tabulated inputs.  Set them to zero
-     * (fbgm_default_settings does). */
-    void *reserved_pointers[6];
+     * checks on the output rows, forward sensitivities.  Set them to zero (fbgm_default_settings
+     * does). */
+    void *reserved_pointers[5];
     double progress_interval; /* seconds (>= 0) between two calls of progress */
     double reserved_reals[3];
-    long reserved_integers[4];
+    long n_inputs;            /* the number of tables at inputs */
+    long reserved_integers[3];
 } fbg_settings;
 
 typedef struct fbgm_instance fbgm_instance;
@@ -71,6 +78,7 @@ typedef struct fbgm_instance fbgm_instance;
 int fbgm_n_states(void);
 int fbgm_n_params(void);
 int fbgm_n_outputs(void);
+int fbgm_n_inputs(void);      /* the last fbgm_n_inputs() of the fbgm_n_params() parameters are the inputs */
 const char *fbgm_state_name(int i);
 const char *fbgm_param_name(int i);
 const char *fbgm_output_name(int i);

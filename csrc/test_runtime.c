@@ -73,7 +73,7 @@ static int decay_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * x[0];
     return 0;
 }
-static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* Harmonic oscillator q' = v, v' = -w^2 q, p = {w}; output = energy. */
 static int osc_rhs(double t, const double *x, const double *p, double *xdot)
@@ -89,7 +89,7 @@ static int osc_out(double t, const double *x, const double *p, double *y)
     y[0] = 0.5 * (x[1] * x[1] + p[0] * p[0] * x[0] * x[0]);
     return 0;
 }
-static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* x' = -x, but the derivative is NaN for t > 1. */
 static int nan_after_1_rhs(double t, const double *x, const double *p,
@@ -99,7 +99,7 @@ static int nan_after_1_rhs(double t, const double *x, const double *p,
     xdot[0] = t > 1.0 ? NAN : -x[0];
     return 0;
 }
-static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* Second derivative is infinite everywhere: must fail before integrating. */
 static int inf_rhs(double t, const double *x, const double *p, double *xdot)
@@ -111,7 +111,7 @@ static int inf_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[2] = NAN;
     return 0;
 }
-static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* The RHS reports an unrecoverable failure for t > 0.5. */
 static int fail_rhs(double t, const double *x, const double *p, double *xdot)
@@ -122,7 +122,7 @@ static int fail_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[0] = -x[0];
     return 0;
 }
-static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* Outputs function that fails from t >= 1 on. */
 static int failing_out(double t, const double *x, const double *p, double *y)
@@ -133,7 +133,7 @@ static int failing_out(double t, const double *x, const double *p, double *y)
     y[0] = x[0];
     return 0;
 }
-static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* Robertson's stiff chemical kinetics: the classic BDF test problem. */
 static int robertson_rhs(double t, const double *x, const double *p,
@@ -146,7 +146,7 @@ static int robertson_rhs(double t, const double *x, const double *p,
     xdot[1] = -xdot[0] - xdot[2];
     return 0;
 }
-static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* The analytic Jacobian of Robertson's problem in CSC order (the diagonal
  * entry (2,2) is stored as an explicit zero, as the generated code does). */
@@ -161,7 +161,7 @@ static int robertson_jac(double t, const double *x, const double *p, double *jx)
     return 0;
 }
 static const fbg_model robertson_jac_model = {3, 0, 0, robertson_rhs, NULL, robertson_jac, 8,
-                                              robertson_colptr, robertson_rowind, 0, NULL, NULL, 0, NULL, NULL};
+                                              robertson_colptr, robertson_rowind, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* Exact switching: x' = 1 until x reaches 1 (mode 0), then 2 (mode 1).  The mode is
  * p[0] (no parameters before it); the surface is g = x - 1. */
@@ -184,7 +184,7 @@ static int switch_modes(double t, const double *x, const double *p, double *mode
     return 0;
 }
 static const fbg_model switch_model = {1, 0, 0, switch_rhs, NULL, NULL, 0, NULL, NULL, 1, switch_roots,
-                                       switch_modes, 0, NULL, NULL};
+                                       switch_modes, 0, NULL, NULL, 0};
 
 static void test_switching(suite *s)
 {
@@ -217,7 +217,7 @@ static int sliding_rhs(double t, const double *x, const double *p, double *xdot)
     return 0;
 }
 static const fbg_model sliding_model = {1, 0, 0, sliding_rhs, NULL, NULL, 0, NULL, NULL, 1, switch_roots,
-                                        switch_modes, 0, NULL, NULL};
+                                        switch_modes, 0, NULL, NULL, 0};
 
 static void test_sliding(suite *s)
 {
@@ -239,7 +239,7 @@ static int stateless_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * sin(t);
     return 0;
 }
-static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL};
+static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0};
 
 /* ------------------------------------------------------------------ */
 /* Tests                                                                */
@@ -390,7 +390,7 @@ static void test_band(suite *s)
     const int solvers[4] = {FBG_LINSOL_DENSE, FBG_LINSOL_BAND, FBG_LINSOL_KLU, FBG_LINSOL_AUTO};
     double x0[HEAT_N], x[4][3 * HEAT_N], worst = 0.0, scale = 0.0;
     fbg_options o = default_options(&atol, 1);
-    fbg_model heat = {HEAT_N, 1, 0, heat_rhs, NULL, heat_jac, 0, colptr, rowind, 0, NULL, NULL, 0, NULL, NULL};
+    fbg_model heat = {HEAT_N, 1, 0, heat_rhs, NULL, heat_jac, 0, colptr, rowind, 0, NULL, NULL, 0, NULL, NULL, 0};
     fbg_model no_jac = heat;
     fbg_stats st;
 
@@ -736,6 +736,57 @@ static void test_threads(suite *s)
     }
 }
 
+/* Tabulated inputs: x' = u(t) - p[0] x with u = p[1] (the model's one input), from x = 0.  A held
+ * table u = 1 on [0, 0.3), -2 on [0.3, 1.7), 0.5 from 1.7 on (its breakpoints between the output
+ * times) gives the closed form x = sum_k dU_k (1 - exp(-(t - t_k))) over the jumps before t (k = 1);
+ * a linear table u = 2 t on [0, 2] (held at 4 after 2) gives x = 2 (t - 1 + exp(-t)) up to t = 2. */
+static int driven_rhs(double t, const double *x, const double *p, double *xdot)
+{
+    (void)t;
+    xdot[0] = p[1] - p[0] * x[0];
+    return 0;
+}
+static const fbg_model driven_model = {1, 2, 0, driven_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 1};
+
+static double held_response(double t)
+{
+    const double tk[3] = {0.0, 0.3, 1.7}, jump[3] = {1.0, -3.0, 2.5};
+    double x = 0.0;
+    for (int k = 0; k < 3; k++)
+        if (t >= tk[k])
+            x += jump[k] * (1.0 - exp(-(t - tk[k])));
+    return x;
+}
+
+static void test_inputs(suite *s)
+{
+    const double p[2] = {1.0, 0.0}, x0 = 0.0, atol = 1e-12, t_out[3] = {1.0, 2.0, 3.0};
+    const double th[3] = {0.0, 0.3, 1.7}, vh[3] = {1.0, -2.0, 0.5}, tl[2] = {0.0, 2.0}, vl[2] = {0.0, 4.0};
+    fbg_input_table held = {3, FBG_INPUT_HOLD, th, vh}, ramp = {2, FBG_INPUT_LINEAR, tl, vl};
+    fbg_input_table unsorted = {3, FBG_INPUT_HOLD, t_out, vh};
+    double x[3], tb[3] = {0.0, 0.5, 0.5};
+    fbg_options o = default_options(&atol, 1);
+    fbg_stats st;
+    int rc;
+
+    o.rtol = 1e-10;
+    o.inputs = &held;
+    rc = fbg_simulate(&driven_model, p, &x0, 0.0, t_out, 3, &o, x, NULL, &st);
+    CHECK(s, rc == FBG_OK, "held input rc = %d (%s)", rc, st.message);
+    for (int i = 0; i < 3; i++)
+        CHECK(s, fabs(x[i] - held_response(t_out[i])) < 1e-8, "held input: x(%g) = %.12g, expected %.12g",
+              t_out[i], x[i], held_response(t_out[i]));
+    o.inputs = &ramp;
+    rc = fbg_simulate(&driven_model, p, &x0, 0.0, t_out, 2, &o, x, NULL, &st);
+    CHECK(s, rc == FBG_OK && fabs(x[0] - 2.0 * exp(-1.0)) < 1e-8 && fabs(x[1] - 2.0 * (1.0 + exp(-2.0))) < 1e-8,
+          "linear input: x = %.12g %.12g (rc %d)", x[0], x[1], rc);
+    unsorted.t = tb;
+    o.inputs = &unsorted;
+    rc = fbg_simulate(&driven_model, p, &x0, 0.0, t_out, 3, &o, x, NULL, &st);
+    CHECK(s, rc == FBG_ERR_BAD_INPUT && strstr(st.message, "not increasing") != NULL,
+          "a table with repeated times is refused: rc = %d (%s)", rc, st.message);
+}
+
 int main(int argc, char **argv)
 {
     suite s = {0, 0, "main"};
@@ -766,6 +817,8 @@ int main(int argc, char **argv)
     test_stateless(&s);
     printf("bad input\n");
     test_bad_input(&s);
+    printf("tabulated inputs\n");
+    test_inputs(&s);
     if (threads) {
         printf("threads\n");
         test_threads(&s);
