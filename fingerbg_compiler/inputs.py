@@ -87,12 +87,12 @@ def _signal(what: str, value):
     for label, array in (("time", t), ("value", v)):
         bad = np.flatnonzero(~np.isfinite(array))
         if bad.size:
-            raise ArgumentError(f"{what}: {label} {bad[0]} is not finite ({array[bad[0]]})")
+            raise ArgumentError(f"{what}: {label} {bad[0]} is not finite ({float(array[bad[0]])})")
     steps = np.flatnonzero(np.diff(t) <= 0)
     if steps.size:
         k = steps[0] + 1
-        raise ArgumentError(f"{what}: the times must be strictly increasing; t[{k}] = {t[k]!r} follows "
-                            f"t[{k - 1}] = {t[k - 1]!r}")
+        raise ArgumentError(f"{what}: the times must be strictly increasing; t[{k}] = {float(t[k])!r} follows "
+                            f"t[{k - 1}] = {float(t[k - 1])!r}")
     return InputTable(t, v, interpolation == "zoh")
 
 

@@ -90,7 +90,7 @@ def test_outputs_and_state_rows(msd):
         msd.linearize(outputs=["Q"])
     with pytest.raises(ArgumentError, match="unknown parameter 'kk'"):
         msd.linearize(params={"kk": 1})
-    with pytest.raises(ArgumentError, match="no inputs"):
+    with pytest.raises(ArgumentError, match="u has 1 entries; the model has 0 inputs"):
         msd.linearize(u=[1.0])
     with pytest.raises(ArgumentError, match="x has 3 entries"):
         msd.linearize(x=[0, 0, 0])
