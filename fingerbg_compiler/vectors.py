@@ -211,7 +211,7 @@ def _component(name: ast.Name, suffix: str, owner_parts: int | None = None) -> a
 def _uses_vectors(model: ast.ModelFile) -> bool:
     if any(e.dimension for e in model.elements):
         return True
-    exprs = ([p.default for p in model.params] + [a.value for e in model.elements for a in e.arguments]
+    exprs = ([p.default for p in model.params + model.inputs] + [a.value for e in model.elements for a in e.arguments]
              + [o.value for o in model.outputs] + [x.value for x in model.signals]
              + [x.initial for x in model.states] + [x.value for x in model.ders])
     return any(_has_vectors(e, lambda n: False) for e in exprs)
@@ -791,12 +791,12 @@ def expand_vectors(model: ast.ModelFile) -> ast.ModelFile:
 
     each(_check_member, [s for s in model.signals if s.member is not None])  # (first: the cause of later errors)
     params = each(_expand_declaration, model.params, "param", "default")
+    inputs = each(_scalar_input, model.inputs)
     elements = each(_expand_element, model.elements)
     bonds = each(_expand_bond, model.bonds)
     for nodes in names.transformer_nodes.values():
         for (source, target), loc in nodes["internal"]:
             bonds.append(ast.BondDecl(None, source, target, None, loc, loc, loc))
-    inputs = each(_scalar_input, model.inputs)
     outputs = each(_expand_declaration, model.outputs, "output", "value")
     signals = each(_expand_declaration, model.signals, "signal", "value")
     states = each(_expand_declaration, model.states, "state", "initial")

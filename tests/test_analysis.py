@@ -164,6 +164,109 @@ def test_output_rows_of_a_nonlinear_model_against_differences():
     np.testing.assert_allclose(lin.A, model.jacobian(t, x), rtol=0, atol=0)
 
 
+# B and D: a mass-spring-damper pushed by a force input, a series RLC driven by a voltage input.
+FORCED_MSD = """fingerbg 1
+param m = 2.0
+param k = 50.0
+param b = 3.0
+input F = 0
+Se push(e = F)
+I mass(mass = m)
+C spring(stiffness = k)
+R damper(resistance = b)
+1 v
+push -> v -> mass, spring, damper
+output x = spring.q
+output a = (F - k*spring.q - b*v.f)/m
+output P = F*v.f
+"""
+
+DRIVEN_RLC = """fingerbg 1
+param R = 2.0
+param L = 0.5
+param C = 0.02
+input V = 1.5 [V]
+Se source(e = V)
+R res(resistance = R)
+I coil(inductance = L)
+C cap(capacitance = C)
+1 loop
+source -> loop -> res, coil, cap
+output i = loop.f
+output v_L = coil.e
+output v_R = res.e
+"""
+
+
+def test_force_input_matrices():
+    """x'' = (F - k x - b x')/m in the states (spring.q, mass.p): B = [0, 1]; D of the acceleration is
+    1/m, of the power F v is v (at the operating point), of the displacement 0."""
+    model = fb.compile(FORCED_MSD)
+    m, k, b, p0, F = 2.0, 50.0, 3.0, 0.8, 5.0
+    lin = model.linearize(x={"mass.p": p0}, u={"F": F})
+    assert lin.inputs == ("F",)
+    jq, jp = model.state_names.index("spring.q"), model.state_names.index("mass.p")
+    B = np.zeros((2, 1))
+    B[jp, 0] = 1.0
+    np.testing.assert_allclose(lin.B, B, rtol=0, atol=0)
+    np.testing.assert_allclose(lin.D, [[0.0], [1 / m], [p0 / m]], rtol=1e-14)
+    C = np.zeros((3, 2))
+    C[0, jq] = 1.0
+    C[1, jq], C[1, jp] = -k / m, -b / m**2
+    C[2, jp] = F / m  # d(F p/m)/dp at F = 5
+    np.testing.assert_allclose(lin.C, C, rtol=1e-14)
+    # the same point, u as an array; and the transfer function x/F = 1/(m s^2 + b s + k) at s = 0
+    np.testing.assert_allclose(model.linearize(x={"mass.p": p0}, u=[F]).D, lin.D, rtol=0)
+    static = -lin.C[0] @ np.linalg.solve(lin.A, lin.B) + lin.D[0]
+    np.testing.assert_allclose(static, [1 / k], rtol=1e-13)
+
+
+def test_voltage_input_matrices():
+    """L i' = V - R i - q/C in (cap.q, coil.p): B = [0, 1]; v_L = V - R i - q/C has D = 1, i and v_R none."""
+    model = fb.compile(DRIVEN_RLC)
+    R, L, C = 2.0, 0.5, 0.02
+    lin = model.linearize(x={"cap.q": 0.01, "coil.p": 0.2})
+    jq, jp = model.state_names.index("cap.q"), model.state_names.index("coil.p")
+    B = np.zeros((2, 1))
+    B[jp, 0] = 1.0
+    np.testing.assert_allclose(lin.B, B, rtol=0, atol=0)
+    np.testing.assert_allclose(lin.D, [[0.0], [1.0], [0.0]], rtol=0, atol=0)
+    # the DC gain of the capacitor charge q/V = C: -(row of q) A^-1 B
+    gain = -np.linalg.solve(lin.A, lin.B)[jq, 0]
+    assert gain == pytest.approx(C, rel=1e-13)
+    # a state as an output row has no feedthrough
+    assert model.linearize(outputs=["coil.p", "v_L"]).D.tolist() == [[0.0], [1.0]]
+
+
+@pytest.mark.parametrize("u, message", [
+    ({"W": 1.0}, r"u: unknown input 'W'; the model's inputs are: V"),
+    ([1.0, 2.0], r"u has 2 entries; the model has 1 inputs \(V\)"),
+    ([np.nan], r"the value of input 'V' in u is not finite"),
+    ("high", r"u must be a dict of input names to values or an array of 1 numbers"),
+])
+def test_bad_operating_inputs(u, message):
+    with pytest.raises(ArgumentError, match=message):
+        fb.compile(DRIVEN_RLC).linearize(u=u)
+
+
+def test_input_jacobians_against_differences():
+    """B and D of the forced mass at a point, against central differences of the right-hand side and
+    the outputs computed in C with the input's slot moved."""
+    model = fb.compile(FORCED_MSD)
+    x, t = np.array([0.02, -0.3]), 0.0
+    lin = model.linearize(x=x, u={"F": 1.3})
+    p = model.parameter_vector(None)
+    p[len(model.parameter_names)] = 1.3
+    h = 1e-6
+    up, down = p.copy(), p.copy()
+    up[-1] += h
+    down[-1] -= h
+    np.testing.assert_allclose(lin.B[:, 0], (model.rhs_with_modes(t, x, up) - model.rhs_with_modes(t, x, down)) / (2 * h),
+                               rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(lin.D[:, 0], (model.outputs_with_modes(t, x, up) - model.outputs_with_modes(t, x, down))
+                               / (2 * h), rtol=1e-8, atol=1e-10)
+
+
 def test_steady_state_of_a_loaded_spring():
     model = fb.compile(LOADED_SPRING)
     m, k, b, F = 2.0, 50.0, 3.0, 4.0

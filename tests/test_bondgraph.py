@@ -480,3 +480,33 @@ LABEL: v -> damper
         return
     x = [0.3, 0.1]
     assert list(clash.rhs(0.0, x)) == pytest.approx(list(good.rhs(0.0, x)))
+
+
+INPUT = """\
+fingerbg 1
+param m = 1.0
+{extra}
+Se push(e = u)
+I mass(mass = m)
+push -> mass
+"""
+
+
+def test_a_top_level_input_is_its_own_symbol():
+    g = graph(INPUT.format(extra="param F0 = 2\ninput u = F0/2 [N]"))
+    (u,) = g.inputs
+    assert (u.name, u.unit, u.default) == ("u", "N", parameter_symbol("F0") / 2)
+    assert g.element("push").law == u.symbol and u.symbol.name == "u@input"
+    assert "u" not in {p.name for p in g.parameters}
+
+
+@pytest.mark.parametrize("extra, at, words", [
+    ("input u = mass.p", "g.bg:3:11", ("unknown name 'mass.p' in the default of input 'u'", "parameters only")),
+    ("input u = 2*t", "g.bg:3:13", ("unknown name 't' in the default of input 'u'",)),
+    ("input u = 0\nparam u = 2", "g.bg:3:7", ("duplicate name 'u'",)),  # (the parameters are declared first)
+    ("input u = 0\ninput q = 1", "g.bg:4:7", ("'q' is reserved and cannot name an input",)),
+    ("input u = 0\nparam k = u", "g.bg:4:11", ("unknown name 'u' in the default of parameter 'k'",)),
+])
+def test_input_errors(extra, at, words):
+    diag = find(errors(INPUT.format(extra=extra)), *words)
+    assert where(diag) == at

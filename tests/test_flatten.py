@@ -217,6 +217,17 @@ def test_an_input_is_bound_to_an_outside_expression():
     np.testing.assert_allclose(c["x"], c["ms.s.q"])
 
 
-def test_an_input_at_the_top_level_is_an_error():
-    with pytest.raises(ModelError, match=r"m.bg:2:7: error: an input belongs to a definition"):
-        parse_model("fingerbg 1\ninput u = 1\n", "m.bg")
+def test_a_top_level_input_stays_an_input_that_instances_may_read():
+    """At the top level `input` declares an input of the model: flatten keeps it (no signal, no
+    parameter), and an instance's input may be bound to it."""
+    text = INPUTS.replace("Se push(e = 1)", "input w = 0 [m]\nSe push(e = 1)").replace(
+        "rest = 0.1*sin(t) + m.p/20", "rest = w")
+    flat = flatten(elaborate(parse_model(text, "m.bg")))
+    assert [(u.name, u.unit) for u in flat.inputs] == [("w", "m")]
+    assert "w" not in {p.name for p in flat.params} | {x.name for x in flat.signals}
+    model = fb.compile(text)
+    t = np.linspace(0, 2, 21)
+    fine = np.linspace(0, 2, 2001)  # linear between samples: within h^2/8 * 0.1 = 1.3e-8 of 0.1 sin(t)
+    a = model.simulate(t_eval=t, inputs={"w": (fine, 0.1 * np.sin(fine))}, rtol=1e-10, atol=1e-12)
+    b = fb.compile(INPUTS.replace(" + m.p/20", "")).simulate(t_eval=t, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a["x"], b["x"], rtol=0, atol=1e-7)

@@ -453,3 +453,16 @@ def test_connectors_typed_ports_and_port_members():
 ])
 def test_connector_syntax_errors(text, where):
     assert where in str(parse_error("fingerbg 1\n" + text))
+
+
+def test_top_level_input():
+    """`input` at the top level declares an input of the model (a scalar), with its unit."""
+    model = parse_model("fingerbg 1\nparam V0 = 2\ninput u = V0/2 [V]\nSe s(e = u)\n", "m.bg")
+    (u,) = model.inputs
+    assert (u.name, u.unit, u.location.line, u.location.column) == ("u", "V", 3, 7)
+    assert isinstance(u.default, ast.Binary) and model.params[0].name == "V0"
+
+
+def test_top_level_input_arrays_are_refused():
+    exc = parse_error("fingerbg 1\ninput u[3] = 0\n")
+    assert_diagnostic(exc, "m.bg:2:7", "a top-level input is a scalar", "'u[...]'", caret_line="input u[3] = 0")

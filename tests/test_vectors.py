@@ -367,3 +367,10 @@ output p2 = mass[2].p
     r = model.simulate(t_end=1, dt=0.1, rtol=1e-11, atol=1e-13)
     assert np.allclose(r["p1"], 0.5 * np.exp(-2 * r.t), rtol=1e-8, atol=0)
     assert np.allclose(r["p2"], 3 * r.t, rtol=1e-12, atol=1e-14)
+
+
+def test_a_vector_input_is_refused():
+    text = "fingerbg 1\ninput u = [0, 0]\nSe push(e = u[1])\nI mass(mass = 1)\npush -> mass\n"
+    with pytest.raises(ModelError, match=r"<string>:2:7: error: input 'u' is a 2x1 vector; a top-level input is a "
+                                         r"scalar \(declare one input per component\)"):
+        analyse(text)
