@@ -221,3 +221,58 @@ def test_a_sliding_mode_is_an_error_with_the_runtimes_message(fingerbg_cache, tm
     with pytest.raises(Exception, match="failed with status 3"):
         fmpy.simulate_fmu(str(path), fmi_type=kind, stop_time=1.0, logger=logger)
     assert any("sliding on switching surface 0 at t = 0" in m and "smooth" in m for m in messages), messages
+
+
+# ---- top-level inputs: causality "input", set with fmi2SetReal (FMPy's input= signals)
+
+STEP_TIMES, STEP_VALUES = [0.0, 0.73, 1.31, 2.17], [1.0, -2.0, 0.5, 3.0]
+
+
+@pytest.fixture(scope="module")
+def rc_fmu(fingerbg_cache, tmp_path_factory):
+    model = fb.compile(EXAMPLES / "rc_driven.bg", cache_dir=fingerbg_cache)
+    return model, model.export_fmu(tmp_path_factory.mktemp("fmu_inputs") / "rc_driven.fmu")
+
+
+def test_an_input_is_listed_with_causality_input(rc_fmu):
+    model, path = rc_fmu
+    assert validate_fmu(str(path)) == []
+    description = fmpy.read_model_description(str(path))
+    (u,) = [v for v in description.modelVariables if v.name == "u"]
+    assert (u.causality, u.variability, u.type, float(u.start), u.unit) == ("input", "continuous", "Real", 0.0, "V")
+    # after the parameters: the outputs keep their value references after the inputs
+    vr = {v.name: v.valueReference for v in description.modelVariables}
+    assert vr["u"] == 2 * len(model.state_names) + len(model.parameter_names)
+    assert vr["v_C"] == vr["u"] + 1
+
+
+@pytest.mark.parametrize("kind", ["ModelExchange", "CoSimulation"])
+def test_a_held_input_signal_reproduces_simulate(rc_fmu, kind):
+    """FMPy sets the input at every step with fmi2SetReal; a step sequence (two rows at each jump, as
+    FMPy writes a discontinuity) gives what simulate() gives with the same held table."""
+    model, path = rc_fmu
+    rows = [(0.0, 1.0)] + [row for t, before, after in zip(STEP_TIMES[1:], STEP_VALUES, STEP_VALUES[1:])
+                           for row in ((t, before), (t, after))] + [(3.0, 3.0)]
+    signal = np.array(rows, dtype=[("time", float), ("u", float)])
+    result = fmpy.simulate_fmu(str(path), fmi_type=kind, stop_time=3.0, output_interval=0.01, input=signal,
+                               relative_tolerance=FMU_RTOL, output=["cap.q", "v_C", "v_R"])
+    times = result["time"]
+    r = model.simulate(t_eval=times, inputs={"u": (STEP_TIMES, STEP_VALUES, "zoh")}, **REFERENCE)
+    np.testing.assert_allclose(result["cap.q"], r["cap.q"], rtol=0, atol=1e-6)
+    # v_R reads u itself: at a jump FMPy may report either side, so compare away from the jumps
+    away = np.min(np.abs(times[:, None] - np.array(STEP_TIMES)[None, :]), axis=1) > 1e-9
+    np.testing.assert_allclose(result["v_R"][away], r["v_R"][away], rtol=0, atol=1e-5)
+
+
+def test_co_simulation_holds_the_input_over_a_step(rc_fmu):
+    """FMI 2: an input set before fmi2DoStep holds over the communication step.  A ramp given to FMPy
+    (which sets u(t_k) at each communication point t_k) is simulate()'s held table of those samples."""
+    model, path = rc_fmu
+    ramp = np.array([(0.0, 0.0), (3.0, 6.0)], dtype=[("time", float), ("u", float)])
+    result = fmpy.simulate_fmu(str(path), fmi_type="CoSimulation", stop_time=3.0, output_interval=0.05,
+                               input=ramp, relative_tolerance=FMU_RTOL, output=["cap.q"])
+    times = result["time"]
+    held = model.simulate(t_eval=times, inputs={"u": (times, 2.0 * times, "zoh")}, **REFERENCE)
+    linear = model.simulate(t_eval=times, inputs={"u": (times, 2.0 * times)}, **REFERENCE)
+    np.testing.assert_allclose(result["cap.q"], held["cap.q"], rtol=0, atol=1e-6)
+    assert np.max(np.abs(result["cap.q"] - linear["cap.q"])) > 1e-2  # (the hold is what makes the difference)
