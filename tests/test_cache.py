@@ -9,18 +9,23 @@ form says; the compile after it must find a whole entry and say nothing.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
 import subprocess
 import sys
+from collections import OrderedDict
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
 from test_examples import msd_closed_form
 
+import fingerbg_compiler as fb
 from fingerbg_compiler import build
+from fingerbg_compiler import model as model_module
 from fingerbg_compiler.build import LibraryShape
 from fingerbg_compiler.info import InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from fingerbg_compiler.model import analyse
@@ -332,6 +337,9 @@ BAD_FIELDS = [
     (lambda d: d.update(library_key=d["library_key"].upper()), "library_key"),
     (lambda d: d.update(state_names="mass.p"), "state_names is not a list of strings"),
     (lambda d: d.update(evil=1), "unknown fields ['evil']"),
+    (lambda d: d.update(input_names=["u"]), "defaults is not a list of 7"),  # an input needs its default
+    (lambda d: d.update(input_names=["u", "u"], defaults=d["defaults"] + [0.0, 0.0]), "input_names has a name twice"),
+    (lambda d: d.update(input_names="u"), "input_names is not a list of strings"),
     (lambda d: d.update(widths="w"), "widths is not a list"),
     (lambda d: d.update(widths=[["w", [["p", 9], [9]]]]), "smoothing width 0 is not [description"),
     (lambda d: d.update(widths=[["w", [["evil", ["p", 0]], [0]]]]), "smoothing width 0: 'evil' is not an operator"),
@@ -400,3 +408,17 @@ def test_modules_that_only_use_models_leave_the_cache_valid(tmp_path):
     with open(tmp_path / "fingerbg_compiler" / "codegen.py", "a") as fh:
         fh.write("\n# edited\n")
     assert fingerprint() != before
+
+
+def test_the_inputs_are_in_the_cached_info(tmp_path):
+    """A model with an input loads from the cache with its input and the input's default, and its
+    library's parameter vector (the parameters and then the inputs) agrees with the info."""
+    with mock.patch.object(model_module, "_FRONTENDS", OrderedDict()), mock.patch.object(model_module, "_INFOS", {}):
+        fresh = fb.compile(REPO / "models" / "examples" / "rc_driven.bg", cache_dir=tmp_path)
+        model_module._FRONTENDS.clear()
+        model_module._INFOS.clear()
+        cached = fb.compile(REPO / "models" / "examples" / "rc_driven.bg", cache_dir=tmp_path)
+    assert cached._front is None and cached.input_names == fresh.input_names == ("u",)
+    assert cached.info.defaults == (2.0, 0.25, 0.0)
+    r = cached.simulate(t_end=1.0, dt=1.0, inputs={"u": 1.0}, rtol=1e-10, atol=1e-12)
+    assert r["v_C"][-1] == pytest.approx(1 - math.exp(-2.0), rel=1e-8)
