@@ -25,6 +25,7 @@ from .builder import ModelBuilder  # noqa: E402
 from .ensemble import Ensemble, grid  # noqa: E402
 from .errors import BuildError, FingerbgError, Interrupted, ModelError, SimulationError  # noqa: E402
 from .fitting import FitError, FitResult, fit  # noqa: E402
+from .inputs import InputSignal  # noqa: E402
 from .model import Model, Result, analyse, compile, load, load_equations  # noqa: E402
 
 __all__ = ["compile", "analyse", "load", "load_equations", "Model", "Result", "ModelBuilder", "ModelError",
@@ -32,3 +33,4 @@ __all__ = ["compile", "analyse", "load", "load_equations", "Model", "Result", "M
 __all__ += ["Linearization", "SteadyState", "SteadyStateError"]  # analysis.py
 __all__ += ["fit", "FitResult", "FitError"]  # fitting.py
 __all__ += ["Ensemble", "grid", "Interrupted"]  # ensemble.py
+__all__ += ["InputSignal"]  # inputs.py

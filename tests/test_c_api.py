@@ -134,3 +134,26 @@ def test_a_failing_run_reports_its_error_text(built, tmp_path):
     proc = subprocess.run(["valgrind", "--error-exitcode=9", "--leak-check=full", str(exe), "1", "10", "1e-6", "1e-8"],
                           env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_inputs_through_the_c_api(tmp_path):
+    """rc_driven.bg's input from a C program: a held table in the settings, then a constant set as the
+    parameter slot it is; both against the closed forms of the RC filter (tau = R C = 0.5 s)."""
+    folder = tmp_path / "out"
+    proc = export(EXAMPLES / "rc_driven.bg", folder)
+    assert proc.returncode == 0, proc.stderr
+    exe = folder / "run_inputs"
+    cmd = ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-DMODEL_HEADER=\"rc_driven.h\"", f"-I{folder}",
+           str(PROGRAM.parent / "run_inputs.c"), f"-L{folder}", "-lrc_driven", f"-Wl,-rpath,{folder}", "-lm",
+           "-o", str(exe)]
+    link = subprocess.run(cmd, capture_output=True, text=True)
+    assert link.returncode == 0, link.stderr
+    run = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stdout + run.stderr
+    t, held, constant = np.array([[float(v) for v in line.split(",")] for line in run.stdout.split()]).T
+    expected, before = np.zeros_like(t), 0.0
+    for tk, vk in zip([0.0, 0.73, 1.31, 2.17], [1.0, -2.0, 0.5, 3.0]):
+        expected += np.where(t >= tk, (vk - before) * (1 - np.exp(-np.clip(t - tk, 0, None) / 0.5)), 0.0)
+        before = vk
+    np.testing.assert_allclose(held, expected, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(constant, 3 * (1 - np.exp(-t / 0.5)), rtol=0, atol=1e-8)
