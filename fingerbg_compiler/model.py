@@ -514,6 +514,7 @@ class Model(Simulator):
         finally:
             if watch is not None:
                 watch.close()
+        del keep  # (the input tables' arrays: alive until the run is over)
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
         info["n_events"] = stats.n_events

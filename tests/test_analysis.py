@@ -227,6 +227,9 @@ def test_voltage_input_matrices():
     R, L, C = 2.0, 0.5, 0.02
     lin = model.linearize(x={"cap.q": 0.01, "coil.p": 0.2})
     jq, jp = model.state_names.index("cap.q"), model.state_names.index("coil.p")
+    A = np.zeros((2, 2))
+    A[jq, jp], A[jp, jq], A[jp, jp] = 1 / L, -1 / C, -R / L
+    np.testing.assert_allclose(lin.A, A, rtol=1e-14)
     B = np.zeros((2, 1))
     B[jp, 0] = 1.0
     np.testing.assert_allclose(lin.B, B, rtol=0, atol=0)
