@@ -164,23 +164,8 @@ def test_output_rows_of_a_nonlinear_model_against_differences():
     np.testing.assert_allclose(lin.A, model.jacobian(t, x), rtol=0, atol=0)
 
 
-# B and D: a mass-spring-damper pushed by a force input, a series RLC driven by a voltage input.
-FORCED_MSD = """fingerbg 1
-param m = 2.0
-param k = 50.0
-param b = 3.0
-input F = 0
-Se push(e = F)
-I mass(mass = m)
-C spring(stiffness = k)
-R damper(resistance = b)
-1 v
-push -> v -> mass, spring, damper
-output x = spring.q
-output a = (F - k*spring.q - b*v.f)/m
-output P = F*v.f
-"""
-
+# B and D: a mass-spring-damper pushed by a force input (models/examples/forced_mass.bg), a series
+# RLC driven by a voltage input.
 DRIVEN_RLC = """fingerbg 1
 param R = 2.0
 param L = 0.5
@@ -201,8 +186,8 @@ output v_R = res.e
 def test_force_input_matrices():
     """x'' = (F - k x - b x')/m in the states (spring.q, mass.p): B = [0, 1]; D of the acceleration is
     1/m, of the power F v is v (at the operating point), of the displacement 0."""
-    model = fb.compile(FORCED_MSD)
-    m, k, b, p0, F = 2.0, 50.0, 3.0, 0.8, 5.0
+    model = fb.compile(EXAMPLES / "forced_mass.bg")
+    m, k, b, p0, F = 2.0, 50.0, 4.0, 0.8, 5.0
     lin = model.linearize(x={"mass.p": p0}, u={"F": F})
     assert lin.inputs == ("F",)
     jq, jp = model.state_names.index("spring.q"), model.state_names.index("mass.p")
@@ -255,7 +240,7 @@ def test_bad_operating_inputs(u, message):
 def test_input_jacobians_against_differences():
     """B and D of the forced mass at a point, against central differences of the right-hand side and
     the outputs computed in C with the input's slot moved."""
-    model = fb.compile(FORCED_MSD)
+    model = fb.compile(EXAMPLES / "forced_mass.bg")
     x, t = np.array([0.02, -0.3]), 0.0
     lin = model.linearize(x=x, u={"F": 1.3})
     p = model.parameter_vector(None)

@@ -17,22 +17,8 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
 TIGHT = dict(rtol=1e-10, atol=1e-12)
 TAU = 0.5  # rc_driven.bg: R C
 
-# A mass on a spring and a damper pushed by a force input whose default reads a parameter.
-FORCED_MASS = """fingerbg 1
-param m = 2.0 [kg]
-param k = 50.0 [N/m]
-param b = 4.0 [N*s/m]
-param F0 = 0.0 [N]
-input F = F0 [N]
-Se push(e = F)
-I mass(mass = m)
-C spring(stiffness = k)
-R damper(resistance = b)
-1 v
-push -> v -> mass, spring, damper
-output x = spring.q
-output a = (F - k*spring.q - b*v.f)/m
-"""
+# A mass-spring-damper pushed by a force input whose default reads a parameter (m = 2, k = 50, b = 4).
+FORCED_MASS = (EXAMPLES / "forced_mass.bg").read_text()
 
 # A held step sequence: values V[k] from T[k] on (0 before T[0]); breakpoints off the output grid.
 T_STEPS = [0.0, 0.73, 1.31, 2.17]
