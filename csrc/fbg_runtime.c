@@ -1275,9 +1275,11 @@ static int configure_cvode(fbg_run *run, fbg_stats *st, const fbg_options *optio
 }
 
 /* At a breakpoint of the input tables (tret): the next piece starts, and CVODE restarts there, as at
- * a switch (its history is that of the piece before).  A surface that the input's jump carried across
- * zero switches here, since CVODE sees no sign change of a root function across a restart.  Returns
- * 0, or 1 with st->flag set. */
+ * a switch: its history is that of the piece before, across a jump (held table) or a kink (linear
+ * table) of the input.  (Going on with that history across a kink, without the restart, is cheaper
+ * on a densely sampled signal but its error stops following the tolerances: bench/inputs.py.)  A
+ * surface that the input's jump carried across zero switches here, since CVODE sees no sign change
+ * of a root function across a restart.  Returns 0, or 1 with st->flag set. */
 static int restart_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options *o, void *mem, double tret,
                                  N_Vector y, fbg_interval *interval, long max_interval_events)
 {
@@ -1318,8 +1320,9 @@ static int restart_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options 
 
 /* Never step past the next breakpoint of the input tables: CVODE stops there (*target moves to it
  * if it comes before).  A stop that the scan of the surfaces of time alone set earlier stays.  If
- * CVODE's last step already ended on the breakpoint (it returned at an output time a hair before,
- * by interpolation), the next piece starts there first.  Returns 0, or 1 with st->flag set. */
+ * CVODE's last step already ended on the breakpoint (it returned at an output time before it, by
+ * interpolation), the output times before the breakpoint are interpolated in that step, and the
+ * next piece starts at the breakpoint once they are done.  Returns 0, or 1 with st->flag set. */
 static int stop_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options *o, void *mem, N_Vector y,
                               fbg_interval *interval, long max_interval_events, double *target)
 {
@@ -1329,6 +1332,8 @@ static int stop_at_breakpoint(fbg_run *run, fbg_stats *st, const fbg_options *o,
     if (!isfinite(b))
         return 0;
     if (CVodeGetCurrentTime(mem, &tn) == CV_SUCCESS && (double)tn >= b - 4.0 * DBL_EPSILON * fabs(b)) {
+        if (b - *target > 4.0 * DBL_EPSILON * fabs(b))
+            return 0; /* an output time before the breakpoint: CVODE interpolates it in its last step */
         flag = CVodeGetDky(mem, b, 0, y);
         if (flag < 0) {
             report_setup_failure(st, run, "CVodeGetDky", flag);
