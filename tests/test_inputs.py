@@ -190,3 +190,15 @@ def test_a_jump_of_the_input_across_a_switch_flips_its_mode(fingerbg_cache, simu
     r = model.simulate(t_eval=t, inputs={"F": ([0.0, 0.5], [3.0, -1.0], "zoh")}, **TIGHT)
     np.testing.assert_allclose(r["x"], msd_step(t, 0.0, 3.0) - msd_step(t, 0.5, 3.0), rtol=0, atol=1e-9)
     assert [round(e.t, 12) for e in r.events] == [0.5]
+
+
+@pytest.mark.parametrize("simulator", ["C", "reference"])
+def test_output_times_between_breakpoints_the_integrator_passed(rc, simulator):
+    """A zero input in a table with breakpoints at 1, 2, ..., 20 and the capacitor decaying from 1 V:
+    CVODE's steps grow to reach each breakpoint while several output times before it are still to be
+    interpolated; they are, before the restart there."""
+    model = rc if simulator == "C" else rc.reference()
+    grid = np.arange(0.0, 21.0)
+    t = np.linspace(0, 20, 201)
+    r = model.simulate(t_eval=t, initial={"cap.q": 0.25}, inputs={"u": (grid, np.zeros_like(grid))}, **TIGHT)
+    np.testing.assert_allclose(r["v_C"], np.exp(-t / TAU), rtol=0, atol=1e-9)
