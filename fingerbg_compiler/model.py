@@ -292,7 +292,8 @@ class Model(Simulator):
 
     def __repr__(self) -> str:
         where = f"{self._origin[1]}: " if self._origin else ""
-        return (f"<Model {where}{len(self.state_names)} states, {len(self.parameter_names)} parameters, "
+        inputs = f"{len(self.input_names)} inputs, " if self.input_names else ""
+        return (f"<Model {where}{len(self.state_names)} states, {len(self.parameter_names)} parameters, {inputs}"
                 f"{len(self.output_names)} outputs>")
 
     def _repr_html_(self) -> str:

@@ -84,7 +84,7 @@ def _display_names(equations: StateEquations) -> dict:
         if "." in s.name:
             owner, var = s.name.rsplit(".", 1)
             names[s] = f"{var}_{{\\mathrm{{{escape(owner)}}}}}"
-        elif s.name.endswith("@output") or s.name.endswith("@signal"):
+        elif s.name.endswith(("@output", "@signal", "@input")):
             names[s] = f"\\mathrm{{{escape(s.name.rsplit('@', 1)[0])}}}"
         elif "$" in s.name:
             names[s] = f"\\mathrm{{{escape(s.name)}}}"
@@ -99,6 +99,11 @@ def equations_text(equations: StateEquations) -> str:
         unit = f" [{p.unit}]" if p.unit else ""
         default = f"{float(p.default):.10g}" if p.default.is_Number else str(p.default)
         out.append(f"  {p.name} = {default}{unit}")
+    if equations.inputs:
+        out += ["", "inputs (u@input in the equations; the default while no signal is given):"]
+        for u in equations.inputs:
+            default = f"{float(u.default):.10g}" if u.default.is_Number else str(u.default)
+            out.append(f"  {u.name} = {default}" + (f" [{u.unit}]" if u.unit else ""))
     out += ["", "states (initial value):"]
     for s in equations.states:
         out.append(f"  {s.name}(0) = {s.initial}    # {s.origin}")
