@@ -379,12 +379,16 @@ class Simulator:
                 try:
                     v = d[0](*(values[j] for j in d[1])) if isinstance(d, tuple) else d
                 except (ArithmeticError, ValueError) as exc:  # math.sqrt(-1), 1/0, ...
-                    raise ArgumentError(f"parameter {name!r}: its default cannot be evaluated with these "
-                                        f"parameters ({exc})") from None
+                    raise ArgumentError(f"{self._kind_of_slot(i)} {name!r}: its default cannot be evaluated with "
+                                        f"these parameters ({exc})") from None
             if isinstance(v, complex) or not math.isfinite(v):  # (-2)**0.5 is complex
-                raise ArgumentError(f"parameter {name!r} is {v}; parameters must be finite real numbers")
+                what = self._kind_of_slot(i)
+                raise ArgumentError(f"{what} {name!r} is {v}; {what}s must be finite real numbers")
             values[i] = v
         return values
+
+    def _kind_of_slot(self, i: int) -> str:
+        return "parameter" if i < len(self.parameter_names) else "input"
 
     def _readers_of(self, given: frozenset) -> set[int]:
         """The parameters whose defaults read one of `given`, directly or through other defaults."""

@@ -202,3 +202,9 @@ def test_output_times_between_breakpoints_the_integrator_passed(rc, simulator):
     t = np.linspace(0, 20, 201)
     r = model.simulate(t_eval=t, initial={"cap.q": 0.25}, inputs={"u": (grid, np.zeros_like(grid))}, **TIGHT)
     np.testing.assert_allclose(r["v_C"], np.exp(-t / TAU), rtol=0, atol=1e-9)
+
+
+def test_a_default_that_cannot_be_evaluated_names_the_input(fingerbg_cache):
+    model = fb.compile(FORCED_MASS.replace("input F = F0 [N]", "input F = sqrt(F0) [N]"), cache_dir=fingerbg_cache)
+    with pytest.raises(ArgumentError, match=r"input 'F' is \(.*j\); inputs must be finite real numbers"):
+        model.simulate(t_end=1.0, params={"F0": -1.0})
