@@ -208,3 +208,15 @@ def test_a_default_that_cannot_be_evaluated_names_the_input(fingerbg_cache):
     model = fb.compile(FORCED_MASS.replace("input F = F0 [N]", "input F = sqrt(F0) [N]"), cache_dir=fingerbg_cache)
     with pytest.raises(ArgumentError, match=r"input 'F' is \(.*j\); inputs must be finite real numbers"):
         model.simulate(t_end=1.0, params={"F0": -1.0})
+
+
+@pytest.mark.parametrize("simulator", ["C", "reference"])
+def test_a_model_without_states_reads_its_input_at_each_output_time(fingerbg_cache, simulator):
+    text = "fingerbg 1\nparam R = 4\ninput u = 0\nSe s(e = u)\nR r(resistance = R)\ns -> r\noutput i = r.f\n"
+    model = fb.compile(text, cache_dir=fingerbg_cache)
+    model = model if simulator == "C" else model.reference()
+    t = np.array([0.0, 0.5, 1.0, 1.5, 2.5])
+    r = model.simulate(t_eval=t, inputs={"u": ([0.0, 1.0, 2.0], [0.0, 8.0, -4.0], "zoh")})
+    np.testing.assert_array_equal(r["i"], [0.0, 0.0, 2.0, 2.0, -1.0])
+    r = model.simulate(t_eval=t, inputs={"u": ([0.0, 1.0, 2.0], [0.0, 8.0, -4.0])})
+    np.testing.assert_allclose(r["i"], [0.0, 1.0, 2.0, 0.5, -1.0], rtol=1e-15)
