@@ -220,3 +220,17 @@ def test_a_model_without_states_reads_its_input_at_each_output_time(fingerbg_cac
     np.testing.assert_array_equal(r["i"], [0.0, 0.0, 2.0, 2.0, -1.0])
     r = model.simulate(t_eval=t, inputs={"u": ([0.0, 1.0, 2.0], [0.0, 8.0, -4.0])})
     np.testing.assert_allclose(r["i"], [0.0, 1.0, 2.0, 0.5, -1.0], rtol=1e-15)
+
+
+def test_input_breakpoints_beside_a_surface_of_time_alone(fingerbg_cache):
+    """u plus a square wave (sin(7 t) > 0: a surface of time alone, which the runtime scans ahead of
+    CVODE with stops of its own): the two kinds of stop share the integrator; against the sum of the
+    step responses of every jump of the source."""
+    text = (EXAMPLES / "rc_driven.bg").read_text().replace("Se source(e = u)", "Se source(e = u + if(sin(7*t) > 0, 1, 0))")
+    model = fb.compile(text, cache_dir=fingerbg_cache)
+    t = np.linspace(0, 3, 61)
+    r = model.simulate(t_eval=t, inputs={"u": (T_STEPS, V_STEPS, "zoh")}, **TIGHT)
+    rises = [2 * np.pi * j / 7 for j in range(4)]
+    square = rc_steps(t, sorted(rises + [r + np.pi / 7 for r in rises]), [1.0, 0.0] * 4)
+    np.testing.assert_allclose(r["v_C"], rc_steps(t, T_STEPS, V_STEPS) + square, rtol=0, atol=1e-8)
+    assert r.stats["n_events"] == 7  # the square wave's edges after t = 0
