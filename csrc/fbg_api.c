@@ -182,8 +182,8 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
     size = s->size < sizeof copy ? s->size : sizeof copy;
     memcpy(&copy, s, size);
     for (int k = 0; k < 3; k++)
-        if (copy.reserved_pointers[k] != NULL || copy.reserved_reals[k] != 0.0
-            || (k < 2 && copy.reserved_integers[k] != 0)) {
+        if ((k < 2 && copy.reserved_pointers[k] != NULL) || copy.reserved_reals[k] != 0.0
+            || (k < 1 && copy.reserved_integers[k] != 0)) {
             say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
                 "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
                 FBGM_API_VERSION);
@@ -191,6 +191,11 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
         }
     if (check_sensitivity_settings(m, &copy) != FBG_OK)
         return FBG_ERR_BAD_INPUT;
+    if (copy.inputs != NULL && copy.n_inputs != m->api->model->n_inputs) {
+        say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT", "fbgm_set_settings: inputs needs one table per input of the "
+            "model (n_inputs = %d)", m->api->model->n_inputs);
+        return FBG_ERR_BAD_INPUT;
+    }
     copy.size = (unsigned int)sizeof copy;
     m->settings = copy;
     return FBG_OK;
@@ -268,6 +273,7 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.progress = s->progress;
     options.progress_user = s->progress_user;
     options.progress_interval = s->progress_interval;
+    options.inputs = s->inputs;
     if (s->n_sens > 0)
         return run_with_sensitivities(m, t0, t_out, n_out, x_out, y_out, &options);
     return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);

@@ -271,7 +271,7 @@ class Model(Simulator):
     def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
                  source: CSource | None = None, origin: tuple | None = None) -> None:
         super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions(),
-                         info.width_functions())
+                         info.width_functions(), info.input_names)
         self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
@@ -298,7 +298,8 @@ class Model(Simulator):
 
     def __repr__(self) -> str:
         where = f"{self._origin[1]}: " if self._origin else ""
-        return (f"<Model {where}{len(self.state_names)} states, {len(self.parameter_names)} parameters, "
+        inputs = f"{len(self.input_names)} inputs, " if self.input_names else ""
+        return (f"<Model {where}{len(self.state_names)} states, {len(self.parameter_names)} parameters, {inputs}"
                 f"{len(self.output_names)} outputs>")
 
     def _repr_html_(self) -> str:
@@ -516,7 +517,8 @@ class Model(Simulator):
                 os.replace(staged, pointer)
         d = library.lib.fbgm_descriptor()
         if (d.n_states, d.n_params, d.n_outputs, d.n_modes) != (
-                len(self.state_names), len(self.parameter_names), len(self.output_names), len(self.info.surfaces)) \
+                len(self.state_names), len(self.parameter_names) + len(self.input_names), len(self.output_names),
+                len(self.info.surfaces)) \
                 or d.dfdp.values == self._ffi.NULL:
             raise BuildError("the library built for sensitivities does not match the model (compile it again)")
         self._sensitivity_library = library
@@ -559,7 +561,8 @@ class Model(Simulator):
                 "where the time of the switch has no derivative: the sensitivities went on without a jump there"]
 
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,
-                   progress: bool | None = False, sensitivity: SensitivityRequest | None = None):
+                   progress: bool | None = False, sensitivity: SensitivityRequest | None = None,
+                   inputs: list | None = None):
         """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
         start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted.
         `sensitivity`: the run goes to the sensitivity library and stats["sensitivities"] holds the
@@ -589,6 +592,7 @@ class Model(Simulator):
         opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
         opts.max_events = event_times.size if n_surfaces else 0
         opts.max_events_per_interval = options.max_events_per_interval
+        keep = self._input_tables(opts, inputs)  # (the arrays the tables point into, alive through the run)
         stats = ffi.new("fbg_stats *")
         times = np.ascontiguousarray(times)
         watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
@@ -604,6 +608,7 @@ class Model(Simulator):
         finally:
             if watch is not None:
                 watch.close()
+        del keep  # (the input tables' arrays: alive until the run is over)
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
         info["n_events"] = stats.n_events
@@ -633,6 +638,23 @@ class Model(Simulator):
             raise SimulationError(message, flag,
                                   ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
         return states, outputs, info
+
+    def _input_tables(self, opts, inputs: list | None) -> list:
+        """opts.inputs: one fbg_input_table per input (n = 0: it keeps its value in p), or NULL."""
+        if inputs is None:
+            return []
+        ffi = self._ffi
+        tables = ffi.new("fbg_input_table[]", len(inputs))
+        keep = [tables]
+        for table, given in zip(tables, inputs):
+            if given is None:
+                continue
+            t, v = np.ascontiguousarray(given.t), np.ascontiguousarray(given.values)
+            keep += [t, v]
+            table.n, table.interpolation = t.size, self._lib.FBG_INPUT_HOLD if given.hold else self._lib.FBG_INPUT_LINEAR
+            table.t, table.v = ffi.from_buffer("double[]", t), ffi.from_buffer("double[]", v)
+        opts.inputs = tables
+        return keep
 
     # ---- analysis about a point (fingerbg_compiler/analysis.py); `pm`: parameters then modes ----
 

@@ -19,7 +19,8 @@ differentiation along the straight-line program, nonzero pattern exact, compress
     roots        dgk/d[x, p, t] n_modes   x (n_states + n_params + 1)
 
 The columns are the slots of the parameter vector p that `columns` names (default: every
-parameter), so the same construction serves any other slots of p (top-level inputs: df/du).
+parameter, then every top-level input: n_params counts both, as in the runtime), so the inputs'
+columns are df/du.
 """
 from __future__ import annotations
 
@@ -39,17 +40,22 @@ class SensitivityMatrices:
     roots: DerivativeMatrix
 
 
+def parameter_slots(equations: StateEquations) -> list:
+    """(symbol, name) of each slot of p before the modes: the parameters, then the top-level inputs."""
+    return [(p.symbol, p.name) for p in equations.parameters] + [(u.symbol, u.name) for u in equations.inputs]
+
+
 def parameter_jacobian(equations: StateEquations, columns=None) -> DerivativeMatrix:
-    """df/dp for the parameter slots `columns` (indices into p; default: every parameter)."""
-    columns = range(len(equations.parameters)) if columns is None else columns
-    params = [equations.parameters[j] for j in columns]
-    return derive_matrix(equations.assignments, equations.derivatives, [p.symbol for p in params],
-                         [p.name for p in params], "p")
+    """df/dp for the slots `columns` of p (indices; default: every parameter and input)."""
+    slots = parameter_slots(equations)
+    chosen = slots if columns is None else [slots[j] for j in columns]
+    return derive_matrix(equations.assignments, equations.derivatives, [s for s, _ in chosen],
+                         [n for _, n in chosen], "p")
 
 
 def derive_sensitivity_matrices(equations: StateEquations) -> SensitivityMatrices:
     states = [(s.symbol, s.name) for s in equations.states]
-    params = [(p.symbol, p.name) for p in equations.parameters]
+    params = parameter_slots(equations)
     time = [(equations.time, "t")]
 
     def matrix(assignments, expressions, seeds, tag):

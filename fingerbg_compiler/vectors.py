@@ -211,7 +211,7 @@ def _component(name: ast.Name, suffix: str, owner_parts: int | None = None) -> a
 def _uses_vectors(model: ast.ModelFile) -> bool:
     if any(e.dimension for e in model.elements):
         return True
-    exprs = ([p.default for p in model.params] + [a.value for e in model.elements for a in e.arguments]
+    exprs = ([p.default for p in model.params + model.inputs] + [a.value for e in model.elements for a in e.arguments]
              + [o.value for o in model.outputs] + [x.value for x in model.signals]
              + [x.initial for x in model.states] + [x.value for x in model.ders])
     return any(_has_vectors(e, lambda n: False) for e in exprs)
@@ -242,8 +242,8 @@ class _Model:
     def __init__(self, model: ast.ModelFile) -> None:
         self.model = model
         self.declarations = {}
-        for kind, items in (("param", model.params), ("signal", model.signals), ("state", model.states),
-                            ("output", model.outputs)):
+        for kind, items in (("param", model.params), ("input", model.inputs), ("signal", model.signals),
+                            ("state", model.states), ("output", model.outputs)):
             for d in items:
                 self.declarations.setdefault(d.name, (kind, d))
         self.elements = {e.name: e for e in model.elements}
@@ -270,7 +270,7 @@ class _Model:
         kind, decl = self.declarations[name]
         self.computing.add(name)
         try:
-            expr = decl.default if kind == "param" else decl.initial if kind == "state" else decl.value
+            expr = decl.default if kind in ("param", "input") else decl.initial if kind == "state" else decl.value
             value = self.evaluate(expr)
         finally:
             self.computing.discard(name)
@@ -597,6 +597,15 @@ def _expand_declaration(model: _Model, decl, kind: str, field: str) -> list:
     return out
 
 
+def _scalar_input(model: _Model, decl: ast.InputDecl) -> list:
+    """A top-level input is one scalar signal of time (its default may not be a vector)."""
+    value = model.declaration_value(decl.name)
+    if not value.is_scalar:
+        raise ModelError(f"input '{decl.name}' is {value.shape}; a top-level input is a scalar (declare one "
+                         "input per component)", decl.location)
+    return _expand_declaration(model, decl, "input", "default")
+
+
 def _check_member(model: _Model, decl: ast.SignalDecl) -> list:
     """A typed port's member (connectors.py) has the size its connector declares."""
     value, (connector, size) = model.declaration_value(decl.name), decl.member
@@ -782,6 +791,7 @@ def expand_vectors(model: ast.ModelFile) -> ast.ModelFile:
 
     each(_check_member, [s for s in model.signals if s.member is not None])  # (first: the cause of later errors)
     params = each(_expand_declaration, model.params, "param", "default")
+    inputs = each(_scalar_input, model.inputs)
     elements = each(_expand_element, model.elements)
     bonds = each(_expand_bond, model.bonds)
     for nodes in names.transformer_nodes.values():
@@ -794,4 +804,4 @@ def expand_vectors(model: ast.ModelFile) -> ast.ModelFile:
     errors.raise_if_any()
     return ast.ModelFile(model.path, model.version, tuple(params), tuple(elements), tuple(bonds),
                          tuple(outputs), signals=tuple(signals + names.extra_signals),
-                         states=tuple(states), ders=tuple(ders), options=model.options)
+                         states=tuple(states), ders=tuple(ders), options=model.options, inputs=tuple(inputs))

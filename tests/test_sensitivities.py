@@ -212,3 +212,17 @@ def test_a_cached_model_finds_its_sensitivity_library(tmp_path, monkeypatch):
     run = again.simulate(t_end=1.0, sensitivities=["k"])
     assert again._front is None  # (no equations were derived)
     np.testing.assert_array_equal(run.state_sensitivities, expected.state_sensitivities)
+
+
+def test_sensitivities_of_a_model_driven_by_an_input_table():
+    """A model with a top-level input: its slot in p sits between the parameters and the modes, so the
+    derivative library's columns must cover it. dv_C/dR of the RC filter under a ramp input, against
+    the closed form v_C = a (t - tau (1 - exp(-t/tau))), tau = R C, differentiated by R."""
+    model = fb.compile(EXAMPLES / "rc_driven.bg")
+    times = np.linspace(0.0, 1.0, 11)
+    ramp = (np.array([0.0, 1.0]), np.array([0.0, 3.0]))  # u = a t, a = 3 V/s
+    result = model.simulate(t_eval=times, inputs={"u": ramp}, sensitivities=["R"], rtol=1e-10, atol=1e-12)
+    R, C, a = 2.0, 0.25, 3.0
+    tau, t = R * C, times
+    dv_dtau = -a * (1 - np.exp(-t / tau)) + a * (t / tau) * np.exp(-t / tau)
+    np.testing.assert_allclose(result.sensitivity("v_C", "R"), dv_dtau * C, atol=1e-8)
