@@ -21,7 +21,7 @@ from .bondgraph import Parameter
 from .equations import StateEquations
 from .errors import BuildError
 from .resources import resource_dir
-from .sensitivity import derive_sensitivity_matrices
+from .sensitivity import derive_sensitivity_matrices, parameter_slots
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .timescales import surface_timescales
@@ -280,7 +280,7 @@ def _sensitivity_context(equations: StateEquations, base: dict) -> dict:
     each matrix its body, its entries (named by row and column in the comments) and its pattern."""
     matrices = derive_sensitivity_matrices(equations)
     states = [s.name for s in equations.states]
-    params = [p.name for p in equations.parameters]
+    params = [name for _, name in parameter_slots(equations)]
     rows = {"parameters": [f"d/dt {n}" for n in states], "initial": [f"{n}(t0)" for n in states],
             "outputs": [o.name for o in equations.outputs], "roots": [f"g[{k}]" for k in range(len(equations.roots))]}
     cols = {"parameters": params, "initial": params, "outputs": states + params, "roots": states + params + ["t"]}
