@@ -41,11 +41,17 @@ RUNS = {
     "EDC_12": (dict(F_EDC=12.0), 1.0, 1e-3, ISSUE_TOL, "T_EIP_0"),
     "no_tone_EDC_EIP_4": (dict(F_tone=0.0, F_EDC=4.0, F_EIP=4.0), 0.6, 2e-3, ISSUE_TOL, None),
     "no_tone_EDC_EIP_4_tight": (dict(F_tone=0.0, F_EDC=4.0, F_EIP=4.0), 0.6, 2e-3, TIGHT_TOL, None),
+    # the last point of scenario 3's sweep (scenario3_ratio_sweep.py's defaults: EDC alone, 6 N ramped
+    # over 0.15 s), its worst run
+    "scenario3_EDC_6": (dict(F_EDC=6.0, t_ramp=0.15), 0.4, 2e-3, ISSUE_TOL, None),
 }
-# The planar EDC 12 N run misses the bound by 1.4x at rtol 1e-6: integration error, not switching.  It
-# scales with the tolerance (ptp/W_in = 1.44e-6, 2.0e-7, 2.5e-8 at rtol 1e-6, 1e-7, 1e-8), builds up
-# smoothly during the fast extension (20-65 ms) with no event there, and moves with the output grid.
-INTEGRATION_ERROR = {("planar", "EDC_12")}
+# Two planar runs miss the bound at rtol 1e-6 (3.3e-6 W_in each; bench/results/energy_balance.md):
+# integration error, not switching (test_the_drift_is_local_error_within_the_tolerance).  The
+# balance drifts in one stretch without events: EDC 12 N loses energy as the MCP runs into its
+# exponential extension limit (58-63 ms, 33 steps, ~1e-7 W_in each); scenario 3 gains it during the
+# ramp (70-112 ms, 41 steps).  One step that the error test accepts may change E_balance by 2.5e-6
+# to 5.2e-6 W_in.  rtol 5e-7 meets the bound in every run of the bench (worst 9.9e-7).
+INTEGRATION_ERROR = {("planar", "EDC_12"), ("planar", "scenario3_EDC_6")}
 
 
 @pytest.fixture(scope="module", params=sorted(MODELS))
@@ -63,8 +69,8 @@ def simulate(finger, name, **override):
 @pytest.mark.parametrize("name", sorted(RUNS))
 def test_energy_balance_holds(finger, name, request):
     if (finger.variant, name) in INTEGRATION_ERROR:
-        request.applymarker(pytest.mark.xfail(reason="integration error at rtol 1e-6 (1.4e-6 to 3.3e-6 W_in), "
-                                                     "see test_the_planar_edc_residual_is_integration_error",
+        request.applymarker(pytest.mark.xfail(reason="integration error at rtol 1e-6 (3.3e-6 W_in), see "
+                                                     "test_the_drift_is_local_error_within_the_tolerance",
                                               strict=False))
     r = simulate(finger, name)
     assert np.ptp(r["E_balance"]) <= 1e-6 * r["W_in"][-1], np.ptp(r["E_balance"]) / r["W_in"][-1]
@@ -78,14 +84,58 @@ def test_a_tone_only_tendon_carries_its_tone(finger, name):
     assert abs(tension[-1] - F_TONE) < 0.1 * F_TONE  # at rest it holds exactly its tone
 
 
-def test_the_planar_edc_residual_is_integration_error(finger):
+def energy_gradient(finger, t: float, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """d E_balance / d x at (t, x), by central differences of the compiled outputs."""
+    pm = np.concatenate([p, finger.mode_vector(t, x, p)])
+    k = finger.output_names.index("E_balance")
+    g = np.empty(len(x))
+    for i in range(len(x)):
+        h = 1e-7 * max(abs(x[i]), 1e-3)
+        up, down = x.copy(), x.copy()
+        up[i] += h
+        down[i] -= h
+        g[i] = (finger.outputs_with_modes(t, up, pm)[k] - finger.outputs_with_modes(t, down, pm)[k]) / (2 * h)
+    return g
+
+
+@pytest.mark.parametrize("name", ["EDC_12", "scenario3_EDC_6"])
+def test_the_drift_is_local_error_within_the_tolerance(finger, name):
+    """The drift is BDF's local error, summed over a few dozen steps that each pass the error test:
+    checked against a run at rtol 1e-11 (which holds the balance to 1e-9 W_in) and against the
+    change of E_balance that the error test admits in one step."""
     if finger.variant != "planar":
-        pytest.skip("the 3-D run meets the bound at rtol 1e-6 (7.8e-8 W_in)")
+        pytest.skip("the 3-D runs meet the bound at rtol 1e-6 (bench/results/energy_balance.md)")
+    r = simulate(finger, name)
+    tight = simulate(finger, name, rtol=1e-11, atol=1e-14)
+    w_in = tight["W_in"][-1]
+    assert np.ptp(tight["E_balance"]) <= 1e-9 * w_in
+    # The drift builds up in one stretch without events, at one sign: the output intervals around
+    # its largest change, while it keeps that sign, hold >= 80 % of the spread.
+    change = np.diff(r["E_balance"] - tight["E_balance"])
+    first = last = int(np.argmax(np.abs(change)))
+    sign = np.sign(change[first])
+    while first > 0 and np.sign(change[first - 1]) == sign:
+        first -= 1
+    while last + 1 < len(change) and np.sign(change[last + 1]) == sign:
+        last += 1
+    assert not [e for e in r.events if r.t[first] < e.t <= r.t[last + 1]]
+    assert abs(change[first:last + 1].sum()) >= 0.8 * np.ptp(r["E_balance"])
+    # The error test admits a step whose every state errs by its tolerance, rtol |x| + atol (its
+    # weighted RMS norm is 1); with the signs of dE/dx, that step alone changes E_balance by
+    # sum |dE/dx| tol, more than twice the whole bound (measured 2.5e-6 and 5.2e-6 W_in).
+    x = tight.states[first]
+    g = energy_gradient(finger, float(tight.t[first]), x, finger.parameter_vector(RUNS[name][0]))
+    assert np.sum(np.abs(g) * (1e-6 * np.abs(x) + 1e-9)) >= 2e-6 * w_in
+
+
+def test_the_planar_edc_drift_falls_with_the_tolerance(finger):
+    if finger.variant != "planar":
+        pytest.skip("the 3-D run meets the bound at rtol 1e-6 (bench/results/energy_balance.md)")
+    # measured: 3.3e-6, 2.9e-8, 1.1e-8 at rtol 1e-6, 1e-7, 1e-8; below ~1e-8 round-off takes over, so
+    # not in proportion all the way down
     ratios = []
     for rtol in (1e-6, 1e-7, 1e-8):
         r = simulate(finger, "EDC_12", rtol=rtol, atol=rtol * 1e-3)
         ratios.append(np.ptp(r["E_balance"]) / r["W_in"][-1])
     assert ratios[1] <= 1e-6 and ratios[2] <= 1e-7
-    # It falls with the tolerance (measured on the hand-written finger: 3.3e-6, 2.9e-8, 1.1e-8;
-    # below ~1e-8 other round-off takes over, so not in proportion all the way down).
     assert ratios[0] > ratios[1] > ratios[2] and ratios[0] > 100 * ratios[2]
