@@ -141,7 +141,8 @@ def run(model, name: str, **options):
 
 
 def loss_window(error: np.ndarray) -> tuple[int, int]:
-    """The output intervals around the largest change of `error` over which it keeps that sign."""
+    """The output rows (a, b) around the largest change of `error` between two rows, as far as it
+    keeps that sign: error[b] - error[a] is the drift of that stretch."""
     change = np.diff(error)
     first = last = int(np.argmax(np.abs(change)))
     sign = np.sign(change[first])
@@ -208,6 +209,33 @@ def sweep_lines(title: str, table: dict, rows, columns, row_label: str) -> list[
     return lines + ["", "(** above the bound; steps in brackets)", ""]
 
 
+# Parameters changed one at a time (diagnosis only, not proposals: the model's calibration stays):
+# the resting tone, the friction at the hooks and over the bones, the smoothing and stiffness of the
+# node contacts, the stiffening of the joint limits.
+DIAGNOSTIC_CHANGES = {"as is": {}, "F_tone 0": dict(F_tone=0.0), "mu_hook 0": dict(mu_hook=0.0),
+                      "mu_bone 0": dict(mu_bone=0.0), "w_node x10": dict(w_node=1e-2),
+                      "k_node / 10": dict(k_node=1e4), "B_lim 40 (limits twice as sharp)": dict(B_lim=40.0),
+                      "B_lim 10 (half as sharp)": dict(B_lim=10.0)}
+
+
+def contribution_lines(model) -> list[str]:
+    dts = (2e-3, 1e-3, 5e-4)
+    lines = ["## EDC 12 at rtol 1e-6 with one parameter changed (diagnosis only)", "",
+             "| change | " + " | ".join(f"dt {dt:g}" for dt in dts) + " |", "|---|" + "---:|" * len(dts)]
+    params = FAILING["issue 13: EDC 12"][0]
+    for label, change in DIAGNOSTIC_CHANGES.items():
+        cells = []
+        for dt in dts:
+            try:
+                r = model.simulate(t_end=1.0, dt=dt, params=params | change, rtol=1e-6, atol=1e-9, max_steps=10**6,
+                                   progress=False)
+                cells.append(f"{np.ptp(r['E_balance']) / r['W_in'][-1]:.2e}")
+            except fb.SimulationError as exc:
+                cells.append(f"fails at t = {exc.t_reached:.3g}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def analyse(model) -> dict:
     print("mechanism:", flush=True)
     anatomy = [drift_anatomy(model, name) for name in FAILING]
@@ -226,6 +254,7 @@ def analyse(model) -> dict:
         by_rtol[name] = sweep(model, name, rtols, spacing)
         lines += sweep_lines(f"## {name}: ptp(E_balance)/W_in(end) by rtol (atol = 1e-3 rtol)", by_rtol[name],
                              [(f"{r:g}", f"rtol {r:g}") for r in rtols], spacing, "rtol")
+    lines += contribution_lines(model)
     return {"anatomy": anatomy, "first_step": first_step, "by_rtol": by_rtol, "lines": lines}
 
 

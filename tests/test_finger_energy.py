@@ -18,12 +18,16 @@ tendon (at rest it carries F_tone).
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+import energy_balance  # noqa: E402  (bench/energy_balance.py: the window of one sign)
 
 pytestmark = pytest.mark.slow_finger
 
@@ -111,15 +115,10 @@ def test_the_drift_is_local_error_within_the_tolerance(finger, name):
     assert np.ptp(tight["E_balance"]) <= 1e-9 * w_in
     # The drift builds up in one stretch without events, at one sign: the output intervals around
     # its largest change, while it keeps that sign, hold >= 80 % of the spread.
-    change = np.diff(r["E_balance"] - tight["E_balance"])
-    first = last = int(np.argmax(np.abs(change)))
-    sign = np.sign(change[first])
-    while first > 0 and np.sign(change[first - 1]) == sign:
-        first -= 1
-    while last + 1 < len(change) and np.sign(change[last + 1]) == sign:
-        last += 1
-    assert not [e for e in r.events if r.t[first] < e.t <= r.t[last + 1]]
-    assert abs(change[first:last + 1].sum()) >= 0.8 * np.ptp(r["E_balance"])
+    error = r["E_balance"] - tight["E_balance"]
+    first, last = energy_balance.loss_window(error)
+    assert not [e for e in r.events if r.t[first] < e.t <= r.t[last]]
+    assert abs(error[last] - error[first]) >= 0.8 * np.ptp(r["E_balance"])
     # The error test admits a step whose every state errs by its tolerance, rtol |x| + atol (its
     # weighted RMS norm is 1); with the signs of dE/dx, that step alone changes E_balance by
     # sum |dE/dx| tol, more than twice the whole bound (measured 2.5e-6 and 5.2e-6 W_in).
