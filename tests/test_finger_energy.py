@@ -51,10 +51,12 @@ RUNS = {
 }
 # Two planar runs miss the bound at rtol 1e-6 (3.3e-6 W_in each; bench/results/energy_balance.md):
 # integration error, not switching (test_the_drift_is_local_error_within_the_tolerance).  The
-# balance drifts in one stretch without events: EDC 12 N loses energy as the MCP runs into its
-# exponential extension limit (58-63 ms, 33 steps, ~1e-7 W_in each); scenario 3 gains it during the
-# ramp (70-112 ms, 41 steps).  One step that the error test accepts may change E_balance by 2.5e-6
-# to 5.2e-6 W_in.  rtol 5e-7 meets the bound in every run of the bench (worst 9.9e-7).
+# balance drifts in one stretch without events, at one sign, each step well inside the error test
+# (bench/energy_instrumentation.diff logs every step): EDC 12 N loses energy in the states as the
+# MCP runs into its exponential extension limit (58-64 ms, steps of 0.2-0.3 ms losing 1e-7 to 3e-7
+# W_in each); scenario 3 gains it in the work W_in during the ramp (70-112 ms: 41 steps of 1.6 ms,
+# each erring by about W_in's own tolerance, rtol W_in(t)).  One step that the error test accepts
+# may change E_balance by 2.5e-6 to 5.2e-6 W_in.
 INTEGRATION_ERROR = {("planar", "EDC_12"), ("planar", "scenario3_EDC_6")}
 
 
