@@ -22,6 +22,7 @@ struct fbgm_instance {
     double *x0;               /* scratch: the initial state of a run */
     fbg_settings settings;
     fbg_stats stats;          /* of the last run, with its error text */
+    fbg_workspace *workspace; /* the solver's objects, kept from one run to the next (NULL: none yet) */
 };
 
 static size_t at_least_one(int n)
@@ -89,6 +90,7 @@ void fbg_instance_free(fbgm_instance *m)
     free(m->initial);
     free(m->initial_given);
     free(m->x0);
+    fbg_workspace_free(m->workspace);
     free(m);
 }
 
@@ -193,7 +195,10 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.progress = s->progress;
     options.progress_user = s->progress_user;
     options.progress_interval = s->progress_interval;
-    return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);
+    if (m->workspace == NULL)
+        m->workspace = fbg_workspace_new(); /* (NULL, out of memory: the run makes its own objects) */
+    return fbg_simulate_in(m->workspace, model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out,
+                           &m->stats);
 }
 
 const char *fbg_instance_error(const fbgm_instance *m)

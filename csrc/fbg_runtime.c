@@ -9,7 +9,8 @@
  *    from the CSC pattern) or sparse KLU; see choose_linear_solver().
  *
  *  - No global or static mutable state.  Every call owns its SUNContext,
- *    vectors, matrix, linear solver and CVODE memory, and everything the
+ *    vectors, matrix, linear solver and CVODE memory (or borrows them from
+ *    the caller's workspace, fbg_simulate_in), and everything the
  *    callbacks need (model, parameters, diagnostics, the last error message)
  *    lives in a struct fbg_run on the caller's stack that is handed to CVODE
  *    as user data / error-handler data.  Two threads can therefore simulate
@@ -1045,14 +1046,52 @@ static int switch_modes(fbg_run *run, fbg_stats *st, const fbg_options *o, void 
 /* fbg_simulate                                                         */
 /* ------------------------------------------------------------------ */
 
-/* The SUNDIALS objects of one simulation. */
-typedef struct fbg_solver {
+/* The SUNDIALS objects of a simulation.  A workspace (fbg_workspace_new) keeps them from one run to
+ * the next: a run of the same model with the same linear solver restarts them (reuse_solver)
+ * instead of creating them again, which was most of the runtime's cost of a short run.  A
+ * simulation without a workspace has them on its stack and frees them at its end. */
+typedef struct fbg_workspace {
     SUNContext ctx;
     N_Vector y, abstol;
     SUNMatrix A;
     SUNLinearSolver LS;
     void *mem;
+    double *jx;               /* the Jacobian's nonzeros (dense and band paths), run->jx */
+    const fbg_model *model;   /* what the objects were made for */
+    int linear_solver;
 } fbg_solver;
+
+/* Free the objects (the workspace stays, empty). */
+static void free_solver(fbg_solver *sv)
+{
+    if (sv->mem != NULL)
+        CVodeFree(&sv->mem);
+    if (sv->LS != NULL)
+        SUNLinSolFree(sv->LS);
+    if (sv->A != NULL)
+        SUNMatDestroy(sv->A);
+    if (sv->abstol != NULL)
+        N_VDestroy(sv->abstol);
+    if (sv->y != NULL)
+        N_VDestroy(sv->y);
+    if (sv->ctx != NULL)
+        SUNContext_Free(&sv->ctx);
+    free(sv->jx);
+    memset(sv, 0, sizeof *sv);
+}
+
+fbg_workspace *fbg_workspace_new(void)
+{
+    return (fbg_workspace *)calloc(1, sizeof(fbg_workspace));
+}
+
+void fbg_workspace_free(fbg_workspace *ws)
+{
+    if (ws == NULL)
+        return;
+    free_solver(ws);
+    free(ws);
+}
 
 static int fail_alloc(fbg_stats *st, const char *what)
 {
@@ -1143,7 +1182,7 @@ static int create_solver(fbg_run *run, fbg_stats *st, const fbg_options *options
                          fbg_solver *sv)
 {
     const fbg_model *model = run->model;
-    int n = model->n_states;
+    int n = model->n_states, rc;
     if (SUNContext_Create(FBG_SUN_COMM_NULL, &sv->ctx) != 0 || sv->ctx == NULL) {
         sv->ctx = NULL;
         return fail_alloc(st, "SUNContext_Create failed");
@@ -1171,7 +1210,11 @@ static int create_solver(fbg_run *run, fbg_stats *st, const fbg_options *options
     st->band_lower = run->band_lower;
     run->linear_solver = choose_linear_solver(model, options->linear_solver, run->band_upper, run->band_lower);
     st->linear_solver = run->linear_solver;
-    if (create_linear_solver(run, sv->y, sv->ctx, &sv->A, &sv->LS) != 0) {
+    sv->model = model;
+    sv->linear_solver = run->linear_solver;
+    rc = create_linear_solver(run, sv->y, sv->ctx, &sv->A, &sv->LS);
+    sv->jx = run->jx;
+    if (rc != 0) {
         fail_alloc(st, "");
         set_message(st, "could not create the %s linear solver for %d states",
                     run->linear_solver == FBG_LINSOL_KLU ? "KLU"
@@ -1191,11 +1234,11 @@ static int create_solver(fbg_run *run, fbg_stats *st, const fbg_options *options
         }                                                   \
     } while (0)
 
-/* CVODE (BDF, Newton) on the solver's objects, with the tolerances, limits and root functions. */
-static int configure_cvode(fbg_run *run, fbg_stats *st, const fbg_options *options, double t0, fbg_solver *sv)
+/* CVODE (BDF, Newton) on the solver's objects, with its linear solver and root functions; the
+ * settings of a run are set_run_options'. */
+static int create_cvode(fbg_run *run, fbg_stats *st, double t0, fbg_solver *sv)
 {
     const fbg_model *model = run->model;
-    int n = model->n_states;
     sv->mem = CVodeCreate(CV_BDF, sv->ctx);
     if (sv->mem == NULL)
         return fail_alloc(st, "CVodeCreate(CV_BDF) failed");
@@ -1203,34 +1246,96 @@ static int configure_cvode(fbg_run *run, fbg_stats *st, const fbg_options *optio
     FBG_SETUP("CVodeSetErrHandlerFn", CVodeSetErrHandlerFn(sv->mem, fbg_err_handler, run));
 #endif
     FBG_SETUP("CVodeInit", CVodeInit(sv->mem, fbg_cvode_rhs, t0, sv->y));
-    FBG_SETUP("CVodeSetUserData", CVodeSetUserData(sv->mem, run));
-    if (options->n_atol == n && n != 1) {
-        sv->abstol = N_VNew_Serial((sunindextype)n, sv->ctx);
-        if (sv->abstol == NULL)
-            return fail_alloc(st, "N_VNew_Serial failed");
-        memcpy(N_VGetArrayPointer(sv->abstol), options->atol, (size_t)n * sizeof(double));
-        /* CVODE keeps its own copy, so abstol can be freed at the end. */
-        FBG_SETUP("CVodeSVtolerances", CVodeSVtolerances(sv->mem, options->rtol, sv->abstol));
-    } else {
-        FBG_SETUP("CVodeSStolerances", CVodeSStolerances(sv->mem, options->rtol, options->atol[0]));
-    }
     FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(sv->mem, sv->LS, sv->A));
     if (run->linear_solver != FBG_LINSOL_DENSE_FD)
         FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(sv->mem, fbg_cvode_jac));
     if (model->n_modes > 0)
         FBG_SETUP("CVodeRootInit", CVodeRootInit(sv->mem, model->n_modes, fbg_cvode_roots));
+    return 0;
+}
+
+/* Can the workspace's objects serve this run?  They must have been made for this model and linear
+ * solver.  A model with surfaces of time alone sets CVODE's stop time, which outlives a run in
+ * SUNDIALS 6.4 (it has no CVodeClearStopTime): its runs start from new objects. */
+static int solver_reusable(const fbg_solver *sv, const fbg_model *model, int linear_solver)
+{
+    return sv->mem != NULL && sv->model == model && sv->linear_solver == linear_solver && model->n_timed == 0;
+}
+
+/* The workspace's objects restarted at (t0, x0) for a new run, as if made anew: CVodeReInit sets
+ * the step, order, history and counters back, the root functions are initialised again (CVODE keeps
+ * per root whether it is active, and that must not carry over from the last run), and the KLU
+ * solver keeps its symbolic analysis (fbg_klu_initialize; the pattern is the model's). */
+static int reuse_solver(fbg_run *run, fbg_stats *st, const double *x0, double t0, fbg_solver *sv)
+{
+    const fbg_model *model = run->model;
+    memcpy(N_VGetArrayPointer(sv->y), x0, (size_t)model->n_states * sizeof(double));
+    run->jx = sv->jx;
+#if SUNDIALS_VERSION_MAJOR >= 7
+    if (SUNContext_ClearErrHandlers(sv->ctx) != SUN_SUCCESS ||
+        SUNContext_PushErrHandler(sv->ctx, fbg_err_handler, run) != SUN_SUCCESS)
+        return fail_alloc(st, "could not install the SUNDIALS error handler");
+#else
+    FBG_SETUP("CVodeSetErrHandlerFn", CVodeSetErrHandlerFn(sv->mem, fbg_err_handler, run));
+#endif
+    FBG_SETUP("CVodeReInit", CVodeReInit(sv->mem, t0, sv->y));
+    if (model->n_modes > 0) {
+        FBG_SETUP("CVodeRootInit", CVodeRootInit(sv->mem, 0, NULL));
+        FBG_SETUP("CVodeRootInit", CVodeRootInit(sv->mem, model->n_modes, fbg_cvode_roots));
+    }
+    return 0;
+}
+
+/* The settings of this run: every one is set, also to its default, so that a reused CVODE memory
+ * keeps nothing of the run before. */
+static int set_run_options(fbg_run *run, fbg_stats *st, const fbg_options *options, fbg_solver *sv)
+{
+    int n = run->model->n_states;
+    FBG_SETUP("CVodeSetUserData", CVodeSetUserData(sv->mem, run));
+    if (options->n_atol == n && n != 1) {
+        if (sv->abstol == NULL && (sv->abstol = N_VNew_Serial((sunindextype)n, sv->ctx)) == NULL)
+            return fail_alloc(st, "N_VNew_Serial failed");
+        memcpy(N_VGetArrayPointer(sv->abstol), options->atol, (size_t)n * sizeof(double));
+        /* (CVODE keeps its own copy) */
+        FBG_SETUP("CVodeSVtolerances", CVodeSVtolerances(sv->mem, options->rtol, sv->abstol));
+    } else {
+        FBG_SETUP("CVodeSStolerances", CVodeSStolerances(sv->mem, options->rtol, options->atol[0]));
+    }
     /* A negative value would disable CVODE's work limit altogether; keep a
      * limit so a runaway model cannot hang the caller. */
     FBG_SETUP("CVodeSetMaxNumSteps",
               CVodeSetMaxNumSteps(sv->mem, options->max_steps > 0 ? (long int)options->max_steps
                                                                   : FBG_DEFAULT_MAX_STEPS));
-    if (options->h_init > 0.0)
-        FBG_SETUP("CVodeSetInitStep", CVodeSetInitStep(sv->mem, options->h_init));
-    if (options->h_max > 0.0)
-        FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(sv->mem, options->h_max));
-    if (options->max_order > 0)
-        FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(sv->mem, options->max_order));
+    FBG_SETUP("CVodeSetInitStep", CVodeSetInitStep(sv->mem, options->h_init));  /* 0: CVODE's estimate */
+    FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(sv->mem, options->h_max));    /* 0: unlimited */
+    FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(sv->mem, options->max_order > 0 ? options->max_order : 5));
     return 0;
+}
+
+/* The solver of a run: the workspace's objects restarted if they fit (solver_reusable), else made
+ * anew; then the run's settings. */
+static int prepare_solver(fbg_run *run, fbg_stats *st, const fbg_options *options, const double *x0, double t0,
+                          fbg_solver *sv)
+{
+    const fbg_model *model = run->model;
+    int upper, lower, rc;
+    jacobian_bandwidths(model, &upper, &lower);
+    if (solver_reusable(sv, model, choose_linear_solver(model, options->linear_solver, upper, lower))) {
+        run->band_upper = st->band_upper = upper;
+        run->band_lower = st->band_lower = lower;
+        run->linear_solver = st->linear_solver = sv->linear_solver;
+        rc = reuse_solver(run, st, x0, t0, sv);
+    } else {
+        free_solver(sv);
+        rc = create_solver(run, st, options, x0, sv);
+        if (rc == 0)
+            rc = create_cvode(run, st, t0, sv);
+    }
+    if (rc == 0)
+        rc = set_run_options(run, st, options, sv);
+    if (rc != 0)
+        free_solver(sv); /* (a workspace left half made would not be reusable) */
+    return rc;
 }
 
 /* Integrate from the last output time (interval.t_start) to ti, switching modes at every
@@ -1284,27 +1389,8 @@ static int integrate_interval(fbg_run *run, fbg_stats *st, const fbg_options *op
 }
 #undef FBG_SETUP
 
-static void free_solver(fbg_solver *sv, fbg_stats *st)
-{
-    if (sv->mem != NULL) {
-        collect_stats(sv->mem, st);
-        CVodeFree(&sv->mem);
-    }
-    if (sv->LS != NULL)
-        SUNLinSolFree(sv->LS);
-    if (sv->A != NULL)
-        SUNMatDestroy(sv->A);
-    if (sv->abstol != NULL)
-        N_VDestroy(sv->abstol);
-    if (sv->y != NULL)
-        N_VDestroy(sv->y);
-    if (sv->ctx != NULL)
-        SUNContext_Free(&sv->ctx);
-}
-
 static void free_run(fbg_run *run)
 {
-    free(run->jx);
     free(run->pbuf);
     free(run->rootsfound);
     free(run->on_surface);
@@ -1380,10 +1466,17 @@ int fbg_simulate(const fbg_model *model, const double *params,
                  const fbg_options *options,
                  double *x_out, double *y_out, fbg_stats *stats)
 {
+    return fbg_simulate_in(NULL, model, params, x0, t0, t_out, n_out, options, x_out, y_out, stats);
+}
+
+int fbg_simulate_in(fbg_workspace *workspace, const fbg_model *model, const double *params,
+                    const double *x0, double t0, const double *t_out, int n_out,
+                    const fbg_options *options, double *x_out, double *y_out, fbg_stats *stats)
+{
     fbg_stats local_stats;
     fbg_stats *st = stats != NULL ? stats : &local_stats;
     fbg_run run;
-    fbg_solver sv;
+    fbg_solver local_solver, *sv = workspace != NULL ? workspace : &local_solver;
     long max_interval_events;
     double started_at;
     fbg_progress_clock clock;
@@ -1400,15 +1493,15 @@ int fbg_simulate(const fbg_model *model, const double *params,
         return outputs_only(model, params, x0, t_out, n_out, options, y_out, st);
 
     memset(&run, 0, sizeof run);
-    memset(&sv, 0, sizeof sv);
+    if (workspace == NULL)
+        memset(&local_solver, 0, sizeof local_solver);
     run.model = model;
     run.params = params;
     run.profile = options->profile;
     started_at = run.profile ? now_seconds() : 0.0;
     if ((model->n_modes > 0 && init_switching(&run, st, options, t0, x0) != 0)
         || check_initial_rhs(&run, st, t0, x0) != 0
-        || create_solver(&run, st, options, x0, &sv) != 0
-        || configure_cvode(&run, st, options, t0, &sv) != 0)
+        || prepare_solver(&run, st, options, x0, t0, sv) != 0)
         goto cleanup;
 
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
@@ -1421,22 +1514,25 @@ int fbg_simulate(const fbg_model *model, const double *params,
             memcpy(xrow, x0, (size_t)n * sizeof(double));
         } else {
             started = 1;
-            if (integrate_interval(&run, st, options, &sv, i > 0 ? t_out[i - 1] : t0, ti, max_interval_events))
+            if (integrate_interval(&run, st, options, sv, i > 0 ? t_out[i - 1] : t0, ti, max_interval_events))
                 goto cleanup;
-            memcpy(xrow, N_VGetArrayPointer(sv.y), (size_t)n * sizeof(double));
+            memcpy(xrow, N_VGetArrayPointer(sv->y), (size_t)n * sizeof(double));
         }
         if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK)
             goto cleanup;
         st->n_written = i + 1;
         st->t_reached = ti;
         st->t_solver = ti;
-        if (report_progress(options, &sv, st, ti, t_out[n_out - 1], &clock))
+        if (report_progress(options, sv, st, ti, t_out[n_out - 1], &clock))
             goto cleanup;
     }
     set_message(st, "ok");
 
 cleanup:
-    free_solver(&sv, st);
+    if (sv->mem != NULL)
+        collect_stats(sv->mem, st);
+    if (workspace == NULL)
+        free_solver(sv);
     if (run.profile) {
         st->time_total = now_seconds() - started_at;
         st->time_rhs = run.time_rhs;

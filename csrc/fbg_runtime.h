@@ -4,8 +4,9 @@
  * pointers); fbg_simulate() runs the whole CVODE integration loop in C and
  * writes the states and outputs at the requested times into caller-owned
  * arrays.  There is no global or static mutable state: every call creates its
- * own SUNContext, vectors, matrix and solver, so several models and several
- * threads can simulate at once.
+ * own SUNContext, vectors, matrix and solver, or takes them from a workspace
+ * of its caller (fbg_simulate_in), so several models and several threads can
+ * simulate at once.
  *
  * Builds against SUNDIALS 6.x and 7.x (see the version macros in the .c).
  */
@@ -171,5 +172,18 @@ int fbg_simulate(const fbg_model *model, const double *params,
                  const double *t_out, int n_out,
                  const fbg_options *options,
                  double *x_out, double *y_out, fbg_stats *stats);
+
+/* A workspace keeps the SUNDIALS objects of a run (context, vectors, matrix, linear solver, CVODE
+ * memory) for the next run: a run of the same model with the same linear solver restarts them
+ * instead of creating them again, with the same results.  One workspace serves one thread at a
+ * time (give each thread its own).  fbg_workspace_new returns NULL when out of memory. */
+typedef struct fbg_workspace fbg_workspace;
+fbg_workspace *fbg_workspace_new(void);
+void fbg_workspace_free(fbg_workspace *workspace);
+
+/* fbg_simulate with the objects of `workspace` (NULL: its own, freed at the end). */
+int fbg_simulate_in(fbg_workspace *workspace, const fbg_model *model, const double *params,
+                    const double *x0, double t0, const double *t_out, int n_out,
+                    const fbg_options *options, double *x_out, double *y_out, fbg_stats *stats);
 
 #endif

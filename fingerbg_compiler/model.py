@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import pickle
+import threading
 import warnings
 import zipfile
 from collections import OrderedDict
@@ -261,6 +262,57 @@ _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_ite
                 "band_upper", "band_lower")
 
 
+class _Caller:
+    """What one thread keeps from one simulate() of a Model to the next: the runtime's workspace
+    (the SUNDIALS objects, restarted instead of made anew: fbg_simulate_in), the options and
+    statistics structures, the event buffers and the progress watch, so that a short run allocates
+    little more than its results.  One per thread (Model._caller): a workspace serves one thread."""
+
+    def __init__(self, ffi, lib, n_surfaces: int) -> None:
+        self.workspace = ffi.gc(lib.fbg_workspace_new(), lib.fbg_workspace_free)  # (NULL: each run its own)
+        self.descriptor = lib.fbgm_descriptor()
+        self.options = ffi.new("fbg_options *")
+        self.stats = ffi.new("fbg_stats *")
+        self.null = ffi.NULL
+        # ffi.from_buffer is called five times a run; its backend function with the type resolved once
+        # costs half as much (0.43 against 0.87 us), its Python wrapper being the rest
+        self.buffer = getattr(getattr(ffi, "_backend", None), "from_buffer", None) or ffi.from_buffer
+        self.double = ffi.typeof("double[]")
+        self.event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
+        self.event_codes = np.zeros(self.event_times.size, dtype=np.intc)
+        self.options.event_times = ffi.from_buffer("double[]", self.event_times)
+        self.options.event_surfaces = ffi.from_buffer("int[]", self.event_codes)
+        self.options.max_events = self.event_times.size if n_surfaces else 0
+        self._written: SolverOptions | None = None  # the settings in self.options
+        self._atol = None  # (kept alive while self.options points into it)
+        self._watch: RunProgress | None = None
+        self._ffi = ffi
+
+    def options_for(self, options: SolverOptions):
+        """self.options holding `options` (written again only when they are other settings)."""
+        if options is not self._written:
+            o, atol = self.options, np.ascontiguousarray(options.atol)
+            o.rtol = options.rtol
+            o.atol = self._ffi.from_buffer("double[]", atol)
+            o.n_atol = atol.size
+            o.max_steps = options.max_steps
+            o.h_init = options.h_init
+            o.h_max = options.h_max
+            o.max_order = options.max_order
+            o.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
+            o.max_events_per_interval = options.max_events_per_interval
+            self._written, self._atol = options, atol
+        return self.options
+
+    def progress(self, show: bool | None, t0: float, t_end: float) -> RunProgress:
+        """The progress watch of a run (this thread's, started again)."""
+        if self._watch is None:
+            self._watch = RunProgress(self._ffi, show, t0, t_end)
+        else:
+            self._watch.start(show, t0, t_end)
+        return self._watch
+
+
 class Model(Simulator):
     """A compiled model: `simulate()` runs CVODE in C; `reference()` gives the pure-Python twin."""
 
@@ -272,6 +324,8 @@ class Model(Simulator):
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
         self._front, self._source, self._origin = front, source, origin
+        self._threads = threading.local()  # per thread: its _Caller (the runtime's workspace and buffers)
+        self._mixed_surfaces: list[int] | None = None  # the surfaces of MIXED_SURFACE kind
 
     def simulate_many(self, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
                       store=None, **simulate_kwargs):
@@ -466,53 +520,48 @@ class Model(Simulator):
             notes.append(f"switching surface {k} ({self.info.surfaces[k]}) changes faster than its crossings can "
                          f"be followed from t = {stats.unresolved_t:.9g} on; crossings closer together than one "
                          f"solver step may have been missed")
-        if not options.h_max:
-            for k, description in enumerate(self.info.surfaces):
-                if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE:
-                    notes.append(f"switching surface {k} ({description}) depends on the states and on t, not as a rational "
-                                 f"function of t: two of its crossings within one solver step would go unseen; bound the step "
-                                 f"with h_max below its time scale to be sure")
+        if self._mixed_surfaces is None:
+            self._mixed_surfaces = [k for k in range(len(self.info.surfaces))
+                                    if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE]
+        for k in () if options.h_max else self._mixed_surfaces:
+            notes.append(f"switching surface {k} ({self.info.surfaces[k]}) depends on the states and on t, not as a "
+                         f"rational function of t: two of its crossings within one solver step would go unseen; bound "
+                         f"the step with h_max below its time scale to be sure")
         return notes
+
+    def _caller(self) -> "_Caller":
+        """This thread's `_Caller` of the model (made at its first simulate())."""
+        caller = getattr(self._threads, "caller", None)
+        if caller is None:
+            caller = self._threads.caller = _Caller(self._ffi, self._lib, len(self.info.surfaces))
+        return caller
 
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,
                    progress: bool | None = False):
         """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
         start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted."""
-        ffi, lib = self._ffi, self._lib
+        lib, caller = self._lib, self._caller()
+        buffer = caller.buffer
         n = len(times)
         states = np.empty((n, len(self.state_names)))  # the runtime writes every row it reaches
         outputs = np.empty((n, len(self.output_names)))
-        atol = np.ascontiguousarray(options.atol)
-        opts = ffi.new("fbg_options *")
-        opts.rtol = options.rtol
-        opts.atol = ffi.from_buffer("double[]", atol)
-        opts.n_atol = atol.size
-        opts.max_steps = options.max_steps
-        opts.h_init = options.h_init
-        opts.h_max = options.h_max
-        opts.max_order = options.max_order
-        opts.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
+        opts = caller.options_for(options)
         opts.profile = int(getattr(self, "_profiling", False))
-        n_surfaces = len(self.info.surfaces)
-        event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
-        event_codes = np.zeros(event_times.size, dtype=np.intc)
-        opts.event_times = ffi.from_buffer("double[]", event_times)
-        opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
-        opts.max_events = event_times.size if n_surfaces else 0
-        opts.max_events_per_interval = options.max_events_per_interval
-        stats = ffi.new("fbg_stats *")
-        times = np.ascontiguousarray(times)
-        watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
+        stats = caller.stats
+        if not times.flags.c_contiguous:
+            times = np.ascontiguousarray(times)
+        watch = None if progress is False or not n else caller.progress(progress, t0, float(times[-1]))
         if watch is not None:
             opts.progress, opts.progress_user, opts.progress_interval = watch.callback, watch.handle, PROGRESS_INTERVAL
         try:
-            flag = lib.fbgm_simulate(
-                ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
-                ffi.from_buffer("double[]", times), n, opts,
-                ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
+            flag = lib.fbg_simulate_in(caller.workspace, caller.descriptor, buffer(caller.double, p),
+                                       buffer(caller.double, x0), t0, buffer(caller.double, times), n, opts,
+                                       buffer(caller.double, states), buffer(caller.double, outputs), stats)
         finally:
             if watch is not None:
                 watch.close()
+                opts.progress = opts.progress_user = caller.null
+        event_times, event_codes = caller.event_times, caller.event_codes
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
         info["n_events"] = stats.n_events
@@ -526,10 +575,11 @@ class Model(Simulator):
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
+            ffi = self._ffi
             message = ffi.string(stats.message).decode(errors="replace")
             if flag == lib.FBG_ERR_INTERRUPTED:
                 raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial)
-            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < n_surfaces:
+            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < len(self.info.surfaces):
                 k = stats.last_surface
                 message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)
             loop = stats.rhs_fail_code - NEWTON_FAILURE

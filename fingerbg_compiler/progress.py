@@ -28,9 +28,9 @@ SIGNATURE = "int(void *, double, double, long)"  # fbg_progress_fn (csrc/fbg_run
 
 def checked_progress(progress) -> bool | None:
     """simulate()'s `progress` argument: None (automatic), True or False."""
-    from .simulation import ArgumentError
+    if progress is not None and progress is not True and progress is not False:
+        from .simulation import ArgumentError
 
-    if progress is not None and not isinstance(progress, bool):
         raise ArgumentError(f"progress must be None (a bar for runs over {AUTO_BAR_AFTER:g} s), True or False, "
                             f"got {progress!r}")
     return progress
@@ -56,12 +56,16 @@ class RunProgress:
     progress_user."""
 
     def __init__(self, ffi, show: bool | None, t0: float, t_end: float) -> None:
+        self.callback, self.handle = trampoline(ffi), ffi.new_handle(self)
+        self.start(show, t0, t_end)
+
+    def start(self, show: bool | None, t0: float, t_end: float) -> None:
+        """Watch a run from now (a watch serves one run after the other: model._Caller keeps one)."""
         self.t0, self.t_end = t0, t_end
         self.started = time.monotonic()
         self.show_after = 0.0 if show else AUTO_BAR_AFTER
         self.warn_missing = bool(show)
         self.bar = None  # None: not yet shown, False: none to show
-        self.callback, self.handle = trampoline(ffi), ffi.new_handle(self)
         if show:
             self._open_bar()
 
@@ -90,3 +94,4 @@ class RunProgress:
     def close(self) -> None:
         if self.bar:
             self.bar.close()
+        self.bar = False

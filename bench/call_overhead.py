@@ -1,0 +1,201 @@
+"""The cost of one short `simulate()` call (issue 14, item 6), before and after, side by side.
+
+A short run (the mass-spring-damper over 1 ms: 9 CVODE steps) is mostly the cost of the call
+itself: Python's argument checks, making the SUNDIALS objects, building the result.  This script
+times such calls on two source trees in one run: this one ("after") and a "before" tree extracted
+with `git archive` (default: the commit before the one that introduced the runtime's workspace,
+fbg_workspace_new).  Each tree runs in a worker process of its own, with its own cache folder, and
+the two workers take turns round by round, so that both see the same machine load.  Per case it
+reports the median over the rounds of each round's median time per call, as thread CPU time (less
+disturbed by other processes on a loaded machine than wall time) and wall time.
+
+It also checks that the trees give bit-identical results: every example model, with the dense and
+the KLU solver, states and outputs compared as bytes (runs through one Model, so that "after"
+reuses its workspace between them).
+
+    PYTHONPATH=. .venv/bin/python bench/call_overhead.py [--before REV] [--rounds 15] [--calls 400]
+
+writes bench/results/call_overhead.md and .json, with the machine's load at the start and the end.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "results"
+MSD = "models/examples/mass_spring_damper.bg"
+SWITCHING = "models/examples/sliding_on_surface.bg"
+
+# name -> (model file, simulate() keyword arguments, given as text so that the worker evaluates none)
+CASES = {
+    "msd, t_eval=[0, 1e-3] (auto: dense)": (MSD, {"t_eval": [0.0, 1e-3]}),
+    "msd, t_eval=[0, 1e-3], klu": (MSD, {"t_eval": [0.0, 1e-3], "linear_solver": "klu"}),
+    "msd, t_eval=[0] (no step)": (MSD, {"t_eval": [0.0]}),
+    "msd, t_end=1 (101 rows)": (MSD, {"t_end": 1.0}),
+    "msd, t_eval=[0, 1e-3], params given": (MSD, {"t_eval": [0.0, 1e-3], "params": {"k": 41.0}}),
+    "switching example, t_end=0.1": (SWITCHING, {"t_end": 0.1}),
+}
+
+
+# ---------------------------------------------------------------------------------------------- worker
+
+
+def worker(calls: int) -> None:
+    """Answer each line on stdin: "round" -> the median seconds per call of every case (one JSON
+    line), "digest" -> the digests of the examples' results."""
+    import warnings
+
+    import fingerbg_compiler as fb
+
+    warnings.simplefilter("ignore")  # (the examples' invariant warnings, at loose tolerances)
+    models = {path: fb.compile(ROOT_OF_TREE / path) for path, _ in CASES.values()}
+    for path, kwargs in CASES.values():
+        for _ in range(50):
+            models[path].simulate(**kwargs)  # warm: this thread's workspace made, caches filled
+    for line in sys.stdin:
+        if line.strip() == "round":
+            print(json.dumps({name: one_case(models[path], kwargs, calls) for name, (path, kwargs) in CASES.items()}),
+                  flush=True)
+        elif line.strip() == "digest":
+            print(json.dumps(digests(fb)), flush=True)
+
+
+def one_case(model, kwargs: dict, calls: int) -> dict:
+    cpu, wall = [], []
+    for _ in range(calls):
+        c, w = time.thread_time(), time.perf_counter()
+        model.simulate(**kwargs)
+        wall.append(time.perf_counter() - w)
+        cpu.append(time.thread_time() - c)
+    return {"cpu": statistics.median(cpu), "wall": statistics.median(wall)}
+
+
+def digests(fb) -> dict:
+    """sha256 of the states and outputs of every example, dense and KLU, run one after the other on
+    one Model with different settings in between."""
+    out = {}
+    for path in sorted((ROOT_OF_TREE / "models" / "examples").glob("*.bg")):
+        model = fb.compile(path)
+        for solver in ("dense", "klu"):
+            for kwargs in ({"t_end": 1.0}, {"t_end": 1.0, "rtol": 1e-9, "atol": 1e-12, "max_order": 3},
+                           {"t_end": 1.0, "h_max": 0.01}, {"t_end": 1.0}):
+                try:
+                    r = model.simulate(linear_solver=solver, max_steps=100000, progress=False, **kwargs)
+                    text = r.states.tobytes() + r.outputs.tobytes() + repr(r.stats["steps"]).encode()
+                except Exception as exc:  # noqa: BLE001 (a failure is a result to compare too)
+                    text = f"{type(exc).__name__}: {exc}".encode()
+                key = f"{path.name} {solver} {sorted(kwargs.items())}"
+                out[key] = hashlib.sha256(text).hexdigest()[:16]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- driver
+
+
+def before_revision() -> str:
+    first = subprocess.run(["git", "log", "--format=%H", "--reverse", "-S", "fbg_workspace_new", "--",
+                            "csrc/fbg_runtime.h"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    if not first:
+        raise SystemExit("no commit introduces fbg_workspace_new: give --before REV")
+    return first[0] + "^"
+
+
+def extract(revision: str, folder: Path) -> str:
+    archive = subprocess.run(["git", "archive", revision], cwd=ROOT, capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive, check=True)
+    return subprocess.run(["git", "rev-parse", "--short", revision], cwd=ROOT, capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+def start_worker(tree: Path, cache: Path, calls: int) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(tree), FINGERBG_CACHE=str(cache))
+    return subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker", str(tree), "--calls", str(calls)],
+                            env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def ask(process: subprocess.Popen, what: str) -> dict:
+    process.stdin.write(what + "\n")
+    process.stdin.flush()
+    line = process.stdout.readline()
+    if not line:
+        raise SystemExit(f"a worker stopped (exit {process.wait()})")
+    return json.loads(line)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--before", help="the revision to compare with (default: before fbg_workspace_new)")
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--calls", type=int, default=400, help="calls per case and round")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        global ROOT_OF_TREE
+        ROOT_OF_TREE = Path(args.worker)
+        worker(args.calls)
+        return
+    load_start = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="fbg-call-overhead-") as tmp:
+        before_tree = Path(tmp) / "before"
+        before_tree.mkdir()
+        revision = extract(args.before or before_revision(), before_tree)
+        workers = {"before": start_worker(before_tree, Path(tmp) / "cache-before", args.calls),
+                   "after": start_worker(ROOT, Path(tmp) / "cache-after", args.calls)}
+        try:
+            same = {name: ask(w, "digest") for name, w in workers.items()}
+            rounds = {name: [] for name in workers}
+            for _ in range(args.rounds):
+                for name, w in workers.items():
+                    rounds[name].append(ask(w, "round"))
+        finally:
+            for w in workers.values():
+                w.stdin.close()
+                w.wait()
+    rows = []
+    for case in CASES:
+        row = {"case": case}
+        for name in workers:
+            for clock in ("cpu", "wall"):
+                row[f"{name}_{clock}_us"] = statistics.median(r[case][clock] for r in rounds[name]) * 1e6
+        row["speedup_cpu"] = row["before_cpu_us"] / row["after_cpu_us"]
+        rows.append(row)
+    differing = sorted(k for k in same["after"] if same["after"][k] != same["before"].get(k))
+    data = {"before": revision, "rounds": args.rounds, "calls": args.calls, "load_start": load_start,
+            "load_end": os.getloadavg(), "rows": rows, "runs_compared": len(same["after"]), "differing": differing}
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "call_overhead.json").write_text(json.dumps(data, indent=1))
+    (OUT / "call_overhead.md").write_text(markdown(data))
+    print(markdown(data))
+
+
+def markdown(d: dict) -> str:
+    lines = ["# The cost of one short simulate() call", "",
+             f"Before: {d['before']}; after: this tree.  {d['rounds']} rounds of {d['calls']} calls per case, the "
+             "two trees taking turns; the median over the rounds of each round's median, in µs per call.  "
+             f"Load average (1, 5, 15 min) at the start {', '.join(f'{v:.2f}' for v in d['load_start'])}, at the "
+             f"end {', '.join(f'{v:.2f}' for v in d['load_end'])} (2 cores).", "",
+             "| case | before CPU | after CPU | before wall | after wall | speed-up (CPU) |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for r in d["rows"]:
+        lines.append(f"| {r['case']} | {r['before_cpu_us']:.1f} | {r['after_cpu_us']:.1f} | {r['before_wall_us']:.1f} "
+                     f"| {r['after_wall_us']:.1f} | {r['speedup_cpu']:.2f}x |")
+    lines += ["", f"Results compared bit for bit: {d['runs_compared']} runs (every example, dense and KLU, four "
+              "settings one after the other on one Model); "
+              + ("all identical." if not d["differing"] else f"{len(d['differing'])} differ: {', '.join(d['differing'])}."),
+              "", "Command: `PYTHONPATH=. .venv/bin/python bench/call_overhead.py`", ""]
+    return "\n".join(lines)
+
+
+ROOT_OF_TREE = ROOT
+
+if __name__ == "__main__":
+    main()
