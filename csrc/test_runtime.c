@@ -358,6 +358,111 @@ static void test_robertson(suite *s)
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_AUTO, "auto");
 }
 
+/* A workspace restarts its SUNDIALS objects for the next run: every run through it must give,
+ * bit for bit, what a run with objects of its own (fbg_simulate) gives, whatever ran before it
+ * (other tolerances, step limits, order, tolerance vector, another linear solver). */
+static int robertson_run(fbg_workspace *ws, int linear_solver, double rtol, int max_order, double h_max,
+                         int n_atol, double *x, fbg_stats *st)
+{
+    const double x0[3] = {1.0, 0.0, 0.0}, atol[3] = {1e-8, 1e-14, 1e-6};
+    const double t_out[] = {0.4, 4.0, 40.0, 400.0};
+    fbg_options o = default_options(atol, n_atol);
+    o.rtol = rtol;
+    o.max_order = max_order;
+    o.h_max = h_max;
+    o.linear_solver = linear_solver;
+    return fbg_simulate_in(ws, &robertson_jac_model, NULL, x0, 0.0, t_out, 4, &o, x, NULL, st);
+}
+
+/* x' = v (p[0]), the surface g = x (mode in p[1]): with v = 0 and x0 = 0 the state rests on it,
+ * which CVODE marks as an inactive root function until g moves off zero. */
+static int glide_rhs(double t, const double *x, const double *p, double *xdot)
+{
+    (void)t; (void)x;
+    xdot[0] = p[0];
+    return 0;
+}
+static int glide_roots(double t, const double *x, const double *p, double *g)
+{
+    (void)t; (void)p;
+    g[0] = x[0];
+    return 0;
+}
+static int glide_modes(double t, const double *x, const double *p, double *modes)
+{
+    (void)t; (void)p;
+    modes[0] = x[0] > 0.0 ? 1.0 : 0.0;
+    return 0;
+}
+static const fbg_model glide_model = {1, 1, 0, glide_rhs, NULL, NULL, 0, NULL, NULL, 1, glide_roots,
+                                      glide_modes, 0, NULL, NULL};
+
+/* A crossing right after the start of a run whose workspace last ran a state resting on the surface
+ * (the root function inactive at the end): the new run must see it, as a fresh one does. */
+static long glide_events(fbg_workspace *ws, double v, double x0)
+{
+    const double atol = 1e-12, t_out[] = {1.0};
+    double x, ev_t[4];
+    int ev_k[4];
+    fbg_options o = default_options(&atol, 1);
+    fbg_stats st;
+    o.event_times = ev_t;
+    o.event_surfaces = ev_k;
+    o.max_events = 4;
+    if (fbg_simulate_in(ws, &glide_model, &v, &x0, 0.0, t_out, 1, &o, &x, NULL, &st) != FBG_OK)
+        return -1;
+    return st.n_events;
+}
+
+static void test_workspace(suite *s)
+{
+    const int solvers[3] = {FBG_LINSOL_DENSE, FBG_LINSOL_KLU, FBG_LINSOL_BAND};
+    fbg_workspace *ws = fbg_workspace_new();
+    double fresh[12], again[12], other[12], ev_t[2][4], xs[2][3];
+    const double x0 = 0.0, atol = 1e-12, t_out[] = {0.5, 2.0, 3.0};
+    int ev_k[2][4], i, k, rc;
+    fbg_stats st_fresh, st;
+
+    CHECK(s, ws != NULL, "fbg_workspace_new");
+    for (i = 0; ws != NULL && i < 3; i++) {
+        rc = robertson_run(NULL, solvers[i], 1e-6, 0, 0.0, 3, fresh, &st_fresh);
+        CHECK(s, rc == FBG_OK, "robertson fresh (solver %d) rc = %d", solvers[i], rc);
+        for (k = 0; k < 3; k++) { /* the same run, after runs of other settings in the same workspace */
+            if (k == 1)
+                robertson_run(ws, solvers[i], 1e-9, 2, 0.5, 1, other, &st);
+            if (k == 2)
+                robertson_run(ws, solvers[(i + 1) % 3], 1e-4, 3, 0.0, 3, other, &st);
+            rc = robertson_run(ws, solvers[i], 1e-6, 0, 0.0, 3, again, &st);
+            CHECK(s, rc == FBG_OK && memcmp(fresh, again, sizeof fresh) == 0 && st.steps == st_fresh.steps &&
+                     st.jac_evals == st_fresh.jac_evals && st.lin_setups == st_fresh.lin_setups,
+                  "robertson (solver %d) through a workspace, run %d: the same as a fresh run (rc %d, steps %ld "
+                  "against %ld)", solvers[i], k, rc, st.steps, st_fresh.steps);
+        }
+    }
+    /* switching: the root functions start afresh (none left inactive by the run before) */
+    for (k = 0; ws != NULL && k < 2; k++) {
+        fbg_options o = default_options(&atol, 1);
+        o.rtol = 1e-10;
+        o.event_times = ev_t[k];
+        o.event_surfaces = ev_k[k];
+        o.max_events = 4;
+        rc = fbg_simulate_in(ws, &switch_model, NULL, &x0, 0.0, t_out, 3, &o, xs[k], NULL, &st);
+        CHECK(s, rc == FBG_OK && st.n_events == 1 && ev_k[k][0] == 0, "switching through a workspace, run %d: "
+              "rc %d, %ld events", k, rc, st.n_events);
+    }
+    CHECK(s, ws != NULL && memcmp(xs[0], xs[1], sizeof xs[0]) == 0 && ev_t[0][0] == ev_t[1][0],
+          "switching: the second run through the workspace is the first");
+    if (ws != NULL) {
+        long fresh_events = glide_events(NULL, 1.0, -1e-9), resting = glide_events(ws, 0.0, 0.0);
+        long after_rest = glide_events(ws, 1.0, -1e-9);
+        CHECK(s, fresh_events == 1 && resting == 0 && after_rest == 1,
+              "a crossing at t = 1e-9 after a run resting on the surface: %ld events (fresh: %ld, resting run: %ld)",
+              after_rest, fresh_events, resting);
+    }
+    fbg_workspace_free(ws);
+    fbg_workspace_free(NULL);
+}
+
 /* A stiff linear heat line x_i' = k (x_{i-1} - 2 x_i + x_{i+1}) (ends held at 0) with a
  * tridiagonal Jacobian, p = {k}; the pattern is built by the test (no static state). */
 enum { HEAT_N = 20 }; /* auto: band (12 <= n < 25, narrow band) */
@@ -752,6 +857,8 @@ int main(int argc, char **argv)
     test_robertson(&s);
     printf("band (heat line)\n");
     test_band(&s);
+    printf("workspace (objects kept between runs)\n");
+    test_workspace(&s);
     printf("NaN after t > 1\n");
     test_nan_after_1(&s);
     printf("non-finite initial RHS\n");

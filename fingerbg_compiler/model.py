@@ -273,7 +273,6 @@ class _Caller:
         self.descriptor = lib.fbgm_descriptor()
         self.options = ffi.new("fbg_options *")
         self.stats = ffi.new("fbg_stats *")
-        self.null = ffi.NULL
         # ffi.from_buffer is called five times a run; its backend function with the type resolved once
         # costs half as much (0.43 against 0.87 us), its Python wrapper being the rest
         self.buffer = getattr(getattr(ffi, "_backend", None), "from_buffer", None) or ffi.from_buffer
@@ -285,7 +284,8 @@ class _Caller:
         self.options.max_events = self.event_times.size if n_surfaces else 0
         self._written: SolverOptions | None = None  # the settings in self.options
         self._atol = None  # (kept alive while self.options points into it)
-        self._watch: RunProgress | None = None
+        self._watch = RunProgress(ffi, False, 0.0, 0.0)  # this thread's, started again at each run
+        self._watching = False  # whether self.options has the progress callback
         self._ffi = ffi
 
     def options_for(self, options: SolverOptions):
@@ -304,12 +304,21 @@ class _Caller:
             self._written, self._atol = options, atol
         return self.options
 
-    def progress(self, show: bool | None, t0: float, t_end: float) -> RunProgress:
-        """The progress watch of a run (this thread's, started again)."""
-        if self._watch is None:
-            self._watch = RunProgress(self._ffi, show, t0, t_end)
-        else:
-            self._watch.start(show, t0, t_end)
+    def progress(self, show: bool | None, t0: float, t_end: float) -> RunProgress | None:
+        """The progress watch of a run (`show` False: none, None: a bar once the run takes long, True:
+        from the start), with self.options calling it (written only when that changes)."""
+        watching = show is not False
+        if watching != self._watching:
+            o = self.options
+            if watching:
+                o.progress, o.progress_user, o.progress_interval = (self._watch.callback, self._watch.handle,
+                                                                    PROGRESS_INTERVAL)
+            else:
+                o.progress = o.progress_user = self._ffi.NULL
+            self._watching = watching
+        if not watching:
+            return None
+        self._watch.start(show, t0, t_end)
         return self._watch
 
 
@@ -550,9 +559,7 @@ class Model(Simulator):
         stats = caller.stats
         if not times.flags.c_contiguous:
             times = np.ascontiguousarray(times)
-        watch = None if progress is False or not n else caller.progress(progress, t0, float(times[-1]))
-        if watch is not None:
-            opts.progress, opts.progress_user, opts.progress_interval = watch.callback, watch.handle, PROGRESS_INTERVAL
+        watch = caller.progress(progress if n else False, t0, float(times[-1]) if n else t0)
         try:
             flag = lib.fbg_simulate_in(caller.workspace, caller.descriptor, buffer(caller.double, p),
                                        buffer(caller.double, x0), t0, buffer(caller.double, times), n, opts,
@@ -560,7 +567,6 @@ class Model(Simulator):
         finally:
             if watch is not None:
                 watch.close()
-                opts.progress = opts.progress_user = caller.null
         event_times, event_codes = caller.event_times, caller.event_codes
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
@@ -568,7 +574,7 @@ class Model(Simulator):
         stored = min(stats.n_events, opts.max_events)
         info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
                                 self.info.surfaces[c if c >= 0 else -c - 1])
-                          for t, c in zip(event_times[:stored], event_codes[:stored])]
+                          for t, c in zip(event_times[:stored], event_codes[:stored])] if stored else []
         info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
         info["warnings"] = self._switching_warnings(stats, options, stored)
         if flag != 0:

@@ -186,12 +186,15 @@ MAX_RESULT_BYTES = 2 * 2**30
 
 def real_number(name: str, value, *, finite: bool = True) -> float:
     """`value` as a float, or an ArgumentError naming the argument (a string is not a number)."""
-    try:
-        if isinstance(value, (str, bytes)):
-            raise TypeError
-        number = float(value)
-    except (TypeError, ValueError, OverflowError):
-        raise ArgumentError(f"{name} must be a number, got {brief(value)}") from None
+    if type(value) is float:  # (the common case, without the conversion's checks)
+        number = value
+    else:
+        try:
+            if isinstance(value, (str, bytes)):
+                raise TypeError
+            number = float(value)
+        except (TypeError, ValueError, OverflowError):
+            raise ArgumentError(f"{name} must be a number, got {brief(value)}") from None
     if finite and not math.isfinite(number):
         raise ArgumentError(f"{name} must be a finite number, got {number}")
     return number
@@ -261,7 +264,16 @@ def time_grid(t_end: float | None = None, dt: float | None = None, t_eval: Array
     return times
 
 
+# Up to this many output times are checked in Python: numpy's checks cost more on a short grid
+# (14 against 2 us for two times), which is most of a short simulate()'s own cost.
+SHORT_GRID = 32
+
+
 def _given_times(t_eval, t0: float) -> np.ndarray:
+    if type(t_eval) in (list, tuple) and 0 < len(t_eval) <= SHORT_GRID:
+        times = _short_grid(t_eval, t0)
+        if times is not None:
+            return times
     try:
         times = np.asarray(t_eval, dtype=float)
     except (TypeError, ValueError):  # ragged, or not numbers
@@ -281,6 +293,19 @@ def _given_times(t_eval, t0: float) -> np.ndarray:
     if times[0] < t0:
         raise ArgumentError(f"t_eval starts at {times[0]} before t0 = {t0}")
     return times
+
+
+def _short_grid(t_eval, t0: float) -> np.ndarray | None:
+    """A short list of output times as an array, if they are plain numbers, finite, non-decreasing
+    and from t0 on; None for anything else (the general checks then name what is wrong)."""
+    last = t0
+    for t in t_eval:
+        if type(t) is not float and (type(t) is not int or abs(t) > 2**53):
+            return None
+        if not last <= t or not math.isfinite(t):
+            return None
+        last = t
+    return np.array(t_eval, dtype=float)
 
 
 def _name_table(argument: str, what: str, table) -> dict:
@@ -316,6 +341,8 @@ class Simulator:
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
         self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
+        self._base_initial: np.ndarray | None = None  # the initial state at the defaults, checked
+        self._checked_options: dict[tuple, SolverOptions] = {}  # solver_options' arguments -> their result
 
     @property
     def defaults(self) -> dict[str, float]:
@@ -324,6 +351,8 @@ class Simulator:
 
     def parameter_vector(self, params: dict | None) -> np.ndarray:
         """The parameter vector of the model: the defaults, with `params` (by name) set."""
+        if params is None and self._base is not None:
+            return self._base.copy()
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown:
@@ -444,7 +473,24 @@ class Simulator:
     def solver_options(self, rtol: float, atol: float | ArrayLike, max_steps: int, h_init: float = 0.0,
                        h_max: float = 0.0, max_order: int = 0, linear_solver: str = "auto",
                        max_events_per_interval: int = 10_000) -> SolverOptions:
-        """The solver settings of `simulate`, checked (an ArgumentError names a bad one)."""
+        """The solver settings of `simulate`, checked (an ArgumentError names a bad one).  The same
+        arguments (equal, of the same types) give the same SolverOptions, checked once."""
+        args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval)
+        key = (args, tuple(map(type, args)))
+        try:
+            return self._checked_options[key]
+        except KeyError:
+            pass
+        except TypeError:  # (an unhashable atol, a list say: checked every time)
+            return self._check_solver_options(*args)
+        options = self._check_solver_options(*args)
+        if len(self._checked_options) >= 64:
+            self._checked_options.clear()
+        self._checked_options[key] = options
+        return options
+
+    def _check_solver_options(self, rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
+                              max_events_per_interval) -> SolverOptions:
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -487,6 +533,15 @@ class Simulator:
                 f"max_result_bytes = {limit:.4g} ({limit / 2**30:.3g} GiB); choose fewer output times (a larger "
                 "dt) or raise max_result_bytes")
 
+    def _initial_at(self, p: np.ndarray, params, initial) -> np.ndarray:
+        """The initial state of a run: the model's for the parameters `p`, with `initial` set.  At
+        the defaults (no `params`) it is the same every time, computed and checked once."""
+        if params is not None or initial:
+            return self.apply_initial(self.initial_state(p), initial)
+        if self._base_initial is None:
+            self._base_initial = self.apply_initial(self.initial_state(p), None)
+        return self._base_initial.copy()
+
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
         raise NotImplementedError
@@ -516,7 +571,7 @@ class Simulator:
         times = time_grid(t_end, dt, t_eval, t0)
         self.check_result_size(len(times), max_result_bytes)
         p = self.parameter_vector(params)
-        x0 = self.apply_initial(self.initial_state(p), initial)
+        x0 = self._initial_at(p, params, initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval)
         states, outputs, stats = self._integrate(times, x0, p, options, t0, progress)
