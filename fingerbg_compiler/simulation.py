@@ -276,7 +276,7 @@ def _given_times(t_eval, t0: float) -> np.ndarray:
             return times
     try:
         times = np.asarray(t_eval, dtype=float)
-    except (TypeError, ValueError):  # ragged, or not numbers
+    except (TypeError, ValueError, OverflowError):  # ragged, not numbers, or an int beyond any float
         raise ArgumentError("t_eval must be a one-dimensional sequence of numbers (the output times)") from None
     if times.ndim > 1:
         raise ArgumentError(f"t_eval must be one-dimensional, got an array of shape {times.shape}")

@@ -7,6 +7,8 @@ those of evaluating every default in order, whatever was asked before.
 from __future__ import annotations
 
 import math
+import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,3 +102,75 @@ def test_a_simulation_error_pickles_with_its_partial_result():
     invariant.violations = ["energy drifted"]
     again = pickle.loads(pickle.dumps(invariant))
     assert type(again) is InvariantError and again.violations == ["energy drifted"] and str(again) == str(invariant)
+
+
+# ---- the cost of a call (issue 14, item 6): the same results and checks, fewer of them repeated ----
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
+SETTINGS = [dict(t_end=2.0), dict(t_end=2.0, rtol=1e-10, atol=1e-12, max_order=2),
+            dict(t_end=2.0, h_max=0.05, h_init=1e-4), dict(t_end=2.0, atol=[1e-6, 1e-9])]
+
+
+@pytest.mark.parametrize("example", ["mass_spring_damper.bg", "sliding_on_surface.bg"])
+@pytest.mark.parametrize("solver", ["dense", "klu"])
+def test_runs_that_reuse_the_solver_equal_fresh_runs_bit_for_bit(example, solver):
+    # One Model keeps its SUNDIALS objects per thread (fbg_workspace) and restarts them for the next
+    # run; each run must be, to the bit, the run of a Model compiled afresh (whose first run makes
+    # its objects), whatever settings ran before it on the same objects.
+    path = EXAMPLES / example
+    model = fb.compile(path)
+    n = len(model.state_names)
+    for settings in SETTINGS + SETTINGS[::-1]:
+        settings = dict(settings, atol=settings["atol"][:1] * n if isinstance(settings.get("atol"), list) else
+                        settings.get("atol", 1e-8))
+        reused = model.simulate(linear_solver=solver, progress=False, **settings)
+        fresh = fb.compile(path).simulate(linear_solver=solver, progress=False, **settings)
+        assert reused.states.tobytes() == fresh.states.tobytes(), settings
+        assert reused.outputs.tobytes() == fresh.outputs.tobytes(), settings
+        assert reused.stats["steps"] == fresh.stats["steps"] and reused.events == fresh.events
+
+
+def test_a_thread_has_its_own_solver_objects():
+    model = fb.compile(EXAMPLES / "mass_spring_damper.bg")
+    model.simulate(t_end=1.0)
+    mine = model._caller().workspace
+    other = {}
+    thread = threading.Thread(target=lambda: other.update(workspace=model._caller().workspace))
+    thread.start()
+    thread.join()
+    assert mine != model._ffi.NULL and other["workspace"] != mine and model._caller().workspace == mine
+
+
+@pytest.mark.parametrize("t_eval, message", [
+    ([0.0, float("nan")], "t_eval contains NaN or infinite times"),
+    ([0.0, float("inf")], "t_eval contains NaN or infinite times"),
+    ([0.0, 2.0, 1.0], "t_eval must be non-decreasing"),
+    ([-1.0, 1.0], r"t_eval starts at -1.0 before t0 = 0.0"),
+    ([0, 10**400], "t_eval"),
+    (["0", "x"], "t_eval must be a one-dimensional sequence of numbers"),
+    ([[0.0, 1.0]], "t_eval must be one-dimensional"),
+])
+def test_a_short_time_grid_is_checked_as_a_long_one(model, t_eval, message):
+    with pytest.raises(ArgumentError, match=message):
+        model.simulate(t_eval=t_eval)
+    long_grid = list(t_eval) + [t_eval[-1]] * 40 if not isinstance(t_eval[0], list) else t_eval
+    with pytest.raises(ArgumentError, match=message):
+        model.simulate(t_eval=long_grid)
+
+
+def test_short_grids_of_ints_and_floats_are_the_times_given(model):
+    r = model.simulate(t_eval=(0, 0.5, 1))
+    assert r.t.dtype == float and r.t.tolist() == [0.0, 0.5, 1.0]
+
+
+def test_solver_settings_are_checked_once_per_value_and_type(model):
+    model.simulate(t_end=1.0, max_events_per_interval=1000)
+    with pytest.raises(ArgumentError, match="max_events_per_interval must be a positive integer"):
+        model.simulate(t_end=1.0, max_events_per_interval=True)  # == 1 as a key without its type
+    model.simulate(t_end=1.0, max_order=1)
+    with pytest.raises(ArgumentError, match="max_order must be an integer from 0 to 5"):
+        model.simulate(t_end=1.0, max_order=1.5)
+    for _ in range(2):
+        with pytest.raises(ArgumentError, match="rtol must be a non-negative number"):
+            model.simulate(t_end=1.0, rtol=float("nan"))
+    assert model.solver_options(1e-6, 1e-8, 100) is model.solver_options(1e-6, 1e-8, 100)
