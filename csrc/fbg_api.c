@@ -159,8 +159,8 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
     size = s->size < sizeof copy ? s->size : sizeof copy;
     memcpy(&copy, s, size);
     for (int k = 0; k < 6; k++)
-        if (copy.reserved_pointers[k] != NULL || (k < 3 && copy.reserved_reals[k] != 0.0)
-            || (k < 4 && copy.reserved_integers[k] != 0)) {
+        if (copy.reserved_pointers[k] != NULL || (k < 2 && copy.reserved_reals[k] != 0.0)
+            || (k == 0 && (copy.reserved_integer_first != 0 || copy.reserved_integer_last != 0))) {
             say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
                 "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
                 FBGM_API_VERSION);
@@ -195,6 +195,10 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.progress = s->progress;
     options.progress_user = s->progress_user;
     options.progress_interval = s->progress_interval;
+    options.delta_gamma_max = s->delta_gamma_max;
+    options.lsetup_frequency = s->lsetup_frequency;
+    options.stability_limit_detection = labs(s->stability_limit_detection) <= 1 ? (int)s->stability_limit_detection
+                                                                                : 2; /* (refused by fbg_simulate) */
     if (m->workspace == NULL)
         m->workspace = fbg_workspace_new(); /* (NULL, out of memory: the run makes its own objects) */
     return fbg_simulate_in(m->workspace, model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out,

@@ -61,8 +61,15 @@ typedef struct fbg_settings {
      * (fbgm_default_settings does). */
     void *reserved_pointers[6];
     double progress_interval; /* seconds (>= 0) between two calls of progress */
-    double reserved_reals[3];
-    long reserved_integers[4];
+    /* CVODE's Newton-matrix setups and stability-limit detection (fbg_options in fbg_runtime.h, docs/
+     * design.md "Solver settings"), 0 the default of each.  They take the places of the first
+     * reserved real and of the middle two reserved integers of the first version's settings. */
+    double delta_gamma_max;   /* a new setup when gamma changed by more than this fraction (0: 0.3) */
+    double reserved_reals[2];
+    long reserved_integer_first;
+    long lsetup_frequency;    /* a new setup at least every this many steps (0: 20) */
+    long stability_limit_detection; /* 1 on, -1 off, 0 the default (off) */
+    long reserved_integer_last;
 } fbg_settings;
 
 typedef struct fbgm_instance fbgm_instance;

@@ -693,6 +693,13 @@ static int validate_inputs(const fbg_model *model, const double *params,
     if (opt->max_order < 0 || opt->max_order > 5)
         FBG_BAD("options->max_order = %d must be in 0..5 (0 = default 5)",
                 opt->max_order);
+    if (!isfinite(opt->delta_gamma_max) || opt->delta_gamma_max < 0.0)
+        FBG_BAD("options->delta_gamma_max = %g must be finite and >= 0 (0 = default 0.3)", opt->delta_gamma_max);
+    if (opt->lsetup_frequency < 0)
+        FBG_BAD("options->lsetup_frequency = %ld must be >= 0 (0 = default 20)", opt->lsetup_frequency);
+    if (opt->stability_limit_detection < -1 || opt->stability_limit_detection > 1)
+        FBG_BAD("options->stability_limit_detection = %d must be 1 (on), -1 (off) or 0 (default)",
+                opt->stability_limit_detection);
     return FBG_OK;
 }
 
@@ -1309,6 +1316,10 @@ static int set_run_options(fbg_run *run, fbg_stats *st, const fbg_options *optio
     FBG_SETUP("CVodeSetInitStep", CVodeSetInitStep(sv->mem, options->h_init));  /* 0: CVODE's estimate */
     FBG_SETUP("CVodeSetMaxStep", CVodeSetMaxStep(sv->mem, options->h_max));    /* 0: unlimited */
     FBG_SETUP("CVodeSetMaxOrd", CVodeSetMaxOrd(sv->mem, options->max_order > 0 ? options->max_order : 5));
+    FBG_SETUP("CVodeSetDeltaGammaMaxLSetup",  /* (a negative value: CVODE's default) */
+              CVodeSetDeltaGammaMaxLSetup(sv->mem, options->delta_gamma_max > 0.0 ? options->delta_gamma_max : -1.0));
+    FBG_SETUP("CVodeSetLSetupFrequency", CVodeSetLSetupFrequency(sv->mem, options->lsetup_frequency));
+    FBG_SETUP("CVodeSetStabLimDet", CVodeSetStabLimDet(sv->mem, options->stability_limit_detection > 0));
     return 0;
 }
 

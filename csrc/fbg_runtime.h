@@ -87,6 +87,11 @@ typedef struct fbg_options {
     fbg_progress_fn progress;  /* optional (NULL: none): called after an output row is written, */
     void *progress_user;       /* with this first argument, when progress_interval seconds of */
     double progress_interval;  /* wall-clock time (CLOCK_MONOTONIC) passed since the last call */
+    /* How often CVODE sets its Newton matrix up again, and BDF's stability-limit detection (docs/
+     * design.md, "Solver settings"); 0 is CVODE's default for each: */
+    double delta_gamma_max;    /* when gamma changed by more than this fraction (default 0.3) */
+    long lsetup_frequency;     /* or at least every this many steps (default 20) */
+    int stability_limit_detection; /* 1 on, -1 off, 0 the default (off) */
 } fbg_options;
 
 typedef struct fbg_stats {

@@ -222,7 +222,8 @@ _NOT_KWARGS = {"params": "give the parameters as param_sets (a scalar in a dict 
 
 
 _SOLVER_ARGUMENTS = ("rtol", "atol", "max_steps", "h_init", "h_max", "max_order", "linear_solver",
-                     "max_events_per_interval")  # simulate()'s, in the order solver_options takes them
+                     "max_events_per_interval", "delta_gamma_max", "lsetup_frequency",
+                     "stability_limit_detection")  # simulate()'s, in the order solver_options takes them
 
 
 def make_plan(model, param_sets, initial, reduce, kwargs: dict, workers: int, most: int,

@@ -301,6 +301,9 @@ class _Caller:
             o.max_order = options.max_order
             o.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
             o.max_events_per_interval = options.max_events_per_interval
+            o.delta_gamma_max = options.delta_gamma_max
+            o.lsetup_frequency = options.lsetup_frequency
+            o.stability_limit_detection = {None: 0, True: 1, False: -1}[options.stability_limit_detection]
             self._written, self._atol = options, atol
         return self.options
 

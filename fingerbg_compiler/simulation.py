@@ -37,6 +37,12 @@ class SolverOptions:
     max_order: int
     linear_solver: str  # one of LINEAR_SOLVERS
     max_events_per_interval: int = 10_000  # more switching events between two output times: FBG_ERR_CHATTER
+    # How often CVODE sets its Newton matrix up again, and BDF's stability-limit detection (0 and
+    # None: CVODE's defaults, 0.3, 20 and off; docs/design.md, "Solver settings").  The Python
+    # reference (scikits.odes) has no such settings and runs with CVODE's defaults.
+    delta_gamma_max: float = 0.0
+    lsetup_frequency: int = 0
+    stability_limit_detection: bool | None = None
 
 
 class SimulationWarning(UserWarning):
@@ -472,10 +478,12 @@ class Simulator:
 
     def solver_options(self, rtol: float, atol: float | ArrayLike, max_steps: int, h_init: float = 0.0,
                        h_max: float = 0.0, max_order: int = 0, linear_solver: str = "auto",
-                       max_events_per_interval: int = 10_000) -> SolverOptions:
+                       max_events_per_interval: int = 10_000, delta_gamma_max: float = 0.0,
+                       lsetup_frequency: int = 0, stability_limit_detection: bool | None = None) -> SolverOptions:
         """The solver settings of `simulate`, checked (an ArgumentError names a bad one).  The same
         arguments (equal, of the same types) give the same SolverOptions, checked once."""
-        args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval)
+        args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval,
+                delta_gamma_max, lsetup_frequency, stability_limit_detection)
         key = (args, tuple(map(type, args)))
         try:
             return self._checked_options[key]
@@ -490,7 +498,8 @@ class Simulator:
         return options
 
     def _check_solver_options(self, rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
-                              max_events_per_interval) -> SolverOptions:
+                              max_events_per_interval, delta_gamma_max, lsetup_frequency,
+                              stability_limit_detection) -> SolverOptions:
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -520,7 +529,15 @@ class Simulator:
         if isinstance(max_events_per_interval, bool) or not isinstance(max_events_per_interval, (int, np.integer)) \
                 or not 0 < max_events_per_interval < 2**62:
             raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
-        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval))
+        dgmax = real_number("delta_gamma_max", delta_gamma_max)
+        if dgmax < 0:
+            raise ArgumentError(f"delta_gamma_max must be 0 (CVODE's default, 0.3) or positive, got {dgmax}")
+        setups = whole_number("lsetup_frequency", lsetup_frequency, 0, 2**62)
+        if stability_limit_detection is not None and not isinstance(stability_limit_detection, bool):
+            raise ArgumentError("stability_limit_detection must be None (the default), True or False, got "
+                                f"{brief(stability_limit_detection)}")
+        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval),
+                             dgmax, setups, stability_limit_detection)
 
     def check_result_size(self, rows: int, max_result_bytes: float) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes`."""
@@ -556,7 +573,8 @@ class Simulator:
                  max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
-                 strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
+                 delta_gamma_max: float = 0.0, lsetup_frequency: int = 0,
+                 stability_limit_detection: bool | None = None, strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
                  progress: bool | None = None) -> Result:
         """`max_events_per_interval`: more switching events than this between two output times stop the
         run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed.  `strict`: an
@@ -565,7 +583,10 @@ class Simulator:
         states and outputs, 8 bytes each) are refused before anything is allocated.  `progress`: a
         tqdm bar at output times, None (default) for runs that take over 2 s, True from the start,
         False none; unless False, Ctrl-C raises `Interrupted` whose `.result` holds the rows up to
-        then (fingerbg_compiler/progress.py)."""
+        then (fingerbg_compiler/progress.py).  `max_order` (1..5, 0: 5), `delta_gamma_max` (0: 0.3),
+        `lsetup_frequency` (0: 20) and `stability_limit_detection` (None: off) tune CVODE's BDF: its
+        highest order, how often it sets its Newton matrix up again, and whether it lowers the order
+        where BDF's stability limits the step (docs/design.md, "Solver settings")."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
         times = time_grid(t_end, dt, t_eval, t0)
@@ -573,7 +594,8 @@ class Simulator:
         p = self.parameter_vector(params)
         x0 = self._initial_at(p, params, initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
-                                      max_events_per_interval)
+                                      max_events_per_interval, delta_gamma_max, lsetup_frequency,
+                                      stability_limit_detection)
         states, outputs, stats = self._integrate(times, x0, p, options, t0, progress)
         notes = stats.pop("warnings", [])
         for note in notes:
