@@ -174,3 +174,47 @@ def test_solver_settings_are_checked_once_per_value_and_type(model):
         with pytest.raises(ArgumentError, match="rtol must be a non-negative number"):
             model.simulate(t_end=1.0, rtol=float("nan"))
     assert model.solver_options(1e-6, 1e-8, 100) is model.solver_options(1e-6, 1e-8, 100)
+
+
+# ---- solver settings (issue 14, item 2) ----
+
+@pytest.mark.parametrize("settings", [dict(max_order=3), dict(delta_gamma_max=0.05), dict(lsetup_frequency=3),
+                                      dict(stability_limit_detection=True), dict(stability_limit_detection=False)])
+@pytest.mark.parametrize("solver", ["dense", "klu"])
+def test_solver_settings_keep_the_closed_form(settings, solver):
+    from test_examples import msd_closed_form
+
+    model = fb.compile(EXAMPLES / "mass_spring_damper.bg")
+    r = model.simulate(t_end=10.0, dt=0.01, rtol=1e-9, atol=1e-11, linear_solver=solver, **settings)
+    x, _ = msd_closed_form(r.t, 1.0, 40.0, 0.8, 2.0, 3.0, 0.05)
+    np.testing.assert_allclose(r["x"], x, atol=1e-6)
+
+
+def test_solver_settings_reach_cvode():
+    # What each setting changes is visible in CVODE's counters: Newton-matrix setups every few
+    # steps with a low lsetup_frequency, fewer with a high one or with a delta_gamma_max that lets
+    # gamma change more between setups (a lower one than the default changes little: CVODE changes
+    # the step by 50 % or more at a time); order 1 takes many more steps than order 5.
+    def stats(name, **settings):
+        return fb.compile(EXAMPLES / name).simulate(t_end=10.0, dt=0.01, progress=False, **settings).stats
+
+    default = stats("mass_spring_damper.bg")
+    assert stats("mass_spring_damper.bg", lsetup_frequency=2)["lin_setups"] > 3 * default["lin_setups"]
+    assert stats("mass_spring_damper.bg", lsetup_frequency=1000)["lin_setups"] < 0.7 * default["lin_setups"]
+    assert stats("mass_spring_damper.bg", max_order=1)["steps"] > 10 * default["steps"]
+    unset = stats("mass_spring_damper.bg", lsetup_frequency=0, delta_gamma_max=0.0, stability_limit_detection=None)
+    assert unset == default
+    motor = stats("dc_motor_gear.bg")["lin_setups"]
+    assert stats("dc_motor_gear.bg", delta_gamma_max=3.0)["lin_setups"] < 0.8 * motor
+
+
+@pytest.mark.parametrize("settings, message", [
+    (dict(delta_gamma_max=-0.1), "delta_gamma_max must be 0"),
+    (dict(delta_gamma_max=float("nan")), "delta_gamma_max must be a finite number"),
+    (dict(lsetup_frequency=-1), "lsetup_frequency must be an integer from 0"),
+    (dict(lsetup_frequency=2.5), "lsetup_frequency must be an integer from 0"),
+    (dict(stability_limit_detection=1), "stability_limit_detection must be None"),
+])
+def test_bad_solver_settings_name_the_argument(model, settings, message):
+    with pytest.raises(ArgumentError, match=message):
+        model.simulate(t_end=1.0, **settings)

@@ -6,7 +6,8 @@
  * sets the parameters and initial values named, simulates from 0 to T_END at N_OUT + 1 evenly
  * spaced output times and prints the state names, the output names and one line per output time
  * (t, states, outputs; %.17g).  A failure prints "error <code>: <text>" and exits with 1.  It
- * first checks what the API promises for bad input and for a progress callback that asks to stop,
+ * first checks what the API promises for bad input, for a progress callback that asks to stop and
+ * for a run repeated after one with other settings,
  * and exits with 2 if that is not so.
  */
 #include <stdio.h>
@@ -29,6 +30,41 @@ static int api_refuses_bad_input(void)
     fbgm_default_settings(&s);
     s.reserved_pointers[0] = &s;
     ok = ok && fbgm_set_settings(m, &s) == FBG_ERR_BAD_INPUT && strstr(fbgm_error(m), "reserved");
+    fbgm_default_settings(&s);
+    s.reserved_integer_last = 1;
+    ok = ok && fbgm_set_settings(m, &s) == FBG_ERR_BAD_INPUT && strstr(fbgm_error(m), "reserved");
+    fbgm_default_settings(&s);
+    s.stability_limit_detection = 7; /* (the run refuses it) */
+    {
+        double t[2] = {0.0, 0.1}, x[2 * (FBGM_N_STATES + 1)], y[2 * (FBGM_N_OUTPUTS + 1)];
+        ok = ok && fbgm_set_settings(m, &s) == 0 && fbgm_run(m, 0.0, t, 2, x, y) == FBG_ERR_BAD_INPUT &&
+             strstr(fbgm_error(m), "stability_limit_detection");
+    }
+    fbgm_free(m);
+    return ok;
+}
+
+/* An instance keeps its solver's objects between runs: a second run, after one with other solver
+ * settings, gives the first run's numbers bit for bit. */
+static int runs_repeat_bit_for_bit(void)
+{
+    fbgm_instance *m = fbgm_new(fbgm_model_defaults);
+    fbg_settings s;
+    double t[3] = {0.0, 0.5, 1.0}, x[3][3 * (FBGM_N_STATES + 1)], y[3][3 * (FBGM_N_OUTPUTS + 1)];
+    int ok = m != NULL;
+    memset(x, 0, sizeof x);
+    memset(y, 0, sizeof y);
+    ok = ok && fbgm_run(m, 0.0, t, 3, x[0], y[0]) == 0;
+    fbgm_default_settings(&s);
+    s.max_order = 2;
+    s.lsetup_frequency = 3;
+    s.delta_gamma_max = 0.05;
+    s.stability_limit_detection = 1;
+    ok = ok && fbgm_set_settings(m, &s) == 0 && fbgm_run(m, 0.0, t, 3, x[1], y[1]) == 0;
+    fbgm_default_settings(&s);
+    ok = ok && fbgm_set_settings(m, &s) == 0 && fbgm_run(m, 0.0, t, 3, x[2], y[2]) == 0;
+    ok = ok && memcmp(x[0], x[2], sizeof x[0]) == 0 && memcmp(y[0], y[2], sizeof y[0]) == 0 &&
+         memcmp(x[0], x[1], sizeof x[0]) != 0; /* (the other settings were taken) */
     fbgm_free(m);
     return ok;
 }
@@ -78,7 +114,7 @@ static int set_named(fbgm_instance *m, const char *arg)
 
 int main(int argc, char **argv)
 {
-    if (argc < 5 || !api_refuses_bad_input() || !progress_stops_the_run())
+    if (argc < 5 || !api_refuses_bad_input() || !progress_stops_the_run() || !runs_repeat_bit_for_bit())
         return 2;
     double t_end = atof(argv[1]);
     int n = atoi(argv[2]) + 1;
