@@ -257,6 +257,7 @@ def load(path: str | os.PathLike) -> "Model":
 
 MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])
 
+_SOLVER_TEXT = {name: f"CVODE BDF, Newton, {name} (C)" for name in LINEAR_SOLVERS}  # stats["solver"]
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
                 "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac",
                 "band_upper", "band_lower")
@@ -554,9 +555,12 @@ class Model(Simulator):
         start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted."""
         lib, caller = self._lib, self._caller()
         buffer = caller.buffer
-        n = len(times)
-        states = np.empty((n, len(self.state_names)))  # the runtime writes every row it reaches
-        outputs = np.empty((n, len(self.output_names)))
+        n, n_states = len(times), len(self.state_names)
+        # the runtime writes every row it reaches; states and outputs share one allocation
+        rows = np.empty(n * (n_states + len(self.output_names)))
+        states = rows[:n * n_states].reshape(n, n_states)
+        outputs = rows[n * n_states:].reshape(n, len(self.output_names))
+        rows_pointer = buffer(caller.double, rows)
         opts = caller.options_for(options)
         opts.profile = int(getattr(self, "_profiling", False))
         stats = caller.stats
@@ -566,7 +570,7 @@ class Model(Simulator):
         try:
             flag = lib.fbg_simulate_in(caller.workspace, caller.descriptor, buffer(caller.double, p),
                                        buffer(caller.double, x0), t0, buffer(caller.double, times), n, opts,
-                                       buffer(caller.double, states), buffer(caller.double, outputs), stats)
+                                       rows_pointer, rows_pointer + n * n_states, stats)
         finally:
             if watch is not None:
                 watch.close()
@@ -578,8 +582,8 @@ class Model(Simulator):
         info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
                                 self.info.surfaces[c if c >= 0 else -c - 1])
                           for t, c in zip(event_times[:stored], event_codes[:stored])] if stored else []
-        info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
-        info["warnings"] = self._switching_warnings(stats, options, stored)
+        info["solver"] = _SOLVER_TEXT[info["linear_solver"]]
+        info["warnings"] = self._switching_warnings(stats, options, stored) if self.info.surfaces else []
         if flag != 0:
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
