@@ -25,7 +25,9 @@ test-fast: setup
 ## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
 ## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), MuJoCo
 ## on the FDP task (mujoco.md) and BondGraphTools on the mass-spring-damper chain (bgt.md), then compile
-## time against model size (compile_scaling.md).  Development: make bench BENCH_ARGS=--quick
+## time against model size (compile_scaling.md), the cost of a short simulate() call before and after the
+## solver's workspace (call_overhead.md) and CVODE's BDF settings per model class (solver_settings.md).
+## Development: make bench BENCH_ARGS=--quick
 ## (or --only finger, --only mujoco, --only bgt, --chain 1,4; see bench/run_bench.py).
 bench: setup
 	@$(PY) -m pip install -q casadi jitcode > .venv/bench-pip.log 2>&1 || echo "(CasADi/JiTCODE not installed: their rows are skipped)"
@@ -34,6 +36,8 @@ bench: setup
 	@$(PY) bench/run_bench.py $(BENCH_ARGS)
 	@$(PY) bench/chain.py
 	@$(PY) bench/ensemble.py
+	@$(PY) bench/call_overhead.py
+	@$(PY) bench/solver_settings.py
 
 ## The API reference, generated from the docstrings with pdoc into build/api/ (open build/api/index.html);
 ## tests/test_docs.py builds the same pages. The design and the tutorial are docs/design.md, docs/tutorial.md.
