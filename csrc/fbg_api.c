@@ -22,6 +22,7 @@ struct fbgm_instance {
     double *x0;               /* scratch: the initial state of a run */
     fbg_settings settings;
     fbg_stats stats;          /* of the last run, with its error text */
+    fbg_workspace *workspace; /* the solver's objects, kept from one run to the next (NULL: none yet) */
 };
 
 static size_t at_least_one(int n)
@@ -89,6 +90,7 @@ void fbg_instance_free(fbgm_instance *m)
     free(m->initial);
     free(m->initial_given);
     free(m->x0);
+    fbg_workspace_free(m->workspace);
     free(m);
 }
 
@@ -181,9 +183,8 @@ int fbg_instance_set_settings(fbgm_instance *m, const fbg_settings *s)
     fbg_instance_default_settings(&copy);
     size = s->size < sizeof copy ? s->size : sizeof copy;
     memcpy(&copy, s, size);
-    for (int k = 0; k < 3; k++)
-        if ((k < 2 && copy.reserved_pointers[k] != NULL) || copy.reserved_reals[k] != 0.0
-            || (k < 1 && copy.reserved_integers[k] != 0)) {
+    for (int k = 0; k < 2; k++)
+        if (copy.reserved_pointers[k] != NULL || copy.reserved_reals[k] != 0.0) {
             say(m, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT",
                 "fbgm_set_settings: a reserved field is set, which version %d of the API does not know",
                 FBGM_API_VERSION);
@@ -274,9 +275,16 @@ int fbg_instance_run(fbgm_instance *m, double t0, const double *t_out, int n_out
     options.progress_user = s->progress_user;
     options.progress_interval = s->progress_interval;
     options.inputs = s->inputs;
+    options.delta_gamma_max = s->delta_gamma_max;
+    options.lsetup_frequency = s->lsetup_frequency;
+    options.stability_limit_detection = labs(s->stability_limit_detection) <= 1 ? (int)s->stability_limit_detection
+                                                                                : 2; /* (refused by fbg_simulate) */
     if (s->n_sens > 0)
         return run_with_sensitivities(m, t0, t_out, n_out, x_out, y_out, &options);
-    return fbg_simulate(model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out, &m->stats);
+    if (m->workspace == NULL)
+        m->workspace = fbg_workspace_new(); /* (NULL, out of memory: the run makes its own objects) */
+    return fbg_simulate_in(m->workspace, model, m->params, m->x0, t0, t_out, n_out, &options, x_out, y_out,
+                           &m->stats);
 }
 
 const char *fbg_instance_error(const fbgm_instance *m)

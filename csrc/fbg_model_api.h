@@ -76,9 +76,15 @@ typedef struct fbg_settings {
     double *sens_x_out;
     double *sens_y_out;
     double progress_interval; /* seconds (>= 0) between two calls of progress */
-    double reserved_reals[3];
+    /* CVODE's Newton-matrix setups and stability-limit detection (fbg_options in fbg_runtime.h, docs/
+     * design.md "Solver settings"), 0 the default of each.  With n_inputs, sens_method and n_sens they
+     * took the places of the first reserved real and of the four reserved integers, one integer more
+     * than there were: the struct grew by one long, which `size` tells a library. */
+    double delta_gamma_max;   /* a new setup when gamma changed by more than this fraction (0: 0.3) */
+    double reserved_reals[2];
     long n_inputs;            /* the number of tables at inputs */
-    long reserved_integers[1];
+    long lsetup_frequency;    /* a new setup at least every this many steps (0: 20) */
+    long stability_limit_detection; /* 1 on, -1 off, 0 the default (off) */
     long sens_method;         /* FBG_SENS_STAGGERED (0, default) or FBG_SENS_SIMULTANEOUS */
     long n_sens;
 } fbg_settings;

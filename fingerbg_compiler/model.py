@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import pickle
+import threading
 import warnings
 import zipfile
 from collections import OrderedDict
@@ -260,9 +261,73 @@ def load(path: str | os.PathLike) -> "Model":
 
 MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_events"])
 
+_SOLVER_TEXT = {name: f"CVODE BDF, Newton, {name} (C)" for name in LINEAR_SOLVERS}  # stats["solver"]
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
                 "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac",
                 "band_upper", "band_lower")
+
+
+class _Caller:
+    """What one thread keeps from one simulate() of a Model to the next: the runtime's workspace
+    (the SUNDIALS objects, restarted instead of made anew: fbg_simulate_in), the options and
+    statistics structures, the event buffers and the progress watch, so that a short run allocates
+    little more than its results.  One per thread (Model._caller): a workspace serves one thread."""
+
+    def __init__(self, ffi, lib, n_surfaces: int) -> None:
+        self.workspace = ffi.gc(lib.fbg_workspace_new(), lib.fbg_workspace_free)  # (NULL: each run its own)
+        self.descriptor = lib.fbgm_descriptor()
+        self.options = ffi.new("fbg_options *")
+        self.stats = ffi.new("fbg_stats *")
+        # ffi.from_buffer is called five times a run; its backend function with the type resolved once
+        # costs half as much (0.43 against 0.87 us), its Python wrapper being the rest
+        self.buffer = getattr(getattr(ffi, "_backend", None), "from_buffer", None) or ffi.from_buffer
+        self.double = ffi.typeof("double[]")
+        self.event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
+        self.event_codes = np.zeros(self.event_times.size, dtype=np.intc)
+        self.options.event_times = ffi.from_buffer("double[]", self.event_times)
+        self.options.event_surfaces = ffi.from_buffer("int[]", self.event_codes)
+        self.options.max_events = self.event_times.size if n_surfaces else 0
+        self._written: SolverOptions | None = None  # the settings in self.options
+        self._atol = None  # (kept alive while self.options points into it)
+        self._watch = RunProgress(ffi, False, 0.0, 0.0)  # this thread's, started again at each run
+        self._watching = False  # whether self.options has the progress callback
+        self._ffi = ffi
+
+    def options_for(self, options: SolverOptions):
+        """self.options holding `options` (written again only when they are other settings)."""
+        if options is not self._written:
+            o, atol = self.options, np.ascontiguousarray(options.atol)
+            o.rtol = options.rtol
+            o.atol = self._ffi.from_buffer("double[]", atol)
+            o.n_atol = atol.size
+            o.max_steps = options.max_steps
+            o.h_init = options.h_init
+            o.h_max = options.h_max
+            o.max_order = options.max_order
+            o.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
+            o.max_events_per_interval = options.max_events_per_interval
+            o.delta_gamma_max = options.delta_gamma_max
+            o.lsetup_frequency = options.lsetup_frequency
+            o.stability_limit_detection = {None: 0, True: 1, False: -1}[options.stability_limit_detection]
+            self._written, self._atol = options, atol
+        return self.options
+
+    def progress(self, show: bool | None, t0: float, t_end: float) -> RunProgress | None:
+        """The progress watch of a run (`show` False: none, None: a bar once the run takes long, True:
+        from the start), with self.options calling it (written only when that changes)."""
+        watching = show is not False
+        if watching != self._watching:
+            o = self.options
+            if watching:
+                o.progress, o.progress_user, o.progress_interval = (self._watch.callback, self._watch.handle,
+                                                                    PROGRESS_INTERVAL)
+            else:
+                o.progress = o.progress_user = self._ffi.NULL
+            self._watching = watching
+        if not watching:
+            return None
+        self._watch.start(show, t0, t_end)
+        return self._watch
 
 
 class Model(Simulator):
@@ -278,6 +343,8 @@ class Model(Simulator):
         self._front, self._source, self._origin = front, source, origin
         self._sensitivity_library: Library | None = None  # built when a run first asks for sensitivities
         self.cache_dir: Path | None = None  # where compile() keeps the libraries (None: cache_root())
+        self._threads = threading.local()  # per thread: its _Caller (the runtime's workspace and buffers)
+        self._mixed_surfaces: list[int] | None = None  # the surfaces of MIXED_SURFACE kind
 
     def simulate_many(self, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
                       store=None, **simulate_kwargs):
@@ -473,12 +540,13 @@ class Model(Simulator):
             notes.append(f"switching surface {k} ({self.info.surfaces[k]}) changes faster than its crossings can "
                          f"be followed from t = {stats.unresolved_t:.9g} on; crossings closer together than one "
                          f"solver step may have been missed")
-        if not options.h_max:
-            for k, description in enumerate(self.info.surfaces):
-                if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE:
-                    notes.append(f"switching surface {k} ({description}) depends on the states and on t, not as a rational "
-                                 f"function of t: two of its crossings within one solver step would go unseen; bound the step "
-                                 f"with h_max below its time scale to be sure")
+        if self._mixed_surfaces is None:
+            self._mixed_surfaces = [k for k in range(len(self.info.surfaces))
+                                    if self._lib.fbgm_surface_kind(k) == MIXED_SURFACE]
+        for k in () if options.h_max else self._mixed_surfaces:
+            notes.append(f"switching surface {k} ({self.info.surfaces[k]}) depends on the states and on t, not as a "
+                         f"rational function of t: two of its crossings within one solver step would go unseen; bound "
+                         f"the step with h_max below its time scale to be sure")
         return notes
 
     # ---- forward sensitivities (docs/analysis.md; the C side in csrc/fbg_runtime.c) ----
@@ -560,64 +628,60 @@ class Model(Simulator):
                 f"(the first of switching surface {k} ({self.info.surfaces[k]}) at t = {stats.sens_grazing_t:.9g}), "
                 "where the time of the switch has no derivative: the sensitivities went on without a jump there"]
 
+    def _caller(self) -> "_Caller":
+        """This thread's `_Caller` of the model (made at its first simulate())."""
+        caller = getattr(self._threads, "caller", None)
+        if caller is None:
+            caller = self._threads.caller = _Caller(self._ffi, self._lib, len(self.info.surfaces))
+        return caller
+
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,
                    progress: bool | None = False, sensitivity: SensitivityRequest | None = None,
                    inputs: list | None = None):
         """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
         start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted.
-        `sensitivity`: the run goes to the sensitivity library and stats["sensitivities"] holds the
-        state and output sensitivities."""
-        ffi, lib = self._ffi, self._lib
-        if sensitivity is not None:
-            lib = self.sensitivity_library().lib
-            sens_spec, sens_arrays = self._sensitivity_struct(lib, sensitivity, x0, p, t0, len(times))
-        n = len(times)
-        states = np.empty((n, len(self.state_names)))  # the runtime writes every row it reaches
-        outputs = np.empty((n, len(self.output_names)))
-        atol = np.ascontiguousarray(options.atol)
-        opts = ffi.new("fbg_options *")
-        opts.rtol = options.rtol
-        opts.atol = ffi.from_buffer("double[]", atol)
-        opts.n_atol = atol.size
-        opts.max_steps = options.max_steps
-        opts.h_init = options.h_init
-        opts.h_max = options.h_max
-        opts.max_order = options.max_order
-        opts.linear_solver = LINEAR_SOLVERS.index(options.linear_solver)  # same order as FBG_LINSOL_*
+        `sensitivity`: the run goes to the sensitivity library (with objects of its own, not this
+        thread's workspace) and stats["sensitivities"] holds the state and output sensitivities."""
+        lib, caller = self._lib, self._caller()
+        buffer = caller.buffer
+        descriptor, workspace = caller.descriptor, caller.workspace
+        n, n_states = len(times), len(self.state_names)
+        # the runtime writes every row it reaches; states and outputs share one allocation
+        rows = np.empty(n * (n_states + len(self.output_names)))
+        states = rows[:n * n_states].reshape(n, n_states)
+        outputs = rows[n * n_states:].reshape(n, len(self.output_names))
+        rows_pointer = buffer(caller.double, rows)
+        opts = caller.options_for(options)
         opts.profile = int(getattr(self, "_profiling", False))
-        n_surfaces = len(self.info.surfaces)
-        event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
-        event_codes = np.zeros(event_times.size, dtype=np.intc)
-        opts.event_times = ffi.from_buffer("double[]", event_times)
-        opts.event_surfaces = ffi.from_buffer("int[]", event_codes)
-        opts.max_events = event_times.size if n_surfaces else 0
-        opts.max_events_per_interval = options.max_events_per_interval
         keep = self._input_tables(opts, inputs)  # (the arrays the tables point into, alive through the run)
-        stats = ffi.new("fbg_stats *")
-        times = np.ascontiguousarray(times)
-        watch = None if progress is False or not n else RunProgress(ffi, progress, t0, float(times[-1]))
-        if watch is not None:
-            opts.progress, opts.progress_user, opts.progress_interval = watch.callback, watch.handle, PROGRESS_INTERVAL
+        opts.sensitivity = self._ffi.NULL
         if sensitivity is not None:
-            opts.sensitivity = sens_spec
+            sensitivity_lib = self.sensitivity_library().lib
+            descriptor, workspace = sensitivity_lib.fbgm_descriptor(), self._ffi.NULL
+            opts.sensitivity, sens_arrays = self._sensitivity_struct(sensitivity_lib, sensitivity, x0, p, t0, n)
+        stats = caller.stats
+        if not times.flags.c_contiguous:
+            times = np.ascontiguousarray(times)
+        watch = caller.progress(progress if n else False, t0, float(times[-1]) if n else t0)
         try:
-            flag = lib.fbgm_simulate(
-                ffi.from_buffer("double[]", p), ffi.from_buffer("double[]", x0), t0,
-                ffi.from_buffer("double[]", times), n, opts,
-                ffi.from_buffer("double[]", states), ffi.from_buffer("double[]", outputs), stats)
+            flag = lib.fbg_simulate_in(workspace, descriptor, buffer(caller.double, p),
+                                       buffer(caller.double, x0), t0, buffer(caller.double, times), n, opts,
+                                       rows_pointer, rows_pointer + n * n_states, stats)
         finally:
             if watch is not None:
                 watch.close()
         del keep  # (the input tables' arrays: alive until the run is over)
+        opts.inputs = opts.sensitivity = self._ffi.NULL  # (this thread's options serve its next run)
+        event_times, event_codes = caller.event_times, caller.event_codes
         info = {name: getattr(stats, name) for name in _STAT_FIELDS}
         info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
         info["n_events"] = stats.n_events
         stored = min(stats.n_events, opts.max_events)
         info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
                                 self.info.surfaces[c if c >= 0 else -c - 1])
-                          for t, c in zip(event_times[:stored], event_codes[:stored])]
-        info["solver"] = f"CVODE BDF, Newton, {info['linear_solver']} (C)"
-        info["warnings"] = self._switching_warnings(stats, options, stored)
+                          for t, c in zip(event_times[:stored], event_codes[:stored])] if stored else []
+        info["solver"] = _SOLVER_TEXT[info["linear_solver"]]
+        info["warnings"] = self._switching_warnings(stats, options, stored) if self.info.surfaces else []
         if sensitivity is not None:
             info.update(sens_rhs_evals=stats.sens_rhs_evals, sens_err_test_fails=stats.sens_err_test_fails,
                         sens_jumps=stats.sens_jumps, sensitivities=(sens_arrays[3], sens_arrays[4]))
@@ -626,10 +690,11 @@ class Model(Simulator):
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
                              outputs[:written], info)
+            ffi = self._ffi
             message = ffi.string(stats.message).decode(errors="replace")
             if flag == lib.FBG_ERR_INTERRUPTED:
                 raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial)
-            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < n_surfaces:
+            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < len(self.info.surfaces):
                 k = stats.last_surface
                 message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)
             loop = stats.rhs_fail_code - NEWTON_FAILURE
@@ -642,6 +707,7 @@ class Model(Simulator):
     def _input_tables(self, opts, inputs: list | None) -> list:
         """opts.inputs: one fbg_input_table per input (n = 0: it keeps its value in p), or NULL."""
         if inputs is None:
+            opts.inputs = self._ffi.NULL
             return []
         ffi = self._ffi
         tables = ffi.new("fbg_input_table[]", len(inputs))

@@ -37,6 +37,12 @@ class SolverOptions:
     max_order: int
     linear_solver: str  # one of LINEAR_SOLVERS
     max_events_per_interval: int = 10_000  # more switching events between two output times: FBG_ERR_CHATTER
+    # How often CVODE sets its Newton matrix up again, and BDF's stability-limit detection (0 and
+    # None: CVODE's defaults, 0.3, 20 and off; docs/design.md, "Solver settings").  The Python
+    # reference (scikits.odes) has no such settings and runs with CVODE's defaults.
+    delta_gamma_max: float = 0.0
+    lsetup_frequency: int = 0
+    stability_limit_detection: bool | None = None
 
 
 class SimulationWarning(UserWarning):
@@ -227,12 +233,15 @@ MAX_RESULT_BYTES = 2 * 2**30
 
 def real_number(name: str, value, *, finite: bool = True) -> float:
     """`value` as a float, or an ArgumentError naming the argument (a string is not a number)."""
-    try:
-        if isinstance(value, (str, bytes)):
-            raise TypeError
-        number = float(value)
-    except (TypeError, ValueError, OverflowError):
-        raise ArgumentError(f"{name} must be a number, got {brief(value)}") from None
+    if type(value) is float:  # (the common case, without the conversion's checks)
+        number = value
+    else:
+        try:
+            if isinstance(value, (str, bytes)):
+                raise TypeError
+            number = float(value)
+        except (TypeError, ValueError, OverflowError):
+            raise ArgumentError(f"{name} must be a number, got {brief(value)}") from None
     if finite and not math.isfinite(number):
         raise ArgumentError(f"{name} must be a finite number, got {number}")
     return number
@@ -302,10 +311,19 @@ def time_grid(t_end: float | None = None, dt: float | None = None, t_eval: Array
     return times
 
 
+# Up to this many output times are checked in Python: numpy's checks cost more on a short grid
+# (14 against 2 us for two times), which is most of a short simulate()'s own cost.
+SHORT_GRID = 32
+
+
 def _given_times(t_eval, t0: float) -> np.ndarray:
+    if type(t_eval) in (list, tuple) and 0 < len(t_eval) <= SHORT_GRID:
+        times = _short_grid(t_eval, t0)
+        if times is not None:
+            return times
     try:
         times = np.asarray(t_eval, dtype=float)
-    except (TypeError, ValueError):  # ragged, or not numbers
+    except (TypeError, ValueError, OverflowError):  # ragged, not numbers, or an int beyond any float
         raise ArgumentError("t_eval must be a one-dimensional sequence of numbers (the output times)") from None
     if times.ndim > 1:
         raise ArgumentError(f"t_eval must be one-dimensional, got an array of shape {times.shape}")
@@ -322,6 +340,19 @@ def _given_times(t_eval, t0: float) -> np.ndarray:
     if times[0] < t0:
         raise ArgumentError(f"t_eval starts at {times[0]} before t0 = {t0}")
     return times
+
+
+def _short_grid(t_eval, t0: float) -> np.ndarray | None:
+    """A short list of output times as an array, if they are plain numbers, finite, non-decreasing
+    and from t0 on; None for anything else (the general checks then name what is wrong)."""
+    last = t0
+    for t in t_eval:
+        if type(t) is not float and (type(t) is not int or abs(t) > 2**53):
+            return None
+        if not last <= t or not math.isfinite(t):
+            return None
+        last = t
+    return np.array(t_eval, dtype=float)
 
 
 def _name_table(argument: str, what: str, table) -> dict:
@@ -360,6 +391,8 @@ class Simulator:
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
         self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
+        self._base_initial: np.ndarray | None = None  # the initial state at the defaults, checked
+        self._checked_options: dict[tuple, SolverOptions] = {}  # solver_options' arguments -> their result
 
     @property
     def defaults(self) -> dict[str, float]:
@@ -369,6 +402,8 @@ class Simulator:
     def parameter_vector(self, params: dict | None) -> np.ndarray:
         """The parameter vector of the model: the defaults, with `params` (by name) set, followed by
         the inputs at their defaults (the vector the model functions read)."""
+        if params is None and self._base is not None:
+            return self._base.copy()
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown and unknown[0] in self.input_names:
@@ -495,8 +530,28 @@ class Simulator:
 
     def solver_options(self, rtol: float, atol: float | ArrayLike, max_steps: int, h_init: float = 0.0,
                        h_max: float = 0.0, max_order: int = 0, linear_solver: str = "auto",
-                       max_events_per_interval: int = 10_000) -> SolverOptions:
-        """The solver settings of `simulate`, checked (an ArgumentError names a bad one)."""
+                       max_events_per_interval: int = 10_000, delta_gamma_max: float = 0.0,
+                       lsetup_frequency: int = 0, stability_limit_detection: bool | None = None) -> SolverOptions:
+        """The solver settings of `simulate`, checked (an ArgumentError names a bad one).  The same
+        arguments (equal, of the same types) give the same SolverOptions, checked once."""
+        args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval,
+                delta_gamma_max, lsetup_frequency, stability_limit_detection)
+        key = (args, tuple(map(type, args)))
+        try:
+            return self._checked_options[key]
+        except KeyError:
+            pass
+        except TypeError:  # (an unhashable atol, a list say: checked every time)
+            return self._check_solver_options(*args)
+        options = self._check_solver_options(*args)
+        if len(self._checked_options) >= 64:
+            self._checked_options.clear()
+        self._checked_options[key] = options
+        return options
+
+    def _check_solver_options(self, rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
+                              max_events_per_interval, delta_gamma_max, lsetup_frequency,
+                              stability_limit_detection) -> SolverOptions:
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -526,7 +581,15 @@ class Simulator:
         if isinstance(max_events_per_interval, bool) or not isinstance(max_events_per_interval, (int, np.integer)) \
                 or not 0 < max_events_per_interval < 2**62:
             raise ArgumentError(f"max_events_per_interval must be a positive integer, got {max_events_per_interval!r}")
-        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval))
+        dgmax = real_number("delta_gamma_max", delta_gamma_max)
+        if dgmax < 0:
+            raise ArgumentError(f"delta_gamma_max must be 0 (CVODE's default, 0.3) or positive, got {dgmax}")
+        setups = whole_number("lsetup_frequency", lsetup_frequency, 0, 2**62)
+        if stability_limit_detection is not None and not isinstance(stability_limit_detection, bool):
+            raise ArgumentError("stability_limit_detection must be None (the default), True or False, got "
+                                f"{brief(stability_limit_detection)}")
+        return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval),
+                             dgmax, setups, stability_limit_detection)
 
     def check_result_size(self, rows: int, max_result_bytes: float, n_sens: int = 0) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes` (with the
@@ -539,6 +602,15 @@ class Simulator:
                 f"{len(self.state_names)} states, {len(self.output_names)} outputs{f', {n_sens} sensitivities of each' if n_sens else ''}) x 8 bytes), more than "
                 f"max_result_bytes = {limit:.4g} ({limit / 2**30:.3g} GiB); choose fewer output times (a larger "
                 "dt) or raise max_result_bytes")
+
+    def _initial_at(self, p: np.ndarray, params, initial) -> np.ndarray:
+        """The initial state of a run: the model's for the parameters `p`, with `initial` set.  At
+        the defaults (no `params`) it is the same every time, computed and checked once."""
+        if params is not None or initial:
+            return self.apply_initial(self.initial_state(p), initial)
+        if self._base_initial is None:
+            self._base_initial = self.apply_initial(self.initial_state(p), None)
+        return self._base_initial.copy()
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
@@ -626,7 +698,8 @@ class Simulator:
                  max_steps: int = 10000,
                  h_init: float = 0.0, h_max: float = 0.0, max_order: int = 0,
                  linear_solver: str = "auto", max_events_per_interval: int = 10_000,
-                 strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
+                 delta_gamma_max: float = 0.0, lsetup_frequency: int = 0,
+                 stability_limit_detection: bool | None = None, strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
                  progress: bool | None = None, inputs: dict | None = None, sensitivities=None,
                  sensitivity_method: str = "staggered", sensitivity_error_control: bool = True) -> Result:
         """`max_events_per_interval`: more switching events than this between two output times stop the
@@ -636,13 +709,15 @@ class Simulator:
         states and outputs, 8 bytes each) are refused before anything is allocated.  `progress`: a
         tqdm bar at output times, None (default) for runs that take over 2 s, True from the start,
         False none; unless False, Ctrl-C raises `Interrupted` whose `.result` holds the rows up to
-        then (fingerbg_compiler/progress.py).  `inputs`: the top-level inputs by name, each a number,
-        `(t, values)` (linear), `(t, values, "zoh")` or an `InputSignal` (fingerbg_compiler/inputs.py);
-        the others keep their defaults.
-        `sensitivities`: parameter names whose forward
-        sensitivities are integrated with the states (CVODES; `result.sensitivity(name, param)`;
-        docs/analysis.md), `sensitivity_method` "staggered" or "simultaneous", and
-        `sensitivity_error_control` whether they are in the local error test."""
+        then (fingerbg_compiler/progress.py).  `max_order` (1..5, 0: 5), `delta_gamma_max` (0: 0.3),
+        `lsetup_frequency` (0: 20) and `stability_limit_detection` (None: off) tune CVODE's BDF: its
+        highest order, how often it sets its Newton matrix up again, and whether it lowers the order
+        where BDF's stability limits the step (docs/design.md, "Solver settings").  `inputs`: the
+        top-level inputs by name, each a number, `(t, values)` (linear), `(t, values, "zoh")` or an
+        `InputSignal` (fingerbg_compiler/inputs.py); the others keep their defaults.  `sensitivities`:
+        parameter names whose forward sensitivities are integrated with the states (CVODES;
+        `result.sensitivity(name, param)`; docs/analysis.md), `sensitivity_method` "staggered" or
+        "simultaneous", and `sensitivity_error_control` whether they are in the local error test."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
         times = time_grid(t_end, dt, t_eval, t0)
@@ -650,9 +725,11 @@ class Simulator:
         self.check_result_size(len(times), max_result_bytes, len(request_names))
         p = self.parameter_vector(params)
         tables = self.input_signals(inputs, p)
-        x0 = self.apply_initial(self.initial_state(p), initial)
+        # (the initial state kept from the defaults serves runs without inputs: a constant input is in p)
+        x0 = self._initial_at(p, params, initial) if inputs is None else self.apply_initial(self.initial_state(p), initial)
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
-                                      max_events_per_interval)
+                                      max_events_per_interval, delta_gamma_max, lsetup_frequency,
+                                      stability_limit_detection)
         tabled = tables if any(t is not None for t in tables) else None
         if request_names:
             request = self.sensitivity_request(request_names, p, params, initial, sensitivity_method,
