@@ -398,7 +398,7 @@ static int glide_modes(double t, const double *x, const double *p, double *modes
     return 0;
 }
 static const fbg_model glide_model = {1, 1, 0, glide_rhs, NULL, NULL, 0, NULL, NULL, 1, glide_roots,
-                                      glide_modes, 0, NULL, NULL};
+                                      glide_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0};
 
 /* A crossing right after the start of a run whose workspace last ran a state resting on the surface
  * (the root function inactive at the end): the new run must see it, as a fresh one does. */

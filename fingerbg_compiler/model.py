@@ -658,7 +658,8 @@ class Model(Simulator):
         if sensitivity is not None:
             sensitivity_lib = self.sensitivity_library().lib
             descriptor, workspace = sensitivity_lib.fbgm_descriptor(), self._ffi.NULL
-            opts.sensitivity, sens_arrays = self._sensitivity_struct(sensitivity_lib, sensitivity, x0, p, t0, n)
+            sens_spec, sens_arrays = self._sensitivity_struct(sensitivity_lib, sensitivity, x0, p, t0, n)
+            opts.sensitivity = sens_spec  # (a struct field does not keep cffi's owner alive: sens_spec does)
         stats = caller.stats
         if not times.flags.c_contiguous:
             times = np.ascontiguousarray(times)
