@@ -198,6 +198,7 @@ class Output:
     name: str
     expr: sp.Expr  # in port symbols, parameters, TIME and earlier output symbols
     location: Location
+    unit: str | None = None  # as written, or that of the name it is (see output_unit)
 
 
 @dataclass(frozen=True)
@@ -479,17 +480,20 @@ class _GraphBuilder:
                 return earlier[name.dotted]
             return self.resolver.variable(name)
 
+        units = {d.name: d.unit for d in self.model.params + self.model.signals + self.model.states if d.unit}
         for decl in self.model.outputs:
             if not self.declare(decl.name, decl.location, "output"):
                 continue
             value = self.resolver.convert(decl.value, output_lookup, f"output '{decl.name}'")
             if value is not None:
-                outputs.append(Output(decl.name, value, decl.location))
+                outputs.append(Output(decl.name, value, decl.location, output_unit(decl, units)))
                 earlier[decl.name] = output_symbol(decl.name)
+                if outputs[-1].unit:
+                    units[decl.name] = outputs[-1].unit
         return outputs
 
     def signals(self) -> list[Signal]:
-        signals = []
+        signals = []  # (their units stay in the declarations: outputs read them there, see output_unit)
         for decl in self.model.signals:
             if self.declare(decl.name, decl.location, "signal"):
                 value = self.resolver.convert(decl.value, self.resolver.variable, f"signal '{decl.name}'")
@@ -656,3 +660,15 @@ def _check_bond_counts(elements: list[Element], bonds: list[Bond], errors: Error
                     element.location,
                     notes=[(f"bond {b.name} here", b.location) for b in attached],
                 )
+
+
+def output_unit(decl: ast.OutputDecl, units: dict) -> str | None:
+    """The unit an output declares, else that of the one parameter, signal, auxiliary state or
+    earlier output it is, up to its sign (`output F = T_ES`, `output theta = -joint.theta`):
+    nothing else is derived (the bond graph's efforts and flows carry no domain, so no unit)."""
+    if decl.unit:
+        return decl.unit
+    value = decl.value
+    while isinstance(value, ast.Unary) and value.op in ("+", "-"):
+        value = value.operand
+    return units.get(value.dotted) if isinstance(value, ast.Name) else None

@@ -160,7 +160,7 @@ def _statement_line(st) -> str:
         return f"state {_declared(st.name, st.array)} = {_expr(st.initial)}{_unit(st.unit)}"
     if isinstance(st, (ast.OutputDecl, ast.SignalDecl, ast.InvariantDecl)):
         keyword = {ast.OutputDecl: "output", ast.SignalDecl: "signal", ast.InvariantDecl: "invariant"}[type(st)]
-        return f"{keyword} {_declared(st.name, st.array)} = {_expr(st.value)}"
+        return f"{keyword} {_declared(st.name, st.array)} = {_expr(st.value)}{_unit(getattr(st, 'unit', None))}"
     if isinstance(st, ast.DerDecl):
         target = _subscripted(st.target) if st.target is not None else st.name
         return f"der({target}) = {_expr(st.value)}"
@@ -369,6 +369,9 @@ class _Body:
     def _unit(self, unit, location: Location) -> str | None:
         if unit is not None and (not isinstance(unit, str) or re.search(r"[\]\n]", unit)):
             raise self._fail(location, f"a unit is text without ']' or a newline, not {unit!r}")
+        fault = ast.unit_fault(unit.strip()) if unit is not None else None
+        if fault:
+            raise self._fail(location, f"the unit [{unit}] {fault}")
         return unit
 
     # -- statements
@@ -381,18 +384,18 @@ class _Body:
                                               loc))
         return name
 
-    def signal(self, name: str, value: ExprLike) -> str:
-        """`signal name = value`: a named algebraic value for laws, derivatives and outputs."""
-        loc = self._here("signal", (name, value), {})
+    def signal(self, name: str, value: ExprLike, unit: str | None = None) -> str:
+        """`signal name = value [unit]`: a named algebraic value for laws, derivatives and outputs."""
+        loc = self._here("signal", (name, value) + ((unit,) if unit else ()), {})
         self._statements.append(ast.SignalDecl(self._new_name(name, "signal", loc),
-                                               self._parse(value, "the value", loc), loc))
+                                               self._parse(value, "the value", loc), loc, unit=self._unit(unit, loc)))
         return name
 
-    def output(self, name: str, value: ExprLike) -> str:
-        """`output name = value`: computed at every output time (`result[name]`)."""
-        loc = self._here("output", (name, value), {})
+    def output(self, name: str, value: ExprLike, unit: str | None = None) -> str:
+        """`output name = value [unit]`: computed at every output time (`result[name]`)."""
+        loc = self._here("output", (name, value) + ((unit,) if unit else ()), {})
         self._statements.append(ast.OutputDecl(self._new_name(name, "output", loc),
-                                               self._parse(value, "the value", loc), loc))
+                                               self._parse(value, "the value", loc), loc, unit=self._unit(unit, loc)))
         return name
 
     def invariant(self, name: str, condition: ExprLike) -> str:

@@ -41,6 +41,7 @@ from .simulation import (
     SimulationWarning,
     brief,
     time_grid,
+    vector_entries,
     whole_number,
 )
 
@@ -590,7 +591,7 @@ class _Sink:
                         self.plan.params, self.status, dict(zip(STAT_NAMES, self.stats.T)),
                         [self.errors[run] for run in sorted(self.errors)],
                         dict(sorted(self.warnings.items())), _settings(self.plan.kwargs),
-                        Path(self.store) if self.store is not None else None)
+                        Path(self.store) if self.store is not None else None, self.model.units)
 
 
 def _settings(kwargs: dict) -> dict:
@@ -630,7 +631,7 @@ class _StoreWriter:
         rows = slice(batch.first, batch.first + n)
         ds = _dataset(self.xr, names, plan.times if plan.reduce is None else None, data,
                       plan.params.rows(rows.start, rows.stop), batch.status, np.arange(rows.start, rows.stop),
-                      _settings(plan.kwargs))
+                      _settings(plan.kwargs), self.sink.model.units)
         if self.written:
             ds.to_zarr(self.path, append_dim="run", zarr_format=2)
         else:
@@ -644,19 +645,29 @@ def _totals(status: np.ndarray, stats: dict) -> dict:
     return {"n_runs": int(status.size), **counts, **sums}
 
 
-def _dataset(xr, names, times, data, params: ParamTable, status, runs, attrs: dict):
-    """The Dataset of a block of runs: dims (run, time) (only run for a reduce)."""
+def _dataset(xr, names, times, data, params: ParamTable, status, runs, attrs: dict, units: Mapping):
+    """The Dataset of a block of runs: dims (run, time) (only run for a reduce); a variable or
+    swept parameter the model gives a unit has it as attrs["units"], as CF and xarray expect."""
     clash = [n for n in names if n in COORDINATES or n in params.names]
     if clash:
         raise FingerbgError(f"the model's variable {clash[0]!r} has the name of a coordinate of the Dataset "
                             f"({', '.join(COORDINATES + params.names)})")
     coords = {"run": runs, "status": ("run", np.array(STATUS, dtype=str)[status])}
-    coords.update({name: ("run", params.values[:, j]) for j, name in enumerate(params.names)})
+    coords.update({name: ("run", params.values[:, j], _unit_attrs(units, name)) for j, name in enumerate(params.names)})
     dims = ("run",)
     if times is not None:
         coords["time"], dims = times, ("run", "time")
-    variables = {name: (dims, data[..., j]) for j, name in enumerate(names)}
+    variables = {name: (dims, data[..., j], _unit_attrs(units, name)) for j, name in enumerate(names)}
     return xr.Dataset(variables, coords, attrs)
+
+
+def _unit_attrs(units: Mapping, name: str) -> dict:
+    return {"units": units[name]} if name in units else {}
+
+
+def labelled(name: str, units: Mapping) -> str:
+    """`name [unit]` for a plot's label, or the name alone when it has no unit."""
+    return f"{name} [{units[name]}]" if name in units else name
 
 
 # ------------------------------------------------------------------------------------ the ensemble
@@ -679,6 +690,7 @@ class Ensemble:
     warnings: dict
     settings: dict = field(default_factory=dict)
     store: Path | None = None
+    units: dict = field(default_factory=dict)  # {name: unit} of the model's states, parameters and outputs
 
     def __len__(self) -> int:
         return self.status.size
@@ -706,7 +718,8 @@ class Ensemble:
             [self.to_xarray()[n].values[run] for n in self.names], axis=-1)
         ns = len(self.state_names)
         return Result(self.times, self.names[:ns], self.names[ns:], block[:, :ns], block[:, ns:],
-                      {k: v[run] for k, v in self.stats.items()}, self.params.run(run), self.warnings.get(run, []))
+                      {k: v[run] for k, v in self.stats.items()}, self.params.run(run), self.warnings.get(run, []),
+                      units={n: self.units[n] for n in self.names if n in self.units})
 
     def to_xarray(self):
         """A Dataset: dims run x time, the swept parameters and the status as coordinates on run, the
@@ -715,7 +728,8 @@ class Ensemble:
         if self.store is not None:
             return xr.open_zarr(self.store, zarr_format=2)
         attrs = {**_settings(self.settings), **_totals(self.status, self.stats)}
-        return _dataset(xr, self.names, self.times, self.data, self.params, self.status, np.arange(len(self)), attrs)
+        return _dataset(xr, self.names, self.times, self.data, self.params, self.status, np.arange(len(self)), attrs,
+                        self.units)
 
     def to_pandas(self):
         """Long format: one row per run and output time, columns run, time, status, the swept
@@ -757,7 +771,7 @@ def _plot_across(ensemble: Ensemble, values: np.ndarray, ok: np.ndarray, across:
         ax.plot(x[rows], values[rows], "o-", label=label)
     if len(groups) > 1:
         ax.legend()
-    ax.set_xlabel(across or "run")
+    ax.set_xlabel(labelled(across, ensemble.units) if across else "run")
 
 
 def plot_ensemble(ensemble: Ensemble, name: str, hue: str | None, ax):
@@ -774,11 +788,11 @@ def plot_ensemble(ensemble: Ensemble, name: str, hue: str | None, ax):
         if hue is not None:
             lines.set_array(ensemble[hue][ok])
             lines.set_cmap("viridis")
-            ax.figure.colorbar(lines, ax=ax, label=hue)
+            ax.figure.colorbar(lines, ax=ax, label=labelled(hue, ensemble.units))
         ax.add_collection(lines)
         ax.autoscale_view()
         ax.set_xlabel("time")
-    ax.set_ylabel(name)
+    ax.set_ylabel(labelled(name, ensemble.units))
     return ax
 
 
@@ -848,9 +862,10 @@ def result_html(result: Result) -> str:
     return (f"<div><b>Result</b>: {len(t)} output times, {html.escape(span)}; "
             f"{result.stats.get('n_events', len(result.events))} switching events, {len(result.warnings)} warnings, "
             f"{len(result.violations)} invariant violations"
-            + _html_table("states", ("name", "final value"), [(n, f"{v:.6g}") for n, v in zip(result.state_names, final)])
-            + _html_table("outputs", ("name", "final value"),
-                          [(n, f"{v:.6g}") for n, v in zip(result.output_names, final_out)])
+            + _html_table("states", ("name", "final value", "unit"),
+                          [(n, f"{v:.6g}", result.units.get(n, "")) for n, v in zip(result.state_names, final)])
+            + _html_table("outputs", ("name", "final value", "unit"),
+                          [(n, f"{v:.6g}", result.units.get(n, "")) for n, v in zip(result.output_names, final_out)])
             + _html_table("solver stats", ("stat", "value"), items, open_below=0)
             + "</div>")
 
@@ -865,11 +880,11 @@ def model_html(model) -> str:
     name = html.escape(str(model._origin[1])) if getattr(model, "_origin", None) else "model"
     return (f"<div><b>Model</b> {name}: {len(model.state_names)} states, {len(model.parameter_names)} parameters, "
             f"{len(model.output_names)} outputs"
-            + _html_table("states", ("name", "initial value (defaults)"),
-                          [(n, f"{v:.6g}") for n, v in zip(model.state_names, initial)])
-            + _html_table("parameters", ("name", "default"),
-                          [(n, f"{v:.6g}") for n, v in zip(model.parameter_names, defaults)])
-            + _html_table("outputs", ("name",), [(n,) for n in model.output_names])
+            + _html_table("states", ("name", "initial value (defaults)", "unit"),
+                          [(n, f"{v:.6g}", model.units.get(n, "")) for n, v in zip(model.state_names, initial)])
+            + _html_table("parameters", ("name", "default", "unit"),
+                          [(n, f"{v:.6g}", model.units.get(n, "")) for n, v in zip(model.parameter_names, defaults)])
+            + _html_table("outputs", ("name", "unit"), [(n, model.units.get(n, "")) for n in model.output_names])
             + "</div>")
 
 
@@ -880,7 +895,7 @@ def result_to_xarray(result: Result):
     as attributes (not the events)."""
     xr = require("xarray", "Result.to_xarray()")
     attrs = {k: v for k, v in result.stats.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
-    variables = {n: ("time", result[n]) for n in result.names}
+    variables = {n: ("time", result[n], _unit_attrs(result.units, n)) for n in result.names}
     return xr.Dataset(variables, {"time": result.t}, attrs)
 
 
@@ -896,26 +911,39 @@ MAX_PLOTTED = 12  # result.plot() without names plots the outputs when there are
 
 def plot_result(result: Result, names, ax=None, units: Mapping | None = None):
     """`names` (default: the outputs, or the states of a model without outputs) against time; a
-    vector or matrix name plots its entries.  `units` maps names to units for the labels."""
+    vector or matrix name plots its entries.  The labels carry the model's units (result.units),
+    `units` adding or replacing some (`{"t": "s"}`: the model gives time none)."""
     plt = require("matplotlib.pyplot", "Result.plot()")
     if not names:
         names = result.output_names or result.state_names
         if len(names) > MAX_PLOTTED:
             raise ArgumentError(f"the result has {len(names)} outputs; name the ones to plot, e.g. "
                                 f"result.plot({names[0]!r}, {names[1]!r})")
-    units = dict(units or {})
+    units = {**result.units, **_vector_units(result, names), **(units or {})}
     ax = ax if ax is not None else plt.subplots()[1]
     for name in names:
         series = result[name]  # (a KeyError names the variables there are)
-        label = f"{name} [{units[name]}]" if name in units else name
+        label = labelled(name, units)
         if series.ndim == 1:
             ax.plot(result.t, series, label=label)
         else:
             for k, column in enumerate(series.reshape(len(result.t), -1).T):
                 ax.plot(result.t, column, label=f"{label}[{k + 1}]")
-    ax.set_xlabel(f"t [{units['t']}]" if "t" in units else "t")
+    ax.set_xlabel(labelled("t", units))
     if len(names) == 1 and result[names[0]].ndim == 1:
-        ax.set_ylabel(f"{names[0]} [{units[names[0]]}]" if names[0] in units else names[0])
+        ax.set_ylabel(labelled(names[0], units))
     else:
         ax.legend()
     return ax
+
+
+def _vector_units(result: Result, names) -> dict:
+    """The unit of a vector or matrix name (`r` for r[1], r[2], r[3]) when its entries share one."""
+    out = {}
+    for name in names:
+        entries = None if name in result.state_names + result.output_names else vector_entries(name, result.names)
+        if entries:
+            found = {result.units.get(n) for n in entries[1]}
+            if len(found) == 1 and None not in found:
+                out[name] = found.pop()
+    return out

@@ -122,7 +122,7 @@ def _expand(scope: ast.Definition, prefix: str, overrides: dict, context: tuple,
         out.params.append(here(dataclasses.replace(p, name=prefix + p.name, default=default)))
     for x in scope.inputs:  # a signal, bound by the instance to an outside expression
         value = overrides.pop(x.name).value if x.name in overrides else _rename(x.default, rename)
-        out.signals.append(here(ast.SignalDecl(prefix + x.name, value, x.location, member=x.member)))
+        out.signals.append(here(ast.SignalDecl(prefix + x.name, value, x.location, member=x.member, unit=x.unit)))
     for name, arg in overrides.items():
         errors.error(f"{scope.name} has no parameter or input '{name}'", arg.location,
                      notes=[(f"{scope.name} is defined here", scope.location)])

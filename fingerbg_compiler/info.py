@@ -227,6 +227,11 @@ class ModelInfo:
     invariants: tuple = ()
     # Smoothing widths that read parameters: [description, [tree, [indices]]] (see encoded_widths).
     widths: tuple = ()
+    # The unit of each state, parameter and output as the model file gives it, "" for none (see
+    # model_units: the energy variables of primitive elements have none).
+    state_units: tuple = ()
+    parameter_units: tuple = ()
+    output_units: tuple = ()
 
     @classmethod
     def of(cls, front, library_key: str) -> "ModelInfo":
@@ -239,7 +244,15 @@ class ModelInfo:
                    tuple(s.describe() for s in eq.surfaces), tuple(newton),
                    tuple(d.format() for d in front.causal.warnings),
                    tuple(r for r, _, _ in eq.jacobian.entries), tuple(c for _, c, _ in eq.jacobian.entries),
-                   cacheable, invariant_table(front.invariants, eq.output_names), tuple(widths))
+                   cacheable, invariant_table(front.invariants, eq.output_names), tuple(widths),
+                   *model_units(front))
+
+    def units(self) -> dict:
+        """{name: unit} of the states, parameters and outputs that have one."""
+        return {name: unit for names, units in ((self.state_names, self.state_units),
+                                                (self.parameter_names, self.parameter_units),
+                                                (self.output_names, self.output_units))
+                for name, unit in zip(names, units) if unit}
 
     def default_functions(self) -> list:
         """The defaults in the form `Simulator` takes: numbers, or (function, indices)."""
@@ -303,6 +316,8 @@ def validated_info(text: str) -> ModelInfo:
         _check_strings(data, name, unique=True)
     for name in ("surfaces", "newton_loops", "warnings"):
         _check_strings(data, name, unique=False)
+    for kind in ("state", "parameter", "output"):
+        _check_units(data, kind)
     if data.get("cacheable", True) is not True:
         raise InvalidModelInfo("it is marked as not cacheable")
     _check_jacobian_lists(data)
@@ -310,6 +325,21 @@ def validated_info(text: str) -> ModelInfo:
     _check_defaults(data["defaults"], len(data["parameter_names"]))
     _check_widths(data.get("widths", []), len(data["parameter_names"]))
     return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # as from_json
+
+
+def model_units(front) -> tuple[tuple, tuple, tuple]:
+    """The units of the states, parameters and outputs ("" for none), as the model file gives them:
+    a parameter's and an auxiliary state's `[unit]`, an output's own or that of the name it is
+    (bondgraph.output_unit).  The q and p of a primitive element (C, I, ...) get none: an
+    element's parameter units do not fix them, because the bond graph's efforts and flows carry
+    no domain (k [N/m] makes q a length only if the effort is a force); `output x = spring.q [m]`
+    gives the value a unit."""
+    eq, graph = front.equations, front.causal.graph
+    aux = {a.name: a.unit for a in graph.aux_states}
+    outputs = {o.name: o.unit for o in graph.outputs}
+    return (tuple((aux.get(s.element) or "") if s.kind == "aux" else "" for s in eq.states),
+            tuple(p.unit or "" for p in eq.parameters),
+            tuple(outputs.get(name) or "" for name in eq.output_names))
 
 
 def invariant_table(invariants, output_names) -> tuple:
@@ -365,6 +395,22 @@ def _check_strings(data: dict, name: str, unique: bool) -> None:
         raise InvalidModelInfo(f"{name} is not a list of strings")
     if unique and len(set(items)) != len(items):
         raise InvalidModelInfo(f"{name} has a name twice")
+
+
+def _check_units(data: dict, kind: str) -> None:
+    """One unit per name, each "" or the text a model file may give (syntax.unit_fault): a unit
+    read from the cache goes into plots, HTML and netCDF attributes like one read from a model."""
+    from .syntax import unit_fault
+
+    if f"{kind}_units" not in data:  # (written before units were kept: none)
+        return
+    units, names = data[f"{kind}_units"], data[f"{kind}_names"]
+    if not isinstance(units, list) or len(units) != len(names) or not {type(u) for u in units} <= {str}:
+        raise InvalidModelInfo(f"{kind}_units is not a list of {len(names)} strings, one per {kind}")
+    for name, unit in zip(names, units):
+        fault = unit_fault(unit)
+        if fault:
+            raise InvalidModelInfo(f"the unit of {kind} {name[:60]!r} {fault}")
 
 
 def _check_jacobian_lists(data: dict) -> None:

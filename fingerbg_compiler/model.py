@@ -267,7 +267,7 @@ class Model(Simulator):
     def __init__(self, info: "ModelInfo", library: Library, front: Frontend | None = None,
                  source: CSource | None = None, origin: tuple | None = None) -> None:
         super().__init__(info.state_names, info.parameter_names, info.output_names, info.default_functions(),
-                         info.width_functions())
+                         info.width_functions(), info.units())
         self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
@@ -357,6 +357,7 @@ class Model(Simulator):
 
         reference = ReferenceModel(self.equations, method=method)
         reference.invariants = self.invariants
+        reference.units, reference.result_units = self.units, self.result_units
         return reference
 
     @property
@@ -525,7 +526,7 @@ class Model(Simulator):
         if flag != 0:
             written = stats.n_written
             partial = Result(times[:written], self.state_names, self.output_names, states[:written],
-                             outputs[:written], info)
+                             outputs[:written], info, units=self.result_units)
             message = ffi.string(stats.message).decode(errors="replace")
             if flag == lib.FBG_ERR_INTERRUPTED:
                 raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial)

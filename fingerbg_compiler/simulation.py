@@ -103,6 +103,8 @@ class Result:
     parameters: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)  # texts, also issued as SimulationWarning
     violations: list = field(default_factory=list)  # Violation, one per invariant that did not hold
+    # {name: unit} of the states and outputs the model gives a unit (shared by a model's results)
+    units: dict = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
@@ -153,7 +155,8 @@ class Result:
         return result_to_pandas(self)
 
     def plot(self, *names: str, ax=None, units=None):
-        """The named series against time with matplotlib (default: the outputs); returns the Axes."""
+        """The named series against time with matplotlib (default: the outputs), labelled with the
+        model's units (`units` adds or replaces some: {"t": "s"}); returns the Axes."""
         from .ensemble import plot_result
         return plot_result(self, names, ax, units)
 
@@ -302,14 +305,18 @@ def _shape_text(shape: tuple) -> str:
 class Simulator:
     """Argument handling common to the C path and the reference."""
 
-    def __init__(self, state_names, parameter_names, output_names, defaults, widths=()) -> None:
+    def __init__(self, state_names, parameter_names, output_names, defaults, widths=(), units=None) -> None:
         """`defaults`: for each parameter a number, or (function, indices of the earlier
         parameters it reads) for a default written as an expression of them.  `widths`: the
         smoothing widths that read parameters, (description, (function, indices)), checked
-        whenever a run overrides a parameter they read."""
+        whenever a run overrides a parameter they read.  `units`: {name: unit} of the states,
+        parameters and outputs that the model file gives one (ModelInfo.units)."""
         self.state_names = tuple(state_names)
         self.parameter_names = tuple(parameter_names)
         self.output_names = tuple(output_names)
+        self.units = dict(units or {})
+        # What every Result of this model shares (not copied per run: simulate_many makes many).
+        self.result_units = {n: self.units[n] for n in self.state_names + self.output_names if n in self.units}
         self._defaults = list(defaults)
         self._widths = list(widths)
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
@@ -524,7 +531,7 @@ class Simulator:
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
         result = Result(times, self.state_names, self.output_names, states, outputs, stats,
-                        dict(zip(self.parameter_names, p.tolist())), notes)
+                        dict(zip(self.parameter_names, p.tolist())), notes, units=self.result_units)
         return self.checked(result, strict)
 
     invariants: tuple = ()  # ModelInfo.invariants: [name, kind, value index, tolerance index, where]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import stat
 from dataclasses import dataclass
 from functools import lru_cache
@@ -188,6 +189,7 @@ class OutputDecl:
     value: Expr
     location: Location
     array: tuple = ()
+    unit: str | None = None  # `output x = spring.q [m]`
 
 
 @dataclass(frozen=True)
@@ -210,6 +212,7 @@ class SignalDecl:
     system: str | None = None
     array: tuple = ()
     member: "tuple[str, int] | None" = None  # a typed port's member (`p.r`): (its connector, its size)
+    unit: str | None = None  # `signal T = Z.e [N]`
 
 
 @dataclass(frozen=True)
@@ -672,7 +675,7 @@ class _Builder:
             declared, value, unit = st.children
             self.undotted(declared)
             name, array, loc = self.declared(declared)
-            return [StateDecl(name, self.expr(value), _unit(unit), loc, array)]
+            return [StateDecl(name, self.expr(value), self.unit(unit), loc, array)]
         if kind == "element":
             return [self.element(st)]
         if kind == "bonds":
@@ -680,12 +683,25 @@ class _Builder:
         return [self.structure(st)]
 
     def named_value(self, st: lark.Tree):
-        target, value = st.children
+        target, value, *unit = st.children
         if st.data == "option":
             return OptionDecl(str(target), self.expr(value), self.src.of_token(target))
         name, array, loc = self.declared(target)
-        kind = {"output": OutputDecl, "signal": SignalDecl, "invariant": InvariantDecl}[st.data]
-        return kind(name, self.expr(value), loc, array=array)
+        if st.data == "invariant":
+            return InvariantDecl(name, self.expr(value), loc, array=array)
+        kind = {"output": OutputDecl, "signal": SignalDecl}[st.data]
+        return kind(name, self.expr(value), loc, array=array, unit=self.unit(unit[0]))
+
+    def unit(self, unit) -> str | None:
+        """The text of `[unit]`, checked: it reaches plots, HTML, netCDF attributes and FMU XML."""
+        if unit is None:
+            return None
+        token = unit.children[0]
+        text = str(token)[1:-1].strip()
+        fault = unit_fault(text)
+        if fault:
+            raise ModelError(f"the unit [{text}] {fault}", self.src.of_token(token))
+        return text
 
     def der(self, st: lark.Tree) -> DerDecl:
         target, value = st.children
@@ -796,7 +812,7 @@ class _Builder:
         declared, value, unit = st.children
         self.undotted(declared)
         name, array, loc = self.declared(declared)
-        return ParamDecl(name, self.expr(value), _unit(unit), loc, array)
+        return ParamDecl(name, self.expr(value), self.unit(unit), loc, array)
 
     def arguments(self, args) -> tuple[Argument, ...]:
         if args is None:
@@ -1050,8 +1066,23 @@ def _kind_of(statement) -> str:
     return _KIND_OF.get(type(statement), "structure")
 
 
-def _unit(unit) -> str | None:
-    return str(unit.children[0])[1:-1].strip() if unit is not None else None
+MAX_UNIT_LENGTH = 40
+# What a unit may hold: letters (also µ, Ω, Å), digits, white space and the signs of unit
+# algebra; nothing that could mean something in the C, HTML or XML a unit may travel to.
+_UNIT_TEXT = re.compile(r"[^\W_]|[ _.*/^()%+\-·°']")
+
+
+def unit_fault(text: str) -> str | None:
+    """What is wrong with the text of a unit (`N*m/rad`, `kg m^2`, `-`), or None."""
+    if len(text) > MAX_UNIT_LENGTH:
+        return f"is longer than {MAX_UNIT_LENGTH} characters"
+    bad = next((c for c in text if not _UNIT_TEXT.fullmatch(c)), None)
+    if bad is not None:
+        return (f"holds {bad!r}: a unit is letters, digits, spaces and . * / ^ ( ) % + - · ° ' _ "
+                "(e.g. [N*m/rad], [kg m^2])")
+    if "/*" in text or "*/" in text:
+        return "holds /* or */ (the delimiters of a C comment)"
+    return None
 
 
 def _text_of(ref: SubscriptedName) -> str:

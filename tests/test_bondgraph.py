@@ -480,3 +480,50 @@ LABEL: v -> damper
         return
     x = [0.3, 0.1]
     assert list(clash.rhs(0.0, x)) == pytest.approx(list(good.rhs(0.0, x)))
+
+
+# --------------------------------------------------------------------------- units of outputs
+
+def test_an_output_has_its_own_unit_or_that_of_the_name_it_is():
+    from fingerbg_compiler import analyse  # (through elaboration: units of definitions, their inputs, prefixed names)
+
+    front = analyse("""fingerbg 1
+model Spring(a)
+    param k = 50 [N/m]
+    input x0 = 0 [m]
+    C c(stiffness = k)
+    a -> c
+    output F = c.e [N]
+    output stretch = c.q
+end
+param F0 = 1 [N]
+param m = 2 [kg]
+Se drive(e = F0)
+I mass(mass = m)
+Spring s(x0 = 0.01)
+1 v
+drive -> v -> mass, s.a
+signal T = s.c.e [N]
+state W = 0 [J]
+der(W) = drive.e*drive.f
+output out_T = T
+output minus_T = -(T)
+output F0_again = +F0
+output W_in = W
+output s_F = s.F
+output s_F_neg = -s_F
+output x0_of_s = s.x0
+output k_in_mN = 1000*s.k [mN/m]
+output double_T = 2*T
+output stretch = s.stretch
+""")
+    units = {o.name: o.unit for o in front.causal.graph.outputs}
+    assert units == {"s.F": "N", "s.stretch": None, "out_T": "N", "minus_T": "N", "F0_again": "N", "W_in": "J",
+                     "s_F": "N", "s_F_neg": "N", "x0_of_s": "m", "k_in_mN": "mN/m", "double_T": None, "stretch": None}
+    from fingerbg_compiler.info import model_units
+
+    states, params, outputs = model_units(front)
+    by_name = dict(zip(front.equations.state_names, states))
+    assert by_name["W"] == "J" and by_name["mass.p"] == "" and by_name["s.c.q"] == ""
+    assert dict(zip(front.equations.parameter_names, params))["s.k"] == "N/m"
+    assert dict(zip(front.equations.output_names, outputs))["double_T"] == ""

@@ -228,14 +228,15 @@ def test_a_library_whose_record_matches_but_fails_to_load_is_built_again(cache):
 
 
 def shorten_states(data):
-    data["state_names"] = data["state_names"][:1]
+    data["state_names"], data["state_units"] = data["state_names"][:1], data["state_units"][:1]
     data["jacobian_rows"] = [r for r, c in zip(data["jacobian_rows"], data["jacobian_cols"]) if max(r, c) < 1]
     data["jacobian_cols"] = [0] * len(data["jacobian_rows"])
 
 
 INFO_DAMAGE = {  # more faults of the schema are checked in process, below
     "shortened_state_list": (shorten_states, "lists 1 states, its library has 2"),
-    "extra_outputs": (lambda d: d["output_names"].extend(["ghost", "ghost2"]), "lists 6 outputs, its library has 4"),
+    "extra_outputs": (lambda d: (d["output_names"].extend(["ghost", "ghost2"]), d["output_units"].extend(["", ""])),
+                      "lists 6 outputs, its library has 4"),
     "library_key_relative": (lambda d: d.update(library_key="../../x"), "library_key"),
     "library_key_absolute": (lambda d: d.update(library_key="/tmp/x" + "0" * 58), "library_key"),
     "malformed_json": ("{\"library_key\": \"ab", "not JSON"),
@@ -335,6 +336,12 @@ BAD_FIELDS = [
     (lambda d: d.update(widths="w"), "widths is not a list"),
     (lambda d: d.update(widths=[["w", [["p", 9], [9]]]]), "smoothing width 0 is not [description"),
     (lambda d: d.update(widths=[["w", [["evil", ["p", 0]], [0]]]]), "smoothing width 0: 'evil' is not an operator"),
+    # A unit reaches HTML, plots and netCDF attributes: only what a model file may write passes.
+    (lambda d: d.update(output_units=["m", "m/s"]), "output_units is not a list of 4 strings, one per output"),
+    (lambda d: d.update(state_units=["", 7]), "state_units is not a list of 2 strings"),
+    (lambda d: d["output_units"].__setitem__(0, "<script>alert(1)</script>"), "the unit of output 'x' holds '<'"),
+    (lambda d: d["parameter_units"].__setitem__(1, "N*/m"), "the unit of parameter 'k' holds /* or */"),
+    (lambda d: d["parameter_units"].__setitem__(1, "m" * 41), "is longer than 40 characters"),
 ]
 
 
@@ -400,3 +407,13 @@ def test_modules_that_only_use_models_leave_the_cache_valid(tmp_path):
     with open(tmp_path / "fingerbg_compiler" / "codegen.py", "a") as fh:
         fh.write("\n# edited\n")
     assert fingerprint() != before
+
+
+def test_units_round_trip_through_the_cache(msd_info):
+    # mass_spring_damper.bg writes a unit on every parameter and output; its states have none.
+    info = validated_info(json.dumps(msd_info))
+    assert info.units() == {"m": "kg", "k": "N/m", "b": "N*s/m", "F0": "N", "omega": "rad/s", "x0": "m",
+                            "x": "m", "vel": "m/s", "P_damp": "W", "E": "J"}
+    assert info.state_units == ("", "")
+    older = {k: v for k, v in msd_info.items() if not k.endswith("_units")}  # written before units were kept
+    assert validated_info(json.dumps(older)).units() == {}

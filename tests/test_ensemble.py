@@ -263,6 +263,10 @@ def test_to_xarray_dims_coordinates_variables_and_attributes(msd):
     assert np.array_equal(ds["time"].values, msd.simulate(**RUN).t)
     assert ds.attrs["n_runs"] == 32 and ds.attrs["n_ok"] == 32 and ds.attrs["n_failed"] == 0
     assert ds.attrs["steps"] == int(ensemble.stats["steps"].sum()) and ds.attrs["t_end"] == 2.0
+    # CF-style units where mass_spring_damper.bg writes them (its states, the q and p of C and I, have none)
+    assert {n: ds[n].attrs.get("units") for n in ("x", "vel", "P_damp", "E", "k", "b", "spring.q", "time")} == {
+        "x": "m", "vel": "m/s", "P_damp": "W", "E": "J", "k": "N/m", "b": "N*s/m", "spring.q": None, "time": None}
+    assert ensemble.result(3).units == {"x": "m", "vel": "m/s", "P_damp": "W", "E": "J"}
     one = ds.sel(run=ds.run[(ds.k == SWEEP["k"][9]) & (ds.b == SWEEP["b"][9])])
     r = msd.simulate(params={"k": SWEEP["k"][9], "b": SWEEP["b"][9]}, **RUN)
     assert np.array_equal(one["E"].values[0], r["E"])
@@ -294,9 +298,11 @@ def test_plot_colours_each_run_by_the_swept_parameter(msd):
     assert len(lines.get_segments()) == 32
     assert np.array_equal(lines.get_array(), SWEEP["k"])
     assert np.array_equal(lines.get_segments()[3][:, 1], ensemble["x"][3])
-    assert ax.figure.axes[1].get_ylabel() == "k"  # the colour bar
+    assert ax.figure.axes[1].get_ylabel() == "k [N/m]"  # the colour bar, with the units of the model file
+    assert ax.get_ylabel() == "x [m]"
     ax2 = ensemble.final().plot("E", hue="k")  # one line per value of b
     assert [line.get_label() for line in ax2.lines] == ["b = 0.2", "b = 0.8"]
+    assert (ax2.get_xlabel(), ax2.get_ylabel()) == ("k [N/m]", "E [J]")
     for line, b in zip(ax2.lines, (0.2, 0.8)):
         x, y = line.get_data()
         rows = np.flatnonzero(SWEEP["b"] == b)

@@ -49,6 +49,7 @@ def test_to_xarray_has_every_series_on_time_and_the_stats_as_attributes(msd):
         assert np.array_equal(ds[name].values, r[name])
     assert ds.attrs["steps"] == r.stats["steps"] and ds.attrs["linear_solver"] == r.stats["linear_solver"]
     assert "events" not in ds.attrs
+    assert ds["E"].attrs == {"units": "J"} and ds["mass.p"].attrs == {}  # (the model file gives E one, mass.p none)
 
 
 def test_to_pandas_is_indexed_by_time(msd):
@@ -62,14 +63,18 @@ def test_to_pandas_is_indexed_by_time(msd):
 
 def test_plot_draws_the_named_series_with_their_units(msd, plt):
     r = msd.simulate(t_end=2, dt=0.1)
-    ax = r.plot("x", "vel", units={"x": "m", "vel": "m/s", "t": "s"})
-    assert [line.get_label() for line in ax.lines] == ["x [m]", "vel [m/s]"]
+    assert r.units == {"x": "m", "vel": "m/s", "P_damp": "W", "E": "J"}  # as mass_spring_damper.bg writes them
+    ax = r.plot("x", "vel", "mass.p")  # (the momentum of an I has no unit: see info.model_units)
+    assert [line.get_label() for line in ax.lines] == ["x [m]", "vel [m/s]", "mass.p"]
     assert np.array_equal(ax.lines[1].get_ydata(), r["vel"]) and np.array_equal(ax.lines[0].get_xdata(), r.t)
-    assert ax.get_xlabel() == "t [s]"
+    assert ax.get_xlabel() == "t"  # the model gives time no unit; units= adds or replaces some
+    given = r.plot("x", "vel", units={"vel": "mm/s", "t": "s"})
+    assert [line.get_label() for line in given.lines] == ["x [m]", "vel [mm/s]"] and given.get_xlabel() == "t [s]"
     one = r.plot("E")
-    assert one.get_ylabel() == "E"
+    assert one.get_ylabel() == "E [J]"
+    assert r.plot("mass.p").get_ylabel() == "mass.p"
     everything = r.plot()  # (the outputs of a model with few of them)
-    assert [line.get_label() for line in everything.lines] == list(r.output_names)
+    assert [line.get_label() for line in everything.lines] == [f"{n} [{r.units[n]}]" for n in r.output_names]
     with pytest.raises(KeyError, match="no state or output named 'nope'"):
         r.plot("nope")
 
@@ -108,7 +113,8 @@ def test_model_html_lists_states_parameters_and_outputs(msd):
     page = msd._repr_html_()
     for name in msd.state_names + msd.parameter_names + msd.output_names:
         assert f"<td>{name}</td>" in page
-    assert "<td>k</td><td>40</td>" in page  # the default
+    assert "<td>k</td><td>40</td><td>N/m</td>" in page  # the default and the unit
+    assert "<td>P_damp</td><td>W</td>" in page and "<td>mass.p</td><td>0</td><td></td>" in page
     initial = msd.initial_state(msd.parameter_vector(None))
     assert f"<td>spring.q</td><td>{initial[msd.state_names.index('spring.q')]:.6g}</td>" in page
     assert re.search(r"2 states, 6 parameters, 4 outputs", page)

@@ -453,3 +453,33 @@ def test_connectors_typed_ports_and_port_members():
 ])
 def test_connector_syntax_errors(text, where):
     assert where in str(parse_error("fingerbg 1\n" + text))
+
+
+# --------------------------------------------------------------------------- units
+
+def test_outputs_and_signals_carry_a_unit_after_white_space():
+    model = parse_model("fingerbg 1\nparam k = 2 [N/m]\nsignal s = k*2 [N]\noutput y = s [N]\noutput z = k\n"
+                        "output w = k  [ kg m^2 ]    # spaces inside are trimmed\noutput v = s[1]\n", "u.bg")
+    assert [(o.name, o.unit) for o in model.outputs] == [("y", "N"), ("z", None), ("w", "kg m^2"), ("v", None)]
+    assert isinstance(model.outputs[3].value, ast.Index)  # `s[1]` without a space is indexing
+    assert [(s.name, s.unit) for s in model.signals] == [("s", "N")]
+
+
+@pytest.mark.parametrize("unit, cause", [
+    ("<b>", "holds '<'"), ("a&b", "holds '&'"), ('"', "holds '\"'"), ("a{b}", "holds '{'"), ("N;", "holds ';'"),
+    ("N*/m", "holds /* or */"), ("m/*x", "holds /* or */"), ("m" * 41, "is longer than 40 characters")])
+@pytest.mark.parametrize("statement", ["output y = k", "signal y = k", "param y = 1", "state y = 0"])
+def test_a_unit_is_checked_text(statement, unit, cause):
+    # A unit travels to plots, HTML, netCDF attributes and FMU XML: only the signs of unit algebra pass.
+    text = f"fingerbg 1\nparam k = 2\n{statement} [{unit}]\n"
+    with pytest.raises(ModelError) as caught:
+        parse_model(text, "u.bg")
+    (diag,) = caught.value.diagnostics
+    assert diag.message.startswith(f"the unit [{unit}] {cause}")
+    assert (diag.location.line, diag.location.column) == (3, len(statement) + 2)
+
+
+def test_units_of_every_sign_unit_algebra_uses_parse():
+    for unit in ("N*m/rad", "kg m^2", "m/s^2", "-", "1/s", "N/m^2.5", "µm", "Ω", "°C", "%", "(N*m)^-1", "deg_C"):
+        (output,) = parse_model(f"fingerbg 1\noutput y = t [{unit}]\n", "u.bg").outputs
+        assert output.unit == unit
