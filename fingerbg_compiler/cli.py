@@ -84,6 +84,15 @@ def _parse_defines(items: list[str]) -> dict[str, str]:
     return values
 
 
+def _compiled(args):
+    """The model of the command line, compiled; `--progress` shows its stages from the start,
+    and by default a slow compile shows them on a terminal (progress.CompileProgress)."""
+    from .model import compile as compile_model
+
+    progress = args.progress if args.progress is not None else None if sys.stderr.isatty() else False
+    return compile_model(args.model, define=_parse_defines(args.define), progress=progress)
+
+
 def _print_warnings(model) -> None:
     for warning in model.warnings:
         print(warning.format(), file=sys.stderr)
@@ -116,9 +125,8 @@ def _equations(args) -> int:
 
 
 def _export_fmu(args) -> int:
-    from .model import compile as compile_model
 
-    model = compile_model(args.model, define=_parse_defines(args.define))
+    model = _compiled(args)
     _print_warnings(model)
     path = model.export_fmu(args.output or f"{Path(args.model).stem}.fmu", kind=args.kind, fmi=args.fmi)
     print(f"{args.model}: wrote {path} (FMI {args.fmi}.0, {args.kind}; {len(model.state_names)} states, "
@@ -129,9 +137,8 @@ def _export_fmu(args) -> int:
 
 def _compile(args) -> int:
     from .build import export_library
-    from .model import compile as compile_model
 
-    model = compile_model(args.model, define=_parse_defines(args.define))
+    model = _compiled(args)
     _print_warnings(model)
     out = Path(args.output_dir)
     name = re.sub(r"\W", "_", Path(args.model).stem, flags=re.ASCII).lstrip("0123456789") or "model"
@@ -145,7 +152,6 @@ def _compile(args) -> int:
 
 
 def _simulate(args) -> int:
-    from .model import compile as compile_model
     from .model import load_equations
     from .reference import ReferenceModel
 
@@ -160,7 +166,7 @@ def _simulate(args) -> int:
     if args.reference:
         sim = ReferenceModel(load_equations(args.model, _parse_defines(args.define)), method=args.reference)
     else:
-        sim = compile_model(args.model, define=_parse_defines(args.define))
+        sim = _compiled(args)
         _print_warnings(sim)
     result = sim.simulate(t_end=args.t_end, dt=args.dt, t_eval=t_eval, params=params, initial=initial,
                           rtol=args.rtol, atol=args.atol, max_steps=args.max_steps,
@@ -214,7 +220,6 @@ SWEEP_FORMATS = {".nc": "xarray", ".csv": "pandas", ".parquet": "pyarrow", ".zar
 def _sweep(args) -> int:
     from .ensemble import grid, require
     from .errors import Interrupted
-    from .model import compile as compile_model
 
     # The command line (and what writing the output needs) is checked before the model is compiled.
     suffix = Path(args.output).suffix.lower()
@@ -233,7 +238,7 @@ def _sweep(args) -> int:
     client = None
     if args.scheduler is not None:
         client = require("dask.distributed", "fingerbg sweep --scheduler").Client(args.scheduler)
-    model = compile_model(args.model, define=_parse_defines(args.define))
+    model = _compiled(args)
     _print_warnings(model)
     try:
         ensemble = model.simulate_many(param_sets, t_end=args.t_end, dt=args.dt, rtol=args.rtol, atol=args.atol,
@@ -348,6 +353,10 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():
         command.add_argument("--define", action="append", default=[], metavar="NAME=VALUE",
                              help="set a structural parameter (an integer, a real number, true or false)")
+    for name in ("compile", "export-fmu", "simulate", "sweep"):
+        sub.choices[name].add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                                       help="show the compile's stages (default: on a terminal, once it takes "
+                                            "over 2 s)")
     return parser
 
 

@@ -41,7 +41,7 @@ from .errors import BuildError, Interrupted, SimulationError
 from .flatten import flatten
 from .info import MAX_INFO_BYTES, InvalidModelInfo, ModelInfo, check_against_library, validated_info
 from .progress import INTERVAL as PROGRESS_INTERVAL
-from .progress import RunProgress
+from .progress import CompileProgress, RunProgress, checked_progress, no_stages
 from .resources import resource_dir
 from .simulation import LINEAR_SOLVERS, Event, Result, Simulator, SolverOptions
 from .syntax import parse_model, read_model_text
@@ -123,16 +123,28 @@ def analyse(path_or_text: str | os.PathLike, define: dict | None = None) -> Fron
     return _analysed(text, name, _source_key(text, name, define), define)
 
 
-def _analysed(text: str, name: str, key: str | None, define: dict | None = None) -> Frontend:
+def _analysed(text: str, name: str, key: str | None, define: dict | None = None, stages=no_stages) -> Frontend:
     """The Frontend of a model text, kept for the life of the process under its source key (the
     text of the model and of its imports): compiling the same model again (another test, another
-    step of a script) skips the symbolic work; the generated library is cached on disk anyway."""
+    step of a script) skips the symbolic work; the generated library is cached on disk anyway.
+    `stages` names each stage to a progress display (progress.CompileProgress)."""
     if key is not None and key in _FRONTENDS:
         _FRONTENDS.move_to_end(key)
         return _FRONTENDS[key]
-    flat = flatten(elaborate(parse_model(text, name), define))
-    causal = assign_causality(build_bond_graph(expand_vectors(flat)))
-    front = Frontend(causal, derive_equations(causal), flat.invariants)
+    with stages("parse"):
+        parsed = parse_model(text, name)
+    with stages("elaborate"):
+        elaborated = elaborate(parsed, define)
+    with stages("flatten"):
+        flat = flatten(elaborated)
+    with stages("vectors"):
+        scalar = expand_vectors(flat)
+    with stages("bond graph"):
+        graph = build_bond_graph(scalar)
+    with stages("causality"):
+        causal = assign_causality(graph)
+    with stages("equations"):
+        front = Frontend(causal, derive_equations(causal), flat.invariants)
     if key is not None:
         _FRONTENDS[key] = front
         while len(_FRONTENDS) > _FRONTENDS_KEPT:
@@ -149,7 +161,7 @@ def load_equations(path_or_text: str | os.PathLike, define: dict | None = None) 
 
 
 def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None = None,  # noqa: A001
-            define: dict | None = None) -> "Model":
+            define: dict | None = None, progress: bool | None = None) -> "Model":
     """Compile a model file (a path, or model text containing a newline) to a loaded `Model`.
 
     A model compiled before (same text, same imports, same compiler) is loaded from the cache
@@ -159,8 +171,22 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
     for (`model.equations`, `model.reference()`).
 
     `define` sets the model's structural parameters (`define={"N": 16, "variant3d": True}`);
-    a different define is a different model, and a different cache entry."""
+    a different define is a different model, and a different cache entry.
+
+    `progress`: a tqdm bar naming the stage (parse, elaborate, ..., C compile): None (default) once
+    the compile has taken over 2 s (a large model), True from the start, False never; the seconds
+    of each stage run are in `model.compile_times` (fingerbg_compiler/progress.py)."""
     text, name = _read(path_or_text)
+    stages = CompileProgress(checked_progress(progress), Path(name).name)
+    try:
+        model = _compile(text, name, cache_dir, define, stages)
+    finally:
+        stages.close()
+    model.compile_times = dict(stages.times)
+    return model
+
+
+def _compile(text: str, name: str, cache_dir, define, stages: CompileProgress) -> "Model":
     key = _source_key(text, name, define)
     root = Path(cache_dir) if cache_dir else cache_root()
     info_path = root / "models" / key[:2] / f"{key}.json" if key is not None else None
@@ -169,22 +195,25 @@ def compile(path_or_text: str | os.PathLike, cache_dir: str | os.PathLike | None
         if cached is not None:
             info, library = cached
             for warning in info.warnings:
-                warnings.warn(warning, CausalityWarning, stacklevel=2)
+                warnings.warn(warning, CausalityWarning, stacklevel=3)
             return Model(info, library, origin=(text, name, key, define))
-    front = _analysed(text, name, key, define)
+    front = _analysed(text, name, key, define, stages)
     for diagnostic in front.causal.warnings:
-        warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=2)
+        warnings.warn(diagnostic.format(), CausalityWarning, stacklevel=3)
     # The generated C depends on the equations and on the code generator's settings.
     source_key = (key, codegen.PART_SIZE) if key is not None else None
     source = _SOURCES.get(source_key) if source_key else None
     if source is None:
-        source = generate_c(front.equations)
+        with stages("C code"):
+            source = generate_c(front.equations)
         if key in _FRONTENDS:
             _SOURCES[source_key] = source
-    library = build_library(source, root)
+    with stages("C compile"):
+        library = build_library(source, root)
     info = _INFOS.get((key, library.key, info_path)) if key is not None else None
     if info is None:  # (kept per process: compiling the same model again neither encodes nor writes it)
-        info = ModelInfo.of(front, library.key)
+        with stages("model info"):
+            info = ModelInfo.of(front, library.key)
         if info_path is not None and info.cacheable:
             info_path.parent.mkdir(parents=True, exist_ok=True)
             staged = info_path.with_suffix(f".{os.getpid()}.tmp")
@@ -213,7 +242,7 @@ def _cached_model(info_path: Path, root: Path) -> tuple[ModelInfo, Library] | No
         return None  # unreadable (or removed meanwhile): compile again, which writes it anew
     except (InvalidModelInfo, UnicodeDecodeError) as exc:
         warnings.warn(CacheWarning(f"damaged cache entry {info_path}: {exc}; it was removed and the model "
-                                   "is compiled again"), stacklevel=3)
+                                   "is compiled again"), stacklevel=4)
         info_path.unlink(missing_ok=True)
         return None
     return info, library
@@ -272,6 +301,7 @@ class Model(Simulator):
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
         self._front, self._source, self._origin = front, source, origin
+        self.compile_times: dict[str, float] = {}  # the seconds of each stage compile() ran (progress.py)
 
     def simulate_many(self, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
                       store=None, **simulate_kwargs):

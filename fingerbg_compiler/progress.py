@@ -17,7 +17,9 @@ stop the run), and in other threads, where Python runs no signal handlers, nothi
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import sys
 import time
 import warnings
 
@@ -90,3 +92,58 @@ class RunProgress:
     def close(self) -> None:
         if self.bar:
             self.bar.close()
+
+
+# --------------------------------------------------------------------------- compile()'s stages
+# A large model (the 3-D finger: elaboration, sympy and the C compiler take tens of seconds)
+# shows which stage it is in; a small one, or one loaded from the cache, shows nothing.
+
+COMPILE_STAGES = ("parse", "elaborate", "flatten", "vectors", "bond graph", "causality", "equations",
+                  "C code", "C compile", "model info")
+
+
+class CompileProgress:
+    """The stages of one `compile()`: `with stages("parse"): ...`.  `show` None: a tqdm bar once
+    the compile has taken `AUTO_BAR_AFTER` seconds (opened at the next stage), True: from the
+    start (a line per stage on standard error when tqdm is missing), False: none.  `times` holds
+    the seconds of each stage run, in order."""
+
+    def __init__(self, show: bool | None, name: str) -> None:
+        self.show, self.name = show, name
+        self.started = time.monotonic()
+        self.times: dict[str, float] = {}
+        self.bar = None  # None: not yet shown, False: none to show
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        if self.bar is None and self.show is not False and (
+                self.show or time.monotonic() - self.started >= AUTO_BAR_AFTER):
+            self._open_bar()
+        if self.bar:  # (drawn at every stage: there are ten; a stage skipped was kept in this process)
+            self.bar.n = COMPILE_STAGES.index(stage)
+            self.bar.set_description_str(f"compile {self.name}: {stage}")
+        start = time.monotonic()
+        yield
+        self.times[stage] = time.monotonic() - start
+        if self.bar is False and self.show:
+            print(f"compile {self.name}: {stage} {self.times[stage]:.2f} s", file=sys.stderr)
+
+    def _open_bar(self) -> None:
+        from .ensemble import MissingDependency, require
+
+        try:
+            tqdm = require("tqdm", "the progress bar of compile").tqdm
+        except MissingDependency:
+            self.bar = False
+            return
+        self.bar = tqdm(total=len(COMPILE_STAGES), unit="stage", leave=False, bar_format="{desc} [{n}/{total} "
+                        "stages, {elapsed}]")
+
+    def close(self) -> None:
+        if self.bar:
+            self.bar.close()
+
+
+def no_stages(stage: str):
+    """What `_analysed` uses when nobody watches: each stage in a context that does nothing."""
+    return contextlib.nullcontext()

@@ -2,21 +2,27 @@
 (fbg_options.progress, csrc/fbg_runtime.c), and simulate()'s bar and Interrupted on top of it
 (fingerbg_compiler/progress.py)."""
 import os
+import re
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from test_fast_switching import SQUARE, square_wave_integral
 
 import fingerbg_compiler as fb
+from fingerbg_compiler import model as model_module
+from fingerbg_compiler import progress as progress_module
+from fingerbg_compiler.progress import COMPILE_STAGES
 from fingerbg_compiler.simulation import ArgumentError
 
 # SQUARE: an auxiliary state integrating a square wave; thousands of switching events per second of
 # model time make a run long enough to be stopped while it runs.
+REPO = Path(__file__).resolve().parents[1]
 NO_CHATTER_GUARD = 10**9  # the square wave switches regularly: not chatter
 
 
@@ -147,3 +153,100 @@ def test_sigint_stops_a_long_run_with_its_partial_result(square):
     assert base == "KeyboardInterrupt"
     assert 0 < float(last_t) < 1e5 and int(rows) == float(last_t) + 1  # rows at t = 0, 1, ..., last_t
     assert float(last_x) == pytest.approx(square_wave_integral(1000, float(last_t)), abs=1e-4)
+
+
+# --------------------------------------------------------------------------- compile()'s stages
+
+
+SMALL = """\
+fingerbg 1
+# {tag}
+param k = 40 [N/m]
+Se drive(e = 1)
+C spring(stiffness = k)
+R damper(resistance = 1)
+1 v
+drive -> v -> spring, damper
+output x = spring.q [m]
+"""
+
+
+def fresh_model(tmp_path, tag: str):
+    """A model text no cache (of this process or on disk) has seen, so that every stage runs."""
+    path = tmp_path / f"{tag}.bg"
+    path.write_text(SMALL.format(tag=f"{tag} {time.time_ns()}"))
+    return path
+
+
+def shown_stages(text: str, name: str) -> list:
+    """The stages a bar (or the plain lines without tqdm) named, in order of first appearance."""
+    seen = []
+    for stage in re.findall(rf"compile {re.escape(name)}: ([a-zA-Z ]+?)(?: \[| \d)", text):
+        if stage not in seen:
+            seen.append(stage)
+    return seen
+
+
+def test_compile_with_progress_names_every_stage_in_pipeline_order(tmp_path, capsys):
+    pytest.importorskip("tqdm")
+    path = fresh_model(tmp_path, "staged")
+    start = time.monotonic()
+    model = fb.compile(path, cache_dir=tmp_path / "cache", progress=True)
+    wall = time.monotonic() - start
+    assert shown_stages(capsys.readouterr().err, "staged.bg") == list(COMPILE_STAGES)
+    assert list(model.compile_times) == list(COMPILE_STAGES)
+    assert all(t >= 0 for t in model.compile_times.values()) and sum(model.compile_times.values()) <= wall
+    again = fb.compile(path, cache_dir=tmp_path / "cache", progress=True)  # (the front end kept in this process)
+    assert list(again.compile_times) == ["C compile"]
+    assert again.simulate(t_end=1, dt=0.5)["x"][-1] == pytest.approx(1 / 40 * (1 - np.exp(-40)), rel=1e-4)
+
+
+def test_without_tqdm_progress_prints_a_line_per_stage(tmp_path, capsys, monkeypatch):
+    from fingerbg_compiler import ensemble
+
+    def no_tqdm(module, feature):
+        raise ensemble.MissingDependency(f"{feature} needs tqdm")
+
+    monkeypatch.setattr(ensemble, "require", no_tqdm)
+    fb.compile(fresh_model(tmp_path, "plain"), cache_dir=tmp_path / "cache", progress=True)
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.rsplit(" ", 2)[0] for line in lines] == [f"compile plain.bg: {s}" for s in COMPILE_STAGES]
+
+
+def test_a_quick_compile_shows_nothing_by_default(tmp_path, capsys):
+    model = fb.compile(fresh_model(tmp_path, "quiet"), cache_dir=tmp_path / "cache")
+    assert capsys.readouterr().err == ""
+    assert list(model.compile_times) == list(COMPILE_STAGES)  # (timed all the same)
+
+
+def test_a_slow_compile_shows_its_stages_from_the_first_after_the_delay(tmp_path, capsys, monkeypatch):
+    # A large model's parsing made slow by hand: the bar opens at the stage after the delay passed.
+    pytest.importorskip("tqdm")
+    monkeypatch.setattr(progress_module, "AUTO_BAR_AFTER", 0.2)
+    parse = model_module.parse_model
+
+    def slow_parse(*args):
+        time.sleep(0.3)
+        return parse(*args)
+
+    monkeypatch.setattr(model_module, "parse_model", slow_parse)
+    fb.compile(fresh_model(tmp_path, "slow"), cache_dir=tmp_path / "cache")
+    assert shown_stages(capsys.readouterr().err, "slow.bg") == list(COMPILE_STAGES[1:])
+
+
+def test_compile_progress_must_be_none_true_or_false(tmp_path):
+    with pytest.raises(ArgumentError, match="progress must be None"):
+        fb.compile(fresh_model(tmp_path, "bad"), cache_dir=tmp_path / "cache", progress="yes")
+
+
+def test_the_command_line_shows_the_stages_with_progress(tmp_path):
+    pytest.importorskip("tqdm")
+    path = fresh_model(tmp_path, "cli")
+    env = dict(os.environ, FINGERBG_CACHE=str(tmp_path / "cache"), PYTHONPATH=str(REPO))
+    command = [sys.executable, "-m", "fingerbg_compiler.cli", "compile", str(path), "-o", str(tmp_path / "out")]
+    shown = subprocess.run(command + ["--progress"], env=env, capture_output=True, text=True, timeout=300)
+    assert shown.returncode == 0, shown.stderr
+    assert shown_stages(shown.stderr, "cli.bg") == list(COMPILE_STAGES)
+    path.write_text(path.read_text() + "# changed\n")  # (compiled anew: every stage runs again)
+    quiet = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr  # not a terminal: no bar by default
