@@ -26,6 +26,7 @@ import os
 import pickle
 import threading
 import warnings
+import weakref
 from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
@@ -202,8 +203,9 @@ class Plan:
     kwargs: dict  # simulate()'s other arguments
     times: np.ndarray
     reduce: object  # None (the time series), "final", or a function of a Result
-    batch: int
+    batch: int  # the most runs of one batch
     first: int = 0
+    workers: int = 1  # the threads or Dask workers that share the batches
 
     def __len__(self) -> int:
         return len(self.params)
@@ -212,10 +214,17 @@ class Plan:
         return self.initial[k] if isinstance(self.initial, tuple) else self.initial
 
     def batches(self):
-        for start in range(0, len(self), self.batch):
-            stop = min(start + self.batch, len(self))
+        """The runs in batches that shrink as the runs left do ("guided" scheduling): each takes
+        1/(2 x workers) of the runs left, at most `batch`.  Few batches, and the last ones of one
+        run each, so that the workers finish together (with equal batches the last one alone
+        kept one worker busy while the other had finished)."""
+        start = 0
+        while start < len(self):
+            stop = start + min(self.batch, max(1, math.ceil((len(self) - start) / (2 * self.workers))))
+            stop = min(stop, len(self))
             initial = self.initial[start:stop] if isinstance(self.initial, tuple) else self.initial
             yield replace(self, params=self.params.rows(start, stop), initial=initial, first=self.first + start)
+            start = stop
 
 
 _NOT_KWARGS = {"params": "give the parameters as param_sets (a scalar in a dict of arrays is used by every run)",
@@ -229,8 +238,8 @@ _SOLVER_ARGUMENTS = ("rtol", "atol", "max_steps", "h_init", "h_max", "max_order"
 def make_plan(model, param_sets, initial, reduce, kwargs: dict, workers: int, most: int,
               in_memory: bool = True) -> Plan:
     """Everything checked once, before any run (a mistake common to all runs is one error, not one
-    per run), and the runs cut into batches: enough per worker for the load to even out, at most
-    `most` runs (a batch stops at its next run after Ctrl-C)."""
+    per run), and how the runs go in batches (Plan.batches): at most `most` runs each (a batch
+    stops at its next run after Ctrl-C, and the store's memory stays bounded)."""
     for name, hint in _NOT_KWARGS.items():
         if name in kwargs:
             raise ArgumentError(f"simulate_many: {name}= is not a simulate() argument here; {hint}")
@@ -245,8 +254,7 @@ def make_plan(model, param_sets, initial, reduce, kwargs: dict, workers: int, mo
     model.solver_options(*(given[name] for name in _SOLVER_ARGUMENTS))
     if reduce is not None and not (isinstance(reduce, str) and reduce == "final") and not callable(reduce):
         raise ArgumentError(f"reduce must be \"final\" or a function of a Result, got {brief(reduce)}")
-    batch = max(1, min(most, math.ceil(len(table) / (8 * workers))))
-    plan = Plan(table, _initial_values(model, initial, len(table)), dict(kwargs), times, reduce, batch)
+    plan = Plan(table, _initial_values(model, initial, len(table)), dict(kwargs), times, reduce, most, workers=workers)
     if reduce is None and in_memory:
         _check_block_size(model, plan, given["max_result_bytes"])
     return plan
@@ -498,14 +506,31 @@ def _collect(sink: _Sink, bar, batch: Batch) -> None:
     bar.update(len(batch.status))
 
 
-def _run_dask(client, model, plan: Plan, sink: _Sink, bar) -> None:
-    """The batches as Dask tasks; the model goes once to every worker (scatter, broadcast)."""
-    distributed = require("dask.distributed", "simulate_many(client=...)")
+# model -> {client id: the future of the model on that client's workers}: the model goes to the
+# workers once, not once per simulate_many (pickling and loading it there cost the planar finger
+# ~0.1 s a call); the entry goes with the model, and with it the copies on the workers.
+_SHIPPED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _shipped(client, model):
+    """The model on the workers of `client` (scattered to every worker once, again if they lost it)."""
+    remote = _SHIPPED.get(model, {}).get(client.id)
+    if remote is not None and remote.status == "finished" and remote.client is client:
+        return remote
     try:
         remote = client.scatter(model, broadcast=True, hash=False)
     except Exception as exc:  # noqa: BLE001 (how a worker process fails to receive the model varies)
         raise FingerbgError(f"the model could not be sent to the Dask workers ({type(exc).__name__}: "
                             f"{str(exc)[:300]}); workers in other processes need a Model that pickles") from None
+    live = {cid: f for cid, f in _SHIPPED.get(model, {}).items() if f.client.status == "running"}
+    _SHIPPED[model] = {**live, client.id: remote}
+    return remote
+
+
+def _run_dask(client, model, plan: Plan, sink: _Sink, bar) -> None:
+    """The batches as Dask tasks; the model goes once to every worker (scatter, broadcast)."""
+    distributed = require("dask.distributed", "simulate_many(client=...)")
+    remote = _shipped(client, model)
     futures = [client.submit(run_batch, remote, part, None, True, pure=False) for part in plan.batches()]
     pending = set(futures)
     try:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import operator
-from dataclasses import MISSING, asdict, dataclass
+from dataclasses import MISSING, dataclass, fields
 
 import sympy as sp
 
@@ -264,7 +264,9 @@ class ModelInfo:
     def to_json(self) -> str:
         if not self.cacheable:
             raise ValueError("a model with a default outside the tree's vocabulary is not cached")
-        return json.dumps(asdict(self))
+        # (fields() and not asdict(): the fields are plain JSON data already, and asdict's deep copy
+        # of the trees took 60 ms for the planar finger, paid by every pickle of a model)
+        return json.dumps({f.name: getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def from_json(cls, text: str) -> "ModelInfo":

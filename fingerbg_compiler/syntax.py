@@ -1069,15 +1069,17 @@ def _kind_of(statement) -> str:
 MAX_UNIT_LENGTH = 40
 # What a unit may hold: letters (also µ, Ω, Å), digits, white space and the signs of unit
 # algebra; nothing that could mean something in the C, HTML or XML a unit may travel to.
-_UNIT_TEXT = re.compile(r"[^\W_]|[ _.*/^()%+\-·°']")
+_UNIT_SIGN = r"[^\W_]|[ _.*/^()%+\-·°']"
+_UNIT_SIGNS = re.compile(f"(?:{_UNIT_SIGN})*")
+_UNIT_TEXT = re.compile(_UNIT_SIGN)
 
 
 def unit_fault(text: str) -> str | None:
     """What is wrong with the text of a unit (`N*m/rad`, `kg m^2`, `-`), or None."""
     if len(text) > MAX_UNIT_LENGTH:
         return f"is longer than {MAX_UNIT_LENGTH} characters"
-    bad = next((c for c in text if not _UNIT_TEXT.fullmatch(c)), None)
-    if bad is not None:
+    if not _UNIT_SIGNS.fullmatch(text):
+        bad = next(c for c in text if not _UNIT_TEXT.fullmatch(c))
         return (f"holds {bad!r}: a unit is letters, digits, spaces and . * / ^ ( ) % + - · ° ' _ "
                 "(e.g. [N*m/rad], [kg m^2])")
     if "/*" in text or "*/" in text:

@@ -151,7 +151,16 @@ def test_32_runs_on_a_dask_cluster_of_two_processes_equal_serial_runs(msd):
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         ensemble = msd.simulate_many(SWEEP, client=client, progress=False, **RUN)
+        shipped = models_on_workers(client)
+        again = msd.simulate_many(SWEEP, client=client, progress=False, **RUN)
+        assert len(shipped) == 1 and models_on_workers(client) == shipped  # sent once, not once per call
     assert_runs_equal_serial(msd, ensemble, SWEEP, **RUN)
+    assert np.array_equal(again.data, ensemble.data)
+
+
+def models_on_workers(client) -> list:
+    """The keys of the Model objects the cluster holds (client.scatter names them Model-<id>)."""
+    return sorted({str(k) for keys in client.has_what().values() for k in keys if str(k).startswith("Model-")})
 
 
 @pytest.mark.finger
