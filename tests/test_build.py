@@ -53,7 +53,7 @@ output P = damper.e*damper.f
 HOSTILE = """\
 fingerbg 1
 # mass, spring, damper driven by a sine force
-param x     = 1.0   [*/ int evil; /*]
+param x     = 1.0   [kg]
 param xdot  = 40.0  [N/m]
 param v0    = 0.8   [N*s/m]
 param MODEL = 2.0   [N]
@@ -230,6 +230,12 @@ def test_c_comments_name_every_element_and_its_line(msd, files):
     # the state and parameter tables in the header comment
     assert "x[0]  mass.p" in code and "x[1]  spring.q" in code
     assert "p[1]  k [N/m]" in code
+
+
+def test_a_unit_that_would_end_a_c_comment_is_refused_at_its_place(cache):
+    # (units never go into the C code; the parser refuses what could mean something there anyway)
+    with pytest.raises(fb.ModelError, match=r"<string>:3:15: error: the unit \[\*/ int evil; /\*\] holds ';'"):
+        fb.compile(HOSTILE.replace("param x     = 1.0   [kg]", "param x = 1.0 [*/ int evil; /*]"))
 
 
 def test_no_model_identifier_in_c_code(cache, files, msd):

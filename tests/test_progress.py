@@ -213,7 +213,8 @@ def test_without_tqdm_progress_prints_a_line_per_stage(tmp_path, capsys, monkeyp
     assert [line.rsplit(" ", 2)[0] for line in lines] == [f"compile plain.bg: {s}" for s in COMPILE_STAGES]
 
 
-def test_a_quick_compile_shows_nothing_by_default(tmp_path, capsys):
+def test_a_compile_quicker_than_the_delay_shows_nothing_by_default(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(progress_module, "AUTO_BAR_AFTER", 60.0)  # (2 s: a loaded machine may take that here)
     model = fb.compile(fresh_model(tmp_path, "quiet"), cache_dir=tmp_path / "cache")
     assert capsys.readouterr().err == ""
     assert list(model.compile_times) == list(COMPILE_STAGES)  # (timed all the same)
@@ -222,11 +223,12 @@ def test_a_quick_compile_shows_nothing_by_default(tmp_path, capsys):
 def test_a_slow_compile_shows_its_stages_from_the_first_after_the_delay(tmp_path, capsys, monkeypatch):
     # A large model's parsing made slow by hand: the bar opens at the stage after the delay passed.
     pytest.importorskip("tqdm")
-    monkeypatch.setattr(progress_module, "AUTO_BAR_AFTER", 0.2)
+    fb.compile(fresh_model(tmp_path, "warm"), cache_dir=tmp_path / "cache", progress=False)  # (the parser built)
+    monkeypatch.setattr(progress_module, "AUTO_BAR_AFTER", 1.0)
     parse = model_module.parse_model
 
     def slow_parse(*args):
-        time.sleep(0.3)
+        time.sleep(1.5)
         return parse(*args)
 
     monkeypatch.setattr(model_module, "parse_model", slow_parse)
