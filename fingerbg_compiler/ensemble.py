@@ -26,6 +26,7 @@ import os
 import pickle
 import threading
 import warnings
+import weakref
 from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
@@ -41,6 +42,7 @@ from .simulation import (
     SimulationWarning,
     brief,
     time_grid,
+    vector_entries,
     whole_number,
 )
 
@@ -201,8 +203,9 @@ class Plan:
     kwargs: dict  # simulate()'s other arguments
     times: np.ndarray
     reduce: object  # None (the time series), "final", or a function of a Result
-    batch: int
+    batch: int  # the most runs of one batch
     first: int = 0
+    workers: int = 1  # the threads or Dask workers that share the batches
 
     def __len__(self) -> int:
         return len(self.params)
@@ -211,10 +214,17 @@ class Plan:
         return self.initial[k] if isinstance(self.initial, tuple) else self.initial
 
     def batches(self):
-        for start in range(0, len(self), self.batch):
-            stop = min(start + self.batch, len(self))
+        """The runs in batches that shrink as the runs left do ("guided" scheduling): each takes
+        1/(2 x workers) of the runs left, at most `batch`.  Few batches, and the last ones of one
+        run each, so that the workers finish together (with equal batches the last one alone
+        kept one worker busy while the other had finished)."""
+        start = 0
+        while start < len(self):
+            stop = start + min(self.batch, max(1, math.ceil((len(self) - start) / (2 * self.workers))))
+            stop = min(stop, len(self))
             initial = self.initial[start:stop] if isinstance(self.initial, tuple) else self.initial
             yield replace(self, params=self.params.rows(start, stop), initial=initial, first=self.first + start)
+            start = stop
 
 
 _NOT_KWARGS = {"params": "give the parameters as param_sets (a scalar in a dict of arrays is used by every run)",
@@ -229,8 +239,8 @@ _SOLVER_ARGUMENTS = ("rtol", "atol", "max_steps", "h_init", "h_max", "max_order"
 def make_plan(model, param_sets, initial, reduce, kwargs: dict, workers: int, most: int,
               in_memory: bool = True) -> Plan:
     """Everything checked once, before any run (a mistake common to all runs is one error, not one
-    per run), and the runs cut into batches: enough per worker for the load to even out, at most
-    `most` runs (a batch stops at its next run after Ctrl-C)."""
+    per run), and how the runs go in batches (Plan.batches): at most `most` runs each (a batch
+    stops at its next run after Ctrl-C, and the store's memory stays bounded)."""
     for name, hint in _NOT_KWARGS.items():
         if name in kwargs:
             raise ArgumentError(f"simulate_many: {name}= is not a simulate() argument here; {hint}")
@@ -245,8 +255,7 @@ def make_plan(model, param_sets, initial, reduce, kwargs: dict, workers: int, mo
     model.solver_options(*(given[name] for name in _SOLVER_ARGUMENTS))
     if reduce is not None and not (isinstance(reduce, str) and reduce == "final") and not callable(reduce):
         raise ArgumentError(f"reduce must be \"final\" or a function of a Result, got {brief(reduce)}")
-    batch = max(1, min(most, math.ceil(len(table) / (8 * workers))))
-    plan = Plan(table, _initial_values(model, initial, len(table)), dict(kwargs), times, reduce, batch)
+    plan = Plan(table, _initial_values(model, initial, len(table)), dict(kwargs), times, reduce, most, workers=workers)
     if reduce is None and in_memory:
         _check_block_size(model, plan, given["max_result_bytes"])
     return plan
@@ -498,14 +507,31 @@ def _collect(sink: _Sink, bar, batch: Batch) -> None:
     bar.update(len(batch.status))
 
 
-def _run_dask(client, model, plan: Plan, sink: _Sink, bar) -> None:
-    """The batches as Dask tasks; the model goes once to every worker (scatter, broadcast)."""
-    distributed = require("dask.distributed", "simulate_many(client=...)")
+# model -> {client id: the future of the model on that client's workers}: the model goes to the
+# workers once, not once per simulate_many (pickling and loading it there cost the planar finger
+# ~0.1 s a call); the entry goes with the model, and with it the copies on the workers.
+_SHIPPED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _shipped(client, model):
+    """The model on the workers of `client` (scattered to every worker once, again if they lost it)."""
+    remote = _SHIPPED.get(model, {}).get(client.id)
+    if remote is not None and remote.status == "finished" and remote.client is client:
+        return remote
     try:
         remote = client.scatter(model, broadcast=True, hash=False)
     except Exception as exc:  # noqa: BLE001 (how a worker process fails to receive the model varies)
         raise FingerbgError(f"the model could not be sent to the Dask workers ({type(exc).__name__}: "
                             f"{str(exc)[:300]}); workers in other processes need a Model that pickles") from None
+    live = {cid: f for cid, f in _SHIPPED.get(model, {}).items() if f.client.status == "running"}
+    _SHIPPED[model] = {**live, client.id: remote}
+    return remote
+
+
+def _run_dask(client, model, plan: Plan, sink: _Sink, bar) -> None:
+    """The batches as Dask tasks; the model goes once to every worker (scatter, broadcast)."""
+    distributed = require("dask.distributed", "simulate_many(client=...)")
+    remote = _shipped(client, model)
     futures = [client.submit(run_batch, remote, part, None, True, pure=False) for part in plan.batches()]
     pending = set(futures)
     try:
@@ -591,7 +617,7 @@ class _Sink:
                         self.plan.params, self.status, dict(zip(STAT_NAMES, self.stats.T)),
                         [self.errors[run] for run in sorted(self.errors)],
                         dict(sorted(self.warnings.items())), _settings(self.plan.kwargs),
-                        Path(self.store) if self.store is not None else None)
+                        Path(self.store) if self.store is not None else None, self.model.units)
 
 
 def _settings(kwargs: dict) -> dict:
@@ -631,7 +657,7 @@ class _StoreWriter:
         rows = slice(batch.first, batch.first + n)
         ds = _dataset(self.xr, names, plan.times if plan.reduce is None else None, data,
                       plan.params.rows(rows.start, rows.stop), batch.status, np.arange(rows.start, rows.stop),
-                      _settings(plan.kwargs))
+                      _settings(plan.kwargs), self.sink.model.units)
         if self.written:
             ds.to_zarr(self.path, append_dim="run", zarr_format=2)
         else:
@@ -645,19 +671,29 @@ def _totals(status: np.ndarray, stats: dict) -> dict:
     return {"n_runs": int(status.size), **counts, **sums}
 
 
-def _dataset(xr, names, times, data, params: ParamTable, status, runs, attrs: dict):
-    """The Dataset of a block of runs: dims (run, time) (only run for a reduce)."""
+def _dataset(xr, names, times, data, params: ParamTable, status, runs, attrs: dict, units: Mapping):
+    """The Dataset of a block of runs: dims (run, time) (only run for a reduce); a variable or
+    swept parameter the model gives a unit has it as attrs["units"], as CF and xarray expect."""
     clash = [n for n in names if n in COORDINATES or n in params.names]
     if clash:
         raise FingerbgError(f"the model's variable {clash[0]!r} has the name of a coordinate of the Dataset "
                             f"({', '.join(COORDINATES + params.names)})")
     coords = {"run": runs, "status": ("run", np.array(STATUS, dtype=str)[status])}
-    coords.update({name: ("run", params.values[:, j]) for j, name in enumerate(params.names)})
+    coords.update({name: ("run", params.values[:, j], _unit_attrs(units, name)) for j, name in enumerate(params.names)})
     dims = ("run",)
     if times is not None:
         coords["time"], dims = times, ("run", "time")
-    variables = {name: (dims, data[..., j]) for j, name in enumerate(names)}
+    variables = {name: (dims, data[..., j], _unit_attrs(units, name)) for j, name in enumerate(names)}
     return xr.Dataset(variables, coords, attrs)
+
+
+def _unit_attrs(units: Mapping, name: str) -> dict:
+    return {"units": units[name]} if name in units else {}
+
+
+def labelled(name: str, units: Mapping) -> str:
+    """`name [unit]` for a plot's label, or the name alone when it has no unit."""
+    return f"{name} [{units[name]}]" if name in units else name
 
 
 # ------------------------------------------------------------------------------------ the ensemble
@@ -680,6 +716,7 @@ class Ensemble:
     warnings: dict
     settings: dict = field(default_factory=dict)
     store: Path | None = None
+    units: dict = field(default_factory=dict)  # {name: unit} of the model's states, parameters and outputs
 
     def __len__(self) -> int:
         return self.status.size
@@ -707,7 +744,8 @@ class Ensemble:
             [self.to_xarray()[n].values[run] for n in self.names], axis=-1)
         ns = len(self.state_names)
         return Result(self.times, self.names[:ns], self.names[ns:], block[:, :ns], block[:, ns:],
-                      {k: v[run] for k, v in self.stats.items()}, self.params.run(run), self.warnings.get(run, []))
+                      {k: v[run] for k, v in self.stats.items()}, self.params.run(run), self.warnings.get(run, []),
+                      units={n: self.units[n] for n in self.names if n in self.units})
 
     def to_xarray(self):
         """A Dataset: dims run x time, the swept parameters and the status as coordinates on run, the
@@ -716,7 +754,8 @@ class Ensemble:
         if self.store is not None:
             return xr.open_zarr(self.store, zarr_format=2)
         attrs = {**_settings(self.settings), **_totals(self.status, self.stats)}
-        return _dataset(xr, self.names, self.times, self.data, self.params, self.status, np.arange(len(self)), attrs)
+        return _dataset(xr, self.names, self.times, self.data, self.params, self.status, np.arange(len(self)), attrs,
+                        self.units)
 
     def to_pandas(self):
         """Long format: one row per run and output time, columns run, time, status, the swept
@@ -758,7 +797,7 @@ def _plot_across(ensemble: Ensemble, values: np.ndarray, ok: np.ndarray, across:
         ax.plot(x[rows], values[rows], "o-", label=label)
     if len(groups) > 1:
         ax.legend()
-    ax.set_xlabel(across or "run")
+    ax.set_xlabel(labelled(across, ensemble.units) if across else "run")
 
 
 def plot_ensemble(ensemble: Ensemble, name: str, hue: str | None, ax):
@@ -775,11 +814,11 @@ def plot_ensemble(ensemble: Ensemble, name: str, hue: str | None, ax):
         if hue is not None:
             lines.set_array(ensemble[hue][ok])
             lines.set_cmap("viridis")
-            ax.figure.colorbar(lines, ax=ax, label=hue)
+            ax.figure.colorbar(lines, ax=ax, label=labelled(hue, ensemble.units))
         ax.add_collection(lines)
         ax.autoscale_view()
         ax.set_xlabel("time")
-    ax.set_ylabel(name)
+    ax.set_ylabel(labelled(name, ensemble.units))
     return ax
 
 
@@ -849,9 +888,10 @@ def result_html(result: Result) -> str:
     return (f"<div><b>Result</b>: {len(t)} output times, {html.escape(span)}; "
             f"{result.stats.get('n_events', len(result.events))} switching events, {len(result.warnings)} warnings, "
             f"{len(result.violations)} invariant violations"
-            + _html_table("states", ("name", "final value"), [(n, f"{v:.6g}") for n, v in zip(result.state_names, final)])
-            + _html_table("outputs", ("name", "final value"),
-                          [(n, f"{v:.6g}") for n, v in zip(result.output_names, final_out)])
+            + _html_table("states", ("name", "final value", "unit"),
+                          [(n, f"{v:.6g}", result.units.get(n, "")) for n, v in zip(result.state_names, final)])
+            + _html_table("outputs", ("name", "final value", "unit"),
+                          [(n, f"{v:.6g}", result.units.get(n, "")) for n, v in zip(result.output_names, final_out)])
             + _html_table("solver stats", ("stat", "value"), items, open_below=0)
             + "</div>")
 
@@ -866,11 +906,11 @@ def model_html(model) -> str:
     name = html.escape(str(model._origin[1])) if getattr(model, "_origin", None) else "model"
     return (f"<div><b>Model</b> {name}: {len(model.state_names)} states, {len(model.parameter_names)} parameters, "
             f"{len(model.output_names)} outputs"
-            + _html_table("states", ("name", "initial value (defaults)"),
-                          [(n, f"{v:.6g}") for n, v in zip(model.state_names, initial)])
-            + _html_table("parameters", ("name", "default"),
-                          [(n, f"{v:.6g}") for n, v in zip(model.parameter_names, defaults)])
-            + _html_table("outputs", ("name",), [(n,) for n in model.output_names])
+            + _html_table("states", ("name", "initial value (defaults)", "unit"),
+                          [(n, f"{v:.6g}", model.units.get(n, "")) for n, v in zip(model.state_names, initial)])
+            + _html_table("parameters", ("name", "default", "unit"),
+                          [(n, f"{v:.6g}", model.units.get(n, "")) for n, v in zip(model.parameter_names, defaults)])
+            + _html_table("outputs", ("name", "unit"), [(n, model.units.get(n, "")) for n in model.output_names])
             + "</div>")
 
 
@@ -881,7 +921,7 @@ def result_to_xarray(result: Result):
     as attributes (not the events)."""
     xr = require("xarray", "Result.to_xarray()")
     attrs = {k: v for k, v in result.stats.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
-    variables = {n: ("time", result[n]) for n in result.names}
+    variables = {n: ("time", result[n], _unit_attrs(result.units, n)) for n in result.names}
     return xr.Dataset(variables, {"time": result.t}, attrs)
 
 
@@ -897,26 +937,39 @@ MAX_PLOTTED = 12  # result.plot() without names plots the outputs when there are
 
 def plot_result(result: Result, names, ax=None, units: Mapping | None = None):
     """`names` (default: the outputs, or the states of a model without outputs) against time; a
-    vector or matrix name plots its entries.  `units` maps names to units for the labels."""
+    vector or matrix name plots its entries.  The labels carry the model's units (result.units),
+    `units` adding or replacing some (`{"t": "s"}`: the model gives time none)."""
     plt = require("matplotlib.pyplot", "Result.plot()")
     if not names:
         names = result.output_names or result.state_names
         if len(names) > MAX_PLOTTED:
             raise ArgumentError(f"the result has {len(names)} outputs; name the ones to plot, e.g. "
                                 f"result.plot({names[0]!r}, {names[1]!r})")
-    units = dict(units or {})
+    units = {**result.units, **_vector_units(result, names), **(units or {})}
     ax = ax if ax is not None else plt.subplots()[1]
     for name in names:
         series = result[name]  # (a KeyError names the variables there are)
-        label = f"{name} [{units[name]}]" if name in units else name
+        label = labelled(name, units)
         if series.ndim == 1:
             ax.plot(result.t, series, label=label)
         else:
             for k, column in enumerate(series.reshape(len(result.t), -1).T):
                 ax.plot(result.t, column, label=f"{label}[{k + 1}]")
-    ax.set_xlabel(f"t [{units['t']}]" if "t" in units else "t")
+    ax.set_xlabel(labelled("t", units))
     if len(names) == 1 and result[names[0]].ndim == 1:
-        ax.set_ylabel(f"{names[0]} [{units[names[0]]}]" if names[0] in units else names[0])
+        ax.set_ylabel(labelled(names[0], units))
     else:
         ax.legend()
     return ax
+
+
+def _vector_units(result: Result, names) -> dict:
+    """The unit of a vector or matrix name (`r` for r[1], r[2], r[3]) when its entries share one."""
+    out = {}
+    for name in names:
+        entries = None if name in result.state_names + result.output_names else vector_entries(name, result.names)
+        if entries:
+            found = {result.units.get(n) for n in entries[1]}
+            if len(found) == 1 and None not in found:
+                out[name] = found.pop()
+    return out

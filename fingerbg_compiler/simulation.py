@@ -132,6 +132,8 @@ class Result:
     sensitivity_parameters: tuple = ()
     state_sensitivities: np.ndarray | None = None
     output_sensitivities: np.ndarray | None = None
+    # {name: unit} of the states and outputs the model gives a unit (shared by a model's results)
+    units: dict = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> np.ndarray:
         """A series by name; a vector or matrix of the model (`r` for r[1], r[2], r[3]) as an array
@@ -200,7 +202,8 @@ class Result:
         return result_to_pandas(self)
 
     def plot(self, *names: str, ax=None, units=None):
-        """The named series against time with matplotlib (default: the outputs); returns the Axes."""
+        """The named series against time with matplotlib (default: the outputs), labelled with the
+        model's units (`units` adds or replaces some: {"t": "s"}); returns the Axes."""
         from .ensemble import plot_result
         return plot_result(self, names, ax, units)
 
@@ -374,17 +377,23 @@ def _shape_text(shape: tuple) -> str:
 class Simulator:
     """Argument handling common to the C path and the reference."""
 
-    def __init__(self, state_names, parameter_names, output_names, defaults, widths=(), input_names=()) -> None:
+    def __init__(self, state_names, parameter_names, output_names, defaults, widths=(), input_names=(),
+                 units=None) -> None:
         """`defaults`: for each parameter, then each input, a number, or (function, indices of the
         earlier parameters it reads) for a default written as an expression of them.  `widths`: the
         smoothing widths that read parameters, (description, (function, indices)), checked
         whenever a run overrides a parameter they read.  `input_names`: the top-level inputs,
-        whose slots follow the parameters' in the vector the model functions read."""
+        whose slots follow the parameters' in the vector the model functions read.  `units`:
+        {name: unit} of the states, parameters and outputs that the model file gives one
+        (ModelInfo.units)."""
         self.state_names = tuple(state_names)
         self.parameter_names = tuple(parameter_names)
         self.input_names = tuple(input_names)
         self._slot_names = self.parameter_names + self.input_names
         self.output_names = tuple(output_names)
+        self.units = dict(units or {})
+        # What every Result of this model shares (not copied per run: simulate_many makes many).
+        self.result_units = {n: self.units[n] for n in self.state_names + self.output_names if n in self.units}
         self._defaults = list(defaults)
         self._widths = list(widths)
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
@@ -743,7 +752,7 @@ class Simulator:
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
         result = Result(times, self.state_names, self.output_names, states, outputs, stats,
-                        dict(zip(self.parameter_names, p.tolist())), notes)
+                        dict(zip(self.parameter_names, p.tolist())), notes, units=self.result_units)
         if sensitivity is not None:
             result.sensitivity_parameters = request_names
             result.state_sensitivities, result.output_sensitivities = sensitivity
