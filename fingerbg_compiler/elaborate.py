@@ -22,6 +22,8 @@ size of an array.  Errors name the line written, and the index or row that faile
 """
 from __future__ import annotations
 
+import collections
+import contextlib
 import dataclasses
 import itertools
 import math
@@ -969,15 +971,53 @@ def elaborate(model: ast.ModelFile, define: dict | None = None) -> ast.ModelFile
 def _connected(work: _Elaboration, top: _Body) -> tuple[tuple, tuple]:
     """The definitions and the top-level elements with their typed ports bound (connectors.py)."""
     connectors, errors = work.library.connectors, work.errors
-    types = {name: points.port_types(d, connectors, errors) for name, d in work.output.items()}
+    chains = _first_instances(top.elements, work.output)
+    types = {}
+    for name, d in work.output.items():
+        with _in_instance(errors, chains.get(name)):
+            types[name] = points.port_types(d, connectors, errors)
     definitions = []
     for name, d in work.output.items():
         untyped = frozenset(p.name for p in d.ports if p.connector is None)
-        elements = points.bind_points(d.elements, d.bonds, types, types[name], untyped, f"definition {name}", errors)
+        with _in_instance(errors, chains.get(name)):
+            elements = points.bind_points(d.elements, d.bonds, types, types[name], untyped, f"definition {name}",
+                                          errors)
         definitions.append(dataclasses.replace(points.with_inputs(d, types[name]), elements=elements))
     points.dotted_signals_at_top(top.signals, errors)
     elements = points.bind_points(top.elements, top.bonds, types, {}, frozenset(), "the model", errors)
     return tuple(definitions), elements
+
+
+def _first_instances(elements, definitions: dict) -> dict[str, tuple]:
+    """For each definition used, the chain of instances through which it is first instantiated
+    (innermost first, as flatten gives Location.instances: (path, definition, location)), so
+    that an error found in the definition itself names an instance of it, `tendon[2].hook`."""
+    chains: dict[str, tuple] = {}
+    pending = collections.deque((e, "", ()) for e in elements)
+    while pending:
+        e, prefix, outer = pending.popleft()
+        if e.kind not in definitions or e.kind in chains:
+            continue
+        location = dataclasses.replace(e.location, instances=outer)
+        chain = ((prefix + e.name, e.kind, location),) + outer
+        chains[e.kind] = chain
+        pending.extend((inner, prefix + e.name + ".", chain) for inner in definitions[e.kind].elements)
+    return chains
+
+
+@contextlib.contextmanager
+def _in_instance(errors: ErrorCollector, chain: tuple | None):
+    """The diagnostics reported inside the block, placed in the instance chain `chain`."""
+    start = len(errors.diagnostics)
+    try:
+        yield
+    finally:
+        if chain:
+            for k in range(start, len(errors.diagnostics)):
+                d = errors.diagnostics[k]
+                if d.location is not None and not d.location.instances:
+                    errors.diagnostics[k] = dataclasses.replace(
+                        d, location=dataclasses.replace(d.location, instances=chain))
 
 
 def _included(model: ast.ModelFile, work: _Elaboration) -> list[tuple[ast.ModelFile, dict]]:

@@ -426,3 +426,37 @@ def test_a_point_port_joins_only_a_port_of_its_connector():
     message = error_of(text)
     assert "error: bond body.p -> pl.q joins the Point port 'body.p' (a bond of dimension 3) to 'pl.q', which is " \
            "not a Point port (in the model)" in message, message
+
+
+def test_a_point_port_error_inside_a_definition_names_the_instance_chain():
+    """A connector error found in a definition (not in the top model) names the instance through
+    which the definition is used, innermost first, as flatten's errors do."""
+    text = """fingerbg 1
+connector Point[3](r[3])
+model Seg(Point a)
+    1 Q
+    a -> Q
+end
+model Tendon(b)
+    Seg hook()
+    Se[3] z(e = 0)
+    z -> hook.a
+    Se s(e = 1)
+    s -> b
+end
+model Finger()
+    Tendon tendon[2]()
+    for i in 1:2
+        Sf f{i}(f = 0)
+        tendon[i].b -> f{i}
+    end
+end
+Finger finger()
+"""
+    message = error_of(text)
+    assert "m.bg:5:7: error: bond a -> Q joins the Point port 'a' (a bond of dimension 3) to 1 'Q' of dimension 1 " \
+           "(in definition Seg)" in message, message
+    assert "m.bg:8:9: note: in instance 'finger.tendon[1].hook' of Seg" in message, message
+    assert "m.bg:15:12: note: in instance 'finger.tendon[1]' of Tendon" in message, message
+    assert "m.bg:21:8: note: in instance 'finger' of Finger" in message, message
+    assert "m.bg:10:7: error: the r of the port 'hook.a' is given by nothing it is connected to" in message, message
