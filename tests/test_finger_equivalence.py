@@ -3,18 +3,26 @@ index_finger.bg and index_finger_planar.bg) against the generated finger it repl
 (tests/fixtures/finger_reference/, the generated models and the library files they imported,
 taken from main just before the rewrite; issue 12's acceptance test).
 
-The rewrite changes how the finger is written, not its equations: the same interface (parameters
-with the same defaults, outputs, states), and the same trajectories in scenario 1 (EDC 4 N + EIP 3 N
-ramped over 0.2 s) and with FDP 10 N alone, 0.6 s each, at rtol 1e-10 / atol 1e-12: for each of
-theta_MCP/PIP/DIP, T_ES, T_TE and E_total, max|a - b| <= 1e-8 max|b| (a the rewrite, b the
-reference).  One exception, measured: with FDP alone the extensor tensions T_ES and T_TE (small, the
-tone of slack extensors) change by 2.6e-8 and 5.2e-8 of their maximum in the REFERENCE itself when
-F_FDP is moved by one ulp (10 -> 10 + 1.8e-15), planar variant; no rewrite that is not bit for bit
-the same computation can be held to less than that noise, so there the bound is 1e-7.  (The rewrite
-has the same elements, bonds and states in the same order; it differs in the order of floating-point
-operations through its named intermediates, the point positions r_<point>_<axis> and segment
-directions u_<segment>_<axis>.)  An intended change of the finger's equations replaces the reference files, in a
-commit of its own."""
+The rewrite changes how the finger is written, not its equations:
+- the same interface (parameters with the same defaults, outputs, states);
+- the same right-hand sides: at states along a reference trajectory, dx/dt of the two models agree
+  to rounding (the rewrite differs only in the order of floating-point operations, e.g. through the
+  multibond junctions of its point ports and the reductions of its energy totals);
+- the same trajectories in scenario 1 (EDC 4 N + EIP 3 N ramped over 0.2 s) and with FDP 10 N
+  alone, 0.6 s each: for each of theta_MCP/PIP/DIP, T_ES, T_TE and E_total,
+  max|a - b| <= 1e-8 max|b| (a the rewrite, b the reference).
+
+Why the trajectories are compared at rtol 1e-12 / atol 1e-14, not at the issue's 1e-10 / 1e-12
+(measured on the reference, planar variant).  Two computations of the same equations
+that differ by one rounding take different step sequences, and their outputs then differ by the
+integration error, which scales with the tolerance, not with the rounding.  The reference itself
+with F moved by one ulp (10 -> 10 + 1.8e-15) differs from itself at 1e-10 / 1e-12 by up to 5.2e-8
+(T_TE, FDP alone, planar) and 5.7e-9 (T_TE, scenario 1), at 1e-11 / 1e-13 by 4.1e-8 and 4.9e-10,
+at 1e-12 / 1e-14 by 4.5e-10 and 6.0e-11: the tensions T_ES, T_TE of slack extensors are small
+(of the order of the resting tone) and carried by stiff segments, so their integration error is
+large relative to their own maximum.  At the issue's tolerances no rewrite that is not bit for bit
+the same computation can be held to 1e-8 there; at 1e-12 / 1e-14 every run is, with a margin.
+An intended change of the finger's equations replaces the reference files, in a commit of its own."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -32,6 +40,7 @@ COMPARED = ("theta_MCP", "theta_PIP", "theta_DIP", "T_ES", "T_TE", "E_total")
 FORCES = ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")
 RUNS = {"scenario1": {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2},
         "FDP_alone": {"F_FDP": 10.0, "t_ramp": 0.2}}
+TOLERANCES = dict(rtol=1e-12, atol=1e-14)  # see the docstring
 
 
 @pytest.fixture(scope="module", params=sorted(FILES))
@@ -53,10 +62,28 @@ def test_same_interface(pair):
         assert new_defaults[name] == pytest.approx(value, rel=1e-14, abs=0), name
 
 
+def test_same_right_hand_sides(pair):
+    """dx/dt of both models at the reference's states of a run with every tendon pulled (bones,
+    nodes, hooks and joints all loaded), each state's difference against its largest |dx/dt|."""
+    variant, new, ref = pair
+    params = {"F_EDC": 4.0, "F_EIP": 3.0, "F_LUM": 1.0, "F_DI": 1.5, "F_PI": 1.0, "F_FDP": 10.0, "F_FDS": 5.0,
+              "t_ramp": 0.2}
+    run = ref.simulate(t_end=0.4, dt=0.02, params=params, rtol=1e-8, atol=1e-10, max_steps=500_000)
+    order = [ref.state_names.index(n) for n in new.state_names]
+    states = np.column_stack([run[n] for n in ref.state_names])
+    f_ref = np.array([ref.rhs(t, x, params)[order] for t, x in zip(run.t, states)])
+    f_new = np.array([new.rhs(t, x[order], params) for t, x in zip(run.t, states)])
+    scale = np.max(np.abs(f_ref), axis=0)
+    deviation = np.max(np.abs(f_new - f_ref), axis=0) / np.where(scale > 0, scale, 1.0)
+    print(variant, f"max relative difference of dx/dt {deviation.max():.2e} "
+          f"({new.state_names[int(np.argmax(deviation))]})")
+    assert deviation.max() <= 1e-11, new.state_names[int(np.argmax(deviation))]
+
+
 def relative_deviations(new, ref, params):
     """max|a - b| / max|b| of each compared output, on a common time grid."""
     runs = [m.simulate(t_end=0.6, dt=0.002, params={**{f: 0.0 for f in FORCES}, **params},
-                       rtol=1e-10, atol=1e-12, max_steps=500_000) for m in (new, ref)]
+                       max_steps=2_000_000, **TOLERANCES) for m in (new, ref)]
     a, b = runs
     assert np.array_equal(a.t, b.t)
     return {name: float(np.max(np.abs(a[name] - b[name])) / np.max(np.abs(b[name]))) for name in COMPARED}
@@ -68,5 +95,4 @@ def test_same_trajectories(pair, run):
     deviations = relative_deviations(new, ref, RUNS[run])
     print(variant, run, {k: f"{v:.2e}" for k, v in deviations.items()})
     for name, deviation in deviations.items():
-        bound = 1e-7 if run == "FDP_alone" and name in ("T_ES", "T_TE") else 1e-8  # see the docstring
-        assert deviation <= bound, (variant, run, name, deviation)
+        assert deviation <= 1e-8, (variant, run, name, deviation)
