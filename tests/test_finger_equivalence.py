@@ -13,7 +13,7 @@ The rewrite changes how the finger is written, not its equations:
   max|a - b| <= 1e-8 max|b| (a the rewrite, b the reference).
 
 Why the trajectories are compared at rtol 1e-12 / atol 1e-14, not at the issue's 1e-10 / 1e-12
-(measured on the reference).  Two computations of the same equations that differ by one rounding
+(measured on the reference: bench/finger_noise.py, bench/results/finger_noise.md).  Two computations of the same equations that differ by one rounding
 take different step sequences, and their outputs then differ by the integration error, which
 scales with the tolerance, not with the rounding.  The reference with F moved by one ulp
 (10 -> 10 + 1.8e-15) differs from itself, in T_TE of the planar variant, by 5.7e-9 (scenario 1)
