@@ -14,8 +14,9 @@ The rewrite changes how the finger is written, not its equations:
 
 Why the trajectories are compared at rtol 1e-12 / atol 1e-14, not at the issue's 1e-10 / 1e-12
 (measured on the reference: bench/finger_noise.py, bench/results/finger_noise.md).  Two
-computations of the same equations that differ by one rounding take different step sequences, and their outputs then differ by the integration error, which
-scales with the tolerance, not with the rounding.  The reference with F moved by one ulp
+computations of the same equations that differ by one rounding take different step sequences,
+and their outputs then differ by the integration error, which scales with the tolerance, not with
+the rounding.  The reference with F moved by one ulp
 (10 -> 10 + 1.8e-15) differs from itself, in T_TE of the planar variant, by 5.7e-9 (scenario 1)
 and 5.2e-8 (FDP alone) at 1e-10 / 1e-12, by 4.9e-10 and 1.5e-8 at 1e-11 / 1e-13, by 6.0e-11 and
 1.9e-10 at 1e-12 / 1e-14 (3-D: 2.1e-9 / 2.2e-8, 4.3e-10 / 2.6e-9, 1.8e-11 / 4.2e-10): the
