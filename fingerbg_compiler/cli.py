@@ -313,11 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "docs/c_api.md)")
     p.set_defaults(run=_compile)
 
-    p = sub.add_parser("export-fmu", help="write the model as an FMI 2.0 FMU (Model Exchange and/or "
+    p = sub.add_parser("export-fmu", help="write the model as an FMI 2.0 or 3.0 FMU (Model Exchange and/or "
                                           "Co-Simulation; docs/fmu.md)")
     p.add_argument("model")
     p.add_argument("-o", "--output", help="the FMU file (default: the model's name.fmu)")
-    p.add_argument("--fmi", choices=["2"], default="2", help="FMI version (only 2)")
+    p.add_argument("--fmi", choices=["2", "3"], default="2", help="FMI version (default 2)")
     p.add_argument("--kind", choices=["me", "cs", "both"], default="both")
     p.set_defaults(run=_export_fmu)
 

@@ -21,7 +21,7 @@ from .bondgraph import Parameter
 from .equations import StateEquations
 from .errors import BuildError
 from .resources import resource_dir
-from .sensitivity import derive_sensitivity_matrices, parameter_slots
+from .sensitivity import SensitivityMatrices, derive_sensitivity_matrices, parameter_slots
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .timescales import surface_timescales
@@ -275,10 +275,10 @@ def _jacobian_entries(jacobian, body: dict, printer) -> dict:
                            for entry, value in copies]}
 
 
-def _sensitivity_context(equations: StateEquations, base: dict) -> dict:
+def _sensitivity_context(equations: StateEquations, base: dict, matrices: SensitivityMatrices | None) -> dict:
     """The derivatives forward sensitivities need (sensitivity.py), as the template's `sens`: for
     each matrix its body, its entries (named by row and column in the comments) and its pattern."""
-    matrices = derive_sensitivity_matrices(equations)
+    matrices = matrices or derive_sensitivity_matrices(equations)
     states = [s.name for s in equations.states]
     params = [name for _, name in parameter_slots(equations)]
     rows = {"parameters": [f"d/dt {n}" for n in states], "initial": [f"{n}(t0)" for n in states],
@@ -298,11 +298,13 @@ def _sensitivity_context(equations: StateEquations, base: dict) -> dict:
     return context
 
 
-def generate_c(equations: StateEquations, sensitivities: bool = False) -> CSource:
+def generate_c(equations: StateEquations, sensitivities: bool = False,
+               matrices: SensitivityMatrices | None = None) -> CSource:
     """The model's C; with `sensitivities`, also the derivatives forward sensitivities need (df/dp,
     dx0/dp, the outputs' and the switching surfaces' derivatives: sensitivity.py), which cost as
     much again to generate and compile on a large model, so they go into a library of their own,
-    built when a simulation first asks for sensitivities."""
+    built when a simulation first asks for sensitivities.  `matrices`: those derivatives, if the
+    caller has derived them already (fmu.py reads their patterns too)."""
     base = {equations.time: "t"}
     base.update({s.symbol: f"x[{i}]" for i, s in enumerate(equations.states)})
     # The generated functions read the parameters, then the inputs (their trailing slots, which the
@@ -352,7 +354,7 @@ def generate_c(equations: StateEquations, sensitivities: bool = False) -> CSourc
         "jac_colptr": jacobian.column_pointers(),
         "jac_rowind": jacobian.row_indices(),
         "jac_bandwidths": jacobian.bandwidths(),
-        "sens": _sensitivity_context(equations, base) if sensitivities else None,
+        "sens": _sensitivity_context(equations, base, matrices) if sensitivities else None,
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)

@@ -799,9 +799,9 @@ class Model(Simulator):
 
         return steady_state(self, params, guess, fixed, **options)
 
-    def export_fmu(self, path: str | os.PathLike, kind: str = "both", fmi: str = "2") -> Path:
-        """Write the model as an FMI 2.0 FMU (`kind` "me", "cs" or "both"): see fingerbg_compiler/fmu.py
-        and docs/fmu.md."""
+    def export_fmu(self, path: str | os.PathLike, kind: str = "both", fmi: str | int = "2") -> Path:
+        """Write the model as an FMI 2.0 or 3.0 FMU (`fmi` "2" or "3"; `kind` "me", "cs" or "both"),
+        with analytic directional derivatives: see fingerbg_compiler/fmu.py and docs/fmu.md."""
         from .fmu import export_fmu
 
         return export_fmu(self, path, kind=kind, fmi=fmi)
