@@ -52,6 +52,7 @@ class FmuVariables:
     derivative_dependencies: tuple  # for each state's derivative, the value references of the knowns
     output_dependencies: tuple  # for each output, the same (knowns: the states and the inputs)
     inputs: tuple = ()  # (name, default value, unit or None): the top-level inputs, after the parameters
+    units: tuple = ()  # (name, unit) of the states and outputs the model file gives a unit (ModelInfo.units)
 
     # The value references of fbg_fmu.h.
     def derivative_vr(self, j: int) -> int:
@@ -154,7 +155,7 @@ def _root(fmi: str, name: str, identifier: str, key: str, kind: str, v: FmuVaria
         if fmi3:
             cs["hasEventMode"] = "false"
         ET.SubElement(root, "CoSimulation", cs)
-    units = sorted({unit for _, _, unit in v.parameters + v.inputs if unit})
+    units = sorted({unit for _, _, unit in v.parameters + v.inputs if unit} | {unit for _, unit in v.units})
     if units:
         definitions = ET.SubElement(root, "UnitDefinitions")
         for unit in units:
@@ -172,9 +173,10 @@ def _fmi2_variables(root, v: FmuVariables) -> None:
                            **attributes)
         _element(element, "Real", **(real or {}))
 
+    unit_of = dict(v.units)
     for j, (state, start) in enumerate(v.states):
-        variable(state, j, "state", {"start": repr(float(start))}, causality="local", variability="continuous",
-                 initial="exact")
+        variable(state, j, "state", {"start": repr(float(start)), "unit": unit_of.get(state)}, causality="local",
+                 variability="continuous", initial="exact")
     for j, (state, _) in enumerate(v.states):
         variable(f"der({state})", v.derivative_vr(j), "derivative", {"derivative": str(j + 1)}, causality="local",
                  variability="continuous", initial="calculated")
@@ -185,7 +187,8 @@ def _fmi2_variables(root, v: FmuVariables) -> None:
         variable(name, v.input_vr(j), "input", {"start": repr(float(value)), "unit": unit or None},
                  causality="input", variability="continuous")
     for i, output in enumerate(v.outputs):
-        variable(output, v.output_vr(i), "output", causality="output", variability="continuous", initial="calculated")
+        variable(output, v.output_vr(i), "output", {"unit": unit_of.get(output)}, causality="output",
+                 variability="continuous", initial="calculated")
 
 
 def _fmi2_structure(root, v: FmuVariables) -> None:
@@ -215,9 +218,10 @@ def _fmi3_variables(root, v: FmuVariables) -> None:
     names = {name for name, _ in v.states} | {name for name, _, _ in v.parameters + v.inputs} | set(v.outputs)
     _element(variables, "Float64", name="time" if "time" not in names else "(time)", valueReference=str(v.time_vr),
              description="time", causality="independent", variability="continuous")
+    unit_of = dict(v.units)
     for j, (state, start) in enumerate(v.states):
         _element(variables, "Float64", name=state, valueReference=str(j), description="state", causality="local",
-                 variability="continuous", initial="exact", start=repr(float(start)))
+                 variability="continuous", initial="exact", unit=unit_of.get(state), start=repr(float(start)))
     for j, (state, _) in enumerate(v.states):
         _element(variables, "Float64", name=f"der({state})", valueReference=str(v.derivative_vr(j)),
                  description="derivative", causality="local", variability="continuous", initial="calculated",
@@ -231,7 +235,7 @@ def _fmi3_variables(root, v: FmuVariables) -> None:
                  causality="input", variability="continuous", unit=unit or None, start=repr(float(value)))
     for i, output in enumerate(v.outputs):
         _element(variables, "Float64", name=output, valueReference=str(v.output_vr(i)), description="output",
-                 causality="output", variability="continuous", initial="calculated")
+                 causality="output", variability="continuous", initial="calculated", unit=unit_of.get(output))
     for k, surface in enumerate(v.surfaces):
         _element(variables, "Float64", name=f"event_indicator({k})", valueReference=str(v.indicator_vr(k)),
                  description=f"switching surface {k}: {surface}", causality="local", variability="continuous",
@@ -288,8 +292,8 @@ def _dependencies_of(model, matrices: SensitivityMatrices, n_params: int) -> tup
 
 def fmu_variables(model, matrices: SensitivityMatrices) -> FmuVariables:
     """The variables of a compiled model: the start values are the defaults of the parameters and
-    inputs and the initial state they give; the units are the parameters' and inputs' of the model
-    file (the states and outputs have none in the model language); the dependencies come from the
+    inputs and the initial state they give; the units are those the model file gives (ModelInfo:
+    parameters, states and outputs; the bond graph: inputs); the dependencies come from the
     patterns of the derivatives (_dependencies_of)."""
     equations = model.equations
     units = {p.name: p.unit for p in equations.parameters + equations.inputs}
@@ -301,7 +305,8 @@ def fmu_variables(model, matrices: SensitivityMatrices) -> FmuVariables:
                         tuple((name, defaults[name], units.get(name)) for name in model.parameter_names),
                         tuple(model.output_names), tuple(model.info.surfaces),
                         *_dependencies_of(model, matrices, n_params),
-                        tuple((name, value, units.get(name)) for name, value in zip(model.input_names, p[n_params:])))
+                        tuple((name, value, units.get(name)) for name, value in zip(model.input_names, p[n_params:])),
+                        tuple((name, u) for name, u in model.units.items() if name not in units))
 
 
 _FMU_SOURCES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> (its derivatives, the C with them)

@@ -200,6 +200,19 @@ def test_model_description_lists_the_model(exported, fmi):
 
 
 @pytest.mark.parametrize("fmi", FMI)
+def test_outputs_carry_the_units_the_model_file_gives(exported, fmi):
+    """mass_spring_damper.bg writes a unit on each output (x [m], vel [m/s], P_damp [W], E [J]); the
+    FMU lists them on the variables and among its unit definitions, and its states (an element's q
+    and p, which have none in the language) without one."""
+    model, path = exported["mass_spring_damper.bg", fmi]
+    md = fmpy.read_model_description(str(path))
+    variables = {v.name: v for v in md.modelVariables}
+    assert {o: variables[o].unit for o in model.output_names} == {"x": "m", "vel": "m/s", "P_damp": "W", "E": "J"}
+    assert all(variables[s].unit is None for s in model.state_names)
+    assert {"m", "m/s", "W", "J", "N/m"} <= {u.name for u in md.unitDefinitions}
+
+
+@pytest.mark.parametrize("fmi", FMI)
 def test_the_fmu_reads_its_variables_by_value_reference(exported, fmi):
     """Through FMPy's low-level API, at a point of a run: the states, derivatives and outputs are
     simulate()'s and the model's right-hand side at that point; in FMI 3 the event indicators are
