@@ -406,9 +406,8 @@ def _equilibrium(model, p, t, x, held, tol, max_iterations):
     if not np.isfinite(f0).all():
         bad = int(np.flatnonzero(~np.isfinite(f0))[0])
         raise ArgumentError(f"the equations cannot be evaluated at the guess: d({model.state_names[bad]})/dt is {f0[bad]}")
-    W = conserved_directions(model.jacobian_with_modes(t, reference, np.concatenate([p, modes])))
     limit = tol * max(1.0, float(np.max(np.abs(f0), initial=0.0)))
-    problem = _Problem(model, p, t, held, W, reference)
+    problem = _Problem(model, p, t, held, reference, modes)
     seen, iterations = [], 0
     for round_ in range(1, MAX_MODE_ROUNDS + 1):
         x, lam, norm, evaluations = problem.solve(x, modes, limit, max_iterations)
@@ -438,6 +437,20 @@ def _equilibrium(model, p, t, x, held, tol, max_iterations):
                            dict(zip(model.state_names, x)), modes)
 
 
+def sink_states(*jacobians: np.ndarray) -> np.ndarray:
+    """The states no other state's rate reads (column i zero off the diagonal in every one of
+    `jacobians`, A at a few points): an energy integral, the bristle state of a friction law whose
+    coefficient is 0.  They cannot move the rest of the model, so they are solved for after it, each
+    from its own equation (the rank decisions of the conserved quantities would otherwise see their
+    weak decay, 1e-3 /s for a bristle, as noise).  (At one point alone a column can vanish by
+    accident: the lever of a string at zero tension.)"""
+    off = np.zeros(jacobians[0].shape, dtype=bool)
+    for A in jacobians:
+        off |= np.abs(A) > 0
+    np.fill_diagonal(off, False)
+    return np.flatnonzero(~off.any(axis=0))
+
+
 def _last_row(guess, model):
     """A simulation result as a guess: its last states."""
     if hasattr(guess, "states") and hasattr(guess, "state_names") and not isinstance(guess, SteadyState):
@@ -448,18 +461,57 @@ def _last_row(guess, model):
 
 
 class _Problem:
-    """f(x) + sum_k G_k lambda_k = 0 and W^T (x - x_ref) = 0 in the unknowns (free states, lambda)."""
+    """f(x) + sum_k G_k lambda_k = 0 and W^T (x - x_ref) = 0 in the unknowns (free states, lambda),
+    without the sink states (`sink_states`), which are set from their own equations afterwards.
 
-    def __init__(self, model, p, t, held, W, x_ref) -> None:
+    The conserved quantities c(x) are kept to second order in the distance from x_ref: their
+    gradients are the left null space W(x) of A, and c(x) - c(x_ref) = (W(x_ref) + W(x))^T (x - x_ref)/2
+    + O(|x - x_ref|^3) (the trapezoidal rule along the segment), so the solve is repeated with the
+    null space at its solution until that stops moving.  (With W(x_ref) alone, a joint gap that the
+    cartilage spring stores beside the bodies' geometry drifts by ~L dtheta^2/2 per held step: tens of
+    micrometres for 10 degrees, which a tendon of 25 kN/m turns into newtons.)"""
+
+    def __init__(self, model, p, t, held, x_ref, modes) -> None:
         self.model, self.p, self.t, self.held = model, p, t, held
         n = len(model.state_names)
-        self.free = np.array([i for i in range(n) if i not in {h.index for h in held}], dtype=int)
+        pm = np.concatenate([p, modes])
+        held_index = {h.index for h in held}
+        shifted = x_ref + 1e-3 * (np.abs(x_ref) + 1e-3) * np.random.default_rng(0).choice((-1.0, 1.0), n)
+        sinks = sink_states(model.jacobian_with_modes(t, x_ref, pm), model.jacobian_with_modes(t, shifted, pm))
+        self.sinks = np.array([i for i in sinks if i not in held_index], dtype=int)
+        self.rows = np.setdiff1d(np.arange(n), self.sinks)  # the equations solved (the sinks' come after)
+        self.free = np.array([i for i in self.rows if i not in held_index], dtype=int)
+        self.x_ref = x_ref
+        self.W_ref = self.conserved_at(x_ref, modes)
+        self.W = self._kept(self.W_ref)
+
+    def conserved_at(self, x, modes) -> np.ndarray:
+        """The conserved directions at x (full length, zero on the sinks)."""
+        A = self.model.jacobian_with_modes(self.t, x, np.concatenate([self.p, modes]))
+        reduced = conserved_directions(A[np.ix_(self.rows, self.rows)])
+        W = np.zeros((len(self.x_ref), reduced.shape[1]))
+        W[self.rows] = reduced
+        return W
+
+    def _kept(self, W) -> np.ndarray:
         # a conserved quantity of held states alone cannot be kept (the holder sets it)
-        W = W[:, np.linalg.norm(W[self.free], axis=0) > 1e-8] if W.size else W
-        self.W, self.x_ref = W, x_ref
+        return W[:, np.linalg.norm(W[self.free], axis=0) > 1e-8] if W.size else W
+
+    def midpoint(self, x, modes) -> bool:
+        """Take the conserved directions halfway between x_ref and x (trapezoidal rule); False if the
+        null space at x has another dimension (then W(x_ref) is kept)."""
+        W_x = self.conserved_at(x, modes)
+        if W_x.shape != self.W_ref.shape:
+            return False
+        aligned = W_x @ (W_x.T @ self.W_ref)  # the columns of W(x_ref) projected on the null space at x
+        W = self._kept((self.W_ref + aligned) / 2)
+        if W.shape[1] != self._kept(self.W_ref).shape[1]:
+            return False
+        self.W = W
+        return True
 
     def _parts(self, z, modes):
-        x = self.x_ref.copy()
+        x = self.x_now.copy()
         for h in self.held:
             x[h.index] = h.value
         x[self.free] = z[:len(self.free)]
@@ -471,22 +523,42 @@ class _Problem:
         return np.column_stack(columns) if columns else np.zeros((n, 0))
 
     def residual(self, x, lam, modes):
+        """Every state's rate (with the holders) and the conserved quantities' changes."""
         pm = np.concatenate([self.p, modes])
         f = self.model.rhs_with_modes(self.t, x, pm)
         if self.held:
             f = f + self._directions(self.model.jacobian_with_modes(self.t, x, pm)) @ lam
         return np.concatenate([f, self.W.T @ (x - self.x_ref)])
 
+    def _solved(self, r) -> np.ndarray:
+        n = len(self.x_ref)
+        return np.concatenate([r[:n][self.rows], r[n:]])
+
+    def settle_sinks(self, x, modes, sweeps: int = 8) -> np.ndarray:
+        """The sink states from their own equations (Newton on each; they do not read each other)."""
+        x = x.copy()
+        if not self.sinks.size:
+            return x
+        pm = np.concatenate([self.p, modes])
+        for _ in range(sweeps):
+            f = self.model.rhs_with_modes(self.t, x, pm)[self.sinks]
+            slope = np.diag(self.model.jacobian_with_modes(self.t, x, pm))[self.sinks]
+            active = slope != 0  # (an energy integral's rate does not read it: nothing to solve)
+            if not np.any(active & (f != 0)):
+                break
+            x[self.sinks[active]] -= f[active] / slope[active]
+        return x
+
     def jacobian(self, z, modes) -> np.ndarray:
         x, _, pm = self._parts(z, modes)
         A = self.model.jacobian_with_modes(self.t, x, pm)
-        top = np.hstack([A[:, self.free], self._directions(A)])
+        top = np.hstack([A[np.ix_(self.rows, self.free)], self._directions(A)[self.rows]])
         bottom = np.hstack([self.W[self.free].T, np.zeros((self.W.shape[1], len(self.held)))])
         return np.vstack([top, bottom])
 
     def fun(self, z, modes) -> np.ndarray:
         x, lam, _ = self._parts(z, modes)
-        r = self.residual(x, lam, modes)
+        r = self._solved(self.residual(x, lam, modes))
         return np.where(np.isfinite(r), r, 1e300)  # (a huge residual rejects the step: MINPACK cannot take NaN)
 
     def newton(self, z, modes, limit, iterations: int):
@@ -510,11 +582,32 @@ class _Problem:
             z, r, norm = z + step, trial, trial_norm
         return z, norm, iterations
 
-    def solve(self, x, modes, limit, max_iterations):
-        """Newton, then (if it stalls) Levenberg-Marquardt from where it stopped: (x, holding, residual,
-        Jacobian evaluations)."""
+    def solve(self, x, modes, limit, max_iterations, passes: int = 4):
+        """The equilibrium from x (Newton, then Levenberg-Marquardt if it stalls), solved again with the
+        conserved directions at the midpoint until the solution meets them (`midpoint`); then the
+        sinks: (x, holding, residual, Jacobian evaluations)."""
+        x, lam, count = self._solve_once(x, modes, limit, max_iterations)
+        for _ in range(passes if self.W.shape[1] else 0):
+            if not self._converged(x, lam, modes, limit) or not self.midpoint(x, modes):
+                break
+            if float(np.max(np.abs(self.W.T @ (x - self.x_ref)), initial=0.0)) <= limit:
+                break
+            x, lam, more = self._solve_once(x, modes, limit, max_iterations)
+            count += more
+        x = self.settle_sinks(x, modes)
+        norm = float(np.max(np.abs(self.residual(x, lam, modes)), initial=0.0))
+        return x, lam, norm, count
+
+    def _converged(self, x, lam, modes, limit) -> bool:
+        r = self._solved(self.residual(x, lam, modes))
+        return bool(np.all(np.isfinite(r)) and np.max(np.abs(r), initial=0.0) <= limit)
+
+    def _solve_once(self, x, modes, limit, max_iterations):
         from scipy.optimize import least_squares
 
+        self.x_now = x.copy()
+        for h in self.held:
+            self.x_now[h.index] = h.value
         z = np.concatenate([x[self.free], np.zeros(len(self.held))])
         count = 0
         if len(z):
@@ -524,9 +617,13 @@ class _Problem:
                                     method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15,
                                     max_nfev=max_iterations)
                 z, count = fit.x, count + fit.njev
+            # two more Newton steps while they help: the next solve's conserved quantities are taken here,
+            # and a rank decision at a point 1e-9 from rest can miss them (velocities of 1e-10 make the
+            # geometry's Jacobian rows nonzero)
+            z, _, more = self.newton(z, modes, 0.0, 2)
+            count += more
         x, lam, _ = self._parts(z, modes)
-        norm = float(np.max(np.abs(self.residual(x, lam, modes)), initial=0.0))
-        return x, lam, norm, count
+        return x, lam, count
 
 
 def _steady_result(model, p, t, x, lam, held, modes, norm, conserved, iterations, rounds) -> SteadyState:

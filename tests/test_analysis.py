@@ -281,3 +281,39 @@ def test_planar_finger_statics_against_rest(fingerbg_cache):
     end = long.outputs[-1]
     for name in tensions:
         assert ss[name] == pytest.approx(end[finger.output_names.index(name)], rel=1e-6, abs=1e-9)
+
+
+# A bar on a torsion spring (spring angle tors.q) that stretches a linear spring through a lever of
+# arm L cos(ang), ang the bar's angle integrated beside the spring's (as the finger's bones and joint
+# springs both integrate a joint angle): the stretch integrates L cos(ang) d(ang)/dt, so s.q - L sin(ang)
+# is conserved, a quantity nonlinear in the states (like a joint gap stored beside the bones' geometry).
+LEVER = """fingerbg 1
+param L = 1.0
+I bar(mass = 0.5)
+C tors(stiffness = 2.0)
+R drag(resistance = 0.3)
+state ang = 0
+der(ang) = w.f
+MTF arm(ratio = L*cos(ang))
+C s(stiffness = 3.0)
+1 w
+1 v
+w -> bar, tors, drag
+w -> arm -> v -> s
+"""
+
+
+def test_held_far_keeps_a_nonlinear_conserved_quantity():
+    """Held at theta from 0, the stretch must be L sin(theta) (the exact conserved quantity).  With the
+    conserved directions taken halfway (trapezoidal rule) the error falls as h^2 for `steps` of size h
+    (measured: 0.047 in one step, 3.1e-5 in 40); taken at the start of each step only, it would be
+    L (1 - cos(theta)) h/2 = 2.9e-3 in 40 steps, and L (theta - sin(theta)) = 0.083 in one."""
+    model = fb.compile(LEVER)
+    theta = 0.8
+    for steps, bound in ((1, 0.05), (40, 4e-5)):
+        ss = model.steady_state(guess={"tors.q": 0.0, "s.q": 0.0, "ang": 0.0}, fixed={"tors.q": theta}, steps=steps)
+        assert ss["ang"] == pytest.approx(theta, abs=1e-9)  # (the linear conserved quantity ang - tors.q)
+        assert ss["s.q"] == pytest.approx(np.sin(theta), abs=bound)
+        assert ss.residual_norm < 1e-9
+    # the holder carries the torsion spring and the lever: 2 theta + L cos(theta) 3 s
+    assert -ss.holding["tors.q"] == pytest.approx(2 * theta + 3 * np.cos(theta) * ss["s.q"], rel=1e-6)

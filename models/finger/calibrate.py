@@ -1,0 +1,218 @@
+"""Calibration of the finger's extensor mechanism to Lee et al. 2008 (issue 16, item 6): reproduces the fit.
+
+Lee, Chen, Towles and Kamper 2008 (J Biomech Eng 130:051014) loaded five cadaver index fingers with a
+constant force on EDC and then on EIP, the finger held in a set of postures, and report (abstract):
+  (L1) the terminal : central slip force ratio stays at about 1.7 : 1 across postures;
+  (L2) the force reaching each slip falls as the IP joints flex;
+  (L3) with the IP joints extended, flexing the MCP lowers the slip forces by more than 30 %;
+and blame force dissipation into the surrounding structures for (L2) and (L3).  The physical
+constraint beside them: with 15 N on any single tendon no joint passes its range of motion by more
+than 3 degrees.  Nothing else is fitted to.
+
+The model's analogue of Lee's protocol (`held_split`):
+  * the specimen set in the posture: th_<joint>0 = the posture, so that its network starts taut and
+    unloaded there.  (The model has no lateral-band migration or hood gliding, which keep the real
+    network taut across postures; a network of fixed band lengths moved from its rest posture goes
+    slack on one side, and a frictionless node between slack bands is undetermined: the held steady
+    state then has no isolated solution, measured in the report of this calibration.)
+  * frictionless (mu_hook = mu_bone = 0): a steady state has no static friction anyway (the bristle
+    states creep to zero at rest), and friction would make the equilibria non-isolated;
+  * the joints held at the posture by Model.steady_state(fixed=...), like Lee's fixture (3-D: the MCP's
+    ab/adduction held at 0 too);
+  * loads: EDC alone 4 N, EIP alone 4 N, both 4 N each (about 10 % of their maximal forces).
+
+The fit (`calibrate`): fingerbg_compiler.fit(kind="steady_state") of the band stiffnesses named in
+FITTED, within the bounds in finger.bg, to the output TE_per_ES = 1.7 (weight 1/0.15: Lee's accepted
+band 1.4-2.0 is +-2 sigma) under the three loads in the postures of FIT_POSTURES.  The range-of-motion
+law (A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
+
+    python models/finger/calibrate.py [--variant planar|3d|both] [--out results/] [--no-fit]
+
+writes results/calibration_<variant>.csv (the ratio table) and prints the fit, the table and the worst
+overshoot.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+if str(REPO) not in sys.path:  # this checkout's compiler
+    sys.path.insert(0, str(REPO))
+
+import fingerbg_compiler as fb  # noqa: E402
+
+MODEL_FILES = {"3d": HERE / "index_finger.bg", "planar": HERE / "index_finger_planar.bg"}
+JOINTS = ("MCP", "PIP", "DIP")
+TENDONS = ("EDC", "EIP", "LUM", "DI", "PI", "FDP", "FDS")
+LOADS = {"EDC": {"F_EDC": 4.0}, "EIP": {"F_EIP": 4.0}, "both": {"F_EDC": 4.0, "F_EIP": 4.0}}
+FRICTIONLESS = {"mu_hook": 0.0, "mu_bone": 0.0}
+RATIO = 1.7  # Lee et al. 2008: terminal : central slip
+RATIO_BAND = (1.4, 2.0)  # issue 16's acceptance band
+RATIO_SIGMA = 0.15  # the band as +-2 sigma
+# Postures (MCP, PIP, DIP flexion in degrees; the IP joints together, as Lee's IP angle)
+POSTURES = ((0, 0, 0), (0, 30, 30), (0, 60, 60), (45, 0, 0), (45, 30, 30), (45, 60, 60))
+FIT_POSTURES = ((0, 0, 0), (0, 30, 30), (0, 60, 60))
+FITTED = ("EA_CS", "EA_RM", "EA_ES", "EA_LB_r")  # the band stiffnesses fitted (bounds: finger.bg, 0.1 EA .. 10 EA)
+OVERSHOOT_LIMIT_DEG = 3.0
+OVERSHOOT_LOAD = 15.0  # N on a single tendon
+
+
+def compile_variant(variant: str):
+    return fb.compile(MODEL_FILES[variant])
+
+
+def joint_states(model) -> dict:
+    """The state of each joint's flexion coordinate (minus the flexion angle in both variants), and the
+    3-D MCP's ab/adduction."""
+    if "MCP_r.spring.q" in model.state_names:  # planar Rotation
+        return {j: f"{j}_r.spring.q" for j in JOINTS}
+    states = {j: f"{j}_r.th.q" for j in JOINTS}
+    states["abd"] = "MCP_r.ps.q"
+    return states
+
+
+def posture_params(posture) -> dict:
+    """The specimen set in `posture` (degrees of flexion, MCP, PIP, DIP)."""
+    return {f"th_{j}0": math.radians(a) for j, a in zip(JOINTS, posture)}
+
+
+def hold(model, posture) -> dict:
+    """fixed= of Model.steady_state: the joints held at `posture` (and the 3-D MCP at 0 ab/adduction)."""
+    states = joint_states(model)
+    fixed = {states[j]: -math.radians(a) for j, a in zip(JOINTS, posture)}
+    if "abd" in states:
+        fixed[states["abd"]] = 0.0
+    return fixed
+
+
+def experiment_params(posture, load: str, params: dict | None = None) -> dict:
+    return {**FRICTIONLESS, **posture_params(posture), **LOADS[load], **(params or {})}
+
+
+# The guess of a held steady state: the loads ramped on over 50 ms with the joints made stiff springs about
+# the posture (k 10 N m/rad, near-critical damping for the bones' ~1e-5 kg m^2), simulated to 0.3 s: the
+# strings taut and the end of each loaded tendon moved, the conserved quantities exact (a simulation
+# keeps them), the joints within ~5 mrad of the posture.  From the unloaded initial state every string
+# is slack and Newton has no tension to work with.
+GUESS_JOINT = {"k": 10.0, "b": 0.02}
+GUESS_RUN = {"t_ramp": 0.05, "t_end": 0.3}
+
+
+def guess_run(model, params: dict, posture):
+    stiff = {f"{kind}_{j}": value for j in JOINTS for kind, value in GUESS_JOINT.items()}
+    stiff |= {f"rest_{j}": math.radians(a) for j, a in zip(JOINTS, posture)}
+    return model.simulate(t_eval=[0.0, GUESS_RUN["t_end"]], params={**params, **stiff, "t_ramp": GUESS_RUN["t_ramp"]},
+                          rtol=1e-8, atol=1e-10, max_steps=10**6)
+
+
+def held_split(model, posture, load: str, params: dict | None = None):
+    """The steady state of the finger held in `posture` under LOADS[load] (a SteadyState)."""
+    p = experiment_params(posture, load, params)
+    return model.steady_state(params=p, guess=guess_run(model, p, posture), t=GUESS_RUN["t_end"],
+                              fixed=hold(model, posture))
+
+
+def split_table(model, params: dict | None = None, postures=POSTURES, loads=tuple(LOADS)) -> list[dict]:
+    """One row per posture and load: the slip forces, their ratio and what holds the joints."""
+    rows = []
+    for posture in postures:
+        for load in loads:
+            row = {"MCP_deg": posture[0], "PIP_deg": posture[1], "DIP_deg": posture[2], "load": load}
+            try:
+                ss = held_split(model, posture, load, params)
+            except fb.FingerbgError as exc:
+                rows.append(row | {"T_TE": math.nan, "T_ES": math.nan, "TE_per_ES": math.nan, "error": str(exc)[:120]})
+                continue
+            applied = sum(LOADS[load].values())
+            row |= {"T_TE": ss["T_TE"], "T_ES": ss["T_ES"], "TE_per_ES": ss["T_TE"] / ss["T_ES"],
+                    "slips_per_applied": (ss["T_TE"] + ss["T_ES"]) / applied, "residual": ss.residual_norm}
+            row |= {f"M_hold_{j}": ss.holding[s] for j, s in joint_states(model).items() if j in JOINTS}
+            rows.append(row)
+    return rows
+
+
+def fit_data(model, postures=FIT_POSTURES) -> list[dict]:
+    """The fit's experiments: TE_per_ES = 1.7 in each posture under each load."""
+    data = []
+    for posture in postures:
+        for load in LOADS:
+            params = experiment_params(posture, load)
+            data.append({"TE_per_ES": RATIO, "params": params, "fixed": hold(model, posture),
+                         "guess": guess_run(model, params, posture)})
+    return data
+
+
+def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, **options):
+    """fingerbg_compiler.fit of `fitted` (bounds 0.1 EA .. 10 EA, finger.bg) to Lee's ratio: a FitResult."""
+    EA = model.defaults["EA"]
+    bounds = {name: (0.1 * EA, 10 * EA, model.defaults[name]) for name in fitted}
+    return fb.fit(model, fit_data(model, postures), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
+                  t=GUESS_RUN["t_end"], **options)
+
+
+def overshoot(model, params: dict | None = None, load: float = OVERSHOOT_LOAD, t_end: float = 0.6) -> dict:
+    """The largest excursion past its range-of-motion limit of each joint [deg] (negative: inside) with
+    `load` on each single tendon (ramped over 0.1 s, held to t_end), by tendon."""
+    d = {**model.defaults, **(params or {})}
+    out = {}
+    for tendon in TENDONS:
+        run = model.simulate(t_eval=np.linspace(0, t_end, 121), params={**(params or {}), f"F_{tendon}": load,
+                                                                          "t_ramp": 0.1},
+                             rtol=1e-6, atol=1e-9, max_steps=10**6)
+        out[tendon] = {j: math.degrees(max(float(np.max(run[f"theta_{j}"])) - d[f"flex_{j}"],
+                                           float(np.max(-run[f"theta_{j}"])) - d[f"ext_{j}"])) for j in JOINTS}
+    return out
+
+
+def write_rows(rows: list[dict], path: Path) -> Path:
+    names = list(dict.fromkeys(k for r in rows for k in r))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=names)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def report(variant: str, model, out: Path, do_fit: bool) -> dict:
+    summary = {"variant": variant}
+    if do_fit:
+        began = time.perf_counter()
+        result = calibrate(model)
+        summary["fit"] = result
+        summary["fit_seconds"] = time.perf_counter() - began
+        print(f"[{variant}] {result}", flush=True)
+    rows = split_table(model)
+    write_rows(rows, out / f"calibration_{variant}.csv")
+    print(f"[{variant}] held postures (MCP, PIP, DIP deg), load: T_TE, T_ES [N], T_TE/T_ES", flush=True)
+    for r in rows:
+        print(f"   ({r['MCP_deg']:2d}, {r['PIP_deg']:2d}, {r['DIP_deg']:2d}) {r['load']:5s} {r['T_TE']:7.3f} "
+              f"{r['T_ES']:7.3f}  {r['TE_per_ES']:6.3f}{'  ' + r['error'] if 'error' in r else ''}", flush=True)
+    over = overshoot(model)
+    worst = max((v, t, j) for t, by in over.items() for j, v in by.items())
+    print(f"[{variant}] worst overshoot past a limit with {OVERSHOOT_LOAD:g} N on one tendon: {worst[0]:.2f} deg "
+          f"({worst[2]} under {worst[1]})", flush=True)
+    summary |= {"rows": rows, "overshoot": over, "worst_overshoot": worst}
+    return summary
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variant", choices=("planar", "3d", "both"), default="both")
+    p.add_argument("--out", type=Path, default=REPO / "results")
+    p.add_argument("--no-fit", action="store_true", help="only the table and the overshoot at the file's values")
+    args = p.parse_args(argv)
+    variants = ("planar", "3d") if args.variant == "both" else (args.variant,)
+    return [report(v, compile_variant(v), args.out, not args.no_fit) for v in variants]
+
+
+if __name__ == "__main__":
+    main()
