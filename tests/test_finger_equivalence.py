@@ -34,6 +34,16 @@ RUNS = {"scenario1": {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2},
         "FDP_alone": {"F_FDP": 10.0, "t_ramp": 0.2}}
 
 
+# Issue 16's calibration changed these defaults (models/finger/calibrate.py); the reference is run at its own
+# values of them, the rewrite at the same values (the segment stiffnesses k_<segment> derive from EA_<band>).
+CALIBRATED = ("A_lim", "B_lim", "EA_CS", "EA_RM", "EA_ES", "EA_LB_r")
+
+
+def reference_values(ref) -> dict:
+    """The reference's values of the calibrated parameters (the bands' EA_<band> were all EA)."""
+    return {name: ref.defaults.get(name, ref.defaults["EA"]) for name in CALIBRATED}
+
+
 @pytest.fixture(scope="module", params=sorted(FILES))
 def pair(request):
     name = FILES[request.param]
@@ -44,19 +54,22 @@ def test_same_interface(pair):
     _, new, ref = pair
     assert len(new.state_names) == len(ref.state_names)
     assert sorted(new.state_names) == sorted(ref.state_names)
-    invariant_outputs = {"energy_balance", "energy_balance.tol"}  # the declared energy invariant (issue 13)
-    assert set(new.output_names) - invariant_outputs == set(ref.output_names)
+    # the declared energy invariant (issue 13), the slip force ratio (issue 16)
+    added_outputs = {"energy_balance", "energy_balance.tol", "TE_per_ES"}
+    assert set(new.output_names) - added_outputs == set(ref.output_names)
     # every parameter of the reference, with its default (the rewrite adds the initial positions
-    # <hook>_x0 .. of the fixed hooks, derived from their coordinates)
-    new_defaults = new.defaults
+    # <hook>_x0 .. of the fixed hooks, derived from their coordinates), at the reference's values of
+    # the calibrated ones
+    new_defaults = dict(zip(new.parameter_names, new.parameter_vector(reference_values(ref)).tolist()))
     for name, value in ref.defaults.items():
         assert new_defaults[name] == pytest.approx(value, rel=1e-14, abs=0), name
 
 
 def relative_deviations(new, ref, params):
     """max|a - b| / max|b| of each compared output, on a common time grid."""
-    runs = [m.simulate(t_end=0.6, dt=0.002, params={**{f: 0.0 for f in FORCES}, **params},
-                       rtol=1e-10, atol=1e-12, max_steps=500_000) for m in (new, ref)]
+    common = {**{f: 0.0 for f in FORCES}, **params}
+    runs = [m.simulate(t_end=0.6, dt=0.002, params=common | extra, rtol=1e-10, atol=1e-12, max_steps=500_000)
+            for m, extra in ((new, reference_values(ref)), (ref, {}))]
     a, b = runs
     assert np.array_equal(a.t, b.t)
     return {name: float(np.max(np.abs(a[name] - b[name])) / np.max(np.abs(b[name]))) for name in COMPARED}

@@ -39,6 +39,7 @@ RUNS = {
     3: ("scenario3_ratio_sweep", ["--t-end", "0.04", "--t-ramp", "0.02", "--points", "3"]),
     4: ("scenario4_hook_friction", ["--t-end", "0.06", "--steps", "1"]),
     5: ("scenario5_band_shift", ["--t-end", "0.04", "--t-ramp", "0.02", "--points", "2"]),
+    6: ("scenario6_split", ["--points", "2", "--ip-max", "30", "--mcp", "0"]),
 }
 
 
@@ -176,6 +177,19 @@ def test_scenario5_band_shift(model_args, tmp_path):
     assert summary["hook_parameters"]
     assert summary["PIP_extension_change_deg"][0] == 0
     assert math.isfinite(summary["slope_deg_per_mm"])
+
+
+def test_scenario6_split(model_args, tmp_path):
+    if model_args[0] == "standin":
+        pytest.skip("scenario 6 holds the finger's joints in steady states: the kinematic stand-in has no network")
+    summary = run(6, model_args, tmp_path)
+    check_files(tmp_path, 6)
+    table = check_table_csv(tmp_path / "scenario6_split_planar.csv", ["MCP_deg", "PIP_deg", "T_TE", "T_ES", "TE_per_ES"])
+    assert len(table) == 2 * 3  # IP 0 and 30 under three loads
+    rows = summary["planar"]["rows"]
+    assert [r["PIP_deg"] for r in rows] == [0, 0, 0, 30, 30, 30]
+    for r in rows:
+        assert r["TE_per_ES"] == pytest.approx(r["T_TE"] / r["T_ES"], rel=1e-9)
 
 
 def test_no_stand_in_by_default():

@@ -26,7 +26,7 @@ FITTED, within the bounds in finger.bg, to the output TE_per_ES = 1.7 (weight 1/
 band 1.4-2.0 is +-2 sigma) under the three loads in the postures of FIT_POSTURES.  The range-of-motion
 law (A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
 
-    python models/finger/calibrate.py [--variant planar|3d|both] [--out results/] [--no-fit]
+    python models/finger/calibrate.py [--variant planar|3d|both] [--out results/] [--no-fit] [--neutral]
 
 writes results/calibration_<variant>.csv (the ratio table) and prints the fit, the table and the worst
 overshoot.
@@ -103,7 +103,8 @@ def experiment_params(posture, load: str, params: dict | None = None) -> dict:
 # keeps them), the joints within ~5 mrad of the posture.  From the unloaded initial state every string
 # is slack and Newton has no tension to work with.
 GUESS_JOINT = {"k": 10.0, "b": 0.02}
-GUESS_RUN = {"t_ramp": 0.05, "t_end": 0.3}
+GUESS_RUN = {"t_ramp": 0.05, "t_end": 0.6}
+HOLD_STEPS = (1, 4)  # tried in turn: a guess that lies within ~1e-9 of a slack switch can fail in one step
 
 
 def guess_run(model, params: dict, posture):
@@ -116,8 +117,14 @@ def guess_run(model, params: dict, posture):
 def held_split(model, posture, load: str, params: dict | None = None):
     """The steady state of the finger held in `posture` under LOADS[load] (a SteadyState)."""
     p = experiment_params(posture, load, params)
-    return model.steady_state(params=p, guess=guess_run(model, p, posture), t=GUESS_RUN["t_end"],
-                              fixed=hold(model, posture))
+    guess = guess_run(model, p, posture)
+    for steps in HOLD_STEPS:
+        try:
+            return model.steady_state(params=p, guess=guess, t=GUESS_RUN["t_end"], fixed=hold(model, posture),
+                                      steps=steps)
+        except fb.SteadyStateError:
+            if steps == HOLD_STEPS[-1]:
+                raise
 
 
 def split_table(model, params: dict | None = None, postures=POSTURES, loads=tuple(LOADS)) -> list[dict]:
@@ -150,10 +157,11 @@ def fit_data(model, postures=FIT_POSTURES) -> list[dict]:
     return data
 
 
-def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, **options):
-    """fingerbg_compiler.fit of `fitted` (bounds 0.1 EA .. 10 EA, finger.bg) to Lee's ratio: a FitResult."""
+def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False, **options):
+    """fingerbg_compiler.fit of `fitted` (bounds 0.1 EA .. 10 EA, finger.bg) to Lee's ratio, from the
+    file's values (or, `neutral`, from EA for every band: the fit as first made): a FitResult."""
     EA = model.defaults["EA"]
-    bounds = {name: (0.1 * EA, 10 * EA, model.defaults[name]) for name in fitted}
+    bounds = {name: (0.1 * EA, 10 * EA, EA if neutral else model.defaults[name]) for name in fitted}
     return fb.fit(model, fit_data(model, postures), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
                   t=GUESS_RUN["t_end"], **options)
 
@@ -182,11 +190,11 @@ def write_rows(rows: list[dict], path: Path) -> Path:
     return path
 
 
-def report(variant: str, model, out: Path, do_fit: bool) -> dict:
+def report(variant: str, model, out: Path, do_fit: bool, neutral: bool = False, max_nfev: int | None = None) -> dict:
     summary = {"variant": variant}
     if do_fit:
         began = time.perf_counter()
-        result = calibrate(model)
+        result = calibrate(model, neutral=neutral, max_nfev=max_nfev)
         summary["fit"] = result
         summary["fit_seconds"] = time.perf_counter() - began
         print(f"[{variant}] {result}", flush=True)
@@ -209,9 +217,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--variant", choices=("planar", "3d", "both"), default="both")
     p.add_argument("--out", type=Path, default=REPO / "results")
     p.add_argument("--no-fit", action="store_true", help="only the table and the overshoot at the file's values")
+    p.add_argument("--neutral", action="store_true", help="start the fit at EA for every band (as first made; "
+                   "planar: 40 evaluations, ~8 min on a loaded 2-core machine)")
+    p.add_argument("--max-nfev", type=int, default=None, help="cap on the fit's evaluations")
     args = p.parse_args(argv)
     variants = ("planar", "3d") if args.variant == "both" else (args.variant,)
-    return [report(v, compile_variant(v), args.out, not args.no_fit) for v in variants]
+    return [report(v, compile_variant(v), args.out, not args.no_fit, args.neutral, args.max_nfev) for v in variants]
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Run the five finger scenarios in one process (the model is compiled once) and print their runtimes.
+"""Run the six finger scenarios in one process (the model is compiled once) and print their runtimes.
 
     python models/finger/scenarios/run_all.py [--variant planar|3d] [--out DIR] [other common options]
 
@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import scenario_common as sc  # noqa: E402
 
 SCENARIOS = ("scenario1_extensors", "scenario2_flexion_order", "scenario3_ratio_sweep",
-             "scenario4_hook_friction", "scenario5_band_shift")
+             "scenario4_hook_friction", "scenario5_band_shift", "scenario6_split")
 
 
 def main(argv=None) -> dict:
