@@ -570,6 +570,8 @@ class _Problem:
             if norm <= limit:
                 return z, norm, count - 1
             scaled, rows, cols = equilibrated(self.jacobian(z, modes))
+            if not np.isfinite(scaled).all():
+                return z, norm, count  # (the equations cannot be differentiated here: left to the caller)
             step = cols * np.linalg.lstsq(scaled, -rows * r, rcond=None)[0]
             for _ in range(30):
                 trial = self.fun(z + step, modes)
@@ -613,10 +615,13 @@ class _Problem:
         if len(z):
             z, norm, count = self.newton(z, modes, limit, min(max_iterations, 30))
             if norm > limit:
-                fit = least_squares(lambda v: self.fun(v, modes), z, jac=lambda v: self.jacobian(v, modes),
-                                    method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                                    max_nfev=max_iterations)
-                z, count = fit.x, count + fit.njev
+                try:
+                    fit = least_squares(lambda v: self.fun(v, modes), z, jac=lambda v: self.jacobian(v, modes),
+                                        method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                                        max_nfev=max_iterations)
+                    z, count = fit.x, count + fit.njev
+                except (np.linalg.LinAlgError, ValueError):
+                    pass  # (a Jacobian that is not finite on the way: Newton's point stands, not converged)
             # two more Newton steps while they help: the next solve's conserved quantities are taken here,
             # and a rank decision at a point 1e-9 from rest can miss them (velocities of 1e-10 make the
             # geometry's Jacobian rows nonzero)

@@ -98,13 +98,17 @@ def experiment_params(posture, load: str, params: dict | None = None) -> dict:
 
 
 # The guess of a held steady state: the loads ramped on over 50 ms with the joints made stiff springs about
-# the posture (k 10 N m/rad, near-critical damping for the bones' ~1e-5 kg m^2), simulated to 0.3 s: the
-# strings taut and the end of each loaded tendon moved, the conserved quantities exact (a simulation
-# keeps them), the joints within ~5 mrad of the posture.  From the unloaded initial state every string
-# is slack and Newton has no tension to work with.
-GUESS_JOINT = {"k": 10.0, "b": 0.02}
+# the posture (k 100 N m/rad, near-critical damping for the bones' ~1e-5 kg m^2), simulated to 0.6 s (at
+# rest by then: the slip forces agree with those at 1.2 s to 1e-3): the strings taut and the end of each
+# loaded tendon moved, the conserved quantities exact (a simulation keeps them), the joints within
+# ~0.5 mrad of the posture.  (From the unloaded initial state every string is slack and Newton has no
+# tension to work with.)  The held network has more than one equilibrium (a band taut or slack, a node
+# on either side of a crest): the one wanted is the one the loading reaches, so a held steady state is
+# accepted only near the guess run's slip forces (within ACCEPT), else solved again in more steps.
+GUESS_JOINT = {"k": 100.0, "b": 0.06}
 GUESS_RUN = {"t_ramp": 0.05, "t_end": 0.6}
-HOLD_STEPS = (1, 4)  # tried in turn: a guess that lies within ~1e-9 of a slack switch can fail in one step
+HOLD_STEPS = (1, 4, 16)
+ACCEPT = 0.05  # relative change of T_TE and T_ES from the guess run's (measured: < 1e-3 on the branch)
 
 
 def guess_run(model, params: dict, posture):
@@ -115,16 +119,24 @@ def guess_run(model, params: dict, posture):
 
 
 def held_split(model, posture, load: str, params: dict | None = None):
-    """The steady state of the finger held in `posture` under LOADS[load] (a SteadyState)."""
+    """The steady state of the finger held in `posture` under LOADS[load] (a SteadyState), on the branch
+    the loading reaches."""
     p = experiment_params(posture, load, params)
     guess = guess_run(model, p, posture)
+    loaded = {slip: float(guess[slip][-1]) for slip in ("T_TE", "T_ES")}
+    why = "no held steady state near the loaded finger"
     for steps in HOLD_STEPS:
         try:
-            return model.steady_state(params=p, guess=guess, t=GUESS_RUN["t_end"], fixed=hold(model, posture),
-                                      steps=steps)
-        except fb.SteadyStateError:
-            if steps == HOLD_STEPS[-1]:
-                raise
+            ss = model.steady_state(params=p, guess=guess, t=GUESS_RUN["t_end"], fixed=hold(model, posture),
+                                    steps=steps)
+        except fb.SteadyStateError as exc:
+            why = str(exc)
+            continue
+        if all(abs(ss[slip] - value) <= ACCEPT * abs(value) + 1e-3 for slip, value in loaded.items()):
+            return ss
+        why = (f"the held steady state in {steps} step(s) is on another branch: T_TE {ss['T_TE']:.4g}, T_ES "
+               f"{ss['T_ES']:.4g} N, loaded {loaded['T_TE']:.4g}, {loaded['T_ES']:.4g} N")
+    raise fb.SteadyStateError(f"posture {posture}, load {load}: {why}", math.nan)
 
 
 def split_table(model, params: dict | None = None, postures=POSTURES, loads=tuple(LOADS)) -> list[dict]:
