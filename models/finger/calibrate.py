@@ -155,7 +155,8 @@ def split_table(model, params: dict | None = None, postures=POSTURES, loads=tupl
                     "slips_per_applied": (ss["T_TE"] + ss["T_ES"]) / applied, "residual": ss.residual_norm}
             row |= {f"M_hold_{j}": ss.holding[s] for j, s in joint_states(model).items() if j in JOINTS}
             rows.append(row)
-    return rows
+    names = list(dict.fromkeys(k for r in rows for k in r))  # every row with every column (NaN: not solved)
+    return [{k: r.get(k, "" if k == "error" else math.nan) for k in names} for r in rows]
 
 
 def fit_data(model, postures=FIT_POSTURES) -> list[dict]:
