@@ -66,9 +66,13 @@ def change(result, baseline, name):
     return result[name][-1] - baseline[name][-1]
 
 
-def first_time_above(result, baseline, name, threshold):
+def first_time_above(result, baseline, name, threshold, required=True):
+    """The first time `name` is `threshold` more flexed than in the passive run (inf if never and not
+    `required`)."""
     excess = result[name] - baseline[name]
     above = np.nonzero(excess > threshold)[0]
+    if not len(above) and not required:
+        return np.inf
     assert len(above), f"{name} never flexes by {threshold} rad"
     return result.t[above[0]]
 
@@ -250,7 +254,9 @@ def test_with_intrinsic_load_mcp_flexes_first(finger, baseline):
     r = run(finger, dict(F_FDP=1.5, F_LUM=1.0, F_DI=1.0, F_PI=1.0))
     alone = run(finger, dict(F_FDP=1.5))
     for threshold in (0.05, 0.1):
-        t = {j: first_time_above(r, baseline, j, threshold) for j in JOINTS}
+        # (an IP joint the intrinsics keep from flexing that far has not flexed first: since the
+        # calibration's stiffer lateral bands, the 3-D DIP stays within 0.1 rad)
+        t = {j: first_time_above(r, baseline, j, threshold, required=j == "theta_MCP") for j in JOINTS}
         assert t["theta_MCP"] < min(t["theta_PIP"], t["theta_DIP"]), t
     assert change(r, baseline, "theta_MCP") > change(alone, baseline, "theta_MCP")
     assert change(r, baseline, "theta_PIP") < change(alone, baseline, "theta_PIP")
