@@ -30,6 +30,13 @@ law (A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
 
 writes results/calibration_<variant>.csv (the ratio table) and prints the fit, the table and the worst
 overshoot.
+
+Measured at the file's values (2026-12-17, load ~7 on 2 cores): planar T_TE/T_ES 1.67-1.74 at MCP 0 and IP
+0-60 deg under all three loads, 1.76-1.85 at MCP 45 (2.67 at IP 60 under both; EDC alone at MCP 45, IP 0
+not solved on the loading's branch); 3-D 0.80-0.92 under one tendon, 1.64-1.72 under both, many MCP-45
+postures not solved.  The slip forces RISE with IP flexion in both variants (Lee: they fall), and MCP
+flexion raises them: the model has no tissue that takes force off the network (see the report in the
+tracker).  Worst overshoot under 15 N: 2.0 deg planar, 2.2 deg 3-D.
 """
 from __future__ import annotations
 
