@@ -50,6 +50,16 @@ RUNS = {"scenario1": {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2},
 TOLERANCES = dict(rtol=1e-12, atol=1e-14)  # see the docstring
 
 
+# Issue 16's calibration changed these defaults (models/finger/calibrate.py); the reference is run at its own
+# values of them, the rewrite at the same values (the segment stiffnesses k_<segment> derive from EA_<band>).
+CALIBRATED = ("A_lim", "B_lim", "EA_CS", "EA_RM", "EA_ES", "EA_LB_r")
+
+
+def reference_values(ref) -> dict:
+    """The reference's values of the calibrated parameters (the bands' EA_<band> were all EA)."""
+    return {name: ref.defaults.get(name, ref.defaults["EA"]) for name in CALIBRATED}
+
+
 @pytest.fixture(scope="module", params=sorted(FILES))
 def pair(request):
     name = FILES[request.param]
@@ -60,11 +70,13 @@ def test_same_interface(pair):
     _, new, ref = pair
     assert len(new.state_names) == len(ref.state_names)
     assert sorted(new.state_names) == sorted(ref.state_names)
-    invariant_outputs = {"energy_balance", "energy_balance.tol"}  # the declared energy invariant (issue 13)
-    assert set(new.output_names) - invariant_outputs == set(ref.output_names)
+    # the declared energy invariant (issue 13), the slip force ratio (issue 16)
+    added_outputs = {"energy_balance", "energy_balance.tol", "TE_per_ES"}
+    assert set(new.output_names) - added_outputs == set(ref.output_names)
     # every parameter of the reference, with its default (the rewrite adds the initial positions
-    # <hook>_x0 .. of the fixed hooks, derived from their coordinates)
-    new_defaults = new.defaults
+    # <hook>_x0 .. of the fixed hooks, derived from their coordinates), at the reference's values of
+    # the calibrated ones
+    new_defaults = dict(zip(new.parameter_names, new.parameter_vector(reference_values(ref)).tolist()))
     for name, value in ref.defaults.items():
         assert new_defaults[name] == pytest.approx(value, rel=1e-14, abs=0), name
 
@@ -79,7 +91,7 @@ def test_same_right_hand_sides(pair):
     order = [ref.state_names.index(n) for n in new.state_names]
     states = np.column_stack([run[n] for n in ref.state_names])
     f_ref = np.array([ref.rhs(t, x, params)[order] for t, x in zip(run.t, states)])
-    f_new = np.array([new.rhs(t, x[order], params) for t, x in zip(run.t, states)])
+    f_new = np.array([new.rhs(t, x[order], params | reference_values(ref)) for t, x in zip(run.t, states)])
     scale = np.max(np.abs(f_ref), axis=0)
     deviation = np.max(np.abs(f_new - f_ref), axis=0) / np.where(scale > 0, scale, 1.0)
     print(variant, f"max relative difference of dx/dt {deviation.max():.2e} "
@@ -89,8 +101,9 @@ def test_same_right_hand_sides(pair):
 
 def relative_deviations(new, ref, params):
     """max|a - b| / max|b| of each compared output, on a common time grid."""
-    runs = [m.simulate(t_end=0.6, dt=0.002, params={**{f: 0.0 for f in FORCES}, **params},
-                       max_steps=2_000_000, **TOLERANCES) for m in (new, ref)]
+    common = {**{f: 0.0 for f in FORCES}, **params}
+    runs = [m.simulate(t_end=0.6, dt=0.002, params=common | extra, max_steps=2_000_000, **TOLERANCES)
+            for m, extra in ((new, reference_values(ref)), (ref, {}))]
     a, b = runs
     assert np.array_equal(a.t, b.t)
     return {name: float(np.max(np.abs(a[name] - b[name])) / np.max(np.abs(b[name]))) for name in COMPARED}
