@@ -207,7 +207,7 @@ def derive_equations(causal: CausalBondGraph) -> StateEquations:
     graph = causal.graph
     states, state_of = _states(causal)
     # Laws of modulated elements and signals read other elements' variables: as bond variables.
-    raw_ports = _port_definitions(graph, state_of, lambda symbol: symbol)
+    raw_ports = _with_dependent_energies(causal, _port_definitions(graph, state_of, lambda symbol: symbol))
     sequence, alias, dependents = _causal_sequence(causal, state_of, raw_ports)
     derivatives = _derivatives(graph, states, alias, raw_ports)
     if dependents:
@@ -331,13 +331,7 @@ def _switching(sequence: list, moded: list, surfaces) -> dict:
 def _outputs(causal: CausalBondGraph, state_of: dict, alias: dict, sequence: list):
     """Element variables in terms of bond variables, then the assignments the outputs need."""
     graph = causal.graph
-    ports = _port_definitions(graph, state_of, lambda symbol: alias.get(symbol, symbol))
-    for dep in causal.dependent:  # the eliminated state, from the variable imposed on it
-        element = graph.element(dep.element)
-        energy = MOMENTUM if element.kind == "I" else DISPLACEMENT
-        slope = sp.diff(element.law, energy)
-        imposed = ports[port_symbol(element.name, "f" if element.kind == "I" else "e")]
-        ports[port_symbol(element.name, "p" if element.kind == "I" else "q")] = imposed / slope
+    ports = _with_dependent_energies(causal, _port_definitions(graph, state_of, lambda symbol: alias.get(symbol, symbol)))
     out_assign: list = [_rederive_newton(piecewise_live(a)) for a in sequence]
     outputs: list[OutputVariable] = []
     for out in graph.outputs:
@@ -348,6 +342,19 @@ def _outputs(causal: CausalBondGraph, state_of: dict, alias: dict, sequence: lis
     out_assign = prune(out_assign, [o.expr for o in outputs])
     out_assign, _ = share_subexpressions(out_assign, [], "u")
     return out_assign, outputs
+
+
+def _with_dependent_energies(causal: CausalBondGraph, ports: dict) -> dict:
+    """`ports` with the energy variable of each storage in derivative causality (it has no state):
+    from the variable imposed on it, p = f / (d f/d p) of an I, q = e / (d e/d q) of a C."""
+    graph = causal.graph
+    for dep in causal.dependent:
+        element = graph.element(dep.element)
+        energy = MOMENTUM if element.kind == "I" else DISPLACEMENT
+        slope = sp.diff(element.law, energy)
+        imposed = ports[port_symbol(element.name, "f" if element.kind == "I" else "e")]
+        ports[port_symbol(element.name, "p" if element.kind == "I" else "q")] = imposed / slope
+    return ports
 
 
 def _port_definitions(graph: BondGraph, state_of, resolved) -> dict:

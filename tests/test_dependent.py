@@ -101,3 +101,16 @@ def test_rigid_pin_pendulum_reference_agrees(method):
     assert np.max(np.abs(c["angle"] - ref["angle"])) < 1e-7
     x = c.states[37]
     assert np.allclose(model.jacobian(0.7, x), model.reference().jacobian(0.7, x), rtol=1e-10, atol=1e-12)
+
+
+def test_a_signal_reads_the_momentum_of_a_storage_in_derivative_causality():
+    """The rigid pendulum's translational inertias have no state: their momentum is m v, from the
+    flow imposed on them.  A signal that reads it compiles (it failed with an internal error in code
+    generation, while an output of the same thing compiled) and equals m v_y (each run's own v_y)."""
+    text = (CAUSALITY / "pendulum_rigid.bg").read_text().replace('import "../../lib/', 'import "')
+    text += "signal ke_y = link.p_y.p^2/(2*m)\noutput ke_y_out = ke_y\noutput vy = link.v_y\n"
+    model = fb.compile(text)
+    r = model.simulate(t_end=1.0, dt=0.05, rtol=1e-10, atol=1e-12)
+    m = r.parameters["m"]
+    assert np.max(np.abs(r["vy"])) > 0.1  # (it swings)
+    np.testing.assert_allclose(r["ke_y_out"], m * r["vy"] ** 2 / 2, rtol=1e-12, atol=1e-15)
