@@ -18,9 +18,10 @@ test: setup
 ## The fast loop for contributors: everything but the finger models (markers finger, slow_finger) and
 ## the tests long by nature (marker slow: subprocesses, Dask clusters, wheel and C builds, long runs; the
 ## list and reasons are in tests/conftest.py).  `make test` runs them all.
-## Set FINGERBG_CACHE to a folder of your own so that reruns load the compiled models from it.
+## Set FINGERBG_CACHE to a folder of your own so that reruns load the compiled models from it.  It runs
+## on every core (pytest-xdist, a file's tests on one worker, so its module fixtures are built once).
 test-fast: setup
-	@$(PY) -m pytest -q -m "not finger and not slow_finger and not slow"
+	@$(PY) -m pytest -q -m "not finger and not slow_finger and not slow" -n auto --dist loadfile
 
 ## Benchmark: the C path against the Python reference, scipy, CasADi and JiTCODE on the examples, the
 ## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), MuJoCo

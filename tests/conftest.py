@@ -18,9 +18,9 @@ loop: `-m "not finger and not slow_finger and not slow"`.  What it skips, and wh
 Every stage keeps quick tests in the fast loop; `make test` runs all of the above.
 
 Measured 2026-12-17 on the shared 2-core machine (PYTHONDONTWRITEBYTECODE=1 there, so no .pyc is kept):
-`FINGERBG_CACHE=<folder> make test-fast`, 782 tests: 1 min 46 s cold (empty folder, load 2.3 to 1.8),
-50 s warm (load 1.8 to 1.9).  Before the marker `slow`: 973 tests, 8 min 34 s cold (load 1.3 to 3.9)
-and 10 min 37 s warm (load 3.8 to 4.6).
+`FINGERBG_CACHE=<folder> make test-fast`, 961 tests on two pytest-xdist workers: 1 min 38 s cold (empty
+folder), 60 s warm (57.9 s in pytest; load 1.4 to 2.0).  The same tests in one process took 2 min 40 s
+cold and 1 min 34 s warm.  Before the marker `slow`: 973 tests, 8 min 34 s cold and 10 min 37 s warm.
 """
 from __future__ import annotations
 
