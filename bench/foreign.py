@@ -40,6 +40,7 @@ import contextlib
 import math
 import os
 import re
+import sys
 import time
 from pathlib import Path
 
@@ -276,10 +277,24 @@ def _run_program(equations, env: dict, ops: dict) -> list:
     return [walk(d) for d in equations.derivatives]
 
 
+@contextlib.contextmanager
 def _quiet():
-    """Silence the C-level stdout/stderr of a tool (compiler chatter), as the project's own build does."""
-    from fingerbg_compiler.build import captured_output
-    return captured_output(os.devnull)
+    """Silence the C-level stdout and stderr (file descriptors 1 and 2) of a tool's compiler chatter,
+    which Python-level redirection cannot catch."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(os.devnull, "wb") as sink:
+        os.dup2(sink.fileno(), 1)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            for fd, copy in zip((1, 2), saved):
+                os.dup2(copy, fd)
+                os.close(copy)
 
 
 @contextlib.contextmanager
