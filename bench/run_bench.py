@@ -413,21 +413,31 @@ def call_overhead() -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# the targets (issue 6) on the 3-D finger
+# the targets (issue 14) on the 3-D finger
 
 
 def targets(models: list[dict]) -> list[dict]:
     finger = next((m for m in models if m["model"] == "index_finger.bg"), None)
     out = []
 
-    def row(name, target, measured, met, how):
-        out.append({"target": name, "target_value": target, "measured": measured, "met": met, "how": how})
+    def row(name, target, measured, met, how, unit="x"):
+        out.append({"target": name, "target_value": target, "measured": measured, "met": met, "how": how,
+                    "unit": unit})
 
     if finger is not None:
         by = {(r["simulator"], r["variant"], r["t_end"]): r for r in finger["runs"] if r.get("seconds")}
 
-        for label, name, target in (("Python ref (scikits.odes CVODE)", "faster than the Python reference", 300),
-                                    ("Python ref (scipy BDF)", "faster than scipy BDF", 1000)):
+        base = by.get((BASE, "exact", finger["t_end"]))
+        if base and base.get("steps"):
+            per_step = base["seconds"] / base["steps"] * 1e6
+            row("time per step, scenario 1", "<= 20 us (stretch 10)", per_step, per_step <= 20,
+                f"wall time of C, auto over t = 0..{finger['t_end']:g} s / its {base['steps']} steps "
+                f"(CPU: {base['cpu_seconds'] / base['steps'] * 1e6:.3g} us)", unit=" us")
+            per_second = base["seconds"] / finger["t_end"]
+            row("time per simulated second, scenario 1", "<= 0.1 s", per_second, per_second <= 0.1,
+                f"wall time of C, auto / {finger['t_end']:g} s simulated", unit=" s")
+        for label, name, target in (("Python ref (scikits.odes CVODE)", "faster than the Python reference", 150),
+                                    ("Python ref (scipy BDF)", "faster than scipy BDF", 500)):
             r = next((r for (lab, v, _), r in by.items() if lab == label and v == "exact" and r.get("ratio")), None)
             value = r["ratio"] if r else None
             row(name, f">= {target}x", value, value is not None and value >= target,
@@ -441,8 +451,9 @@ def targets(models: list[dict]) -> list[dict]:
             value is not None and value >= 2, "wall time of C, dense, CVODE FD J / C, KLU, analytic J over "
             f"t = 0..{finger['t_end']:g} s (CPU time: {_f(cpu, '.3g')}x)")
         c = finger["compile"]
-        row("cold compile of the 3-D finger", "<= 30 s", c["wall"], c["wall"] <= 30,
-            f"model file to loaded library, empty cache, wall time, gcc included (CPU time: {c['cpu']:.1f} s)")
+        row("cold compile of the 3-D finger", "<= 15 s", c["wall"], c["wall"] <= 15,
+            f"model file to loaded library, empty cache, wall time, gcc included (CPU time: {c['cpu']:.1f} s)",
+            unit=" s")
     slower = []
     compared = 0
     for m in models:
@@ -516,11 +527,12 @@ def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, 
                          f"{_f(r['ratio'], '.3g')} | {_ms(r['cpu_seconds'])} | {r['repeats']} | {_f(r['steps'], 'd')} | {_f(r['rhs_evals'], 'd')} | "
                          f"{_f(r['jac_evals'], 'd')} | {r['error']:.2g} |")
     if goals:
-        lines += ["", "## Targets (issue 6, on the 3-D finger models/finger/index_finger.bg)", "",
+        lines += ["", "## Targets (issue 14, on the 3-D finger models/finger/index_finger.bg; MuJoCo's in "
+                  "mujoco.md, the 642-state chain's in compile_scaling.md)", "",
                   "| target | wanted | measured | met | how |", "|---|---|---|---|---|"]
         for g in goals:
             value = g["measured"]
-            shown = f"{value:.3g}" + (" s" if "compile" in g["target"] else "x") if isinstance(value, float) else str(value)
+            shown = f"{value:.3g}{g.get('unit', 'x')}" if isinstance(value, float) else str(value)
             met = "yes" if g["met"] else "**no**"
             lines.append(f"| {g['target']} | {g['target_value']} | {shown} | {met} | {g['how']} |")
     lines += ["", "## Compile", "",
