@@ -15,10 +15,13 @@ spread over a run is the integration error of the energy, summed over the steps.
                                   [--rtol 1e-6] [--mechanism] [--out bench/results/energy_balance]
 
 writes OUT.md (a table per variant) and OUT.json, with the machine's load.  --rtol runs everything
-at that rtol (atol = 1e-3 rtol, the issue's ratio).  --mechanism adds, on the planar finger, the
-analysis of the runs above the bound (against a run at rtol 1e-11 at the same output times): where
-the balance drifts, which part of it, how much one step may change it under the error test, how the
-output spacing and the first step after each restart move it, and at which rtol the bound is met.
+at that rtol (atol = 1e-3 rtol, the issue's ratio), --max-order with that highest BDF order.
+--mechanism adds the analysis of the runs above the bound (FAILING) against runs at rtol 1e-11: where
+the balance drifts and how much one step may change it under the error test; the local error of each
+output interval there, split into the stored energy E_total(x) and the two accumulators; the change
+of the drift if W_in and W_diss were quadratures of their power on CVODE's dense output instead of
+BDF-integrated states; CVODE's order across the window; the drift by highest order and by rtol; and
+the same questions on two small models with a known energy (the undamped LC tank, bench/soft_stop.bg).
 """
 from __future__ import annotations
 
@@ -61,6 +64,7 @@ def row(label: str, result, wall: float, kwargs: dict) -> dict:
     w_in = float(result["W_in"][-1])
     spread = float(np.ptp(result["E_balance"]))
     return {"run": label, "rtol": kwargs.get("rtol", 1e-6), "atol": kwargs.get("atol", 1e-8),
+            "max_order": int(kwargs.get("max_order", 0)) or 5,
             "dt": float(result.t[1] - result.t[0]) if len(result.t) > 1 else float("nan"),
             "t_end": float(result.t[-1]), "W_in_end": w_in, "ptp_E_balance": spread,
             "ratio": spread / w_in if w_in else float("inf"), "steps": int(result.stats.get("steps", 0)),
@@ -68,12 +72,14 @@ def row(label: str, result, wall: float, kwargs: dict) -> dict:
 
 
 @contextlib.contextmanager
-def recording(rows: list, prefix: str):
-    """Every Model.simulate call made inside, as a row of `rows` (labelled by its forces)."""
+def recording(rows: list, prefix: str, solver: dict):
+    """Every Model.simulate call made inside, as a row of `rows` (labelled by its forces), with the
+    solver options `solver` (e.g. max_order) added to those the caller gives."""
     original = Model.simulate
 
     @functools.wraps(original)  # (simulate_many binds its arguments to simulate's signature)
     def simulate(self, *args, **kwargs):
+        kwargs = solver | kwargs
         start = time.perf_counter()
         result = original(self, *args, **kwargs)
         forces = {k: v for k, v in (kwargs.get("params") or {}).items() if v and k.startswith(("F_", "mu_", "LB"))}
@@ -90,22 +96,23 @@ def recording(rows: list, prefix: str):
         Model.simulate = original
 
 
-def scenario_rows(variant: str, rtol: float) -> list[dict]:
+def scenario_rows(variant: str, rtol: float, solver: dict) -> list[dict]:
     import importlib
     rows: list[dict] = []
     with tempfile.TemporaryDirectory() as out:
         for i, name in enumerate(SCENARIOS, 1):
             main = importlib.import_module(name).main
-            with recording(rows, f"scenario {i}"), contextlib.redirect_stdout(io.StringIO()):
+            with recording(rows, f"scenario {i}", solver), contextlib.redirect_stdout(io.StringIO()):
                 main(["--variant", variant, "--out", out, "--rtol", repr(rtol), "--atol", repr(rtol * 1e-3)])
             print(f"  scenario {i} done ({sum(r['run'].startswith(f'scenario {i}') for r in rows)} runs)", flush=True)
     return rows
 
 
-def issue_rows(model, rtol: float) -> list[dict]:
+def issue_rows(model, rtol: float, solver: dict) -> list[dict]:
     rows = []
     for name, (params, t_end, dt) in ISSUE_RUNS.items():
-        kwargs = dict(t_end=t_end, dt=dt, params=params, rtol=rtol, atol=rtol * 1e-3, max_steps=10**6, progress=False)
+        kwargs = dict(t_end=t_end, dt=dt, params=params, rtol=rtol, atol=rtol * 1e-3, max_steps=10**6, progress=False,
+                      **solver)
         start = time.perf_counter()
         result = model.simulate(**kwargs)
         rows.append(row(f"issue 13: {name}", result, time.perf_counter() - start, kwargs))
@@ -123,20 +130,19 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 # ---------------------------------------------------------------------------------------------
-# --mechanism: the planar runs above the bound at rtol 1e-6
+# --mechanism: the runs above the bound at rtol 1e-6, against runs at rtol 1e-11
 
-_SCENARIO3 = {f: 0.0 for f in ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")} | {"drive_mtu": 0.0,
-                                                                                            "t_ramp": 0.15}
-FAILING = {  # name: (params, t_end, dt), as bench/energy_balance.py's table runs them
-    "issue 13: EDC 12": (dict(F_EDC=12.0), 1.0, 1e-3),
-    "scenario 3: F_EDC 6": (_SCENARIO3 | dict(F_EDC=6.0), 0.4, 2e-3),
-    "scenario 3: F_EDC 2.25, F_DI 3.75": (_SCENARIO3 | dict(F_EDC=2.25, F_DI=3.75), 0.4, 2e-3),
+FAILING = {  # name: (variant, params, t_end, dt), as the table above runs them
+    "3d, issue 13: FDP 14.4, mu_hook 0": ("3d", dict(F_FDP=14.4, mu_hook=0.0), 1.0, 1e-3),
 }
+QUADRATURE_PANELS = 2000  # Simpson panels over the window (halving them moves W_in by ~1e-15 W_in)
 
 
 def run(model, name: str, **options):
-    params, t_end, dt = FAILING[name]
+    _, params, t_end, dt = FAILING[name]
     kwargs = dict(t_end=t_end, dt=dt, params=params, rtol=1e-6, atol=1e-9, max_steps=10**6, progress=False)
+    if "t_eval" in options:
+        kwargs.update(t_end=None, dt=None)
     return model.simulate(**(kwargs | options))
 
 
@@ -153,22 +159,21 @@ def loss_window(error: np.ndarray) -> tuple[int, int]:
     return first, last + 1
 
 
-def drift_anatomy(model, name: str) -> dict:
+def drift_anatomy(model, name: str, r, tight) -> dict:
     """The run at rtol 1e-6 against one at rtol 1e-11 at the same output times (units: W_in(end))."""
     from fingerbg_compiler.analysis import output_jacobian
-    r, tight = run(model, name), run(model, name, **TIGHT)
     w = float(tight["W_in"][-1])
     error = {n: (r[n] - tight[n]) / w for n in ("E_balance", "E_total", "W_in", "W_diss")}
     a, b = loss_window(error["E_balance"])
     x, t = tight.states[a], float(tight.t[a])
-    p = model.parameter_vector(FAILING[name][0])
+    p = model.parameter_vector(FAILING[name][1])
     g = output_jacobian(model, ("E_balance",), t, x, np.concatenate([p, model.mode_vector(t, x, p)]))[0]
     tol = 1e-6 * np.abs(x) + 1e-9
     steps = [run(model, name, t_end=float(r.t[k])).stats["steps"] if k else 0 for k in (a, b)]
     scale = 1e-6 * np.max(np.abs(tight.states), axis=0) + 1e-9
     state_error = np.max(np.abs(r.states - tight.states), axis=0) / scale
     return {"run": name, "ratio": float(np.ptp(r["E_balance"]) / w), "tight_ratio": float(np.ptp(tight["E_balance"]) / w),
-            "final": {n: float(e[-1]) for n, e in error.items()},
+            "final": {n: float(e[-1]) for n, e in error.items()}, "rows": [a, b],
             "window": [float(r.t[a]), float(r.t[b])], "window_change": float(error["E_balance"][b] - error["E_balance"][a]),
             "window_events": int(sum(r.t[a] < e.t <= r.t[b] for e in r.events)), "window_steps": int(steps[1] - steps[0]),
             "step_allowance_l1": float(np.sum(np.abs(g) * tol) / w), "step_allowance_l2": float(np.linalg.norm(g * tol) / w),
@@ -176,7 +181,7 @@ def drift_anatomy(model, name: str) -> dict:
 
 
 def anatomy_lines(rows: list[dict]) -> list[str]:
-    lines = ["## Where the planar runs above the bound drift (rtol 1e-6 against rtol 1e-11, units W_in(end))", "",
+    lines = ["## Where the runs above the bound drift (rtol 1e-6 against rtol 1e-11, units W_in(end))", "",
              "| run | ptp/W_in | tight | final error: E_balance = E_total + W_diss - W_in | one-sign window [s] | "
              "its change | events / steps in it | one step may change E_balance by (sum, rms) | "
              "state errors / tol (median, max) |", "|---|---:|---:|---|---|---:|---|---|---|"]
@@ -190,72 +195,169 @@ def anatomy_lines(rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
-def sweep(model, name: str, rtols, dts, **options) -> dict:
-    """ptp(E_balance)/W_in(end) and steps for each rtol (atol = 1e-3 rtol) and output spacing."""
-    out = {}
-    for rtol in rtols:
-        for dt in dts:
-            r = run(model, name, rtol=rtol, atol=rtol * 1e-3, dt=dt, **options)
-            out[f"{rtol:g} {dt:g}"] = (float(np.ptp(r["E_balance"]) / r["W_in"][-1]), int(r.stats["steps"]))
+def local_split(model, params: dict, r, rows, w: float) -> list[dict]:
+    """Each output interval (t_k, t_k+1), k in `rows`: the run's change of E_balance there is its local
+    error (a run at rtol 1e-11 from the run's own state at t_k keeps E_balance to ~1e-11 W_in), split
+    into the errors at t_k+1 of E_total(x) and of the accumulators W_in, W_diss (units: w)."""
+    out = []
+    for k in rows:
+        exact = model.simulate(t_eval=[r.t[k], r.t[k + 1]], t0=float(r.t[k]), params=params,
+                               initial=dict(zip(model.state_names, r.states[k])), max_steps=10**6, progress=False, **TIGHT)
+        part = {n: float(r[n][k + 1] - exact[n][-1]) / w for n in ("E_total", "W_in", "W_diss")}
+        out.append({"t": [float(r.t[k]), float(r.t[k + 1])], "E_balance": float(r["E_balance"][k + 1] - r["E_balance"][k]) / w,
+                    "exact_drift": float(np.ptp(exact["E_balance"])) / w, **part})
     return out
 
 
-def sweep_lines(title: str, table: dict, rows, columns, row_label: str) -> list[str]:
-    lines = [title, "", f"| {row_label} | " + " | ".join(f"dt {c:g}" for c in columns) + " |",
-             "|---|" + "---:|" * len(columns)]
-    for key, label in rows:
-        cells = [table[f"{key} {c:g}"] for c in columns]
-        lines.append(f"| {label} | " + " | ".join(f"{v:.2e}{'' if v <= BOUND else ' **'} ({n})" for v, n in cells) + " |")
-    return lines + ["", "(** above the bound; steps in brackets)", ""]
-
-
-# Parameters changed one at a time (diagnosis only, not proposals: the model's calibration stays):
-# the resting tone, the friction at the hooks and over the bones, the smoothing and stiffness of the
-# node contacts, the stiffening of the joint limits.
-DIAGNOSTIC_CHANGES = {"as is": {}, "F_tone 0": dict(F_tone=0.0), "mu_hook 0": dict(mu_hook=0.0),
-                      "mu_bone 0": dict(mu_bone=0.0), "w_node x10": dict(w_node=1e-2),
-                      "k_node / 10": dict(k_node=1e4), "B_lim 40 (limits twice as sharp)": dict(B_lim=40.0),
-                      "B_lim 10 (half as sharp)": dict(B_lim=10.0)}
-
-
-def contribution_lines(model) -> list[str]:
-    dts = (2e-3, 1e-3, 5e-4)
-    lines = ["## EDC 12 at rtol 1e-6 with one parameter changed (diagnosis only)", "",
-             "| change | " + " | ".join(f"dt {dt:g}" for dt in dts) + " |", "|---|" + "---:|" * len(dts)]
-    params = FAILING["issue 13: EDC 12"][0]
-    for label, change in DIAGNOSTIC_CHANGES.items():
-        cells = []
-        for dt in dts:
-            try:
-                r = model.simulate(t_end=1.0, dt=dt, params=params | change, rtol=1e-6, atol=1e-9, max_steps=10**6,
-                                   progress=False)
-                cells.append(f"{np.ptp(r['E_balance']) / r['W_in'][-1]:.2e}")
-            except fb.SimulationError as exc:
-                cells.append(f"fails at t = {exc.t_reached:.3g}")
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+def local_lines(name: str, split: list[dict]) -> list[str]:
+    lines = [f"### {name}: the local error of each output interval of the window, split (units W_in(end))", "",
+             "Against a run at rtol 1e-11 restarted from the run's own state at the interval's start "
+             "(its own drift: last column).", "",
+             "| interval [s] | E_balance change | = E_total(x) | + W_diss | - W_in | restart's drift |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for d in split:
+        lines.append(f"| {d['t'][0]:.3f}-{d['t'][1]:.3f} | {d['E_balance']:+.3e} | {d['E_total']:+.3e} | "
+                     f"{d['W_diss']:+.3e} | {-d['W_in']:+.3e} | {d['exact_drift']:.0e} |")
     return lines + [""]
 
 
-def analyse(model) -> dict:
+def simpson(y: np.ndarray, h: float) -> np.ndarray:
+    """The integral of the samples y (an odd count, spacing h) from the first to each even-numbered one."""
+    return np.concatenate([[0.0], np.cumsum(h / 3 * (y[:-2:2] + 4 * y[1:-1:2] + y[2::2]))])
+
+
+def quadrature_split(model, params: dict, t_a: float, t_b: float, before, panels: int, **options) -> dict:
+    """The accumulators as quadratures: W_in and W_diss integrated by Simpson's rule from the power
+    (their right-hand sides) on CVODE's dense output over [t_a, t_b] (output times there; `before`
+    the output times before t_a) instead of as BDF states.  The change of E_balance over the window
+    with either, on one trajectory [J]."""
+    fine = np.linspace(t_a, t_b, 2 * panels + 1)
+    r = model.simulate(t_eval=np.concatenate([before, fine]), params=params, progress=False, **options)
+    x = r.states[len(before):]
+    p = model.parameter_vector(params)
+    modes = model.mode_vector(float(fine[panels]), x[panels], p)
+    if any(not np.array_equal(model.mode_vector(float(t), y, p), modes) for t, y in zip(fine[::50], x[::50])):
+        raise RuntimeError(f"a mode switches within {t_a:g}-{t_b:g} s: the window is not event-free")
+    pm = np.concatenate([p, modes])
+    power = np.array([model.rhs_with_modes(float(t), y, pm) for t, y in zip(fine, x)])
+    h = float(fine[1] - fine[0])
+    w_in, w_diss = (x[0, model.state_names.index(n)] + simpson(power[:, model.state_names.index(n)], h)
+                    for n in ("W_in", "W_diss"))
+    bdf = r["E_balance"][len(before)::2]
+    quadrature = r["E_total"][len(before)::2] + w_diss - w_in
+    return {"window": [t_a, t_b], "steps": int(r.stats["steps"]), "bdf": float(bdf[-1] - bdf[0]),
+            "quadrature": float(quadrature[-1] - quadrature[0]), "ptp_bdf": float(np.ptp(bdf)), "ptp_quadrature": float(np.ptp(quadrature)),
+            "W_in": float(x[-1, model.state_names.index("W_in")] - w_in[-1]),
+            "W_diss": float(x[-1, model.state_names.index("W_diss")] - w_diss[-1])}
+
+
+def orders_across(model, name: str, t_a: float, t_b: float, n: int = 20) -> list[tuple]:
+    """CVODE's order and step size at n points of the window (runs stopped there, at the run's output
+    times before: the last step's order and size), with the steps taken so far."""
+    dt = FAILING[name][3]
+    out = []
+    for te in np.linspace(t_a, t_b, n + 1)[1:]:
+        r = run(model, name, t_eval=np.append(np.arange(0.0, te - 1e-9, dt), te))
+        out.append((float(te), int(r.stats["steps"]), int(r.stats["last_order"]), float(r.stats["last_step"])))
+    return out
+
+
+def option_sweep(model, name: str, variants: dict) -> dict:
+    """ptp(E_balance)/W_in(end) and steps of the run with each set of options."""
+    out = {}
+    for label, options in variants.items():
+        r = run(model, name, **options)
+        out[label] = (float(np.ptp(r["E_balance"]) / r["W_in"][-1]), int(r.stats["steps"]))
+    return out
+
+
+def sweep_lines(title: str, sweep: dict) -> list[str]:
+    lines = [title, "", "| run | ptp(E_balance) / W_in | steps |", "|---|---:|---:|"]
+    for label, (ratio, steps) in sweep.items():
+        lines.append(f"| {label} | {ratio:.2e}{'' if ratio <= BOUND else ' **'} | {steps} |")
+    return lines + ["", "(** above the bound)", ""]
+
+
+def analyse_run(model, name: str) -> tuple[dict, list[str]]:
+    r, tight = run(model, name), run(model, name, **TIGHT)
+    w = float(tight["W_in"][-1])
+    anatomy = drift_anatomy(model, name, r, tight)
+    a, b = anatomy["rows"]
+    split = local_split(model, FAILING[name][1], r, range(a, b), w)
+    before = r.t[r.t < r.t[a] - 1e-9]
+    quadrature = quadrature_split(model, FAILING[name][1], float(r.t[a]), float(r.t[b]), before, QUADRATURE_PANELS,
+                                  rtol=1e-6, atol=1e-9, max_steps=10**6)
+    orders = orders_across(model, name, float(r.t[a]), float(r.t[b]))
+    by_order = option_sweep(model, name, {f"max_order {q}": dict(max_order=q) for q in (5, 4, 3, 2, 1)})
+    by_rtol = option_sweep(model, name, {f"rtol {q:g}": dict(rtol=q, atol=1e-3 * q) for q in (1e-6, 5e-7, 2e-7, 1e-7, 1e-8)})
+    q = quadrature
+    change = sum(d["E_balance"] for d in split)
+    lines = local_lines(name, split) + [
+        f"The window's local errors sum to {change:+.2e} W_in(end), {sum(d['E_total'] for d in split) / change:.0%} of it "
+        "in E_total(x), the stored energy of states that err: an accumulator integrated otherwise cannot remove it.  "
+        f"Quadratures move the window's drift by {q['quadrature'] / q['bdf'] - 1:+.0%}.", "",
+        f"### {name}: W_in and W_diss as quadratures of their power on CVODE's dense output", "",
+        f"Simpson's rule, {QUADRATURE_PANELS} panels over {q['window'][0]:.3f}-{q['window'][1]:.3f} s, on one run "
+        f"(output times there: {q['steps']} steps in all, against {r.stats['steps']}).  Units W_in(end).", "",
+        "| accumulator | E_balance change in the window | ptp in the window |", "|---|---:|---:|",
+        f"| BDF states (as now) | {q['bdf'] / w:+.3e} | {q['ptp_bdf'] / w:.3e} |",
+        f"| quadrature of the power on the dense output | {q['quadrature'] / w:+.3e} | {q['ptp_quadrature'] / w:.3e} |", "",
+        f"(the BDF states less the quadratures at the window's end: W_in {q['W_in'] / w:+.1e}, W_diss {q['W_diss'] / w:+.1e})", "",
+        f"### {name}: CVODE's order and step across the window (runs stopped there)", "",
+        "| t [s] | steps so far | order | step [s] |", "|---:|---:|---:|---:|"]
+    lines += [f"| {t:.4f} | {n} | {o} | {h:.2e} |" for t, n, o, h in orders] + [""]
+    lines += sweep_lines(f"### {name}: by BDF's highest order (rtol 1e-6)", by_order)
+    lines += sweep_lines(f"### {name}: by rtol (atol = 1e-3 rtol)", by_rtol)
+    return {"anatomy": anatomy, "local_split": split, "quadrature": quadrature, "orders": orders, "by_order": by_order,
+            "by_rtol": by_rtol}, lines
+
+
+# Smaller models with a known energy: (file, simulate arguments, the conserved output, its scale's name
+# (None: its initial value))
+SMALL_MODELS = {
+    "undamped LC tank": (ROOT / "models" / "examples" / "lc_undamped.bg", dict(t_end=2.0, dt=1e-3), "E", None),
+    "mass driven into a soft stop": (ROOT / "bench" / "soft_stop.bg", dict(t_end=0.5, dt=1e-3), "E_balance", "W_in"),
+}
+
+
+def small_model_lines() -> tuple[dict, list[str]]:
+    out = {}
+    lines = ["## Smaller models with a known energy, rtol 1e-6 (atol 1e-9)", "",
+             "| model | max_order | steps | drift of the conserved output / scale (end, ptp) |", "|---|---:|---:|---|"]
+    for label, (path, kwargs, name, scale_name) in SMALL_MODELS.items():
+        model = fb.compile(path)
+        for order in (5, 4, 3, 2, 1):
+            r = model.simulate(**kwargs, rtol=1e-6, atol=1e-9, max_order=order, max_steps=10**7, progress=False)
+            scale = float(r[scale_name][-1]) if scale_name else float(r[name][0])
+            drift = (float(r[name][-1] - r[name][0]) / scale, float(np.ptp(r[name])) / scale)
+            out[f"{label}, max_order {order}"] = (int(r.stats["steps"]),) + drift
+            lines.append(f"| {label} | {order} | {r.stats['steps']} | {drift[0]:+.2e}, {drift[1]:.2e} |")
+    path, kwargs, _, _ = SMALL_MODELS["mass driven into a soft stop"]
+    n = int(round(kwargs["t_end"] / kwargs["dt"])) * 50
+    q = quadrature_split(fb.compile(path), {}, 0.0, kwargs["t_end"], np.array([]), n, rtol=1e-6, atol=1e-9, max_steps=10**7)
+    out["soft stop, quadrature"] = q
+    lines += ["", f"The soft stop with W_in and W_diss as quadratures of their power on the dense output ({n} Simpson "
+              f"panels): ptp(E_balance) {q['ptp_quadrature']:.3e} J, against {q['ptp_bdf']:.3e} J with the BDF states "
+              f"({q['ptp_quadrature'] / q['ptp_bdf'] - 1:+.0%}).  A quadrature on the dense output is the exact work along "
+              "the computed trajectory, so E_balance then shows all of that trajectory's energy error; the BDF "
+              "accumulators err alike and cancel a part of it.  The LC tank's drift by order: at odd orders BDF's "
+              "leading local error on an oscillation lies in its amplitude (the energy), at even orders in its "
+              "phase.  Capping the order is no remedy for the finger: `--max-order 4` puts 6 of the 84 runs above "
+              "the bound (bench/results/energy_balance_max_order4.md), against 1 at CVODE's 5.", ""]
+    return out, lines
+
+
+def analyse() -> dict:
     print("mechanism:", flush=True)
-    anatomy = [drift_anatomy(model, name) for name in FAILING]
-    dts = (1e-2, 2e-3, 1e-3, 5e-4)
-    first_step = {"CVODE's": sweep(model, "issue 13: EDC 12", (1e-6,), dts)}
-    for h in (1e-7, 1e-6):
-        first_step[f"h_init {h:g}"] = sweep(model, "issue 13: EDC 12", (1e-6,), dts, h_init=h)
-    merged = {f"{k} {key.split()[1]}": v for k, t in first_step.items() for key, v in t.items()}
-    lines = anatomy_lines(anatomy) + sweep_lines(
-        "## EDC 12 at rtol 1e-6: the output spacing moves the drift through the first step after each restart",
-        merged, [(k, f"first step: {k}") for k in first_step], dts, "first step")
-    rtols = (1e-6, 5e-7, 3e-7, 2e-7, 1e-7)
-    by_rtol = {}
-    for name in FAILING:
-        spacing = dts if name.startswith("issue") else (2e-3, 1e-3)
-        by_rtol[name] = sweep(model, name, rtols, spacing)
-        lines += sweep_lines(f"## {name}: ptp(E_balance)/W_in(end) by rtol (atol = 1e-3 rtol)", by_rtol[name],
-                             [(f"{r:g}", f"rtol {r:g}") for r in rtols], spacing, "rtol")
-    lines += contribution_lines(model)
-    return {"anatomy": anatomy, "first_step": first_step, "by_rtol": by_rtol, "lines": lines}
+    results, lines = {}, []
+    anatomies = []
+    for name, (variant, *_) in FAILING.items():
+        result, more = analyse_run(fb.compile(MODELS[variant]), name)
+        results[name] = result
+        anatomies.append(result["anatomy"])
+        lines += more
+    small, small_lines = small_model_lines()
+    return {"runs": results, "small_models": small, "lines": anatomy_lines(anatomies) + lines + small_lines}
 
 
 def main(argv=None) -> dict:
@@ -263,6 +365,7 @@ def main(argv=None) -> dict:
     p.add_argument("--variant", choices=("planar", "3d", "both"), default="both")
     p.add_argument("--skip-scenarios", action="store_true", help="only issue 13's four runs")
     p.add_argument("--rtol", type=float, default=1e-6, help="rtol of every run (atol = 1e-3 rtol)")
+    p.add_argument("--max-order", type=int, default=0, help="BDF's highest order in every run (0: CVODE's, 5)")
     p.add_argument("--mechanism", action="store_true", help="the analysis of the planar runs above the bound")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "energy_balance")
     args = p.parse_args(argv)
@@ -272,19 +375,23 @@ def main(argv=None) -> dict:
     for variant in variants:
         print(f"{variant}:", flush=True)
         model = fb.compile(MODELS[variant])
-        rows = issue_rows(model, args.rtol)
+        solver = {"max_order": args.max_order} if args.max_order else {}
+        rows = issue_rows(model, args.rtol, solver)
         if not args.skip_scenarios:
-            rows += scenario_rows(variant, args.rtol)
+            rows += scenario_rows(variant, args.rtol, solver)
         results[variant] = rows
-    lines = [f"# Energy balance of the finger (bench/energy_balance.py, rtol {args.rtol:g}), load {load_start:.2f}", "",
+    order = f", max_order {args.max_order}" if args.max_order else ""
+    command = f"--rtol {args.rtol:g}" + (f" --max-order {args.max_order}" if args.max_order else "") + (
+        " --mechanism" if args.mechanism else "")
+    lines = [f"# Energy balance of the finger (bench/energy_balance.py, rtol {args.rtol:g}{order}), load {load_start:.2f}", "",
              "Issue 13's criterion: ptp(E_balance) <= 1e-6 W_in(end) at each run's own tolerances.",
-             f"`bench/energy_balance.py --rtol {args.rtol:g}{' --mechanism' if args.mechanism else ''}`", ""]
+             f"`bench/energy_balance.py {command}`", ""]
     for variant, rows in results.items():
         failing = sum(r["ratio"] > BOUND for r in rows)
         lines += [f"## {variant} ({len(rows)} runs, {failing} above the bound)", ""] + table(rows) + [""]
     mechanism = {}
     if args.mechanism:
-        mechanism = analyse(fb.compile(MODELS["planar"]))
+        mechanism = analyse()
         lines += mechanism.pop("lines")
     load_end = os.getloadavg()[0]
     lines[0] += f" -> {load_end:.2f}"

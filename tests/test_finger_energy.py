@@ -55,7 +55,12 @@ RUNS = {
 # (3.3e-6 W_in each, bench/results/energy_balance.md: the balance drifted in one stretch without
 # events, at one sign, each step well inside the error test, as the MCP ran into its soft extension
 # limit).  With the calibrated finger those two hold it (6.1e-8 and 1.0e-8 W_in in CI), and the 3-D
-# FDP 14.4 N frictionless run misses it by 2 % (1.02e-6 W_in): the same mechanism, on another run.
+# FDP 14.4 N frictionless run misses it by 2 % (1.02e-6 W_in): the same mechanism, on another run, as
+# the PIP runs into its flexion limit (0.016-0.018 s, BDF order 3, 60 steps).  96 % of that drift is
+# the stored energy E_total(x) of states that err, not the accumulators W_in, W_diss: integrating
+# those as quadratures of their power on CVODE's dense output moves it by 2 %; capping BDF's order
+# at 4 passes this run but puts 6 of the 84 runs of bench/energy_balance.py above the bound
+# (bench/results/energy_balance.md, --mechanism, and energy_balance_max_order4.md).
 INTEGRATION_ERROR = {("3d", "FDP_14.4_frictionless")}
 
 
@@ -105,9 +110,11 @@ def energy_gradient(finger, t: float, x: np.ndarray, p: np.ndarray) -> np.ndarra
 
 @pytest.mark.parametrize("name", sorted({name for _, name in INTEGRATION_ERROR}))
 def test_the_drift_is_local_error_within_the_tolerance(finger, name):
-    """The drift is BDF's local error, summed over a few dozen steps that each pass the error test:
-    checked against a run at rtol 1e-11 (which holds the balance to 1e-9 W_in) and against the
-    change of E_balance that the error test admits in one step."""
+    """The drift is BDF's local error in the states, summed over a few dozen steps that each pass the
+    error test: checked against a run at rtol 1e-11 (which holds the balance to 1e-9 W_in), against
+    runs at rtol 1e-11 restarted from the run's own state (the local error of each output interval,
+    and which part of it is the stored energy's) and against the change of E_balance that the error
+    test admits in one step."""
     if (finger.variant, name) not in INTEGRATION_ERROR:
         pytest.skip(f"the {finger.variant} run meets the bound at rtol 1e-6 (test_energy_balance_holds)")
     r = simulate(finger, name)
@@ -120,6 +127,12 @@ def test_the_drift_is_local_error_within_the_tolerance(finger, name):
     first, last = energy_balance.loss_window(error)
     assert not [e for e in r.events if r.t[first] < e.t <= r.t[last]]
     assert abs(error[last] - error[first]) >= 0.8 * np.ptp(r["E_balance"])
+    # The window's local error is the stored energy's, E_total(x): the states err, not the
+    # accumulators (measured 96 %), so no other way of integrating W_in and W_diss removes it.
+    split = energy_balance.local_split(finger, RUNS[name][0], r, range(first, last), w_in)
+    local = sum(d["E_balance"] for d in split)
+    assert abs(local) >= 0.8 * np.ptp(r["E_balance"]) / w_in
+    assert sum(d["E_total"] for d in split) / local >= 0.9
     # The error test admits a step whose every state errs by its tolerance, rtol |x| + atol (its
     # weighted RMS norm is 1); with the signs of dE/dx, that step alone changes E_balance by
     # sum |dE/dx| tol, more than twice the whole bound (measured 2.5e-6 and 5.2e-6 W_in).
