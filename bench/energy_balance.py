@@ -132,8 +132,13 @@ def table(rows: list[dict]) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # --mechanism: the runs above the bound at rtol 1e-6, against runs at rtol 1e-11
 
+_SCENARIO5 = dict(F_EDC=4.0, F_EIP=3.0, F_LUM=1.0, F_DI=1.0, F_PI=1.0, t_ramp=0.2)  # scenario5_band_shift.py's load
 FAILING = {  # name: (variant, params, t_end, dt), as the table above runs them
     "3d, issue 13: FDP 14.4, mu_hook 0": ("3d", dict(F_FDP=14.4, mu_hook=0.0), 1.0, 1e-3),
+    "planar, scenario 2: passive": ("planar", dict(t_ramp=0.3), 0.6, 1e-3),
+    "planar, scenario 5: LB_r_y 0, LB_u_y -0.0005": ("planar", _SCENARIO5 | dict(LB_r_y=0.0, LB_u_y=-0.0005), 0.5, 2e-3),
+    "planar, scenario 5: LB_r_y -0.001, LB_u_y -0.0015": ("planar", _SCENARIO5 | dict(LB_r_y=-0.001, LB_u_y=-0.0015), 0.5,
+                                                           2e-3),
 }
 QUADRATURE_PANELS = 2000  # Simpson panels over the window (halving them moves W_in by ~1e-15 W_in)
 
@@ -285,24 +290,19 @@ def analyse_run(model, name: str) -> tuple[dict, list[str]]:
     a, b = anatomy["rows"]
     split = local_split(model, FAILING[name][1], r, range(a, b), w)
     before = r.t[r.t < r.t[a] - 1e-9]
-    quadrature = quadrature_split(model, FAILING[name][1], float(r.t[a]), float(r.t[b]), before, QUADRATURE_PANELS,
-                                  rtol=1e-6, atol=1e-9, max_steps=10**6)
+    try:
+        quadrature = quadrature_split(model, FAILING[name][1], float(r.t[a]), float(r.t[b]), before, QUADRATURE_PANELS,
+                                      rtol=1e-6, atol=1e-9, max_steps=10**6)
+    except RuntimeError as exc:  # modes switch in the window: the experiment needs one mode
+        quadrature = {"skipped": str(exc)}
     orders = orders_across(model, name, float(r.t[a]), float(r.t[b]))
-    by_order = option_sweep(model, name, {f"max_order {q}": dict(max_order=q) for q in (5, 4, 3, 2, 1)})
+    by_order = option_sweep(model, name, {f"max_order {q}": dict(max_order=q) for q in (5, 4, 3, 2)})
     by_rtol = option_sweep(model, name, {f"rtol {q:g}": dict(rtol=q, atol=1e-3 * q) for q in (1e-6, 5e-7, 2e-7, 1e-7, 1e-8)})
-    q = quadrature
     change = sum(d["E_balance"] for d in split)
     lines = local_lines(name, split) + [
         f"The window's local errors sum to {change:+.2e} W_in(end), {sum(d['E_total'] for d in split) / change:.0%} of it "
-        "in E_total(x), the stored energy of states that err: an accumulator integrated otherwise cannot remove it.  "
-        f"Quadratures move the window's drift by {q['quadrature'] / q['bdf'] - 1:+.0%}.", "",
-        f"### {name}: W_in and W_diss as quadratures of their power on CVODE's dense output", "",
-        f"Simpson's rule, {QUADRATURE_PANELS} panels over {q['window'][0]:.3f}-{q['window'][1]:.3f} s, on one run "
-        f"(output times there: {q['steps']} steps in all, against {r.stats['steps']}).  Units W_in(end).", "",
-        "| accumulator | E_balance change in the window | ptp in the window |", "|---|---:|---:|",
-        f"| BDF states (as now) | {q['bdf'] / w:+.3e} | {q['ptp_bdf'] / w:.3e} |",
-        f"| quadrature of the power on the dense output | {q['quadrature'] / w:+.3e} | {q['ptp_quadrature'] / w:.3e} |", "",
-        f"(the BDF states less the quadratures at the window's end: W_in {q['W_in'] / w:+.1e}, W_diss {q['W_diss'] / w:+.1e})", "",
+        "in E_total(x), the stored energy of states that err (no way of integrating the accumulators removes that "
+        "part), the rest in the accumulators.", ""] + quadrature_lines(name, quadrature, w, r.stats["steps"]) + [
         f"### {name}: CVODE's order and step across the window (runs stopped there)", "",
         "| t [s] | steps so far | order | step [s] |", "|---:|---:|---:|---:|"]
     lines += [f"| {t:.4f} | {n} | {o} | {h:.2e} |" for t, n, o, h in orders] + [""]
@@ -310,6 +310,20 @@ def analyse_run(model, name: str) -> tuple[dict, list[str]]:
     lines += sweep_lines(f"### {name}: by rtol (atol = 1e-3 rtol)", by_rtol)
     return {"anatomy": anatomy, "local_split": split, "quadrature": quadrature, "orders": orders, "by_order": by_order,
             "by_rtol": by_rtol}, lines
+
+
+def quadrature_lines(name: str, q: dict, w: float, steps: int) -> list[str]:
+    title = f"### {name}: W_in and W_diss as quadratures of their power on CVODE's dense output"
+    if "skipped" in q:
+        return [title, "", f"Not run: {q['skipped']}.", ""]
+    return [
+        title, "",
+        f"Simpson's rule, {QUADRATURE_PANELS} panels over {q['window'][0]:.3f}-{q['window'][1]:.3f} s, on one run "
+        f"(output times there: {q['steps']} steps in all, against {steps}).  Units W_in(end).", "",
+        "| accumulator | E_balance change in the window | ptp in the window |", "|---|---:|---:|",
+        f"| BDF states (as now) | {q['bdf'] / w:+.3e} | {q['ptp_bdf'] / w:.3e} |",
+        f"| quadrature of the power on the dense output | {q['quadrature'] / w:+.3e} | {q['ptp_quadrature'] / w:.3e} |", "",
+        f"(the BDF states less the quadratures at the window's end: W_in {q['W_in'] / w:+.1e}, W_diss {q['W_diss'] / w:+.1e})", ""]
 
 
 # Smaller models with a known energy: (file, simulate arguments, the conserved output, its scale's name
@@ -343,7 +357,7 @@ def small_model_lines() -> tuple[dict, list[str]]:
               "accumulators err alike and cancel a part of it.  The LC tank's drift by order: at odd orders BDF's "
               "leading local error on an oscillation lies in its amplitude (the energy), at even orders in its "
               "phase.  Capping the order is no remedy for the finger: `--max-order 4` puts 6 of the 84 runs above "
-              "the bound (bench/results/energy_balance_max_order4.md), against 1 at CVODE's 5.", ""]
+              "the bound (bench/results/energy_balance_max_order4.md), against 4 at CVODE's 5 (the tables above).", ""]
     return out, lines
 
 

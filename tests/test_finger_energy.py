@@ -56,11 +56,12 @@ RUNS = {
 # events, at one sign, each step well inside the error test, as the MCP ran into its soft extension
 # limit).  With the calibrated finger those two hold it (6.1e-8 and 1.0e-8 W_in in CI), and the 3-D
 # FDP 14.4 N frictionless run misses it by 2 % (1.02e-6 W_in): the same mechanism, on another run, as
-# the PIP runs into its flexion limit (0.016-0.018 s, BDF order 3, 60 steps).  96 % of that drift is
-# the stored energy E_total(x) of states that err, not the accumulators W_in, W_diss: integrating
-# those as quadratures of their power on CVODE's dense output moves it by 2 %; capping BDF's order
-# at 4 passes this run but puts 6 of the 84 runs of bench/energy_balance.py above the bound
-# (bench/results/energy_balance.md, --mechanism, and energy_balance_max_order4.md).
+# the PIP flexes at ~90 rad/s onto its flexion limit (0.016-0.018 s, its limit moment 0.001 -> 0.085
+# N m, BDF order 3, 60 steps).  96 % of that drift is the stored energy E_total(x) of states that err,
+# not the accumulators W_in, W_diss: integrating those as quadratures of their power on CVODE's dense
+# output moves it by 2 %; capping BDF's order at 4 passes this run (1.1e-7) but puts 6 of the 84 runs
+# of bench/energy_balance.py above the bound, against 4 at CVODE's 5 (bench/results/energy_balance.md,
+# --mechanism, and energy_balance_max_order4.md).
 INTEGRATION_ERROR = {("3d", "FDP_14.4_frictionless")}
 
 
