@@ -22,7 +22,7 @@ __version__ = "0.1.0"
 from .analysis import Linearization, SteadyState, SteadyStateError  # noqa: E402
 from .build import CacheWarning  # noqa: E402
 from .builder import ModelBuilder  # noqa: E402
-from .ensemble import Ensemble, grid  # noqa: E402
+from .ensemble import DASK_SETTINGS, Ensemble, grid  # noqa: E402
 from .errors import BuildError, FingerbgError, Interrupted, ModelError, SimulationError  # noqa: E402
 from .fitting import FitError, FitResult, fit  # noqa: E402
 from .inputs import InputSignal  # noqa: E402
@@ -32,5 +32,5 @@ __all__ = ["compile", "analyse", "load", "load_equations", "Model", "Result", "M
            "SimulationError", "BuildError", "CacheWarning", "FingerbgError", "__version__"]
 __all__ += ["Linearization", "SteadyState", "SteadyStateError"]  # analysis.py
 __all__ += ["fit", "FitResult", "FitError"]  # fitting.py
-__all__ += ["Ensemble", "grid", "Interrupted"]  # ensemble.py
+__all__ += ["Ensemble", "grid", "Interrupted", "DASK_SETTINGS"]  # ensemble.py
 __all__ += ["InputSignal"]  # inputs.py

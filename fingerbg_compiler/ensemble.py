@@ -381,8 +381,9 @@ def simulate_many(model, param_sets, *, initial=None, workers=None, client=None,
     if client is not None and workers is not None:
         raise ArgumentError("give workers (threads here) or client (Dask), not both")
     threads = workers or _cores()
+    on_dask = _dask_threads(client) if client is not None else {}
     plan = make_plan(model, param_sets, initial, reduce, simulate_kwargs,
-                     threads if client is None else _dask_workers(client), 64 if client is None else 1024,
+                     threads if client is None else max(1, sum(on_dask.values())), 64 if client is None else 1024,
                      store is None)
     sink = _Sink(model, plan, store)
     bar = _progress_bar(progress, len(plan))
@@ -393,7 +394,7 @@ def simulate_many(model, param_sets, *, initial=None, workers=None, client=None,
             if client is None:
                 _run_threads(model, plan, threads, sink, bar)
             else:
-                _run_dask(client, model, plan, sink, bar)
+                _run_dask(client, model, plan, on_dask, sink, bar)
     except KeyboardInterrupt:
         ensemble = sink.finish()
         raise Interrupted(f"interrupted: {int((ensemble.status == OK).sum())} of {len(plan)} runs finished, "
@@ -410,11 +411,13 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def _dask_workers(client) -> int:
+def _dask_threads(client) -> dict:
+    """{address: threads} of the client's workers now ({} when the scheduler does not say)."""
     try:
-        return max(1, len(client.scheduler_info().get("workers", {})))
-    except Exception:  # noqa: BLE001 (a client without a scheduler answer: batches as for one worker)
-        return 1
+        return {address: max(1, int(w.get("nthreads", 1)))
+                for address, w in client.scheduler_info().get("workers", {}).items()}
+    except Exception:  # noqa: BLE001 (a client without a scheduler answer: the batches go unaddressed)
+        return {}
 
 
 def _check_block_size(model, plan: Plan, limit: float) -> None:
@@ -507,6 +510,25 @@ def _collect(sink: _Sink, bar, batch: Batch) -> None:
     bar.update(len(batch.status))
 
 
+# Dask settings for a cluster that runs sweeps of C calls, for `dask.config.set(DASK_SETTINGS)` around
+# the creation of a LocalCluster (its worker and nanny processes take the configuration they were
+# started with), or the same keys in a worker's YAML or environment (DASK_DISTRIBUTED__WORKER__
+# PROFILE__ENABLED=False, ...).  Each costs CPU on a clock, not per task: on 2 cores with a 2-worker
+# LocalCluster running 4 s of GIL-free tasks, the cluster's own threads took 0.93 CPU s with Dask's
+# defaults (client and scheduler 0.18, the two workers' event loops 0.38, the two nannies 0.37;
+# 12 % of the machine) and 0.24 s with these: the statistical profiler samples the running
+# task's stack 100 times a second, the event-loop health check runs every 20 ms, the system monitor
+# (psutil, for the dashboard) every 500 ms and the nanny's and worker's memory checks every 100 ms.
+# What is lost: the dashboard's profile page, finer system plots, and a memory limit noticed within
+# 1 s instead of 0.1 s.
+DASK_SETTINGS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
 # model -> {client id: the future of the model on that client's workers}: the model goes to the
 # workers once, not once per simulate_many (pickling and loading it there cost the planar finger
 # ~0.1 s a call); the entry goes with the model, and with it the copies on the workers.
@@ -528,20 +550,42 @@ def _shipped(client, model):
     return remote
 
 
-def _run_dask(client, model, plan: Plan, sink: _Sink, bar) -> None:
-    """The batches as Dask tasks; the model goes once to every worker (scatter, broadcast)."""
+def _run_dask(client, model, plan: Plan, threads: dict, sink: _Sink, bar) -> None:
+    """The batches as Dask tasks, the model sent once to every worker (scatter, broadcast), fed
+    from here: each worker thread has one batch running and one waiting, and when a batch comes
+    back the next one (sized then, Plan.batches) goes to the worker that ran it.  Submitted all
+    at once, the scheduler gave each one-thread worker two batches, and at the tail one worker
+    idled (2.2 s of 30 on a loaded machine) while a large batch waited behind another on the
+    other worker until work stealing moved it.  `threads`: {worker address: threads}, the
+    workers known at the start ({}: every batch submitted at once, to whichever worker)."""
     distributed = require("dask.distributed", "simulate_many(client=...)")
     remote = _shipped(client, model)
-    futures = [client.submit(run_batch, remote, part, None, True, pure=False) for part in plan.batches()]
-    pending = set(futures)
+    batches, sent, finished = plan.batches(), {}, distributed.as_completed()
+
+    def send(worker) -> None:
+        part = next(batches, None)
+        if part is not None:  # (allow_other_workers: a worker that leaves does not strand its batches)
+            future = client.submit(run_batch, remote, part, None, True, pure=False,
+                                   workers=None if worker is None else [worker], allow_other_workers=True)
+            sent[future] = worker
+            finished.add(future)
+
     try:
-        for future in distributed.as_completed(futures):
-            _collect(sink, bar, future.result())
-            pending.discard(future)
-    except BaseException:
-        finished = [f for f in pending if f.status == "finished"]
-        client.cancel([f for f in pending if f.status != "finished"])
+        for _ in range(2):  # (in turn: each worker's first batch is among the large ones)
+            for worker, n in threads.items():
+                for _ in range(n):
+                    send(worker)
+        if not threads:
+            for _ in range(len(plan)):
+                send(None)
         for future in finished:
+            worker = sent.pop(future)
+            _collect(sink, bar, future.result())
+            send(worker)
+    except BaseException:
+        done = [f for f in sent if f.status == "finished"]
+        client.cancel([f for f in sent if f.status != "finished"])
+        for future in done:
             sink.add(future.result())
         raise
 

@@ -257,11 +257,36 @@ PORTABLE_FORMAT = 1  # of a pickled or saved model
 SAVED_MANIFEST = "fingerbg-model.json"  # in the file Model.save writes, beside model.so and runtime.so
 
 
+# The models this process restored last, by what they were restored from: the same model arriving
+# again is the model already here.  A Dask worker receives a model again at each simulate_many
+# (the scheduler's active memory manager drops the copies beyond one between calls), and a new
+# Model evaluates its parameter defaults at its first run again (the planar finger: 7 ms to
+# unpickle, 20 ms more in its first run).
+_RESTORED: "OrderedDict[tuple, Model]" = OrderedDict()
+_RESTORED_KEPT = 4
+_RESTORING = threading.Lock()  # (a Dask worker unpickles on its event loop and in its task threads)
+
+
 def _restore(state: dict) -> "Model":
     """The model of `Model._portable()`: its libraries from this process or the local cache when there,
-    else installed into the cache from their bytes (no compiler runs)."""
+    else installed into the cache from their bytes (no compiler runs); the model itself when this
+    process restored it lately."""
     if not isinstance(state, dict) or state.get("format") != PORTABLE_FORMAT:
         raise BuildError(f"not a saved fingerbg model of format {PORTABLE_FORMAT}")
+    seen = tuple(v if isinstance(v, str) else repr(v)
+                 for v in (state.get(k) for k in ("key", "runtime_key", "sundials", "info", "origin")))
+    with _RESTORING:
+        model = _RESTORED.get(seen)
+        if model is None:
+            model = _restored(state)
+            _RESTORED[seen] = model
+            while len(_RESTORED) > _RESTORED_KEPT:
+                _RESTORED.popitem(last=False)
+        _RESTORED.move_to_end(seen)
+    return model
+
+
+def _restored(state: dict) -> "Model":
     here = sundials_identity()
     if state["sundials"] != here:
         raise BuildError(f"this model was compiled against SUNDIALS {state['sundials']!r} (prefix|version), and "

@@ -105,3 +105,12 @@ def test_a_file_that_is_no_saved_model_is_refused(tmp_path):
     path.write_bytes(b"PK\x03\x04 nothing")
     with pytest.raises(BuildError, match="is not a model saved by Model.save"):
         fb.load(path)
+
+
+def test_a_model_unpickled_again_in_a_process_is_the_one_restored_before(model, expected):
+    # (a Dask worker receives the model again at every simulate_many: its first run, which evaluates
+    # the parameter defaults, is not paid again)
+    data = pickle.dumps(model)
+    first = pickle.loads(data)
+    assert pickle.loads(data) is first and first is not model
+    np.testing.assert_array_equal(first.simulate(t_end=0.5, dt=0.05, params={"mu": 0.2}).states, expected.states)
