@@ -5,11 +5,15 @@ Dask LocalCluster against serial `simulate()` calls, and its overhead per run.
   (one per core) and LocalCluster(n_workers=2, processes=True, threads_per_worker=1), timed in turn in
   each repeat; wall times, since the point is to use both cores, and the CPU time each took (of the
   workers too), which says how much of a shortfall is the ensemble's own work and how much the
-  machine's other load.  The results are checked bit for bit against the serial runs.
+  machine's other load.  The results are checked bit for bit against the serial runs.  The cluster
+  is started with fb.DASK_SETTINGS (--dask-defaults: Dask's own).  For the Dask call: the CPU of the
+  workers' task threads, of their own threads and of the nannies (per thread, /proc), the task
+  stream's timeline per worker (first batch, gaps, idle at the end, busy fraction), and from these
+  the wall time two idle cores would take, which a loaded machine cannot measure.
 * 4,000 runs of the mass-spring-damper (0..1 s, 11 output times): CPU time per run serial and on one
   thread of simulate_many, the difference being the ensemble's own overhead.
 
-    .venv/bin/python bench/ensemble.py [--runs 64] [--quick]
+    .venv/bin/python bench/ensemble.py [--runs 64] [--quick] [--dask-defaults]
 
 writes bench/results/ensemble.md and .json, with `uptime` at the start and the end (the wall-time
 ratios mean something on an idle machine only).
@@ -18,9 +22,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -41,31 +47,109 @@ def _cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _timed(function, worker_cpu=None) -> tuple[float, float, float, object]:
-    """(wall s, CPU s of this process, CPU s of the Dask workers, value) of one call."""
-    before = worker_cpu() if worker_cpu else 0.0
-    cpu, start = _cpu(), time.perf_counter()
+def _thread_cpu() -> dict:
+    """{thread name: CPU seconds so far} of this process's threads (Linux /proc; elsewhere the
+    process as one)."""
+    task = Path("/proc/self/task")
+    if not task.is_dir():
+        return {"process": _cpu()}
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick, out = os.sysconf("SC_CLK_TCK"), {}
+    for entry in task.iterdir():
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # (a thread that ended meanwhile)
+            continue
+        name = names.get(int(entry.name), f"thread {entry.name}")
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _timed(function, threads=None) -> tuple[float, float, object]:
+    """(wall s, CPU s, value) of one call: the CPU of this process, less that of its threads
+    which `threads` rejects (by name) and which live on (a thread pool's threads end before
+    their CPU can be read, the cluster's stay)."""
+    before, cpu, start = _thread_cpu() if threads else {}, _cpu(), time.perf_counter()
     value = function()
     wall, cpu = time.perf_counter() - start, _cpu() - cpu
-    return wall, cpu, (worker_cpu() - before) if worker_cpu else 0.0, value
+    after = _thread_cpu() if threads else {}
+    others = sum(after[k] - before[k] for k in after.keys() & before.keys() if not threads(k))
+    return wall, cpu - others, value
 
 
-def finger_sweep(runs: int, repeats: int) -> dict:
+# The threads of this process that serial and thread-pool runs use: the scheduler of the
+# LocalCluster lives here too, and its event loop (about 0.06 CPU s a second) is not theirs.
+SERIAL_THREADS = {"serial": lambda name: name == "MainThread",
+                  "threads": lambda name: name == "MainThread" or name.startswith("fingerbg")}
+
+
+def _task_thread(name: str) -> bool:
+    return "Dask-Default-Threads" in name  # (the worker's executor: where the batches run)
+
+
+class DaskProbe:
+    """One simulate_many(client=...) call timed with what the cluster did meanwhile: the CPU of
+    each worker's task threads and of its own threads (event loop: heartbeats, profiler, monitors),
+    of the nannies and of this process (client and scheduler), and the task stream (when each
+    batch ran on which worker)."""
+
+    def __init__(self, client) -> None:
+        self.client = client
+        client.get_task_stream(start=time.time())  # (starts the scheduler's recording)
+
+    def __call__(self, function) -> tuple[float, float, object, dict]:
+        workers, nannies = self.client.run(_thread_cpu), self.client.run(_thread_cpu, nanny=True)
+        began = time.time()
+        wall, cpu, value = _timed(function)
+        ended = began + wall
+        workers_after, nannies_after = self.client.run(_thread_cpu), self.client.run(_thread_cpu, nanny=True)
+        stream = self.client.get_task_stream(start=began - 1)
+        per = {w: {k: v - workers[w].get(k, 0.0) for k, v in after.items()} for w, after in workers_after.items()}
+        figures = {"client_cpu_s": cpu,
+                   "task_cpu_s": {w: sum(v for k, v in d.items() if _task_thread(k)) for w, d in per.items()},
+                   "worker_own_cpu_s": sum(v for d in per.values() for k, v in d.items() if not _task_thread(k)),
+                   "nanny_cpu_s": sum(sum(a.values()) - sum(nannies.get(n, {}).values()) for n, a in nannies_after.items())}
+        figures.update(_timeline(stream, began, ended))
+        return wall, cpu + sum(figures["task_cpu_s"].values()) + figures["worker_own_cpu_s"], value, figures
+
+
+def _timeline(stream: list, began: float, ended: float) -> dict:
+    """Per worker, from the task stream of one call: when its first batch started, the gaps between
+    its batches, when its last ended, and the fraction of the call it computed."""
+    computes: dict = {}
+    for task in stream:
+        for part in task.get("startstops", ()):
+            if part["action"] == "compute" and part["start"] >= began - 1e-3:
+                computes.setdefault(task["worker"], []).append((part["start"], part["stop"]))
+    rows = {}
+    for worker, spans in computes.items():
+        spans.sort()
+        rows[worker] = {"batches": len(spans), "first_start_s": spans[0][0] - began,
+                        "gaps_s": sum(b[0] - a[1] for a, b in zip(spans, spans[1:])),
+                        "idle_at_end_s": ended - spans[-1][1],
+                        "busy": sum(b - a for a, b in spans) / (ended - began)}
+    return {"timeline": rows}
+
+
+def finger_sweep(runs: int, repeats: int, dask_defaults: bool) -> dict:
     """Serial, threads and Dask timed in turn in each repeat (side by side: the machine's load
-    changes between repeats, not within one), the best wall time of each kept."""
+    changes between repeats, not within one), the best wall time of each kept.  The cluster is
+    started with fb.DASK_SETTINGS unless `dask_defaults`."""
     model = fb.compile(FINGER)
     forces = np.linspace(1, 8, runs)
     cases = {"serial": lambda: [model.simulate(params={"F_EDC": float(f)}, **FINGER_RUN) for f in forces],
              "threads": lambda: model.simulate_many({"F_EDC": forces}, progress=False, **FINGER_RUN)}
-    cluster = client = worker_cpu = None
-    row = {"runs": runs}
+    cluster = client = probe = None
+    row = {"runs": runs, "dask_settings": "Dask's defaults" if dask_defaults else "fb.DASK_SETTINGS"}
     try:
+        import dask
         from dask.distributed import Client, LocalCluster
     except ImportError:
         LocalCluster = None
     if LocalCluster is not None:
         start = time.perf_counter()
-        cluster = LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None)
+        with dask.config.set({} if dask_defaults else fb.DASK_SETTINGS):
+            cluster = LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None)
         client = Client(cluster)
         client.wait_for_workers(2)
         row["cluster_start_s"] = time.perf_counter() - start  # (not in the timings below)
@@ -73,31 +157,49 @@ def finger_sweep(runs: int, repeats: int) -> dict:
         model.simulate_many({"F_EDC": forces[:2]}, client=client, progress=False, **FINGER_RUN)  # ships the model
         row["first_call_s"] = time.perf_counter() - start  # (the workers import the package and load the model)
         cases["dask"] = lambda: model.simulate_many({"F_EDC": forces}, client=client, progress=False, **FINGER_RUN)
-        worker_cpu = lambda: sum(client.run(_cpu).values())  # noqa: E731
+        probe = DaskProbe(client)
     best: dict = {}
     try:
         for _ in range(repeats):
             for name, function in cases.items():
-                timing = _timed(function, worker_cpu if name == "dask" else None)
+                timing = probe(function) if name == "dask" else _timed(function, SERIAL_THREADS[name]) + ({},)
                 if name not in best or timing[0] < best[name][0]:
                     best[name] = timing
     finally:
         if client is not None:
             client.close()
             cluster.close()
-    reference = best["serial"][3]
-    for name, (wall, cpu, workers, value) in best.items():
-        row[f"{name}_s"], row[f"{name}_cpu_s"] = wall, cpu + workers
+    reference = best["serial"][2]
+    for name, (wall, cpu, value, figures) in best.items():
+        row[f"{name}_s"], row[f"{name}_cpu_s"] = wall, cpu
         if name != "serial":
             row[f"{name}_speedup"] = best["serial"][0] / wall
             row[f"{name}_bit_identical"] = all(np.array_equal(value.result(i).states, r.states)
                                                for i, r in enumerate(reference))
             # What two idle cores could give at most with this much CPU time: the serial CPU time
             # over half the CPU time of the run (this process, and for Dask also its two workers).
-            row[f"{name}_cpu_bound"] = 2 * best["serial"][1] / (cpu + workers)
+            row[f"{name}_cpu_bound"] = 2 * best["serial"][1] / cpu
         if name == "dask":
-            row["dask_client_cpu_s"], row["dask_workers_cpu_s"] = cpu, workers
+            row["dask"] = figures
+            row["dask"]["predicted_idle"] = _idle_prediction(figures, best["serial"][1], wall)
     return row
+
+
+def _idle_prediction(figures: dict, serial_cpu: float, wall: float) -> dict:
+    """The wall time two idle cores would take: the busiest worker's task CPU (its batches, with the
+    balance the feeding gave) plus half of what everything else takes meanwhile (the workers' and
+    nannies' own threads, the client and scheduler), which shares the two cores with the batches.
+    That other CPU runs on a clock (profiler, heartbeats, monitors), so it is taken as a rate per
+    second of this call's wall time, which a loaded machine stretches: T = busiest + rate T / 2.
+    The waits between batches are left out: they are latency, stretched too."""
+    others = figures["client_cpu_s"] + figures["worker_own_cpu_s"] + figures["nanny_cpu_s"]
+    busiest = max(figures["task_cpu_s"].values())
+    rate = others / wall
+    predicted = busiest / (1 - rate / 2) if rate < 2 else math.inf
+    tasks = sum(figures["task_cpu_s"].values())
+    return {"wall_s": predicted, "speedup": serial_cpu / predicted,
+            "balance": busiest / (tasks / len(figures["task_cpu_s"])), "other_cpu_per_s": rate,
+            "task_cpu_over_serial": tasks / serial_cpu}
 
 
 def overhead(runs: int) -> dict:
@@ -121,13 +223,44 @@ def _uptime() -> str:
         return "load average: " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
+def _dask_lines(finger: dict) -> list[str]:
+    """The Dask call of the best repeat: where its CPU went and its timeline."""
+    d, runs = finger["dask"], finger["runs"]
+    p, tasks = d["predicted_idle"], sum(d["task_cpu_s"].values())
+    lines = [f"Dask ({finger['dask_settings']}), the best repeat: CPU {tasks:.3f} s in the workers' task threads "
+             f"({tasks / runs * 1e3:.1f} ms a run against {finger['serial_cpu_s'] / runs * 1e3:.1f} ms serial; "
+             + ", ".join(f"{v:.3f}" for v in d["task_cpu_s"].values()) + " s per worker), "
+             f"{d['worker_own_cpu_s']:.3f} s in the workers' own threads (event loop, heartbeats, profiler, monitors), "
+             f"{d['nanny_cpu_s']:.3f} s in the nannies and {d['client_cpu_s']:.3f} s in this process (client and "
+             f"scheduler). Starting the cluster took {finger['cluster_start_s']:.2f} s and the first call (the "
+             f"workers import the package and load the model) {finger['first_call_s']:.2f} s, neither counted.", "",
+             "Timeline (task stream; wall times, which a loaded machine stretches):", "",
+             "| worker | batches | first batch starts s | gaps between batches s | idle at the end s | busy |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for worker, t in sorted(d["timeline"].items()):
+        lines.append(f"| {worker} | {t['batches']} | {t['first_start_s']:.3f} | {t['gaps_s']:.3f} | "
+                     f"{t['idle_at_end_s']:.3f} | {t['busy']:.1%} |")
+    batches = sum(t["batches"] for t in d["timeline"].values())
+    gaps = sum(t["gaps_s"] for t in d["timeline"].values())
+    between = batches - len(d["timeline"])
+    lines += ["", f"Per batch: {gaps / between * 1e3 if between else 0:.1f} ms between the end of one and the start of "
+              f"the next on a worker ({batches} batches).", "",
+              f"Predicted on 2 idle cores (the busiest worker's task CPU plus half of all the other CPU, waits left "
+              f"out): {p['wall_s']:.3f} s, a speed-up of {p['speedup']:.2f} over the serial CPU time; the busiest "
+              f"worker's task CPU is {p['balance']:.3f} x the mean, the task threads took {p['task_cpu_over_serial']:.3f} "
+              f"x the serial CPU, and the other CPU ran at {p['other_cpu_per_s']:.3f} CPU s a second."]
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=int, default=64)
     parser.add_argument("--quick", action="store_true", help="16 finger runs, one repeat, 1,000 msd runs")
+    parser.add_argument("--dask-defaults", action="store_true",
+                        help="start the LocalCluster with Dask's defaults instead of fb.DASK_SETTINGS")
     args = parser.parse_args()
     uptime_before = _uptime()
-    finger = finger_sweep(16 if args.quick else args.runs, 1 if args.quick else 3)
+    finger = finger_sweep(16 if args.quick else args.runs, 1 if args.quick else 3, args.dask_defaults)
     small = overhead(1000 if args.quick else 4000)
     result = {"cores": os.cpu_count(), "uptime_before": uptime_before, "uptime_after": _uptime(),
               "finger": finger, "overhead": small}
@@ -136,21 +269,20 @@ def main() -> None:
     lines = [f"# simulate_many (bench/ensemble.py), {result['cores']} cores", "",
              f"uptime before: {uptime_before}  ", f"uptime after: {result['uptime_after']}", "",
              f"Planar finger, {finger['runs']} runs of 0.2 s: wall time (best of the repeats, the three timed in turn "
-             "in each), CPU time (this process, and for Dask its two worker processes too), and the speed-up those CPU "
+             "in each), CPU time (serial: the calling thread; threads: it and the pool's; Dask: this process, client "
+             "and scheduler, and the two worker processes, not the nannies), and the speed-up those CPU "
              "seconds allow on two idle cores (2 x serial CPU / CPU): an upper bound, not a measurement:", "",
              "| how | wall s | speed-up | CPU s | bound on 2 idle cores | bit-identical |",
              "|---|---:|---:|---:|---:|---|",
              f"| serial simulate() | {finger['serial_s']:.3f} | 1.00 | {finger['serial_cpu_s']:.3f} | - | - |"]
-    for name, label in (("threads", "threads (one per core)"), ("dask", "Dask LocalCluster, 2 processes")):
+    for name, label in (("threads", "threads (one per core)"),
+                        ("dask", f"Dask LocalCluster, 2 processes, {finger['dask_settings']}")):
         if f"{name}_s" in finger:
             lines.append(f"| {label} | {finger[f'{name}_s']:.3f} | {finger[f'{name}_speedup']:.2f} | "
                          f"{finger[f'{name}_cpu_s']:.3f} | {finger[f'{name}_cpu_bound']:.2f} | "
                          f"{finger[f'{name}_bit_identical']} |")
     if "dask_s" in finger:
-        lines += ["", f"Dask: CPU {finger['dask_client_cpu_s']:.3f} s in this process (client and scheduler), "
-                  f"{finger['dask_workers_cpu_s']:.3f} s in the workers; starting the cluster took "
-                  f"{finger['cluster_start_s']:.2f} s and the first call (the workers import the package and load "
-                  f"the model) {finger['first_call_s']:.2f} s, neither counted above."]
+        lines += [""] + _dask_lines(finger)
     lines += ["", f"Mass-spring-damper, {small['runs']} runs (CPU time per run): serial {small['serial_us']:.1f} us, "
               f"simulate_many on one thread {small['simulate_many_us']:.1f} us: overhead "
               f"{small['overhead_us']:.1f} us per run.", ""]

@@ -8,7 +8,8 @@
 Every run is one `simulate()` call (so it gives bit for bit what a serial call gives).  By
 default the runs go to a thread pool, one thread per core: the C call releases the GIL.  With
 `client=` (a `dask.distributed.Client`) they go in batches to the Dask workers, the model sent
-once per worker (`client.scatter`).  The results land in one float64 block (runs x time x
+once per worker (`client.scatter`), each worker kept one batch ahead from here; a cluster
+started under `dask.config.set(DASK_SETTINGS)` spends less of its cores on its own clocks.  The results land in one float64 block (runs x time x
 variables); `reduce=` keeps only what is asked of each run, and `store=` writes them to a Zarr
 store batch by batch instead (through xarray), so that no process holds them all.
 
@@ -520,12 +521,16 @@ def _collect(sink: _Sink, bar, batch: Batch) -> None:
 # task's stack 100 times a second, the event-loop health check runs every 20 ms, the system monitor
 # (psutil, for the dashboard) every 500 ms and the nanny's and worker's memory checks every 100 ms.
 # What is lost: the dashboard's profile page, finer system plots, and a memory limit noticed within
-# 1 s instead of 0.1 s.
+# 1 s instead of 0.1 s.  The scheduler's active memory manager is off too: it drops every copy of
+# the model but one between two simulate_many calls, so that at the start of each call a worker
+# first fetched the model from the other (0.08 to 0.2 s late, loaded); without it the copies that
+# are no longer needed stay on the workers.
 DASK_SETTINGS = {
     "distributed.worker.profile.enabled": False,
     "distributed.admin.tick.interval": "500ms",
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.scheduler.active-memory-manager.start": False,
 }
 
 
@@ -565,8 +570,8 @@ def _run_dask(client, model, plan: Plan, threads: dict, sink: _Sink, bar) -> Non
     def send(worker) -> None:
         part = next(batches, None)
         if part is not None:  # (allow_other_workers: a worker that leaves does not strand its batches)
-            future = client.submit(run_batch, remote, part, None, True, pure=False,
-                                   workers=None if worker is None else [worker], allow_other_workers=True)
+            where = {} if worker is None else {"workers": [worker], "allow_other_workers": True}
+            future = client.submit(run_batch, remote, part, None, True, pure=False, **where)
             sent[future] = worker
             finished.add(future)
 
@@ -579,9 +584,9 @@ def _run_dask(client, model, plan: Plan, threads: dict, sink: _Sink, bar) -> Non
             for _ in range(len(plan)):
                 send(None)
         for future in finished:
-            worker = sent.pop(future)
+            send(sent[future])  # (before fetching this one's results: the worker's queue refilled first)
             _collect(sink, bar, future.result())
-            send(worker)
+            del sent[future]  # (after: a Ctrl-C meanwhile still finds it below)
     except BaseException:
         done = [f for f in sent if f.status == "finished"]
         client.cancel([f for f in sent if f.status != "finished"])

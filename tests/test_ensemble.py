@@ -158,6 +158,19 @@ def test_32_runs_on_a_dask_cluster_of_two_processes_equal_serial_runs(msd):
     assert np.array_equal(again.data, ensemble.data)
 
 
+@pytest.mark.slow
+def test_runs_on_a_client_that_names_no_workers_yet_all_run(msd, monkeypatch):
+    # (an adaptive cluster can start with none: the batches then go to the scheduler unaddressed,
+    # not to the workers known at the start, one batch ahead of each)
+    distributed = pytest.importorskip("dask.distributed")
+    from fingerbg_compiler import ensemble as ensemble_module
+    monkeypatch.setattr(ensemble_module, "_dask_threads", lambda client: {})
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        ensemble = msd.simulate_many(SWEEP, client=client, progress=False, **RUN)
+    assert_runs_equal_serial(msd, ensemble, SWEEP, **RUN)
+
+
 def models_on_workers(client) -> list:
     """The keys of the Model objects the cluster holds (client.scatter names them Model-<id>)."""
     return sorted({str(k) for keys in client.has_what().values() for k in keys if str(k).startswith("Model-")})
