@@ -87,30 +87,53 @@ def _task_thread(name: str) -> bool:
     return "Dask-Default-Threads" in name  # (the worker's executor: where the batches run)
 
 
+def _pause(seconds: float) -> int:
+    time.sleep(seconds)  # (a task that holds a task thread without CPU, as the GIL-free C call does)
+    return 0
+
+
 class DaskProbe:
     """One simulate_many(client=...) call timed with what the cluster did meanwhile: the CPU of
     each worker's task threads and of its own threads (event loop: heartbeats, profiler, monitors),
     of the nannies and of this process (client and scheduler), and the task stream (when each
-    batch ran on which worker)."""
+    batch ran on which worker).  Before each call, the same CPU over a second of tasks that only
+    sleep: what the cluster spends by the clock, not by the work."""
 
     def __init__(self, client) -> None:
         self.client = client
         client.get_task_stream(start=time.time())  # (starts the scheduler's recording)
 
+    def _snapshot(self) -> tuple:
+        return _cpu(), self.client.run(_thread_cpu), self.client.run(_thread_cpu, nanny=True)
+
+    @staticmethod
+    def _spent(before: tuple, after: tuple) -> dict:
+        (cpu0, workers0, nannies0), (cpu1, workers1, nannies1) = before, after
+        per = {w: {k: v - workers0[w].get(k, 0.0) for k, v in d.items()} for w, d in workers1.items()}
+        return {"client_cpu_s": cpu1 - cpu0,
+                "task_cpu_s": {w: sum(v for k, v in d.items() if _task_thread(k)) for w, d in per.items()},
+                "worker_own_cpu_s": sum(v for d in per.values() for k, v in d.items() if not _task_thread(k)),
+                "nanny_cpu_s": sum(sum(d.values()) - sum(nannies0.get(n, {}).values()) for n, d in nannies1.items())}
+
+    def clock_rate(self, seconds: float = 1.0) -> float:
+        """CPU s a second that the client, scheduler, workers' own threads and nannies take while
+        every task thread runs a task that does nothing."""
+        before, start = self._snapshot(), time.perf_counter()
+        self.client.gather([self.client.submit(_pause, seconds, pure=False, workers=[w])
+                            for w in self.client.scheduler_info()["workers"]])
+        spent, wall = self._spent(before, self._snapshot()), time.perf_counter() - start
+        return (spent["client_cpu_s"] + spent["worker_own_cpu_s"] + spent["nanny_cpu_s"]) / wall
+
     def __call__(self, function) -> tuple[float, float, object, dict]:
-        workers, nannies = self.client.run(_thread_cpu), self.client.run(_thread_cpu, nanny=True)
+        rate = self.clock_rate()
+        before = self._snapshot()
         began = time.time()
-        wall, cpu, value = _timed(function)
-        ended = began + wall
-        workers_after, nannies_after = self.client.run(_thread_cpu), self.client.run(_thread_cpu, nanny=True)
-        stream = self.client.get_task_stream(start=began - 1)
-        per = {w: {k: v - workers[w].get(k, 0.0) for k, v in after.items()} for w, after in workers_after.items()}
-        figures = {"client_cpu_s": cpu,
-                   "task_cpu_s": {w: sum(v for k, v in d.items() if _task_thread(k)) for w, d in per.items()},
-                   "worker_own_cpu_s": sum(v for d in per.values() for k, v in d.items() if not _task_thread(k)),
-                   "nanny_cpu_s": sum(sum(a.values()) - sum(nannies.get(n, {}).values()) for n, a in nannies_after.items())}
-        figures.update(_timeline(stream, began, ended))
-        return wall, cpu + sum(figures["task_cpu_s"].values()) + figures["worker_own_cpu_s"], value, figures
+        wall, _, value = _timed(function)
+        figures = self._spent(before, self._snapshot())
+        figures["clock_cpu_per_s"] = rate
+        figures.update(_timeline(self.client.get_task_stream(start=began - 1), began, began + wall))
+        cpu = figures["client_cpu_s"] + sum(figures["task_cpu_s"].values()) + figures["worker_own_cpu_s"]
+        return wall, cpu, value, figures
 
 
 def _timeline(stream: list, began: float, ended: float) -> dict:
@@ -186,20 +209,22 @@ def finger_sweep(runs: int, repeats: int, dask_defaults: bool) -> dict:
 
 
 def _idle_prediction(figures: dict, serial_cpu: float, wall: float) -> dict:
-    """The wall time two idle cores would take: the busiest worker's task CPU (its batches, with the
-    balance the feeding gave) plus half of what everything else takes meanwhile (the workers' and
-    nannies' own threads, the client and scheduler), which shares the two cores with the batches.
-    That other CPU runs on a clock (profiler, heartbeats, monitors), so it is taken as a rate per
-    second of this call's wall time, which a loaded machine stretches: T = busiest + rate T / 2.
-    The waits between batches are left out: they are latency, stretched too."""
+    """The wall time T two idle cores would take.  The busiest worker's task CPU (its batches, with
+    the balance the feeding gave) shares its core with half of what everything else takes: the
+    cluster's clock-driven CPU (profiler, heartbeats, monitors; `clock_cpu_per_s`, measured on idle
+    tasks) over T, and the rest, which the work caused (sending batches, results).  So
+    T = busiest + (rate T + work) / 2.  A loaded machine stretches this call's wall time and so its
+    clock-driven CPU, which is why that part is taken as a rate.  The waits between batches are
+    left out: they are latency, stretched too."""
     others = figures["client_cpu_s"] + figures["worker_own_cpu_s"] + figures["nanny_cpu_s"]
+    rate = figures["clock_cpu_per_s"]
+    work = max(0.0, others - rate * wall)
     busiest = max(figures["task_cpu_s"].values())
-    rate = others / wall
-    predicted = busiest / (1 - rate / 2) if rate < 2 else math.inf
+    predicted = (busiest + work / 2) / (1 - rate / 2) if rate < 2 else math.inf
     tasks = sum(figures["task_cpu_s"].values())
     return {"wall_s": predicted, "speedup": serial_cpu / predicted,
-            "balance": busiest / (tasks / len(figures["task_cpu_s"])), "other_cpu_per_s": rate,
-            "task_cpu_over_serial": tasks / serial_cpu}
+            "balance": busiest / (tasks / len(figures["task_cpu_s"])), "clock_cpu_per_s": rate,
+            "work_cpu_s": work, "task_cpu_over_serial": tasks / serial_cpu}
 
 
 def overhead(runs: int) -> dict:
@@ -245,10 +270,11 @@ def _dask_lines(finger: dict) -> list[str]:
     between = batches - len(d["timeline"])
     lines += ["", f"Per batch: {gaps / between * 1e3 if between else 0:.1f} ms between the end of one and the start of "
               f"the next on a worker ({batches} batches).", "",
-              f"Predicted on 2 idle cores (the busiest worker's task CPU plus half of all the other CPU, waits left "
-              f"out): {p['wall_s']:.3f} s, a speed-up of {p['speedup']:.2f} over the serial CPU time; the busiest "
-              f"worker's task CPU is {p['balance']:.3f} x the mean, the task threads took {p['task_cpu_over_serial']:.3f} "
-              f"x the serial CPU, and the other CPU ran at {p['other_cpu_per_s']:.3f} CPU s a second."]
+              f"Predicted on 2 idle cores (the busiest worker's task CPU, and half of the cluster's other CPU: "
+              f"{p['clock_cpu_per_s']:.3f} CPU s a second by the clock, measured on tasks that sleep, and "
+              f"{p['work_cpu_s']:.3f} s for this call's work; waits left out): {p['wall_s']:.3f} s, a speed-up of "
+              f"{p['speedup']:.2f} over the serial CPU time. The busiest worker's task CPU is {p['balance']:.3f} x "
+              f"the mean, and the task threads took {p['task_cpu_over_serial']:.3f} x the serial CPU."]
     return lines
 
 

@@ -9,9 +9,10 @@ Every run is one `simulate()` call (so it gives bit for bit what a serial call g
 default the runs go to a thread pool, one thread per core: the C call releases the GIL.  With
 `client=` (a `dask.distributed.Client`) they go in batches to the Dask workers, the model sent
 once per worker (`client.scatter`), each worker kept one batch ahead from here; a cluster
-started under `dask.config.set(DASK_SETTINGS)` spends less of its cores on its own clocks.  The results land in one float64 block (runs x time x
-variables); `reduce=` keeps only what is asked of each run, and `store=` writes them to a Zarr
-store batch by batch instead (through xarray), so that no process holds them all.
+started under `dask.config.set(DASK_SETTINGS)` spends less of its cores on its own clocks.  The
+results land in one float64 block (runs x time x variables); `reduce=` keeps only what is asked
+of each run, and `store=` writes them to a Zarr store batch by batch instead (through xarray), so
+that no process holds them all.
 
 The conversions of one `Result` (`to_xarray`, `to_pandas`, `plot`, its summaries) and the
 display of a `Model` live here too; xarray, pandas, tqdm, Dask and matplotlib are optional

@@ -410,10 +410,10 @@ class Model(Simulator):
         one dict for every run or a list of dicts, one per run.  The runs go to a thread pool with
         `workers` threads (default one per core), or with `client` (a dask.distributed.Client) to
         its workers in batches (start the cluster under `dask.config.set(fb.DASK_SETTINGS)`: Dask's
-        profiler and monitors otherwise take ~12 % of two cores).  A failed run keeps its error in `ensemble.errors` and the others
-        go on.  `reduce="final"` (or a function of the Result returning a dict of numbers) keeps
-        only that of each run; `store="out.zarr"` writes the runs to a Zarr store batch by batch.
-        Ctrl-C raises `fingerbg_compiler.Interrupted` whose `.result` is the Ensemble of the runs
+        profiler and monitors otherwise take ~12 % of two cores).  A failed run keeps its error in
+        `ensemble.errors` and the others go on.  `reduce="final"` (or a function of the Result
+        returning a dict of numbers) keeps only that of each run; `store="out.zarr"` writes the runs
+        to a Zarr store batch by batch.  Ctrl-C raises `fingerbg_compiler.Interrupted` whose `.result` is the Ensemble of the runs
         finished so far, the others marked cancelled.  See fingerbg_compiler/ensemble.py."""
         from .ensemble import simulate_many
         return simulate_many(self, param_sets, initial=initial, workers=workers, client=client, progress=progress,
