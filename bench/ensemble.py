@@ -209,22 +209,27 @@ def finger_sweep(runs: int, repeats: int, dask_defaults: bool) -> dict:
 
 
 def _idle_prediction(figures: dict, serial_cpu: float, wall: float) -> dict:
-    """The wall time T two idle cores would take.  The busiest worker's task CPU (its batches, with
-    the balance the feeding gave) shares its core with half of what everything else takes: the
+    """The wall time T two idle cores would take.  Each worker's task CPU (its batches, with the
+    balance the feeding gave) shares its core with half of what everything else takes: the
     cluster's clock-driven CPU (profiler, heartbeats, monitors; `clock_cpu_per_s`, measured on idle
-    tasks) over T, and the rest, which the work caused (sending batches, results).  So
-    T = busiest + (rate T + work) / 2.  A loaded machine stretches this call's wall time and so its
-    clock-driven CPU, which is why that part is taken as a rate.  The waits between batches are
-    left out: they are latency, stretched too."""
+    tasks) over T, and the rest, which the work caused (sending batches, results).  Without waits,
+    T = busiest + (rate T + work) / 2.  With them, a worker computes only its busy fraction of the
+    call (the timeline's, taken to hold on an idle machine too, which is pessimistic: load
+    stretches the message latencies): T = max over workers of (task + work / 2) / (busy - rate / 2).
+    A loaded machine stretches this call's wall time and so its clock-driven CPU, which is why that
+    part is taken as a rate."""
     others = figures["client_cpu_s"] + figures["worker_own_cpu_s"] + figures["nanny_cpu_s"]
     rate = figures["clock_cpu_per_s"]
     work = max(0.0, others - rate * wall)
-    busiest = max(figures["task_cpu_s"].values())
-    predicted = (busiest + work / 2) / (1 - rate / 2) if rate < 2 else math.inf
-    tasks = sum(figures["task_cpu_s"].values())
-    return {"wall_s": predicted, "speedup": serial_cpu / predicted,
-            "balance": busiest / (tasks / len(figures["task_cpu_s"])), "clock_cpu_per_s": rate,
-            "work_cpu_s": work, "task_cpu_over_serial": tasks / serial_cpu}
+    tasks = figures["task_cpu_s"]
+    busiest = max(tasks.values())
+    no_waits = (busiest + work / 2) / (1 - rate / 2) if rate < 2 else math.inf
+    busy = {w: t["busy"] for w, t in figures["timeline"].items()}
+    waits = max(((tasks[w] + work / 2) / (busy[w] - rate / 2) if busy.get(w, 0) > rate / 2 else math.inf)
+                for w in tasks)
+    return {"wall_s": no_waits, "speedup": serial_cpu / no_waits, "with_waits_wall_s": waits,
+            "with_waits_speedup": serial_cpu / waits, "balance": busiest / (sum(tasks.values()) / len(tasks)),
+            "clock_cpu_per_s": rate, "work_cpu_s": work, "task_cpu_over_serial": sum(tasks.values()) / serial_cpu}
 
 
 def overhead(runs: int) -> dict:
@@ -272,9 +277,11 @@ def _dask_lines(finger: dict) -> list[str]:
               f"the next on a worker ({batches} batches).", "",
               f"Predicted on 2 idle cores (the busiest worker's task CPU, and half of the cluster's other CPU: "
               f"{p['clock_cpu_per_s']:.3f} CPU s a second by the clock, measured on tasks that sleep, and "
-              f"{p['work_cpu_s']:.3f} s for this call's work; waits left out): {p['wall_s']:.3f} s, a speed-up of "
-              f"{p['speedup']:.2f} over the serial CPU time. The busiest worker's task CPU is {p['balance']:.3f} x "
-              f"the mean, and the task threads took {p['task_cpu_over_serial']:.3f} x the serial CPU."]
+              f"{p['work_cpu_s']:.3f} s for this call's work): without waits {p['wall_s']:.3f} s, a speed-up of "
+              f"{p['speedup']:.2f} over the serial CPU time; with each worker busy only the fraction of the call "
+              f"the timeline shows {p['with_waits_wall_s']:.3f} s, {p['with_waits_speedup']:.2f}. The busiest "
+              f"worker's task CPU is {p['balance']:.3f} x the mean, and the task threads took "
+              f"{p['task_cpu_over_serial']:.3f} x the serial CPU."]
     return lines
 
 
