@@ -171,6 +171,16 @@ def test_runs_on_a_client_that_names_no_workers_yet_all_run(msd, monkeypatch):
     assert_runs_equal_serial(msd, ensemble, SWEEP, **RUN)
 
 
+def test_the_dask_settings_are_keys_dask_knows():
+    # (a key Dask renamed would be set and silently ignored)
+    dask = pytest.importorskip("dask")
+    pytest.importorskip("dask.distributed")  # (loads distributed's defaults into dask.config)
+    for key, value in fb.DASK_SETTINGS.items():
+        dask.config.get(key)  # KeyError when Dask has no such setting
+        with dask.config.set({key: value}):
+            assert dask.config.get(key) == value
+
+
 def models_on_workers(client) -> list:
     """The keys of the Model objects the cluster holds (client.scatter names them Model-<id>)."""
     return sorted({str(k) for keys in client.has_what().values() for k in keys if str(k).startswith("Model-")})
