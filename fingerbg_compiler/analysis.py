@@ -29,6 +29,20 @@ the modes it was solved with.  Two things a plain Newton solve gets wrong are ha
   an unknown by that extra effort or flow, which is reported (`SteadyState.holding`).  An auxiliary
   state (a `state` declaration) has no port: its own equation is dropped, and what is reported is
   the rate its equation would have (the holder cancels it).
+
+`steady_state(sensitivities=[...])` also gives the derivatives of the equilibrium by parameters,
+`SteadyState.sensitivity(name, param)`, by the implicit function theorem on the system solved: with
+z = (free states, holding efforts) and F(z, p) = 0 its equations (the non-sink rows of
+f + sum_k d_k lambda_k, with d_k = A[:, i_k] / slope_k the holder's direction, and W^T dx = 0 for
+the conserved quantities, held at their values at the guess), dz/dp = -(dF/dz)^+ dF/dp, with
+df/dp the generated sparse parameter Jacobian of the sensitivity library (sensitivity.py) and
+A = df/dx the model's.  The holders' directions move with x and p: their derivatives are
+d^2 f/dx dx_i and d^2 f/dp dx_i, taken as central differences of those analytic Jacobians along
+the held state alone (truncation O(h^2), h = 1e-6), and the slope's own derivative by the
+parameters from the element's law (sympy).  A sink state follows from its own equation.  The
+modes are those of the solution: at a switch (a band exactly at zero tension) the derivative is
+that of the side it was solved on.  An equilibrium whose system is singular there (not isolated:
+a frictionless node between slack bands) has no derivative, and says so.
 """
 
 import math
@@ -308,6 +322,11 @@ class SteadyState:
     mode_rounds: int
     t: float  # the time the laws were taken at
     params: dict = field(default_factory=dict)
+    # steady_state(sensitivities=...): the parameters, and d(states), d(outputs), d(holding) by each (rows)
+    sensitivity_names: tuple[str, ...] = ()
+    state_sensitivities: np.ndarray | None = None  # (n_sens, n_states)
+    output_sensitivities: np.ndarray | None = None  # (n_sens, n_outputs)
+    holding_sensitivities: dict = field(default_factory=dict)  # held state -> (n_sens,)
 
     def __getitem__(self, name: str) -> float:
         if name in self.state_names:
@@ -315,6 +334,19 @@ class SteadyState:
         if name in self.outputs:
             return float(self.outputs[name])
         raise KeyError(f"no state or output named {name!r}")
+
+    def sensitivity(self, name: str, param: str) -> float:
+        """d name / d param at the equilibrium (a state or an output; steady_state(sensitivities=[param]))
+        with the held states held and the conserved quantities kept."""
+        if param not in self.sensitivity_names:
+            asked = ", ".join(self.sensitivity_names) or "none (steady_state(sensitivities=[...]) computes them)"
+            raise ArgumentError(f"no sensitivities by {param!r} were computed; those computed: {asked}")
+        k = self.sensitivity_names.index(param)
+        if name in self.state_names:
+            return float(self.state_sensitivities[k, self.state_names.index(name)])
+        if name in self.outputs:
+            return float(self.output_sensitivities[k, list(self.outputs).index(name)])
+        raise ArgumentError(f"no state or output named {name!r}")
 
     def as_dict(self) -> dict[str, float]:
         """Every state and output by name."""
@@ -344,6 +376,32 @@ def _held_states(model, fixed, p: np.ndarray, t: float) -> list[_Held]:
     return held
 
 
+def _law_slope(model, index: int):
+    """The element of state `index` (a C or an I), its energy variable and the slope of its law,
+    d(effort)/dq or d(flow)/dp, as a sympy expression (of the energy, the parameters and t)."""
+    state = model.equations.states[index]
+    element = model.causal.graph.element(state.element)
+    energy = DISPLACEMENT if state.kind == "q" else MOMENTUM
+    return element, energy, sp.diff(element.law, energy)  # (a sympy expression already: no text is parsed)
+
+
+_SLOTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {parameter symbol: its slot in p}
+
+
+def parameter_slots(model) -> dict:
+    if model not in _SLOTS:
+        _SLOTS[model] = {q.symbol: j for j, q in enumerate(model.equations.parameters)}
+    return _SLOTS[model]
+
+
+def _law_values(model, expr: sp.Expr, energy, value: float, p: np.ndarray, t: float) -> dict:
+    """The values of the symbols `expr` reads: the parameters (from p), the energy variable and t."""
+    slots = parameter_slots(model)
+    values = {q: sp.Float(float(p[slots[q]])) for q in expr.free_symbols if q in slots}
+    values.update({energy: sp.Float(value), TIME: sp.Float(t)})
+    return values
+
+
 def _holder(model, name: str, value: float, p: np.ndarray, t: float) -> tuple[str, float]:
     """What holds state `name` (an effort, flow or rate) and the slope of its element's law there:
     the holder's effort on a C enters the equations as A[:, i] / slope."""
@@ -351,11 +409,8 @@ def _holder(model, name: str, value: float, p: np.ndarray, t: float) -> tuple[st
     kind = STATE_KINDS[state.kind]
     if state.kind == "aux":
         return kind, 1.0
-    element = model.causal.graph.element(state.element)
-    energy = DISPLACEMENT if state.kind == "q" else MOMENTUM
-    values = {q.symbol: sp.Float(float(v)) for q, v in zip(model.equations.parameters, p)}
-    values.update({energy: sp.Float(value), TIME: sp.Float(t)})
-    slope = sp.diff(element.law, energy).xreplace(values)  # (a sympy expression already: no text is parsed)
+    element, energy, slope = _law_slope(model, model.state_names.index(name))
+    slope = slope.xreplace(_law_values(model, slope, energy, value, p, t))
     if slope.free_symbols or not slope.is_number:
         raise ArgumentError(f"fixed: state {name!r} cannot be held: the law of {element.kind} {element.name} "
                             f"({element.law_text}) reads more than its own state and the parameters")
@@ -405,7 +460,8 @@ MAX_MODE_ROUNDS = 20  # solves with the modes of the last solution before the mo
 
 
 def steady_state(model, params: dict | None = None, guess=None, fixed: dict | None = None, *, t: float = 0.0,
-                 settle: float = 0.0, steps: int = 1, tol: float = 1e-9, max_iterations: int = 100) -> SteadyState:
+                 settle: float = 0.0, steps: int = 1, tol: float = 1e-9, max_iterations: int = 100,
+                 sensitivities=None) -> SteadyState:
     """An equilibrium of `model` near `guess` (None: the initial state; a dict of some states, an
     array, a SteadyState, or a Result, whose last row is taken), with the states in `fixed` held at
     their values; laws that vary in time are taken at t.  `settle` > 0 first simulates that long
@@ -414,10 +470,14 @@ def steady_state(model, params: dict | None = None, guess=None, fixed: dict | No
     > 1 moves the held states from their values at the guess to `fixed` in that many equal steps,
     each solved from the last, with the conserved quantities taken again at each equilibrium (a
     nonlinear one is then kept to O(step), not O(distance)).
-    Converged when max |dx/dt| <= tol * max(1, max |dx/dt| at the guess)."""
+    Converged when max |dx/dt| <= tol * max(1, max |dx/dt| at the guess).  `sensitivities`: parameter
+    names; the equilibrium's derivatives by them (`SteadyState.sensitivity`; module docstring)."""
     t = real_number("t", t)
     p = model.parameter_vector(params)
+    request = None if sensitivities is None else model.sensitivity_request(sensitivities, p, params, None)
     x = state_point(model, _last_row(guess, model), p)
+    if request is not None:  # the conserved quantities are kept at the guess's: their derivatives are the guess's
+        kept = _guess_sensitivities(model, guess, p, t, x, request.directions)
     if real_number("settle", settle) < 0:
         raise ArgumentError(f"settle must be a non-negative time, got {settle}")
     if settle and fixed:
@@ -434,7 +494,13 @@ def steady_state(model, params: dict | None = None, guess=None, fixed: dict | No
         held = [_partway(model, h, x[h.index], steps - step + 1, p, t) for h in targets]
         x, lam, modes, norm, conserved, count, round_ = _equilibrium(model, p, t, x, held, tol, max_iterations)
         iterations, rounds = iterations + count, rounds + round_
-    return _steady_result(model, p, t, x, lam, targets, modes, norm, conserved, iterations, rounds)
+    result = _steady_result(model, p, t, x, lam, targets, modes, norm, conserved, iterations, rounds)
+    if request is not None:
+        dx, dy, dlam = steady_sensitivities(model, p, t, x, lam, targets, modes, request.directions, kept)
+        result.sensitivity_names = request.names
+        result.state_sensitivities, result.output_sensitivities = dx, dy
+        result.holding_sensitivities = {model.state_names[h.index]: dlam[:, k] for k, h in enumerate(targets)}
+    return result
 
 
 def _partway(model, h: _Held, current: float, remaining: int, p, t) -> _Held:
@@ -695,6 +761,121 @@ def _steady_result(model, p, t, x, lam, held, modes, norm, conserved, iterations
         stable = _asymptotically_stable(eigenvalues, conserved_directions(A).shape[1])
     return SteadyState(x, model.state_names, outputs, holding, kinds, modes, norm, eigenvalues, stable, conserved,
                        iterations, rounds, t, dict(zip(model.parameter_names, p.tolist())))
+
+
+# ---------------------------------------------------------------------------------- steady-state sensitivities
+
+def generated_derivative(model, which: str, t: float, x: np.ndarray, pm: np.ndarray, shape) -> np.ndarray:
+    """One of the sensitivity library's sparse derivatives ("dfdp": df/dp, "dydxp": dy/d[x, p];
+    sensitivity.py) at (t, x, parameters and modes), dense (NaN if it cannot be evaluated there)."""
+    library = model.sensitivity_library()
+    ffi, d = library.ffi, getattr(library.lib.fbgm_descriptor(), which)
+    x, pm = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(pm, dtype=float)
+    values = np.zeros(max(d.nnz, 1))
+    rc = d.values(float(t), ffi.from_buffer("double[]", x), ffi.from_buffer("double[]", pm),
+                  ffi.from_buffer("double[]", values))
+    if rc:
+        return np.full(shape, np.nan)
+    colptr = np.array(ffi.unpack(d.colptr, shape[1] + 1))
+    rowind = np.array(ffi.unpack(d.rowind, d.nnz), dtype=int)
+    dense = np.zeros(shape)
+    dense[rowind, np.repeat(np.arange(shape[1]), np.diff(colptr))] = values[:d.nnz]
+    return dense
+
+
+def _guess_sensitivities(model, guess, p, t, x, directions) -> np.ndarray:
+    """d(guess)/dtheta (n_states, n_sens): the model's initial state's (dx0/dp) for a guess that is
+    the initial state (None) or sets some states of it (a dict: those rows zero); zero for a guess
+    given whole (an array, a SteadyState, a Result)."""
+    n = len(model.state_names)
+    if guess is not None and not isinstance(guess, dict):
+        return np.zeros((n, directions.shape[0]))
+    rates = generated_derivative(model, "dx0dp", t, x, p, (n, len(p))) @ directions.T
+    for name in guess or ():
+        if name in model.state_names:
+            rates[model.state_names.index(name)] = 0.0
+    return rates
+
+
+def steady_sensitivities(model, p, t, x, lam, held, modes, directions, kept=None):
+    """d(states), d(outputs) and d(holding) of the equilibrium x (holding lam of `held`, `modes`) along
+    each row of `directions` (dp/dtheta_k): arrays (n_sens, n_states), (n_sens, n_outputs),
+    (n_sens, n_held).  `kept`: d(guess)/dtheta (n_states, n_sens), whose conserved quantities the
+    equilibrium keeps (None: zero).  See the module docstring."""
+    n, n_p, k = len(x), len(p), directions.shape[0]
+    pm = np.concatenate([p, modes])
+    problem = _Problem(model, p, t, held, x, modes)  # (its conserved directions: those at the solution)
+    free, rows, W = problem.free, problem.rows, problem.W
+    A = model.jacobian_with_modes(t, x, pm)
+    dfdp = generated_derivative(model, "dfdp", t, x, pm, (n, n_p)) @ directions.T
+    by_z, by_p = A[:, free], dfdp.copy()
+    for h, value in zip(held, lam):
+        if h.kind == "rate" or not value:
+            continue  # (a rate's holder direction is a unit vector)
+        d2x, d2p = _along_held(model, h.index, t, x, pm, n_p, directions)
+        slope_rate = _slope_gradient(model, h, p, t) @ directions.T
+        by_z = by_z + value / h.slope * d2x[:, free]
+        by_p += value / h.slope * d2p - np.outer(A[:, h.index], slope_rate) * value / h.slope**2
+    M = np.vstack([np.hstack([by_z[rows], problem._directions(A)[rows]]),
+                   np.hstack([W[free].T, np.zeros((W.shape[1], len(held)))])])
+    rhs = np.vstack([-by_p[rows], W.T @ kept if kept is not None else np.zeros((W.shape[1], k))])
+    dz = _isolated_solve(M, rhs, [model.state_names[i] for i in free] + [f"holding of {model.state_names[h.index]}"
+                                                                         for h in held])
+    dx = np.zeros((n, k))
+    dx[free] = dz[:len(free)]
+    for s in problem.sinks:  # (from their own equations, as settle_sinks; they do not read each other)
+        if A[s, s]:
+            dx[s] = -(A[s] @ dx + dfdp[s]) / A[s, s]
+    n_out = len(model.output_names)
+    if n_out:
+        dydxp = generated_derivative(model, "dydxp", t, x, pm, (n_out, n + n_p))
+        dy = dydxp[:, :n] @ dx + dydxp[:, n:] @ directions.T
+    else:
+        dy = np.zeros((0, k))
+    return dx.T, dy.T, dz[len(free):].T
+
+
+def _along_held(model, i: int, t, x, pm, n_p: int, directions):
+    """d A / dx_i (column j: d^2 f / dx_j dx_i) and d (df/dp directions^T) / dx_i at x: central
+    differences of the analytic Jacobians along state i alone (the modes frozen)."""
+    step = 1e-6 * max(1.0, abs(x[i]))
+    up, down = x.copy(), x.copy()
+    up[i] += step
+    down[i] -= step
+    d2x = (model.jacobian_with_modes(t, up, pm) - model.jacobian_with_modes(t, down, pm)) / (2 * step)
+    shape = (len(x), n_p)
+    d2p = (generated_derivative(model, "dfdp", t, up, pm, shape)
+           - generated_derivative(model, "dfdp", t, down, pm, shape)) / (2 * step)
+    return d2x, d2p @ directions.T
+
+
+def _slope_gradient(model, h: _Held, p: np.ndarray, t: float) -> np.ndarray:
+    """d slope / dp of a held C's or I's law at its held value (by every parameter slot)."""
+    _, energy, slope = _law_slope(model, h.index)
+    values = _law_values(model, slope, energy, h.value, p, t)
+    gradient = np.zeros(len(p))
+    slots = parameter_slots(model)
+    for q in slope.free_symbols:
+        if q in slots:
+            gradient[slots[q]] = float(sp.diff(slope, q).xreplace(values))
+    return gradient
+
+
+def _isolated_solve(M: np.ndarray, rhs: np.ndarray, unknowns: list[str]) -> np.ndarray:
+    """The least-squares solution of M dz = rhs (consistent: the conserved quantities' rows are
+    redundant with the rest), equilibrated; a singular M is an equilibrium that is not isolated."""
+    if not M.shape[1]:
+        return np.zeros((0, rhs.shape[1]))
+    if not np.isfinite(M).all() or not np.isfinite(rhs).all():
+        raise SteadyStateError("the derivatives cannot be evaluated at the equilibrium (not finite)", math.nan)
+    scaled, row_scale, col_scale = equilibrated(M)
+    solution, _, rank, singular = np.linalg.lstsq(scaled, row_scale[:, None] * rhs, rcond=1e-12)
+    if rank < M.shape[1]:
+        _, _, vt = np.linalg.svd(scaled)
+        loose = unknowns[int(np.argmax(np.abs(vt[-1])))]
+        raise SteadyStateError(f"the equilibrium is not isolated (its Jacobian has rank {rank} of {M.shape[1]}; "
+                               f"free most of all: {loose}): it has no sensitivities", math.nan)
+    return col_scale[:, None] * solution
 
 
 def _asymptotically_stable(eigenvalues: np.ndarray, conserved: int) -> bool:

@@ -3,10 +3,12 @@
 Weighted nonlinear least squares with scipy.optimize.least_squares (trust-region reflective, within
 the bounds) on the residuals w (model - data) of one or more experiments: simulated trajectories
 (`kind="trajectory"`) or steady states (`kind="steady_state"`, `Model.steady_state`).  The Jacobian
-of the residuals is taken by finite differences of the simulations, or, for trajectories with
+of the residuals is taken by finite differences of the simulations, or, with
 `jacobian="sensitivities"`, from the forward sensitivities integrated with them (CVODES:
-`simulate(sensitivities=...)`), one simulation per Jacobian instead of one per parameter and
-without the finite differences' truncation error.  The covariance is the Gauss-Newton one,
+`simulate(sensitivities=...)`) or, for steady states, from the implicit function theorem at each
+equilibrium (`steady_state(sensitivities=...)`: one sparse linear solve), one simulation or
+steady state per Jacobian instead of one per parameter and without the finite differences'
+truncation error.  The covariance is the Gauss-Newton one,
 (J^T J)^-1 scaled by the residual variance (or not, `absolute_sigma=True`, when the weights are
 1/sigma of a known noise), with t-distribution confidence intervals.
 """
@@ -95,9 +97,6 @@ def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str =
         raise ArgumentError(f"kind must be one of {', '.join(KINDS)}, got {brief(kind)}")
     if jacobian not in JACOBIANS:
         raise ArgumentError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {brief(jacobian)}")
-    if jacobian == "sensitivities" and kind != "trajectory":
-        raise ArgumentError("jacobian='sensitivities' is for kind='trajectory' (the sensitivities of a simulation); "
-                            "a steady-state fit takes jacobian='finite-differences'")
     level = real_number("level", level)
     if not 0 < level < 1:
         raise ArgumentError(f"level must be between 0 and 1, got {level}")
@@ -256,10 +255,14 @@ class _Residuals:
                         slopes.append({n: np.stack([run.sensitivity(n, q) for q in self.names], axis=-1)
                                        for n in self.fitted if n in e.observed})
                 else:
+                    extra = {"sensitivities": self.names} if self.sensitivities else {}
                     ss = self.model.steady_state(params=params, guess=self.guesses.get(k, e.initial), fixed=e.fixed,
-                                                 **self.options)
+                                                 **extra, **self.options)
                     self.guesses[k] = ss
                     out.append({n: np.asarray(ss[n]) for n in self.fitted if n in e.observed})
+                    if self.sensitivities:
+                        slopes.append({n: np.array([ss.sensitivity(n, q) for q in self.names])
+                                       for n in self.fitted if n in e.observed})
             except FingerbgError as exc:
                 raise FitError(f"experiment {k} failed at {values}: {exc}") from exc
         if self.sensitivities:

@@ -408,3 +408,88 @@ def test_held_far_keeps_a_nonlinear_conserved_quantity():
         assert ss.residual_norm < 1e-9
     # the holder carries the torsion spring and the lever: 2 theta + L cos(theta) 3 s
     assert -ss.holding["tors.q"] == pytest.approx(2 * theta + 3 * np.cos(theta) * ss["s.q"], rel=1e-6)
+
+
+# Two masses on springs in series, a wall - s1 - m1 - s2 - m2 chain pulled by F at m2: at rest each spring
+# carries F, s1.q = F/k1 and s2.q = F/k2, and the tip moves by F (1/k1 + 1/k2).
+SPRING_CHAIN = """fingerbg 1
+param k1 = 100.0
+param k2 = 40.0
+param F = 3.0
+Se load(e = F)
+I m1(mass = 1.0)
+I m2(mass = 0.5)
+C s1(stiffness = k1)
+C s2(stiffness = k2)
+R d1(resistance = 2.0)
+R d2(resistance = 1.5)
+1 v1
+1 v2
+0 link
+1 rel
+load -> v2 -> m2
+v1 -> m1, s1, d1
+v2 -> link -> v1
+link -> rel -> s2, d2
+output tip = s1.q + s2.q
+"""
+
+
+def test_steady_state_sensitivities_of_a_spring_chain():
+    """The static deflection's derivatives in closed form: d(F/k)/dk = -F/k^2, d(F/k)/dF = 1/k; held
+    at s1.q = c, the holder carries F - k1 c: its derivatives -c by k1, 1 by F, 0 by k2."""
+    model = fb.compile(SPRING_CHAIN)
+    k1, k2, F, c = 100.0, 40.0, 3.0, 0.01
+    ss = model.steady_state(sensitivities=["k1", "k2", "F"])
+    expected = {"s1.q": (-F / k1**2, 0.0, 1 / k1), "s2.q": (0.0, -F / k2**2, 1 / k2),
+                "tip": (-F / k1**2, -F / k2**2, 1 / k1 + 1 / k2), "m1.p": (0.0, 0.0, 0.0)}
+    for name, slopes in expected.items():
+        got = [ss.sensitivity(name, q) for q in ("k1", "k2", "F")]
+        np.testing.assert_allclose(got, slopes, rtol=1e-12, atol=1e-15)
+    held = model.steady_state(fixed={"s1.q": c}, sensitivities=["k1", "k2", "F"])
+    assert held.holding["s1.q"] == pytest.approx(F - k1 * c, rel=1e-12)
+    # (held: the holder's direction is differenced along the held state, round-off ~1e-16/1e-6 of its slope)
+    np.testing.assert_allclose(held.holding_sensitivities["s1.q"], [-c, 0.0, 1.0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose([held.sensitivity("s1.q", q) for q in ("k1", "k2", "F")], 0.0, atol=1e-15)
+    np.testing.assert_allclose([held.sensitivity("s2.q", q) for q in ("k1", "k2", "F")], expected["s2.q"],
+                               rtol=1e-9, atol=1e-12)
+    with pytest.raises(ArgumentError, match="no sensitivities by 'm'"):
+        ss.sensitivity("tip", "m")
+    with pytest.raises(ArgumentError, match="unknown parameter 'kk'"):
+        model.steady_state(sensitivities=["kk"])
+
+
+def central_difference(model, name: str, param: str, h: float = 1e-6, holding: bool = False, **options) -> float:
+    value = model.defaults[param]
+    sides = []
+    for sign in (1, -1):
+        ss = model.steady_state(params={param: value * (1 + sign * h)}, **options)
+        sides.append(ss.holding[name] if holding else ss[name])
+    return (sides[0] - sides[1]) / (2 * h * value)
+
+
+def test_steady_state_sensitivities_against_differences():
+    """Against central differences of steady_state: the lever held by its linear spring (the holder's
+    direction, the lever arm L cos(ang), moves with the bar and with L), the cubic spring held (the
+    slope of its law depends on k), and the free pair, whose conserved momentum comes from the
+    initial state (so it moves with p10 and, through the velocity kept, with M1)."""
+    lever = fb.compile(LEVER)
+    start = lever.steady_state(guess={"tors.q": 0.0, "s.q": 0.0, "ang": 0.0}, fixed={"tors.q": 0.8}, steps=40)
+    # (from the equilibrium itself as the guess, as a fit does: its nonlinear conserved quantity is then kept
+    # along its gradient there; from a far guess steady_state keeps it to second order in the distance only)
+    held = {"guess": lever.steady_state(guess=start, fixed={"s.q": 0.5}, steps=10), "fixed": {"s.q": 0.5}}
+    ss = lever.steady_state(sensitivities=["L"], **held)
+    assert ss.holding_sensitivities["s.q"][0] == pytest.approx(
+        central_difference(lever, "s.q", "L", holding=True, **held), rel=1e-7)
+    cubic = fb.compile(LOADED_SPRING)
+    held = {"fixed": {"spring.q": 0.07}}
+    ss = cubic.steady_state(params={"k3": 2e4}, sensitivities=["k", "F"], **held)
+    c = 0.07
+    np.testing.assert_allclose(ss.holding_sensitivities["spring.q"], [-c, 1.0], rtol=1e-10)
+    pair = fb.compile(FREE_PAIR)
+    ss = pair.steady_state(sensitivities=["M1", "p10", "k"])
+    for name in ("m1.p", "m2.p"):
+        for param in ("M1", "p10", "k"):
+            assert ss.sensitivity(name, param) == pytest.approx(central_difference(pair, name, param), rel=1e-7,
+                                                                abs=1e-9)
+    assert ss.sensitivity("m1.p", "p10") == pytest.approx(1.0 / 4.0, rel=1e-12)  # M1 / (M1 + M2)

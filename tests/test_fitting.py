@@ -11,6 +11,7 @@ from scipy import stats
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.simulation import ArgumentError
+from test_analysis import SPRING_CHAIN
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
 
@@ -108,6 +109,38 @@ def test_linear_steady_state_fit_matches_closed_form():
     check_recovered(fit, {"c": 0.02})
 
 
+def test_steady_state_fit_with_sensitivities():
+    """jacobian="sensitivities" of a steady-state fit (the implicit function theorem at each equilibrium):
+    the linear fit's closed form again, and a spring chain's two stiffnesses from its static deflections
+    under four loads (s1.q = F/k1, s2.q = F/k2 plus noise: each stiffness the least-squares fit of its own
+    spring, F_j/k = x_j, so 1/k = sum F x / sum F^2), the same estimate and standard errors as the finite
+    differences' in fewer steady states."""
+    model = fb.compile(COMPLIANT)
+    loads = np.array([0.5, 1.0, 2.0, 3.0, 4.0, 6.0])
+    rng = np.random.default_rng(3)
+    x = 0.02 * loads + 1e-3 * rng.standard_normal(loads.size)
+    data = [{"params": {"F": F}, "x": xj} for F, xj in zip(loads, x)]
+    fit = fb.fit(model, data, {"c": (1e-3, 1.0, 0.05)}, kind="steady_state", jacobian="sensitivities")
+    assert fit.estimate["c"] == pytest.approx(loads @ x / (loads @ loads), rel=1e-9)
+    s = np.sqrt(np.sum((x - fit.estimate["c"] * loads) ** 2) / (loads.size - 1))
+    assert fit.stderr["c"] == pytest.approx(s / np.sqrt(loads @ loads), rel=1e-8)
+
+    chain = fb.compile(SPRING_CHAIN)
+    loads = np.array([1.0, 2.0, 3.0, 5.0])
+    sigma = 2e-4
+    x1 = loads / 100.0 + sigma * rng.standard_normal(loads.size)
+    x2 = loads / 40.0 + sigma * rng.standard_normal(loads.size)
+    data = [{"params": {"F": F}, "s1.q": a, "s2.q": b} for F, a, b in zip(loads, x1, x2)]
+    bounds = {"k1": (10.0, 1000.0, 60.0), "k2": (10.0, 1000.0, 60.0)}
+    by_sensitivities = fb.fit(chain, data, bounds, kind="steady_state", jacobian="sensitivities", weights=1 / sigma)
+    by_differences = fb.fit(chain, data, bounds, kind="steady_state", weights=1 / sigma)
+    closed = {"k1": (loads @ loads) / (loads @ x1), "k2": (loads @ loads) / (loads @ x2)}
+    assert by_sensitivities.success and by_sensitivities.estimate == pytest.approx(closed, rel=1e-8)
+    assert by_differences.estimate == pytest.approx(closed, rel=1e-6)
+    assert by_sensitivities.stderr == pytest.approx(by_differences.stderr, rel=1e-4)
+    check_recovered(by_sensitivities, {"k1": 100.0, "k2": 40.0})
+
+
 def test_bad_arguments():
     model = fb.compile(COMPLIANT)
     data = {"params": {"F": 1.0}, "x": 0.02}
@@ -119,7 +152,7 @@ def test_bad_arguments():
         fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", outputs=["y"])
     with pytest.raises(ArgumentError, match=r"needs its times, data\['t'\]"):
         fb.fit(model, {"x": [0.0, 0.1]}, {"c": (0, 1)})
-    with pytest.raises(ArgumentError, match="is for kind='trajectory'"):
-        fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", jacobian="sensitivities")
+    with pytest.raises(ArgumentError, match="jacobian must be one of"):
+        fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", jacobian="analytic")
     with pytest.raises(ArgumentError, match="kind must be one of"):
         fb.fit(model, data, {"c": (0, 1)}, kind="static")
