@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import stats
+from test_analysis import SPRING_CHAIN
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.simulation import ArgumentError
-from test_analysis import SPRING_CHAIN
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
 
