@@ -177,13 +177,16 @@ def fit_data(model, postures=FIT_POSTURES) -> list[dict]:
     return data
 
 
-def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False, **options):
+def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False, jacobian: str = "sensitivities",
+              **options):
     """fingerbg_compiler.fit of `fitted` (bounds 0.1 EA .. 10 EA, finger.bg) to Lee's ratio, from the
-    file's values (or, `neutral`, from EA for every band: the fit as first made): a FitResult."""
+    file's values (or, `neutral`, from EA for every band: the fit as first made): a FitResult.  The
+    Jacobian from the held steady states' sensitivities (the same fit as by finite differences, in a
+    quarter of the CPU time: bench/results/fit_finger.md)."""
     EA = model.defaults["EA"]
     bounds = {name: (0.1 * EA, 10 * EA, EA if neutral else model.defaults[name]) for name in fitted}
     return fb.fit(model, fit_data(model, postures), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
-                  t=GUESS_RUN["t_end"], **options)
+                  t=GUESS_RUN["t_end"], jacobian=jacobian, **options)
 
 
 def overshoot(model, params: dict | None = None, load: float = OVERSHOOT_LOAD, t_end: float = 0.6) -> dict:
@@ -210,11 +213,12 @@ def write_rows(rows: list[dict], path: Path) -> Path:
     return path
 
 
-def report(variant: str, model, out: Path, do_fit: bool, neutral: bool = False, max_nfev: int | None = None) -> dict:
+def report(variant: str, model, out: Path, do_fit: bool, neutral: bool = False, max_nfev: int | None = None,
+           jacobian: str = "sensitivities") -> dict:
     summary = {"variant": variant}
     if do_fit:
         began = time.perf_counter()
-        result = calibrate(model, neutral=neutral, max_nfev=max_nfev)
+        result = calibrate(model, neutral=neutral, max_nfev=max_nfev, jacobian=jacobian)
         summary["fit"] = result
         summary["fit_seconds"] = time.perf_counter() - began
         print(f"[{variant}] {result}", flush=True)
@@ -240,9 +244,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--neutral", action="store_true", help="start the fit at EA for every band (as first made; "
                    "planar: 40 evaluations, ~8 min on a loaded 2-core machine)")
     p.add_argument("--max-nfev", type=int, default=None, help="cap on the fit's evaluations")
+    p.add_argument("--jacobian", choices=fb.fitting.JACOBIANS, default="sensitivities",
+                   help="the fit's Jacobian (default: the steady states' sensitivities)")
     args = p.parse_args(argv)
     variants = ("planar", "3d") if args.variant == "both" else (args.variant,)
-    return [report(v, compile_variant(v), args.out, not args.no_fit, args.neutral, args.max_nfev) for v in variants]
+    return [report(v, compile_variant(v), args.out, not args.no_fit, args.neutral, args.max_nfev, args.jacobian)
+            for v in variants]
 
 
 if __name__ == "__main__":
