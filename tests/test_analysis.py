@@ -493,3 +493,26 @@ def test_steady_state_sensitivities_against_differences():
             assert ss.sensitivity(name, param) == pytest.approx(central_difference(pair, name, param), rel=1e-7,
                                                                 abs=1e-9)
     assert ss.sensitivity("m1.p", "p10") == pytest.approx(1.0 / 4.0, rel=1e-12)  # M1 / (M1 + M2)
+
+
+@pytest.mark.finger
+def test_planar_finger_held_sensitivities_against_differences(fingerbg_cache):
+    """The frictionless planar finger under EDC and FDP, its PIP held 0.1 rad from rest: the slip forces'
+    and the PIP holding moment's derivatives by two band stiffnesses and the EDC load against central
+    differences of steady_state (from the solution itself, as a fit starts them)."""
+    finger = fb.compile(ROOT / "models" / "finger" / "index_finger_planar.bg")
+    params = {"mu_hook": 0, "mu_bone": 0, "F_EDC": 2.0, "F_FDP": 1.0}
+    rest = finger.steady_state(params=params, settle=2.0)
+    fixed = {"PIP_r.spring.q": rest["PIP_r.spring.q"] + 0.1}
+    held = finger.steady_state(params=params, guess=rest, t=rest.t, fixed=fixed, steps=10)
+    names = ["EA_CS", "EA_LB_r", "F_EDC"]
+    ss = finger.steady_state(params=params, guess=held, t=rest.t, fixed=fixed, sensitivities=names)
+    for param in names:
+        value, h = {**finger.defaults, **params}[param], 1e-5
+        sides = [finger.steady_state(params={**params, param: value * (1 + s * h)}, guess=held, t=rest.t, fixed=fixed)
+                 for s in (1, -1)]
+        for name in ("T_TE", "T_ES"):
+            difference = (sides[0][name] - sides[1][name]) / (2 * h * value)
+            assert ss.sensitivity(name, param) == pytest.approx(difference, rel=1e-6, abs=1e-9 * abs(ss[name]) / value)
+        moment = (sides[0].holding["PIP_r.spring.q"] - sides[1].holding["PIP_r.spring.q"]) / (2 * h * value)
+        assert ss.holding_sensitivities["PIP_r.spring.q"][names.index(param)] == pytest.approx(moment, rel=1e-6)
