@@ -65,6 +65,7 @@ class FitResult:
     message: str
     at_bounds: tuple[str, ...]  # parameters the estimate sits on a bound of (their intervals are not reliable)
     seconds: float
+    unidentified: tuple[str, ...] = ()  # parameters along a null direction of J (the data do not fix them): infinite stderr
 
     def __str__(self) -> str:
         lines = [(f"fit: {self.message} ({self.nfev} evaluations, {self.seconds:.3g} s); chi2 = {self.chi2:.4g}, "
@@ -72,7 +73,8 @@ class FitResult:
         for n in self.names:
             low, high = self.confidence_intervals[n]
             lines.append(f"  {n} = {self.estimate[n]:.6g} +- {self.stderr[n]:.3g}  ({self.level:.0%}: {low:.6g} .. "
-                         f"{high:.6g}){'  at a bound' if n in self.at_bounds else ''}")
+                         f"{high:.6g}){'  at a bound' if n in self.at_bounds else ''}"
+                         f"{'  not identified by the data' if n in self.unidentified else ''}")
         for n, r in self.report.items():
             lines.append(f"  residual {n}: rms {r['rms']:.3g}, max {r['max_abs']:.3g} over {r['n']} points")
         return "\n".join(lines)
@@ -312,6 +314,8 @@ def _result(names, solution, problem, low, high, absolute_sigma, level, seconds)
     covariance = np.linalg.pinv(JtJ, rcond=1e-12, hermitian=True)
     if not absolute_sigma:
         covariance = covariance * (chi2 / dof if dof else np.inf)
+    unidentified = _null_parameters(JtJ, np.where(solution.x != 0, np.abs(solution.x), 1.0))
+    covariance[unidentified, :] = covariance[:, unidentified] = np.inf  # (pinv would give them zero variance)
     stderr = np.sqrt(np.clip(np.diag(covariance), 0, None))
     quantile = stats.norm.ppf((1 + level) / 2) if absolute_sigma or not dof else stats.t.ppf((1 + level) / 2, dof)
     estimate = solution.x
@@ -333,4 +337,16 @@ def _result(names, solution, problem, low, high, absolute_sigma, level, seconds)
     return FitResult(names, dict(zip(names, map(float, estimate))), covariance, dict(zip(names, map(float, stderr))),
                      {nm: (float(x - quantile * s), float(x + quantile * s)) for nm, x, s in zip(names, estimate, stderr)},
                      level, correlation, r, report, float(solution.cost), chi2, dof, int(solution.nfev),
-                     int(solution.njev or 0), bool(solution.success), str(solution.message), at_bounds, seconds)
+                     int(solution.njev or 0), bool(solution.success), str(solution.message), at_bounds, seconds,
+                     tuple(nm for nm, null in zip(names, unidentified) if null))
+
+
+def _null_parameters(JtJ: np.ndarray, scale: np.ndarray, rcond: float = 1e-12) -> np.ndarray:
+    """The parameters with a share in a null direction of J^T J in relative parameters (theta/scale;
+    eigenvalue below rcond of the largest): the residuals do not depend on them there, so their
+    variance is unbounded."""
+    if not JtJ.size:
+        return np.zeros(0, dtype=bool)
+    values, vectors = np.linalg.eigh(JtJ * np.outer(scale, scale))
+    null = vectors[:, values <= rcond * max(float(values.max()), 0.0)]
+    return np.any(np.abs(null) > 1e-6, axis=1) if null.size else np.zeros(JtJ.shape[0], dtype=bool)

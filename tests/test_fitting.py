@@ -156,3 +156,19 @@ def test_bad_arguments():
         fb.fit(model, data, {"c": (0, 1)}, kind="steady_state", jacobian="analytic")
     with pytest.raises(ArgumentError, match="kind must be one of"):
         fb.fit(model, data, {"c": (0, 1)}, kind="static")
+
+
+def test_a_parameter_the_data_do_not_fix_has_no_finite_interval():
+    """The damper b does not move a steady state: its column of the (sensitivity) Jacobian is zero, and
+    its standard error is infinite, not the zero a pseudo-inverse gives; c's is unchanged."""
+    model = fb.compile(COMPLIANT)
+    loads = np.array([0.5, 1.0, 2.0, 4.0])
+    x = 0.02 * loads + 1e-3 * np.random.default_rng(4).standard_normal(loads.size)
+    data = [{"params": {"F": F}, "x": xj} for F, xj in zip(loads, x)]
+    both = fb.fit(model, data, {"c": (1e-3, 1.0, 0.05), "b": (0.1, 10.0, 1.0)}, kind="steady_state",
+                  jacobian="sensitivities")
+    alone = fb.fit(model, data, {"c": (1e-3, 1.0, 0.05)}, kind="steady_state", jacobian="sensitivities")
+    assert both.unidentified == ("b",) and alone.unidentified == ()
+    assert both.stderr["b"] == np.inf and both.confidence_intervals["b"] == (-np.inf, np.inf)
+    assert both.estimate["c"] == pytest.approx(alone.estimate["c"], rel=1e-9)
+    assert "not identified by the data" in str(both)
