@@ -30,6 +30,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -124,8 +125,11 @@ def agreement(rows) -> str:
     fd, sens = rows
     if fd.get("estimate") is None or sens.get("estimate") is None:
         return "not compared (a fit failed)"
-    worst = max(abs(sens["estimate"][n] / fd["estimate"][n] - 1) for n in fd["estimate"])
-    return (f"estimates agree to {worst:.2g} (relative); cost {fd['cost']:.6g} (FD) and {sens['cost']:.6g} "
+    free = [n for n in fd["estimate"] if math.isinf(fd["stderr"][n]) or math.isinf(sens["stderr"][n])]
+    fixed = [n for n in fd["estimate"] if n not in free]
+    worst = max(abs(sens["estimate"][n] / fd["estimate"][n] - 1) for n in fixed) if fixed else math.nan
+    aside = f" ({', '.join(free)}: not identified by the data, infinite stderr, left out)" if free else ""
+    return (f"estimates agree to {worst:.2g} (relative){aside}; cost {fd['cost']:.6g} (FD) and {sens['cost']:.6g} "
             "(sensitivities)")
 
 
