@@ -389,6 +389,7 @@ _SLOTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {par
 
 
 def parameter_slots(model) -> dict:
+    """{parameter symbol: its index in p} of `model` (made once per model)."""
     if model not in _SLOTS:
         _SLOTS[model] = {q.symbol: j for j, q in enumerate(model.equations.parameters)}
     return _SLOTS[model]
