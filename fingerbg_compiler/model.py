@@ -296,6 +296,34 @@ _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_ite
                 "band_upper", "band_lower")
 
 
+class _RunStatistics:
+    """What a compiled run leaves besides its rows: its own fbg_stats, the events copied out of its
+    thread's buffers, its warnings and sensitivities.  `as_dict()` makes result.stats of them, when
+    it is first read (simulation.Result.of_run): a short run builds no dict nobody reads."""
+
+    __slots__ = ("stats", "surfaces", "event_times", "event_codes", "sensitive", "warnings", "sensitivities")
+
+    def __init__(self, stats, surfaces: tuple) -> None:
+        self.stats, self.surfaces = stats, surfaces
+        self.event_times = self.event_codes = None  # (none stored)
+        self.sensitive, self.warnings, self.sensitivities = False, [], None
+
+    def as_dict(self) -> dict:
+        stats = self.stats
+        info = {name: getattr(stats, name) for name in _STAT_FIELDS}
+        info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
+        info["n_events"] = stats.n_events
+        codes = self.event_codes
+        info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
+                                self.surfaces[c if c >= 0 else -c - 1])
+                          for t, c in zip(self.event_times, codes)] if codes is not None else []
+        info["solver"] = _SOLVER_TEXT[info["linear_solver"]]
+        if self.sensitive:
+            info.update(sens_rhs_evals=stats.sens_rhs_evals, sens_err_test_fails=stats.sens_err_test_fails,
+                        sens_jumps=stats.sens_jumps)
+        return info
+
+
 class _Caller:
     """What one thread keeps from one simulate() of a Model to the next: the runtime's workspace
     (the SUNDIALS objects, restarted instead of made anew: fbg_simulate_in), the options and
@@ -306,7 +334,8 @@ class _Caller:
         self.workspace = ffi.gc(lib.fbg_workspace_new(), lib.fbg_workspace_free)  # (NULL: each run its own)
         self.descriptor = lib.fbgm_descriptor()
         self.options = ffi.new("fbg_options *")
-        self.stats = ffi.new("fbg_stats *")
+        self.stats_type = ffi.typeof("fbg_stats *")  # (each run its own: its Result keeps it for result.stats)
+        self.new = getattr(getattr(ffi, "_backend", None), "newp", None) or ffi.new
         # ffi.from_buffer is called five times a run; its backend function with the type resolved once
         # costs half as much (0.43 against 0.87 us), its Python wrapper being the rest
         self.buffer = getattr(getattr(ffi, "_backend", None), "from_buffer", None) or ffi.from_buffer
@@ -315,15 +344,19 @@ class _Caller:
         self.event_codes = np.zeros(self.event_times.size, dtype=np.intc)
         self.options.event_times = ffi.from_buffer("double[]", self.event_times)
         self.options.event_surfaces = ffi.from_buffer("int[]", self.event_codes)
-        self.options.max_events = self.event_times.size if n_surfaces else 0
+        self.options.max_events = self.max_events = self.event_times.size if n_surfaces else 0
         self._written: SolverOptions | None = None  # the settings in self.options
+        self._profile = False  # self.options.profile
         self._atol = None  # (kept alive while self.options points into it)
         self._watch = RunProgress(ffi, False, 0.0, 0.0)  # this thread's, started again at each run
         self._watching = False  # whether self.options has the progress callback
         self._ffi = ffi
 
-    def options_for(self, options: SolverOptions):
-        """self.options holding `options` (written again only when they are other settings)."""
+    def options_for(self, options: SolverOptions, profile: bool):
+        """self.options holding `options` and `profile` (each written again only when it changes)."""
+        if profile is not self._profile:
+            self.options.profile = int(profile)
+            self._profile = profile
         if options is not self._written:
             o, atol = self.options, np.ascontiguousarray(options.atol)
             o.rtol = options.rtol
@@ -374,6 +407,7 @@ class Model(Simulator):
         self.cache_dir: Path | None = None  # where compile() keeps the libraries (None: cache_root())
         self._threads = threading.local()  # per thread: its _Caller (the runtime's workspace and buffers)
         self._mixed_surfaces: list[int] | None = None  # the surfaces of MIXED_SURFACE kind
+        self._profiling = False  # profile(): the run times its callbacks (fbg_options.profile)
         self.compile_times: dict[str, float] = {}  # the seconds of each stage compile() ran (progress.py)
 
     def simulate_many(self, param_sets, *, initial=None, workers=None, client=None, progress=True, reduce=None,
@@ -674,73 +708,71 @@ class Model(Simulator):
         `sensitivity`: the run goes to the sensitivity library (with objects of its own, not this
         thread's workspace) and stats["sensitivities"] holds the state and output sensitivities."""
         lib, caller = self._lib, self._caller()
-        buffer = caller.buffer
+        buffer, double = caller.buffer, caller.double
         descriptor, workspace = caller.descriptor, caller.workspace
-        n, n_states = len(times), len(self.state_names)
+        n, n_states, n_outputs = len(times), len(self.state_names), len(self.output_names)
         # the runtime writes every row it reaches; states and outputs share one allocation
-        rows = np.empty(n * (n_states + len(self.output_names)))
+        rows = np.empty(n * (n_states + n_outputs))
         states = rows[:n * n_states].reshape(n, n_states)
-        outputs = rows[n * n_states:].reshape(n, len(self.output_names))
-        rows_pointer = buffer(caller.double, rows)
-        opts = caller.options_for(options)
-        opts.profile = int(getattr(self, "_profiling", False))
-        keep = self._input_tables(opts, inputs)  # (the arrays the tables point into, alive through the run)
-        opts.sensitivity = self._ffi.NULL
+        outputs = rows[n * n_states:].reshape(n, n_outputs)
+        rows_pointer = buffer(double, rows)
+        opts = caller.options_for(options, self._profiling)
+        # (opts.inputs and opts.sensitivity are NULL between runs: set for this run only)
+        keep = self._input_tables(opts, inputs) if inputs is not None else None  # (alive through the run)
         if sensitivity is not None:
             sensitivity_lib = self.sensitivity_library().lib
             descriptor, workspace = sensitivity_lib.fbgm_descriptor(), self._ffi.NULL
             sens_spec, sens_arrays = self._sensitivity_struct(sensitivity_lib, sensitivity, x0, p, t0, n)
             opts.sensitivity = sens_spec  # (a struct field does not keep cffi's owner alive: sens_spec does)
-        stats = caller.stats
-        if not times.flags.c_contiguous:
-            times = np.ascontiguousarray(times)
+        stats = caller.new(caller.stats_type)
         watch = caller.progress(progress if n else False, t0, float(times[-1]) if n else t0)
         try:
-            flag = lib.fbg_simulate_in(workspace, descriptor, buffer(caller.double, p),
-                                       buffer(caller.double, x0), t0, buffer(caller.double, times), n, opts,
-                                       rows_pointer, rows_pointer + n * n_states, stats)
+            flag = lib.fbg_simulate_in(workspace, descriptor, buffer(double, p), buffer(double, x0), t0,
+                                       buffer(double, times), n, opts, rows_pointer, rows_pointer + n * n_states,
+                                       stats)
         finally:
             if watch is not None:
                 watch.close()
-        del keep  # (the input tables' arrays: alive until the run is over)
-        opts.inputs = opts.sensitivity = self._ffi.NULL  # (this thread's options serve its next run)
-        event_times, event_codes = caller.event_times, caller.event_codes
-        info = {name: getattr(stats, name) for name in _STAT_FIELDS}
-        info["linear_solver"] = LINEAR_SOLVERS[stats.linear_solver]
-        info["n_events"] = stats.n_events
-        stored = min(stats.n_events, opts.max_events)
-        info["events"] = [Event(float(t), int(c) if c >= 0 else -int(c) - 1, 1 if c >= 0 else -1,
-                                self.info.surfaces[c if c >= 0 else -c - 1])
-                          for t, c in zip(event_times[:stored], event_codes[:stored])] if stored else []
-        info["solver"] = _SOLVER_TEXT[info["linear_solver"]]
-        info["warnings"] = self._switching_warnings(stats, options, stored) if self.info.surfaces else []
+            if inputs is not None or sensitivity is not None:
+                opts.inputs = opts.sensitivity = self._ffi.NULL  # (this thread's options serve its next run)
+        del keep
+        run = _RunStatistics(stats, self.info.surfaces)
+        if self.info.surfaces:
+            stored = min(stats.n_events, caller.max_events)
+            if stored:  # (copied: this thread's buffers serve its next run)
+                run.event_times, run.event_codes = caller.event_times[:stored].copy(), caller.event_codes[:stored].copy()
+            run.warnings = self._switching_warnings(stats, options, stored)
         if sensitivity is not None:
-            info.update(sens_rhs_evals=stats.sens_rhs_evals, sens_err_test_fails=stats.sens_err_test_fails,
-                        sens_jumps=stats.sens_jumps, sensitivities=(sens_arrays[3], sens_arrays[4]))
-            info["warnings"] += self._sensitivity_warnings(stats)
+            run.sensitive, run.sensitivities = True, (sens_arrays[3], sens_arrays[4])
+            run.warnings = run.warnings + self._sensitivity_warnings(stats)
         if flag != 0:
-            written = stats.n_written
-            partial = Result(times[:written], self.state_names, self.output_names, states[:written],
-                             outputs[:written], info, units=self.result_units)
-            ffi = self._ffi
-            message = ffi.string(stats.message).decode(errors="replace")
-            if flag == lib.FBG_ERR_INTERRUPTED:
-                raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial)
-            if flag == self._lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < len(self.info.surfaces):
-                k = stats.last_surface
-                message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)
-            loop = stats.rhs_fail_code - NEWTON_FAILURE
-            if 0 <= loop < len(self.info.newton_loops):
-                message = f"Newton's method did not converge in the {self.info.newton_loops[loop]}; " + message
-            raise SimulationError(message, flag,
-                                  ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver, partial)
-        return states, outputs, info
+            self._raise_failure(flag, stats, run, times, states, outputs)
+        return states, outputs, run
 
-    def _input_tables(self, opts, inputs: list | None) -> list:
-        """opts.inputs: one fbg_input_table per input (n = 0: it keeps its value in p), or NULL."""
-        if inputs is None:
-            opts.inputs = self._ffi.NULL
-            return []
+    def _raise_failure(self, flag: int, stats, run: "_RunStatistics", times, states, outputs) -> None:
+        """The SimulationError (or Interrupted) of a failed run, with the rows written up to then."""
+        written = stats.n_written
+        info = run.as_dict()
+        info["warnings"] = run.warnings
+        if run.sensitivities is not None:
+            info["sensitivities"] = run.sensitivities
+        partial = Result(times[:written], self.state_names, self.output_names, states[:written],
+                         outputs[:written], info, units=self.result_units)
+        ffi, lib = self._ffi, self._lib
+        message = ffi.string(stats.message).decode(errors="replace")
+        if flag == lib.FBG_ERR_INTERRUPTED:
+            raise Interrupted(f"simulate: {message}; .result holds the {written} rows up to then", partial)
+        if flag == lib.FBG_ERR_CHATTER and 0 <= stats.last_surface < len(self.info.surfaces):
+            k = stats.last_surface
+            message = message.replace(f"surface {k} ", f"surface {k} ({self.info.surfaces[k]}) ", 1)
+        loop = stats.rhs_fail_code - NEWTON_FAILURE
+        if 0 <= loop < len(self.info.newton_loops):
+            message = f"Newton's method did not converge in the {self.info.newton_loops[loop]}; " + message
+        raise SimulationError(message, flag, ffi.string(stats.flag_name).decode(errors="replace"), stats.t_solver,
+                              partial)
+
+    def _input_tables(self, opts, inputs: list) -> list:
+        """opts.inputs: one fbg_input_table per input (n = 0: it keeps its value in p)."""
         ffi = self._ffi
         tables = ffi.new("fbg_input_table[]", len(inputs))
         keep = [tables]

@@ -215,6 +215,28 @@ class Result:
         from .ensemble import result_html
         return result_html(self)
 
+    def __getstate__(self) -> dict:
+        """The fields, those made on first read made now (what a run leaves for them stays here)."""
+        for name in _MADE_WHEN_READ:
+            getattr(self, name)
+        return self.__dict__
+
+    @classmethod
+    def of_run(cls, t: np.ndarray, state_names: tuple, output_names: tuple, states: np.ndarray,
+               outputs: np.ndarray, stats, parameter_values: tuple, warnings: list, units: dict) -> "Result":
+        """The Result of a run, without the dicts nobody may read: `stats` a dict, or an object whose
+        `as_dict()` makes it when `result.stats` is first read; `parameter_values` (names, vector)
+        for `result.parameters`.  (The dataclass's __init__, with its default factories, costs a
+        short simulate() more than all its other Python.)"""
+        result = cls.__new__(cls)
+        fields = {"t": t, "state_names": state_names, "output_names": output_names, "states": states,
+                  "outputs": outputs, "warnings": warnings, "violations": [], "sensitivity_parameters": (),
+                  "state_sensitivities": None, "output_sensitivities": None, "units": units,
+                  "_run_parameters": parameter_values}
+        fields["stats" if type(stats) is dict else "_run_stats"] = stats
+        result.__dict__ = fields
+        return result
+
     def write_csv(self, file: str | os.PathLike | TextIO) -> None:
         """CSV with header t,<states>,<outputs>; `file` is a path or an open text file."""
         if isinstance(file, (str, bytes)) or hasattr(file, "__fspath__"):
@@ -226,6 +248,36 @@ class Result:
         table = np.column_stack([self.t, self.states, self.outputs])
         for row in table:
             writer.writerow([repr(float(v)) for v in row])
+
+
+class _MadeWhenRead:
+    """A field of Result made when first read from what `Result.of_run` left in the instance under
+    `_run_<name>`, by `make`; then kept in the instance's __dict__, where it is found first (this
+    descriptor has no __set__): assigning the field, or a Result made by __init__, never runs it."""
+
+    def __init__(self, name: str, make) -> None:
+        self.name, self.source, self.make = name, "_run_" + name, make
+
+    def __get__(self, result, owner=None):
+        if result is None:  # (like a dataclass field with a default factory: no class attribute)
+            raise AttributeError(f"type object {owner.__name__!r} has no attribute {self.name!r}")
+        value = self.make(result.__dict__.pop(self.source))
+        result.__dict__[self.name] = value
+        return value
+
+
+def _run_statistics(run) -> dict:
+    return run.as_dict()
+
+
+def _parameter_dict(values: tuple) -> dict:
+    names, vector = values
+    return dict(zip(names, vector.tolist()))
+
+
+Result.stats = _MadeWhenRead("stats", _run_statistics)
+Result.parameters = _MadeWhenRead("parameters", _parameter_dict)
+_MADE_WHEN_READ = ("stats", "parameters")
 
 
 MAX_OUTPUT_TIMES = 10_000_000  # rows of results kept in memory by one simulation
@@ -423,6 +475,7 @@ class Simulator:
                 f"unknown parameter {unknown[0]!r}; the model's parameters are: {', '.join(self.parameter_names) or 'none'}")
         if self._base is None:
             self._base = self._evaluate(np.empty(len(self._slot_names)), range(len(self._slot_names)), {})
+            self._base.flags.writeable = False  # (runs at the defaults read it as it is: _parameters_of_run)
         if not params:
             return self._base.copy()
         given = {self._index[k]: v for k, v in params.items()}
@@ -612,14 +665,22 @@ class Simulator:
                 f"max_result_bytes = {limit:.4g} ({limit / 2**30:.3g} GiB); choose fewer output times (a larger "
                 "dt) or raise max_result_bytes")
 
+    def _parameters_of_run(self, params: dict | None) -> np.ndarray:
+        """parameter_vector(params), where a run only reads it: at the defaults the vector kept (read-only)."""
+        if params is None and self._base is not None:
+            return self._base
+        return self.parameter_vector(params)
+
     def _initial_at(self, p: np.ndarray, params, initial) -> np.ndarray:
-        """The initial state of a run: the model's for the parameters `p`, with `initial` set.  At
-        the defaults (no `params`) it is the same every time, computed and checked once."""
+        """The initial state of a run, which only reads it: the model's for the parameters `p`, with
+        `initial` set.  At the defaults (no `params`) it is the same every time, computed and
+        checked once and kept read-only."""
         if params is not None or initial:
             return self.apply_initial(self.initial_state(p), initial)
         if self._base_initial is None:
             self._base_initial = self.apply_initial(self.initial_state(p), None)
-        return self._base_initial.copy()
+            self._base_initial.flags.writeable = False
+        return self._base_initial
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
@@ -732,31 +793,37 @@ class Simulator:
         times = time_grid(t_end, dt, t_eval, t0)
         request_names = self.sensitivity_names(sensitivities) if sensitivities is not None else ()
         self.check_result_size(len(times), max_result_bytes, len(request_names))
-        p = self.parameter_vector(params)
-        tables = self.input_signals(inputs, p)
-        # (the initial state kept from the defaults serves runs without inputs: a constant input is in p)
-        x0 = self._initial_at(p, params, initial) if inputs is None else self.apply_initial(self.initial_state(p), initial)
+        if inputs is None:  # (no input is given a signal or a value: p and x0 may be the ones kept)
+            p = self._parameters_of_run(params)
+            tabled = None
+            x0 = self._initial_at(p, params, initial)
+        else:
+            p = self.parameter_vector(params)
+            tables = self.input_signals(inputs, p)
+            x0 = self.apply_initial(self.initial_state(p), initial)
+            tabled = tables if any(t is not None for t in tables) else None
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval, delta_gamma_max, lsetup_frequency,
                                       stability_limit_detection)
-        tabled = tables if any(t is not None for t in tables) else None
         if request_names:
             request = self.sensitivity_request(request_names, p, params, initial, sensitivity_method,
                                                sensitivity_error_control)
-            states, outputs, stats = self._integrate(times, x0, p, options, t0, progress, sensitivity=request,
-                                                     inputs=tabled)
+            states, outputs, run = self._integrate(times, x0, p, options, t0, progress, sensitivity=request,
+                                                   inputs=tabled)
         else:
-            states, outputs, stats = self._integrate(times, x0, p, options, t0, progress, inputs=tabled)
-        sensitivity = stats.pop("sensitivities", None)
-        notes = stats.pop("warnings", [])
+            states, outputs, run = self._integrate(times, x0, p, options, t0, progress, inputs=tabled)
+        if type(run) is dict:  # (the reference's statistics, a dict with the warnings and sensitivities in it)
+            sensitivity, notes = run.pop("sensitivities", None), run.pop("warnings", [])
+        else:  # (the compiled model's: RunStatistics, the dict made when result.stats is first read)
+            sensitivity, notes = run.sensitivities, run.warnings
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
-        result = Result(times, self.state_names, self.output_names, states, outputs, stats,
-                        dict(zip(self.parameter_names, p.tolist())), notes, units=self.result_units)
+        result = Result.of_run(times, self.state_names, self.output_names, states, outputs, run,
+                               (self.parameter_names, p), notes, self.result_units)
         if sensitivity is not None:
             result.sensitivity_parameters = request_names
             result.state_sensitivities, result.output_sensitivities = sensitivity
-        return self.checked(result, strict)
+        return self.checked(result, strict) if self.invariants else result
 
     def input_signals(self, inputs: dict | None, p: np.ndarray) -> list:
         """simulate's `inputs`, checked: the constants written into their slots of p (after the
