@@ -350,6 +350,9 @@ class _Caller:
         self._atol = None  # (kept alive while self.options points into it)
         self._watch = RunProgress(ffi, False, 0.0, 0.0)  # this thread's, started again at each run
         self._watching = False  # whether self.options has the progress callback
+        # the last parameter vector and initial state passed (a run at the defaults passes the
+        # ones the model keeps, Simulator._parameters_of_run) with their cffi buffers
+        self._p, self._x0 = (None, None), (None, None)
         self._ffi = ffi
 
     def options_for(self, options: SolverOptions, profile: bool):
@@ -373,6 +376,15 @@ class _Caller:
             o.stability_limit_detection = {None: 0, True: 1, False: -1}[options.stability_limit_detection]
             self._written, self._atol = options, atol
         return self.options
+
+    def vectors(self, p: np.ndarray, x0: np.ndarray) -> tuple:
+        """The cffi buffers of `p` and `x0`, made again only for other arrays than the last run's
+        (a buffer is a view: it shows the array as it is now)."""
+        if p is not self._p[0]:
+            self._p = (p, self.buffer(self.double, p))
+        if x0 is not self._x0[0]:
+            self._x0 = (x0, self.buffer(self.double, x0))
+        return self._p[1], self._x0[1]
 
     def progress(self, show: bool | None, t0: float, t_end: float) -> RunProgress | None:
         """The progress watch of a run (`show` False: none, None: a bar once the run takes long, True:
@@ -706,16 +718,17 @@ class Model(Simulator):
         """`progress`: False, no callback; None, a bar once the run takes long; True, a bar from the
         start (fingerbg_compiler/progress.py).  With a callback Ctrl-C raises Interrupted.
         `sensitivity`: the run goes to the sensitivity library (with objects of its own, not this
-        thread's workspace) and stats["sensitivities"] holds the state and output sensitivities."""
-        lib, caller = self._lib, self._caller()
+        thread's workspace) and run.sensitivities holds the state and output sensitivities."""
+        lib = self._lib
+        try:
+            caller = self._threads.caller
+        except AttributeError:
+            caller = self._caller()
         buffer, double = caller.buffer, caller.double
         descriptor, workspace = caller.descriptor, caller.workspace
-        n, n_states, n_outputs = len(times), len(self.state_names), len(self.output_names)
-        # the runtime writes every row it reaches; states and outputs share one allocation
-        rows = np.empty(n * (n_states + n_outputs))
-        states = rows[:n * n_states].reshape(n, n_states)
-        outputs = rows[n * n_states:].reshape(n, n_outputs)
-        rows_pointer = buffer(double, rows)
+        n = len(times)
+        # the runtime writes every row it reaches (two arrays cost less than views into one)
+        states, outputs = np.empty((n, len(self.state_names))), np.empty((n, len(self.output_names)))
         opts = caller.options_for(options, self._profiling)
         # (opts.inputs and opts.sensitivity are NULL between runs: set for this run only)
         keep = self._input_tables(opts, inputs) if inputs is not None else None  # (alive through the run)
@@ -725,11 +738,11 @@ class Model(Simulator):
             sens_spec, sens_arrays = self._sensitivity_struct(sensitivity_lib, sensitivity, x0, p, t0, n)
             opts.sensitivity = sens_spec  # (a struct field does not keep cffi's owner alive: sens_spec does)
         stats = caller.new(caller.stats_type)
+        p_pointer, x0_pointer = caller.vectors(p, x0)
         watch = caller.progress(progress if n else False, t0, float(times[-1]) if n else t0)
         try:
-            flag = lib.fbg_simulate_in(workspace, descriptor, buffer(double, p), buffer(double, x0), t0,
-                                       buffer(double, times), n, opts, rows_pointer, rows_pointer + n * n_states,
-                                       stats)
+            flag = lib.fbg_simulate_in(workspace, descriptor, p_pointer, x0_pointer, t0, buffer(double, times), n,
+                                       opts, buffer(double, states), buffer(double, outputs), stats)
         finally:
             if watch is not None:
                 watch.close()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import operator
 import os
 import warnings
 from collections.abc import Mapping
@@ -382,7 +383,7 @@ def _given_times(t_eval, t0: float) -> np.ndarray:
         raise ArgumentError("t_eval must be a one-dimensional sequence of numbers (the output times)") from None
     if times.ndim > 1:
         raise ArgumentError(f"t_eval must be one-dimensional, got an array of shape {times.shape}")
-    times = times.reshape(-1)
+    times = np.ascontiguousarray(times.reshape(-1))  # (the runtime reads it as it is)
     if times.size == 0:
         raise ArgumentError("t_eval is empty")
     if times.size > MAX_OUTPUT_TIMES:
@@ -454,6 +455,8 @@ class Simulator:
         self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
         self._base_initial: np.ndarray | None = None  # the initial state at the defaults, checked
         self._checked_options: dict[tuple, SolverOptions] = {}  # solver_options' arguments -> their result
+        self._last_options: tuple = ((), None)  # the last arguments found there (the objects) and their result
+        self._row_bytes = 8 * (1 + len(self.state_names) + len(self.output_names))  # of one output time's results
 
     @property
     def defaults(self) -> dict[str, float]:
@@ -598,17 +601,20 @@ class Simulator:
         arguments (equal, of the same types) give the same SolverOptions, checked once."""
         args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval,
                 delta_gamma_max, lsetup_frequency, stability_limit_detection)
+        last, options = self._last_options
+        if len(last) == len(args) and all(map(operator.is_, args, last)):  # (the same objects as the last run's:
+            return options  # the common case, a third of the cost of the key below)
         key = (args, tuple(map(type, args)))
         try:
-            return self._checked_options[key]
+            options = self._checked_options[key]
         except KeyError:
-            pass
-        except TypeError:  # (an unhashable atol, a list say: checked every time)
+            options = self._check_solver_options(*args)
+            if len(self._checked_options) >= 64:
+                self._checked_options.clear()
+            self._checked_options[key] = options
+        except TypeError:  # (an unhashable atol, a list say, which may change: checked every time)
             return self._check_solver_options(*args)
-        options = self._check_solver_options(*args)
-        if len(self._checked_options) >= 64:
-            self._checked_options.clear()
-        self._checked_options[key] = options
+        self._last_options = (args, options)  # (hashable arguments only, as in the dict)
         return options
 
     def _check_solver_options(self, rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
@@ -656,6 +662,8 @@ class Simulator:
     def check_result_size(self, rows: int, max_result_bytes: float, n_sens: int = 0) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes` (with the
         sensitivities: n_sens more values per state and output)."""
+        if max_result_bytes is MAX_RESULT_BYTES and not n_sens and rows * self._row_bytes <= MAX_RESULT_BYTES:
+            return  # (the default limit, met: the common case)
         limit = real_number("max_result_bytes", max_result_bytes, finite=False)
         size = rows * (1 + (1 + n_sens) * (len(self.state_names) + len(self.output_names))) * 8
         if size > limit:
