@@ -296,6 +296,12 @@ _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_ite
                 "band_upper", "band_lower")
 
 
+def _buffer_maker(ffi):
+    """ffi.from_buffer, called as f(ffi.typeof("double[]"), array): its backend function with the type
+    resolved once costs half as much (0.43 against 0.87 us), its Python wrapper being the rest."""
+    return getattr(getattr(ffi, "_backend", None), "from_buffer", None) or ffi.from_buffer
+
+
 class _RunStatistics:
     """What a compiled run leaves besides its rows: its own fbg_stats, the events copied out of its
     thread's buffers, its warnings and sensitivities.  `as_dict()` makes result.stats of them, when
@@ -336,10 +342,7 @@ class _Caller:
         self.options = ffi.new("fbg_options *")
         self.stats_type = ffi.typeof("fbg_stats *")  # (each run its own: its Result keeps it for result.stats)
         self.new = getattr(getattr(ffi, "_backend", None), "newp", None) or ffi.new
-        # ffi.from_buffer is called five times a run; its backend function with the type resolved once
-        # costs half as much (0.43 against 0.87 us), its Python wrapper being the rest
-        self.buffer = getattr(getattr(ffi, "_backend", None), "from_buffer", None) or ffi.from_buffer
-        self.double = ffi.typeof("double[]")
+        self.buffer, self.double = _buffer_maker(ffi), ffi.typeof("double[]")
         self.event_times = np.zeros(MAX_EVENTS if n_surfaces else 1)
         self.event_codes = np.zeros(self.event_times.size, dtype=np.intc)
         self.options.event_times = ffi.from_buffer("double[]", self.event_times)
@@ -414,6 +417,7 @@ class Model(Simulator):
         self.info = info
         self.library = library
         self._ffi, self._lib = library.ffi, library.lib
+        self._buffer, self._double = _buffer_maker(self._ffi), self._ffi.typeof("double[]")
         self._front, self._source, self._origin = front, source, origin
         self._sensitivity_library: Library | None = None  # built when a run first asks for sensitivities
         self.cache_dir: Path | None = None  # where compile() keeps the libraries (None: cache_root())
@@ -531,7 +535,7 @@ class Model(Simulator):
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         """The initial state for the parameter vector `p`, computed in C."""
         x0 = np.zeros(len(self.state_names))
-        self._lib.fbgm_initial(self._ffi.from_buffer("double[]", p), self._ffi.from_buffer("double[]", x0))
+        self._lib.fbgm_initial(self._buffer(self._double, p), self._buffer(self._double, x0))
         return x0
 
     def _with_modes(self, t: float, x: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -423,6 +423,15 @@ def _name_table(argument: str, what: str, table) -> dict:
     return dict(table)
 
 
+def _strings(table: dict) -> bool:
+    """Whether every key of `table` is a string (str.join refuses anything else, in C)."""
+    try:
+        "".join(table)
+    except TypeError:
+        return False
+    return True
+
+
 def _shape_text(shape: tuple) -> str:
     return f"a vector of {shape[0]} entries" if len(shape) == 1 else f"a {shape[0]}x{shape[1]} matrix"
 
@@ -452,6 +461,9 @@ class Simulator:
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
+        # the names of a `params` dict (in its order) seen before, all scalar parameters -> their
+        # indices, and the affected parameters in order and as a set (parameter_vector)
+        self._plans: dict[tuple, tuple] = {}
         self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
         self._base_initial: np.ndarray | None = None  # the initial state at the defaults, checked
         self._checked_options: dict[tuple, SolverOptions] = {}  # solver_options' arguments -> their result
@@ -468,6 +480,13 @@ class Simulator:
         the inputs at their defaults (the vector the model functions read)."""
         if params is None and self._base is not None:
             return self._base.copy()
+        plan = self._plans.get(tuple(params)) if type(params) is dict else None
+        if plan is not None and _strings(params):  # (these names were checked before: scalar parameters)
+            indices, affected, changed = plan
+            values = self._evaluate(self._base.copy(), affected, dict(zip(indices, params.values())))
+            self._check_widths(values, changed)
+            return values
+        given_names = params
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown and unknown[0] in self.input_names:
@@ -490,6 +509,10 @@ class Simulator:
             self._affected[key] = sorted(self._readers_of(key) | key)
         values = self._evaluate(self._base.copy(), self._affected[key], given)
         self._check_widths(values, set(self._affected[key]))
+        if type(given_names) is dict and list(given_names) == list(params):  # (all scalar parameters, by name)
+            if len(self._plans) >= 64:
+                self._plans.clear()
+            self._plans[tuple(params)] = (tuple(given), self._affected[key], set(self._affected[key]))
         return values
 
     def _check_widths(self, values: np.ndarray, changed: set) -> None:
@@ -588,6 +611,8 @@ class Simulator:
                 x0[self.state_names.index(name)] = float(value)
             except (TypeError, ValueError):
                 raise ArgumentError(f"initial value of {name!r} must be a number, got {brief(value)}") from None
+        if all(map(math.isfinite, x0.tolist())):  # (the common case, in C)
+            return x0
         bad = [n for n, v in zip(self.state_names, x0) if not math.isfinite(v)]
         if bad:
             raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
