@@ -748,7 +748,7 @@ class Model(Simulator):
             flag = lib.fbg_simulate_in(workspace, descriptor, p_pointer, x0_pointer, t0, buffer(double, times), n,
                                        opts, buffer(double, states), buffer(double, outputs), stats)
         finally:
-            if watch is not None:
+            if watch is not None and watch.bar:  # (a bar shown; none is the short run's case)
                 watch.close()
             if inputs is not None or sensitivity is not None:
                 opts.inputs = opts.sensitivity = self._ffi.NULL  # (this thread's options serve its next run)

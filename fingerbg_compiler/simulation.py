@@ -342,7 +342,11 @@ def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None
 def time_grid(t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None,
               t0: float = 0.0) -> np.ndarray:
     """The output times of `simulate`: `t_eval` as given, or t0, t0 + dt, ... up to `t_end`."""
-    t0 = real_number("t0", t0)
+    return _output_times(t_end, dt, t_eval, real_number("t0", t0))
+
+
+def _output_times(t_end, dt, t_eval, t0: float) -> np.ndarray:
+    """time_grid for a t0 checked already (by simulate)."""
     if t_eval is not None:
         if t_end is not None or dt is not None:
             raise ArgumentError("give either t_eval or t_end (with dt), not both")
@@ -823,7 +827,7 @@ class Simulator:
         "simultaneous", and `sensitivity_error_control` whether they are in the local error test."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
-        times = time_grid(t_end, dt, t_eval, t0)
+        times = _output_times(t_end, dt, t_eval, t0)
         request_names = self.sensitivity_names(sensitivities) if sensitivities is not None else ()
         self.check_result_size(len(times), max_result_bytes, len(request_names))
         if inputs is None:  # (no input is given a signal or a value: p and x0 may be the ones kept)

@@ -176,6 +176,71 @@ def test_solver_settings_are_checked_once_per_value_and_type(model):
     assert model.solver_options(1e-6, 1e-8, 100) is model.solver_options(1e-6, 1e-8, 100)
 
 
+def test_a_result_keeps_its_own_run_when_later_runs_reuse_the_buffers():
+    # Result.stats (with the events) and Result.parameters are made when first read, from what the
+    # run left: its own fbg_stats and a copy of the events, not this thread's buffers, which the
+    # next run overwrites.  Each must read as the same run read at once, whatever ran in between.
+    import dataclasses
+    import pickle
+
+    model = fb.compile(EXAMPLES / "muscle_twitch.bg")
+    first = dict(t_end=2.0, progress=False)
+    read_at_once = model.simulate(**first)
+    expected = (dict(read_at_once.stats), dict(read_at_once.parameters))
+    assert expected[0]["n_events"] == len(expected[0]["events"]) > 3
+    assert expected[1] == model.defaults
+    pickled = pickle.loads(pickle.dumps(model.simulate(**first)))  # pickled before it was read
+    unread = model.simulate(**first)
+    other = model.simulate(t_end=0.5, params={"t_pulse": 0.01}, progress=False)  # other events, other counts
+    assert other.stats["n_events"] < expected[0]["n_events"] and other.parameters["t_pulse"] == 0.01
+    assert other.events != expected[0]["events"][:len(other.events)]
+    for result in (unread, pickled):
+        assert result.stats == expected[0] and result.events == expected[0]["events"]
+        assert result.parameters == expected[1]
+        assert {f.name for f in dataclasses.fields(result)} == set(vars(result))  # every field, nothing else
+
+
+def test_the_kept_default_vectors_are_not_changed_by_runs(model):
+    # A run at the defaults passes the parameter vector and initial state the model keeps (read-only)
+    # to C; a run with params or initial gets vectors of its own.
+    before = model.parameter_vector(None).tolist()
+    model.simulate(t_eval=[0.0, 1.0])
+    given = model.simulate(t_eval=[0.0], params={"a": 4.0}, initial={"spring.q": 7.0})
+    assert given["spring.q"][0] == 7.0 and given.parameters["b"] == 12.0
+    again = model.simulate(t_eval=[0.0])
+    assert again["spring.q"][0] == 2.0 and model.parameter_vector(None).tolist() == before == by_hand()
+    assert again.parameters == dict(zip(model.parameter_names, by_hand()))
+
+
+def test_params_names_seen_before_are_checked_as_new_ones(model):
+    # parameter_vector goes straight to the defaults a known set of names affects (Simulator._plans);
+    # the values are still checked each time, and other names take the whole path.
+    assert model.parameter_vector({"a": 4.0}).tolist() == pytest.approx(by_hand(a=4.0), rel=1e-15)
+    with pytest.raises(ArgumentError, match="parameter 'a' must be a number, got 'x'"):
+        model.parameter_vector({"a": "x"})
+    with pytest.raises(ArgumentError, match="parameter 'a' is nan"):
+        model.parameter_vector({"a": float("nan")})
+    with pytest.raises(ArgumentError, match="parameter 'h' is .*finite real numbers"):
+        model.parameter_vector({"a": 1.0})  # (its default h = sqrt(c - 8) is no real number)
+    with pytest.raises(ArgumentError, match="params: parameter names are strings, got 1"):
+        model.parameter_vector({1: 2.0})
+    assert model.parameter_vector({"a": 3.0, "c": 20.0}).tolist() == pytest.approx(by_hand(a=3.0, c=20.0))
+    assert model.parameter_vector({"c": 20.0, "a": 3.0}).tolist() == pytest.approx(by_hand(a=3.0, c=20.0))
+
+
+def test_a_changed_atol_array_is_seen_by_the_next_run():
+    # solver_options returns the last run's options for the same argument objects, but only for
+    # hashable ones: an array can change in place between two runs.
+    model = fb.compile(EXAMPLES / "mass_spring_damper.bg")
+    atol = np.array([1e-6])
+    loose = model.simulate(t_end=2.0, atol=atol, rtol=0.0).stats["steps"]
+    atol[0] = 1e-12
+    assert model.simulate(t_end=2.0, atol=atol, rtol=0.0).stats["steps"] > 2 * loose
+    model.simulate(t_end=1.0, stability_limit_detection=True)
+    with pytest.raises(ArgumentError, match="stability_limit_detection must be None"):
+        model.simulate(t_end=1.0, stability_limit_detection=1)  # (== True, another type)
+
+
 # ---- solver settings (issue 14, item 2) ----
 
 @pytest.mark.parametrize("settings", [dict(max_order=3), dict(delta_gamma_max=0.05), dict(lsetup_frequency=3),
