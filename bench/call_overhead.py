@@ -2,18 +2,19 @@
 
 A short run (the mass-spring-damper over 1 ms: 9 CVODE steps) is mostly the cost of the call
 itself: Python's argument checks, making the SUNDIALS objects, building the result.  This script
-times such calls on two source trees in one run: this one ("after") and a "before" tree extracted
-with `git archive` (default: the commit before the one that introduced the runtime's workspace,
-fbg_workspace_new).  Each tree runs in a worker process of its own, with its own cache folder, and
-the two workers take turns round by round, so that both see the same machine load.  Per case it
-reports the median over the rounds of each round's median time per call, as thread CPU time (less
-disturbed by other processes on a loaded machine than wall time) and wall time.
+times such calls on several source trees in one run: this one ("after") and one or more "before"
+trees extracted with `git archive` (default: the commit before the one that introduced the
+runtime's workspace, fbg_workspace_new; `--before REV REV ...` for others).  Each tree runs in a
+worker process of its own, with its own cache folder, and the workers take turns round by round,
+so that all see the same machine load.  Per case it reports the median over the rounds of each
+round's median time per call, as thread CPU time (less disturbed by other processes on a loaded
+machine than wall time) and wall time.
 
 It also checks that the trees give bit-identical results: every example model, with the dense and
 the KLU solver, states and outputs compared as bytes (runs through one Model, so that "after"
 reuses its workspace between them).
 
-    PYTHONPATH=. .venv/bin/python bench/call_overhead.py [--before REV] [--rounds 15] [--calls 400]
+    PYTHONPATH=. .venv/bin/python bench/call_overhead.py [--before REV ...] [--rounds 15] [--calls 400]
 
 writes bench/results/call_overhead.md and .json, with the machine's load at the start and the end.
 """
@@ -133,7 +134,7 @@ def ask(process: subprocess.Popen, what: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--before", help="the revision to compare with (default: before fbg_workspace_new)")
+    parser.add_argument("--before", nargs="+", help="the revisions to compare with (default: before fbg_workspace_new)")
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--calls", type=int, default=400, help="calls per case and round")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -145,11 +146,13 @@ def main() -> None:
         return
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="fbg-call-overhead-") as tmp:
-        before_tree = Path(tmp) / "before"
-        before_tree.mkdir()
-        revision = extract(args.before or before_revision(), before_tree)
-        workers = {"before": start_worker(before_tree, Path(tmp) / "cache-before", args.calls),
-                   "after": start_worker(ROOT, Path(tmp) / "cache-after", args.calls)}
+        workers = {}
+        for k, given in enumerate(args.before or [before_revision()]):
+            tree = Path(tmp) / f"before-{k}"
+            tree.mkdir()
+            revision = extract(given, tree)
+            workers[revision] = start_worker(tree, Path(tmp) / f"cache-before-{k}", args.calls)
+        workers["after"] = start_worker(ROOT, Path(tmp) / "cache-after", args.calls)
         try:
             same = {name: ask(w, "digest") for name, w in workers.items()}
             rounds = {name: [] for name in workers}
@@ -160,16 +163,18 @@ def main() -> None:
             for w in workers.values():
                 w.stdin.close()
                 w.wait()
+    befores = [name for name in workers if name != "after"]
     rows = []
     for case in CASES:
         row = {"case": case}
         for name in workers:
             for clock in ("cpu", "wall"):
                 row[f"{name}_{clock}_us"] = statistics.median(r[case][clock] for r in rounds[name]) * 1e6
-        row["speedup_cpu"] = row["before_cpu_us"] / row["after_cpu_us"]
+        for name in befores:
+            row[f"speedup_cpu_{name}"] = row[f"{name}_cpu_us"] / row["after_cpu_us"]
         rows.append(row)
-    differing = sorted(k for k in same["after"] if same["after"][k] != same["before"].get(k))
-    data = {"before": revision, "rounds": args.rounds, "calls": args.calls, "load_start": load_start,
+    differing = sorted({k for name in befores for k in same["after"] if same["after"][k] != same[name].get(k)})
+    data = {"before": befores, "rounds": args.rounds, "calls": args.calls, "load_start": load_start,
             "load_end": os.getloadavg(), "rows": rows, "runs_compared": len(same["after"]), "differing": differing}
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "call_overhead.json").write_text(json.dumps(data, indent=1))
@@ -178,20 +183,26 @@ def main() -> None:
 
 
 def markdown(d: dict) -> str:
+    befores = d["before"]
     lines = ["# The cost of one short simulate() call", "",
-             f"Before: {d['before']}; after: this tree.  {d['rounds']} rounds of {d['calls']} calls per case, the "
-             "two trees taking turns; the median over the rounds of each round's median, in µs per call.  "
+             f"Before: {', '.join(befores)}; after: this tree.  {d['rounds']} rounds of {d['calls']} calls per case, "
+             "the trees taking turns; the median over the rounds of each round's median, in µs per call.  "
              f"Load average (1, 5, 15 min) at the start {', '.join(f'{v:.2f}' for v in d['load_start'])}, at the "
              f"end {', '.join(f'{v:.2f}' for v in d['load_end'])} (2 cores).", "",
-             "| case | before CPU | after CPU | before wall | after wall | speed-up (CPU) |",
-             "|---|---:|---:|---:|---:|---:|"]
+             "| case | " + " | ".join(f"{b} CPU" for b in befores) + " | after CPU | "
+             + " | ".join(f"{b} wall" for b in befores) + " | after wall | "
+             + " | ".join(f"speed-up (CPU) on {b}" for b in befores) + " |",
+             "|---|" + "---:|" * (3 * len(befores) + 2)]
     for r in d["rows"]:
-        lines.append(f"| {r['case']} | {r['before_cpu_us']:.1f} | {r['after_cpu_us']:.1f} | {r['before_wall_us']:.1f} "
-                     f"| {r['after_wall_us']:.1f} | {r['speedup_cpu']:.2f}x |")
+        cells = ([f"{r[f'{b}_cpu_us']:.1f}" for b in befores] + [f"{r['after_cpu_us']:.1f}"]
+                 + [f"{r[f'{b}_wall_us']:.1f}" for b in befores] + [f"{r['after_wall_us']:.1f}"]
+                 + [f"{r[f'speedup_cpu_{b}']:.2f}x" for b in befores])
+        lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
     lines += ["", f"Results compared bit for bit: {d['runs_compared']} runs (every example, dense and KLU, four "
               "settings one after the other on one Model); "
               + ("all identical." if not d["differing"] else f"{len(d['differing'])} differ: {', '.join(d['differing'])}."),
-              "", "Command: `PYTHONPATH=. .venv/bin/python bench/call_overhead.py`", ""]
+              "", "Command: `PYTHONPATH=. .venv/bin/python bench/call_overhead.py"
+              + (f" --before {' '.join(befores)}`" if befores else "`"), ""]
     return "\n".join(lines)
 
 

@@ -305,7 +305,7 @@ def _buffer_maker(ffi):
 class _RunStatistics:
     """What a compiled run leaves besides its rows: its own fbg_stats, the events copied out of its
     thread's buffers, its warnings and sensitivities.  `as_dict()` makes result.stats of them, when
-    it is first read (simulation.Result.of_run): a short run builds no dict nobody reads."""
+    it is first read (simulation.Result._of_run): a short run builds no dict nobody reads."""
 
     __slots__ = ("stats", "surfaces", "event_times", "event_codes", "sensitive", "warnings", "sensitivities")
 
@@ -757,7 +757,8 @@ class Model(Simulator):
         if self.info.surfaces:
             stored = min(stats.n_events, caller.max_events)
             if stored:  # (copied: this thread's buffers serve its next run)
-                run.event_times, run.event_codes = caller.event_times[:stored].copy(), caller.event_codes[:stored].copy()
+                run.event_times = caller.event_times[:stored].copy()
+                run.event_codes = caller.event_codes[:stored].copy()
             run.warnings = self._switching_warnings(stats, options, stored)
         if sensitivity is not None:
             run.sensitive, run.sensitivities = True, (sens_arrays[3], sens_arrays[4])

@@ -223,7 +223,7 @@ class Result:
         return self.__dict__
 
     @classmethod
-    def of_run(cls, t: np.ndarray, state_names: tuple, output_names: tuple, states: np.ndarray,
+    def _of_run(cls, t: np.ndarray, state_names: tuple, output_names: tuple, states: np.ndarray,
                outputs: np.ndarray, stats, parameter_values: tuple, warnings: list, units: dict) -> "Result":
         """The Result of a run, without the dicts nobody may read: `stats` a dict, or an object whose
         `as_dict()` makes it when `result.stats` is first read; `parameter_values` (names, vector)
@@ -252,7 +252,7 @@ class Result:
 
 
 class _MadeWhenRead:
-    """A field of Result made when first read from what `Result.of_run` left in the instance under
+    """A field of Result made when first read from what `Result._of_run` left in the instance under
     `_run_<name>`, by `make`; then kept in the instance's __dict__, where it is found first (this
     descriptor has no __set__): assigning the field, or a Result made by __init__, never runs it."""
 
@@ -262,9 +262,19 @@ class _MadeWhenRead:
     def __get__(self, result, owner=None):
         if result is None:  # (like a dataclass field with a default factory: no class attribute)
             raise AttributeError(f"type object {owner.__name__!r} has no attribute {self.name!r}")
-        value = self.make(result.__dict__.pop(self.source))
-        result.__dict__[self.name] = value
+        fields = result.__dict__
+        source = fields.get(self.source, _ABSENT)
+        if source is _ABSENT:  # (made meanwhile by another thread, or deleted)
+            try:
+                return fields[self.name]
+            except KeyError:
+                raise AttributeError(f"{type(result).__name__!r} object has no attribute {self.name!r}") from None
+        value = fields.setdefault(self.name, self.make(source))
+        fields.pop(self.source, None)
         return value
+
+
+_ABSENT = object()
 
 
 def _run_statistics(run) -> dict:
@@ -855,7 +865,7 @@ class Simulator:
             sensitivity, notes = run.sensitivities, run.warnings
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
-        result = Result.of_run(times, self.state_names, self.output_names, states, outputs, run,
+        result = Result._of_run(times, self.state_names, self.output_names, states, outputs, run,
                                (self.parameter_names, p), notes, self.result_units)
         if sensitivity is not None:
             result.sensitivity_parameters = request_names
