@@ -173,9 +173,12 @@ def main() -> None:
         for name in befores:
             row[f"speedup_cpu_{name}"] = row[f"{name}_cpu_us"] / row["after_cpu_us"]
         rows.append(row)
-    differing = sorted({k for name in befores for k in same["after"] if same["after"][k] != same[name].get(k)})
+    # per before-tree, the runs both trees have (an example added since is not in the older tree)
+    compared = {name: sorted(set(same["after"]) & set(same[name])) for name in befores}
+    differing = {name: [k for k in compared[name] if same["after"][k] != same[name][k]] for name in befores}
     data = {"before": befores, "rounds": args.rounds, "calls": args.calls, "load_start": load_start,
-            "load_end": os.getloadavg(), "rows": rows, "runs_compared": len(same["after"]), "differing": differing}
+            "load_end": os.getloadavg(), "rows": rows, "runs": len(same["after"]),
+            "runs_compared": {name: len(keys) for name, keys in compared.items()}, "differing": differing}
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "call_overhead.json").write_text(json.dumps(data, indent=1))
     (OUT / "call_overhead.md").write_text(markdown(data))
@@ -198,9 +201,12 @@ def markdown(d: dict) -> str:
                  + [f"{r[f'{b}_wall_us']:.1f}" for b in befores] + [f"{r['after_wall_us']:.1f}"]
                  + [f"{r[f'speedup_cpu_{b}']:.2f}x" for b in befores])
         lines.append(f"| {r['case']} | " + " | ".join(cells) + " |")
-    lines += ["", f"Results compared bit for bit: {d['runs_compared']} runs (every example, dense and KLU, four "
-              "settings one after the other on one Model); "
-              + ("all identical." if not d["differing"] else f"{len(d['differing'])} differ: {', '.join(d['differing'])}."),
+    lines += ["", f"Results compared bit for bit, of {d['runs']} runs (every example, dense and KLU, four settings "
+              "one after the other on one Model), those the before-tree has too: "
+              + "; ".join(f"{b}: {d['runs_compared'][b]}, "
+                          + ("all identical" if not d["differing"][b]
+                             else f"{len(d['differing'][b])} differ: {', '.join(d['differing'][b])}")
+                          for b in befores) + ".",
               "", "Command: `PYTHONPATH=. .venv/bin/python bench/call_overhead.py"
               + (f" --before {' '.join(befores)}`" if befores else "`"), ""]
     return "\n".join(lines)

@@ -332,9 +332,10 @@ class _RunStatistics:
 
 class _Caller:
     """What one thread keeps from one simulate() of a Model to the next: the runtime's workspace
-    (the SUNDIALS objects, restarted instead of made anew: fbg_simulate_in), the options and
-    statistics structures, the event buffers and the progress watch, so that a short run allocates
-    little more than its results.  One per thread (Model._caller): a workspace serves one thread."""
+    (the SUNDIALS objects, restarted instead of made anew: fbg_simulate_in), the options structure,
+    the event buffers, the progress watch and the buffers of the last vectors passed, so that a short
+    run allocates little more than its results and its own statistics structure (kept by its Result).
+    One per thread (Model._caller): a workspace serves one thread."""
 
     def __init__(self, ffi, lib, n_surfaces: int) -> None:
         self.workspace = ffi.gc(lib.fbg_workspace_new(), lib.fbg_workspace_free)  # (NULL: each run its own)
