@@ -217,10 +217,10 @@ class Result:
         return result_html(self)
 
     def __getstate__(self) -> dict:
-        """The fields, those made on first read made now (what a run leaves for them stays here)."""
+        """The fields, those made on first read made now (what a run left for them is not pickled)."""
         for name in _MADE_WHEN_READ:
             getattr(self, name)
-        return self.__dict__
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_run_")}
 
     @classmethod
     def _of_run(cls, t: np.ndarray, state_names: tuple, output_names: tuple, states: np.ndarray,

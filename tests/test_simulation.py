@@ -198,6 +198,9 @@ def test_a_result_keeps_its_own_run_when_later_runs_reuse_the_buffers():
         assert result.stats == expected[0] and result.events == expected[0]["events"]
         assert result.parameters == expected[1]
         assert {f.name for f in dataclasses.fields(result)} == set(vars(result))  # every field, nothing else
+    assigned = model.simulate(**first)
+    assigned.stats = {"steps": -1}  # (before it was read: what the run left for it is not pickled)
+    assert pickle.loads(pickle.dumps(assigned)).stats == {"steps": -1}
 
 
 def test_the_kept_default_vectors_are_not_changed_by_runs(model):
