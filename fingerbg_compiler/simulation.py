@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import operator
 import os
 import warnings
 from collections.abc import Mapping
@@ -215,6 +216,28 @@ class Result:
         from .ensemble import result_html
         return result_html(self)
 
+    def __getstate__(self) -> dict:
+        """The fields, those made on first read made now (what a run left for them is not pickled)."""
+        for name in _MADE_WHEN_READ:
+            getattr(self, name)
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_run_")}
+
+    @classmethod
+    def _of_run(cls, t: np.ndarray, state_names: tuple, output_names: tuple, states: np.ndarray,
+               outputs: np.ndarray, stats, parameter_values: tuple, warnings: list, units: dict) -> "Result":
+        """The Result of a run, without the dicts nobody may read: `stats` a dict, or an object whose
+        `as_dict()` makes it when `result.stats` is first read; `parameter_values` (names, vector)
+        for `result.parameters`.  (The dataclass's __init__, with its default factories, costs a
+        short simulate() more than all its other Python.)"""
+        result = cls.__new__(cls)
+        fields = {"t": t, "state_names": state_names, "output_names": output_names, "states": states,
+                  "outputs": outputs, "warnings": warnings, "violations": [], "sensitivity_parameters": (),
+                  "state_sensitivities": None, "output_sensitivities": None, "units": units,
+                  "_run_parameters": parameter_values}
+        fields["stats" if type(stats) is dict else "_run_stats"] = stats
+        result.__dict__ = fields
+        return result
+
     def write_csv(self, file: str | os.PathLike | TextIO) -> None:
         """CSV with header t,<states>,<outputs>; `file` is a path or an open text file."""
         if isinstance(file, (str, bytes)) or hasattr(file, "__fspath__"):
@@ -226,6 +249,46 @@ class Result:
         table = np.column_stack([self.t, self.states, self.outputs])
         for row in table:
             writer.writerow([repr(float(v)) for v in row])
+
+
+class _MadeWhenRead:
+    """A field of Result made when first read from what `Result._of_run` left in the instance under
+    `_run_<name>`, by `make`; then kept in the instance's __dict__, where it is found first (this
+    descriptor has no __set__): assigning the field, or a Result made by __init__, never runs it."""
+
+    def __init__(self, name: str, make) -> None:
+        self.name, self.source, self.make = name, "_run_" + name, make
+
+    def __get__(self, result, owner=None):
+        if result is None:  # (like a dataclass field with a default factory: no class attribute)
+            raise AttributeError(f"type object {owner.__name__!r} has no attribute {self.name!r}")
+        fields = result.__dict__
+        source = fields.get(self.source, _ABSENT)
+        if source is _ABSENT:  # (made meanwhile by another thread, or deleted)
+            try:
+                return fields[self.name]
+            except KeyError:
+                raise AttributeError(f"{type(result).__name__!r} object has no attribute {self.name!r}") from None
+        value = fields.setdefault(self.name, self.make(source))
+        fields.pop(self.source, None)
+        return value
+
+
+_ABSENT = object()
+
+
+def _run_statistics(run) -> dict:
+    return run.as_dict()
+
+
+def _parameter_dict(values: tuple) -> dict:
+    names, vector = values
+    return dict(zip(names, vector.tolist()))
+
+
+Result.stats = _MadeWhenRead("stats", _run_statistics)
+Result.parameters = _MadeWhenRead("parameters", _parameter_dict)
+_MADE_WHEN_READ = ("stats", "parameters")
 
 
 MAX_OUTPUT_TIMES = 10_000_000  # rows of results kept in memory by one simulation
@@ -289,7 +352,11 @@ def vector_entries(name: str, names) -> tuple[tuple[int, ...], list[str]] | None
 def time_grid(t_end: float | None = None, dt: float | None = None, t_eval: ArrayLike | None = None,
               t0: float = 0.0) -> np.ndarray:
     """The output times of `simulate`: `t_eval` as given, or t0, t0 + dt, ... up to `t_end`."""
-    t0 = real_number("t0", t0)
+    return _output_times(t_end, dt, t_eval, real_number("t0", t0))
+
+
+def _output_times(t_end, dt, t_eval, t0: float) -> np.ndarray:
+    """time_grid for a t0 checked already (by simulate)."""
     if t_eval is not None:
         if t_end is not None or dt is not None:
             raise ArgumentError("give either t_eval or t_end (with dt), not both")
@@ -330,7 +397,7 @@ def _given_times(t_eval, t0: float) -> np.ndarray:
         raise ArgumentError("t_eval must be a one-dimensional sequence of numbers (the output times)") from None
     if times.ndim > 1:
         raise ArgumentError(f"t_eval must be one-dimensional, got an array of shape {times.shape}")
-    times = times.reshape(-1)
+    times = np.ascontiguousarray(times.reshape(-1))  # (the runtime reads it as it is)
     if times.size == 0:
         raise ArgumentError("t_eval is empty")
     if times.size > MAX_OUTPUT_TIMES:
@@ -370,6 +437,15 @@ def _name_table(argument: str, what: str, table) -> dict:
     return dict(table)
 
 
+def _strings(table: dict) -> bool:
+    """Whether every key of `table` is a string (str.join refuses anything else, in C)."""
+    try:
+        "".join(table)
+    except TypeError:
+        return False
+    return True
+
+
 def _shape_text(shape: tuple) -> str:
     return f"a vector of {shape[0]} entries" if len(shape) == 1 else f"a {shape[0]}x{shape[1]} matrix"
 
@@ -399,9 +475,14 @@ class Simulator:
         self._index = {name: i for i, name in enumerate(self.parameter_names)}
         self._base: np.ndarray | None = None  # every parameter at its default
         self._affected: dict[frozenset, list[int]] = {}  # given parameters -> them and the defaults that read them, in order
+        # the names of a `params` dict (in its order) seen before, all scalar parameters -> their
+        # indices, and the affected parameters in order and as a set (parameter_vector)
+        self._plans: dict[tuple, tuple] = {}
         self._readers: dict[int, list[int]] | None = None  # parameter -> the defaults that read it directly
         self._base_initial: np.ndarray | None = None  # the initial state at the defaults, checked
         self._checked_options: dict[tuple, SolverOptions] = {}  # solver_options' arguments -> their result
+        self._last_options: tuple = ((), None)  # the last arguments found there (the objects) and their result
+        self._row_bytes = 8 * (1 + len(self.state_names) + len(self.output_names))  # of one output time's results
 
     @property
     def defaults(self) -> dict[str, float]:
@@ -413,6 +494,13 @@ class Simulator:
         the inputs at their defaults (the vector the model functions read)."""
         if params is None and self._base is not None:
             return self._base.copy()
+        plan = self._plans.get(tuple(params)) if type(params) is dict else None
+        if plan is not None and _strings(params):  # (these names were checked before: scalar parameters)
+            indices, affected, changed = plan
+            values = self._evaluate(self._base.copy(), affected, dict(zip(indices, params.values())))
+            self._check_widths(values, changed)
+            return values
+        given_names = params
         params = self._scalar_parameters(_name_table("params", "parameter", params))
         unknown = [k for k in params if k not in self._index]
         if unknown and unknown[0] in self.input_names:
@@ -423,6 +511,7 @@ class Simulator:
                 f"unknown parameter {unknown[0]!r}; the model's parameters are: {', '.join(self.parameter_names) or 'none'}")
         if self._base is None:
             self._base = self._evaluate(np.empty(len(self._slot_names)), range(len(self._slot_names)), {})
+            self._base.flags.writeable = False  # (runs at the defaults read it as it is: _parameters_of_run)
         if not params:
             return self._base.copy()
         given = {self._index[k]: v for k, v in params.items()}
@@ -434,6 +523,10 @@ class Simulator:
             self._affected[key] = sorted(self._readers_of(key) | key)
         values = self._evaluate(self._base.copy(), self._affected[key], given)
         self._check_widths(values, set(self._affected[key]))
+        if type(given_names) is dict and list(given_names) == list(params):  # (all scalar parameters, by name)
+            if len(self._plans) >= 64:
+                self._plans.clear()
+            self._plans[tuple(params)] = (tuple(given), self._affected[key], set(self._affected[key]))
         return values
 
     def _check_widths(self, values: np.ndarray, changed: set) -> None:
@@ -532,6 +625,8 @@ class Simulator:
                 x0[self.state_names.index(name)] = float(value)
             except (TypeError, ValueError):
                 raise ArgumentError(f"initial value of {name!r} must be a number, got {brief(value)}") from None
+        if all(map(math.isfinite, x0.tolist())):  # (the common case, in C)
+            return x0
         bad = [n for n, v in zip(self.state_names, x0) if not math.isfinite(v)]
         if bad:
             raise ArgumentError(f"the initial value of state {bad[0]!r} is not finite ({x0[self.state_names.index(bad[0])]})")
@@ -545,17 +640,20 @@ class Simulator:
         arguments (equal, of the same types) give the same SolverOptions, checked once."""
         args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval,
                 delta_gamma_max, lsetup_frequency, stability_limit_detection)
+        last, options = self._last_options
+        if len(last) == len(args) and all(map(operator.is_, args, last)):  # (the same objects as the last run's:
+            return options  # the common case, a third of the cost of the key below)
         key = (args, tuple(map(type, args)))
         try:
-            return self._checked_options[key]
+            options = self._checked_options[key]
         except KeyError:
-            pass
-        except TypeError:  # (an unhashable atol, a list say: checked every time)
+            options = self._check_solver_options(*args)
+            if len(self._checked_options) >= 64:
+                self._checked_options.clear()
+            self._checked_options[key] = options
+        except TypeError:  # (an unhashable atol, a list say, which may change: checked every time)
             return self._check_solver_options(*args)
-        options = self._check_solver_options(*args)
-        if len(self._checked_options) >= 64:
-            self._checked_options.clear()
-        self._checked_options[key] = options
+        self._last_options = (args, options)  # (hashable arguments only, as in the dict)
         return options
 
     def _check_solver_options(self, rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
@@ -603,6 +701,8 @@ class Simulator:
     def check_result_size(self, rows: int, max_result_bytes: float, n_sens: int = 0) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes` (with the
         sensitivities: n_sens more values per state and output)."""
+        if max_result_bytes is MAX_RESULT_BYTES and not n_sens and rows * self._row_bytes <= MAX_RESULT_BYTES:
+            return  # (the default limit, met: the common case)
         limit = real_number("max_result_bytes", max_result_bytes, finite=False)
         size = rows * (1 + (1 + n_sens) * (len(self.state_names) + len(self.output_names))) * 8
         if size > limit:
@@ -612,14 +712,22 @@ class Simulator:
                 f"max_result_bytes = {limit:.4g} ({limit / 2**30:.3g} GiB); choose fewer output times (a larger "
                 "dt) or raise max_result_bytes")
 
+    def _parameters_of_run(self, params: dict | None) -> np.ndarray:
+        """parameter_vector(params), where a run only reads it: at the defaults the vector kept (read-only)."""
+        if params is None and self._base is not None:
+            return self._base
+        return self.parameter_vector(params)
+
     def _initial_at(self, p: np.ndarray, params, initial) -> np.ndarray:
-        """The initial state of a run: the model's for the parameters `p`, with `initial` set.  At
-        the defaults (no `params`) it is the same every time, computed and checked once."""
+        """The initial state of a run, which only reads it: the model's for the parameters `p`, with
+        `initial` set.  At the defaults (no `params`) it is the same every time, computed and
+        checked once and kept read-only."""
         if params is not None or initial:
             return self.apply_initial(self.initial_state(p), initial)
         if self._base_initial is None:
             self._base_initial = self.apply_initial(self.initial_state(p), None)
-        return self._base_initial.copy()
+            self._base_initial.flags.writeable = False
+        return self._base_initial
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
         """The initial state for the parameter vector `p` (each simulator computes it its own way)."""
@@ -729,34 +837,40 @@ class Simulator:
         "simultaneous", and `sensitivity_error_control` whether they are in the local error test."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
-        times = time_grid(t_end, dt, t_eval, t0)
+        times = _output_times(t_end, dt, t_eval, t0)
         request_names = self.sensitivity_names(sensitivities) if sensitivities is not None else ()
         self.check_result_size(len(times), max_result_bytes, len(request_names))
-        p = self.parameter_vector(params)
-        tables = self.input_signals(inputs, p)
-        # (the initial state kept from the defaults serves runs without inputs: a constant input is in p)
-        x0 = self._initial_at(p, params, initial) if inputs is None else self.apply_initial(self.initial_state(p), initial)
+        if inputs is None:  # (no input is given a signal or a value: p and x0 may be the ones kept)
+            p = self._parameters_of_run(params)
+            tabled = None
+            x0 = self._initial_at(p, params, initial)
+        else:
+            p = self.parameter_vector(params)
+            tables = self.input_signals(inputs, p)
+            x0 = self.apply_initial(self.initial_state(p), initial)
+            tabled = tables if any(t is not None for t in tables) else None
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval, delta_gamma_max, lsetup_frequency,
                                       stability_limit_detection)
-        tabled = tables if any(t is not None for t in tables) else None
         if request_names:
             request = self.sensitivity_request(request_names, p, params, initial, sensitivity_method,
                                                sensitivity_error_control)
-            states, outputs, stats = self._integrate(times, x0, p, options, t0, progress, sensitivity=request,
-                                                     inputs=tabled)
+            states, outputs, run = self._integrate(times, x0, p, options, t0, progress, sensitivity=request,
+                                                   inputs=tabled)
         else:
-            states, outputs, stats = self._integrate(times, x0, p, options, t0, progress, inputs=tabled)
-        sensitivity = stats.pop("sensitivities", None)
-        notes = stats.pop("warnings", [])
+            states, outputs, run = self._integrate(times, x0, p, options, t0, progress, inputs=tabled)
+        if type(run) is dict:  # (the reference's statistics, a dict with the warnings and sensitivities in it)
+            sensitivity, notes = run.pop("sensitivities", None), run.pop("warnings", [])
+        else:  # (the compiled model's: RunStatistics, the dict made when result.stats is first read)
+            sensitivity, notes = run.sensitivities, run.warnings
         for note in notes:
             warnings.warn(note, SimulationWarning, stacklevel=2)
-        result = Result(times, self.state_names, self.output_names, states, outputs, stats,
-                        dict(zip(self.parameter_names, p.tolist())), notes, units=self.result_units)
+        result = Result._of_run(times, self.state_names, self.output_names, states, outputs, run,
+                               (self.parameter_names, p), notes, self.result_units)
         if sensitivity is not None:
             result.sensitivity_parameters = request_names
             result.state_sensitivities, result.output_sensitivities = sensitivity
-        return self.checked(result, strict)
+        return self.checked(result, strict) if self.invariants else result
 
     def input_signals(self, inputs: dict | None, p: np.ndarray) -> list:
         """simulate's `inputs`, checked: the constants written into their slots of p (after the
