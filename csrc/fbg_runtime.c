@@ -255,6 +255,26 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
         for (k = 0; k < nnz; k++)
             rowind[k] = (sunindextype)m->jac_rowind[k];
         rc = m->jacobian(t, x, run->params, values);
+    } else if (run->linear_solver == FBG_LINSOL_LU) {
+        /* M's pattern (J's and the whole diagonal), so that CVODE's I - gamma J stays in place */
+        const fbg_sparse_lu *lu = &m->lu;
+        sunindextype *colptr = SUNSparseMatrix_IndexPointers(J);
+        sunindextype *rowind = SUNSparseMatrix_IndexValues(J);
+        double *data = SUNSparseMatrix_Data(J);
+        for (j = 0; j <= n; j++)
+            colptr[j] = (sunindextype)lu->m_colptr[j];
+        for (k = 0; k < lu->m_nnz; k++)
+            rowind[k] = (sunindextype)lu->m_rowind[k];
+        if (lu->jac_to_m == NULL) {
+            values = data;
+            rc = m->jacobian(t, x, run->params, values);
+        } else {
+            values = run->jx;
+            rc = m->jacobian(t, x, run->params, values);
+            memset(data, 0, (size_t)lu->m_nnz * sizeof(double));
+            for (k = 0; k < nnz; k++)
+                data[lu->jac_to_m[k]] = values[k];
+        }
     } else if (run->linear_solver == FBG_LINSOL_BAND) {
         values = run->jx;
         rc = m->jacobian(t, x, run->params, values);
@@ -455,6 +475,170 @@ static int fbg_klu_setup(SUNLinearSolver S, SUNMatrix A)
     return SUNLinSolSetup_KLU(S, A);
 }
 
+/* ------------------------------------------------------------------ */
+/* Generated sparse LU (FBG_LINSOL_LU)                                  */
+/* ------------------------------------------------------------------ */
+
+/* A SUNLinearSolver (direct, on CVODE's CSC matrix of M = I - gamma J in the pattern of
+ * model->lu) whose setup runs the model's generated factorisation (fingerbg_compiler/sparselu.py:
+ * the ordering, the fill-in and every operation fixed at compile time, the pivots on the diagonal)
+ * and whose solve runs the generated triangular solves.  When a static pivot fails the generated
+ * code's test (|u_jj| >= 0.001 max |column below|, KLU's own test and tolerance) that setup, and
+ * the solves until the next one, go to a KLU solver on the same matrix (with its own partial
+ * pivoting; analysed on first use, the analysis kept as for FBG_LINSOL_KLU), and `fallbacks`
+ * counts it: an answer never rests on a pivot KLU would have refused.  Each setup tries the
+ * generated factorisation first.  The same code serves SUNDIALS 6 and 7 (their ops tables differ
+ * only in the return type's name, SUNErrCode being an int). */
+typedef struct fbg_lu_content {
+    const fbg_sparse_lu *lu;
+    double *values;          /* the factors, lu->lu_nnz */
+    SUNLinearSolver klu;     /* the fallback */
+    int klu_ready;           /* klu initialised (its analysis made on first use) */
+    int use_klu;             /* the last setup fell back: solve with klu */
+    long fallbacks;
+    int last_flag;
+} fbg_lu_content;
+
+static SUNLinearSolver_Type fbg_lu_gettype(SUNLinearSolver S)
+{
+    (void)S;
+    return SUNLINEARSOLVER_DIRECT;
+}
+
+static SUNLinearSolver_ID fbg_lu_getid(SUNLinearSolver S)
+{
+    (void)S;
+    return SUNLINEARSOLVER_CUSTOM;
+}
+
+static int fbg_lu_initialize(SUNLinearSolver S)
+{
+    fbg_lu_content *c = (fbg_lu_content *)S->content;
+    c->use_klu = 0;
+    c->last_flag = 0;
+    return c->klu_ready ? SUNLinSolInitialize(c->klu) : 0; /* (KLU keeps its analysis: fbg_klu_initialize) */
+}
+
+static int fbg_lu_setup(SUNLinearSolver S, SUNMatrix A)
+{
+    fbg_lu_content *c = (fbg_lu_content *)S->content;
+    const fbg_sparse_lu *lu = c->lu;
+    int rc;
+    /* The pattern is model->lu's as long as CVODE kept it (its I - gamma J works in place when the
+     * diagonal is there); anything else goes to KLU, which reads the pattern it is given. */
+    if (SUNSparseMatrix_IndexPointers(A)[SUNSparseMatrix_Columns(A)] == (sunindextype)lu->m_nnz &&
+        lu->factor(SUNSparseMatrix_Data(A), c->values) < 0) {
+        c->use_klu = 0;
+        return c->last_flag = 0;
+    }
+    c->fallbacks++;
+    c->use_klu = 1;
+    if (!c->klu_ready) {
+        if ((rc = SUNLinSolInitialize(c->klu)) != 0)
+            return c->last_flag = rc;
+        c->klu_ready = 1;
+    }
+    return c->last_flag = SUNLinSolSetup(c->klu, A);
+}
+
+static int fbg_lu_solve(SUNLinearSolver S, SUNMatrix A, N_Vector x, N_Vector b, sunrealtype tol)
+{
+    fbg_lu_content *c = (fbg_lu_content *)S->content;
+    int n = c->lu != NULL ? (int)N_VGetLength(x) : 0, i;
+    double *xd;
+    if (c->use_klu)
+        return c->last_flag = SUNLinSolSolve(c->klu, A, x, b, tol);
+    N_VScale(1.0, b, x);
+    xd = N_VGetArrayPointer(x);
+    c->lu->solve(c->values, xd);
+    for (i = 0; i < n; i++)
+        if (!isfinite(xd[i]))
+            return c->last_flag = SUNLS_PACKAGE_FAIL_REC; /* recoverable: CVODE retries */
+    return c->last_flag = 0;
+}
+
+static sunindextype fbg_lu_lastflag(SUNLinearSolver S)
+{
+    return (sunindextype)((fbg_lu_content *)S->content)->last_flag;
+}
+
+static int fbg_lu_free(SUNLinearSolver S)
+{
+    if (S == NULL)
+        return 0;
+    if (S->content != NULL) {
+        fbg_lu_content *c = (fbg_lu_content *)S->content;
+        if (c->klu != NULL)
+            SUNLinSolFree(c->klu);
+        free(c->values);
+        free(c);
+        S->content = NULL;
+    }
+    SUNLinSolFreeEmpty(S);
+    return 0;
+}
+
+/* SUNDIALS' KLU with our ordering and kept analysis (below). */
+static SUNLinearSolver create_klu(N_Vector y, SUNMatrix A, SUNContext ctx);
+
+/* The generated LU's solver on the CSC matrix A (m_nnz entries), or NULL. */
+static SUNLinearSolver create_generated_lu(const fbg_model *m, N_Vector y, SUNMatrix A, SUNContext ctx)
+{
+    SUNLinearSolver S = SUNLinSolNewEmpty(ctx);
+    fbg_lu_content *c;
+    if (S == NULL)
+        return NULL;
+    S->ops->gettype = fbg_lu_gettype;
+    S->ops->getid = fbg_lu_getid;
+    S->ops->initialize = fbg_lu_initialize;
+    S->ops->setup = fbg_lu_setup;
+    S->ops->solve = fbg_lu_solve;
+    S->ops->lastflag = fbg_lu_lastflag;
+    S->ops->free = fbg_lu_free;
+    S->content = c = (fbg_lu_content *)calloc(1, sizeof *c);
+    if (c == NULL) {
+        SUNLinSolFreeEmpty(S);
+        return NULL;
+    }
+    c->lu = &m->lu;
+    c->values = (double *)malloc((size_t)(m->lu.lu_nnz > 0 ? m->lu.lu_nnz : 1) * sizeof(double));
+    c->klu = create_klu(y, A, ctx);
+    if (c->values == NULL || c->klu == NULL) {
+        fbg_lu_free(S);
+        return NULL;
+    }
+    return S;
+}
+
+/* The fallbacks counted by a generated LU's solver since the last call (0 for any other). */
+static long take_lu_fallbacks(SUNLinearSolver S)
+{
+    long k;
+    if (S == NULL || S->ops->setup != fbg_lu_setup)
+        return 0;
+    k = ((fbg_lu_content *)S->content)->fallbacks;
+    ((fbg_lu_content *)S->content)->fallbacks = 0;
+    return k;
+}
+
+static SUNLinearSolver create_klu(N_Vector y, SUNMatrix A, SUNContext ctx)
+{
+    SUNLinearSolver LS = SUNLinSol_KLU(y, A, ctx);
+    /* AMD (on A + A^T) rather than SUNDIALS' default COLAMD: mechanical Jacobians are nearly
+     * structurally symmetric, and with AMD each step cost 13-17 % less on the fingers
+     * (3-D: 49.7 against 56.9 us per step) and 10-15 % less on the 3-D chains of 82-642
+     * states (the refactorisation fills in less). */
+    if (LS != NULL && SUNLinSol_KLUSetOrdering(LS, 0) != 0) {
+        SUNLinSolFree(LS);
+        LS = NULL;
+    }
+    if (LS != NULL) {
+        LS->ops->initialize = fbg_klu_initialize;
+        LS->ops->setup = fbg_klu_setup;
+    }
+    return LS;
+}
+
 /* The matrix and linear solver of run->linear_solver (and, for the dense and band paths, the
  * buffer of Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever
  * was created is left in *A / *LS / run->jx for the caller to free. */
@@ -462,21 +646,12 @@ static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMat
 {
     const fbg_model *m = run->model;
     sunindextype n = (sunindextype)m->n_states;
-    if (run->linear_solver == FBG_LINSOL_KLU) {
+    if (run->linear_solver == FBG_LINSOL_LU) {
+        *A = SUNSparseMatrix(n, n, (sunindextype)m->lu.m_nnz, CSC_MAT, ctx);
+        *LS = *A != NULL ? create_generated_lu(m, y, *A, ctx) : NULL;
+    } else if (run->linear_solver == FBG_LINSOL_KLU) {
         *A = SUNSparseMatrix(n, n, (sunindextype)m->jac_nnz, CSC_MAT, ctx);
-        *LS = *A != NULL ? SUNLinSol_KLU(y, *A, ctx) : NULL;
-        /* AMD (on A + A^T) rather than SUNDIALS' default COLAMD: mechanical Jacobians are nearly
-         * structurally symmetric, and with AMD each step cost 13-17 % less on the fingers
-         * (3-D: 49.7 against 56.9 us per step) and 10-15 % less on the 3-D chains of 82-642
-         * states (the refactorisation fills in less). */
-        if (*LS != NULL && SUNLinSol_KLUSetOrdering(*LS, 0) != 0) {
-            SUNLinSolFree(*LS);
-            *LS = NULL;
-        }
-        if (*LS != NULL) {
-            (*LS)->ops->initialize = fbg_klu_initialize;
-            (*LS)->ops->setup = fbg_klu_setup;
-        }
+        *LS = *A != NULL ? create_klu(y, *A, ctx) : NULL;
     } else if (run->linear_solver == FBG_LINSOL_BAND) {
         /* SUNBandMatrix itself keeps the extra upper diagonals the LU factors fill in. */
         *A = SUNBandMatrix(n, (sunindextype)run->band_upper, (sunindextype)run->band_lower, ctx);
@@ -485,7 +660,8 @@ static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMat
         *A = SUNDenseMatrix(n, n, ctx);
         *LS = *A != NULL ? SUNLinSol_Dense(y, *A, ctx) : NULL;
     }
-    if (run->linear_solver == FBG_LINSOL_DENSE || run->linear_solver == FBG_LINSOL_BAND) {
+    if (run->linear_solver == FBG_LINSOL_DENSE || run->linear_solver == FBG_LINSOL_BAND ||
+        (run->linear_solver == FBG_LINSOL_LU && m->lu.jac_to_m != NULL)) {
         run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
         if (run->jx == NULL)
             return 1;
@@ -682,7 +858,15 @@ static int validate_inputs(const fbg_model *model, const double *params,
     if (!isfinite(opt->h_max) || opt->h_max < 0.0)
         FBG_BAD("options->h_max = %g must be finite and >= 0 (0 = unlimited)",
                 opt->h_max);
-    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_BAND)
+    if (opt->linear_solver == FBG_LINSOL_LU && n > 0 && (model->jacobian == NULL || model->lu.factor == NULL))
+        FBG_BAD("options->linear_solver = FBG_LINSOL_LU needs the model's generated sparse LU, and this "
+                "model has none (%s; use FBG_LINSOL_KLU or FBG_LINSOL_AUTO)",
+                model->jacobian == NULL ? "no analytic Jacobian" : "its factorisation would be too large");
+    if (model->lu.factor != NULL && (model->lu.solve == NULL || model->lu.m_colptr == NULL ||
+                                     model->lu.m_rowind == NULL || model->lu.m_colptr[n] != model->lu.m_nnz ||
+                                     model->lu.lu_nnz < model->lu.m_nnz))
+        FBG_BAD("model->lu is set but inconsistent (its solve function or M's pattern is missing)");
+    if (opt->linear_solver < FBG_LINSOL_AUTO || opt->linear_solver > FBG_LINSOL_LU)
         FBG_BAD("options->linear_solver = %d is not one of FBG_LINSOL_*",
                 opt->linear_solver);
     if (model->jacobian != NULL) {
@@ -1565,7 +1749,8 @@ static int create_solver(fbg_run *run, fbg_stats *st, const fbg_options *options
         fail_alloc(st, "");
         set_message(st, "could not create the %s linear solver for %d states",
                     run->linear_solver == FBG_LINSOL_KLU ? "KLU"
-                    : run->linear_solver == FBG_LINSOL_BAND ? "band" : "dense", n);
+                    : run->linear_solver == FBG_LINSOL_BAND ? "band"
+                    : run->linear_solver == FBG_LINSOL_LU ? "generated sparse LU" : "dense", n);
         return st->flag;
     }
     return 0;
@@ -2004,6 +2189,7 @@ cleanup:
     sens_free(&run);
     if (sv->mem != NULL)
         collect_stats(sv->mem, st);
+    st->lu_fallbacks = take_lu_fallbacks(sv->LS);
     if (workspace == NULL || outlives_reinit(&run, options))
         free_solver(sv);
     if (run.profile) {
@@ -2032,8 +2218,9 @@ int fbg_profile_kernels(const fbg_model *model, const double *params, double t, 
     fbg_run run;
 
     out[0] = out[1] = out[2] = out[3] = 0.0;
-    if (n <= 0 || repeats <= 0 || linear_solver < FBG_LINSOL_AUTO || linear_solver > FBG_LINSOL_BAND ||
-        (linear_solver == FBG_LINSOL_BAND && model->jacobian == NULL))
+    if (n <= 0 || repeats <= 0 || linear_solver < FBG_LINSOL_AUTO || linear_solver > FBG_LINSOL_LU ||
+        (linear_solver == FBG_LINSOL_BAND && model->jacobian == NULL) ||
+        (linear_solver == FBG_LINSOL_LU && (model->jacobian == NULL || model->lu.factor == NULL)))
         return FBG_ERR_BAD_INPUT;
     memset(&run, 0, sizeof run);
     run.model = model;

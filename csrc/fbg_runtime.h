@@ -45,6 +45,24 @@ typedef struct fbg_derivative {
     const int *rowind;
 } fbg_derivative;
 
+/* The generated sparse LU of CVODE's Newton matrix M = I - gamma J (fingerbg_compiler/sparselu.py):
+ * `factor` factors M's nonzeros m[0 .. m_nnz-1] (pattern m_colptr/m_rowind: J's and the whole
+ * diagonal) into lu[0 .. lu_nnz-1] with the pivots on the diagonal in an order fixed at compile time,
+ * and returns -1, or the number of the first pivot too small next to its column (the runtime then
+ * factors that matrix with KLU); `solve` solves M x = b in place with those factors.  jac_to_m: where
+ * J's k-th nonzero sits among M's (NULL: M's pattern is J's).  factor == NULL: not generated. */
+typedef int (*fbg_lu_factor_fn)(const double *m, double *lu);
+typedef void (*fbg_lu_solve_fn)(const double *lu, double *b);
+typedef struct fbg_sparse_lu {
+    fbg_lu_factor_fn factor;
+    fbg_lu_solve_fn solve;
+    int lu_nnz;
+    int m_nnz;
+    const int *m_colptr;
+    const int *m_rowind;
+    const int *jac_to_m;
+} fbg_sparse_lu;
+
 typedef struct fbg_model {
     int n_states;
     int n_params;
@@ -73,6 +91,7 @@ typedef struct fbg_model {
      * from fbg_options.inputs before every evaluation (fbg_inputs.c); without tables they keep the
      * values in params (their defaults, or constants set by the caller). */
     int n_inputs;
+    fbg_sparse_lu lu;  /* the generated sparse LU (FBG_LINSOL_LU); all zero: none */
 } fbg_model;
 
 /* The table of one input (fbg_options.inputs[j]): n breakpoints t[0] < t[1] < ... < t[n-1] (finite,
@@ -97,6 +116,7 @@ typedef struct fbg_input_table {
 #define FBG_LINSOL_DENSE 2     /* dense, analytic Jacobian */
 #define FBG_LINSOL_KLU 3       /* sparse KLU, analytic Jacobian */
 #define FBG_LINSOL_BAND 4      /* band, analytic Jacobian; half-bandwidths from jac_colptr/jac_rowind */
+#define FBG_LINSOL_LU 5        /* the model's generated sparse LU (fbg_model.lu), KLU where a pivot fails */
 
 /* A progress callback (fbg_options.progress): the time of the output row just written, the last
  * output time and the integrator steps so far.  Called after an output row once progress_interval
@@ -188,6 +208,7 @@ typedef struct fbg_stats {
     long sens_grazing;       /* switches crossed tangentially (dg/dt = 0): no jump could be formed */
     double sens_grazing_t;   /* the first of those (-1: none) */
     int sens_grazing_surface;
+    long lu_fallbacks;       /* FBG_LINSOL_LU: setups whose static pivots failed, factored by KLU */
 } fbg_stats;
 
 /* Runtime errors that are not CVODE flags (CVODE's own flags are negative

@@ -22,6 +22,7 @@ from .equations import StateEquations
 from .errors import BuildError
 from .resources import resource_dir
 from .sensitivity import SensitivityMatrices, derive_sensitivity_matrices, parameter_slots
+from . import sparselu
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .timescales import surface_timescales
@@ -298,6 +299,17 @@ def _sensitivity_context(equations: StateEquations, base: dict, matrices: Sensit
     return context
 
 
+def _sparse_lu_context(equations: StateEquations) -> dict | None:
+    """The generated sparse LU of I - gamma J (sparselu.py) as the template's `lu`; None for a
+    model without states or whose factorisation would be too large."""
+    jacobian = equations.jacobian
+    n = len(equations.states)
+    if n == 0:
+        return None
+    lu = sparselu.plan(n, jacobian.row_indices(), [c for _, c, _ in jacobian.entries])
+    return sparselu.template_context(lu, [s.name for s in equations.states])
+
+
 def generate_c(equations: StateEquations, sensitivities: bool = False,
                matrices: SensitivityMatrices | None = None) -> CSource:
     """The model's C; with `sensitivities`, also the derivatives forward sensitivities need (df/dp,
@@ -355,6 +367,7 @@ def generate_c(equations: StateEquations, sensitivities: bool = False,
         "jac_rowind": jacobian.row_indices(),
         "jac_bandwidths": jacobian.bandwidths(),
         "sens": _sensitivity_context(equations, base, matrices) if sensitivities else None,
+        "lu": _sparse_lu_context(equations),
     }
     env = _environment()
     code = env.get_template("model.c.j2").render(context)

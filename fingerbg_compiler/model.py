@@ -293,7 +293,7 @@ MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_e
 _SOLVER_TEXT = {name: f"CVODE BDF, Newton, {name} (C)" for name in LINEAR_SOLVERS}  # stats["solver"]
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
                 "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac",
-                "band_upper", "band_lower")
+                "band_upper", "band_lower", "lu_fallbacks")
 
 
 class _Caller:

@@ -52,8 +52,9 @@ class SimulationWarning(UserWarning):
 # In the order of the runtime's FBG_LINSOL_* codes.  "auto": chosen in C by size, density and
 # bandwidth of the analytic Jacobian (choose_linear_solver in csrc/fbg_runtime.c); "dense-fd":
 # dense with CVODE's difference-quotient Jacobian; "dense", "klu" (sparse) and "band" use the
-# analytic Jacobian, "band" with the half-bandwidths of its sparsity pattern.
-LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu", "band")
+# analytic Jacobian, "band" with the half-bandwidths of its sparsity pattern; "lu": the model's
+# generated sparse LU (sparselu.py), with KLU for a matrix whose static pivots fail.
+LINEAR_SOLVERS = ("auto", "dense-fd", "dense", "klu", "band", "lu")
 
 
 SENSITIVITY_METHODS = ("staggered", "simultaneous")  # in the order of FBG_SENS_*

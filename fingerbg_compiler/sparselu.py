@@ -1,0 +1,282 @@
+"""Generated sparse LU of CVODE's Newton matrix M = I - gamma J (issue 14, item 5).
+
+The Jacobian's nonzero pattern is fixed at compile time, so the whole symbolic work of a sparse
+LU factorisation can be done here, once: the pattern of M (J's and the diagonal), a fill-reducing
+ordering, the filled pattern of L and U and the list of multiply-subtract operations that
+factors M.  The C emitted from that list (templates/sparse_lu.c.j2) does only arithmetic: no
+graph search, no pivot search, no index arithmetic at run time.
+
+- **Ordering.** AMD (SuiteSparse's `amd_order`, through cffi in ABI mode, the library KLU itself
+  links) on the pattern of M + M^T: the same ordering the runtime asks KLU for (the Jacobians of
+  mechanical models are nearly structurally symmetric).  Without libamd a plain minimum-degree
+  ordering in Python (`minimum_degree`) takes its place.
+- **Static pivoting.** The pivots are M's diagonal, in that order.  M = I - gamma J is the identity
+  for small gamma and the diagonal stays a good pivot over most of a run, but not always (large
+  steps on an undamped oscillator make M's diagonal small next to its off-diagonal), so the C
+  checks each pivot against the column below it, KLU's own test: the pivot u_jj is accepted only if
+  |u_jj| >= PIVOT_TOLERANCE * max_i |l_ij u_jj| (the entries of the column before they are divided
+  by it), with KLU's default tolerance 0.001.  A factorisation that passes is one that KLU's
+  threshold partial pivoting (which prefers the diagonal) would also have accepted for this
+  ordering, with every multiplier of L at most 1/0.001 in size.  A failing pivot (or a zero, NaN
+  or infinite one) stops the factorisation and the runtime factors that matrix with KLU instead
+  (csrc/fbg_runtime.c, "Generated sparse LU"), so an answer never rests on an unstable pivot.
+- **Two forms of the same operations.** Straight-line C (one statement per operation, a comment
+  per column), or, for large factorisations, a loop over a compact list of operations (static
+  index arrays); STRAIGHT_LINE_MAX_OPS decides (bench/genlu.py measured both on the fingers).
+"""
+from __future__ import annotations
+
+import ctypes.util
+from dataclasses import dataclass
+from functools import lru_cache
+
+PIVOT_TOLERANCE = 0.001  # KLU's default (klu_defaults: Common->tol), the same test as its pivoting
+# Above this many multiply-subtract operations the factorisation is emitted as a loop over index
+# arrays instead of straight-line code (gcc's time and the code size grow with the operations;
+# bench/results/genlu.md).
+STRAIGHT_LINE_MAX_OPS = 20_000
+# Above this many the generated LU is not emitted at all (the arrays alone would be megabytes);
+# the model then has KLU only.
+MAX_OPS = 3_000_000
+PART_OPS = 2_000  # straight-line statements per C function (keeps each function small for gcc)
+
+
+@dataclass(frozen=True)
+class Column:
+    """Step j of the factorisation, in pivot order: the updates of column j (each `lu[dst] -=
+    lu[a] * lu[b]`), then its pivot lu[diag] (checked, and replaced by its inverse) and the
+    positions of L's entries below it (scaled by that inverse)."""
+
+    state: int  # the state whose diagonal entry is this pivot
+    updates: tuple[tuple[int, int, int], ...]
+    diag: int
+    lower: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class LUPlan:
+    """The symbolic factorisation of M's pattern and the operations of the numeric one."""
+
+    n: int
+    m_colptr: tuple[int, ...]  # M = I - gamma J: J's pattern plus the whole diagonal (CSC)
+    m_rowind: tuple[int, ...]
+    jac_to_m: tuple[int, ...] | None  # position in M of J's k-th nonzero; None: M's pattern is J's
+    perm: tuple[int, ...]  # perm[k]: the state of the k-th pivot
+    ordering: str  # "AMD" or "minimum degree (Python)"
+    lu_nnz: int  # M's nonzeros (lu[0 .. m_nnz-1], in M's order) and then the fill-in
+    columns: tuple[Column, ...]
+    forward: tuple[tuple[int, tuple[tuple[int, int], ...]], ...]  # per pivot: (b index, ((b index, lu pos), ...))
+    backward: tuple[tuple[int, int, tuple[tuple[int, int], ...]], ...]  # (b index, diag pos, ((b index, lu pos), ...))
+
+    @property
+    def m_nnz(self) -> int:
+        return len(self.m_rowind)
+
+    @property
+    def ops(self) -> int:
+        """Multiply-subtract operations of one factorisation."""
+        return sum(len(c.updates) for c in self.columns)
+
+    @property
+    def solve_ops(self) -> int:
+        return sum(len(t) for _, t in self.forward) + sum(len(t) for _, _, t in self.backward)
+
+    @property
+    def straight_line(self) -> bool:
+        return self.ops <= STRAIGHT_LINE_MAX_OPS
+
+
+# ------------------------------------------------------------------------------------------------
+# ordering
+# ------------------------------------------------------------------------------------------------
+@lru_cache(maxsize=1)
+def _amd():
+    """SuiteSparse's AMD through cffi (ABI mode), or None where the library cannot be loaded."""
+    import cffi
+    ffi = cffi.FFI()
+    ffi.cdef("int amd_order(int n, const int Ap[], const int Ai[], int P[], double Control[], double Info[]);"
+             "void amd_defaults(double Control[]);")
+    for name in ("libamd.so.3", "libamd.so.2", ctypes.util.find_library("amd")):
+        if name:
+            try:
+                return ffi, ffi.dlopen(name)
+            except OSError:
+                continue
+    return None
+
+
+def amd_ordering(n: int, colptr, rowind) -> list[int] | None:
+    """AMD's ordering of the pattern (CSC) + its transpose: perm[k] is the k-th pivot; None without libamd."""
+    found = _amd()
+    if found is None:
+        return None
+    ffi, lib = found
+    perm = ffi.new("int[]", max(n, 1))
+    control = ffi.new("double[5]")
+    info = ffi.new("double[20]")
+    lib.amd_defaults(control)
+    rc = lib.amd_order(n, ffi.new("int[]", list(colptr)), ffi.new("int[]", list(rowind) or [0]), perm, control, info)
+    if rc < 0:  # AMD_INVALID or AMD_OUT_OF_MEMORY: the pattern is ours and valid, so only memory
+        return None
+    return list(perm)[:n]
+
+
+def minimum_degree(n: int, colptr, rowind) -> list[int]:
+    """Minimum degree on the graph of the pattern + its transpose, eliminating exactly (each
+    eliminated node's neighbours become a clique): the textbook algorithm AMD approximates, for
+    machines without libamd.  Ties go to the lowest index, so the order is deterministic."""
+    adjacent = [set() for _ in range(n)]
+    for j in range(n):
+        for k in range(colptr[j], colptr[j + 1]):
+            i = rowind[k]
+            if i != j:
+                adjacent[i].add(j)
+                adjacent[j].add(i)
+    left = set(range(n))
+    order = []
+    while left:
+        v = min(left, key=lambda u: (len(adjacent[u]), u))
+        order.append(v)
+        left.discard(v)
+        neighbours = adjacent[v]
+        for u in neighbours:
+            adjacent[u].discard(v)
+            adjacent[u].update(w for w in neighbours if w != u)
+        adjacent[v] = set()
+    return order
+
+
+# ------------------------------------------------------------------------------------------------
+# symbolic factorisation
+# ------------------------------------------------------------------------------------------------
+def newton_pattern(n: int, jac_rows, jac_cols):
+    """M's CSC pattern (J's entries and the whole diagonal) and where J's k-th entry sits in it
+    (None when J has its whole diagonal: then the two patterns are the same)."""
+    jac = list(zip(jac_cols, jac_rows))  # (column, row), J's CSC order
+    entries = sorted(set(jac) | {(i, i) for i in range(n)})
+    colptr = [0] * (n + 1)
+    for c, _ in entries:
+        colptr[c + 1] += 1
+    for j in range(n):
+        colptr[j + 1] += colptr[j]
+    rowind = [r for _, r in entries]
+    if len(entries) == len(jac):
+        return colptr, rowind, None
+    where = {e: k for k, e in enumerate(entries)}
+    return colptr, rowind, [where[e] for e in jac]
+
+
+def plan(n: int, jac_rows, jac_cols, ordering: str = "amd") -> LUPlan | None:
+    """The factorisation's operations for J's pattern (rows and columns of its nonzeros, in CSC
+    order), or None when it would take more than MAX_OPS operations.  `ordering`: "amd" (the
+    library, or minimum degree without it) or "minimum-degree"."""
+    colptr, rowind, jac_to_m = newton_pattern(n, jac_rows, jac_cols)
+    perm = amd_ordering(n, colptr, rowind) if ordering == "amd" else None
+    name = "AMD"
+    if perm is None:
+        perm, name = minimum_degree(n, colptr, rowind), "minimum degree (Python)"
+    step = [0] * n  # step[state] = its pivot number
+    for k, s in enumerate(perm):
+        step[s] = k
+    position = {}  # (i, j) in pivot numbering -> index in lu
+    rows = [set() for _ in range(n)]  # rows[i]: columns j with (i, j) in the filled pattern
+    cols = [set() for _ in range(n)]  # cols[j]: rows i
+    for j in range(n):
+        for q in range(colptr[j], colptr[j + 1]):
+            i, jj = step[rowind[q]], step[j]
+            position[(i, jj)] = q
+            rows[i].add(jj)
+            cols[jj].add(i)
+    ops = 0
+    for k in range(n):  # right-looking symbolic elimination: the fill-in
+        below = [i for i in cols[k] if i > k]
+        right = [j for j in rows[k] if j > k]
+        ops += len(below) * len(right)
+        if ops > MAX_OPS:
+            return None
+        for i in below:
+            new = [j for j in right if j not in rows[i]]
+            rows[i].update(new)
+            for j in new:
+                cols[j].add(i)
+    fill = len(position)
+    for j in range(n):
+        for i in sorted(cols[j]):
+            if (i, j) not in position:
+                position[(i, j)] = fill
+                fill += 1
+    lower = [sorted(i for i in cols[j] if i > j) for j in range(n)]
+    columns = []
+    for j in range(n):
+        updates = []
+        for k in sorted(i for i in cols[j] if i < j):  # left-looking: U(k, j) is final when used
+            ukj = position[(k, j)]
+            updates += [(position[(i, j)], position[(i, k)], ukj) for i in lower[k]]
+        columns.append(Column(perm[j], tuple(updates), position[(j, j)], tuple(position[(i, j)] for i in lower[j])))
+    forward = tuple((perm[j], tuple((perm[i], position[(i, j)]) for i in lower[j])) for j in range(n))
+    backward = tuple((perm[j], position[(j, j)], tuple((perm[i], position[(i, j)]) for i in sorted(cols[j]) if i < j))
+                     for j in reversed(range(n)))
+    return LUPlan(n, tuple(colptr), tuple(rowind), None if jac_to_m is None else tuple(jac_to_m), tuple(perm),
+                  name, fill, tuple(columns), forward, backward)
+
+
+# ------------------------------------------------------------------------------------------------
+# the template's context
+# ------------------------------------------------------------------------------------------------
+def _factor_parts(lu: LUPlan, state_names) -> list[list[dict]]:
+    """The columns of the straight-line factorisation, grouped into functions of about PART_OPS
+    statements, each column with its comment and statements."""
+    parts, current, size = [], [], 0
+    for j, c in enumerate(lu.columns):
+        lines = [f"lu[{d}] -= lu[{a}] * lu[{b}];" for d, a, b in c.updates]
+        amax = " ".join(f"amax = fmax(amax, fabs(lu[{p}]));" for p in c.lower)
+        lines.append(f"d = lu[{c.diag}]; amax = 0.0;{(' ' + amax) if amax else ''}")
+        lines.append(f"if (!lu_pivot_ok(d, amax)) return {j};")
+        lines.append(f"d = 1.0 / d; lu[{c.diag}] = d;" + "".join(f" lu[{p}] *= d;" for p in c.lower))
+        current.append({"comment": f"pivot {j}: x[{c.state}] {state_names[c.state]}, {len(c.updates)} updates, "
+                                   f"{len(c.lower)} below the pivot", "lines": lines})
+        size += len(lines)
+        if size >= PART_OPS:
+            parts.append(current)
+            current, size = [], 0
+    if current:
+        parts.append(current)
+    return parts
+
+
+def template_context(lu: LUPlan | None, state_names) -> dict | None:
+    """What templates/sparse_lu.c.j2 prints (None: no generated LU)."""
+    if lu is None:
+        return None
+    context = {"n": lu.n, "m_nnz": lu.m_nnz, "lu_nnz": lu.lu_nnz, "ops": lu.ops, "solve_ops": lu.solve_ops,
+               "ordering": lu.ordering, "tolerance": repr(PIVOT_TOLERANCE), "straight_line": lu.straight_line,
+               "m_colptr": list(lu.m_colptr), "m_rowind": list(lu.m_rowind),
+               "jac_to_m": None if lu.jac_to_m is None else list(lu.jac_to_m)}
+    if lu.straight_line:
+        context["parts"] = _factor_parts(lu, state_names)
+        context["forward"] = [{"comment": f"pivot {j}: x[{b}]", "lines": [f"b[{i}] -= lu[{p}] * b[{b}];" for i, p in t]}
+                              for j, (b, t) in enumerate(lu.forward) if t]
+        context["backward"] = [{"comment": f"pivot {lu.n - 1 - j}: x[{b}]",
+                                "lines": [f"b[{b}] *= lu[{d}];"] + [f"b[{i}] -= lu[{p}] * b[{b}];" for i, p in t]}
+                               for j, (b, d, t) in enumerate(lu.backward)]
+        return context
+    # the compact form: the same operations as index arrays
+    starts, updates, lower_starts, lower = [0], [], [0], []
+    for c in lu.columns:
+        updates += [x for u in c.updates for x in u]
+        starts.append(len(updates) // 3)
+        lower += list(c.lower)
+        lower_starts.append(len(lower))
+    f_starts, f_ops, b_starts, b_ops = [0], [], [0], []
+    for _, t in lu.forward:
+        f_ops += [x for u in t for x in u]
+        f_starts.append(len(f_ops) // 2)
+    for _, _, t in lu.backward:
+        b_ops += [x for u in t for x in u]
+        b_starts.append(len(b_ops) // 2)
+    context.update({"upd_start": starts, "upd": updates or [0, 0, 0], "diag": [c.diag for c in lu.columns],
+                    "lower_start": lower_starts, "lower": lower or [0],
+                    "fwd_b": [b for b, _ in lu.forward], "fwd_start": f_starts, "fwd": f_ops or [0, 0],
+                    "bwd_b": [b for b, _, _ in lu.backward], "bwd_diag": [d for _, d, _ in lu.backward],
+                    "bwd_start": b_starts, "bwd": b_ops or [0, 0]})
+    return context
