@@ -483,12 +483,23 @@ static int fbg_klu_setup(SUNLinearSolver S, SUNMatrix A)
  * model->lu) whose setup runs the model's generated factorisation (fingerbg_compiler/sparselu.py:
  * the ordering, the fill-in and every operation fixed at compile time, the pivots on the diagonal)
  * and whose solve runs the generated triangular solves.  When a static pivot fails the generated
- * code's test (|u_jj| >= 0.001 max |column below|, KLU's own test and tolerance) that setup, and
- * the solves until the next one, go to a KLU solver on the same matrix (with its own partial
- * pivoting; analysed on first use, the analysis kept as for FBG_LINSOL_KLU), and `fallbacks`
- * counts it: an answer never rests on a pivot KLU would have refused.  Each setup tries the
- * generated factorisation first.  The same code serves SUNDIALS 6 and 7 (their ops tables differ
- * only in the return type's name, SUNErrCode being an int). */
+ * code's test (|u_jj| >= FBG_LU_PIVOT_TOLERANCE max |column below it|, and finite, nonzero) that
+ * setup, and the solves until the next one, go to a KLU solver on the same matrix (with its own
+ * partial pivoting; analysed on first use, the analysis kept as for FBG_LINSOL_KLU), and
+ * `fallbacks` counts it.  Each setup tries the generated factorisation first.
+ *
+ * The tolerance.  The test is threshold partial pivoting's (KLU's, whose default is 1e-3), and it
+ * bounds every multiplier of L by 1/tol, so that each elimination step adds at most about
+ * eps/tol to the factors' relative backward error.  KLU's 1e-3 sent 573 of the planar finger's
+ * 765 setups (scenario 1) to KLU: M = I - gamma J of a mechanism has a unit diagonal where J has
+ * none (dq/dt = p/m) next to gamma k of a stiff spring.  The factors only serve CVODE's Newton
+ * iteration, which measures its own convergence on the residual and already runs on a matrix up
+ * to 20 steps and a 30 % change of gamma old; it needs them to a few digits, not to eps.  1e-8
+ * keeps the backward error per step below 2.2e-8 and falls back only where that is no longer
+ * true (a zero, tiny or non-finite pivot: tests/test_sparselu.py). */
+#define FBG_LU_PIVOT_TOLERANCE 1e-8
+/* The same code serves SUNDIALS 6 and 7 (their ops tables differ only in the return type's name,
+ * SUNErrCode being an int). */
 typedef struct fbg_lu_content {
     const fbg_sparse_lu *lu;
     double *values;          /* the factors, lu->lu_nnz */
@@ -527,7 +538,7 @@ static int fbg_lu_setup(SUNLinearSolver S, SUNMatrix A)
     /* The pattern is model->lu's as long as CVODE kept it (its I - gamma J works in place when the
      * diagonal is there); anything else goes to KLU, which reads the pattern it is given. */
     if (SUNSparseMatrix_IndexPointers(A)[SUNSparseMatrix_Columns(A)] == (sunindextype)lu->m_nnz &&
-        lu->factor(SUNSparseMatrix_Data(A), c->values) < 0) {
+        lu->factor(SUNSparseMatrix_Data(A), c->values, FBG_LU_PIVOT_TOLERANCE) < 0) {
         c->use_klu = 0;
         return c->last_flag = 0;
     }

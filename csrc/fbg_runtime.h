@@ -48,10 +48,10 @@ typedef struct fbg_derivative {
 /* The generated sparse LU of CVODE's Newton matrix M = I - gamma J (fingerbg_compiler/sparselu.py):
  * `factor` factors M's nonzeros m[0 .. m_nnz-1] (pattern m_colptr/m_rowind: J's and the whole
  * diagonal) into lu[0 .. lu_nnz-1] with the pivots on the diagonal in an order fixed at compile time,
- * and returns -1, or the number of the first pivot too small next to its column (the runtime then
- * factors that matrix with KLU); `solve` solves M x = b in place with those factors.  jac_to_m: where
+ * and returns -1, or the number of the first pivot u with |u| < tol * (the largest magnitude below
+ * it in its column), or not finite and nonzero (the runtime then factors that matrix with KLU); `solve` solves M x = b in place with those factors.  jac_to_m: where
  * J's k-th nonzero sits among M's (NULL: M's pattern is J's).  factor == NULL: not generated. */
-typedef int (*fbg_lu_factor_fn)(const double *m, double *lu);
+typedef int (*fbg_lu_factor_fn)(const double *m, double *lu, double tol);
 typedef void (*fbg_lu_solve_fn)(const double *lu, double *b);
 typedef struct fbg_sparse_lu {
     fbg_lu_factor_fn factor;

@@ -24,6 +24,7 @@
 
 /* The models here have no derivatives for forward sensitivities (fbg_model.dfdp ...). */
 #define NO_SENSITIVITIES {NULL, 0, NULL, NULL}, {NULL, 0, NULL, NULL}, {NULL, 0, NULL, NULL}, {NULL, 0, NULL, NULL}
+#define NO_LU {NULL, NULL, 0, 0, NULL, NULL, NULL}  /* no generated sparse LU */
 
 /* ------------------------------------------------------------------ */
 /* Minimal test harness.  Counters are per "suite" object so threads can */
@@ -76,7 +77,7 @@ static int decay_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * x[0];
     return 0;
 }
-static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model decay_model = {1, 1, 1, decay_rhs, decay_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* Harmonic oscillator q' = v, v' = -w^2 q, p = {w}; output = energy. */
 static int osc_rhs(double t, const double *x, const double *p, double *xdot)
@@ -92,7 +93,7 @@ static int osc_out(double t, const double *x, const double *p, double *y)
     y[0] = 0.5 * (x[1] * x[1] + p[0] * p[0] * x[0] * x[0]);
     return 0;
 }
-static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model osc_model = {2, 1, 1, osc_rhs, osc_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* x' = -x, but the derivative is NaN for t > 1. */
 static int nan_after_1_rhs(double t, const double *x, const double *p,
@@ -102,7 +103,7 @@ static int nan_after_1_rhs(double t, const double *x, const double *p,
     xdot[0] = t > 1.0 ? NAN : -x[0];
     return 0;
 }
-static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model nan_model = {1, 0, 0, nan_after_1_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* Second derivative is infinite everywhere: must fail before integrating. */
 static int inf_rhs(double t, const double *x, const double *p, double *xdot)
@@ -114,7 +115,7 @@ static int inf_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[2] = NAN;
     return 0;
 }
-static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model inf_model = {3, 0, 0, inf_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* The RHS reports an unrecoverable failure for t > 0.5. */
 static int fail_rhs(double t, const double *x, const double *p, double *xdot)
@@ -125,7 +126,7 @@ static int fail_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[0] = -x[0];
     return 0;
 }
-static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model fail_model = {1, 0, 0, fail_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* Outputs function that fails from t >= 1 on. */
 static int failing_out(double t, const double *x, const double *p, double *y)
@@ -136,7 +137,7 @@ static int failing_out(double t, const double *x, const double *p, double *y)
     y[0] = x[0];
     return 0;
 }
-static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model failing_out_model = {1, 1, 1, decay_rhs, failing_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* Robertson's stiff chemical kinetics: the classic BDF test problem. */
 static int robertson_rhs(double t, const double *x, const double *p,
@@ -149,7 +150,7 @@ static int robertson_rhs(double t, const double *x, const double *p,
     xdot[1] = -xdot[0] - xdot[2];
     return 0;
 }
-static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model robertson_model = {3, 0, 0, robertson_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* The analytic Jacobian of Robertson's problem in CSC order (the diagonal
  * entry (2,2) is stored as an explicit zero, as the generated code does). */
@@ -164,7 +165,7 @@ static int robertson_jac(double t, const double *x, const double *p, double *jx)
     return 0;
 }
 static const fbg_model robertson_jac_model = {3, 0, 0, robertson_rhs, NULL, robertson_jac, 8,
-                                              robertson_colptr, robertson_rowind, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+                                              robertson_colptr, robertson_rowind, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* Exact switching: x' = 1 until x reaches 1 (mode 0), then 2 (mode 1).  The mode is
  * p[0] (no parameters before it); the surface is g = x - 1. */
@@ -187,7 +188,7 @@ static int switch_modes(double t, const double *x, const double *p, double *mode
     return 0;
 }
 static const fbg_model switch_model = {1, 0, 0, switch_rhs, NULL, NULL, 0, NULL, NULL, 1, switch_roots,
-                                       switch_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+                                       switch_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 static void test_switching(suite *s)
 {
@@ -220,7 +221,7 @@ static int sliding_rhs(double t, const double *x, const double *p, double *xdot)
     return 0;
 }
 static const fbg_model sliding_model = {1, 0, 0, sliding_rhs, NULL, NULL, 0, NULL, NULL, 1, switch_roots,
-                                        switch_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+                                        switch_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 static void test_sliding(suite *s)
 {
@@ -242,7 +243,7 @@ static int stateless_out(double t, const double *x, const double *p, double *y)
     y[0] = p[0] * sin(t);
     return 0;
 }
-static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+static const fbg_model stateless_model = {0, 1, 1, NULL, stateless_out, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* ------------------------------------------------------------------ */
 /* Tests                                                                */
@@ -398,7 +399,7 @@ static int glide_modes(double t, const double *x, const double *p, double *modes
     return 0;
 }
 static const fbg_model glide_model = {1, 1, 0, glide_rhs, NULL, NULL, 0, NULL, NULL, 1, glide_roots,
-                                      glide_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+                                      glide_modes, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
 /* A crossing right after the start of a run whose workspace last ran a state resting on the surface
  * (the root function inactive at the end): the new run must see it, as a fresh one does. */
@@ -498,7 +499,7 @@ static void test_band(suite *s)
     const int solvers[4] = {FBG_LINSOL_DENSE, FBG_LINSOL_BAND, FBG_LINSOL_KLU, FBG_LINSOL_AUTO};
     double x0[HEAT_N], x[4][3 * HEAT_N], worst = 0.0, scale = 0.0;
     fbg_options o = default_options(&atol, 1);
-    fbg_model heat = {HEAT_N, 1, 0, heat_rhs, NULL, heat_jac, 0, colptr, rowind, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0};
+    fbg_model heat = {HEAT_N, 1, 0, heat_rhs, NULL, heat_jac, 0, colptr, rowind, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
     fbg_model no_jac = heat;
     fbg_stats st;
 
@@ -854,7 +855,7 @@ static int driven_rhs(double t, const double *x, const double *p, double *xdot)
     xdot[0] = p[1] - p[0] * x[0];
     return 0;
 }
-static const fbg_model driven_model = {1, 2, 0, driven_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 1};
+static const fbg_model driven_model = {1, 2, 0, driven_rhs, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 1, NO_LU};
 
 static double held_response(double t)
 {

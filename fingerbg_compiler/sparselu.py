@@ -11,15 +11,13 @@ graph search, no pivot search, no index arithmetic at run time.
   mechanical models are nearly structurally symmetric).  Without libamd a plain minimum-degree
   ordering in Python (`minimum_degree`) takes its place.
 - **Static pivoting.** The pivots are M's diagonal, in that order.  M = I - gamma J is the identity
-  for small gamma and the diagonal stays a good pivot over most of a run, but not always (large
-  steps on an undamped oscillator make M's diagonal small next to its off-diagonal), so the C
-  checks each pivot against the column below it, KLU's own test: the pivot u_jj is accepted only if
-  |u_jj| >= PIVOT_TOLERANCE * max_i |l_ij u_jj| (the entries of the column before they are divided
-  by it), with KLU's default tolerance 0.001.  A factorisation that passes is one that KLU's
-  threshold partial pivoting (which prefers the diagonal) would also have accepted for this
-  ordering, with every multiplier of L at most 1/0.001 in size.  A failing pivot (or a zero, NaN
-  or infinite one) stops the factorisation and the runtime factors that matrix with KLU instead
-  (csrc/fbg_runtime.c, "Generated sparse LU"), so an answer never rests on an unstable pivot.
+  for small gamma and the diagonal stays a usable pivot over most of a run, but not always, so the
+  C checks each pivot against the column below it (threshold partial pivoting's test): u_jj is
+  accepted only if it is finite, nonzero and |u_jj| >= tol * max_i |l_ij u_jj| (the column's
+  entries before they are divided by it), tol the runtime's FBG_LU_PIVOT_TOLERANCE (1e-8; its
+  comment in csrc/fbg_runtime.c says why not KLU's 1e-3).  A failing pivot stops the
+  factorisation and the runtime factors that matrix with KLU instead (csrc/fbg_runtime.c,
+  "Generated sparse LU"), so an answer never rests on an unstable pivot.
 - **Two forms of the same operations.** Straight-line C (one statement per operation, a comment
   per column), or, for large factorisations, a loop over a compact list of operations (static
   index arrays); STRAIGHT_LINE_MAX_OPS decides (bench/genlu.py measured both on the fingers).
@@ -30,11 +28,10 @@ import ctypes.util
 from dataclasses import dataclass
 from functools import lru_cache
 
-PIVOT_TOLERANCE = 0.001  # KLU's default (klu_defaults: Common->tol), the same test as its pivoting
 # Above this many multiply-subtract operations the factorisation is emitted as a loop over index
 # arrays instead of straight-line code (gcc's time and the code size grow with the operations;
 # bench/results/genlu.md).
-STRAIGHT_LINE_MAX_OPS = 20_000
+STRAIGHT_LINE_MAX_OPS = 2_000
 # Above this many the generated LU is not emitted at all (the arrays alone would be megabytes);
 # the model then has KLU only.
 MAX_OPS = 3_000_000
@@ -231,7 +228,7 @@ def _factor_parts(lu: LUPlan, state_names) -> list[list[dict]]:
         lines = [f"lu[{d}] -= lu[{a}] * lu[{b}];" for d, a, b in c.updates]
         amax = " ".join(f"amax = fmax(amax, fabs(lu[{p}]));" for p in c.lower)
         lines.append(f"d = lu[{c.diag}]; amax = 0.0;{(' ' + amax) if amax else ''}")
-        lines.append(f"if (!lu_pivot_ok(d, amax)) return {j};")
+        lines.append(f"if (!lu_pivot_ok(d, amax, tol)) return {j};")
         lines.append(f"d = 1.0 / d; lu[{c.diag}] = d;" + "".join(f" lu[{p}] *= d;" for p in c.lower))
         current.append({"comment": f"pivot {j}: x[{c.state}] {state_names[c.state]}, {len(c.updates)} updates, "
                                    f"{len(c.lower)} below the pivot", "lines": lines})
@@ -249,7 +246,7 @@ def template_context(lu: LUPlan | None, state_names) -> dict | None:
     if lu is None:
         return None
     context = {"n": lu.n, "m_nnz": lu.m_nnz, "lu_nnz": lu.lu_nnz, "ops": lu.ops, "solve_ops": lu.solve_ops,
-               "ordering": lu.ordering, "tolerance": repr(PIVOT_TOLERANCE), "straight_line": lu.straight_line,
+               "ordering": lu.ordering, "straight_line": lu.straight_line,
                "m_colptr": list(lu.m_colptr), "m_rowind": list(lu.m_rowind),
                "jac_to_m": None if lu.jac_to_m is None else list(lu.jac_to_m)}
     if lu.straight_line:

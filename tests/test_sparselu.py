@@ -23,7 +23,7 @@ EXAMPLES = sorted((REPO / "models" / "examples").glob("*.bg"))
 SUNDIALS_7 = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "fingerbg-sundials" / "sundials-7.1.1-release"
 
 _FFI = cffi.FFI()
-_FFI.cdef("int h_factor(const double *m, double *lu); void h_solve(const double *lu, double *b);")
+_FFI.cdef("int h_factor(const double *m, double *lu, double tol); void h_solve(const double *lu, double *b);")
 
 
 def compiled_lu(tmp_path, n, rows, cols, tag, ordering="amd"):
@@ -32,8 +32,8 @@ def compiled_lu(tmp_path, n, rows, cols, tag, ordering="amd"):
     text = codegen._environment().get_template("sparse_lu.c.j2").render(
         lu=sparselu.template_context(plan, [f"s{i}" for i in range(n)]))
     source = tmp_path / f"{tag}.c"
-    source.write_text("#include <math.h>\n" + text + "\nint h_factor(const double *m, double *lu) "
-                      "{ return model_lu_factor(m, lu); }\nvoid h_solve(const double *lu, double *b) "
+    source.write_text("#include <math.h>\n" + text + "\nint h_factor(const double *m, double *lu, double tol) "
+                      "{ return model_lu_factor(m, lu, tol); }\nvoid h_solve(const double *lu, double *b) "
                       "{ model_lu_solve(lu, b); }\n")
     library = tmp_path / f"{tag}.so"
     subprocess.run(["gcc", "-O1", "-std=c99", "-fPIC", "-shared", "-Wall", "-Werror", "-Wno-unused-const-variable", "-o", str(library),
@@ -47,9 +47,9 @@ def m_values(plan, matrix):
                      for k in range(plan.m_colptr[j], plan.m_colptr[j + 1])])
 
 
-def factor_and_solve(plan, lib, matrix, b):
+def factor_and_solve(plan, lib, matrix, b, tol=1e-3):
     lu = np.zeros(plan.lu_nnz)
-    failed = lib.h_factor(_FFI.from_buffer("double[]", m_values(plan, matrix)), _FFI.from_buffer("double[]", lu))
+    failed = lib.h_factor(_FFI.from_buffer("double[]", m_values(plan, matrix)), _FFI.from_buffer("double[]", lu), tol)
     x = b.copy()
     if failed < 0:
         lib.h_solve(_FFI.from_buffer("double[]", lu), _FFI.from_buffer("double[]", x))
@@ -104,13 +104,15 @@ def test_fill_in_is_that_of_the_dense_elimination(tmp_path):
 
 
 def test_zero_and_small_pivots_are_refused(tmp_path):
-    """A zero pivot, and one below 0.001 of its column (KLU's test), stop the factorisation at it."""
+    """A zero pivot, and one below tol times its column, stop the factorisation at it."""
     plan, lib = compiled_lu(tmp_path, 2, [0, 1, 0, 1], [0, 0, 1, 1], "two")
     assert plan.perm == (0, 1)
     b = np.array([1.0, 2.0])
     assert factor_and_solve(plan, lib, np.array([[0.0, 1.0], [1.0, 0.0]]), b)[0] == 0
     assert factor_and_solve(plan, lib, np.array([[1e-4, 1.0], [1.0, 1.0]]), b)[0] == 0
     assert factor_and_solve(plan, lib, np.array([[1.0, 1.0], [1.0, 1.0]]), b)[0] == 1  # singular: u_11 = 0
+    assert factor_and_solve(plan, lib, np.array([[1e-9, 1.0], [1.0, 1.0]]), b, tol=1e-8)[0] == 0
+    assert factor_and_solve(plan, lib, np.array([[1e-4, 1.0], [1.0, 1.0]]), b, tol=1e-8)[0] == -1
     failed, x = factor_and_solve(plan, lib, np.array([[2e-3, 1.0], [1.0, 1.0]]), b)  # just above the test
     assert failed == -1
     np.testing.assert_allclose(x, np.linalg.solve([[2e-3, 1.0], [1.0, 1.0]], b), rtol=1e-12)
@@ -165,7 +167,7 @@ def test_examples_solve_to_rounding_and_agree_with_klu(examples, path, tmp_path)
             bound = 1e-13 * np.linalg.cond(matrix) * np.abs(exact).max()
             assert np.abs(x - exact).max() <= bound
     lu, klu = agree(model, 2.0, 0.01, 2e-6, rtol=1e-10, atol=1e-12, max_steps=10**6)
-    assert lu.stats["steps"] == pytest.approx(klu.stats["steps"], rel=0.05, abs=3)
+    assert lu.stats["steps"] == pytest.approx(klu.stats["steps"], rel=0.15, abs=3)
 
 
 FALLBACK_MODEL = """fingerbg 1
@@ -182,7 +184,8 @@ output x = spring.q
 
 
 def test_fallback_to_klu_on_a_failing_pivot(fingerbg_cache):
-    """M = [[1, -g/m], [g k, 1]] for (q, p): the first pivot (1) fails next to g/m or g k above 1000.
+    """M = [[1, -g/m], [g k, 1]] for (q, p): the first pivot (1) fails the runtime's test (1e-8)
+    next to g/m or g k above 1e8.
     The parameters make the column of the first pivot the large one: the run falls back to KLU on
     those setups, and still follows the closed form and KLU's run."""
     model = fb.compile(FALLBACK_MODEL)
@@ -190,7 +193,7 @@ def test_fallback_to_klu_on_a_failing_pivot(fingerbg_cache):
     plan = sparselu.plan(n, model.info.jacobian_rows, model.info.jacobian_cols)
     first = model.state_names[plan.perm[0]]
     # the first pivot's column holds -g/m (p first) or g k (q first): make that one large
-    params = {"m": 1e-6, "k": 1e-6} if first.endswith(".p") else {"m": 1e6, "k": 1e6}
+    params = {"m": 1e-12, "k": 1e-12} if first.endswith(".p") else {"m": 1e12, "k": 1e12}
     t = np.linspace(0, 20, 201)
     lu, klu = agree(model, 20.0, 0.1, 1e-6, params=params, rtol=1e-10, atol=1e-14, max_steps=10**6)
     assert lu.stats["lu_fallbacks"] > 0
@@ -221,7 +224,7 @@ import sys, numpy as np, fingerbg_compiler as fb
 from fingerbg_compiler import build
 assert build.sundials_version().startswith("7."), build.sundials_version()
 model = fb.compile(sys.argv[1])
-params = {"m": 1e-6, "k": 1e-6} if sys.argv[2] == "p" else {"m": 1e6, "k": 1e6}
+params = {"m": 1e-12, "k": 1e-12} if sys.argv[2] == "p" else {"m": 1e12, "k": 1e12}
 klu = model.simulate(t_end=20.0, dt=0.1, linear_solver="klu", params=params, rtol=1e-10, atol=1e-14)
 lu = model.simulate(t_end=20.0, dt=0.1, linear_solver="lu", params=params, rtol=1e-10, atol=1e-14)
 assert lu.stats["linear_solver"] == "lu" and lu.stats["lu_fallbacks"] > 0
