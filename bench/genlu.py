@@ -61,6 +61,84 @@ def kernels(model, params, solver, repeats):
     return out[2], out[3]
 
 
+_HARNESS = """
+int h_factor(const double *m, double *lu) { return model_lu_factor(m, lu, 1e-8); }
+double h_bench(const double *m, double *lu, double *b, long reps, int which)
+{
+    struct timespec a, z;
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &a);
+    for (long r = 0; r < reps; r++) {
+        if (which == 0)
+            model_lu_factor(m, lu, 1e-8);
+        else
+            model_lu_solve(lu, b);
+    }
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &z);
+    return ((double)(z.tv_sec - a.tv_sec) + 1e-9 * (double)(z.tv_nsec - a.tv_nsec)) / (double)reps;
+}
+"""
+
+
+def forms(model, rounds):
+    """The generated LU alone in each form (straight-line; op list; op list with the dense block),
+    compiled by gcc at -O2 and -O1: gcc's CPU time, the machine code's size, and the CPU time of one
+    factorisation and one solve of M = I - 1e-3 J (J random on the model's pattern)."""
+    import resource
+    import subprocess
+    import tempfile
+
+    import cffi
+
+    from fingerbg_compiler import codegen
+    n = len(model.state_names)
+    rows, cols = list(model.info.jacobian_rows), list(model.info.jacobian_cols)
+    ffi = cffi.FFI()
+    ffi.cdef("int h_factor(const double *m, double *lu); double h_bench(const double *m, double *lu, double *b, "
+             "long reps, int which);")
+    rng = np.random.default_rng(1)
+    jac = np.zeros((n, n))
+    jac[rows, cols] = 100 * rng.standard_normal(len(rows))
+    matrix = np.eye(n) - 1e-3 * jac
+    found = []
+    saved = sparselu.STRAIGHT_LINE_MAX_OPS, sparselu.MIN_TAIL
+    try:
+        for form, straight, tail in (("straight-line", 10**9, saved[1]), ("op list", -1, 10**9),
+                                     ("op list + dense block", -1, saved[1])):
+            sparselu.STRAIGHT_LINE_MAX_OPS, sparselu.MIN_TAIL = straight, tail
+            plan = sparselu.plan(n, rows, cols)
+            text = codegen._environment().get_template("sparse_lu.c.j2").render(
+                lu=sparselu.template_context(plan, model.state_names))
+            values = np.array([matrix[plan.m_rowind[k], j] for j in range(n)
+                               for k in range(plan.m_colptr[j], plan.m_colptr[j + 1])])
+            for flag in ("-O2", "-O1"):
+                with tempfile.TemporaryDirectory() as tmp:
+                    source, library = Path(tmp) / "lu.c", Path(tmp) / "lu.so"
+                    source.write_text("#define _POSIX_C_SOURCE 199309L\n#include <math.h>\n#include <time.h>\n"
+                                      + text + _HARNESS)
+                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    subprocess.run(["gcc", flag, "-g0", "-std=c99", "-fno-math-errno", "-fPIC", "-shared", "-o",
+                                    str(library), str(source)], check=True)
+                    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    size = subprocess.run(["size", "-A", str(library)], capture_output=True, text=True).stdout
+                    machine_code = int(size.split(".text")[1].split()[0])
+                    lib = ffi.dlopen(str(library))
+                    lu = np.zeros(plan.lu_nnz + plan.tail ** 2)
+                    b = np.ones(n)
+                    args = [ffi.from_buffer("double[]", a) for a in (values, lu, b)]
+                    assert lib.h_factor(args[0], args[1]) == -1
+                    reps = max(20, int(2e7 / max(plan.ops, 1)))
+                    factor = min(lib.h_bench(*args, reps, 0) for _ in range(rounds))
+                    solve = min(lib.h_bench(*args, reps * 5, 1) for _ in range(rounds))
+                found.append({"form": form, "flag": flag, "tail": plan.tail, "ops": plan.ops,
+                              "gcc_cpu_s": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime,
+                              "c_bytes": len(text), "machine_code_bytes": machine_code,
+                              "factor_us": 1e6 * factor, "solve_us": 1e6 * solve})
+                print(json.dumps(found[-1]), flush=True)
+    finally:
+        sparselu.STRAIGHT_LINE_MAX_OPS, sparselu.MIN_TAIL = saved
+    return found
+
+
 def measure(family, name, source, params, t_end, dt, rounds):
     model = fb.compile(source)
     n = len(model.state_names)
@@ -96,6 +174,8 @@ def measure(family, name, source, params, t_end, dt, rounds):
             row[s]["refactor_us"], row[s]["solve_us"] = 1e6 * best[s][0], 1e6 * best[s][1]
     except Exception as exc:  # noqa: BLE001 (a result of its own)
         row["kernel_error"] = f"{type(exc).__name__}: {exc}"
+    if family == "finger":
+        row["forms"] = forms(model, rounds)
     print(json.dumps(row), flush=True)
     return row
 
@@ -116,6 +196,15 @@ def report(rows):
                      f"{u['us_per_step'] / k['us_per_step']:.2f} | {u['lu_fallbacks']}/{u['lin_setups']} | "
                      f"{k.get('refactor_us', float('nan')):.2f} | {u.get('refactor_us', float('nan')):.2f} | "
                      f"{k.get('solve_us', float('nan')):.2f} | {u.get('solve_us', float('nan')):.2f} | {extra} |")
+    lines += ["", "The generated LU alone, in each form (bench/genlu.py `forms`: gcc's CPU time, the machine code, "
+              "CPU time per factorisation and solve of I - 1e-3 J with J random on the pattern, the minimum over rounds):",
+              "", "| model | form | gcc flag | dense block | gcc CPU s | C kB | machine code kB | factor us | solve us |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        for f in r.get("forms", []):
+            lines.append(f"| {r['model']} | {f['form']} | {f['flag']} | {f['tail']} | {f['gcc_cpu_s']:.2f} | "
+                         f"{f['c_bytes'] / 1e3:.0f} | {f['machine_code_bytes'] / 1e3:.0f} | {f['factor_us']:.2f} | "
+                         f"{f['solve_us']:.2f} |")
     return "\n".join(lines) + "\n"
 
 

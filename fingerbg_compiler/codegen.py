@@ -16,13 +16,12 @@ import jinja2
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
-from . import __version__
+from . import __version__, sparselu
 from .bondgraph import Parameter
 from .equations import StateEquations
 from .errors import BuildError
 from .resources import resource_dir
 from .sensitivity import SensitivityMatrices, derive_sensitivity_matrices, parameter_slots
-from . import sparselu
 from .sequence import LinearSolve, NewtonSolve, as_expr, reads
 from .switching import mode_symbol
 from .timescales import surface_timescales

@@ -36,6 +36,10 @@ STRAIGHT_LINE_MAX_OPS = 2_000
 # the model then has KLU only.
 MAX_OPS = 3_000_000
 PART_OPS = 2_000  # straight-line statements per C function (keeps each function small for gcc)
+# A dense trailing block (LUPlan.tail): its flops against the op list's operations, the cost per
+# flop of the dense loops being about a DENSE_SPEEDUP-th of an indexed operation (bench/genlu.py).
+DENSE_SPEEDUP = 2.0
+MIN_TAIL = 8  # smaller dense blocks are not worth their loops
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,7 @@ class Column:
     updates: tuple[tuple[int, int, int], ...]
     diag: int
     lower: tuple[int, ...]
+    sources: tuple[int, ...] = ()  # for each update, the pivot k whose column of L it reads
 
 
 @dataclass(frozen=True)
@@ -64,6 +69,27 @@ class LUPlan:
     columns: tuple[Column, ...]
     forward: tuple[tuple[int, tuple[tuple[int, int], ...]], ...]  # per pivot: (b index, ((b index, lu pos), ...))
     backward: tuple[tuple[int, int, tuple[tuple[int, int], ...]], ...]  # (b index, diag pos, ((b index, lu pos), ...))
+    entries: tuple[tuple[int, int, int], ...] = ()  # (i, j, lu position) of L + U, in pivot numbering
+
+    @property
+    def tail(self) -> int:
+        """The size T of the trailing block factored as a dense matrix (0: none), the T minimising
+        the sparse operations left (those reading a column of L before the block) plus T^3 / 3 /
+        DENSE_SPEEDUP: the fill of a minimum-degree ordering gathers in its last pivots, where a
+        dense factorisation runs over contiguous columns without index arrays."""
+        if self.straight_line or self.n < MIN_TAIL:
+            return 0
+        count = [0] * (self.n + 1)  # count[k]: updates reading the column of pivot k
+        for c in self.columns:
+            for k in c.sources:
+                count[k] += 1
+        best, best_cost, left = 0, float(self.ops), self.ops
+        for size in range(1, self.n + 1):
+            left -= count[self.n - size]
+            cost = left + size ** 3 / 3 / DENSE_SPEEDUP
+            if cost < best_cost:
+                best, best_cost = size, cost
+        return best if best >= MIN_TAIL else 0
 
     @property
     def m_nnz(self) -> int:
@@ -208,13 +234,15 @@ def plan(n: int, jac_rows, jac_cols, ordering: str = "amd") -> LUPlan | None:
         updates = []
         for k in sorted(i for i in cols[j] if i < j):  # left-looking: U(k, j) is final when used
             ukj = position[(k, j)]
-            updates += [(position[(i, j)], position[(i, k)], ukj) for i in lower[k]]
-        columns.append(Column(perm[j], tuple(updates), position[(j, j)], tuple(position[(i, j)] for i in lower[j])))
+            updates += [(position[(i, j)], position[(i, k)], ukj, k) for i in lower[k]]
+        columns.append(Column(perm[j], tuple(u[:3] for u in updates), position[(j, j)],
+                              tuple(position[(i, j)] for i in lower[j]), tuple(u[3] for u in updates)))
     forward = tuple((perm[j], tuple((perm[i], position[(i, j)]) for i in lower[j])) for j in range(n))
     backward = tuple((perm[j], position[(j, j)], tuple((perm[i], position[(i, j)]) for i in sorted(cols[j]) if i < j))
                      for j in reversed(range(n)))
+    entries = tuple((i, j, position[(i, j)]) for j in range(n) for i in sorted(cols[j]))
     return LUPlan(n, tuple(colptr), tuple(rowind), None if jac_to_m is None else tuple(jac_to_m), tuple(perm),
-                  name, fill, tuple(columns), forward, backward)
+                  name, fill, tuple(columns), forward, backward, entries)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -245,7 +273,7 @@ def template_context(lu: LUPlan | None, state_names) -> dict | None:
     """What templates/sparse_lu.c.j2 prints (None: no generated LU)."""
     if lu is None:
         return None
-    context = {"n": lu.n, "m_nnz": lu.m_nnz, "lu_nnz": lu.lu_nnz, "ops": lu.ops, "solve_ops": lu.solve_ops,
+    context = {"n": lu.n, "m_nnz": lu.m_nnz, "lu_nnz": lu.lu_nnz, "n_values": lu.lu_nnz, "tail": 0, "ops": lu.ops, "solve_ops": lu.solve_ops,
                "ordering": lu.ordering, "straight_line": lu.straight_line,
                "m_colptr": list(lu.m_colptr), "m_rowind": list(lu.m_rowind),
                "jac_to_m": None if lu.jac_to_m is None else list(lu.jac_to_m)}
@@ -257,23 +285,35 @@ def template_context(lu: LUPlan | None, state_names) -> dict | None:
                                 "lines": [f"b[{b}] *= lu[{d}];"] + [f"b[{i}] -= lu[{p}] * b[{b}];" for i, p in t]}
                                for j, (b, d, t) in enumerate(lu.backward)]
         return context
-    # the compact form: the same operations as index arrays
+    # the compact form: the same operations as index arrays, the last `tail` pivots as a dense block
+    tail = lu.tail
+    first = lu.n - tail  # the first pivot of the dense block
+    step = {state: j for j, state in enumerate(lu.perm)}
     starts, updates, lower_starts, lower = [0], [], [0], []
-    for c in lu.columns:
-        updates += [x for u in c.updates for x in u]
+    for j, c in enumerate(lu.columns):
+        updates += [x for u, k in zip(c.updates, c.sources) if j < first or k < first for x in u]
         starts.append(len(updates) // 3)
-        lower += list(c.lower)
-        lower_starts.append(len(lower))
+        if j < first:
+            lower += list(c.lower)
+            lower_starts.append(len(lower))
     f_starts, f_ops, b_starts, b_ops = [0], [], [0], []
-    for _, t in lu.forward:
+    for _, t in lu.forward[:first]:
         f_ops += [x for u in t for x in u]
         f_starts.append(len(f_ops) // 2)
-    for _, _, t in lu.backward:
+    backward = []
+    for b, d, t in lu.backward:
+        if step[b] >= first:  # the block's own entries are the dense solve's
+            t = tuple((i, p) for i, p in t if step[i] < first)
+            d = -1
+        backward.append((b, d, t))
         b_ops += [x for u in t for x in u]
         b_starts.append(len(b_ops) // 2)
-    context.update({"upd_start": starts, "upd": updates or [0, 0, 0], "diag": [c.diag for c in lu.columns],
-                    "lower_start": lower_starts, "lower": lower or [0],
-                    "fwd_b": [b for b, _ in lu.forward], "fwd_start": f_starts, "fwd": f_ops or [0, 0],
-                    "bwd_b": [b for b, _, _ in lu.backward], "bwd_diag": [d for _, d, _ in lu.backward],
+    gather = [x for i, j, p in lu.entries if i >= first and j >= first for x in (p, (j - first) * tail + i - first)]
+    context.update({"upd_start": starts, "upd": updates or [0, 0, 0], "diag": [c.diag for c in lu.columns[:first]] or [0],
+                    "lower_start": lower_starts, "lower": lower or [0], "first": first, "tail": tail,
+                    "dense_at": lu.lu_nnz, "n_values": lu.lu_nnz + tail * tail,
+                    "gather": gather or [0, 0], "tail_b": list(lu.perm[first:]) or [0],
+                    "fwd_b": [b for b, _ in lu.forward[:first]] or [0], "fwd_start": f_starts, "fwd": f_ops or [0, 0],
+                    "bwd_b": [b for b, _, _ in backward], "bwd_diag": [d for _, d, _ in backward],
                     "bwd_start": b_starts, "bwd": b_ops or [0, 0]})
     return context

@@ -48,7 +48,7 @@ def m_values(plan, matrix):
 
 
 def factor_and_solve(plan, lib, matrix, b, tol=1e-3):
-    lu = np.zeros(plan.lu_nnz)
+    lu = np.zeros(plan.lu_nnz + plan.tail ** 2)
     failed = lib.h_factor(_FFI.from_buffer("double[]", m_values(plan, matrix)), _FFI.from_buffer("double[]", lu), tol)
     x = b.copy()
     if failed < 0:
