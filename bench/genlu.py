@@ -42,7 +42,7 @@ def cases(only):
     if only in (None, "chain"):
         import chain
         for n in (1, 4, 16):
-            found.append(("chain", f"chain N={n}", chain.chain_model(n), {}, 0.1, 1e-3))
+            found.append(("chain", f"chain N={n}", (chain.CHAIN, {"N": n}), {}, 0.1, 1e-3))
     return found
 
 
@@ -140,7 +140,7 @@ def forms(model, rounds):
 
 
 def measure(family, name, source, params, t_end, dt, rounds):
-    model = fb.compile(source)
+    model = fb.compile(source[0], define=source[1]) if isinstance(source, tuple) else fb.compile(source)
     n = len(model.state_names)
     plan = sparselu.plan(n, model.info.jacobian_rows, model.info.jacobian_cols)
     solvers = ["klu", "lu"] + (["dense", "band"] if n < 40 else [])
@@ -184,7 +184,9 @@ def report(rows):
     lines = ["# Generated sparse LU against KLU", "",
              "`python bench/genlu.py` (bench/genlu.py's docstring says what is measured).  CPU time per step is",
              "the median of the rounds, the solvers taking turns in one process; refactor and solve are the",
-             "minimum over rounds of fbg_profile_kernels' in-C timing (M = I - 1e-3 J at the run's half-way state).",
+             "minimum over rounds of fbg_profile_kernels' in-C wall-clock timing (M = I - 1e-3 J at the run's half-way",
+             "state; its refactor is (Jacobian + setup) minus the Jacobian, so small values drown in the noise",
+             "of a loaded machine, even below zero).  `auto`: the solver the automatic choice took in this run.",
              "", "| model | n | nnz J | L+U | ops | form | auto | KLU us/step | LU us/step | LU/KLU | fallbacks/setups | "
              "KLU refactor us | LU refactor us | KLU solve us | LU solve us | dense us/step | band us/step |",
              "|---|---:|---:|---:|---:|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"]

@@ -702,9 +702,9 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
 /* The solver to use: the caller's choice, or by size, density and bandwidth:
  *
  *   n < 12 states                          dense (all three within ~15% of each other)
- *   n >= 25 and nnz <= 0.5 n^2             KLU
+ *   n >= 25 and nnz <= 0.5 n^2             KLU (the generated LU if straight-line, below)
  *   upper + lower <= n / 2                 band
- *   n >= 17 and nnz <= 0.5 n^2             KLU
+ *   n >= 17 and nnz <= 0.5 n^2             KLU (the same)
  *   otherwise                              dense
  *
  * Measured with bench/band.py (bench/results/band.md; CPU time of whole simulations) on
@@ -723,6 +723,14 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
 static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
+    /* Where KLU would be taken, the generated sparse LU if it is straight-line code (at most
+     * sparselu.STRAIGHT_LINE_MAX_OPS = 2,000 operations); bench/genlu.py (bench/results/genlu*.md),
+     * CPU time per step, solvers taking turns: straight-line LU against KLU 0.85x on
+     * tendon_over_hooks (18 states, 82 operations) and 0.78x on the chain N=1 (22 states, 593),
+     * while the op lists ran slower than KLU: 1.07x on the chain N=4 (82 states, 8,776
+     * operations), 1.10x on the planar finger (8,090) and 1.15x on the 3-D finger (44,656).  Below
+     * 12 states, where dense is taken, the straight-line LU was within the noise of dense. */
+    int sparse = m->lu.factor != NULL && m->lu.straight_line ? FBG_LINSOL_LU : FBG_LINSOL_KLU;
     if (m->jacobian == NULL)
         return FBG_LINSOL_DENSE_FD; /* (band without a Jacobian is refused by validate_inputs) */
     if (requested != FBG_LINSOL_AUTO)
@@ -730,11 +738,11 @@ static int choose_linear_solver(const fbg_model *m, int requested, int upper, in
     if (n < 12)
         return FBG_LINSOL_DENSE;
     if (n >= 25 && (double)m->jac_nnz <= 0.5 * (double)n * (double)n)
-        return FBG_LINSOL_KLU;
+        return sparse;
     if (2 * (upper + lower) <= n)
         return FBG_LINSOL_BAND;
     if (n >= 17 && (double)m->jac_nnz <= 0.5 * (double)n * (double)n)
-        return FBG_LINSOL_KLU;
+        return sparse;
     return FBG_LINSOL_DENSE;
 }
 

@@ -61,6 +61,7 @@ typedef struct fbg_sparse_lu {
     const int *m_colptr;
     const int *m_rowind;
     const int *jac_to_m;
+    int straight_line;  /* 1: written out as straight-line code (small factorisations), 0: an op list */
 } fbg_sparse_lu;
 
 typedef struct fbg_model {
@@ -111,7 +112,7 @@ typedef struct fbg_input_table {
 #define FBG_INPUT_HOLD 1
 
 /* Linear solvers (fbg_options.linear_solver). */
-#define FBG_LINSOL_AUTO 0      /* by size, density and bandwidth (choose_linear_solver in the .c) */
+#define FBG_LINSOL_AUTO 0      /* by size, density, bandwidth and the generated LU (choose_linear_solver in the .c) */
 #define FBG_LINSOL_DENSE_FD 1  /* dense, CVODE's difference-quotient Jacobian */
 #define FBG_LINSOL_DENSE 2     /* dense, analytic Jacobian */
 #define FBG_LINSOL_KLU 3       /* sparse KLU, analytic Jacobian */

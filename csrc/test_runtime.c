@@ -24,7 +24,7 @@
 
 /* The models here have no derivatives for forward sensitivities (fbg_model.dfdp ...). */
 #define NO_SENSITIVITIES {NULL, 0, NULL, NULL}, {NULL, 0, NULL, NULL}, {NULL, 0, NULL, NULL}, {NULL, 0, NULL, NULL}
-#define NO_LU {NULL, NULL, 0, 0, NULL, NULL, NULL}  /* no generated sparse LU */
+#define NO_LU {NULL, NULL, 0, 0, NULL, NULL, NULL, 0}  /* no generated sparse LU */
 
 /* ------------------------------------------------------------------ */
 /* Minimal test harness.  Counters are per "suite" object so threads can */

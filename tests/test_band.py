@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import fingerbg_compiler as fb
+from fingerbg_compiler import sparselu
 from fingerbg_compiler.simulation import ArgumentError
 
 
@@ -87,19 +88,21 @@ def expected_auto(jac) -> str:
     """The rule of choose_linear_solver (csrc/fbg_runtime.c), restated."""
     n, nnz = jac.n, jac.nnz
     upper, lower = jac.bandwidths()
+    plan = sparselu.plan(n, jac.row_indices(), [c for _, c, _ in jac.entries])
+    sparse = "lu" if plan is not None and plan.straight_line else "klu"  # the generated LU if straight-line
     if n < 12:
         return "dense"
     if n >= 25 and nnz <= 0.5 * n * n:
-        return "klu"
+        return sparse
     if 2 * (upper + lower) <= n:
         return "band"
-    return "klu" if n >= 17 and nnz <= 0.5 * n * n else "dense"
+    return sparse if n >= 17 and nnz <= 0.5 * n * n else "dense"
 
 
 def test_automatic_choice_follows_the_rule(banded, wide):
     cases = {"small": (fb.compile(mass_spring_chain(3)), "dense"), "banded": (banded, "band"),
-             "wide": (wide, "dense"), "large": (fb.compile(mass_spring_chain(25)), "klu"),
-             "wide, 20 states": (fb.compile(mass_spring_chain(10, interleaved=False)), "klu")}
+             "wide": (wide, "dense"), "large": (fb.compile(mass_spring_chain(25)), "lu"),
+             "wide, 20 states": (fb.compile(mass_spring_chain(10, interleaved=False)), "lu")}
     for name, (model, solver) in cases.items():
         assert expected_auto(model.equations.jacobian) == solver, name
         assert model.simulate(t_end=0.1).stats["linear_solver"] == solver, name

@@ -170,6 +170,15 @@ def test_examples_solve_to_rounding_and_agree_with_klu(examples, path, tmp_path)
     assert lu.stats["steps"] == pytest.approx(klu.stats["steps"], rel=0.15, abs=3)
 
 
+def test_auto_takes_the_straight_line_lu_where_klu_was(examples):
+    """choose_linear_solver: KLU's place goes to a straight-line generated LU; dense stays dense."""
+    tendon = examples["tendon_over_hooks"]
+    plan = sparselu.plan(len(tendon.state_names), tendon.info.jacobian_rows, tendon.info.jacobian_cols)
+    assert plan.straight_line
+    assert tendon.simulate(t_end=0.1, dt=0.01).stats["linear_solver"] == "lu"
+    assert examples["mass_spring_damper"].simulate(t_end=0.1, dt=0.01).stats["linear_solver"] == "dense"
+
+
 FALLBACK_MODEL = """fingerbg 1
 # An undamped mass and spring: x(t) = x0 cos(w t), w = sqrt(k/m).
 param m = 1.0
@@ -215,6 +224,7 @@ def test_lu_refused_without_a_generated_factorisation(fingerbg_cache, monkeypatc
 def test_fingers_agree_with_klu(fingerbg_cache, variant):
     """Scenario 1 (EDC 4 N, EIP 3 N ramped over 0.2 s), 0.3 s, at a tight tolerance."""
     model = fb.compile(REPO / "models" / "finger" / variant)
+    assert model.simulate(t_end=1e-3, dt=1e-3).stats["linear_solver"] == "klu"  # an op list: KLU is faster
     agree(model, 0.3, 1e-3, 1e-5, params={"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2}, rtol=1e-9, atol=1e-12,
           max_steps=10**7)
 
