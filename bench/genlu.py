@@ -7,7 +7,8 @@ half-way through the run, gamma = 1e-3; the minimum over rounds of its in-C timi
 time per step of whole simulations, KLU and the generated LU (and the other solvers on the small
 models) taking turns in one process, with the generated LU's fallbacks to KLU.
 
-    python bench/genlu.py [--rounds R] [--only finger|examples|chain]
+    python bench/genlu.py [--rounds R] [--only finger|examples|chain]   (--only: genlu_<part>.md/.json)
+    python bench/genlu.py --merge        (genlu.md/.json from the three parts)
 """
 from __future__ import annotations
 
@@ -214,7 +215,15 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--only", choices=["finger", "examples", "chain"])
+    parser.add_argument("--merge", action="store_true",
+                        help="write genlu.md and .json from the genlu_{examples,finger,chain}.json of --only runs")
     args = parser.parse_args(argv)
+    if args.merge:
+        rows = [r for part in ("examples", "finger", "chain")
+                for r in json.loads((OUT / f"genlu_{part}.json").read_text())]
+        (OUT / "genlu.json").write_text(json.dumps(rows, indent=1) + "\n")
+        (OUT / "genlu.md").write_text(report(rows))
+        return
     rows = [measure(*case, args.rounds) for case in cases(args.only)]
     OUT.mkdir(parents=True, exist_ok=True)
     suffix = f"_{args.only}" if args.only else ""
