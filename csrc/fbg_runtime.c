@@ -728,7 +728,8 @@ static int choose_linear_solver(const fbg_model *m, int requested, int upper, in
      * CPU time per step, solvers taking turns: straight-line LU against KLU 0.85x on
      * tendon_over_hooks (18 states, 82 operations) and 0.78x on the chain N=1 (22 states, 593),
      * while the op lists ran slower than KLU: 1.07x on the chain N=4 (82 states, 8,776
-     * operations), 1.10x on the planar finger (8,090) and 1.15x on the 3-D finger (44,656).  Below
+     * operations), 0.99x on the chain N=16 (34,372), 1.10x on the planar finger (8,090) and 1.06x
+ * on the 3-D finger (44,656; scenario 1).  Below
      * 12 states, where dense is taken, the straight-line LU was within the noise of dense. */
     int sparse = m->lu.factor != NULL && m->lu.straight_line ? FBG_LINSOL_LU : FBG_LINSOL_KLU;
     if (m->jacobian == NULL)
