@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .sequence import Assignment
+from .sequence import Assignment, prune
 
 OTHER, TIMED, MIXED = 0, 1, 2
 DERIVATIVE_OPS_LIMIT = 2000  # a larger third derivative is not emitted: the surface counts as MIXED
@@ -41,14 +41,23 @@ class SurfaceTimescales:
     derivatives: tuple[tuple[sp.Expr, sp.Expr, sp.Expr, sp.Expr], ...]
 
 
-def _expanded_roots(equations) -> list[sp.Expr]:
+def _expanded_roots(equations) -> list[sp.Expr | None]:
     """The root functions with the plain assignments before them substituted; a loop's unknowns
-    (LinearSolve, NewtonSolve) stay symbols, so a surface reading them is never TIMED."""
-    values: dict[sp.Symbol, sp.Expr] = {}
+    (LinearSolve, NewtonSolve) stay symbols, so a surface reading them is never TIMED.  None for a
+    root that reads no t through the plain assignments (its expansion would have no t): most
+    surfaces of a large model (contacts, tendon slack), whose expansion was most of the C
+    generation's time on the 3-D finger.  Only the assignments the other roots read are expanded."""
+    t = equations.time
+    with_time = set()  # targets of plain assignments that read t, directly or through earlier ones
     for step in equations.root_assignments:
+        if isinstance(step, Assignment) and any(s == t or s in with_time for s in step.expr.free_symbols):
+            with_time.add(step.target)
+    reads_time = [any(s == t or s in with_time for s in g.free_symbols) for g in equations.roots]
+    values: dict[sp.Symbol, sp.Expr] = {}
+    for step in prune(list(equations.root_assignments), [g for g, r in zip(equations.roots, reads_time) if r]):
         if isinstance(step, Assignment):
             values[step.target] = step.expr.xreplace(values)
-    return [g.xreplace(values) for g in equations.roots]
+    return [g.xreplace(values) if r else None for g, r in zip(equations.roots, reads_time)]
 
 
 def _rational_in(g: sp.Expr, t: sp.Symbol) -> bool:
@@ -68,16 +77,23 @@ def surface_timescales(equations) -> SurfaceTimescales:
     constants = {p.symbol for p in equations.parameters}
     kinds, timed, derivatives = [], [], []
     for g in _expanded_roots(equations):
+        if g is None:  # no t in it
+            kinds.append(OTHER)
+            continue
         symbols = g.free_symbols
         others = {s for s in symbols - constants - {t} if not s.name.startswith("mode[")}
-        linear_in_t = t not in symbols or sp.diff(g, t, 2) == 0
-        if linear_in_t:
+        if others and _rational_in(g, t):
+            # A rational function of t (a ramped activation and the states) has a bounded number of
+            # crossings through its t part; a transcendental one (sin(w t) - x) can switch at any rate.
+            # (Asked first: a linear one is OTHER too, and the second derivative of a large surface
+            # was 10 s of the 3-D finger's C generation.)
+            kinds.append(OTHER)
+            continue
+        if t not in symbols or sp.diff(g, t, 2) == 0:  # linear in t
             kinds.append(OTHER)
             continue
         if others:
-            # A rational function of t (a ramped activation and the states) has a bounded number of
-            # crossings through its t part; a transcendental one (sin(w t) - x) can switch at any rate.
-            kinds.append(OTHER if _rational_in(g, t) else MIXED)
+            kinds.append(MIXED)
             continue
         d1 = sp.diff(g, t)
         d2 = sp.diff(d1, t)
