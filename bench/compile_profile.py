@@ -20,8 +20,6 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import sympy as sp
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 
@@ -55,8 +53,8 @@ def instrument() -> None:
         setattr(model, name, timed(label, getattr(model, name)))
     equations.derive_jacobian = timed("  analytic Jacobian (all)", equations.derive_jacobian)
     jacobian.forward_gradients = timed("    forward differentiation", jacobian.forward_gradients)
-    sp.cse = timed("  sympy.cse (share_subexpressions)", sp.cse)
-    sequence.sp.cse = sp.cse
+    sequence.tree_cse = timed("  tree_cse (share_subexpressions)", sequence.tree_cse)
+    codegen.surface_timescales = timed("  surface_timescales", codegen.surface_timescales)
     codegen._Printer.doprint = timed("  sympy C printing", codegen._Printer.doprint)
     simulation.Simulator.__init__ = timed("Model(): parameter defaults", simulation.Simulator.__init__)
     build._compile = timed("  C compiler (cffi, gcc)", build._compile)
@@ -77,16 +75,18 @@ def main() -> None:
     start = cpu()
     if profiler:
         profiler.enable()
-    fb.compile(text, cache_dir=tempfile.mkdtemp(prefix="fbg-profile-"))
+    compiled = fb.compile(text, cache_dir=tempfile.mkdtemp(prefix="fbg-profile-"))
     if profiler:
         profiler.disable()
     total = cpu() - start
     print(f"compile({name}): {total:.2f} s CPU (gcc included)")
     order = ["parse", "flatten", "bond graph", "causality", "state equations (all)", "  analytic Jacobian (all)",
-             "    forward differentiation", "  sympy.cse (share_subexpressions)", "C generation (all)",
-             "  sympy C printing", "build_library: cffi + gcc", "  C compiler (cffi, gcc)", "Model(): parameter defaults"]
+             "    forward differentiation", "  tree_cse (share_subexpressions)", "C generation (all)",
+             "  sympy C printing", "  surface_timescales", "build_library: cffi + gcc", "  C compiler (cffi, gcc)", "Model(): parameter defaults"]
     for label in order:
         print(f"  {label:40s} {spent[label]:7.2f} s  {100 * spent[label] / total:5.1f} %  ({calls[label]} calls)")
+    print("  wall seconds by stage (model.compile_times):",
+          ", ".join(f"{k} {v:.1f}" for k, v in compiled.compile_times.items()))
     if profiler:
         pstats.Stats(profiler).sort_stats("tottime").print_stats(25)
 
