@@ -72,6 +72,11 @@ COMPILE_FLAGS = ["-O2", "-g0", "-std=c99", "-fno-math-errno"]
 # while the right-hand side, the Jacobian and whole simulations run as fast as with -O2
 # (straight-line code; bench/results/compile_flags.md).
 LARGE_SOURCE_BYTES = 200_000
+# ... and without gcc's dead-store elimination (both passes), which finds nothing to remove in the
+# generated code (straight-line constants; every store into v[] or an output is read later) but
+# walks the aliases of every store: gcc's CPU time on a Jacobian unit of the chain N = 8 4.8 -> 3.9 s,
+# the machine code identical (objdump of each unit compared; bench/results/compile_profile.md).
+LARGE_SOURCE_EXTRA_FLAGS = ["-fno-dse", "-fno-tree-dse"]
 # Generated C larger than this has its part functions (codegen.PART_SIZE steps each) compiled as
 # separate translation units, one C compiler per core, before cffi builds the rest: gcc is about
 # half of a large model's cold compile, and one translation unit keeps one core busy.
@@ -245,7 +250,7 @@ def runtime_cdef() -> str:
 def compile_flags(source: CSource) -> list[str]:
     """The C compiler flags for this model's library (see LARGE_SOURCE_BYTES)."""
     if len(source.code) > LARGE_SOURCE_BYTES:
-        return ["-O1" if flag == "-O2" else flag for flag in COMPILE_FLAGS]
+        return ["-O1" if flag == "-O2" else flag for flag in COMPILE_FLAGS] + LARGE_SOURCE_EXTRA_FLAGS
     return list(COMPILE_FLAGS)
 
 

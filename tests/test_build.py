@@ -438,7 +438,26 @@ def test_compile_flags_by_source_size(msd):
     huge = CSource(" " * (build.LARGE_SOURCE_BYTES + 1), "", 0, 0, 0)
     flags = build.compile_flags(huge)
     assert "-O1" in flags and "-O2" not in flags and "-g0" in flags
+    assert set(build.LARGE_SOURCE_EXTRA_FLAGS) <= set(flags) and not set(build.LARGE_SOURCE_EXTRA_FLAGS) & set(small)
     assert build.COMPILE_FLAGS == small  # the default list itself is unchanged
+
+
+@pytest.mark.skipif(subprocess.run(["which", "objdump"], capture_output=True).returncode != 0, reason="no objdump")
+def test_large_source_flags_change_no_machine_code(msd, tmp_path):
+    """The flags a large model gets besides -O1 only save the C compiler time: the generated code
+    compiles to the same machine code with and without them (objdump of the object files)."""
+    from fingerbg_compiler.resources import resource_dir
+
+    (tmp_path / "model.c").write_text(msd.source.code)
+    listings = []
+    for extra in ([], build.LARGE_SOURCE_EXTRA_FLAGS):
+        obj = tmp_path / f"model{len(listings)}.o"
+        subprocess.run(build._compiler() + ["-c"] + build.BASE_FLAGS + build.MODEL_FLAGS + ["-O1", "-g0", "-std=c99",
+                       "-fno-math-errno"] + extra + [f"-I{resource_dir('csrc')}", str(tmp_path / "model.c"),
+                       "-o", str(obj)], check=True)
+        dump = subprocess.run(["objdump", "-d", str(obj)], capture_output=True, text=True, check=True).stdout
+        listings.append(dump.split("\n", 2)[2])  # (the first lines name the file)
+    assert listings[0] == listings[1] and "model_rhs" in listings[0]
 
 
 @pytest.mark.slow
