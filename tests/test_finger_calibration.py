@@ -75,18 +75,26 @@ def test_ratio_in_the_band_in_three_held_postures(table):
     check(variant, len(inside) >= 3, [(r["MCP_deg"], r["PIP_deg"], r["load"], round(r["TE_per_ES"], 3)) for r in rows])
 
 
-@pytest.mark.xfail(strict=True, reason="not reached (issue 16 item 6): the slip forces rise as the IP joints flex "
-                   "(planar, EIP 4 N, MCP 0: T_TE 2.70, 2.99, 3.84 N at IP 0, 30, 60 deg): the nodes over the PIP and "
-                   "DIP press on the bone, and the model has no tissue that takes force there (Lee's dissipation)")
 def test_the_slip_forces_fall_with_ip_flexion(table):
+    """Lee's (L2), at MCP 0 and 45 deg under each load: T_TE and T_ES fall from IP 0 to 30 to 60 deg."""
     variant, rows = table
+    rising = []
     for mcp in (0, 45):
         for load in cal.LOADS:
-            series = [r for r in rows if r["MCP_deg"] == mcp and r["load"] == load]
-            series.sort(key=lambda r: r["PIP_deg"])
+            series = sorted((r for r in rows if r["MCP_deg"] == mcp and r["load"] == load), key=lambda r: r["PIP_deg"])
             for slip in ("T_TE", "T_ES"):
                 values = [r[slip] for r in series]
-                assert all(b < a for a, b in zip(values, values[1:])), (variant, mcp, load, slip, values)
+                if not all(b < a for a, b in zip(values, values[1:])):
+                    rising.append((mcp, load, slip, [round(v, 3) for v in values]))
+    check(variant, not rising, rising)
+
+
+def test_mcp_flexion_lowers_the_slip_forces_by_more_than_30_percent(table):
+    """Lee's (L3): with the IP joints straight, MCP 45 deg against MCP 0, under each load."""
+    variant, rows = table
+    at = {(r["MCP_deg"], r["load"]): r for r in rows if r["PIP_deg"] == 0}
+    falls = {(load, slip): at[(45, load)][slip] / at[(0, load)][slip] for load in cal.LOADS for slip in ("T_TE", "T_ES")}
+    check(variant, all(f < 0.7 for f in falls.values()), {k: round(v, 3) for k, v in falls.items()})
 
 
 def test_held_state_is_the_rest_of_a_stiffly_held_simulation(finger):

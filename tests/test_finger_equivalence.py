@@ -29,7 +29,11 @@ The one allowance left: T_ES and T_TE with FDP alone, 1e-7.  The rewrite's right
 from the reference's by rounding (up to 3e-13 N in a node's force of about 1 N: the point ports'
 1-junctions change the order of the terms of that sum), and at 1e-12 / 1e-14 the 3-D T_ES of FDP
 alone then differs by 1.1e-8 (planar: T_TE 9.3e-10; every other output of either run <= 1e-9).
-An intended change of the finger's equations replaces the reference files, in a commit of its own."""
+An intended change of the finger's equations replaces the reference files, in a commit of its own.
+
+The retinacular tissue (issue 16: finger.bg's structural `tissue`, table tissues) is a structure the
+reference does not have: the rewrite is compared with it off (define tissue = false), which leaves every
+other equation as it was."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -48,6 +52,7 @@ FORCES = ("F_EDC", "F_EIP", "F_LUM", "F_DI", "F_PI", "F_FDP", "F_FDS")
 RUNS = {"scenario1": {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2},
         "FDP_alone": {"F_FDP": 10.0, "t_ramp": 0.2}}
 TOLERANCES = dict(rtol=1e-12, atol=1e-14)  # see the docstring
+WITHOUT_TISSUE = {"tissue": False}  # see the docstring
 
 
 # Issue 16's calibration changed these defaults (models/finger/calibrate.py); the reference is run at its own
@@ -63,7 +68,7 @@ def reference_values(ref) -> dict:
 @pytest.fixture(scope="module", params=sorted(FILES))
 def pair(request):
     name = FILES[request.param]
-    return request.param, fb.compile(FINGER / name), fb.compile(REFERENCE / name)
+    return request.param, fb.compile(FINGER / name, define=WITHOUT_TISSUE), fb.compile(REFERENCE / name)
 
 
 def test_same_interface(pair):

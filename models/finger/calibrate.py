@@ -21,22 +21,26 @@ The model's analogue of Lee's protocol (`held_split`):
     ab/adduction held at 0 too);
   * loads: EDC alone 4 N, EIP alone 4 N, both 4 N each (about 10 % of their maximal forces).
 
-The fit (`calibrate`): fingerbg_compiler.fit(kind="steady_state") of the band stiffnesses named in
+The fits.  (1) `calibrate`: fingerbg_compiler.fit(kind="steady_state") of the band stiffnesses named in
 FITTED, within the bounds in finger.bg, to the output TE_per_ES = 1.7 (weight 1/0.15: Lee's accepted
-band 1.4-2.0 is +-2 sigma) under the three loads in the postures of FIT_POSTURES.  The range-of-motion
-law (A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
+band 1.4-2.0 is +-2 sigma) under the three loads in the postures of FIT_POSTURES (made without the tissue).
+(2) `calibrate_tissue`: the retinacular tissue's stiffnesses and recruitment exponent (finger.bg, table
+tissues) by least squares to (L1)-(L3) across postures (see TISSUE_FITTED).  The range-of-motion law
+(A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
 
     python models/finger/calibrate.py [--variant planar|3d|both] [--out results/] [--no-fit] [--neutral]
+                                      [--tissue] [--max-nfev N]
 
 writes results/calibration_<variant>.csv (the ratio table) and prints the fit, the table and the worst
-overshoot.
+overshoot (`--tissue`: fit (2) instead of (1)).
 
-Measured at the file's values (2026-12-17, load ~7 on 2 cores): planar T_TE/T_ES 1.67-1.74 at MCP 0 and IP
-0-60 deg under all three loads, 1.76-1.85 at MCP 45 (2.67 at IP 60 under both; EDC alone at MCP 45, IP 0
-not solved on the loading's branch); 3-D 0.80-0.92 under one tendon, 1.64-1.72 under both, many MCP-45
-postures not solved.  The slip forces RISE with IP flexion in both variants (Lee: they fall), and MCP
-flexion raises them: the model has no tissue that takes force off the network (see the report in the
-tracker).  Worst overshoot under 15 N: 2.0 deg planar, 2.2 deg 3-D.
+Measured at the file's values, with the tissue (2026-12-17, load ~15 on 2 cores), planar: T_TE/T_ES
+1.66-1.79 in all 18 held cells (MCP 0/45, IP 0/30/60, EDC, EIP, both); T_TE under EDC 4 N 1.95, 1.85, 1.66
+N at IP 0, 30, 60 (MCP 0), T_ES 1.17, 1.10, 0.97 N; MCP 45 with IP 0 lowers both by 40 % (both tendons:
+36-38 %); worst overshoot under 15 N 0.58 deg (MCP under EDC).  The fit (2), planar, from k_SB 3e3, k_CT
+2e3, k_TR 5e3, n 4: 15 evaluations of 3 held postures, residuals (-0.19, 0.04, 0.005, 0.004).  Without the
+tissue (define tissue = false) the slip forces rose with IP flexion (T_TE 2.69 -> 3.84 N) and with MCP
+flexion (4.20 N at MCP 45).
 """
 from __future__ import annotations
 
@@ -186,6 +190,57 @@ def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False
                   t=GUESS_RUN["t_end"], **options)
 
 
+# The tissue (finger.bg, table tissues): Lee's (L2) and (L3) compare postures, which fit()'s data (one output
+# per experiment) cannot say, so its stiffnesses are fitted by scipy.optimize.least_squares to four numbers
+# of those statements, under EDC 4 N: T_TE/T_ES = 1.7 at IP 0 and at IP 60 deg (MCP 0; L1), T_TE at IP 60 =
+# TISSUE_IP_FALL x T_TE at IP 0 (L2: "falls"; a 15 % fall, chosen to stand clear of the solver's 1e-3), and
+# T_TE at MCP 45 = TISSUE_MCP_FALL x T_TE at MCP 0 (IP 0; L3: "more than 30 %"; 40 % chosen).  The recruitment
+# exponent is one for CT and TR; SB's is fixed (its one statement fixes one number).
+TISSUE_FITTED = ("k_SB", "k_CT", "k_TR", "n_CT")  # n_TR = n_CT
+TISSUE_BOUNDS = {"k_SB": (2e2, 2e4), "k_CT": (1e3, 1e5), "k_TR": (1e3, 1e5), "n_CT": (1.0, 8.0)}
+TISSUE_IP_FALL = 0.85
+TISSUE_MCP_FALL = 0.60
+TISSUE_POSTURES = {"ext": (0, 0, 0), "ip60": (0, 60, 60), "mcp45": (45, 0, 0)}
+
+
+def tissue_params(x) -> dict:
+    values = dict(zip(TISSUE_FITTED, x))
+    return values | {"n_TR": values["n_CT"]}
+
+
+def tissue_residuals(model, x, log=print) -> np.ndarray:
+    params = tissue_params(x)
+    try:
+        ss = {k: held_split(model, posture, "EDC", params) for k, posture in TISSUE_POSTURES.items()}
+    except fb.FingerbgError as exc:
+        log(f"   {params}: not solved ({str(exc)[:80]})")
+        return np.full(4, 10.0)
+    ratio = {k: s["T_TE"] / max(s["T_ES"], 1e-6) for k, s in ss.items()}
+    r = np.array([(ratio["ext"] - RATIO) / RATIO_SIGMA, (ratio["ip60"] - RATIO) / RATIO_SIGMA,
+                  (ss["ip60"]["T_TE"] / ss["ext"]["T_TE"] - TISSUE_IP_FALL) / 0.05,
+                  (ss["mcp45"]["T_TE"] / ss["ext"]["T_TE"] - TISSUE_MCP_FALL) / 0.05])
+    log(f"   {({k: round(v, 4) for k, v in params.items()})}: residuals {np.round(r, 3)}", flush=True)
+    return r
+
+
+def calibrate_tissue(model, max_nfev: int = 60):
+    """least_squares of TISSUE_FITTED (log k) to Lee's statements, from the file's values: (x, result)."""
+    from scipy.optimize import least_squares
+
+    def unpack(z):
+        return [math.exp(v) if name.startswith("k_") else v for name, v in zip(TISSUE_FITTED, z)]
+
+    def pack(values):
+        return [math.log(v) if name.startswith("k_") else v for name, v in zip(TISSUE_FITTED, values)]
+
+    lo = pack([TISSUE_BOUNDS[n][0] for n in TISSUE_FITTED])
+    hi = pack([TISSUE_BOUNDS[n][1] for n in TISSUE_FITTED])
+    z0 = np.clip(pack([model.defaults[n] for n in TISSUE_FITTED]), lo, hi)
+    result = least_squares(lambda z: tissue_residuals(model, unpack(z)), z0, bounds=(lo, hi), diff_step=1e-3,
+                           max_nfev=max_nfev, x_scale=1.0)
+    return tissue_params(unpack(result.x)), result
+
+
 def overshoot(model, params: dict | None = None, load: float = OVERSHOOT_LOAD, t_end: float = 0.6) -> dict:
     """The largest excursion past its range-of-motion limit of each joint [deg] (negative: inside) with
     `load` on each single tendon (ramped over 0.1 s, held to t_end), by tendon."""
@@ -210,9 +265,16 @@ def write_rows(rows: list[dict], path: Path) -> Path:
     return path
 
 
-def report(variant: str, model, out: Path, do_fit: bool, neutral: bool = False, max_nfev: int | None = None) -> dict:
+def report(variant: str, model, out: Path, do_fit: bool, neutral: bool = False, max_nfev: int | None = None,
+           tissue: bool = False) -> dict:
     summary = {"variant": variant}
-    if do_fit:
+    if do_fit and tissue:
+        began = time.perf_counter()
+        values, result = calibrate_tissue(model, max_nfev=max_nfev or 60)
+        summary |= {"tissue_fit": values, "fit_seconds": time.perf_counter() - began}
+        print(f"[{variant}] tissue: {values} ({result.nfev} evaluations, residuals {np.round(result.fun, 3)}); "
+              f"the table below is at the file's values", flush=True)
+    elif do_fit:
         began = time.perf_counter()
         result = calibrate(model, neutral=neutral, max_nfev=max_nfev)
         summary["fit"] = result
@@ -240,9 +302,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--neutral", action="store_true", help="start the fit at EA for every band (as first made; "
                    "planar: 40 evaluations, ~8 min on a loaded 2-core machine)")
     p.add_argument("--max-nfev", type=int, default=None, help="cap on the fit's evaluations")
+    p.add_argument("--tissue", action="store_true", help="fit the retinacular tissue (calibrate_tissue) instead "
+                   "of the band stiffnesses (planar: 15 evaluations, ~15 min on a loaded 2-core machine)")
     args = p.parse_args(argv)
     variants = ("planar", "3d") if args.variant == "both" else (args.variant,)
-    return [report(v, compile_variant(v), args.out, not args.no_fit, args.neutral, args.max_nfev) for v in variants]
+    return [report(v, compile_variant(v), args.out, not args.no_fit, args.neutral, args.max_nfev, args.tissue)
+            for v in variants]
 
 
 if __name__ == "__main__":
