@@ -32,8 +32,8 @@ alone then differs by 1.1e-8 (planar: T_TE 9.3e-10; every other output of either
 An intended change of the finger's equations replaces the reference files, in a commit of its own.
 
 The retinacular tissue (issue 16: finger.bg's structural `tissue`, table tissues) is a structure the
-reference does not have: the rewrite is compared with it off (define tissue = false), which leaves every
-other equation as it was."""
+reference does not have: the rewrite is compared with it off (its default, given explicitly here), which
+leaves every other equation as it was."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -9,6 +9,9 @@ and blame force dissipation into the surrounding structures for (L2) and (L3).  
 constraint beside them: with 15 N on any single tendon no joint passes its range of motion by more
 than 3 degrees.  Nothing else is fitted to.
 
+The finger is compiled with its retinacular tissue (DEFINE: finger.bg's structural `tissue`, off by
+default because the tether has no gliding and is made for held postures).
+
 The model's analogue of Lee's protocol (`held_split`):
   * the specimen set in the posture: th_<joint>0 = the posture, so that its network starts taut and
     unloaded there.  (The model has no lateral-band migration or hood gliding, which keep the real
@@ -76,8 +79,11 @@ OVERSHOOT_LIMIT_DEG = 3.0
 OVERSHOOT_LOAD = 15.0  # N on a single tendon
 
 
-def compile_variant(variant: str):
-    return fb.compile(MODEL_FILES[variant])
+DEFINE = {"tissue": True}  # the finger with its retinacular tissue (finger.bg: made for Lee's held postures)
+
+
+def compile_variant(variant: str, define: dict | None = None):
+    return fb.compile(MODEL_FILES[variant], define=DEFINE if define is None else define)
 
 
 def joint_states(model) -> dict:

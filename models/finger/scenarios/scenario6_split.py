@@ -4,7 +4,7 @@ Lee et al. 2008 (J Biomech Eng 130:051014) held cadaver index fingers in a set o
 EDC and EIP with a constant force: the terminal : central slip force ratio stayed at about 1.7 : 1,
 and the force reaching each slip fell as the IP joints flexed.  Here the finger is held the same way
 (models/finger/calibrate.py's `held_split`: the specimen set in the posture, frictionless, the joints
-held by Model.steady_state(fixed=...)) at IP angles (PIP = DIP) from 0 to --ip-max, with the MCP at
+held by Model.steady_state(fixed=...); the finger with its retinacular tissue, finger.bg's define tissue) at IP angles (PIP = DIP) from 0 to --ip-max, with the MCP at
 each --mcp angle, under EDC alone, EIP alone and both (4 N each).  Writes scenario6_split_<variant>.csv
 (one row per posture and load) and scenario6_split_<variant>.png, for both variants unless --variant
 is given.
@@ -36,7 +36,7 @@ def main(argv=None) -> dict:
     for variant in variants:
         args.variant = variant
         with sc.Timer() as timer:
-            finger = sc.setup(args)
+            finger = sc.setup(args, define=calibrate.DEFINE if args.model is None else None)
             ips = np.linspace(0.0, args.ip_max, max(args.points, 2))
             postures = [(float(m), float(a), float(a)) for m in args.mcp for a in ips]
             rows = calibrate.split_table(finger.model, postures=postures)

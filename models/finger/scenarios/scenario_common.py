@@ -94,12 +94,13 @@ def model_path(variant: str, override: Path | None = None) -> tuple[Path, str]:
 _COMPILED: dict = {}
 
 
-def compile_model(path: Path):
-    """Compile once per process (the C library is also cached on disk by the compiler)."""
-    key = (str(Path(path).resolve()), os.path.getmtime(path))
+def compile_model(path: Path, define: dict | None = None):
+    """Compile once per process (the C library is also cached on disk by the compiler); `define`: the
+    model's structural options (finger.bg's tissue)."""
+    key = (str(Path(path).resolve()), os.path.getmtime(path), tuple(sorted((define or {}).items())))
     if key not in _COMPILED:
         t0 = time.perf_counter()
-        _COMPILED[key] = fb.compile(Path(path))
+        _COMPILED[key] = fb.compile(Path(path), define=define)
         log(f"compiled {path} in {time.perf_counter() - t0:.1f} s "
             f"({len(_COMPILED[key].state_names)} states, {len(_COMPILED[key].output_names)} outputs)")
     return _COMPILED[key]
@@ -183,11 +184,11 @@ class Finger:
         return self.out / name
 
 
-def setup(args: argparse.Namespace) -> Finger:
+def setup(args: argparse.Namespace, define: dict | None = None) -> Finger:
     path, variant = model_path(args.variant, args.model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    model = compile_model(path)
+    model = compile_model(path, define)
     if args.model is not None:  # another model file: its variant from its outputs
         variant = "3d" if "MCP_z" in model.output_names else "planar"
     if args.topology is not None:
