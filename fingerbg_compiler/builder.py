@@ -580,6 +580,7 @@ class ModelBuilder(_Body):
         library = Library(errors)
         library.add_file(ast.ModelFile("<string>", ast.LANGUAGE_VERSION, (), (), (), (), imports=(declaration,)),
                          ())
+        library.check_resolved()
         if errors.diagnostics:
             first = errors.diagnostics[0]
             errors.diagnostics[0] = Diagnostic(first.message, first.location,

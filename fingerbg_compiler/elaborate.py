@@ -309,6 +309,7 @@ class Library:
         self.files: dict[Path, ast.ModelFile] = {}
         self.definitions: dict[str, tuple[ast.Definition, str]] = {}
         self.connectors: dict[str, ast.ConnectorDecl] = {}
+        self.unresolved: list[ast.Specialisation] = []  # `model B = A(...)` whose A is not known yet
 
     def load(self, written: str, base: Path, location: Location, what: str) -> ast.ModelFile | None:
         target = find_import(written, base)
@@ -338,6 +339,7 @@ class Library:
             if first.location != c.location:
                 self.errors.error(f"duplicate connector '{c.name}'", c.location,
                                   notes=[("first declared here", first.location)])
+        self.unresolved += file.specialisations
         for imp in file.imports:
             target = find_import(imp.path, _base_of(file.path))
             if target is not None and target in chain:
@@ -357,6 +359,35 @@ class Library:
                                   "for a model body)", first.location, notes=[("imported here", imp.location)])
                 continue
             self.add_file(imported, chain + (target,))
+        self.resolve(file.path)
+
+    def resolve(self, path: str) -> None:
+        """Each specialisation whose base definition is known becomes a definition (its base may be
+        another specialisation, or come from a file imported later)."""
+        progress = True
+        while progress:
+            progress = False
+            for sp in list(self.unresolved):
+                if sp.base in self.definitions:
+                    self.unresolved.remove(sp)
+                    self.add_definition(specialised(sp, self.definitions[sp.base][0], self.errors), path)
+                    progress = True
+
+    def check_resolved(self) -> None:
+        """The specialisations of no known definition (an unknown base, or a cycle), each at its line."""
+        names = {sp.name: sp for sp in self.unresolved}
+        for sp in self.unresolved:
+            chain, last = [sp.name], sp
+            while last.base in names and last.base not in chain:
+                chain.append(last.base)
+                last = names[last.base]
+            if last.base in chain:
+                self.errors.error(f"specialisation cycle: {' -> '.join(chain + [last.base])}", sp.location)
+            else:
+                through = f" (through {' -> '.join(chain)})" if len(chain) > 1 else ""
+                self.errors.error(f"cannot specialise '{last.base}': no definition of that name is imported"
+                                  + through, sp.location)
+        self.unresolved.clear()
 
     def add_definition(self, d: ast.Definition, path: str) -> None:
         from .flatten import PRIMITIVE_KINDS
@@ -368,6 +399,41 @@ class Library:
                               notes=[("first defined here", self.definitions[d.name][0].location)])
         else:
             self.definitions[d.name] = (d, path)
+
+
+def specialised(sp: ast.Specialisation, base: ast.Definition, errors: ErrorCollector) -> ast.Definition:
+    """`model B = A(x = v, ...)`: A named B, with the defaults of its parameters, inputs or structural
+    parameters x replaced by v (read in A's own scope, like the default it replaces)."""
+    given: dict[str, ast.Argument] = {}
+    for a in sp.arguments:
+        if a.name in given:
+            errors.error(f"'{a.name}' is set twice", a.location, notes=[("first set here", given[a.name].location)])
+        given.setdefault(a.name, a)
+    found = set()
+
+    def replaced(st):
+        if isinstance(st, ast.ForBlock):
+            return dataclasses.replace(st, body=tuple(map(replaced, st.body)))
+        if isinstance(st, ast.IfBlock):
+            return dataclasses.replace(st, branches=tuple((c, tuple(map(replaced, b))) for c, b in st.branches))
+        a = given.get(getattr(st, "name", None))
+        if a is None or getattr(st, "array", ()):
+            return st
+        if isinstance(st, ast.StructuralDecl):
+            found.add(a.name)
+            return dataclasses.replace(st, value=a.value)
+        if isinstance(st, (ast.ParamDecl, ast.InputDecl)):
+            found.add(a.name)
+            return dataclasses.replace(st, default=a.value)
+        return st
+
+    fields = {kind: tuple(map(replaced, getattr(base, kind))) for kind in ("params", "inputs", "structure")}
+    for name, a in given.items():
+        if name not in found:
+            errors.error(f"'{base.name}' has no parameter, input or structural parameter '{name}' (a "
+                         "specialisation sets the defaults of those)", a.location,
+                         notes=[(f"'{base.name}' is defined here", base.location)])
+    return dataclasses.replace(base, name=sp.name, location=sp.location, **fields)
 
 
 def source_files(text: str, name: str) -> list[tuple[str, str]] | None:
@@ -944,6 +1010,7 @@ def elaborate(model: ast.ModelFile, define: dict | None = None) -> ast.ModelFile
     start = Path(model.path).resolve() if model.path != "<string>" else Path("<string>")
     work.library.add_file(model, (start,))
     bodies = _included(model, work)
+    work.library.check_resolved()
     errors.raise_if_any()
     overrides = _parse_define(define)
     statements, env = [], {}

@@ -326,6 +326,17 @@ class Definition:
 
 
 @dataclass(frozen=True)
+class Specialisation:
+    """`model HingeIn = Hinge(copies = false)`: the definition `base` with the defaults of some of its
+    parameters, inputs and structural parameters replaced (each value is read in `base`'s own scope)."""
+
+    name: str
+    base: str
+    arguments: tuple[Argument, ...]
+    location: Location
+
+
+@dataclass(frozen=True)
 class ImportDecl:
     path: str  # as written, relative to the importing file
     location: Location
@@ -392,6 +403,7 @@ class ModelFile:
     invariants: tuple[InvariantDecl, ...] = ()
     connectors: tuple[ConnectorDecl, ...] = ()
     inputs: tuple[InputDecl, ...] = ()  # top-level inputs of the model
+    specialisations: tuple[Specialisation, ...] = ()  # resolved into definitions by elaborate.py
 
 
 # ---------------------------------------------------------------- parsing
@@ -610,10 +622,12 @@ class _Builder:
                 f"{LANGUAGE_VERSION}",
                 self.src.of_token(version_token),
             )
-        definitions, imports, includes, statements, connectors = [], [], [], [], []
+        definitions, imports, includes, statements, connectors, specialisations = [], [], [], [], [], []
         for st in tree.children[1:]:
             if st.data == "definition":
                 definitions.append(self.definition(st))
+            elif st.data == "specialisation":
+                specialisations.append(self.specialisation(st))
             elif st.data == "connector":
                 connectors.append(self.connector(st))
             elif st.data == "import_":
@@ -628,7 +642,16 @@ class _Builder:
         return ModelFile(self.src.path, LANGUAGE_VERSION, body["params"], body["elements"], body["bonds"], body["outputs"],
                          tuple(definitions), tuple(imports), body["signals"], body["states"], body["ders"],
                          body["options"], body["structure"], tuple(includes), body["invariants"],
-                         tuple(connectors), body["inputs"])
+                         tuple(connectors), body["inputs"], tuple(specialisations))
+
+    def specialisation(self, st: lark.Tree) -> Specialisation:
+        name, base, args = st.children
+        arguments = self.arguments(args)
+        for a in arguments:
+            if not isinstance(a, Argument) or "." in a.name or "{" in a.name:
+                raise ModelError("a specialisation sets parameters by name (`model HingeIn = Hinge(copies = "
+                                 "false)`): no groups, templates or port members", a.location)
+        return Specialisation(str(name), str(base), arguments, self.src.of_token(name))
 
     def connector(self, st: lark.Tree) -> ConnectorDecl:
         name, dimension, *members = st.children

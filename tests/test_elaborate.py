@@ -460,3 +460,68 @@ Finger finger()
     assert "m.bg:15:12: note: in instance 'finger.tendon[1]' of Tendon" in message, message
     assert "m.bg:21:8: note: in instance 'finger' of Finger" in message, message
     assert "m.bg:10:7: error: the r of the port 'hook.a' is given by nothing it is connected to" in message, message
+
+
+# ---------------------------------------------------------------- specialisations
+
+
+# An RC decay whose resistance is either a parameter or an input (the `inputs` choice of the library's
+# copies/inputs definitions); the specialisations set defaults, read in the definition's own scope.
+DECAY = """fingerbg 1
+model Decay(a)
+    structural given = false
+    param r = 1
+    param c = 2
+    if given
+        input rr = 5
+    else
+        param rr = r
+    end
+    C cap(capacitance = c, q0 = 1)
+    R res(resistance = rr)
+    0 j
+    a -> j -> cap, res
+    output u = cap.q
+end
+model Slow = Decay(c = 3*r)
+model SlowGiven = Slow(given = true)
+Slow s()
+SlowGiven d(rr = 4)
+Decay p(c = 3)
+for i in 1:3
+    Sf ground{i}(f = 0)    # each port held still
+end
+ground1 -> s.a
+ground2 -> d.a
+ground3 -> p.a
+"""
+
+
+def test_a_specialisation_sets_defaults_in_the_definitions_own_scope():
+    model = elaborated(DECAY)
+    definitions = {d.name: d for d in model.definitions}
+    assert sorted(definitions) == ["Decay", "Slow", "SlowGiven"]
+    assert [i.name for i in definitions["SlowGiven"].inputs] == ["rr"]
+    assert [p.name for p in definitions["SlowGiven"].params] == ["r", "c"]
+    result = fb.compile(DECAY).simulate(t_end=6.0, dt=6.0, rtol=1e-10, atol=1e-12)
+    # tau = rr c: Slow's c = 3 r = 3 (the default of r, 1), so tau = 3, as Decay with c = 3 written out;
+    # SlowGiven (given = true) reads its resistance from the instance's binding of the input, 4: tau = 12
+    assert result["s.u"][-1] == pytest.approx(np.exp(-6.0 / 3.0), rel=1e-7)
+    assert result["s.u"][-1] == result["p.u"][-1]
+    assert result["d.u"][-1] == pytest.approx(np.exp(-6.0 / 12.0), rel=1e-7)
+    # an instance still overrides what the specialisation set
+    assert fb.load_equations(DECAY.replace("Slow s()", "Slow s(c = 5)")).parameters[1].default == 5
+
+
+@pytest.mark.parametrize("written, where, words", [
+    ("model Slow = Decay(R = 3*r)", "m.bg:17:20", "'Decay' has no parameter, input or structural parameter 'R'"),
+    ("model Slow = Decay(c = 3*r, c = 1)", "m.bg:17:29", "'c' is set twice"),
+    ("model Slow = Dekay(c = 3*r)", "m.bg:17:7", "cannot specialise 'Dekay': no definition of that name is imported"),
+    ("model Slow = SlowGiven(c = 3*r)", "m.bg:17:7", "specialisation cycle: Slow -> SlowGiven -> Slow"),
+    ("model Slow = Decay(a.r = 3*r)", "m.bg:17:20", "a specialisation sets parameters by name"),
+    ("model Slow = Decay(r = 3*c)", "m.bg:17:26", "unknown name 's.c' in the default of parameter 's.r' (it may use "
+                                               "earlier parameters only)"),
+])
+def test_specialisation_errors_name_the_place(written, where, words):
+    message = error_of(DECAY.replace("model Slow = Decay(c = 3*r)", written))
+    assert f"{where}: error: {words}" in message, message

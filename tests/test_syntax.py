@@ -496,3 +496,17 @@ def test_units_of_every_sign_unit_algebra_uses_parse():
     for unit in ("N*m/rad", "kg m^2", "m/s^2", "-", "1/s", "N/m^2.5", "µm", "Ω", "°C", "%", "(N*m)^-1", "deg_C"):
         (output,) = parse_model(f"fingerbg 1\noutput y = t [{unit}]\n", "u.bg").outputs
         assert output.unit == unit
+
+
+def test_a_specialisation_is_parsed_with_its_arguments_and_place():
+    model = parse_model("fingerbg 1\nmodel A(a)\n    param k = 1\n    R r(resistance = k)\n    a -> r\nend\n"
+                        "model B = A(k = 2*pi,\n           )\n", "m.bg")
+    (spec,) = model.specialisations
+    assert (spec.name, spec.base, [a.name for a in spec.arguments]) == ("B", "A", ["k"])
+    assert (spec.location.line, spec.location.column) == (7, 7)
+    assert [d.name for d in model.definitions] == ["A"]
+
+
+def test_a_specialisation_sets_names_only():
+    exc = parse_error("fingerbg 1\nmodel B = A((x{i} = 1 for i in 1:2))\n")
+    assert_diagnostic(exc, "m.bg:2:14", "a specialisation sets parameters by name")
