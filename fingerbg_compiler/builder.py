@@ -180,6 +180,8 @@ def _statement_line(st) -> str:
         return f'import "{st.path}"'
     if isinstance(st, ast.IncludeDecl):
         return f'include "{st.path}"{_arguments(st.arguments)}'
+    if isinstance(st, ast.Specialisation):
+        return f"model {st.name} = {st.base}{_arguments(st.arguments)}"
     if isinstance(st, ast.ConnectorDecl):
         members = ", ".join(name if size == 1 else f"{name}[{size}]" for name, size in st.members)
         return f"connector {st.name}[{st.dimension}]({members})"
@@ -280,7 +282,8 @@ class _Writer:
 def _render(tree: ast.ModelFile) -> _Writer:
     writer = _Writer()
     writer.line(f"fingerbg {tree.version}", 0, None)
-    writer.statements(_in_order(tree, tree.imports + tree.includes + tree.definitions + tree.connectors), 0)
+    writer.statements(_in_order(tree, tree.imports + tree.includes + tree.definitions + tree.connectors
+                                + tree.specialisations), 0)
     return writer
 
 
