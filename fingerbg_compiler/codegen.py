@@ -62,6 +62,17 @@ class _Printer(C99CodePrinter):
             return super().doprint(expr, assign_to)
         return "\n".join(self._format_code(text.splitlines()))
 
+    def _print_Add(self, expr, order=None):
+        """A sum of plain terms (a junction's efforts or flows, +-b12.e) in the order the bonds were
+        made, not in sympy's, which compares names as text (b1044 before b516): so a model that adds
+        or removes bonds elsewhere (a point port's junction) sums each junction in the same order
+        and gets the same rounding.  Other sums keep sympy's argument order."""
+        keys = [_plain_term_key(term) for term in expr.args]
+        if None in keys:
+            return super()._print_Add(expr, order)
+        ordered = [term for _, term in sorted(zip(keys, expr.args), key=lambda pair: pair[0])]
+        return super()._print_Add(sp.Add(*ordered, evaluate=False), order)
+
     def _print_Symbol(self, expr):
         try:
             return self.names[expr]
@@ -78,6 +89,16 @@ class _Printer(C99CodePrinter):
             b = self.parenthesize(base, 100)
             return "(1.0/(" + "*".join([b] * -int(exp)) + "))"
         return super()._print_Pow(expr)
+
+
+def _plain_term_key(term) -> tuple | None:
+    """The name of a term's one symbol with its numbers compared as numbers (b516 before b1044), for
+    a term that is a symbol or a number times a symbol; None for any other term."""
+    if isinstance(term, sp.Mul) and len(term.args) == 2 and term.args[0].is_Number:
+        term = term.args[1]
+    if not isinstance(term, sp.Symbol):
+        return None
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", term.name))
 
 
 def c_comment(text: object) -> str:

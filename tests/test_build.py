@@ -582,3 +582,35 @@ def test_a_model_cached_against_debians_sundials_is_rebuilt_once_the_optimised_o
                               capture_output=True, text=True, check=True, timeout=300).stdout
     assert "/usr/lib" in mapped(XDG_CACHE_HOME=str(tmp_path / "empty"))  # Debian's, and now cached
     assert str(prefix) in mapped()
+
+
+# A junction's effort sum whose rounding depends on the order of its terms: (A + B) + C = 1, but
+# (B + C) + A = 0 in doubles (1 is below half an ulp of 1e16).  Six storages and two bonds before it
+# make its bonds b9, b10, b11, which sympy orders as text (b10, b11, b9); the C sums them in the order
+# the bonds were made in both models, so a model that only adds bonds elsewhere rounds the same.
+ORDERED_SUM = """param A = 1e16
+param B = -1e16
+param C = 1
+MSe s1(e = A*sin(t))
+MSe s2(e = B*sin(t))
+MSe s3(e = C*sin(t))
+I mass(mass = 1)
+1 j
+s1 -> j
+s2 -> j
+s3 -> j
+j -> mass
+"""
+BONDS_BEFORE = "Sf z(f = 0)\nR r(resistance = 1)\n1 k\nz -> k\n" + "".join(
+    f"C c{i}(stiffness = 1)\nk -> c{i}\n" for i in range(6)) + "k -> r\n"
+
+
+def test_a_junction_sums_its_bonds_in_the_order_they_were_made():
+    alone = fb.compile("fingerbg 1\n" + ORDERED_SUM)
+    after = fb.compile("fingerbg 1\n" + BONDS_BEFORE + ORDERED_SUM)
+    (sum_after,) = [a.expr for a in after.equations.assignments
+                    if a.targets[0] == after.equations.derivatives[after.state_names.index("mass.p")]]
+    assert [s.name for s in sum_after.args] == ["b10.e", "b11.e", "b9.e"]  # sympy's order: as text
+    derivatives = [m.rhs(np.pi / 2, np.zeros(len(m.state_names)))[m.state_names.index("mass.p")]
+                   for m in (alone, after)]
+    assert derivatives == [(1e16 + -1e16) + 1.0] * 2 == [1.0, 1.0]
