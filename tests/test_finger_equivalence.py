@@ -25,10 +25,12 @@ slack and taut again (about 15,000 switching events in 0.6 s of FDP alone, 3-D),
 integration error is large relative to their own maximum.  At the issue's tolerances no rewrite
 that is not bit for bit the same computation can be held to 1e-8 there.
 
-The one allowance left: T_ES and T_TE with FDP alone, 1e-7.  The rewrite's right-hand sides differ
-from the reference's by rounding (up to 3e-13 N in a node's force of about 1 N: the point ports'
-1-junctions change the order of the terms of that sum), and at 1e-12 / 1e-14 the 3-D T_ES of FDP
-alone then differs by 1.1e-8 (planar: T_TE 9.3e-10; every other output of either run <= 1e-9).
+No allowance is left.  The rewrite's right-hand sides differ from the reference's by rounding only
+where the order of a sum's terms differs: the generated C sums a junction's bonds in the order they
+were made (codegen._print_Add), so the point ports' extra junctions, which shift the bond numbers,
+no longer reorder a node's force sum (3-D: max relative difference of dx/dt 1.9e-10 before that,
+6.9e-14 after; planar 4.0e-14), and at 1e-12 / 1e-14 the 3-D T_ES of FDP alone differs by 3.4e-11
+(it was 1.1e-8, which needed an allowance of 1e-7; T_TE 4.1e-10; scenario 1 <= 1.8e-11).
 An intended change of the finger's equations replaces the reference files, in a commit of its own."""
 from __future__ import annotations
 
@@ -115,5 +117,4 @@ def test_same_trajectories(pair, run):
     deviations = relative_deviations(new, ref, RUNS[run])
     print(variant, run, {k: f"{v:.2e}" for k, v in deviations.items()})
     for name, deviation in deviations.items():
-        bound = 1e-7 if run == "FDP_alone" and name in ("T_ES", "T_TE") else 1e-8  # see the docstring
-        assert deviation <= bound, (variant, run, name, deviation)
+        assert deviation <= 1e-8, (variant, run, name, deviation)
