@@ -27,11 +27,14 @@ import fingerbg_compiler as fb  # noqa: E402
 LOW, HIGH = cal.RATIO_BAND
 
 
-# Measured at the file's values (planar fit): the 3-D finger's held split is far from Lee's (T_TE/T_ES 0.06-1.0
-# at IP 0-60 deg, MCP 0, EDC 4 N; its held steady states fail in some postures): a strict expected failure,
-# which turns into a failure once the 3-D variant reaches the band.
-NOT_REACHED_3D = ("not reached in 3-D (issue 16 item 6): the 3-D band nodes sit beside P1 and carry the hood's "
-                  "force to the central slip; the planar fit of the band stiffnesses does not carry over")
+# Measured at the file's values (band stiffnesses and retinacular tissue fitted on the planar variant): the 3-D
+# finger's held split is far from Lee's. Without the tissue its single-tendon ratio is 0.80-0.92; with it (as
+# calibrate.py compiles it) the held states under one tendon leave the loading branch ("not solved") and both
+# tendons give 1.01-1.02. A strict expected failure, which turns into a failure once the 3-D variant reaches
+# the band.
+NOT_REACHED_3D = ("not reached in 3-D (issue 16 item 6): the band stiffnesses and the tissue are fitted on the planar "
+                  "variant and do not carry over (the 3-D band nodes sit beside P1; with the tissue the single-tendon "
+                  "held states are not solved)")
 
 
 def check(variant: str, ok: bool, detail) -> None:
