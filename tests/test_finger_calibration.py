@@ -27,14 +27,13 @@ import fingerbg_compiler as fb  # noqa: E402
 LOW, HIGH = cal.RATIO_BAND
 
 
-# Measured at the file's values (band stiffnesses and retinacular tissue fitted on the planar variant): the 3-D
-# finger's held split is far from Lee's. Without the tissue its single-tendon ratio is 0.80-0.92; with it (as
-# calibrate.py compiles it) the held states under one tendon leave the loading branch ("not solved") and both
-# tendons give 1.01-1.02. A strict expected failure, which turns into a failure once the 3-D variant reaches
-# the band.
+# Measured at the file's values (band stiffnesses and retinacular tissue fitted on the planar variant; the 3-D
+# variant is compiled without the tissue, calibrate.DEFINES): the 3-D finger's held split is far from Lee's
+# (single-tendon ratio 0.80-0.92; with the planar tissue values its single-tendon held states are not solved).
+# A strict expected failure, which turns into a failure once the 3-D variant reaches the band.
 NOT_REACHED_3D = ("not reached in 3-D (issue 16 item 6): the band stiffnesses and the tissue are fitted on the planar "
-                  "variant and do not carry over (the 3-D band nodes sit beside P1; with the tissue the single-tendon "
-                  "held states are not solved)")
+                  "variant and do not carry over (the 3-D band nodes sit beside P1 and carry the hood's force to the "
+                  "central slip)")
 
 
 def check(variant: str, ok: bool, detail) -> None:

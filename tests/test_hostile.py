@@ -241,7 +241,7 @@ def small_model():
     (dict(t_end=1, max_order=2.5), "max_order must be an integer from 0 to 5, got 2.5"),
     (dict(t_end=1, h_max=-1), "h_max must be 0 (the solver's choice) or positive, got -1.0"),
     (dict(t_end=1, atol=[[1], [2, 3]]), "atol must be a number or one number per state, got [[1], [2, 3]]"),
-    (dict(t_end=1, linear_solver=["x"]), "linear_solver must be one of auto, dense-fd, dense, klu, band, got ['x']"),
+    (dict(t_end=1, linear_solver=["x"]), "linear_solver must be one of auto, dense-fd, dense, klu, band, lu, got ['x']"),
     (dict(t_eval=[[0, 1], [2]]), "t_eval must be a one-dimensional sequence of numbers (the output times)"),
     (dict(t_eval=[[0, 1], [2, 3]]), "t_eval must be one-dimensional, got an array of shape (2, 2)"),
     (dict(t_end=1, dt=1e-320), "dt = 9.99989e-321 gives too many output times from 0 to 1, more than 10000000"),

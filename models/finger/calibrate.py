@@ -9,8 +9,9 @@ and blame force dissipation into the surrounding structures for (L2) and (L3).  
 constraint beside them: with 15 N on any single tendon no joint passes its range of motion by more
 than 3 degrees.  Nothing else is fitted to.
 
-The finger is compiled with its retinacular tissue (DEFINE: finger.bg's structural `tissue`, off by
-default because the tether has no gliding and is made for held postures).
+The planar finger is compiled with its retinacular tissue (DEFINES: finger.bg's structural `tissue`, off by
+default because the tether has no gliding and is made for held postures); the 3-D one without it, until the
+tissue is calibrated in 3-D.
 
 The model's analogue of Lee's protocol (`held_split`):
   * the specimen set in the posture: th_<joint>0 = the posture, so that its network starts taut and
@@ -79,11 +80,15 @@ OVERSHOOT_LIMIT_DEG = 3.0
 OVERSHOOT_LOAD = 15.0  # N on a single tendon
 
 
-DEFINE = {"tissue": True}  # the finger with its retinacular tissue (finger.bg: made for Lee's held postures)
+# The finger as calibrated, per variant: planar with its retinacular tissue (finger.bg: made for Lee's held
+# postures; fitted there); 3-D without it until the tissue is calibrated in 3-D (with the planar values its
+# single-tendon held states leave the loading branch, and the held state at (0, 30, 30) under both tendons
+# lies 1 % from the rest of a stiffly held run: the equilibria there are not isolated enough to test).
+DEFINES = {"planar": {"tissue": True}, "3d": {"tissue": False}}
 
 
 def compile_variant(variant: str, define: dict | None = None):
-    return fb.compile(MODEL_FILES[variant], define=DEFINE if define is None else define)
+    return fb.compile(MODEL_FILES[variant], define=DEFINES[variant] if define is None else define)
 
 
 def joint_states(model) -> dict:

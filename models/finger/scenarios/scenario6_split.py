@@ -36,7 +36,7 @@ def main(argv=None) -> dict:
     for variant in variants:
         args.variant = variant
         with sc.Timer() as timer:
-            finger = sc.setup(args, define=calibrate.DEFINE if args.model is None else None)
+            finger = sc.setup(args, define=calibrate.DEFINES[variant] if args.model is None else None)
             ips = np.linspace(0.0, args.ip_max, max(args.points, 2))
             postures = [(float(m), float(a), float(a)) for m in args.mcp for a in ips]
             rows = calibrate.split_table(finger.model, postures=postures)
