@@ -27,7 +27,9 @@ test-fast: setup
 ## finger models and the chain family, side by side in one run (bench/results/bench.md, bench.json), MuJoCo
 ## on the FDP task (mujoco.md) and BondGraphTools on the mass-spring-damper chain (bgt.md), then compile
 ## time against model size (compile_scaling.md), the cost of a short simulate() call before and after the
-## solver's workspace (call_overhead.md) and CVODE's BDF settings per model class (solver_settings.md).
+## solver's workspace (call_overhead.md), CVODE's BDF settings per model class (solver_settings.md), the
+## front end's cost of arrays against a model written out (elaboration.md) and the generated LU against
+## KLU (genlu.md).
 ## Development: make bench BENCH_ARGS=--quick
 ## (or --only finger, --only mujoco, --only bgt, --chain 1,4; see bench/run_bench.py).
 bench: setup
@@ -39,6 +41,8 @@ bench: setup
 	@$(PY) bench/ensemble.py
 	@$(PY) bench/call_overhead.py
 	@$(PY) bench/solver_settings.py
+	@$(PY) bench/elaboration.py
+	@$(PY) bench/genlu.py
 
 ## The API reference, generated from the docstrings with pdoc into build/api/ (open build/api/index.html);
 ## tests/test_docs.py builds the same pages. The design and the tutorial are docs/design.md, docs/tutorial.md.
