@@ -18,9 +18,14 @@ graph search, no pivot search, no index arithmetic at run time.
   comment in csrc/fbg_runtime.c says why not KLU's 1e-3).  A failing pivot stops the
   factorisation and the runtime factors that matrix with KLU instead (csrc/fbg_runtime.c,
   "Generated sparse LU"), so an answer never rests on an unstable pivot.
-- **Two forms of the same operations.** Straight-line C (one statement per operation, a comment
-  per column), or, for large factorisations, a loop over a compact list of operations (static
-  index arrays); STRAIGHT_LINE_MAX_OPS decides (bench/genlu.py measured both on the fingers).
+- **Two forms of the same operations.**  Straight-line C (one statement per operation, a comment
+  per column) for small factorisations (STRAIGHT_LINE_MAX_OPS), else the column kernel: a loop
+  over a compact schedule (static index arrays: the rows of each column of L and U).  Column j is
+  scattered into a dense work vector, updated by the columns of L that its U entries name, each
+  update one contiguous column of L (values and rows read in order), and gathered back: per
+  multiply-add one 2-byte row index instead of the earlier op list's three 4-byte positions, the
+  schedule 10 kB instead of 535 kB on the 3-D finger (bench/genlu.py measured both, and two kernels
+  that were no faster: bench/results/genlu.md).
 """
 from __future__ import annotations
 
@@ -36,10 +41,6 @@ STRAIGHT_LINE_MAX_OPS = 2_000
 # the model then has KLU only.
 MAX_OPS = 3_000_000
 PART_OPS = 2_000  # straight-line statements per C function (keeps each function small for gcc)
-# A dense trailing block (LUPlan.tail): its flops against the op list's operations, the cost per
-# flop of the dense loops being about a DENSE_SPEEDUP-th of an indexed operation (bench/genlu.py).
-DENSE_SPEEDUP = 2.0
-MIN_TAIL = 8  # smaller dense blocks are not worth their loops
 
 
 @dataclass(frozen=True)
@@ -72,24 +73,10 @@ class LUPlan:
     entries: tuple[tuple[int, int, int], ...] = ()  # (i, j, lu position) of L + U, in pivot numbering
 
     @property
-    def tail(self) -> int:
-        """The size T of the trailing block factored as a dense matrix (0: none), the T minimising
-        the sparse operations left (those reading a column of L before the block) plus T^3 / 3 /
-        DENSE_SPEEDUP: the fill of a minimum-degree ordering gathers in its last pivots, where a
-        dense factorisation runs over contiguous columns without index arrays."""
-        if self.straight_line or self.n < MIN_TAIL:
-            return 0
-        count = [0] * (self.n + 1)  # count[k]: updates reading the column of pivot k
-        for c in self.columns:
-            for k in c.sources:
-                count[k] += 1
-        best, best_cost, left = 0, float(self.ops), self.ops
-        for size in range(1, self.n + 1):
-            left -= count[self.n - size]
-            cost = left + size ** 3 / 3 / DENSE_SPEEDUP
-            if cost < best_cost:
-                best, best_cost = size, cost
-        return best if best >= MIN_TAIL else 0
+    def n_values(self) -> int:
+        """The doubles of the factors' buffer: straight-line, L + U in place of M (lu_nnz); the
+        column kernel, L and U without the diagonal, the n inverse pivots and an n-vector of work."""
+        return self.lu_nnz if self.straight_line else self.lu_nnz + self.n
 
     @property
     def m_nnz(self) -> int:
@@ -273,7 +260,7 @@ def template_context(lu: LUPlan | None, state_names) -> dict | None:
     """What templates/sparse_lu.c.j2 prints (None: no generated LU)."""
     if lu is None:
         return None
-    context = {"n": lu.n, "m_nnz": lu.m_nnz, "lu_nnz": lu.lu_nnz, "n_values": lu.lu_nnz, "tail": 0, "ops": lu.ops, "solve_ops": lu.solve_ops,
+    context = {"n": lu.n, "m_nnz": lu.m_nnz, "lu_nnz": lu.lu_nnz, "n_values": lu.n_values, "ops": lu.ops, "solve_ops": lu.solve_ops,
                "ordering": lu.ordering, "straight_line": lu.straight_line,
                "m_colptr": list(lu.m_colptr), "m_rowind": list(lu.m_rowind),
                "jac_to_m": None if lu.jac_to_m is None else list(lu.jac_to_m)}
@@ -285,35 +272,27 @@ def template_context(lu: LUPlan | None, state_names) -> dict | None:
                                 "lines": [f"b[{b}] *= lu[{d}];"] + [f"b[{i}] -= lu[{p}] * b[{b}];" for i, p in t]}
                                for j, (b, d, t) in enumerate(lu.backward)]
         return context
-    # the compact form: the same operations as index arrays, the last `tail` pivots as a dense block
-    tail = lu.tail
-    first = lu.n - tail  # the first pivot of the dense block
-    step = {state: j for j, state in enumerate(lu.perm)}
-    starts, updates, lower_starts, lower = [0], [], [0], []
-    for j, c in enumerate(lu.columns):
-        updates += [x for u, k in zip(c.updates, c.sources) if j < first or k < first for x in u]
-        starts.append(len(updates) // 3)
-        if j < first:
-            lower += list(c.lower)
-            lower_starts.append(len(lower))
-    f_starts, f_ops, b_starts, b_ops = [0], [], [0], []
-    for _, t in lu.forward[:first]:
-        f_ops += [x for u in t for x in u]
-        f_starts.append(len(f_ops) // 2)
-    backward = []
-    for b, d, t in lu.backward:
-        if step[b] >= first:  # the block's own entries are the dense solve's
-            t = tuple((i, p) for i, p in t if step[i] < first)
-            d = -1
-        backward.append((b, d, t))
-        b_ops += [x for u in t for x in u]
-        b_starts.append(len(b_ops) // 2)
-    gather = [x for i, j, p in lu.entries if i >= first and j >= first for x in (p, (j - first) * tail + i - first)]
-    context.update({"upd_start": starts, "upd": updates or [0, 0, 0], "diag": [c.diag for c in lu.columns[:first]] or [0],
-                    "lower_start": lower_starts, "lower": lower or [0], "first": first, "tail": tail,
-                    "dense_at": lu.lu_nnz, "n_values": lu.lu_nnz + tail * tail,
-                    "gather": gather or [0, 0], "tail_b": list(lu.perm[first:]) or [0],
-                    "fwd_b": [b for b, _ in lu.forward[:first]] or [0], "fwd_start": f_starts, "fwd": f_ops or [0, 0],
-                    "bwd_b": [b for b, _, _ in backward], "bwd_diag": [d for _, d, _ in backward],
-                    "bwd_start": b_starts, "bwd": b_ops or [0, 0]})
+    context.update(_column_context(lu))
     return context
+
+
+def _column_context(lu: LUPlan) -> dict:
+    """The column kernel's schedule (templates/sparse_lu.c.j2): L and U by columns in pivot order,
+    their rows as states (the work vector and the solve's b are in state order, so neither M's
+    scatter nor the solve needs a permutation), and the pivot number of each state (the
+    factorisation finds the column of L that a U entry's row names)."""
+    step = [0] * lu.n
+    for k, state in enumerate(lu.perm):
+        step[state] = k
+    by_column = [[] for _ in range(lu.n)]
+    for i, j, _ in lu.entries:
+        by_column[j].append(i)
+    l_start, l_row, u_start, u_row = [0], [], [0], []
+    for j, rows in enumerate(by_column):
+        u_row += [lu.perm[i] for i in rows if i < j]  # ascending pivot order: each U(k, j) final when used
+        l_row += [lu.perm[i] for i in rows if i > j]
+        u_start.append(len(u_row))
+        l_start.append(len(l_row))
+    return {"perm": list(lu.perm), "step": step, "l_start": l_start, "l_row": l_row or [0],
+            "u_start": u_start, "u_row": u_row or [0], "l_nnz": len(l_row), "u_nnz": len(u_row),
+            "index_type": "unsigned short" if lu.n <= 65_535 else "int"}

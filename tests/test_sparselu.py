@@ -48,7 +48,7 @@ def m_values(plan, matrix):
 
 
 def factor_and_solve(plan, lib, matrix, b, tol=1e-3):
-    lu = np.zeros(plan.lu_nnz + plan.tail ** 2)
+    lu = np.zeros(plan.n_values)
     failed = lib.h_factor(_FFI.from_buffer("double[]", m_values(plan, matrix)), _FFI.from_buffer("double[]", lu), tol)
     x = b.copy()
     if failed < 0:
@@ -64,7 +64,7 @@ def random_pattern(rng, n, density, diagonal):
     return [int(r) for r in cols], [int(c) for c in rows]
 
 
-@pytest.mark.parametrize("form", ["straight-line", "op list"])
+@pytest.mark.parametrize("form", ["straight-line", "column kernel"])
 @pytest.mark.parametrize("ordering", ["amd", "minimum-degree"])
 def test_factor_and_solve_match_numpy(tmp_path, monkeypatch, form, ordering):
     monkeypatch.setattr(sparselu, "STRAIGHT_LINE_MAX_OPS", 10**9 if form == "straight-line" else -1)
@@ -103,8 +103,51 @@ def test_fill_in_is_that_of_the_dense_elimination(tmp_path):
     assert plan.ordering == "AMD"
 
 
-def test_zero_and_small_pivots_are_refused(tmp_path):
+def kernel_factors(plan, lu):
+    """L (unit diagonal) and U, dense in pivot order, from the column kernel's buffer
+    (sparselu._column_context's layout: L's columns, U's columns, the inverse pivots)."""
+    context = sparselu.template_context(plan, [f"s{i}" for i in range(plan.n)])
+    step = {state: k for k, state in enumerate(plan.perm)}
+    n, lower, upper = plan.n, np.eye(plan.n), np.zeros((plan.n, plan.n))
+    for j in range(n):
+        for p in range(context["l_start"][j], context["l_start"][j + 1]):
+            lower[step[context["l_row"][p]], j] = lu[p]
+        for t in range(context["u_start"][j], context["u_start"][j + 1]):
+            upper[step[context["u_row"][t]], j] = lu[context["l_nnz"] + t]
+        upper[j, j] = 1.0 / lu[context["l_nnz"] + context["u_nnz"] + j]
+    return lower, upper
+
+
+def test_column_kernel_factors_are_the_dense_elimination(tmp_path, monkeypatch):
+    """The column kernel's L and U, read from its buffer, multiply back to the permuted matrix
+    and equal numpy's elimination without pivoting of it (so the layout and every entry are
+    right, not only the solves); the work vector is left at zero for the next factorisation."""
+    monkeypatch.setattr(sparselu, "STRAIGHT_LINE_MAX_OPS", -1)
+    rng = np.random.default_rng(11)
+    n = 50
+    rows, cols = random_pattern(rng, n, 0.08, True)
+    plan, lib = compiled_lu(tmp_path, n, rows, cols, "kernel")
+    matrix = np.eye(n)
+    matrix[rows, cols] += 0.3 * rng.standard_normal(len(rows))
+    lu = np.full(plan.n_values, np.nan)  # the kernel must not read what it has not written
+    assert lib.h_factor(_FFI.from_buffer("double[]", m_values(plan, matrix)), _FFI.from_buffer("double[]", lu), 1e-8) == -1
+    assert not np.isnan(lu[:plan.n_values - n]).any()
+    np.testing.assert_array_equal(lu[plan.n_values - n:], 0.0)
+    lower, upper = kernel_factors(plan, lu)
+    p = list(plan.perm)
+    a = matrix[np.ix_(p, p)]
+    np.testing.assert_allclose(lower @ upper, a, atol=1e-13)
+    for k in range(n):  # numpy's own elimination, no pivoting
+        a[k + 1:, k] /= a[k, k]
+        a[k + 1:, k + 1:] -= np.outer(a[k + 1:, k], a[k, k + 1:])
+    np.testing.assert_allclose(np.tril(a, -1) + np.eye(n), lower, atol=1e-13)
+    np.testing.assert_allclose(np.triu(a), upper, rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("form", ["straight-line", "column kernel"])
+def test_zero_and_small_pivots_are_refused(tmp_path, monkeypatch, form):
     """A zero pivot, and one below tol times its column, stop the factorisation at it."""
+    monkeypatch.setattr(sparselu, "STRAIGHT_LINE_MAX_OPS", 10**9 if form == "straight-line" else -1)
     plan, lib = compiled_lu(tmp_path, 2, [0, 1, 0, 1], [0, 0, 1, 1], "two")
     assert plan.perm == (0, 1)
     b = np.array([1.0, 2.0])
