@@ -30,6 +30,7 @@ from fingerbg_compiler.simulation import LINEAR_SOLVERS  # noqa: E402
 
 OUT = ROOT / "bench" / "results"
 SCENARIO_1 = {"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2}
+STRAIGHT_LINE_BENCH_MAX = 10_000  # bench forms(): the planar finger's 8,090 operations, not the 3-D one's
 
 
 def cases(only):
@@ -81,9 +82,10 @@ double h_bench(const double *m, double *lu, double *b, long reps, int which)
 
 
 def forms(model, rounds):
-    """The generated LU alone in each form (straight-line; op list; op list with the dense block),
-    compiled by gcc at -O2 and -O1: gcc's CPU time, the machine code's size, and the CPU time of one
-    factorisation and one solve of M = I - 1e-3 J (J random on the model's pattern)."""
+    """The generated LU alone in each form (straight-line, up to STRAIGHT_LINE_BENCH_MAX operations:
+    gcc takes a minute on the 3-D finger's; the column kernel), compiled by gcc at -O2 and -O1:
+    gcc's CPU time, the machine code's size, and the CPU time of one factorisation and one solve of
+    M = I - 1e-3 J (J random on the model's pattern)."""
     import resource
     import subprocess
     import tempfile
@@ -101,12 +103,13 @@ def forms(model, rounds):
     jac[rows, cols] = 100 * rng.standard_normal(len(rows))
     matrix = np.eye(n) - 1e-3 * jac
     found = []
-    saved = sparselu.STRAIGHT_LINE_MAX_OPS, sparselu.MIN_TAIL
+    saved = sparselu.STRAIGHT_LINE_MAX_OPS
     try:
-        for form, straight, tail in (("straight-line", 10**9, saved[1]), ("op list", -1, 10**9),
-                                     ("op list + dense block", -1, saved[1])):
-            sparselu.STRAIGHT_LINE_MAX_OPS, sparselu.MIN_TAIL = straight, tail
+        for form, straight in (("straight-line", 10**9), ("column kernel", -1)):
+            sparselu.STRAIGHT_LINE_MAX_OPS = straight
             plan = sparselu.plan(n, rows, cols)
+            if form == "straight-line" and plan.ops > STRAIGHT_LINE_BENCH_MAX:
+                continue
             text = codegen._environment().get_template("sparse_lu.c.j2").render(
                 lu=sparselu.template_context(plan, model.state_names))
             values = np.array([matrix[plan.m_rowind[k], j] for j in range(n)
@@ -123,20 +126,20 @@ def forms(model, rounds):
                     size = subprocess.run(["size", "-A", str(library)], capture_output=True, text=True).stdout
                     machine_code = int(size.split(".text")[1].split()[0])
                     lib = ffi.dlopen(str(library))
-                    lu = np.zeros(plan.lu_nnz + plan.tail ** 2)
+                    lu = np.zeros(plan.n_values)
                     b = np.ones(n)
                     args = [ffi.from_buffer("double[]", a) for a in (values, lu, b)]
                     assert lib.h_factor(args[0], args[1]) == -1
                     reps = max(20, int(2e7 / max(plan.ops, 1)))
                     factor = min(lib.h_bench(*args, reps, 0) for _ in range(rounds))
                     solve = min(lib.h_bench(*args, reps * 5, 1) for _ in range(rounds))
-                found.append({"form": form, "flag": flag, "tail": plan.tail, "ops": plan.ops,
+                found.append({"form": form, "flag": flag, "ops": plan.ops,
                               "gcc_cpu_s": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime,
                               "c_bytes": len(text), "machine_code_bytes": machine_code,
                               "factor_us": 1e6 * factor, "solve_us": 1e6 * solve})
                 print(json.dumps(found[-1]), flush=True)
     finally:
-        sparselu.STRAIGHT_LINE_MAX_OPS, sparselu.MIN_TAIL = saved
+        sparselu.STRAIGHT_LINE_MAX_OPS = saved
     return found
 
 
@@ -149,7 +152,7 @@ def measure(family, name, source, params, t_end, dt, rounds):
            "auto": model.simulate(t_end=dt, dt=dt, params=params).stats["linear_solver"]}
     if plan is not None:
         row.update(lu_nnz=plan.lu_nnz, ops=plan.ops, solve_ops=plan.solve_ops,
-                   form="straight-line" if plan.straight_line else "op list")
+                   form="straight-line" if plan.straight_line else "column kernel")
     options = {"params": params, "t_end": t_end, "dt": dt, "max_steps": 10**7}
     cpu = {s: [] for s in solvers}
     stats = {}
@@ -201,11 +204,11 @@ def report(rows):
                      f"{k.get('solve_us', float('nan')):.2f} | {u.get('solve_us', float('nan')):.2f} | {extra} |")
     lines += ["", "The generated LU alone, in each form (bench/genlu.py `forms`: gcc's CPU time, the machine code, "
               "CPU time per factorisation and solve of I - 1e-3 J with J random on the pattern, the minimum over rounds):",
-              "", "| model | form | gcc flag | dense block | gcc CPU s | C kB | machine code kB | factor us | solve us |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+              "", "| model | form | gcc flag | gcc CPU s | C kB | machine code kB | factor us | solve us |",
+              "|---|---|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         for f in r.get("forms", []):
-            lines.append(f"| {r['model']} | {f['form']} | {f['flag']} | {f['tail']} | {f['gcc_cpu_s']:.2f} | "
+            lines.append(f"| {r['model']} | {f['form']} | {f['flag']} | {f['gcc_cpu_s']:.2f} | "
                          f"{f['c_bytes'] / 1e3:.0f} | {f['machine_code_bytes'] / 1e3:.0f} | {f['factor_us']:.2f} | "
                          f"{f['solve_us']:.2f} |")
     return "\n".join(lines) + "\n"
