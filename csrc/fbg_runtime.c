@@ -702,7 +702,7 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
 /* The solver to use: the caller's choice, or by size, density and bandwidth:
  *
  *   n < 12 states                          dense (all three within ~15% of each other)
- *   n >= 25 and nnz <= 0.5 n^2             KLU (the generated LU if straight-line, below)
+ *   n >= 25 and nnz <= 0.5 n^2             KLU (the generated LU if there is one, below)
  *   upper + lower <= n / 2                 band
  *   n >= 17 and nnz <= 0.5 n^2             KLU (the same)
  *   otherwise                              dense
@@ -723,15 +723,16 @@ static void jacobian_bandwidths(const fbg_model *m, int *upper, int *lower)
 static int choose_linear_solver(const fbg_model *m, int requested, int upper, int lower)
 {
     int n = m->n_states;
-    /* Where KLU would be taken, the generated sparse LU if it is straight-line code (at most
-     * sparselu.STRAIGHT_LINE_MAX_OPS = 2,000 operations); bench/genlu.py (bench/results/genlu*.md),
-     * CPU time per step, solvers taking turns: straight-line LU against KLU 0.85x on
-     * tendon_over_hooks (18 states, 82 operations) and 0.78x on the chain N=1 (22 states, 593),
-     * while the op lists ran slower than KLU: 1.07x on the chain N=4 (82 states, 8,776
-     * operations), 0.99x on the chain N=16 (34,372), 1.10x on the planar finger (8,090) and 1.06x
- * on the 3-D finger (44,656; scenario 1).  Below
-     * 12 states, where dense is taken, the straight-line LU was within the noise of dense. */
-    int sparse = m->lu.factor != NULL && m->lu.straight_line ? FBG_LINSOL_LU : FBG_LINSOL_KLU;
+    /* Where KLU would be taken, the generated sparse LU if the model has one (KLU stays its
+     * fallback on a failing pivot); bench/genlu.py (bench/results/genlu*.md), CPU time per step,
+     * solvers taking turns, median of 3 on a machine loaded ~15: straight-line LU against KLU
+     * 0.85x on tendon_over_hooks (18 states, 82 operations) and 0.84x on the chain N=1 (22 states,
+     * 593); the column kernel 0.77x on the chain N=4 (82 states, 8,776 operations), 0.95x on the
+     * chain N=16 (34,372), 0.93x on the planar finger (8,090) and 0.81x on the 3-D finger (44,656;
+     * scenario 1), no fallback on any (a second run of the fingers, 5 rounds: 0.91x and 0.94x by
+     * the fastest round, 0.63x and 1.07x by the median).  The op list before it ran 0.99-1.10x.
+     * Below 12 states, where dense is taken, the straight-line LU was within the noise of dense. */
+    int sparse = m->lu.factor != NULL ? FBG_LINSOL_LU : FBG_LINSOL_KLU;
     if (m->jacobian == NULL)
         return FBG_LINSOL_DENSE_FD; /* (band without a Jacobian is refused by validate_inputs) */
     if (requested != FBG_LINSOL_AUTO)

@@ -89,7 +89,7 @@ def expected_auto(jac) -> str:
     n, nnz = jac.n, jac.nnz
     upper, lower = jac.bandwidths()
     plan = sparselu.plan(n, jac.row_indices(), [c for _, c, _ in jac.entries])
-    sparse = "lu" if plan is not None and plan.straight_line else "klu"  # the generated LU if straight-line
+    sparse = "lu" if plan is not None else "klu"  # the generated LU where there is one
     if n < 12:
         return "dense"
     if n >= 25 and nnz <= 0.5 * n * n:

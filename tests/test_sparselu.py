@@ -214,7 +214,8 @@ def test_examples_solve_to_rounding_and_agree_with_klu(examples, path, tmp_path)
 
 
 def test_auto_takes_the_straight_line_lu_where_klu_was(examples):
-    """choose_linear_solver: KLU's place goes to a straight-line generated LU; dense stays dense."""
+    """choose_linear_solver: KLU's place goes to the generated LU (here straight-line; the
+    fingers' column kernel: test_fingers_agree_with_klu); dense stays dense."""
     tendon = examples["tendon_over_hooks"]
     plan = sparselu.plan(len(tendon.state_names), tendon.info.jacobian_rows, tendon.info.jacobian_cols)
     assert plan.straight_line
@@ -267,7 +268,7 @@ def test_lu_refused_without_a_generated_factorisation(fingerbg_cache, monkeypatc
 def test_fingers_agree_with_klu(fingerbg_cache, variant):
     """Scenario 1 (EDC 4 N, EIP 3 N ramped over 0.2 s), 0.3 s, at a tight tolerance."""
     model = fb.compile(REPO / "models" / "finger" / variant)
-    assert model.simulate(t_end=1e-3, dt=1e-3).stats["linear_solver"] == "klu"  # an op list: KLU is faster
+    assert model.simulate(t_end=1e-3, dt=1e-3).stats["linear_solver"] == "lu"  # the column kernel, where KLU was
     agree(model, 0.3, 1e-3, 1e-5, params={"F_EDC": 4.0, "F_EIP": 3.0, "t_ramp": 0.2}, rtol=1e-9, atol=1e-12,
           max_steps=10**7)
 
