@@ -124,6 +124,7 @@ typedef struct fbg_run {
     long *timed_counts;  /* per timed surface: samples, and samples at the smallest spacing */
 
     struct fbg_sens_run *sens;  /* forward sensitivities (NULL: none), "Forward sensitivities" below */
+    double *refine_modes;       /* the modes at the start of the output interval (refinement) */
 } fbg_run;
 
 /* Forward sensitivities, defined below: where CVODE is, and the restart at a switch. */
@@ -2062,7 +2063,211 @@ static void free_run(fbg_run *run)
     free(run->timed_off);
     free(run->timed_slot);
     free(run->timed_counts);
+    free(run->refine_modes);
     fbg_inputs_free(&run->inputs);
+}
+
+/* ------------------------------------------------------------------ */
+/* Invariant-driven refinement                                          */
+/* ------------------------------------------------------------------ */
+
+/* A conserved quantity is not part of CVODE's error test, so the local errors of many steps add up
+ * in it: global error control on a declared invariant.  After output interval i (rows i-1 .. i) a
+ * `constant` invariant with value v and tolerance tol overspends when both
+ *   |v_i - v_0| > tol_i (t_i - t_0) / (t_last - t_0)        (over its budget, a line in time) and
+ *   |v_i - v_{i-1}| > tol_i (t_i - t_{i-1}) / (t_last - t_0)  (and by its own drift, not the past's),
+ * so a run that keeps every interval within both ends within tol_i; the second condition keeps an
+ * interval from being refined for drift that earlier intervals left.  Then the interval is
+ * integrated again from its start (the state of row i-1, the modes and input piece there) with
+ * the tolerances times factor^k, k = 1 .. max_refinements, until it does not overspend; what the
+ * last attempt leaves stands, and the check on the rows (fbg_check_invariants) reports it. */
+#define FBG_REFINE_FACTOR 0.1
+#define FBG_REFINE_RTOL_FLOOR 1e-14  /* below this CVODE's error test meets roundoff */
+
+/* 0 if the refinement settings can be used, else FBG_ERR_BAD_INPUT with the cause in st. */
+static int check_refinement(const fbg_model *m, const fbg_options *o, fbg_stats *st)
+{
+    const char *why = NULL;
+    if (o->max_refinements <= 0)
+        return FBG_OK;
+    if (o->sensitivity != NULL)
+        why = "cannot be combined with sensitivities (a refined interval would need their state restored too)";
+    else if (m->n_timed > 0)
+        why = "is not supported for models with surfaces of time alone (their scan ahead of CVODE is not restored)";
+    else if (o->invariants == NULL || o->n_invariants <= 0)
+        why = "needs the invariants (options.invariants, n_invariants > 0)";
+    else if (!(o->refine_factor >= 0.0 && o->refine_factor < 1.0))
+        why = "needs refine_factor in [0, 1) (0: 0.1)";
+    for (int k = 0; why == NULL && k < o->n_invariants; k++) {
+        const fbg_invariant *inv = &o->invariants[k];
+        if (inv->value < 0 || inv->value >= m->n_outputs
+            || (inv->kind == 0 && (inv->tol < 0 || inv->tol >= m->n_outputs)))
+            why = "was given an invariant whose output indices are outside the model's outputs";
+    }
+    if (why == NULL)
+        return FBG_OK;
+    set_flag(st, FBG_ERR_BAD_INPUT, "FBG_ERR_BAD_INPUT");
+    set_message(st, "invariant refinement (max_refinements = %d) %s", o->max_refinements, why);
+    return FBG_ERR_BAD_INPUT;
+}
+
+/* Whether output interval i (i >= 1) overspends a constant invariant (the rule above). */
+static int interval_overspent(const fbg_options *o, int n_outputs, const double *t_out, int n_out,
+                              const double *y_out, int i)
+{
+    const double *first = y_out, *before = y_out + (size_t)(i - 1) * n_outputs;
+    const double *row = y_out + (size_t)i * n_outputs;
+    double span = t_out[n_out - 1] - t_out[0];
+    for (int k = 0; k < o->n_invariants; k++) {
+        const fbg_invariant *inv = &o->invariants[k];
+        double v = row[inv->value], tol = row[inv->tol];
+        if (inv->kind != 0)
+            continue;
+        if (!isfinite(v) || !isfinite(tol))
+            return 1;
+        if (fabs(v - first[inv->value]) > tol * (t_out[i] - t_out[0]) / span
+            && fabs(v - before[inv->value]) > tol * (t_out[i] - t_out[i - 1]) / span)
+            return 1;
+    }
+    return 0;
+}
+
+/* The run's tolerances times `scale` (CVODE keeps its own copies). */
+static int set_scaled_tolerances(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv, double scale)
+{
+    int n = run->model->n_states, flag;
+    if (o->n_atol == n && n != 1) {
+        double *a = N_VGetArrayPointer(sv->abstol);
+        for (int j = 0; j < n; j++)
+            a[j] = o->atol[j] * scale;
+        flag = CVodeSVtolerances(sv->mem, o->rtol * scale, sv->abstol);
+    } else {
+        flag = CVodeSStolerances(sv->mem, o->rtol * scale, o->atol[0] * scale);
+    }
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVode*tolerances", flag);
+        return 1;
+    }
+    return 0;
+}
+
+/* CVODE restarted at (t, sv->y) with the run's tolerances times `scale`.  (Tolerances are changed
+ * at a restart only: SUNDIALS 6 sets the error weights' data in the first step after (Re)Init, and
+ * CVodeSStolerances between two steps leaves it unset.) */
+static int restart_scaled(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv, double t, double scale)
+{
+    const fbg_model *m = run->model;
+    int flag;
+    collect_stats(sv->mem, st); /* ReInit zeroes CVODE's counters */
+    flag = CVodeReInit(sv->mem, t, sv->y);
+    if (flag >= 0 && m->n_modes > 0) { /* (CVODE keeps per root whether it is active) */
+        flag = CVodeRootInit(sv->mem, 0, NULL);
+        if (flag >= 0)
+            flag = CVodeRootInit(sv->mem, m->n_modes, fbg_cvode_roots);
+    }
+    if (flag < 0) {
+        report_setup_failure(st, run, "CVodeReInit", flag);
+        return 1;
+    }
+    return set_scaled_tolerances(run, st, o, sv, scale);
+}
+
+/* CVODE restarted at the start of the interval (t_start, x_start, the modes and input piece
+ * saved there), with the tolerances times `scale`; the events of the attempt undone. */
+static int restart_interval(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv, double t_start,
+                            const double *x_start, long events, int last_surface, double scale)
+{
+    const fbg_model *m = run->model;
+    memcpy(N_VGetArrayPointer(sv->y), x_start, (size_t)m->n_states * sizeof(double));
+    if (m->n_modes > 0)
+        memcpy(run->pbuf + m->n_params, run->refine_modes, (size_t)m->n_modes * sizeof(double));
+    if (run->inputs.n > 0)
+        fbg_inputs_piece(&run->inputs, t_start);
+    inputs_at(run, t_start);
+    st->n_events = events;
+    st->last_surface = last_surface;
+    return restart_scaled(run, st, o, sv, t_start, scale);
+}
+
+/* A refined attempt failed (too much work, say): the interval once more at the run's own
+ * tolerances from its start, and it counts as unresolved. */
+static int retry_unrefined(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv, const double *t_out,
+                           int i, const double *x_start, long events, int last_surface, long max_interval_events)
+{
+    set_flag(st, FBG_OK, "FBG_OK");
+    st->message[0] = '\0';
+    st->refine_unresolved++;
+    return restart_interval(run, st, o, sv, t_out[i - 1], x_start, events, last_surface, 1.0)
+           || integrate_interval(run, st, o, sv, t_out[i - 1], t_out[i], max_interval_events);
+}
+
+/* Output interval i (i >= 1, from row i-1 whose state is x_start) integrated, and again at tighter
+ * tolerances while it overspends an invariant; row i's outputs are written.  Returns 0, or 1 with
+ * st set.  Without an overspent interval the run is the one without refinement, bit for bit. */
+static int integrate_refined(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv,
+                             const double *t_out, int n_out, int i, const double *x_start, double *y_out,
+                             long max_interval_events)
+{
+    const fbg_model *m = run->model;
+    double factor = o->refine_factor > 0.0 ? o->refine_factor : FBG_REFINE_FACTOR, scale = 1.0;
+    long events = st->n_events;
+    int last_surface = st->last_surface, attempt;
+    if (m->n_modes > 0)
+        memcpy(run->refine_modes, run->pbuf + m->n_params, (size_t)m->n_modes * sizeof(double));
+    if (integrate_interval(run, st, o, sv, t_out[i - 1], t_out[i], max_interval_events))
+        return 1;
+    for (attempt = 1;; attempt++) {
+        inputs_at(run, t_out[i]);
+        if (write_outputs(m, run->params, t_out[i], N_VGetArrayPointer(sv->y), y_out, i, st) != FBG_OK)
+            return 1;
+        if (!interval_overspent(o, m->n_outputs, t_out, n_out, y_out, i))
+            break;
+        if (attempt > o->max_refinements || (o->rtol > 0.0 && o->rtol * scale * factor < FBG_REFINE_RTOL_FLOOR)) {
+            st->refine_unresolved++;
+            break;
+        }
+        scale *= factor;
+        st->refinements++;
+        st->refined_intervals += attempt == 1;
+        if (scale < st->refine_tightest)
+            st->refine_tightest = scale;
+        if (restart_interval(run, st, o, sv, t_out[i - 1], x_start, events, last_surface, scale))
+            return 1;
+        if (integrate_interval(run, st, o, sv, t_out[i - 1], t_out[i], max_interval_events)) {
+            if (retry_unrefined(run, st, o, sv, t_out, i, x_start, events, last_surface, max_interval_events))
+                return 1;
+            scale = 1.0;
+            inputs_at(run, t_out[i]);
+            return write_outputs(m, run->params, t_out[i], N_VGetArrayPointer(sv->y), y_out, i, st) != FBG_OK;
+        }
+    }
+    /* The next interval starts afresh from row i at the run's own tolerances, as after a switch. */
+    return scale != 1.0 && restart_scaled(run, st, o, sv, t_out[i], 1.0);
+}
+
+/* The refinement's buffer (the modes at an interval's start) and its statistics. */
+static int begin_refinement(fbg_run *run, fbg_stats *st, const fbg_options *o)
+{
+    if (check_refinement(run->model, o, st) != FBG_OK)
+        return 1;
+    if (o->max_refinements > 0 && run->model->n_modes > 0) {
+        run->refine_modes = malloc((size_t)run->model->n_modes * sizeof(double));
+        if (run->refine_modes == NULL)
+            return fail_alloc(st, "out of memory (refinement)");
+    }
+    return 0;
+}
+
+/* One output interval, refined if asked (the first interval that has a row before it). */
+static int integrate_output_interval(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv,
+                                     const double *t_out, int n_out, int i, double t0, const double *x_out,
+                                     double *y_out, long max_interval_events)
+{
+    if (o->max_refinements > 0 && i > 0)
+        return integrate_refined(run, st, o, sv, t_out, n_out, i,
+                                 x_out + (size_t)(i - 1) * (size_t)run->model->n_states, y_out,
+                                 max_interval_events);
+    return integrate_interval(run, st, o, sv, i > 0 ? t_out[i - 1] : t0, t_out[i], max_interval_events);
 }
 
 /* When the progress callback was last called (now_seconds()) and whether it has been. */
@@ -2124,6 +2329,7 @@ static void init_stats(fbg_stats *st, double t0)
     st->unresolved_t = -1.0;
     st->sens_grazing_t = -1.0;
     st->sens_grazing_surface = -1;
+    st->refine_tightest = 1.0;
     st->t_reached = t0;
     st->t_solver = t0;
     set_flag(st, FBG_OK, "FBG_OK");
@@ -2176,7 +2382,8 @@ int fbg_simulate_in(fbg_workspace *workspace, const fbg_model *model, const doub
     if ((model->n_modes > 0 && init_switching(&run, st, options, t0, x0) != 0)
         || check_initial_rhs(&run, st, t0, x0) != 0
         || prepare_solver(&run, st, options, x0, t0, sv) != 0
-        || (options->sensitivity != NULL && sens_setup(&run, st, options->sensitivity, sv->mem, sv->y) != 0))
+        || (options->sensitivity != NULL && sens_setup(&run, st, options->sensitivity, sv->mem, sv->y) != 0)
+        || begin_refinement(&run, st, options) != 0)
         goto cleanup;
 
     max_interval_events = options->max_events_per_interval > 0 ? options->max_events_per_interval : 10000L;
@@ -2189,7 +2396,8 @@ int fbg_simulate_in(fbg_workspace *workspace, const fbg_model *model, const doub
             memcpy(xrow, x0, (size_t)n * sizeof(double));
         } else {
             started = 1;
-            if (integrate_interval(&run, st, options, sv, i > 0 ? t_out[i - 1] : t0, ti, max_interval_events))
+            if (integrate_output_interval(&run, st, options, sv, t_out, n_out, i, t0, x_out, y_out,
+                                          max_interval_events))
                 goto cleanup;
             memcpy(xrow, N_VGetArrayPointer(sv->y), (size_t)n * sizeof(double));
         }

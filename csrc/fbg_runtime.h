@@ -147,6 +147,15 @@ typedef struct fbg_sensitivity {
     double *ys_out;            /* n_out x n_sens x n_outputs (may be NULL without outputs) */
 } fbg_sensitivity;
 
+/* An invariant of the model, checked on the output rows (ModelInfo.invariants).  kind 0:
+ * output `value` stays within output `tol` of its first row's value; kind 1: output `value`
+ * is >= 0. */
+typedef struct fbg_invariant {
+    int kind;
+    int value;  /* index among the outputs */
+    int tol;    /* index among the outputs (kind 0), or -1 */
+} fbg_invariant;
+
 typedef struct fbg_options {
     double rtol;          /* scalar relative tolerance */
     const double *atol;   /* absolute tolerance: n_atol == 1 (scalar) or n_states */
@@ -172,6 +181,16 @@ typedef struct fbg_options {
     double delta_gamma_max;    /* when gamma changed by more than this fraction (default 0.3) */
     long lsetup_frequency;     /* or at least every this many steps (default 20) */
     int stability_limit_detection; /* 1 on, -1 off, 0 the default (off) */
+    /* Invariant-driven refinement (fbg_runtime.c, "Invariant-driven refinement"), off while
+     * max_refinements is 0: after each output interval the runtime checks the `constant` invariants
+     * (kind 0) among these on the rows it wrote; one whose drift over the interval overspends the
+     * interval's share of its tolerance has the interval integrated again from its start, with the
+     * tolerances multiplied by refine_factor (0: 0.1) at each of up to max_refinements attempts.
+     * Not with sensitivities, nor with surfaces of time alone (refused with FBG_ERR_BAD_INPUT). */
+    const fbg_invariant *invariants;
+    int n_invariants;
+    int max_refinements;
+    double refine_factor;
 } fbg_options;
 
 typedef struct fbg_stats {
@@ -210,6 +229,11 @@ typedef struct fbg_stats {
     double sens_grazing_t;   /* the first of those (-1: none) */
     int sens_grazing_surface;
     long lu_fallbacks;       /* FBG_LINSOL_LU: setups whose static pivots failed, factored by KLU */
+    /* Invariant-driven refinement (fbg_options.max_refinements) */
+    long refinements;        /* output intervals integrated again (each attempt counts) */
+    long refined_intervals;  /* output intervals integrated again at least once */
+    long refine_unresolved;  /* of those, the ones still over their share after the last attempt */
+    double refine_tightest;  /* the smallest factor applied to the tolerances (1: none) */
 } fbg_stats;
 
 /* Runtime errors that are not CVODE flags (CVODE's own flags are negative
@@ -240,15 +264,6 @@ int fbg_linear_solve(int n, double *A, double *b);
  * FBG_ERR_* code. */
 int fbg_profile_kernels(const fbg_model *model, const double *params, double t, const double *x,
                         int linear_solver, long repeats, double out[4]);
-
-/* An invariant of the model, checked on the output rows (ModelInfo.invariants).  kind 0:
- * output `value` stays within output `tol` of its first row's value; kind 1: output `value`
- * is >= 0. */
-typedef struct fbg_invariant {
-    int kind;
-    int value;  /* index among the outputs */
-    int tol;    /* index among the outputs (kind 0), or -1 */
-} fbg_invariant;
 
 /* Check each invariant on the n_rows output rows y[r*n_outputs ...]: for invariant k,
  * count[k] rows violate it (a non-finite value counts), first[k] and worst[k] are the rows

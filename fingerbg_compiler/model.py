@@ -318,7 +318,8 @@ MAX_EVENTS = 10_000  # events kept per simulation (all are counted in stats["n_e
 _SOLVER_TEXT = {name: f"CVODE BDF, Newton, {name} (C)" for name in LINEAR_SOLVERS}  # stats["solver"]
 _STAT_FIELDS = ("steps", "rhs_evals", "jac_evals", "err_test_fails", "nonlin_iters", "nonlin_conv_fails",
                 "lin_rhs_evals", "last_order", "last_step", "lin_setups", "time_total", "time_rhs", "time_jac",
-                "band_upper", "band_lower", "lu_fallbacks")
+                "band_upper", "band_lower", "lu_fallbacks", "refinements", "refined_intervals", "refine_unresolved",
+                "refine_tightest")
 
 
 def _buffer_maker(ffi):
@@ -362,7 +363,7 @@ class _Caller:
     run allocates little more than its results and its own statistics structure (kept by its Result).
     One per thread (Model._caller): a workspace serves one thread."""
 
-    def __init__(self, ffi, lib, n_surfaces: int) -> None:
+    def __init__(self, ffi, lib, n_surfaces: int, invariants: tuple = ()) -> None:
         self.workspace = ffi.gc(lib.fbg_workspace_new(), lib.fbg_workspace_free)  # (NULL: each run its own)
         self.descriptor = lib.fbgm_descriptor()
         self.options = ffi.new("fbg_options *")
@@ -383,6 +384,11 @@ class _Caller:
         # ones the model keeps, Simulator._parameters_of_run) with their cffi buffers
         self._p, self._x0 = (None, None), (None, None)
         self._ffi = ffi
+        # the invariants for the runtime's refinement (fbg_options.invariants; alive with this caller)
+        self._invariants = ffi.new("fbg_invariant[]", [(0 if kind == "constant" else 1, value, tol)
+                                                       for _, kind, value, tol, _ in invariants] or 1)
+        self.options.invariants = self._invariants
+        self.options.n_invariants = len(invariants)
 
     def options_for(self, options: SolverOptions, profile: bool):
         """self.options holding `options` and `profile` (each written again only when it changes)."""
@@ -403,6 +409,7 @@ class _Caller:
             o.delta_gamma_max = options.delta_gamma_max
             o.lsetup_frequency = options.lsetup_frequency
             o.stability_limit_detection = {None: 0, True: 1, False: -1}[options.stability_limit_detection]
+            o.max_refinements = options.max_refinements
             self._written, self._atol = options, atol
         return self.options
 
@@ -736,11 +743,22 @@ class Model(Simulator):
                 f"(the first of switching surface {k} ({self.info.surfaces[k]}) at t = {stats.sens_grazing_t:.9g}), "
                 "where the time of the switch has no derivative: the sensitivities went on without a jump there"]
 
+    def refinement_blocker(self, sensitive: bool) -> str | None:
+        """Why this model's runs cannot be refined on their invariants (None: they can; the runtime
+        refuses the same cases, check_refinement in csrc/fbg_runtime.c)."""
+        if not any(kind == "constant" for _, kind, _, _, _ in self.info.invariants):
+            return "the model declares no `constant(value, tolerance)` invariant to refine on"
+        if sensitive:
+            return "refinement cannot be combined with sensitivities (a refined interval would need them restored too)"
+        if self._lib.fbgm_descriptor().n_timed > 0:
+            return "refinement is not supported for models with switching surfaces of time alone"
+        return None
+
     def _caller(self) -> "_Caller":
         """This thread's `_Caller` of the model (made at its first simulate())."""
         caller = getattr(self._threads, "caller", None)
         if caller is None:
-            caller = self._threads.caller = _Caller(self._ffi, self._lib, len(self.info.surfaces))
+            caller = self._threads.caller = _Caller(self._ffi, self._lib, len(self.info.surfaces), self.info.invariants)
         return caller
 
     def _integrate(self, times: np.ndarray, x0: np.ndarray, p: np.ndarray, options: SolverOptions, t0: float,

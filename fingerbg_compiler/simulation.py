@@ -44,6 +44,10 @@ class SolverOptions:
     delta_gamma_max: float = 0.0
     lsetup_frequency: int = 0
     stability_limit_detection: bool | None = None
+    # Invariant-driven refinement: an output interval whose drift of a `constant` invariant overspends
+    # its share of the tolerance is integrated again at tolerances 10x tighter, up to this many times
+    # (0: off; csrc/fbg_runtime.c, "Invariant-driven refinement").  The compiled model only.
+    max_refinements: int = 0
 
 
 class SimulationWarning(UserWarning):
@@ -636,11 +640,12 @@ class Simulator:
     def solver_options(self, rtol: float, atol: float | ArrayLike, max_steps: int, h_init: float = 0.0,
                        h_max: float = 0.0, max_order: int = 0, linear_solver: str = "auto",
                        max_events_per_interval: int = 10_000, delta_gamma_max: float = 0.0,
-                       lsetup_frequency: int = 0, stability_limit_detection: bool | None = None) -> SolverOptions:
+                       lsetup_frequency: int = 0, stability_limit_detection: bool | None = None,
+                       max_refinements: int = 0) -> SolverOptions:
         """The solver settings of `simulate`, checked (an ArgumentError names a bad one).  The same
         arguments (equal, of the same types) give the same SolverOptions, checked once."""
         args = (rtol, atol, max_steps, h_init, h_max, max_order, linear_solver, max_events_per_interval,
-                delta_gamma_max, lsetup_frequency, stability_limit_detection)
+                delta_gamma_max, lsetup_frequency, stability_limit_detection, max_refinements)
         last, options = self._last_options
         if len(last) == len(args) and all(map(operator.is_, args, last)):  # (the same objects as the last run's:
             return options  # the common case, a third of the cost of the key below)
@@ -659,7 +664,7 @@ class Simulator:
 
     def _check_solver_options(self, rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                               max_events_per_interval, delta_gamma_max, lsetup_frequency,
-                              stability_limit_detection) -> SolverOptions:
+                              stability_limit_detection, max_refinements=0) -> SolverOptions:
         if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
             raise ArgumentError(f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {brief(linear_solver)}")
         rtol = real_number("rtol", rtol, finite=False)
@@ -697,7 +702,25 @@ class Simulator:
             raise ArgumentError("stability_limit_detection must be None (the default), True or False, got "
                                 f"{brief(stability_limit_detection)}")
         return SolverOptions(rtol, a, steps, h_first, h_largest, order, linear_solver, int(max_events_per_interval),
-                             dgmax, setups, stability_limit_detection)
+                             dgmax, setups, stability_limit_detection, max_refinements)
+
+    def refinement_blocker(self, sensitive: bool) -> str | None:
+        """Why this model's runs cannot be refined on their invariants (None: they can)."""
+        return "the Python reference does not refine (it is the independent check of the compiled model)"
+
+    def refinement_levels(self, refine, max_refinements, sensitive: bool) -> int:
+        """simulate's `refine` and `max_refinements`, checked: how many refinements an interval may take
+        (0: none).  refine=None refines where it can (a `constant` invariant, no sensitivities, no
+        surface of time alone); True where it cannot is an ArgumentError that says why."""
+        if refine is not None and not isinstance(refine, bool):
+            raise ArgumentError(f"refine must be None (where the model allows it), True or False, got {brief(refine)}")
+        levels = whole_number("max_refinements", max_refinements, 0, 50)
+        if refine is False or levels == 0:
+            return 0
+        blocker = self.refinement_blocker(sensitive)
+        if blocker is not None and refine:
+            raise ArgumentError(f"refine=True: {blocker}")
+        return 0 if blocker is not None else levels
 
     def check_result_size(self, rows: int, max_result_bytes: float, n_sens: int = 0) -> None:
         """Refuse, before anything is allocated, results larger than `max_result_bytes` (with the
@@ -819,7 +842,8 @@ class Simulator:
                  delta_gamma_max: float = 0.0, lsetup_frequency: int = 0,
                  stability_limit_detection: bool | None = None, strict: bool = False, max_result_bytes: float = MAX_RESULT_BYTES,
                  progress: bool | None = None, inputs: dict | None = None, sensitivities=None,
-                 sensitivity_method: str = "staggered", sensitivity_error_control: bool = True) -> Result:
+                 sensitivity_method: str = "staggered", sensitivity_error_control: bool = True,
+                 refine: bool | None = None, max_refinements: int = 3) -> Result:
         """`max_events_per_interval`: more switching events than this between two output times stop the
         run (FBG_ERR_CHATTER), so that a chattering law cannot run on unnoticed.  `strict`: an
         invariant of the model that is violated raises InvariantError (by default it is reported in
@@ -835,7 +859,16 @@ class Simulator:
         `InputSignal` (fingerbg_compiler/inputs.py); the others keep their defaults.  `sensitivities`:
         parameter names whose forward sensitivities are integrated with the states (CVODES;
         `result.sensitivity(name, param)`; docs/analysis.md), `sensitivity_method` "staggered" or
-        "simultaneous", and `sensitivity_error_control` whether they are in the local error test."""
+        "simultaneous", and `sensitivity_error_control` whether they are in the local error test.
+        `refine`: global error control on the model's `constant` invariants (docs/language.md,
+        "Invariants"): an output interval whose drift of one overspends its share of the declared
+        tolerance (the tolerance times the interval's fraction of the run, while the drift since the
+        first row is over the same fraction) is integrated again from its start at rtol and atol
+        10x tighter, up to `max_refinements` times; `result.stats` counts `refinements`,
+        `refined_intervals`, `refine_unresolved` (still over after the last) and `refine_tightest`.
+        None (default): on where it applies (the compiled model, a `constant` invariant, no
+        sensitivities, no surface of time alone), True: on or an ArgumentError that says why not,
+        False: off (a run without an overspent interval is the same bit for bit either way)."""
         progress = checked_progress(progress)
         t0 = real_number("t0", t0)
         times = _output_times(t_end, dt, t_eval, t0)
@@ -850,9 +883,10 @@ class Simulator:
             tables = self.input_signals(inputs, p)
             x0 = self.apply_initial(self.initial_state(p), initial)
             tabled = tables if any(t is not None for t in tables) else None
+        levels = self.refinement_levels(refine, max_refinements, bool(request_names))
         options = self.solver_options(rtol, atol, max_steps, h_init, h_max, max_order, linear_solver,
                                       max_events_per_interval, delta_gamma_max, lsetup_frequency,
-                                      stability_limit_detection)
+                                      stability_limit_detection, levels)
         if request_names:
             request = self.sensitivity_request(request_names, p, params, initial, sensitivity_method,
                                                sensitivity_error_control)
