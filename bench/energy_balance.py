@@ -68,7 +68,11 @@ def row(label: str, result, wall: float, kwargs: dict) -> dict:
             "dt": float(result.t[1] - result.t[0]) if len(result.t) > 1 else float("nan"),
             "t_end": float(result.t[-1]), "W_in_end": w_in, "ptp_E_balance": spread,
             "ratio": spread / w_in if w_in else float("inf"), "steps": int(result.stats.get("steps", 0)),
-            "events": int(result.stats.get("n_events", 0)), "wall_s": wall}
+            "events": int(result.stats.get("n_events", 0)), "wall_s": wall,
+            "refinements": int(result.stats.get("refinements", 0)),
+            "refined_intervals": int(result.stats.get("refined_intervals", 0)),
+            "refine_unresolved": int(result.stats.get("refine_unresolved", 0)),
+            "refine": kwargs.get("refine", "default")}
 
 
 @contextlib.contextmanager

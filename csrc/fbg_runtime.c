@@ -2111,25 +2111,26 @@ static int check_refinement(const fbg_model *m, const fbg_options *o, fbg_stats 
     return FBG_ERR_BAD_INPUT;
 }
 
-/* Whether output interval i (i >= 1) overspends a constant invariant (the rule above). */
-static int interval_overspent(const fbg_options *o, int n_outputs, const double *t_out, int n_out,
+/* How far output interval i (i >= 1) overspends a constant invariant (the rule above): the largest
+ * |v_i - v_{i-1}| / share of those overspent (+inf: not finite), 0 if none is. */
+static double interval_overspent(const fbg_options *o, int n_outputs, const double *t_out, int n_out,
                               const double *y_out, int i)
 {
     const double *first = y_out, *before = y_out + (size_t)(i - 1) * n_outputs;
     const double *row = y_out + (size_t)i * n_outputs;
-    double span = t_out[n_out - 1] - t_out[0];
+    double span = t_out[n_out - 1] - t_out[0], worst = 0.0;
     for (int k = 0; k < o->n_invariants; k++) {
         const fbg_invariant *inv = &o->invariants[k];
-        double v = row[inv->value], tol = row[inv->tol];
+        double v = row[inv->value], tol = row[inv->tol], share = tol * (t_out[i] - t_out[i - 1]) / span;
+        double own = fabs(v - before[inv->value]);
         if (inv->kind != 0)
             continue;
         if (!isfinite(v) || !isfinite(tol))
-            return 1;
-        if (fabs(v - first[inv->value]) > tol * (t_out[i] - t_out[0]) / span
-            && fabs(v - before[inv->value]) > tol * (t_out[i] - t_out[i - 1]) / span)
-            return 1;
+            return INFINITY;
+        if (fabs(v - first[inv->value]) > tol * (t_out[i] - t_out[0]) / span && own > share)
+            worst = fmax(worst, share > 0.0 ? own / share : INFINITY);
     }
-    return 0;
+    return worst;
 }
 
 /* The run's tolerances times `scale` (CVODE keeps its own copies). */
@@ -2210,6 +2211,7 @@ static int integrate_refined(fbg_run *run, fbg_stats *st, const fbg_options *o, 
 {
     const fbg_model *m = run->model;
     double factor = o->refine_factor > 0.0 ? o->refine_factor : FBG_REFINE_FACTOR, scale = 1.0;
+    double over, last_over = INFINITY;
     long events = st->n_events;
     int last_surface = st->last_surface, attempt;
     if (m->n_modes > 0)
@@ -2220,12 +2222,17 @@ static int integrate_refined(fbg_run *run, fbg_stats *st, const fbg_options *o, 
         inputs_at(run, t_out[i]);
         if (write_outputs(m, run->params, t_out[i], N_VGetArrayPointer(sv->y), y_out, i, st) != FBG_OK)
             return 1;
-        if (!interval_overspent(o, m->n_outputs, t_out, n_out, y_out, i))
+        over = interval_overspent(o, m->n_outputs, t_out, n_out, y_out, i);
+        if (over == 0.0)
             break;
-        if (attempt > o->max_refinements || (o->rtol > 0.0 && o->rtol * scale * factor < FBG_REFINE_RTOL_FLOOR)) {
+        /* A drift that tighter tolerances did not halve is no integration error (a loss the model
+         * has, a wrong invariant): refining it further would only cost. */
+        if (attempt > o->max_refinements || !(over <= 0.5 * last_over)
+            || (o->rtol > 0.0 && o->rtol * scale * factor < FBG_REFINE_RTOL_FLOOR)) {
             st->refine_unresolved++;
             break;
         }
+        last_over = over;
         scale *= factor;
         st->refinements++;
         st->refined_intervals += attempt == 1;

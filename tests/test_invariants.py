@@ -12,7 +12,7 @@ import pytest
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.errors import ModelError
-from fingerbg_compiler.simulation import InvariantError, InvariantWarning
+from fingerbg_compiler.simulation import ArgumentError, InvariantError, InvariantWarning
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
 
@@ -121,3 +121,95 @@ def test_the_fingers_energy_invariant_flags_the_phantom_run_and_not_a_sound_one(
         warnings.simplefilter("error", InvariantWarning)
         sound = model.simulate(t_end=1, dt=1e-3, params={"F_FDS": 14.4}, rtol=1e-6, atol=1e-9)
     assert sound.violations == [] and np.ptp(sound["E_balance"]) < 1e-5 * sound["W_in"][-1]
+
+
+# ----------------------------------------------------------------------------- refinement
+# bench/soft_stop.bg without its damper: m dv/dt = F - k x - A exp(B (x - x_lim)), so
+# H = p^2/(2 m) + k x^2/2 + A/B exp(B (x - x_lim)) - F x is exactly conserved (the drive's work is F x).
+SOFT_STOP = Path(__file__).resolve().parent.parent / "bench" / "soft_stop.bg"
+SOFT_STOP_TOL = 1e-6  # J: 20x below the drift of a plain run at rtol 1e-6 (2.2e-5 J, 1e-3 of the energy)
+UNDAMPED = dict(b=0.0)
+RUN = dict(t_end=1.0, dt=1e-3, params=UNDAMPED, rtol=1e-6, atol=1e-9, max_steps=10**6)
+
+
+@pytest.fixture(scope="module")
+def soft_stop():
+    return fb.compile(SOFT_STOP.read_text() + f"\ninvariant balance = constant(E_balance, {SOFT_STOP_TOL!r})\n")
+
+
+def closed_form_drift(model, result) -> np.ndarray:
+    """|H(t) - H(0)| from the states, by the closed form above (not the model's outputs)."""
+    x = dict(zip(model.state_names, result.states.T))
+    m, k, F, A, B, x_lim = 0.01, 10.0, 1.0, 0.1, 500.0, 0.02  # bench/soft_stop.bg's values
+    q, p = x["stop.q"], x["mass.p"]
+    h = p**2 / (2 * m) + k * q**2 / 2 + A / B * np.exp(B * (q - x_lim)) - F * q
+    return np.abs(h - h[0])
+
+
+def test_refinement_brings_a_stiff_soft_stops_drift_under_its_declared_tolerance(soft_stop):
+    with pytest.warns(InvariantWarning, match="invariant 'balance' violated"):
+        plain = soft_stop.simulate(**RUN, refine=False)
+    assert closed_form_drift(soft_stop, plain).max() > 10 * SOFT_STOP_TOL
+    assert plain.stats["refinements"] == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InvariantWarning)
+        refined = soft_stop.simulate(**RUN)  # refine=None: on, the model declares a constant invariant
+    assert refined.violations == []
+    assert closed_form_drift(soft_stop, refined).max() <= SOFT_STOP_TOL
+    stats = refined.stats
+    assert 0 < stats["refined_intervals"] <= stats["refinements"] <= 3 * stats["refined_intervals"]
+    assert stats["refine_tightest"] == pytest.approx(1e-3) and stats["steps"] > plain.stats["steps"]
+    again = soft_stop.simulate(**RUN)  # deterministic: the same refinements, the same numbers
+    assert np.array_equal(again.states, refined.states) and again.stats["refinements"] == stats["refinements"]
+
+
+def test_refinement_off_and_unneeded_leave_the_run_bit_identical(soft_stop):
+    """refine=False is the run without the invariant, bit for bit; so is a refined run in which no
+    interval overspends (a tolerance the run keeps)."""
+    bare = fb.compile(SOFT_STOP)  # no invariant: nothing to refine on
+    reference = bare.simulate(**RUN)
+    with pytest.warns(InvariantWarning):
+        off = soft_stop.simulate(**RUN, refine=False)
+    assert np.array_equal(off.states, reference.states) and np.array_equal(off.outputs[:, :reference.outputs.shape[1]], reference.outputs)
+    loose = fb.compile(SOFT_STOP.read_text() + "\ninvariant balance = constant(E_balance, 1e-3)\n")
+    kept = loose.simulate(**RUN, refine=True)
+    assert kept.violations == [] and kept.stats["refinements"] == 0
+    assert np.array_equal(kept.states, reference.states)
+
+
+def test_a_drift_that_is_no_integration_error_is_not_refined_away_and_is_reported():
+    """A damped oscillator declared lossless: tighter tolerances do not shrink the loss, so each
+    interval takes one attempt (its drift not halved) and the violation is reported as without."""
+    model = fb.compile(OSCILLATOR)
+    with pytest.warns(InvariantWarning, match="invariant 'energy' violated"):
+        plain = model.simulate(t_end=2, dt=0.01, params={"c": 0.5}, rtol=1e-8, atol=1e-10, refine=False)
+    with pytest.warns(InvariantWarning, match="invariant 'energy' violated"):
+        tried = model.simulate(t_end=2, dt=0.01, params={"c": 0.5}, rtol=1e-8, atol=1e-10, refine=True)
+    energy = {v.invariant: v for v in tried.violations}["energy"]
+    assert energy.rows == {v.invariant: v for v in plain.violations}["energy"].rows == 200
+    # the loss is the damper's: E(t) against the closed form of the damped oscillator's energy
+    assert tried.stats["refine_unresolved"] == tried.stats["refined_intervals"] == tried.stats["refinements"] == 200
+    omega = np.sqrt(4 - 0.25 ** 2)  # x'' + 0.5 x' + 4 x = 0, x(0) = 1, x'(0) = 0
+    t = tried.t
+    q = np.exp(-0.25 * t) * (np.cos(omega * t) + 0.25 / omega * np.sin(omega * t))
+    v = -np.exp(-0.25 * t) * (4 / omega) * np.sin(omega * t)
+    assert np.allclose(tried["E"], v**2 / 2 + 2 * q**2, atol=1e-6)
+
+
+def test_refinement_is_refused_clearly_where_it_cannot_apply(soft_stop):
+    with pytest.raises(ArgumentError, match="refine=True: the model declares no `constant"):
+        fb.compile(SOFT_STOP).simulate(t_end=0.1, dt=0.01, refine=True)
+    with pytest.raises(ArgumentError, match="refine=True: the Python reference does not refine"):
+        soft_stop.reference().simulate(t_end=0.1, dt=0.01, refine=True)
+    with pytest.raises(ArgumentError, match="refine must be None"):
+        soft_stop.simulate(t_end=0.1, dt=0.01, refine="yes")
+    with pytest.raises(ArgumentError, match="max_refinements"):
+        soft_stop.simulate(t_end=0.1, dt=0.01, max_refinements=-1)
+    with pytest.warns(InvariantWarning):
+        unrefined = soft_stop.reference().simulate(t_end=0.1, dt=0.01, params=UNDAMPED)  # None: off there
+    assert "refinements" not in unrefined.stats or unrefined.stats["refinements"] == 0
+
+
+def test_refinement_and_sensitivities_are_not_combined(soft_stop):
+    with pytest.raises(ArgumentError, match="refine=True: refinement cannot be combined with sensitivities"):
+        soft_stop.simulate(t_end=0.1, dt=0.01, sensitivities=["k"], refine=True)
