@@ -12,7 +12,13 @@ spread over a run is the integration error of the energy, summed over the steps.
   (dt 2e-3, as tests/test_finger_energy.py runs it).
 
     PYTHONPATH=. .venv/bin/python bench/energy_balance.py [--variant planar|3d|both] [--skip-scenarios]
-                                  [--rtol 1e-6] [--mechanism] [--out bench/results/energy_balance]
+                                  [--rtol 1e-6] [--mechanism] [--refine compare|on|off]
+                                  [--out bench/results/energy_balance]
+
+Every run is made as simulate() makes it by default, with invariant-driven refinement on the finger's
+declared `energy_balance` invariant (docs/language.md, "Invariants"), and (--refine compare, the default)
+also with refine=False just before it: the table shows both, and the CPU time of the refined call over
+the plain one's.  --refine on|off makes only one of them.
 
 writes OUT.md (a table per variant) and OUT.json, with the machine's load.  --rtol runs everything
 at that rtol (atol = 1e-3 rtol, the issue's ratio), --max-order with that highest BDF order.
@@ -60,7 +66,16 @@ BOUND = 1e-6
 TIGHT = dict(rtol=1e-11, atol=1e-14)
 
 
-def row(label: str, result, wall: float, kwargs: dict) -> dict:
+def timed(simulate, *args, **kwargs):
+    """simulate(*args, **kwargs), its result with the CPU seconds of the call (result.cpu_s)."""
+    start = time.process_time()
+    result = simulate(*args, **kwargs)
+    result.cpu_s = time.process_time() - start
+    return result
+
+
+def row(label: str, result, kwargs: dict, plain=None) -> dict:
+    """One run's row; `plain`: the same call with refine=False (or None)."""
     w_in = float(result["W_in"][-1])
     spread = float(np.ptp(result["E_balance"]))
     return {"run": label, "rtol": kwargs.get("rtol", 1e-6), "atol": kwargs.get("atol", 1e-8),
@@ -68,29 +83,34 @@ def row(label: str, result, wall: float, kwargs: dict) -> dict:
             "dt": float(result.t[1] - result.t[0]) if len(result.t) > 1 else float("nan"),
             "t_end": float(result.t[-1]), "W_in_end": w_in, "ptp_E_balance": spread,
             "ratio": spread / w_in if w_in else float("inf"), "steps": int(result.stats.get("steps", 0)),
-            "events": int(result.stats.get("n_events", 0)), "wall_s": wall,
+            "events": int(result.stats.get("n_events", 0)), "cpu_s": result.cpu_s,
             "refinements": int(result.stats.get("refinements", 0)),
             "refined_intervals": int(result.stats.get("refined_intervals", 0)),
             "refine_unresolved": int(result.stats.get("refine_unresolved", 0)),
-            "refine": kwargs.get("refine", "default")}
+            "refine": kwargs.get("refine", "default"),
+            "plain": None if plain is None else {
+                "ptp_E_balance": float(np.ptp(plain["E_balance"])),
+                "ratio": float(np.ptp(plain["E_balance"]) / plain["W_in"][-1]) if plain["W_in"][-1] else float("inf"),
+                "steps": int(plain.stats.get("steps", 0)), "cpu_s": plain.cpu_s}}
 
 
 @contextlib.contextmanager
-def recording(rows: list, prefix: str, solver: dict):
+def recording(rows: list, prefix: str, solver: dict, compare: bool = True):
     """Every Model.simulate call made inside, as a row of `rows` (labelled by its forces), with the
-    solver options `solver` (e.g. max_order) added to those the caller gives."""
+    solver options `solver` (e.g. max_order, refine) added to those the caller gives; `compare`: each
+    call also made with refine=False just before (the row's plain columns)."""
     original = Model.simulate
 
     @functools.wraps(original)  # (simulate_many binds its arguments to simulate's signature)
     def simulate(self, *args, **kwargs):
         kwargs = solver | kwargs
-        start = time.perf_counter()
-        result = original(self, *args, **kwargs)
+        plain = timed(original, self, *args, **(kwargs | {"refine": False})) if compare else None
+        result = timed(original, self, *args, **kwargs)
         forces = {k: v for k, v in (kwargs.get("params") or {}).items() if v and k.startswith(("F_", "mu_", "LB"))}
         shown = ", ".join(f"{k} {v:.4g}" for k, v in forces.items()) or "passive"
         if kwargs.get("t0"):
             shown += f", from t0 {kwargs['t0']:.3g}"
-        rows.append(row(f"{prefix}: {shown}", result, time.perf_counter() - start, kwargs))
+        rows.append(row(f"{prefix}: {shown}", result, kwargs, plain))
         return result
 
     Model.simulate = simulate
@@ -100,37 +120,48 @@ def recording(rows: list, prefix: str, solver: dict):
         Model.simulate = original
 
 
-def scenario_rows(variant: str, rtol: float, solver: dict) -> list[dict]:
+def scenario_rows(variant: str, rtol: float, solver: dict, compare: bool) -> list[dict]:
     import importlib
     rows: list[dict] = []
     with tempfile.TemporaryDirectory() as out:
         for i, name in enumerate(SCENARIOS, 1):
             main = importlib.import_module(name).main
-            with recording(rows, f"scenario {i}", solver), contextlib.redirect_stdout(io.StringIO()):
+            with recording(rows, f"scenario {i}", solver, compare), contextlib.redirect_stdout(io.StringIO()):
                 main(["--variant", variant, "--out", out, "--rtol", repr(rtol), "--atol", repr(rtol * 1e-3)])
             print(f"  scenario {i} done ({sum(r['run'].startswith(f'scenario {i}') for r in rows)} runs)", flush=True)
     return rows
 
 
-def issue_rows(model, rtol: float, solver: dict) -> list[dict]:
+def issue_rows(model, rtol: float, solver: dict, compare: bool) -> list[dict]:
     rows = []
     for name, (params, t_end, dt) in ISSUE_RUNS.items():
         kwargs = dict(t_end=t_end, dt=dt, params=params, rtol=rtol, atol=rtol * 1e-3, max_steps=10**6, progress=False,
                       **solver)
-        start = time.perf_counter()
-        result = model.simulate(**kwargs)
-        rows.append(row(f"issue 13: {name}", result, time.perf_counter() - start, kwargs))
+        plain = timed(model.simulate, **(kwargs | {"refine": False})) if compare else None
+        result = timed(model.simulate, **kwargs)
+        rows.append(row(f"issue 13: {name}", result, kwargs, plain))
         print(f"  {rows[-1]['run']}: {rows[-1]['ratio']:.2e}", flush=True)
     return rows
 
 
 def table(rows: list[dict]) -> list[str]:
-    lines = ["| run | rtol | atol | dt | t_end | W_in(end) [J] | ptp(E_balance) [J] | ptp / W_in | "
-             f"<= {BOUND:g} | steps | events |", "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
+    """The runs' rows; with the plain runs (refine=False) beside, their ptp / W_in, steps and the CPU time
+    of the refined run over the plain one's."""
+    compare = all(r.get("plain") for r in rows)
+    head = ("| run | rtol | atol | dt | t_end | W_in(end) [J] | ptp(E_balance) [J] | ptp / W_in | "
+            f"<= {BOUND:g} | steps | events | refined intervals (attempts, unresolved) |")
+    lines = [head + (" plain: ptp / W_in | plain steps | CPU refined / plain |" if compare else ""),
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|" + ("---:|---:|---:|" if compare else "")]
     for r in rows:
-        lines.append(f"| {r['run']} | {r['rtol']:g} | {r['atol']:g} | {r['dt']:g} | {r['t_end']:g} | "
-                     f"{r['W_in_end']:.4g} | {r['ptp_E_balance']:.3g} | {r['ratio']:.2e} | "
-                     f"{'yes' if r['ratio'] <= BOUND else '**no**'} | {r['steps']} | {r['events']} |")
+        line = (f"| {r['run']} | {r['rtol']:g} | {r['atol']:g} | {r['dt']:g} | {r['t_end']:g} | "
+                f"{r['W_in_end']:.4g} | {r['ptp_E_balance']:.3g} | {r['ratio']:.2e} | "
+                f"{'yes' if r['ratio'] <= BOUND else '**no**'} | {r['steps']} | {r['events']} | "
+                f"{r['refined_intervals']} ({r['refinements']}, {r['refine_unresolved']}) |")
+        if compare:
+            p = r["plain"]
+            line += (f" {p['ratio']:.2e}{'' if p['ratio'] <= BOUND else ' (over)'} | {p['steps']} | "
+                     f"{r['cpu_s'] / p['cpu_s']:.2f} |" if p["cpu_s"] > 0 else " |")
+        lines.append(line)
     return lines
 
 # ---------------------------------------------------------------------------------------------
@@ -149,7 +180,8 @@ QUADRATURE_PANELS = 2000  # Simpson panels over the window (halving them moves W
 
 def run(model, name: str, **options):
     _, params, t_end, dt = FAILING[name]
-    kwargs = dict(t_end=t_end, dt=dt, params=params, rtol=1e-6, atol=1e-9, max_steps=10**6, progress=False)
+    kwargs = dict(t_end=t_end, dt=dt, params=params, rtol=1e-6, atol=1e-9, max_steps=10**6, progress=False,
+                  refine=False)  # (the mechanism is the plain integrator's)
     if "t_eval" in options:
         kwargs.update(t_end=None, dt=None)
     return model.simulate(**(kwargs | options))
@@ -211,7 +243,8 @@ def local_split(model, params: dict, r, rows, w: float) -> list[dict]:
     out = []
     for k in rows:
         exact = model.simulate(t_eval=[r.t[k], r.t[k + 1]], t0=float(r.t[k]), params=params,
-                               initial=dict(zip(model.state_names, r.states[k])), max_steps=10**6, progress=False, **TIGHT)
+                               initial=dict(zip(model.state_names, r.states[k])), max_steps=10**6, progress=False,
+                               refine=False, **TIGHT)
         part = {n: float(r[n][k + 1] - exact[n][-1]) / w for n in ("E_total", "W_in", "W_diss")}
         out.append({"t": [float(r.t[k]), float(r.t[k + 1])], "E_balance": float(r["E_balance"][k + 1] - r["E_balance"][k]) / w,
                     "exact_drift": float(np.ptp(exact["E_balance"])) / w, **part})
@@ -241,7 +274,7 @@ def quadrature_split(model, params: dict, t_a: float, t_b: float, before, panels
     the output times before t_a) instead of as BDF states.  The change of E_balance over the window
     with either, on one trajectory [J]."""
     fine = np.linspace(t_a, t_b, 2 * panels + 1)
-    r = model.simulate(t_eval=np.concatenate([before, fine]), params=params, progress=False, **options)
+    r = model.simulate(t_eval=np.concatenate([before, fine]), params=params, progress=False, **({"refine": False} | options))
     x = r.states[len(before):]
     p = model.parameter_vector(params)
     modes = model.mode_vector(float(fine[panels]), x[panels], p)
@@ -345,7 +378,8 @@ def small_model_lines() -> tuple[dict, list[str]]:
     for label, (path, kwargs, name, scale_name) in SMALL_MODELS.items():
         model = fb.compile(path)
         for order in (5, 4, 3, 2, 1):
-            r = model.simulate(**kwargs, rtol=1e-6, atol=1e-9, max_order=order, max_steps=10**7, progress=False)
+            r = model.simulate(**kwargs, rtol=1e-6, atol=1e-9, max_order=order, max_steps=10**7, progress=False,
+                               refine=False)
             scale = float(r[scale_name][-1]) if scale_name else float(r[name][0])
             drift = (float(r[name][-1] - r[name][0]) / scale, float(np.ptp(r[name])) / scale)
             out[f"{label}, max_order {order}"] = (int(r.stats["steps"]),) + drift
@@ -385,6 +419,9 @@ def main(argv=None) -> dict:
     p.add_argument("--rtol", type=float, default=1e-6, help="rtol of every run (atol = 1e-3 rtol)")
     p.add_argument("--max-order", type=int, default=0, help="BDF's highest order in every run (0: CVODE's, 5)")
     p.add_argument("--mechanism", action="store_true", help="the analysis of the planar runs above the bound")
+    p.add_argument("--refine", choices=("compare", "on", "off"), default="compare",
+                   help="invariant-driven refinement: the default (on) with each run also made without it "
+                        "(compare), on only, or off only")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "energy_balance")
     args = p.parse_args(argv)
     load_start = os.getloadavg()[0]
@@ -393,16 +430,22 @@ def main(argv=None) -> dict:
     for variant in variants:
         print(f"{variant}:", flush=True)
         model = fb.compile(MODELS[variant])
-        solver = {"max_order": args.max_order} if args.max_order else {}
-        rows = issue_rows(model, args.rtol, solver)
+        solver = ({"max_order": args.max_order} if args.max_order else {}) | (
+            {"refine": False} if args.refine == "off" else {})
+        compare = args.refine == "compare"
+        rows = issue_rows(model, args.rtol, solver, compare)
         if not args.skip_scenarios:
-            rows += scenario_rows(variant, args.rtol, solver)
+            rows += scenario_rows(variant, args.rtol, solver, compare)
         results[variant] = rows
     order = f", max_order {args.max_order}" if args.max_order else ""
     command = f"--rtol {args.rtol:g}" + (f" --max-order {args.max_order}" if args.max_order else "") + (
-        " --mechanism" if args.mechanism else "")
+        " --mechanism" if args.mechanism else "") + (f" --refine {args.refine}" if args.refine != "compare" else "")
     lines = [f"# Energy balance of the finger (bench/energy_balance.py, rtol {args.rtol:g}{order}), load {load_start:.2f}", "",
              "Issue 13's criterion: ptp(E_balance) <= 1e-6 W_in(end) at each run's own tolerances.",
+             "Each run with simulate's default, invariant-driven refinement on the finger's declared "
+             "`energy_balance` invariant (docs/language.md, \"Invariants\"), and, unless --refine on|off, the "
+             "same call with refine=False just before it (the plain columns; CPU time of the two calls by "
+             "time.process_time, interleaved).",
              f"`bench/energy_balance.py {command}`", ""]
     for variant, rows in results.items():
         failing = sum(r["ratio"] > BOUND for r in rows)

@@ -61,7 +61,11 @@ RUNS = {
 # not the accumulators W_in, W_diss: integrating those as quadratures of their power on CVODE's dense
 # output moves it by 2 %; capping BDF's order at 4 passes this run (1.1e-7) but puts 6 of the 84 runs
 # of bench/energy_balance.py above the bound, against 4 at CVODE's 5 (bench/results/energy_balance.md,
-# --mechanism, and energy_balance_max_order4.md).
+# --mechanism, and energy_balance_max_order4.md).  The fix is global error control on the declared
+# invariant: simulate() refines by default an output interval whose drift of `energy_balance`
+# overspends its share of the declared tolerance, 1e-6 W_in + 1e-9 J (models/finger/finger.bg), by
+# integrating it again at 10x tighter tolerances (docs/language.md, "Invariants").  The mechanism
+# tests below are the plain integrator's (refine=False).
 INTEGRATION_ERROR = {("3d", "FDP_14.4_frictionless")}
 
 
@@ -78,13 +82,14 @@ def simulate(finger, name, **override):
 
 
 @pytest.mark.parametrize("name", sorted(RUNS))
-def test_energy_balance_holds(finger, name, request):
-    if (finger.variant, name) in INTEGRATION_ERROR:
-        request.applymarker(pytest.mark.xfail(reason="integration error at rtol 1e-6, see "
-                                                     "test_the_drift_is_local_error_within_the_tolerance",
-                                              strict=False))
+def test_energy_balance_holds(finger, name):
+    """Issue 13's bound, at the run's own tolerances, with simulate's default refinement; the runs
+    whose plain drift is integration error are refined."""
     r = simulate(finger, name)
     assert np.ptp(r["E_balance"]) <= 1e-6 * r["W_in"][-1], np.ptp(r["E_balance"]) / r["W_in"][-1]
+    assert r.violations == []
+    if (finger.variant, name) in INTEGRATION_ERROR:
+        assert r.stats["refined_intervals"] > 0
 
 
 @pytest.mark.parametrize("name", [n for n in sorted(RUNS) if RUNS[n][4]])
@@ -118,8 +123,8 @@ def test_the_drift_is_local_error_within_the_tolerance(finger, name):
     test admits in one step."""
     if (finger.variant, name) not in INTEGRATION_ERROR:
         pytest.skip(f"the {finger.variant} run meets the bound at rtol 1e-6 (test_energy_balance_holds)")
-    r = simulate(finger, name)
-    tight = simulate(finger, name, rtol=1e-11, atol=1e-14)
+    r = simulate(finger, name, refine=False)
+    tight = simulate(finger, name, rtol=1e-11, atol=1e-14, refine=False)
     w_in = tight["W_in"][-1]
     assert np.ptp(tight["E_balance"]) <= 1e-9 * w_in
     # The drift builds up in one stretch without events, at one sign: the output intervals around
@@ -130,7 +135,7 @@ def test_the_drift_is_local_error_within_the_tolerance(finger, name):
     assert abs(error[last] - error[first]) >= 0.8 * np.ptp(r["E_balance"])
     # The window's local error is the stored energy's, E_total(x): the states err, not the
     # accumulators (measured 96 %), so no other way of integrating W_in and W_diss removes it.
-    split = energy_balance.local_split(finger, RUNS[name][0], r, range(first, last), w_in)
+    split = energy_balance.local_split(finger, RUNS[name][0], r, range(first, last), w_in)  # (refine=False)
     local = sum(d["E_balance"] for d in split)
     assert abs(local) >= 0.8 * np.ptp(r["E_balance"]) / w_in
     assert sum(d["E_total"] for d in split) / local >= 0.9
@@ -150,7 +155,7 @@ def test_the_planar_edc_drift_falls_with_the_tolerance(finger):
     # down: the test asks that it falls, by more than a decade over two decades of rtol
     ratios = []
     for rtol in (1e-6, 1e-7, 1e-8):
-        r = simulate(finger, "EDC_12", rtol=rtol, atol=rtol * 1e-3)
+        r = simulate(finger, "EDC_12", rtol=rtol, atol=rtol * 1e-3, refine=False)  # (the plain integrator's)
         ratios.append(np.ptp(r["E_balance"]) / r["W_in"][-1])
     assert ratios[1] <= 1e-6 and ratios[2] <= 1e-7
     assert ratios[0] > ratios[1] > ratios[2] and ratios[0] > 10 * ratios[2]

@@ -112,7 +112,7 @@ def test_the_fingers_energy_invariant_flags_the_phantom_run_and_not_a_sound_one(
     t, balance, w_in = data[:, 0], data[:, 1], data[:, 2]
     y = np.zeros((len(t), len(model.output_names)))
     y[:, value] = balance
-    y[:, tol] = 1e-5 * w_in + 1e-9  # the declaration's tolerance, on the fixture's own W_in
+    y[:, tol] = 1e-6 * w_in + 1e-9  # the declaration's tolerance, on the fixture's own W_in
     counts, first, worst, excess = model.invariant_check(y)
     assert counts[0] > 700 and 0.08 < t[first[0]] < 0.3  # the wrong mode was set at t = 0.0803
     assert excess[0] == pytest.approx(41.6, abs=0.1)
@@ -120,7 +120,7 @@ def test_the_fingers_energy_invariant_flags_the_phantom_run_and_not_a_sound_one(
     with warnings.catch_warnings():
         warnings.simplefilter("error", InvariantWarning)
         sound = model.simulate(t_end=1, dt=1e-3, params={"F_FDS": 14.4}, rtol=1e-6, atol=1e-9)
-    assert sound.violations == [] and np.ptp(sound["E_balance"]) < 1e-5 * sound["W_in"][-1]
+    assert sound.violations == [] and np.ptp(sound["E_balance"]) < 1e-6 * sound["W_in"][-1]
 
 
 # ----------------------------------------------------------------------------- refinement
