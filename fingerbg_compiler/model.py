@@ -746,13 +746,19 @@ class Model(Simulator):
     def refinement_blocker(self, sensitive: bool) -> str | None:
         """Why this model's runs cannot be refined on their invariants (None: they can; the runtime
         refuses the same cases, check_refinement in csrc/fbg_runtime.c)."""
-        if not any(kind == "constant" for _, kind, _, _, _ in self.info.invariants):
-            return "the model declares no `constant(value, tolerance)` invariant to refine on"
         if sensitive:
             return "refinement cannot be combined with sensitivities (a refined interval would need them restored too)"
-        if self._lib.fbgm_descriptor().n_timed > 0:
-            return "refinement is not supported for models with switching surfaces of time alone"
-        return None
+        try:
+            return self._refinement_blocker  # (found once: simulate() asks at every call)
+        except AttributeError:
+            pass
+        blocker = None
+        if not any(kind == "constant" for _, kind, _, _, _ in self.info.invariants):
+            blocker = "the model declares no `constant(value, tolerance)` invariant to refine on"
+        elif self._lib.fbgm_descriptor().n_timed > 0:
+            blocker = "refinement is not supported for models with switching surfaces of time alone"
+        self._refinement_blocker = blocker
+        return blocker
 
     def _caller(self) -> "_Caller":
         """This thread's `_Caller` of the model (made at its first simulate())."""

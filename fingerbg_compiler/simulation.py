@@ -487,6 +487,7 @@ class Simulator:
         self._base_initial: np.ndarray | None = None  # the initial state at the defaults, checked
         self._checked_options: dict[tuple, SolverOptions] = {}  # solver_options' arguments -> their result
         self._last_options: tuple = ((), None)  # the last arguments found there (the objects) and their result
+        self._refinement_memo: dict = {}  # refinement_levels' answers to (refine, max_refinements, sensitive)
         self._row_bytes = 8 * (1 + len(self.state_names) + len(self.output_names))  # of one output time's results
 
     @property
@@ -712,6 +713,19 @@ class Simulator:
         """simulate's `refine` and `max_refinements`, checked: how many refinements an interval may take
         (0: none).  refine=None refines where it can (a `constant` invariant, no sensitivities, no
         surface of time alone); True where it cannot is an ArgumentError that says why."""
+        if refine is False:
+            return 0
+        fast = type(max_refinements) is int and (refine is None or refine is True)
+        if fast:  # (simulate() asks at every call: the common arguments' answer is kept)
+            levels = self._refinement_memo.get((refine, max_refinements, sensitive))
+            if levels is not None:
+                return levels
+        levels = self._refinement_levels(refine, max_refinements, sensitive)
+        if fast:
+            self._refinement_memo[(refine, max_refinements, sensitive)] = levels
+        return levels
+
+    def _refinement_levels(self, refine, max_refinements, sensitive: bool) -> int:
         if refine is not None and not isinstance(refine, bool):
             raise ArgumentError(f"refine must be None (where the model allows it), True or False, got {brief(refine)}")
         levels = whole_number("max_refinements", max_refinements, 0, 50)
