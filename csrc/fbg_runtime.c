@@ -2079,8 +2079,9 @@ static void free_run(fbg_run *run)
  * so a run that keeps every interval within both ends within tol_i; the second condition keeps an
  * interval from being refined for drift that earlier intervals left.  Then the interval is
  * integrated again from its start (the state of row i-1, the modes and input piece there) with
- * the tolerances times factor^k, k = 1 .. max_refinements, until it does not overspend; what the
- * last attempt leaves stands, and the check on the rows (fbg_check_invariants) reports it. */
+ * the tolerances times factor^k, k = 1 .. max_refinements, until it does not overspend or its drift
+ * did not halve (no integration error); what the last attempt leaves stands, and the check on the
+ * rows (fbg_check_invariants) reports it.  The next interval restarts CVODE at row i. */
 #define FBG_REFINE_FACTOR 0.1
 #define FBG_REFINE_RTOL_FLOOR 1e-14  /* below this CVODE's error test meets roundoff */
 
@@ -2114,17 +2115,20 @@ static int check_refinement(const fbg_model *m, const fbg_options *o, fbg_stats 
 /* How far output interval i (i >= 1) overspends a constant invariant (the rule above): the largest
  * |v_i - v_{i-1}| / share of those overspent (+inf: not finite), 0 if none is. */
 static double interval_overspent(const fbg_options *o, int n_outputs, const double *t_out, int n_out,
-                              const double *y_out, int i)
+                                 const double *y_out, int i)
 {
     const double *first = y_out, *before = y_out + (size_t)(i - 1) * n_outputs;
     const double *row = y_out + (size_t)i * n_outputs;
     double span = t_out[n_out - 1] - t_out[0], worst = 0.0;
     for (int k = 0; k < o->n_invariants; k++) {
         const fbg_invariant *inv = &o->invariants[k];
-        double v = row[inv->value], tol = row[inv->tol], share = tol * (t_out[i] - t_out[i - 1]) / span;
-        double own = fabs(v - before[inv->value]);
+        double v, tol, share, own;
         if (inv->kind != 0)
-            continue;
+            continue; /* (a comparison has no tolerance: checked, not refined) */
+        v = row[inv->value];
+        tol = row[inv->tol];
+        share = tol * (t_out[i] - t_out[i - 1]) / span;
+        own = fabs(v - before[inv->value]);
         if (!isfinite(v) || !isfinite(tol))
             return INFINITY;
         if (fabs(v - first[inv->value]) > tol * (t_out[i] - t_out[0]) / span && own > share)
