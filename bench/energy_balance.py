@@ -222,7 +222,7 @@ def drift_anatomy(model, name: str, r, tight) -> dict:
 
 
 def anatomy_lines(rows: list[dict]) -> list[str]:
-    lines = ["## Where the runs above the bound drift (rtol 1e-6 against rtol 1e-11, units W_in(end))", "",
+    lines = ["## Where the plain runs (refine=False) of FAILING drift, the runs above the bound in session 8 (rtol 1e-6 against rtol 1e-11, units W_in(end))", "",
              "| run | ptp/W_in | tight | final error: E_balance = E_total + W_diss - W_in | one-sign window [s] | "
              "its change | events / steps in it | one step may change E_balance by (sum, rms) | "
              "state errors / tol (median, max) |", "|---|---:|---:|---|---|---:|---|---|---|"]
