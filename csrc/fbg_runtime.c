@@ -89,7 +89,8 @@ typedef struct fbg_run {
     const double *params;
     int linear_solver;   /* FBG_LINSOL_* in use */
     int band_upper, band_lower; /* half-bandwidths of the Jacobian's pattern (-1: none) */
-    double *jx;          /* nonzeros of the analytic Jacobian (dense and band paths) */
+    double *jx;          /* nonzeros of the analytic Jacobian (dense, band and sparse paths) */
+    struct fbg_newton_layout *newton; /* sparse paths: where J's nonzeros and the diagonal sit in M */
     double *pbuf;        /* parameters followed by the modes (models with switching or input tables) */
     fbg_input_run inputs; /* the input tables and the piece between their breakpoints (fbg_inputs.c) */
     int profile;         /* time the callbacks */
@@ -231,9 +232,10 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
     return 0;
 }
 
-/* CVODE Jacobian callback: the generated function writes the nonzeros in
- * CSC order; for KLU they go straight into the sparse matrix, for the dense
- * and band solvers they are scattered into the matrix's columns. */
+/* CVODE Jacobian callback of the dense and band solvers (and of fbg_profile_kernels for all):
+ * the generated function writes the nonzeros in CSC order; for KLU they go straight into the
+ * sparse matrix, for the dense and band solvers they are scattered into the matrix's columns.
+ * In a simulation the sparse solvers get M = I - gamma J from fbg_cvode_linsys instead. */
 static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
                          void *user_data, N_Vector tmp1, N_Vector tmp2,
                          N_Vector tmp3)
@@ -300,6 +302,81 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
     for (k = 0; k < nnz; k++)
         if (!isfinite(values[k]))
             return 1; /* recoverable: CVODE retries with a smaller step */
+    return 0;
+}
+
+/* The sparse Newton matrix M = I - gamma J (KLU and the generated LU): its CSC pattern is J's
+ * and the whole diagonal, written into CVODE's matrix once, when it is created
+ * (create_linear_solver).  jac_to_m[k] is where J's k-th nonzero sits among M's (NULL: M's
+ * pattern is J's); diag[j] is where M(j, j) sits. */
+typedef struct fbg_newton_layout {
+    int nnz;
+    int *colptr, *rowind;   /* M's pattern (n + 1 and nnz) */
+    int *jac_to_m;          /* J's nnz positions in M, or NULL */
+    int *diag;              /* n */
+} fbg_newton_layout;
+
+static void free_newton_layout(fbg_newton_layout *nl)
+{
+    if (nl == NULL)
+        return;
+    free(nl->colptr);
+    free(nl->rowind);
+    free(nl->jac_to_m);
+    free(nl->diag);
+    free(nl);
+}
+
+/* J's nonzeros at (t, y) into run->jx (timed with the profile); 1 (recoverable) if one of them
+ * is not finite, the model's code if it fails. */
+static int evaluate_jacobian_values(fbg_run *run, double t, N_Vector y)
+{
+    const fbg_model *m = run->model;
+    double start = run->profile ? now_seconds() : 0.0;
+    int k, rc;
+    inputs_at(run, t);
+    rc = m->jacobian(t, N_VGetArrayPointer(y), run->params, run->jx);
+    if (run->profile)
+        run->time_jac += now_seconds() - start;
+    if (rc != 0)
+        return rc;
+    for (k = 0; k < m->jac_nnz; k++)
+        if (!isfinite(run->jx[k]))
+            return 1; /* recoverable: CVODE retries with a smaller step */
+    return 0;
+}
+
+/* CVODE's linear-system callback for the sparse solvers: M = I - gamma J written straight into
+ * the matrix's values from the kept Jacobian (run->jx, evaluated again when CVODE says jok is
+ * false).  CVODE's own path (jac, then SUNMatCopy into a saved J, SUNMatZero, SUNMatScaleAddI,
+ * which searches each column for its diagonal) cost about 10 us per setup on the 3-D finger;
+ * this is one pass over M's nonzeros. */
+static int fbg_cvode_linsys(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix A, sunbooleantype jok,
+                            sunbooleantype *jcur, sunrealtype gamma, void *user_data, N_Vector tmp1,
+                            N_Vector tmp2, N_Vector tmp3)
+{
+    fbg_run *run = (fbg_run *)user_data;
+    const fbg_newton_layout *nl = run->newton;
+    double *data = SUNSparseMatrix_Data(A);
+    const double *jx = run->jx;
+    int n = run->model->n_states, nnz = run->model->jac_nnz, j, k, rc;
+    (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
+    *jcur = SUNFALSE;
+    if (!jok) {
+        if ((rc = evaluate_jacobian_values(run, t, y)) != 0)
+            return rc;
+        *jcur = SUNTRUE;
+    }
+    if (nl->jac_to_m == NULL) {
+        for (k = 0; k < nnz; k++)
+            data[k] = -gamma * jx[k];
+    } else {
+        memset(data, 0, (size_t)nl->nnz * sizeof(double));
+        for (k = 0; k < nnz; k++)
+            data[nl->jac_to_m[k]] = -gamma * jx[k];
+    }
+    for (j = 0; j < n; j++)
+        data[nl->diag[j]] += 1.0;
     return 0;
 }
 
@@ -650,19 +727,114 @@ static SUNLinearSolver create_klu(N_Vector y, SUNMatrix A, SUNContext ctx)
     return LS;
 }
 
-/* The matrix and linear solver of run->linear_solver (and, for the dense and band paths, the
- * buffer of Jacobian nonzeros).  Returns 0, or 1 if something could not be allocated; whatever
- * was created is left in *A / *LS / run->jx for the caller to free. */
+/* Where M(j, j) sits in column j of a CSC pattern, or -1. */
+static int diagonal_position(const int *colptr, const int *rowind, int j)
+{
+    int k;
+    for (k = colptr[j]; k < colptr[j + 1]; k++)
+        if (rowind[k] == j)
+            return k;
+    return -1;
+}
+
+/* M's pattern for KLU: J's, with the diagonal entries J lacks inserted in row order (a
+ * mechanism's dq/dt = p/m has none on its q rows). */
+static int merge_diagonal(const fbg_model *m, fbg_newton_layout *nl)
+{
+    int n = m->n_states, j, k, p = 0, placed;
+    nl->jac_to_m = (int *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(int));
+    if (nl->jac_to_m == NULL)
+        return 1;
+    for (j = 0; j < n; j++) {
+        nl->colptr[j] = p;
+        placed = diagonal_position(m->jac_colptr, m->jac_rowind, j) >= 0;
+        for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++) {
+            if (!placed && m->jac_rowind[k] > j) {
+                nl->rowind[p++] = j;
+                placed = 1;
+            }
+            nl->jac_to_m[k] = p;
+            nl->rowind[p++] = m->jac_rowind[k];
+        }
+        if (!placed)
+            nl->rowind[p++] = j;
+    }
+    nl->colptr[n] = p;
+    return 0;
+}
+
+/* The layout of M = I - gamma J for the sparse solvers: the generated LU's pattern (model->lu)
+ * or, for KLU, J's with the whole diagonal.  NULL if out of memory or if the generated pattern
+ * lacks a diagonal entry (it never should: sparselu.py puts the whole diagonal in). */
+static fbg_newton_layout *newton_layout(const fbg_model *m, int linear_solver)
+{
+    int n = m->n_states, j, missing = 0, bad = 0;
+    const fbg_sparse_lu *lu = &m->lu;
+    fbg_newton_layout *nl = (fbg_newton_layout *)calloc(1, sizeof *nl);
+    if (nl == NULL)
+        return NULL;
+    for (j = 0; j < n; j++)
+        missing += diagonal_position(m->jac_colptr, m->jac_rowind, j) < 0;
+    nl->nnz = linear_solver == FBG_LINSOL_LU ? lu->m_nnz : m->jac_nnz + missing;
+    nl->colptr = (int *)malloc((size_t)(n + 1) * sizeof(int));
+    nl->rowind = (int *)malloc((size_t)(nl->nnz > 0 ? nl->nnz : 1) * sizeof(int));
+    nl->diag = (int *)malloc((size_t)(n > 0 ? n : 1) * sizeof(int));
+    if (nl->colptr == NULL || nl->rowind == NULL || nl->diag == NULL)
+        bad = 1;
+    else if (linear_solver == FBG_LINSOL_LU) {
+        memcpy(nl->colptr, lu->m_colptr, (size_t)(n + 1) * sizeof(int));
+        memcpy(nl->rowind, lu->m_rowind, (size_t)nl->nnz * sizeof(int));
+        if (lu->jac_to_m != NULL && (nl->jac_to_m = (int *)malloc((size_t)m->jac_nnz * sizeof(int))) == NULL)
+            bad = 1;
+        else if (lu->jac_to_m != NULL)
+            memcpy(nl->jac_to_m, lu->jac_to_m, (size_t)m->jac_nnz * sizeof(int));
+    } else if (missing == 0) {
+        memcpy(nl->colptr, m->jac_colptr, (size_t)(n + 1) * sizeof(int));
+        memcpy(nl->rowind, m->jac_rowind, (size_t)nl->nnz * sizeof(int));
+    } else
+        bad = merge_diagonal(m, nl);
+    for (j = 0; !bad && j < n; j++)
+        bad = (nl->diag[j] = diagonal_position(nl->colptr, nl->rowind, j)) < 0;
+    if (bad) {
+        free_newton_layout(nl);
+        return NULL;
+    }
+    return nl;
+}
+
+/* The sparse matrix of M in the layout's pattern, which stays: fbg_cvode_linsys writes only
+ * its values. */
+static SUNMatrix newton_matrix(const fbg_newton_layout *nl, sunindextype n, SUNContext ctx)
+{
+    SUNMatrix A = SUNSparseMatrix(n, n, (sunindextype)(nl->nnz > 0 ? nl->nnz : 1), CSC_MAT, ctx);
+    sunindextype *colptr, *rowind;
+    int k;
+    if (A == NULL)
+        return NULL;
+    colptr = SUNSparseMatrix_IndexPointers(A);
+    rowind = SUNSparseMatrix_IndexValues(A);
+    for (k = 0; k <= (int)n; k++)
+        colptr[k] = (sunindextype)nl->colptr[k];
+    for (k = 0; k < nl->nnz; k++)
+        rowind[k] = (sunindextype)nl->rowind[k];
+    memset(SUNSparseMatrix_Data(A), 0, (size_t)nl->nnz * sizeof(double));
+    return A;
+}
+
+/* The matrix and linear solver of run->linear_solver, the buffer of Jacobian nonzeros (run->jx)
+ * and, for the sparse solvers, M's layout (run->newton).  Returns 0, or 1 if something could not
+ * be allocated; whatever was created is left in *A / *LS / run->jx / run->newton for the caller
+ * to free. */
 static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMatrix *A, SUNLinearSolver *LS)
 {
     const fbg_model *m = run->model;
     sunindextype n = (sunindextype)m->n_states;
-    if (run->linear_solver == FBG_LINSOL_LU) {
-        *A = SUNSparseMatrix(n, n, (sunindextype)m->lu.m_nnz, CSC_MAT, ctx);
-        *LS = *A != NULL ? create_generated_lu(m, y, *A, ctx) : NULL;
-    } else if (run->linear_solver == FBG_LINSOL_KLU) {
-        *A = SUNSparseMatrix(n, n, (sunindextype)m->jac_nnz, CSC_MAT, ctx);
-        *LS = *A != NULL ? create_klu(y, *A, ctx) : NULL;
+    if (run->linear_solver == FBG_LINSOL_LU || run->linear_solver == FBG_LINSOL_KLU) {
+        if ((run->newton = newton_layout(m, run->linear_solver)) == NULL)
+            return 1;
+        *A = newton_matrix(run->newton, n, ctx);
+        *LS = *A == NULL ? NULL
+              : run->linear_solver == FBG_LINSOL_LU ? create_generated_lu(m, y, *A, ctx) : create_klu(y, *A, ctx);
     } else if (run->linear_solver == FBG_LINSOL_BAND) {
         /* SUNBandMatrix itself keeps the extra upper diagonals the LU factors fill in. */
         *A = SUNBandMatrix(n, (sunindextype)run->band_upper, (sunindextype)run->band_lower, ctx);
@@ -671,8 +843,7 @@ static int create_linear_solver(fbg_run *run, N_Vector y, SUNContext ctx, SUNMat
         *A = SUNDenseMatrix(n, n, ctx);
         *LS = *A != NULL ? SUNLinSol_Dense(y, *A, ctx) : NULL;
     }
-    if (run->linear_solver == FBG_LINSOL_DENSE || run->linear_solver == FBG_LINSOL_BAND ||
-        (run->linear_solver == FBG_LINSOL_LU && m->lu.jac_to_m != NULL)) {
+    if (run->linear_solver != FBG_LINSOL_DENSE_FD) {
         run->jx = (double *)malloc((size_t)(m->jac_nnz > 0 ? m->jac_nnz : 1) * sizeof(double));
         if (run->jx == NULL)
             return 1;
@@ -1298,7 +1469,8 @@ typedef struct fbg_workspace {
     SUNMatrix A;
     SUNLinearSolver LS;
     void *mem;
-    double *jx;               /* the Jacobian's nonzeros (dense and band paths), run->jx */
+    double *jx;               /* the Jacobian's nonzeros, run->jx */
+    fbg_newton_layout *newton; /* M's layout (sparse paths), run->newton */
     const fbg_model *model;   /* what the objects were made for */
     int linear_solver;
 } fbg_solver;
@@ -1319,6 +1491,7 @@ static void free_solver(fbg_solver *sv)
     if (sv->ctx != NULL)
         SUNContext_Free(&sv->ctx);
     free(sv->jx);
+    free_newton_layout(sv->newton);
     memset(sv, 0, sizeof *sv);
 }
 
@@ -1766,6 +1939,7 @@ static int create_solver(fbg_run *run, fbg_stats *st, const fbg_options *options
     sv->linear_solver = run->linear_solver;
     rc = create_linear_solver(run, sv->y, sv->ctx, &sv->A, &sv->LS);
     sv->jx = run->jx;
+    sv->newton = run->newton;
     if (rc != 0) {
         fail_alloc(st, "");
         set_message(st, "could not create the %s linear solver for %d states",
@@ -1800,7 +1974,7 @@ static int create_cvode(fbg_run *run, fbg_stats *st, double t0, fbg_solver *sv)
 #endif
     FBG_SETUP("CVodeInit", CVodeInit(sv->mem, fbg_cvode_rhs, t0, sv->y));
     FBG_SETUP("CVodeSetLinearSolver", CVodeSetLinearSolver(sv->mem, sv->LS, sv->A));
-    if (run->linear_solver != FBG_LINSOL_DENSE_FD)
+    if (run->linear_solver == FBG_LINSOL_DENSE || run->linear_solver == FBG_LINSOL_BAND)
         FBG_SETUP("CVodeSetJacFn", CVodeSetJacFn(sv->mem, fbg_cvode_jac));
     if (model->n_modes > 0)
         FBG_SETUP("CVodeRootInit", CVodeRootInit(sv->mem, model->n_modes, fbg_cvode_roots));
@@ -1832,6 +2006,7 @@ static int reuse_solver(fbg_run *run, fbg_stats *st, const double *x0, double t0
     const fbg_model *model = run->model;
     memcpy(N_VGetArrayPointer(sv->y), x0, (size_t)model->n_states * sizeof(double));
     run->jx = sv->jx;
+    run->newton = sv->newton;
 #if SUNDIALS_VERSION_MAJOR >= 7
     if (SUNContext_ClearErrHandlers(sv->ctx) != SUN_SUCCESS ||
         SUNContext_PushErrHandler(sv->ctx, fbg_err_handler, run) != SUN_SUCCESS)
@@ -1853,6 +2028,9 @@ static int set_run_options(fbg_run *run, fbg_stats *st, const fbg_options *optio
 {
     int n = run->model->n_states;
     FBG_SETUP("CVodeSetUserData", CVodeSetUserData(sv->mem, run));
+    /* (after the user data: CVODE hands the callback the user data it has when it is set) */
+    if (run->newton != NULL)
+        FBG_SETUP("CVodeSetLinSysFn", CVodeSetLinSysFn(sv->mem, fbg_cvode_linsys));
     if (options->n_atol == n && n != 1) {
         if (sv->abstol == NULL && (sv->abstol = N_VNew_Serial((sunindextype)n, sv->ctx)) == NULL)
             return fail_alloc(st, "N_VNew_Serial failed");
@@ -2310,6 +2488,7 @@ done:
     if (ctx != NULL)
         SUNContext_Free(&ctx);
     free(run.jx);
+    free_newton_layout(run.newton);
     free(xdot);
     return rc;
 }
