@@ -167,6 +167,20 @@ static int robertson_jac(double t, const double *x, const double *p, double *jx)
 static const fbg_model robertson_jac_model = {3, 0, 0, robertson_rhs, NULL, robertson_jac, 8,
                                               robertson_colptr, robertson_rowind, 0, NULL, NULL, 0, NULL, NULL, NO_SENSITIVITIES, 0, NO_LU};
 
+/* The same Jacobian without its structural zero (2,2): a pattern that lacks a diagonal entry, which
+ * the sparse path's Newton matrix M = I - gamma J must add (fbg_runtime.c, merge_diagonal). */
+static const int robertson_nodiag_colptr[4] = {0, 2, 5, 7};
+static int robertson_nodiag_jac(double t, const double *x, const double *p, double *jx)
+{
+    double full[8];
+    robertson_jac(t, x, p, full);
+    memcpy(jx, full, 7 * sizeof(double));
+    return 0;
+}
+static const fbg_model robertson_nodiag_model = {3, 0, 0, robertson_rhs, NULL, robertson_nodiag_jac, 7,
+                                                 robertson_nodiag_colptr, robertson_rowind, 0, NULL, NULL, 0, NULL,
+                                                 NULL, NO_SENSITIVITIES, 0, NO_LU};
+
 /* Exact switching: x' = 1 until x reaches 1 (mode 0), then 2 (mode 1).  The mode is
  * p[0] (no parameters before it); the surface is g = x - 1. */
 static int switch_rhs(double t, const double *x, const double *p, double *xdot)
@@ -358,6 +372,7 @@ static void test_robertson(suite *s)
     test_robertson_solver(s, &robertson_model, FBG_LINSOL_DENSE_FD, "dense, difference quotients");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_DENSE, "dense, analytic");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_KLU, "KLU, analytic");
+    test_robertson_solver(s, &robertson_nodiag_model, FBG_LINSOL_KLU, "KLU, pattern without (2,2)");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_BAND, "band, analytic");
     test_robertson_solver(s, &robertson_jac_model, FBG_LINSOL_AUTO, "auto");
 }
