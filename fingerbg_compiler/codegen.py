@@ -15,6 +15,7 @@ from itertools import groupby
 import jinja2
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
+from sympy.printing.precedence import precedence
 
 from . import __version__, sparselu
 from .bondgraph import Parameter
@@ -39,14 +40,27 @@ class CSource:
     header: str = ""  # the model's header for programs using its C API (templates/model.h.j2)
 
 
+_ATOM, _FUNC, _POW, _MUL, _ADD = 1000, 70, 60, 50, 40  # sympy's PRECEDENCE values (sympy.printing.precedence)
+_UNARY_MINUS = 0.5 * (_POW + _MUL)  # what CodePrinter._print_Mul parenthesizes a negated single factor at
+
+
 class _Printer(C99CodePrinter):
-    """C99 printer whose symbols are looked up in a table of generated C names."""
+    """C99 printer whose symbols are looked up in a table of generated C names.
+
+    Symbols, numbers, sums, products and powers -- nearly every node of the generated programs --
+    are printed by methods of its own that give exactly the text of sympy's C99CodePrinter but skip
+    its generic machinery, which was most of the C generation time (chain N = 8: 30 s of 42 s
+    under cProfile): the method lookup along each node's class hierarchy, `precedence` (again
+    along the class hierarchy, and for a product `could_extract_minus_sign`, which builds the
+    negated product), and the rebuilt products and powers `_print_Mul` prints its factors from.
+    Any other node, and any case these methods do not mirror, goes to sympy's own method."""
 
     def __init__(self, names: dict[sp.Symbol, str]) -> None:
         # order="none": terms in sympy's own (deterministic) argument order; sorting them for
         # display took half of the C generation time on the finger models.
         super().__init__({"order": "none"})
         self.names = names
+        self._floats: dict = {}  # (mpf, precision) -> its C text: sympy's evalf and str per Float are slow
 
     def doprint(self, expr, assign_to=None):
         """CodePrinter.doprint without what these expressions never need and every call paid for
@@ -60,18 +74,43 @@ class _Printer(C99CodePrinter):
         text = self._print(expr)
         if self._not_supported or self._number_symbols:
             return super().doprint(expr, assign_to)
+        if "\n" not in text:  # what indent_code makes of one line
+            return text.lstrip(" \t")
         return "\n".join(self._format_code(text.splitlines()))
+
+    def _print(self, expr, **kwargs):
+        method = _FAST_PRINT.get(type(expr))
+        if method is None or kwargs:
+            return super()._print(expr, **kwargs)
+        return method(self, expr)
+
+    def parenthesize(self, item, level, strict=False):
+        p = _precedence(item)
+        if p < level or (not strict and p <= level):
+            return "(" + self._print(item) + ")"
+        return self._print(item)
 
     def _print_Add(self, expr, order=None):
         """A sum of plain terms (a junction's efforts or flows, +-b12.e) in the order the bonds were
         made, not in sympy's, which compares names as text (b1044 before b516): so a model that adds
         or removes bonds elsewhere (a point port's junction) sums each junction in the same order
-        and gets the same rounding.  Other sums keep sympy's argument order."""
-        keys = [_plain_term_key(term) for term in expr.args]
-        if None in keys:
+        and gets the same rounding.  Other sums keep sympy's argument order.  The text is that of
+        StrPrinter._print_Add."""
+        if order is not None:
             return super()._print_Add(expr, order)
-        ordered = [term for _, term in sorted(zip(keys, expr.args), key=lambda pair: pair[0])]
-        return super()._print_Add(sp.Add(*ordered, evaluate=False), order)
+        terms = expr.args
+        keys = [_plain_term_key(term) for term in terms]
+        if None not in keys:
+            terms = [term for _, term in sorted(zip(keys, terms), key=lambda pair: pair[0])]
+        parts = []
+        for term in terms:
+            text = self._print(term)
+            if text.startswith("-") and not term.is_Add:
+                sign, text = "-", text[1:]
+            else:
+                sign = "+"
+            parts += [sign, "(" + text + ")" if term.is_Add or _precedence(term) < _ADD else text]
+        return ("" if parts[0] == "+" else parts[0]) + " ".join(parts[1:])
 
     def _print_Symbol(self, expr):
         try:
@@ -79,16 +118,156 @@ class _Printer(C99CodePrinter):
         except KeyError:
             raise BuildError(f"internal error: no C name for symbol {expr.name!r}") from None
 
+    def _print_Float(self, expr):
+        key = (expr._mpf_, expr._prec)
+        text = self._floats.get(key)
+        if text is None:
+            text = self._floats[key] = super()._print_Float(expr)
+        return text
+
     def _print_Pow(self, expr):
         base, exp = expr.args
-        # Small integer powers as products: exact and cheaper than pow().
-        if exp.is_Integer and 2 <= int(exp) <= 4:
+        if expr in self.math_macros:
+            return super()._print_Pow(expr)
+        return self._power(base, exp) or super()._print_Pow(expr)
+
+    def _power(self, base, exp) -> str | None:
+        """base**exp for an integer exponent 2..4 or -4..-2 (products: exact and cheaper than
+        pow()), and for -1 as C99CodePrinter writes it; None for other exponents."""
+        if not exp.is_Integer:
+            return None
+        k = int(exp)
+        if 2 <= k <= 4:
             b = self.parenthesize(base, 100)
-            return "(" + "*".join([b] * int(exp)) + ")"
-        if exp.is_Integer and -4 <= int(exp) <= -2:
+            return "(" + "*".join([b] * k) + ")"
+        if -4 <= k <= -2:
             b = self.parenthesize(base, 100)
-            return "(1.0/(" + "*".join([b] * -int(exp)) + "))"
-        return super()._print_Pow(expr)
+            return "(1.0/(" + "*".join([b] * -k) + "))"
+        if k == -1:
+            return "1.0/" + self.parenthesize(base, _POW)
+        return None
+
+    def _print_Mul(self, expr, **kwargs):
+        """CodePrinter._print_Mul's text: a numerator, then a denominator of the factors with
+        negative rational exponents, a leading minus sign for a negative coefficient."""
+        split = _product_factors(expr)
+        if kwargs or split is None or expr in self.math_macros:
+            return super()._print_Mul(expr, **kwargs)
+        sign, factors = split
+        prec = _precedence(expr)
+        numerator, denominator = [], []  # the denominator: (factor, its text, parenthesized again?)
+        for item in factors:
+            if item.is_Pow:
+                if type(item) is not sp.Pow:
+                    return super()._print_Mul(expr)
+                base, exp = item.args
+                if item.is_commutative and exp.is_Rational and exp.p < 0:
+                    if exp.p == -1 and exp.q == 1:
+                        denominator.append((base, self.parenthesize(base, prec), isinstance(base, sp.Mul)))
+                    elif type(base) is sp.Symbol:  # needs no Pow built: it prints as sympy's would
+                        denominator.append((None, self._power(base, -exp) or self._print(
+                            sp.Pow(base, -exp, evaluate=False)), False))
+                    else:
+                        power = sp.Pow(base, -exp, evaluate=False)
+                        denominator.append((power, self.parenthesize(power, prec), False))
+                    continue
+            numerator.append(item)
+        return sign + self._quotient(sign, numerator, denominator, prec)
+
+    def _quotient(self, sign, numerator, denominator, prec) -> str:
+        """The rest of CodePrinter._print_Mul: a product base of exponent -1 is parenthesized once
+        more (sympy issue 14160) where it is first found among the denominator's factors."""
+        numerator = numerator or [sp.S.One]
+        if len(numerator) == 1 and sign == "-":
+            top = [self.parenthesize(numerator[0], _UNARY_MINUS)]
+        else:
+            top = [self.parenthesize(x, prec) for x in numerator]
+        if not denominator:
+            return "*".join(top)
+        factors = [factor for factor, _, _ in denominator]
+        bottom = [text for _, text, _ in denominator]
+        for factor, _, again in denominator:
+            if again and factor in factors:
+                i = factors.index(factor)
+                bottom[i] = "(" + bottom[i] + ")"
+        if len(bottom) == 1:
+            return "*".join(top) + "/" + bottom[0]
+        return "*".join(top) + "/(" + "*".join(bottom) + ")"
+
+
+def _negative_number(c) -> bool | None:
+    """Whether the sympy number `c` is below zero; None for one that is not a finite real
+    (sympy's printer then decides)."""
+    if c.is_Rational:
+        return c.p < 0
+    if type(c) is sp.Float:
+        sign, mantissa, _, _ = c._mpf_
+        if mantissa:
+            return bool(sign)
+        return False if not c._mpf_[2] and not c._mpf_[3] else None  # zero; inf and nan: not decided here
+    return None
+
+
+def _product_factors(expr) -> tuple[str, tuple] | None:
+    """The sign and the factors CodePrinter._print_Mul prints of a product (what its
+    as_coeff_Mul and _keep_coeff make of a negative coefficient), without building the negated
+    product; None where that is not mirrored here (sympy's method then prints it)."""
+    args = expr.args
+    c = args[0]
+    if not c.is_Number:
+        return "", args
+    negative = _negative_number(c)
+    if negative is None:
+        return None
+    if not negative:
+        return "", args
+    rest = args[1:]
+    if c is sp.S.NegativeOne:
+        return "-", (sp.Mul.make_args(rest[0]) if len(rest) == 1 else rest)
+    coefficient = -c
+    if len(rest) > 1 or rest[0].is_Mul:
+        factors = rest if len(rest) > 1 else rest[0].args
+        return None if factors[0].is_Number else ("-", (coefficient,) + factors)
+    factor = rest[0]
+    if factor.is_Add or type(factor) is sp.Symbol:
+        return "-", (coefficient, factor)
+    product = coefficient * factor
+    if product.is_Number and not factor.is_Number:
+        return "-", (coefficient, factor)
+    return "-", sp.Mul.make_args(product)
+
+
+def _precedence(item) -> float:
+    """sympy.printing.precedence.precedence for the nodes the printer prints itself."""
+    kind = type(item)
+    fixed = _FIXED_PRECEDENCE.get(kind)
+    if fixed is not None:
+        return fixed
+    if kind in _INTEGERS:
+        return _ADD if item.p < 0 else _ATOM
+    if kind in _RATIONALS:
+        return _ADD if item.p < 0 else _MUL
+    if kind is sp.Float:
+        negative = _negative_number(item)
+        if negative is not None:
+            return _ADD if negative else _ATOM
+    elif kind is sp.Mul and not any(hasattr(arg, "precedence") for arg in item.args):
+        c = item.args[0]
+        if not c.is_Number:
+            return _MUL
+        negative = _negative_number(c)
+        if negative is not None:
+            return _ADD if negative else _MUL
+    return precedence(item)
+
+
+_FIXED_PRECEDENCE = {sp.Symbol: _ATOM, sp.Add: _ADD, sp.Pow: _POW}
+_INTEGERS = frozenset({sp.Integer, type(sp.S.One), type(sp.S.NegativeOne), type(sp.S.Zero)})
+_RATIONALS = frozenset({sp.Rational, type(sp.S.Half)})
+_FAST_PRINT = {sp.Symbol: _Printer._print_Symbol, sp.Float: _Printer._print_Float, sp.Add: _Printer._print_Add,
+               sp.Mul: _Printer._print_Mul, sp.Pow: _Printer._print_Pow,
+               **{kind: C99CodePrinter._print_Integer for kind in _INTEGERS},
+               **{kind: C99CodePrinter._print_Rational for kind in _RATIONALS}}
 
 
 def _plain_term_key(term) -> tuple | None:
@@ -98,7 +277,12 @@ def _plain_term_key(term) -> tuple | None:
         term = term.args[1]
     if not isinstance(term, sp.Symbol):
         return None
-    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", term.name))
+    return _name_key(term.name)
+
+
+@lru_cache(maxsize=1 << 16)
+def _name_key(name: str) -> tuple:
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name))
 
 
 def c_comment(text: object) -> str:
