@@ -251,7 +251,7 @@ def _precedence(item) -> float:
         negative = _negative_number(item)
         if negative is not None:
             return _ADD if negative else _ATOM
-    elif kind is sp.Mul and not any(hasattr(arg, "precedence") for arg in item.args):
+    elif kind is sp.Mul and not any(map(_has_precedence, map(type, item.args))):
         c = item.args[0]
         if not c.is_Number:
             return _MUL
@@ -259,6 +259,12 @@ def _precedence(item) -> float:
         if negative is not None:
             return _ADD if negative else _MUL
     return precedence(item)
+
+
+@lru_cache(maxsize=None)
+def _has_precedence(kind: type) -> bool:
+    """Whether a node class sets its own precedence (precedence_Mul then looks at it)."""
+    return hasattr(kind, "precedence")
 
 
 _FIXED_PRECEDENCE = {sp.Symbol: _ATOM, sp.Add: _ADD, sp.Pow: _POW}
@@ -287,7 +293,8 @@ def _name_key(name: str) -> tuple:
 
 def c_comment(text: object) -> str:
     """Text safe inside /* ... */: no comment terminator, printable ASCII only."""
-    s = re.sub(r"[^\x20-\x7e]", "?", str(text))
+    # a Symbol's str is its name; sympy's printer took 7 % of the C generation to say so
+    s = re.sub(r"[^\x20-\x7e]", "?", text.name if type(text) is sp.Symbol else str(text))
     return s.replace("*/", "* /").replace("/*", "/ *")
 
 
