@@ -62,14 +62,35 @@ def _expanded_roots(equations) -> list[sp.Expr | None]:
 
 def _rational_in(g: sp.Expr, t: sp.Symbol) -> bool:
     """Is g a rational function of t (a bounded number of crossings) for every choice of the modes?
-    A piecewise law whose conditions are
-    modes (frozen between switches) is each of its branches in turn."""
-    def branches(*pairs):
-        # (the conditions are sympy booleans already; a plain True has no symbols)
-        if any(isinstance(c, sp.Basic) and t in c.free_symbols for _, c in pairs):
-            return sp.Piecewise(*pairs)
-        return sp.Add(*[value * sp.Dummy("branch") for value, _ in pairs])
-    return g.replace(sp.Piecewise, branches).is_rational_function(t)
+    A piecewise law whose conditions are modes (frozen between switches) is each of its branches in
+    turn.  sympy's is_rational_function rules, node by node over the tree with each shared subtree
+    judged once: no rebuilt copy of the tree (rebuilding the expanded tendon surfaces with their
+    laws' branches replaced was most of surface_timescales' time on the 3-D finger)."""
+    seen: dict[sp.Basic, tuple[bool, bool]] = {}
+
+    def judge(e) -> tuple[bool, bool]:  # (reads t, is a rational function of t)
+        known = seen.get(e)
+        if known is not None:
+            return known
+        if e.is_Symbol or e.is_Atom:
+            verdict = (e == t, True)
+        elif isinstance(e, (sp.Add, sp.Mul)):
+            parts = [judge(a) for a in e.args]
+            verdict = (any(h for h, _ in parts), all(r for _, r in parts))
+        elif isinstance(e, sp.Pow):
+            (base_t, base_rational), (exp_t, _) = judge(e.base), judge(e.exp)
+            verdict = (base_t or exp_t, not exp_t and (not base_t or (base_rational and e.exp.is_Integer)))
+        elif isinstance(e, sp.Piecewise) and not any(isinstance(c, sp.Basic) and t in c.free_symbols
+                                                     for _, c in e.args):
+            parts = [judge(value) for value, _ in e.args]
+            verdict = (any(h for h, _ in parts), all(r for _, r in parts))
+        else:  # any other function of t is not rational in it
+            reads_t = t in e.free_symbols
+            verdict = (reads_t, not reads_t)
+        seen[e] = verdict
+        return verdict
+
+    return judge(g)[1]
 
 
 def surface_timescales(equations) -> SurfaceTimescales:

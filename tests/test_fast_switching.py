@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+import sympy as sp
 
 import fingerbg_compiler as fb
 from fingerbg_compiler.errors import SimulationError
@@ -229,3 +230,27 @@ def test_reference_failure_names_time_and_cause(method):
     assert "the right-hand side could not be evaluated" in str(info.value)
     assert "ValueError: math domain error" in str(info.value)
     assert 0.19 < info.value.t_reached < 0.3
+
+
+def _sympy_rational_in(g, t):
+    """The reference: sympy's own is_rational_function, each mode-conditioned law's branches
+    standing in turn (as a sum of branch times an unknown weight)."""
+    def branches(*pairs):
+        if any(isinstance(c, sp.Basic) and t in c.free_symbols for _, c in pairs):
+            return sp.Piecewise(*pairs)
+        return sp.Add(*[value * sp.Dummy("w") for value, _ in pairs])
+    return g.replace(sp.Piecewise, branches).is_rational_function(t)
+
+
+def test_rational_in_agrees_with_sympy():
+    from fingerbg_compiler.timescales import _rational_in
+
+    t, x, a = sp.symbols("t x a", real=True)
+    m = sp.Symbol("mode[0]", real=True)
+    cases = [t * x - 1, (t ** 2 + a) / (x - t) ** 3, sp.sin(t) - x, sp.sqrt(t) * x, t ** a - x, a ** t + x,
+             sp.Piecewise((t / (1 + t), m > 0), (x * t, True)) - x, sp.Piecewise((sp.exp(t), m > 0), (t, True)) * x,
+             sp.Piecewise((t, t > 1), (0, True)) + x, sp.sin(a) * t ** -2 + x, sp.Abs(x) * t, sp.Abs(t) * x,
+             (x + sp.Piecewise((t, m > 0), (1, True))) ** -1, sp.cos(x) + 3]
+    verdicts = [_rational_in(g, t) for g in cases]
+    assert verdicts == [_sympy_rational_in(g, t) for g in cases]
+    assert True in verdicts and False in verdicts
