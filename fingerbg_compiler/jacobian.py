@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import sympy as sp
 
 from .engine import Bridge, Unsupported, se
-from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr, prune, share_subexpressions
+from .sequence import Assignment, LinearSolve, NewtonSolve, as_expr, prune, reads, share_subexpressions
 
 
 class _Compressed:
@@ -124,60 +124,129 @@ def _differentiate_newton(step: NewtonSolve, seed_names, gradient, gradient_of, 
             gradient_of[u][j] = d
 
 
-def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str = ""):
+def _is_plain(expr: sp.Expr) -> bool:
+    """A value that needs no name of its own: a number, a symbol or a negated symbol (the C is as short)."""
+    return expr.is_Number or expr.is_Symbol or (expr.is_Mul and len(expr.args) == 2 and expr.args[0] == -1
+                                                 and expr.args[1].is_Symbol)
+
+
+def _single_readers(assignments, results) -> set:
+    """The targets of plain assignments read by exactly one later step and by no result: their
+    gradients need not be named (vertex elimination, forward_gradients).  What the results read
+    keeps its named gradient: the results' own gradients are then mostly copies of names, which
+    the C writes as one loop (a result's gradient summed inline would make the one C function
+    that stores the entries large, and gcc's time grows faster than a function's size)."""
+    count: dict = {}
+    for step in assignments:
+        for s in reads(step):
+            count[s] = count.get(s, 0) + 1
+    for r in results:
+        for s in as_expr(r).free_symbols:
+            count[s] = count.get(s, 0) + 2
+    return {a.target for a in assignments if isinstance(a, Assignment) and count.get(a.target) == 1}
+
+
+class _Differentiator:
+    """The local partials of expressions: in SymEngine where the bridge carries the expression,
+    else by sympy (`partial`, `printable`); each comes back to sympy once."""
+
+    def __init__(self) -> None:
+        self.bridge = Bridge() if se is not None else None
+
+    def partials(self, expr: sp.Expr, active) -> list[tuple[sp.Symbol, sp.Expr]]:
+        """(symbol, d expr/d symbol) for the `active` symbols expr reads, by name, zeros left out."""
+        reading = sorted((a for a in expr.free_symbols if active(a)), key=lambda s: s.name)
+        engine = self.bridge.to_engine(expr) if self.bridge is not None and reading else None
+        out = []
+        if engine is not None:
+            try:
+                for a in reading:
+                    d = self.bridge.to_sympy(engine.diff(self.bridge.symbol(a)))
+                    if d != 0:
+                        out.append((a, d))
+                return out
+            except Unsupported:  # e.g. a derivative SymEngine could not take
+                out = []
+        for a in reading:
+            d = printable(partial(expr, a))
+            if d != 0:
+                out.append((a, d))
+        return out
+
+
+def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str = "", results=None):
     """Forward differentiation of a straight-line program with respect to `seeds`.
 
-    Returns the steps that compute the non-trivial gradient entries (to run after
+    Each assignment v = g(a, b, ...) names its local partials dg/da once (`D(v)/D(a)`), and its
+    gradient entries dv/dx_j = sum_a dg/da * da/dx_j are sums of products of names.  With `results`
+    (the expressions whose gradients will be asked for), an assignment read by one step only is
+    eliminated instead (vertex elimination): it names no gradient entries, and its reader
+    differentiates through it by the products of the partials on the way (`E(v)/E(b)`), which
+    costs one product per edge instead of one entry per state.
+
+    Returns the steps that compute the named partials and gradient entries (to run after
     `assignments`) and a function giving the sparse gradient {seed index: expression} of any
     expression over the program's symbols."""
     index = {s: j for j, s in enumerate(seeds)}
-    gradient_of: dict[sp.Symbol, dict[int, sp.Expr]] = {}
+    gradient_of: dict[sp.Symbol, dict[int, sp.Expr]] = {}  # named gradients
+    edges_of: dict[sp.Symbol, list] = {}  # eliminated assignments: [(seed or named symbol, weight)]
+    support_of: dict[sp.Symbol, frozenset] = {}
     program: list = []
-    bridge = Bridge() if se is not None else None
+    differentiator = _Differentiator()
+    eliminable = _single_readers(assignments, results) if results is not None else set()
 
-    def engine_gradient(expr: sp.Expr) -> dict[int, sp.Expr] | None:
-        """The gradient differentiated and summed in SymEngine (None: not an expression it takes)."""
-        engine = bridge.to_engine(expr)
-        if engine is None:
-            return None
+    def active(a) -> bool:
+        return a in index or bool(gradient_of.get(a)) or a in edges_of
+
+    def name(label: str, value: sp.Expr, origin: str) -> sp.Expr:
+        if _is_plain(value):
+            return value
+        symbol = sp.Symbol(label, real=True)
+        program.append(Assignment(symbol, value, origin))
+        return symbol
+
+    def edges(target, expr: sp.Expr, origin: str | None) -> list:
+        """[(source, weight)]: the seeds and named symbols expr depends on, through eliminated ones;
+        with `origin` the partials and weights are named steps (else inline, for `gradient`)."""
+        by_source: dict = {}
+        for a, d in differentiator.partials(expr, active):
+            if origin is not None:
+                d = name(f"D{tag}({target.name})/D({a.name})", d, origin)
+            if a in edges_of:
+                for b, w in edges_of[a]:
+                    by_source.setdefault(b, []).append(d * w)
+            else:
+                by_source.setdefault(a, []).append(d)
+        out = []
+        for b, ws in by_source.items():
+            w = sp.Add(*ws)
+            if origin is not None:  # (a single named partial is a name already)
+                w = name(f"E{tag}({target.name})/E({b.name})", w, origin)
+            if w != 0:
+                out.append((b, w))
+        return out
+
+    def accumulate(sources: list) -> dict[int, sp.Expr]:
         terms: dict[int, list] = {}
-        # (in a fixed order: SymEngine sums floating-point coefficients in the order given)
-        for a in sorted(expr.free_symbols, key=lambda s: s.name):
-            if a in index:
-                terms.setdefault(index[a], []).append(engine.diff(bridge.symbol(a)))
-            elif gradient_of.get(a):
-                da = engine.diff(bridge.symbol(a))
-                for j, ga in gradient_of[a].items():
-                    factor = bridge.to_engine(ga)
-                    if factor is None:
-                        return None
-                    terms.setdefault(j, []).append(da * factor)
-        g = {}
-        try:
-            for j, ts in terms.items():
-                total = se.Add(*ts)
-                if total != 0:
-                    g[j] = bridge.to_sympy(total)
-        except Unsupported:  # e.g. a derivative SymEngine could not take
-            return None
-        # (what comes back is made of the bridge's nodes only: no Heaviside, sign or DiracDelta)
+        for b, w in sources:
+            if b in index:
+                terms.setdefault(index[b], []).append(w)
+            else:
+                for j, g in gradient_of[b].items():
+                    terms.setdefault(j, []).append(w * g)
+        g = {j: sp.Add(*ts) for j, ts in sorted(terms.items())}
         return {j: e for j, e in g.items() if e != 0}
 
+    def support(b) -> frozenset:
+        """The seeds b depends on."""
+        if b in index:
+            return frozenset((b,))
+        if b not in support_of:
+            support_of[b] = frozenset(seeds[j] for j in gradient_of[b])
+        return support_of[b]
+
     def gradient(expr: sp.Expr) -> dict[int, sp.Expr]:
-        if bridge is not None:
-            g = engine_gradient(expr)
-            if g is not None:
-                return g
-        terms: dict[int, list] = {}
-        for a in expr.free_symbols:
-            if a in index:
-                terms.setdefault(index[a], []).append(partial(expr, a))
-            elif a in gradient_of and gradient_of[a]:
-                da = partial(expr, a)
-                for j, ga in gradient_of[a].items():
-                    terms.setdefault(j, []).append(da * ga)
-        g = {j: sp.Add(*ts) for j, ts in terms.items()}
-        return {j: printable(e) for j, e in g.items() if e != 0}
+        return accumulate(edges(None, as_expr(expr), None))
 
     for a in assignments:
         if isinstance(a, LinearSolve):
@@ -186,15 +255,14 @@ def forward_gradients(seeds: list, seed_names: list[str], assignments, tag: str 
         if isinstance(a, NewtonSolve):
             _differentiate_newton(a, seed_names, gradient, gradient_of, program, tag)
             continue
-        named = {}
-        for j, e in sorted(gradient(a.expr).items()):
-            if e.is_Symbol or e.is_Number:
-                named[j] = e
-            else:
-                symbol = sp.Symbol(f"d{tag}({a.target.name})/d({seed_names[j]})", real=True)
-                program.append(Assignment(symbol, e, a.origin))
-                named[j] = symbol
-        gradient_of[a.target] = named
+        sources = edges(a.target, a.expr, a.origin)
+        reached = frozenset().union(*(support(b) for b, _ in sources))
+        if a.target in eliminable and len(sources) <= len(reached):
+            edges_of[a.target] = sources
+            support_of[a.target] = reached
+            continue
+        gradient_of[a.target] = {j: name(f"d{tag}({a.target.name})/d({seed_names[j]})", e, a.origin)
+                                 for j, e in accumulate(sources).items()}
     return program, gradient
 
 
@@ -202,7 +270,7 @@ def _compressed(assignments, expressions, seeds, seed_names, tag: str, extra=())
     """The nonzero d(expressions)/d(seeds) in compressed-column order, with the steps they need
     (pruned, common subexpressions shared): forward differentiation along `assignments`.  `extra`:
     (row, column) entries stored even when structurally zero."""
-    added, gradient = forward_gradients(list(seeds), list(seed_names), assignments, tag)
+    added, gradient = forward_gradients(list(seeds), list(seed_names), assignments, tag, results=expressions)
     program = list(assignments) + added
     entries = {}
     for row, d in enumerate(expressions):
