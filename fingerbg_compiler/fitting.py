@@ -11,13 +11,27 @@ steady state per Jacobian instead of one per parameter and without the finite di
 truncation error.  The covariance is the Gauss-Newton one,
 (J^T J)^-1 scaled by the residual variance (or not, `absolute_sigma=True`, when the weights are
 1/sigma of a known noise), with t-distribution confidence intervals.
+
+Steady states are a function of the parameters.  A model can have several equilibria (a snap-through
+spring, a band slack or taut, a friction contact that sticks anywhere), and the one a solver reaches
+depends on where it starts.  Warm-starting each evaluation from the last one's solution made the
+residuals depend on the order least_squares visited the parameters (a branch left once was never
+found again), so the rule is: every steady state of a fit is solved from its experiment's own start
+(its "guess", or without one the model's initial state at those parameters), whatever was evaluated
+before.  The same parameters give the same residuals, bit for bit (`objective` builds the function
+least_squares sees, to call it yourself).  A branch check (`fit(branch_check=True)`, the default) then
+solves each experiment at the estimate again from the solution at the point evaluated before it (the
+warm start continuation would use) and reports in `FitResult.branches` where the two disagree: other
+switching modes, or an observed value apart by more than BRANCH_TOLERANCE (relative).  A disagreement
+says the estimate's equilibria are not the only ones near the fit's path: the estimate is that of the
+branch reached from the experiments' starts, and a start nearer the wanted branch is the remedy.
 """
 from __future__ import annotations
 
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,6 +43,10 @@ JACOBIANS = ("finite-differences", "sensitivities")
 # Defaults for the simulations of a fit (tighter than simulate's: a finite difference divides their error by
 # the parameter step): overridden by the caller's own simulate keywords.
 FIT_SIMULATION = {"rtol": 1e-10, "atol": 1e-12, "max_steps": 10**6}
+# The branch check's bound on |warm - cold| / max(|warm|, |cold|) of an observed value: the same equilibrium
+# solved from two starts agrees to the solver's tolerance (measured on the planar finger's held states: see
+# tests/test_fitting.py), another branch differs at O(1).
+BRANCH_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -41,6 +59,26 @@ class Experiment:
     fixed: dict | None
     t: np.ndarray | None
     observed: dict  # name -> array (trajectory: one per time; steady state: one value)
+
+
+@dataclass(frozen=True)
+class BranchDisagreement:
+    """One steady-state experiment whose equilibrium at the estimate depends on the start: `cold` the
+    observed values from its own start (what the fit used), `warm` those from the solution at the
+    point evaluated before ({} if that solve failed: `note` says why)."""
+
+    experiment: int
+    cold: dict
+    warm: dict
+    same_modes: bool
+    note: str = ""
+
+    def __str__(self) -> str:
+        if not self.warm:
+            return f"experiment {self.experiment}: {self.note}"
+        values = ", ".join(f"{n} {self.cold[n]:.6g} (from its start) vs {self.warm[n]:.6g}" for n in self.cold)
+        return (f"experiment {self.experiment}: {values} (from the previous solution)"
+                f"{'' if self.same_modes else '; other switching modes'}")
 
 
 @dataclass(frozen=True)
@@ -66,6 +104,9 @@ class FitResult:
     at_bounds: tuple[str, ...]  # parameters the estimate sits on a bound of (their intervals are not reliable)
     seconds: float
     unidentified: tuple[str, ...] = ()  # parameters along a null direction of J (the data do not fix them): infinite stderr
+    # steady states: the experiments whose equilibrium at the estimate depends on the start (module docstring);
+    # None: not checked (trajectories, branch_check=False, or a fit of one evaluation)
+    branches: tuple[BranchDisagreement, ...] | None = None
 
     def __str__(self) -> str:
         lines = [(f"fit: {self.message} ({self.nfev} evaluations, {self.seconds:.3g} s); chi2 = {self.chi2:.4g}, "
@@ -77,12 +118,18 @@ class FitResult:
                          f"{'  not identified by the data' if n in self.unidentified else ''}")
         for n, r in self.report.items():
             lines.append(f"  residual {n}: rms {r['rms']:.3g}, max {r['max_abs']:.3g} over {r['n']} points")
+        if self.branches:
+            lines.append(f"  branch check: {len(self.branches)} steady state(s) depend on the start at the estimate "
+                         "(another equilibrium near the fit's path):")
+            lines += [f"    {b}" for b in self.branches]
+        elif self.branches is not None:
+            lines.append("  branch check: each steady state at the estimate is the same from the previous solution")
         return "\n".join(lines)
 
 
 def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str = "trajectory",
         jacobian: str = "finite-differences", absolute_sigma: bool = False, level: float = 0.95,
-        diff_step: float = 1e-5, tolerance: float = 1e-10, max_nfev: int | None = None,
+        diff_step: float = 1e-5, tolerance: float = 1e-10, max_nfev: int | None = None, branch_check: bool = True,
         **simulate_kwargs) -> FitResult:
     """Estimate `params` ({name: (low, high)} or {name: (low, high, start)}; the start defaults to
     the model's value, or the middle of the bounds) from `data`.
@@ -94,20 +141,16 @@ def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str =
     `Model.steady_state`) and "guess".  `outputs`: the names fitted (default: every name observed).
     `weights`: 1/sigma, one number, or by name a number or an array like the data.  The remaining
     keywords go to `simulate` (trajectory) or `steady_state`.  `diff_step`: the relative parameter
-    step of the finite differences; `tolerance`: least_squares' ftol, xtol and gtol."""
-    if kind not in KINDS:
-        raise ArgumentError(f"kind must be one of {', '.join(KINDS)}, got {brief(kind)}")
-    if jacobian not in JACOBIANS:
-        raise ArgumentError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {brief(jacobian)}")
+    step of the finite differences; `tolerance`: least_squares' ftol, xtol and gtol.  Steady states are
+    each solved from their experiment's start; `branch_check` reports those that another start (the
+    previous solution) takes to another equilibrium at the estimate (`FitResult.branches`; module
+    docstring)."""
     level = real_number("level", level)
     if not 0 < level < 1:
         raise ArgumentError(f"level must be between 0 and 1, got {level}")
-    names, low, high, start = _parameter_bounds(model, params)
-    experiments = [_experiment(model, e, kind, i) for i, e in enumerate(_experiment_list(data))]
-    fitted = _fitted_names(model, experiments, outputs)
-    weight_of = _weights(weights, fitted, experiments)
-    options = {**FIT_SIMULATION, **simulate_kwargs} if kind == "trajectory" else dict(simulate_kwargs)
-    problem = _Residuals(model, kind, names, experiments, fitted, weight_of, options, jacobian == "sensitivities")
+    problem = objective(model, data, params, outputs=outputs, weights=weights, kind=kind, jacobian=jacobian,
+                        **simulate_kwargs)
+    low, high, start = problem.low, problem.high, problem.start
     scale = np.where(start != 0, np.abs(start), np.where(np.isfinite(high - low), high - low, 1.0))
     began = time.perf_counter()
     from scipy.optimize import least_squares
@@ -116,7 +159,29 @@ def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str =
                              bounds=(low, high), method="trf", x_scale=scale,
                              diff_step=diff_step, ftol=tolerance, xtol=tolerance, gtol=tolerance, max_nfev=max_nfev)
     seconds = time.perf_counter() - began
-    return _result(names, solution, problem, low, high, absolute_sigma, level, seconds)
+    result = _result(problem.names, solution, problem, low, high, absolute_sigma, level, seconds)
+    if branch_check and kind == "steady_state":
+        result = replace(result, branches=problem.branch_check(solution.x))
+    return result
+
+
+def objective(model, data, params: Mapping, *, outputs=None, weights=None, kind: str = "trajectory",
+              jacobian: str = "finite-differences", **simulate_kwargs) -> Residuals:
+    """The function `fit` minimises: theta (the values of `params`, in their order) -> the weighted
+    residuals, with its `jacobian(theta)` (jacobian="sensitivities"), `branch_check(theta)`, and the
+    bounds and start (`names`, `low`, `high`, `start`).  The arguments are fit's."""
+    if kind not in KINDS:
+        raise ArgumentError(f"kind must be one of {', '.join(KINDS)}, got {brief(kind)}")
+    if jacobian not in JACOBIANS:
+        raise ArgumentError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {brief(jacobian)}")
+    names, low, high, start = _parameter_bounds(model, params)
+    experiments = [_experiment(model, e, kind, i) for i, e in enumerate(_experiment_list(data))]
+    fitted = _fitted_names(model, experiments, outputs)
+    weight_of = _weights(weights, fitted, experiments)
+    options = {**FIT_SIMULATION, **simulate_kwargs} if kind == "trajectory" else dict(simulate_kwargs)
+    problem = Residuals(model, kind, names, experiments, fitted, weight_of, options, jacobian == "sensitivities")
+    problem.low, problem.high, problem.start = low, high, start
+    return problem
 
 
 def _parameter_bounds(model, params):
@@ -232,52 +297,98 @@ def _weights(weights, names, experiments) -> dict:
     return out
 
 
-class _Residuals:
-    """theta -> the weighted residuals of every experiment (a failed simulation is a FitError)."""
+class Residuals:
+    """theta -> the weighted residuals of every experiment (a failed simulation is a FitError).
+
+    A function of theta alone: each steady state is solved from its experiment's own start, never from
+    an earlier evaluation's solution (module docstring), so the last evaluation can be reused when
+    theta comes again (least_squares asks the Jacobian, and `_result` the report, at points it has
+    evaluated).  The steady states of the evaluation before the last are kept for `branch_check`."""
 
     def __init__(self, model, kind, names, experiments, fitted, weights, options, sensitivities=False) -> None:
         self.model, self.kind, self.names = model, kind, names
         self.experiments, self.fitted, self.weights, self.options = experiments, fitted, weights, options
-        self.guesses: dict[int, object] = {}  # steady states: warm starts, by experiment
         self.sensitivities = sensitivities  # simulate with them: the Jacobian comes with the residuals
-        self.last: tuple | None = None  # (theta, the derivatives of the predictions there)
+        self.last: tuple | None = None  # (theta, predictions, their derivatives, steady states) of the last evaluation
+        self.previous: tuple | None = None  # (theta, steady states) of the evaluation before it
+        self.low = self.high = self.start = None  # (set by `objective`)
 
     def predictions(self, theta) -> list[dict]:
+        theta = np.array(theta, dtype=float)
+        if self.last is not None and np.array_equal(self.last[0], theta):
+            return self.last[1]
         values = dict(zip(self.names, map(float, theta)))
-        out, slopes = [], []
+        out, slopes, states = [], [], []
         for k, e in enumerate(self.experiments):
             params = {**e.conditions, **values}
             try:
                 if self.kind == "trajectory":
-                    extra = {"sensitivities": self.names} if self.sensitivities else {}
-                    run = self.model.simulate(t_eval=e.t, t0=min(0.0, float(e.t[0])), params=params,
-                                              initial=e.initial, **extra, **self.options)
-                    out.append({n: run[n] for n in self.fitted if n in e.observed})
-                    if self.sensitivities:
-                        slopes.append({n: np.stack([run.sensitivity(n, q) for q in self.names], axis=-1)
-                                       for n in self.fitted if n in e.observed})
+                    (predicted, slope), state = self._trajectory(e, params), None
                 else:
-                    extra = {"sensitivities": self.names} if self.sensitivities else {}
-                    ss = self.model.steady_state(params=params, guess=self.guesses.get(k, e.initial), fixed=e.fixed,
-                                                 **extra, **self.options)
-                    self.guesses[k] = ss
-                    out.append({n: np.asarray(ss[n]) for n in self.fitted if n in e.observed})
-                    if self.sensitivities:
-                        slopes.append({n: np.array([ss.sensitivity(n, q) for q in self.names])
-                                       for n in self.fitted if n in e.observed})
+                    state = self.solve(e, params, sensitivities=self.sensitivities)
+                    predicted, slope = self._observed(e, state)
             except FingerbgError as exc:
                 raise FitError(f"experiment {k} failed at {values}: {exc}") from exc
-        if self.sensitivities:
-            self.last = (np.array(theta, dtype=float), slopes)
+            out.append(predicted)
+            slopes.append(slope)
+            states.append(state)
+        if self.last is not None and self.kind == "steady_state":
+            self.previous = (self.last[0], self.last[3])
+        self.last = (theta, out, slopes, states)
         return out
+
+    def _trajectory(self, e: Experiment, params: dict):
+        extra = {"sensitivities": self.names} if self.sensitivities else {}
+        run = self.model.simulate(t_eval=e.t, t0=min(0.0, float(e.t[0])), params=params, initial=e.initial,
+                                  **extra, **self.options)
+        predicted = {n: run[n] for n in self.fitted if n in e.observed}
+        if not self.sensitivities:
+            return predicted, None
+        return predicted, {n: np.stack([run.sensitivity(n, q) for q in self.names], axis=-1) for n in predicted}
+
+    def solve(self, e: Experiment, params: dict, guess=None, sensitivities: bool = False):
+        """The steady state of experiment `e` at `params`, from its own start (or from `guess`)."""
+        extra = {"sensitivities": self.names} if sensitivities else {}
+        return self.model.steady_state(params=params, guess=e.initial if guess is None else guess, fixed=e.fixed,
+                                       **extra, **self.options)
+
+    def _observed(self, e: Experiment, ss):
+        predicted = {n: np.asarray(ss[n]) for n in self.fitted if n in e.observed}
+        if not self.sensitivities:
+            return predicted, None
+        return predicted, {n: np.array([ss.sensitivity(n, q) for q in self.names]) for n in predicted}
+
+    def branch_check(self, theta) -> tuple[BranchDisagreement, ...] | None:
+        """Each steady state at theta solved again from the solution at the point evaluated before theta
+        (the warm start of a continuation) against the one from its experiment's start: the experiments
+        where the two are not the same equilibrium (other modes, or an observed value apart by more than
+        BRANCH_TOLERANCE relative).  None if no other point was evaluated."""
+        self.predictions(theta)
+        if self.kind != "steady_state" or self.previous is None:
+            return None
+        values = dict(zip(self.names, map(float, theta)))
+        disagree = []
+        for k, (e, cold, start) in enumerate(zip(self.experiments, self.last[3], self.previous[1])):
+            observed = {n: float(cold[n]) for n in self.fitted if n in e.observed}
+            try:
+                warm = self.solve(e, {**e.conditions, **values}, guess=start)
+            except FingerbgError as exc:
+                disagree.append(BranchDisagreement(k, observed, {}, False, f"from the previous solution: {exc}"))
+                continue
+            same_modes = bool(np.array_equal(warm.modes, cold.modes))
+            again = {n: float(warm[n]) for n in observed}
+            apart = [n for n in observed if abs(again[n] - observed[n])
+                     > BRANCH_TOLERANCE * max(abs(again[n]), abs(observed[n]), 1e-300)]
+            if apart or not same_modes:
+                disagree.append(BranchDisagreement(k, observed, again, same_modes))
+        return tuple(disagree)
 
     def jacobian(self, theta) -> np.ndarray:
         """d residuals / d theta from the sensitivities, in the order of the residuals (least_squares
         asks at the point it has just evaluated: that simulation's sensitivities are used)."""
-        if self.last is None or not np.array_equal(self.last[0], theta):
-            self.predictions(theta)
+        self.predictions(theta)  # (the last evaluation's, when theta is its point)
         rows = []
-        for e, slopes in zip(self.experiments, self.last[1]):
+        for e, slopes in zip(self.experiments, self.last[2]):
             for n, d in slopes.items():
                 data = e.observed[n]
                 mask = np.isfinite(data)

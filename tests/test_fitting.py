@@ -11,6 +11,7 @@ from scipy import stats
 from test_analysis import SPRING_CHAIN
 
 import fingerbg_compiler as fb
+from fingerbg_compiler import fitting
 from fingerbg_compiler.simulation import ArgumentError
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "models" / "examples"
@@ -172,3 +173,99 @@ def test_a_parameter_the_data_do_not_fix_has_no_finite_interval():
     assert both.stderr["b"] == np.inf and both.confidence_intervals["b"] == (-np.inf, np.inf)
     assert both.estimate["c"] == pytest.approx(alone.estimate["c"], rel=1e-9)
     assert "not identified by the data" in str(both)
+
+
+# Two models with more than one equilibrium, known in closed form (the load F pushes a mass, with a damper,
+# onto a spring whose force is not monotonic in its stretch q):
+# a snap-through spring, k q + k3 q^3 with k < 0: wells at q = +-sqrt(-k/k3); three rests (roots of
+# k3 q^3 + k q - F, the middle one unstable) while |F| < 2/(3 sqrt 3) |k| sqrt(-k/k3), beyond one;
+SNAP_THROUGH = """fingerbg 1
+param k = -50.0
+param k3 = 5000.0
+param F = 0.0
+Se push(e = F)
+I mass(mass = 0.1)
+C spring(e = k*q + k3*q^3)
+R damper(resistance = 1.0)
+1 v
+push -> v -> mass, spring, damper
+output x = spring.q
+"""
+# a spring that softens past q1 and stiffens again past q2 (switching modes: two max()): e = k q below q1,
+# 10 - 100 q between (k = 100), 200 q - 20 beyond q2; for 0 < F < 5 (k = 100) the stable rests are F/k
+# (both switches off) and (F + 20)/200 (both on).
+BUCKLING = SNAP_THROUGH.replace("param k3 = 5000.0", "param q1 = 0.05\nparam q2 = 0.1").replace(
+    "param k = -50.0", "param k = 100.0").replace("C spring(e = k*q + k3*q^3)",
+                                                  "C spring(e = k*q - 200*max(q - q1, 0) + 300*max(q - q2, 0))")
+
+
+def real_roots(*coefficients):
+    roots = np.roots(coefficients)
+    return np.sort(roots[np.abs(roots.imag) < 1e-12].real)
+
+
+def test_steady_residuals_do_not_depend_on_the_history():
+    """The same parameters after different histories give the same residuals, bit for bit.  Under F = 0.5
+    the snap-through spring with k3 = 5000 has three rests (roots of k3 q^3 - 50 q - 0.5), and the
+    experiment's start (q = 0.1) leads to the upper one, whether or not k3 = 2e5 (a single rest, near
+    0.019) was visited first.  From that rest as a warm start Newton goes to the unstable middle one,
+    which the branch check reports."""
+    model = fb.compile(SNAP_THROUGH)
+    lower, middle, upper = real_roots(5000.0, 0.0, -50.0, -0.5)
+    data = {"x": 0.0, "params": {"F": 0.5}, "guess": {"spring.q": 0.1}}
+    bounds = {"k3": (100.0, 1e6, 5000.0)}
+    fresh = fitting.objective(model, data, bounds, kind="steady_state")
+    at_start = fresh([5000.0])
+    assert at_start[0] == pytest.approx(upper, rel=1e-9)
+    travelled = fitting.objective(model, data, bounds, kind="steady_state")
+    for k3 in (2e4, 1e6, 5e4, 2e5):
+        travelled([k3])
+    assert travelled([2e5])[0] == pytest.approx(real_roots(2e5, 0.0, -50.0, -0.5)[0], rel=1e-9)
+    assert np.array_equal(travelled([5000.0]), at_start)
+    (disagreement,) = travelled.branch_check([5000.0])
+    assert disagreement.cold["x"] == pytest.approx(upper, rel=1e-9)
+    assert disagreement.warm["x"] == pytest.approx(middle, rel=1e-9) and disagreement.same_modes
+    assert "from the previous solution" in str(disagreement)
+    # from a point in the same well the warm start agrees: nothing reported
+    travelled([4000.0])
+    travelled([5000.0])
+    assert travelled.branch_check([5000.0]) == ()
+    # with the sensitivities as the Jacobian, the same: dx/dk3 = -x^3 / (3 k3 x^2 - 50) on the upper well
+    slopes = fitting.objective(model, data, bounds, kind="steady_state", jacobian="sensitivities")
+    slopes([2e5])
+    assert slopes.jacobian([5000.0])[0, 0] == pytest.approx(-upper**3 / (3 * 5000.0 * upper**2 - 50.0), rel=1e-7)
+    assert np.array_equal(slopes([5000.0]), at_start)
+
+
+def test_steady_residuals_with_switching_modes_do_not_depend_on_the_history():
+    """The buckling spring at k = 100, F = 2: from its start (q = 0) the lower rest F/k with both switches
+    off, also after k = 15 was visited (whose only rest, (F + 20)/(k + 100), has them on); from that
+    solution the upper rest (F + 20)/200, on other modes, which the branch check reports."""
+    model = fb.compile(BUCKLING)
+    data = {"x": 0.0, "params": {"F": 2.0}, "guess": {"spring.q": 0.0}}
+    fresh = fitting.objective(model, data, {"k": (10.0, 400.0, 100.0)}, kind="steady_state")
+    assert fresh([100.0])[0] == pytest.approx(2.0 / 100.0, rel=1e-12)
+    travelled = fitting.objective(model, data, {"k": (10.0, 400.0, 100.0)}, kind="steady_state")
+    assert travelled([15.0])[0] == pytest.approx(22.0 / 115.0, rel=1e-12)
+    assert np.array_equal(travelled([100.0]), fresh([100.0]))
+    (disagreement,) = travelled.branch_check([100.0])
+    assert disagreement.warm["x"] == pytest.approx(22.0 / 200.0, rel=1e-12)
+    assert disagreement.same_modes is False and "other switching modes" in str(disagreement)
+
+
+def test_steady_state_fit_on_a_bistable_spring():
+    """Rests on the buckling spring's lower branch, x_j = F_j / k + noise under four loads: the closed-form
+    k = sum F^2 / sum F x, from two starts (the path of each through the parameters differs), and the
+    branch check at the estimate finds nothing (the lower branch only, from each experiment's start)."""
+    model = fb.compile(BUCKLING)
+    loads = np.array([1.0, 2.0, 3.0, 4.0])
+    x = loads / 100.0 + 2e-4 * np.random.default_rng(8).standard_normal(loads.size)
+    data = [{"params": {"F": F}, "x": xj, "guess": {"spring.q": 0.0}} for F, xj in zip(loads, x)]
+    closed = (loads @ loads) / (loads @ x)
+    fits = [fb.fit(model, data, {"k": (85.0, 400.0, start)}, kind="steady_state") for start in (90.0, 350.0)]
+    for result in fits:
+        assert result.estimate["k"] == pytest.approx(closed, rel=1e-7)
+        assert result.branches == ()
+        assert "branch check: each steady state" in str(result)
+    unchecked = fb.fit(model, data, {"k": (85.0, 400.0, 90.0)}, kind="steady_state", branch_check=False)
+    assert unchecked.branches is None and unchecked.estimate == fits[0].estimate
