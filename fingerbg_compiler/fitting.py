@@ -18,8 +18,11 @@ depends on where it starts.  Warm-starting each evaluation from the last one's s
 residuals depend on the order least_squares visited the parameters (a branch left once was never
 found again), so the rule is: every steady state of a fit is solved from its experiment's own start
 (its "guess", or without one the model's initial state at those parameters), whatever was evaluated
-before.  The same parameters give the same residuals, bit for bit (`objective` builds the function
-least_squares sees, to call it yourself).  A branch check (`fit(branch_check=True)`, the default) then
+before.  Only if that solve fails is the steady state continued, in CONTINUATION_STEPS equal steps
+(then four times as many), along the straight segment from the fit's start parameters (where it is
+solved from the experiment's start) to those asked for, each step from the last one's solution: a
+fixed path, so again a function of the parameters.  The same parameters give the same residuals,
+bit for bit (`objective` builds the function least_squares sees, to call it yourself).  A branch check (`fit(branch_check=True)`, the default) then
 solves each experiment at the estimate again from the solution at the point evaluated before it (the
 warm start continuation would use) and reports in `FitResult.branches` where the two disagree: other
 switching modes, or an observed value apart by more than BRANCH_TOLERANCE (relative).  A disagreement
@@ -35,6 +38,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .analysis import SteadyStateError
 from .errors import FingerbgError
 from .simulation import ArgumentError, brief, real_number
 
@@ -47,6 +51,7 @@ FIT_SIMULATION = {"rtol": 1e-10, "atol": 1e-12, "max_steps": 10**6}
 # solved from two starts agrees to the solver's tolerance (measured on the planar finger's held states: see
 # tests/test_fitting.py), another branch differs at O(1).
 BRANCH_TOLERANCE = 1e-6
+CONTINUATION_STEPS = (4, 16)  # a steady state that fails from its start: continued from the fit's start (docstring)
 
 
 @dataclass(frozen=True)
@@ -311,6 +316,7 @@ class Residuals:
         self.sensitivities = sensitivities  # simulate with them: the Jacobian comes with the residuals
         self.last: tuple | None = None  # (theta, predictions, their derivatives, steady states) of the last evaluation
         self.previous: tuple | None = None  # (theta, steady states) of the evaluation before it
+        self.origins: dict[int, object] = {}  # experiment -> its steady state at the start (continuation's origin)
         self.low = self.high = self.start = None  # (set by `objective`)
 
     def predictions(self, theta) -> list[dict]:
@@ -325,7 +331,7 @@ class Residuals:
                 if self.kind == "trajectory":
                     (predicted, slope), state = self._trajectory(e, params), None
                 else:
-                    state = self.solve(e, params, sensitivities=self.sensitivities)
+                    state = self.steady(k, e, values)
                     predicted, slope = self._observed(e, state)
             except FingerbgError as exc:
                 raise FitError(f"experiment {k} failed at {values}: {exc}") from exc
@@ -351,6 +357,34 @@ class Residuals:
         extra = {"sensitivities": self.names} if sensitivities else {}
         return self.model.steady_state(params=params, guess=e.initial if guess is None else guess, fixed=e.fixed,
                                        **extra, **self.options)
+
+    def steady(self, k: int, e: Experiment, values: dict):
+        """Experiment k's steady state at the fitted `values`, by the rule of the module docstring: from
+        its own start, or, if that fails, continued from its solution at the fit's start."""
+        try:
+            return self.solve(e, {**e.conditions, **values}, sensitivities=self.sensitivities)
+        except SteadyStateError as exc:
+            failure = exc
+        origin = None if self.start is None else dict(zip(self.names, map(float, self.start)))
+        if origin is None or origin == values:
+            raise failure
+        try:
+            if k not in self.origins:
+                self.origins[k] = self.solve(e, {**e.conditions, **origin})
+        except SteadyStateError as exc:
+            raise _both(failure, f"at the fit's start {origin}", exc) from exc
+        for steps in CONTINUATION_STEPS:
+            try:
+                return self._continued(e, self.origins[k], origin, values, steps)
+            except SteadyStateError as exc:
+                last = exc
+        raise _both(failure, f"continued from the fit's start {origin} in {CONTINUATION_STEPS[-1]} steps", last)
+
+    def _continued(self, e: Experiment, ss, origin: dict, values: dict, steps: int):
+        for i in range(1, steps + 1):
+            partway = {n: origin[n] + i / steps * (values[n] - origin[n]) for n in values}
+            ss = self.solve(e, {**e.conditions, **partway}, guess=ss, sensitivities=self.sensitivities and i == steps)
+        return ss
 
     def _observed(self, e: Experiment, ss):
         predicted = {n: np.asarray(ss[n]) for n in self.fitted if n in e.observed}
@@ -408,6 +442,13 @@ class Residuals:
     def __call__(self, theta) -> np.ndarray:
         parts = [w * r for _, r, w in self.split(self.predictions(theta))]
         return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _both(failure: SteadyStateError, where: str, second: SteadyStateError) -> SteadyStateError:
+    """A steady state that failed from its experiment's start and again `where`."""
+    prefix = "error: no steady state found: "
+    return SteadyStateError(f"from its start: {str(failure).removeprefix(prefix)}; {where}: "
+                            f"{str(second).removeprefix(prefix)}", failure.residual_norm, failure.x, failure.modes)
 
 
 class FitError(FingerbgError):

@@ -269,3 +269,28 @@ def test_steady_state_fit_on_a_bistable_spring():
         assert "branch check: each steady state" in str(result)
     unchecked = fb.fit(model, data, {"k": (85.0, 400.0, 90.0)}, kind="steady_state", branch_check=False)
     assert unchecked.branches is None and unchecked.estimate == fits[0].estimate
+
+
+def test_a_steady_state_that_fails_from_its_start_is_continued_from_the_fits_start():
+    """The buckling spring (k = 100) under F = 6 from q = 0: the soft mode's rest lies past q1, the middle
+    mode's below it, and the modes do not settle.  The fit's objective then continues the rest from its
+    solution at the fit's start (F = 12, on the upper branch from q = 0) along the segment to F = 6: the
+    upper rest (F + 20)/200, the same after any history; an experiment that fails from its start and at
+    the fit's start is a FitError naming both."""
+    model = fb.compile(BUCKLING)
+    data = {"x": 0.0, "guess": {"spring.q": 0.0}}
+    with pytest.raises(fb.SteadyStateError, match="do not settle"):
+        model.steady_state(params={"F": 6.0}, guess={"spring.q": 0.0})
+    fresh = fitting.objective(model, data, {"F": (-5.0, 20.0, 12.0)}, kind="steady_state")
+    assert fresh([6.0])[0] == pytest.approx(26.0 / 200.0, rel=1e-12)
+    travelled = fitting.objective(model, data, {"F": (-5.0, 20.0, 12.0)}, kind="steady_state")
+    for F in (2.0, 15.0, 3.0):
+        travelled([F])
+    assert np.array_equal(travelled([6.0]), fresh([6.0]))
+    # where the start solves it, no continuation: F = -2 from q = 0 is the lower rest F/k (the upper branch
+    # ends at F = 0)
+    assert fresh([-2.0])[0] == pytest.approx(-2.0 / 100.0, rel=1e-12)
+    stuck = fitting.objective(model, {"x": 0.0, "guess": {"spring.q": 0.0}, "params": {"k": 100.0}},
+                              {"F": (5.5, 9.0, 8.0)}, kind="steady_state")
+    with pytest.raises(fitting.FitError, match="from its start: .*; at the fit.s start"):
+        stuck([6.0])
