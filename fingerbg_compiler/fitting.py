@@ -22,10 +22,12 @@ before.  Only if that solve fails is the steady state continued, in CONTINUATION
 (then four times as many), along the straight segment from the fit's start parameters (where it is
 solved from the experiment's start) to those asked for, each step from the last one's solution: a
 fixed path, so again a function of the parameters.  The same parameters give the same residuals,
-bit for bit (`objective` builds the function least_squares sees, to call it yourself).  A branch check (`fit(branch_check=True)`, the default) then
-solves each experiment at the estimate again from the solution at the point evaluated before it (the
-warm start continuation would use) and reports in `FitResult.branches` where the two disagree: other
-switching modes, or an observed value apart by more than BRANCH_TOLERANCE (relative).  A disagreement
+bit for bit (`objective` builds the function least_squares sees, to call it yourself).
+
+A branch check (`fit(branch_check=True)`, the default) then solves each experiment at the estimate
+again from the solution at the point evaluated before it (the warm start a continuation would use)
+and reports in `FitResult.branches` where the two disagree: other switching modes, or an observed
+value apart by more than BRANCH_TOLERANCE (relative).  A disagreement
 says the estimate's equilibria are not the only ones near the fit's path: the estimate is that of the
 branch reached from the experiments' starts, and a start nearer the wanted branch is the remedy.
 """

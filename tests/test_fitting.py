@@ -1,6 +1,9 @@
 """fit() (fingerbg_compiler/fitting.py): known parameters recovered from synthetic noisy data of two
-models within the reported confidence intervals, and a linear steady-state fit against the closed-form
-least-squares estimate and its standard error."""
+models within the reported confidence intervals, a linear steady-state fit against the closed-form
+least-squares estimate and its standard error, and steady-state residuals that are a function of the
+parameters on models with several equilibria known in closed form (a snap-through and a buckling
+spring): the same bits after different histories, the branch check, the continuation from the fit's
+start."""
 from __future__ import annotations
 
 from pathlib import Path
