@@ -22,7 +22,11 @@ before.  Only if that solve fails is the steady state continued, in CONTINUATION
 (then four times as many), along the straight segment from the fit's start parameters (where it is
 solved from the experiment's start) to those asked for, each step from the last one's solution: a
 fixed path, so again a function of the parameters.  The same parameters give the same residuals,
-bit for bit (`objective` builds the function least_squares sees, to call it yourself).
+bit for bit (`objective` builds the function least_squares sees, to call it yourself).  The finite
+differences of a steady-state fit solve theta + h from theta's solution (`difference_jacobian`): from
+the experiment's start each solve has an error of the solver's tolerance, which the step would divide
+(measured on the planar finger: with scipy's differences of such solves the fit stopped after 20
+evaluations at cost 0.1795, against 0.1660 with the sensitivities).
 
 A branch check (`fit(branch_check=True)`, the default) then solves each experiment at the estimate
 again from the solution at the point evaluated before it (the warm start a continuation would use)
@@ -162,7 +166,13 @@ def fit(model, data, params: Mapping, *, outputs=None, weights=None, kind: str =
     began = time.perf_counter()
     from scipy.optimize import least_squares
 
-    solution = least_squares(problem, start, jac=problem.jacobian if problem.sensitivities else "2-point",
+    if problem.sensitivities:
+        jac = problem.jacobian
+    elif kind == "steady_state":
+        jac = lambda theta: problem.difference_jacobian(theta, diff_step)  # noqa: E731 (see the method)
+    else:
+        jac = "2-point"
+    solution = least_squares(problem, start, jac=jac,
                              bounds=(low, high), method="trf", x_scale=scale,
                              diff_step=diff_step, ftol=tolerance, xtol=tolerance, gtol=tolerance, max_nfev=max_nfev)
     seconds = time.perf_counter() - began
@@ -418,6 +428,33 @@ class Residuals:
             if apart or not same_modes:
                 disagree.append(BranchDisagreement(k, observed, again, same_modes))
         return tuple(disagree)
+
+    def difference_jacobian(self, theta, diff_step: float) -> np.ndarray:
+        """d residuals / d theta by forward differences (scipy's step, diff_step max(1, |theta_i|), backward
+        at an upper bound), each steady state at theta + h solved from its solution at theta: a solve from
+        the experiment's start carries an error of the solver's tolerance, which the step would divide,
+        and from theta's solution the difference follows theta's branch (as the sensitivities do)."""
+        theta = np.array(theta, dtype=float)
+        base = self(theta)
+        states = self.last[3]
+        columns = []
+        for i in range(len(theta)):
+            h = diff_step * max(1.0, abs(theta[i]))
+            if self.high is not None and theta[i] + h > self.high[i]:
+                h = -h
+            moved = theta.copy()
+            moved[i] += h
+            values = dict(zip(self.names, map(float, moved)))
+            predicted = []
+            for k, (e, state) in enumerate(zip(self.experiments, states)):
+                try:
+                    ss = self.solve(e, {**e.conditions, **values}, guess=state)
+                except FingerbgError as exc:
+                    raise FitError(f"experiment {k} failed at {values} (a difference step): {exc}") from exc
+                predicted.append({n: np.asarray(ss[n]) for n in self.fitted if n in e.observed})
+            parts = [w * r for _, r, w in self.split(predicted)]
+            columns.append((np.concatenate(parts) - base) / (moved[i] - theta[i]))
+        return np.column_stack(columns) if columns else np.zeros((base.size, 0))
 
     def jacobian(self, theta) -> np.ndarray:
         """d residuals / d theta from the sensitivities, in the order of the residuals (least_squares
