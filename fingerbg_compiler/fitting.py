@@ -54,8 +54,8 @@ JACOBIANS = ("finite-differences", "sensitivities")
 # the parameter step): overridden by the caller's own simulate keywords.
 FIT_SIMULATION = {"rtol": 1e-10, "atol": 1e-12, "max_steps": 10**6}
 # The branch check's bound on |warm - cold| / max(|warm|, |cold|) of an observed value: the same equilibrium
-# solved from two starts agrees to the solver's tolerance (measured on the planar finger's held states: see
-# tests/test_fitting.py), another branch differs at O(1).
+# solved from two starts agrees to about the solver's tolerance (steady_state's tol 1e-9 on the rates), the
+# equilibria of another branch differ at O(1) (tests/test_fitting.py's springs: 10 % and more).
 BRANCH_TOLERANCE = 1e-6
 CONTINUATION_STEPS = (4, 16)  # a steady state that fails from its start: continued from the fit's start (docstring)
 
