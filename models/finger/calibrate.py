@@ -41,8 +41,8 @@ overshoot (`--tissue`: fit (2) instead of (1)).
 Measured at the file's values, with the tissue (2026-12-17, load ~15 on 2 cores), planar: T_TE/T_ES
 1.66-1.79 in all 18 held cells (MCP 0/45, IP 0/30/60, EDC, EIP, both); T_TE under EDC 4 N 1.95, 1.85, 1.66
 N at IP 0, 30, 60 (MCP 0), T_ES 1.17, 1.10, 0.97 N; MCP 45 with IP 0 lowers both by 40 % (both tendons:
-36-38 %); worst overshoot under 15 N 0.58 deg (MCP under EDC).  The fit (2), planar, from k_SB 3e3, k_CT
-2e3, k_TR 5e3, n 4: 15 evaluations of 3 held postures, residuals (-0.19, 0.04, 0.005, 0.004).  Without the
+36-38 %); worst overshoot under 15 N 0.58 deg (MCP under EDC).  The fit (2), planar, from tis_SB.k 3e3,
+tis_CT.k 2e3, tis_TR.k 5e3, n_rec 4: 15 evaluations of 3 held postures, residuals (-0.19, 0.04, 0.005, 0.004).  Without the
 tissue (define tissue = false) the slip forces rose with IP flexion (T_TE 2.69 -> 3.84 N) and with MCP
 flexion (4.20 N at MCP 45).
 """
@@ -210,8 +210,8 @@ def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False
 # TISSUE_IP_FALL x T_TE at IP 0 (L2: "falls"; a 15 % fall, chosen to stand clear of the solver's 1e-3), and
 # T_TE at MCP 45 = TISSUE_MCP_FALL x T_TE at MCP 0 (IP 0; L3: "more than 30 %"; 40 % chosen).  The recruitment
 # exponent is one for CT and TR; SB's is fixed (its one statement fixes one number).
-TISSUE_FITTED = ("k_SB", "k_CT", "k_TR", "n_CT")  # n_TR = n_CT
-TISSUE_BOUNDS = {"k_SB": (2e2, 2e4), "k_CT": (1e3, 1e5), "k_TR": (1e3, 1e5), "n_CT": (1.0, 8.0)}
+TISSUE_FITTED = ("tis_SB.k", "tis_CT.k", "tis_TR.k", "tis_CT.n_rec")  # tis_TR.n_rec = tis_CT.n_rec
+TISSUE_BOUNDS = {"tis_SB.k": (2e2, 2e4), "tis_CT.k": (1e3, 1e5), "tis_TR.k": (1e3, 1e5), "tis_CT.n_rec": (1.0, 8.0)}
 TISSUE_IP_FALL = 0.85
 TISSUE_MCP_FALL = 0.60
 TISSUE_POSTURES = {"ext": (0, 0, 0), "ip60": (0, 60, 60), "mcp45": (45, 0, 0)}
@@ -219,7 +219,7 @@ TISSUE_POSTURES = {"ext": (0, 0, 0), "ip60": (0, 60, 60), "mcp45": (45, 0, 0)}
 
 def tissue_params(x) -> dict:
     values = dict(zip(TISSUE_FITTED, x))
-    return values | {"n_TR": values["n_CT"]}
+    return values | {"tis_TR.n_rec": values["tis_CT.n_rec"]}
 
 
 def tissue_residuals(model, x, log=print) -> np.ndarray:
@@ -242,10 +242,10 @@ def calibrate_tissue(model, max_nfev: int = 60):
     from scipy.optimize import least_squares
 
     def unpack(z):
-        return [math.exp(v) if name.startswith("k_") else v for name, v in zip(TISSUE_FITTED, z)]
+        return [math.exp(v) if name.endswith(".k") else v for name, v in zip(TISSUE_FITTED, z)]
 
     def pack(values):
-        return [math.log(v) if name.startswith("k_") else v for name, v in zip(TISSUE_FITTED, values)]
+        return [math.log(v) if name.endswith(".k") else v for name, v in zip(TISSUE_FITTED, values)]
 
     lo = pack([TISSUE_BOUNDS[n][0] for n in TISSUE_FITTED])
     hi = pack([TISSUE_BOUNDS[n][1] for n in TISSUE_FITTED])
