@@ -124,3 +124,17 @@ def test_joint_limits_hold_under_15_N_on_any_single_tendon(finger):
     assert worst <= cal.OVERSHOOT_LIMIT_DEG, (variant, over)
     assert worst > -5.0  # (some tendon drives a joint to its limit: the check is not vacuous)
     assert np.isfinite(worst)
+
+
+def test_the_fit_guesses_at_its_start_values(fingerbg_cache):
+    """calibrate(neutral=True) starts at EA for every band: its warm starts are loaded runs at those values,
+    so that each is near the held steady state there (not near the file's values: the bug of `--neutral`)."""
+    model = cal.compile_variant("planar")
+    neutral = {name: model.defaults["EA"] for name in cal.FITTED}
+    (experiment, *_) = cal.fit_data(model, postures=((0, 0, 0),), start=neutral)
+    held = cal.held_split(model, (0, 0, 0), "EDC", neutral)
+    at_file = cal.held_split(model, (0, 0, 0), "EDC")
+    guessed = float(experiment["guess"]["T_TE"][-1])
+    assert abs(held["T_TE"] - at_file["T_TE"]) > cal.ACCEPT * abs(held["T_TE"])  # (the start matters)
+    assert guessed == pytest.approx(held["T_TE"], rel=cal.ACCEPT)
+    assert experiment["params"] == cal.experiment_params((0, 0, 0), "EDC")  # (the fit sets the bands itself)

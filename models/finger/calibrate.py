@@ -181,14 +181,15 @@ def split_table(model, params: dict | None = None, postures=POSTURES, loads=tupl
     return [{k: r.get(k, "" if k == "error" else math.nan) for k in names} for r in rows]
 
 
-def fit_data(model, postures=FIT_POSTURES) -> list[dict]:
-    """The fit's experiments: TE_per_ES = 1.7 in each posture under each load."""
+def fit_data(model, postures=FIT_POSTURES, start: dict | None = None) -> list[dict]:
+    """The fit's experiments: TE_per_ES = 1.7 in each posture under each load; each guess run made at the
+    fit's `start` values (the held state there, not at the file's values)."""
     data = []
     for posture in postures:
         for load in LOADS:
             params = experiment_params(posture, load)
             data.append({"TE_per_ES": RATIO, "params": params, "fixed": hold(model, posture),
-                         "guess": guess_run(model, params, posture)})
+                         "guess": guess_run(model, params | (start or {}), posture)})
     return data
 
 
@@ -200,7 +201,8 @@ def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False
     quarter of the CPU time: bench/results/fit_finger.md)."""
     EA = model.defaults["EA"]
     bounds = {name: (0.1 * EA, 10 * EA, EA if neutral else model.defaults[name]) for name in fitted}
-    return fb.fit(model, fit_data(model, postures), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
+    start = {name: spec[2] for name, spec in bounds.items()}
+    return fb.fit(model, fit_data(model, postures, start), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
                   t=GUESS_RUN["t_end"], jacobian=jacobian, **options)
 
 
