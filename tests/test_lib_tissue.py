@@ -96,3 +96,78 @@ def test_the_damper_dissipates_what_the_balance_misses(tether):
     assert np.max(np.abs(run["balance"])) < 1e-6 * stored
     undamped = tether.simulate(t_eval=t, params={"Fd": 0.01}, rtol=1e-11, atol=1e-14, max_steps=10**6)
     assert run["E"][-1] < undamped["E"][-1]    # the dampers took energy out
+
+
+# Retinaculum (tissue.bg): the tether of a node to a free planar bone, recruited by the span between a fixed
+# point (the ground side of the joint, as the finger's metacarpal) and a dorsal point of the bone, its anchor
+# laid at the node's initial place.  The bone flies and spins freely (no gravity), the node is a point mass.
+PLANAR = Path(__file__).resolve().parent.parent / "models" / "lib" / "planar"
+BONE = dict(m=0.01, J=2e-6, L=0.04)
+RETINACULUM = f"""fingerbg 1
+import "{PLANAR / 'body.bg'}"
+import "{PLANAR / 'point.bg'}"
+import "{LIB}"
+param vx0 = 0 [m/s]
+param omega0 = 0 [rad/s]
+param vnx = 0 [m/s]
+param tau = 0 [s]
+Body bone(m = {BONE['m']}, J = {BONE['J']}, g = 0, x0 = {BONE['L'] / 2}, y0 = 0, theta0 = 0, vx0 = vx0, omega0 = omega0)
+1[3] bone_j
+bone_j[1] -> bone.vx
+bone_j[2] -> bone.vy
+bone_j[3] -> bone.w
+1[3] ground
+Sf[3] fix(f = 0)
+fix -> ground
+1[2] node_v
+I[2] node(mass = {M}, p0 = [{M}*vnx, 0])
+node_v -> node
+Retinaculum tis(n = 2, fixed = true, distal = true, k = {K}, n_rec = 3, tau = tau, half = 0.008, h = 0.004,
+                La = 0.04, Lb = {BONE['L']}, x0 = 0.02, y0 = 0.006, Bx = 0, By = 0, ct = 1, st = 0,
+                thb = bone.theta, ob = [bone.r_x, bone.r_y])
+tis.pa -> ground
+tis.pb -> bone_j
+tis.ta -> bone_j
+tis.node -> node_v
+output E = bone.energy + dot(node.p, node.p)/(2*{M}) + tis.energy [J]
+output E_tissue = tis.energy [J]
+output d = tis.span.len [m]
+output q = norm(tis.tether.spring.q) [m]
+state x_node = 0.02 [m]
+der(x_node) = node.p[1]/{M}
+output node_x = x_node [m]
+"""
+
+
+@pytest.fixture(scope="module")
+def retinaculum(tmp_path_factory, fingerbg_cache):
+    path = tmp_path_factory.mktemp("retinaculum") / "retinaculum.bg"
+    path.write_text(RETINACULUM)
+    return fb.compile(path)
+
+
+def test_retinaculum_is_unloaded_while_the_node_moves_with_its_anchor(retinaculum):
+    # the bone and the node translate together along x: the span lengthens (its fixed end stays) but the
+    # node stays on its anchor, so the tether carries nothing and the node keeps its speed
+    t = np.linspace(0, 0.05, 51)
+    run = retinaculum.simulate(t_eval=t, params={"vx0": 0.2, "vnx": 0.2}, rtol=1e-10, atol=1e-14)
+    assert np.ptp(run["d"]) > 0.005                 # the span is recruited (0.016 -> 0.026 m) ...
+    assert np.max(run["q"]) < 1e-12                 # ... and the tether stays unloaded
+    assert run["node_x"][-1] == pytest.approx(0.02 + 0.2 * 0.05, rel=1e-9)
+
+
+def test_retinaculum_conserves_energy_while_the_bone_spins(retinaculum):
+    # the bone spins away from the node (the anchor moves, the span changes with the bone's angle): the
+    # tether's elastic energy and its recruitment by the span exchange work with the two bodies only
+    t = np.linspace(0, 0.05, 201)
+    run = retinaculum.simulate(t_eval=t, params={"omega0": 20.0, "vx0": 0.05}, rtol=1e-11, atol=1e-15,
+                               max_steps=10**6)
+    stored = np.max(run["E_tissue"])
+    assert stored > 0.02 * run["E"][0]      # the tether is loaded (measured 3.7 % of the energy) ...
+    assert np.ptp(run["d"]) > 0.002         # ... and recruited
+    drift = np.max(np.abs(run["E"] - run["E"][0]))
+    print(f"energy drift {drift:.3g} J, {drift / stored:.3g} of the tether's largest energy")
+    assert drift < 1e-6 * stored    # (measured 7e-8; with the span tension of a 1 % wrong length, it fails)
+    damped = retinaculum.simulate(t_eval=t, params={"omega0": 20.0, "vx0": 0.05, "tau": 1e-3}, rtol=1e-11,
+                                  atol=1e-15, max_steps=10**6)
+    assert damped["E"][-1] < 0.999 * run["E"][-1]           # its damper (c = tau k) dissipates
