@@ -28,8 +28,8 @@ The model's analogue of Lee's protocol (`held_split`):
 The fits.  (1) `calibrate`: fingerbg_compiler.fit(kind="steady_state") of the band stiffnesses named in
 FITTED, within the bounds in finger.bg, to the output TE_per_ES = 1.7 (weight 1/0.15: Lee's accepted
 band 1.4-2.0 is +-2 sigma) under the three loads in the postures of FIT_POSTURES (made without the tissue).
-(2) `calibrate_tissue`: the retinacular tissue's stiffnesses and recruitment exponent (finger.bg, table
-tissues) by least squares to (L1)-(L3) across postures (see TISSUE_FITTED).  The range-of-motion law
+(2) `calibrate_tissue`: the retinacular tissue's stiffnesses and recruitment exponent (finger.bg, columns
+tk, tn of table joints: the parameters tis_<SB|CT|TR>.k, .n_rec) by least squares to (L1)-(L3) across postures (see TISSUE_FITTED).  The range-of-motion law
 (A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
 
     python models/finger/calibrate.py [--variant planar|3d|both] [--out results/] [--no-fit] [--neutral]
@@ -206,7 +206,7 @@ def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False
                   t=GUESS_RUN["t_end"], jacobian=jacobian, **options)
 
 
-# The tissue (finger.bg, table tissues): Lee's (L2) and (L3) compare postures, which fit()'s data (one output
+# The tissue (finger.bg, table joints): Lee's (L2) and (L3) compare postures, which fit()'s data (one output
 # per experiment) cannot say, so its stiffnesses are fitted by scipy.optimize.least_squares to four numbers
 # of those statements, under EDC 4 N: T_TE/T_ES = 1.7 at IP 0 and at IP 60 deg (MCP 0; L1), T_TE at IP 60 =
 # TISSUE_IP_FALL x T_TE at IP 0 (L2: "falls"; a 15 % fall, chosen to stand clear of the solver's 1e-3), and
