@@ -120,14 +120,18 @@ def experiment_params(posture, load: str, params: dict | None = None) -> dict:
 
 
 # The guess of a held steady state: the loads ramped on over 50 ms with the joints made stiff springs about
-# the posture (k 100 N m/rad, near-critical damping for the bones' ~1e-5 kg m^2), simulated to 0.6 s (at
-# rest by then: the slip forces agree with those at 1.2 s to 1e-3): the strings taut and the end of each
-# loaded tendon moved, the conserved quantities exact (a simulation keeps them), the joints within
-# ~0.5 mrad of the posture.  (From the unloaded initial state every string is slack and Newton has no
+# the posture (k 1000 N m/rad, near-critical damping 2 sqrt(k J) for the bones' ~1e-5 kg m^2), simulated to
+# 0.6 s: the strings taut and the end of each loaded tendon moved, the conserved quantities exact (a
+# simulation keeps them), the joints within ~0.05 mrad of the posture.  (With k 100 the joints were
+# ~0.5 mrad off and some slow mode was still settling at 0.6 s: at (0, 30, 30) under EDC the Jacobian
+# there had singular values spread over 1e-8.5 .. 1e-13 of its largest, so the count of conserved
+# quantities (analysis.conserved_directions, a threshold at 1e-10) was 24 instead of the 28 found at the
+# solution, and the held solve left the branch once the tissue's force sums were added in another order.
+# With k 1000, or the same springs run to 1.2 s, the count is 28 and the held state is main's to 1e-7.)  (From the unloaded initial state every string is slack and Newton has no
 # tension to work with.)  The held network has more than one equilibrium (a band taut or slack, a node
 # on either side of a crest): the one wanted is the one the loading reaches, so a held steady state is
 # accepted only near the guess run's slip forces (within ACCEPT), else solved again in more steps.
-GUESS_JOINT = {"k": 100.0, "b": 0.06}
+GUESS_JOINT = {"k": 1000.0, "b": 0.2}
 GUESS_RUN = {"t_ramp": 0.05, "t_end": 0.6}
 HOLD_STEPS = (1, 4, 16)
 ACCEPT = 0.05  # relative change of T_TE and T_ES from the guess run's (measured: < 1e-3 on the branch)
