@@ -28,8 +28,8 @@ The model's analogue of Lee's protocol (`held_split`):
 The fits.  (1) `calibrate`: fingerbg_compiler.fit(kind="steady_state") of the band stiffnesses named in
 FITTED, within the bounds in finger.bg, to the output TE_per_ES = 1.7 (weight 1/0.15: Lee's accepted
 band 1.4-2.0 is +-2 sigma) under the three loads in the postures of FIT_POSTURES (made without the tissue).
-(2) `calibrate_tissue`: the retinacular tissue's stiffnesses and recruitment exponent (finger.bg, table
-tissues) by least squares to (L1)-(L3) across postures (see TISSUE_FITTED).  The range-of-motion law
+(2) `calibrate_tissue`: the retinacular tissue's stiffnesses and recruitment exponent (finger.bg, columns
+tk, tn of table joints: the parameters tis_<SB|CT|TR>.k, .n_rec) by least squares to (L1)-(L3) across postures (see TISSUE_FITTED).  The range-of-motion law
 (A_lim, B_lim) is set by the 3-degree constraint, checked by `overshoot`.
 
     python models/finger/calibrate.py [--variant planar|3d|both] [--out results/] [--no-fit] [--neutral]
@@ -41,8 +41,8 @@ overshoot (`--tissue`: fit (2) instead of (1)).
 Measured at the file's values, with the tissue (2026-12-17, load ~15 on 2 cores), planar: T_TE/T_ES
 1.66-1.79 in all 18 held cells (MCP 0/45, IP 0/30/60, EDC, EIP, both); T_TE under EDC 4 N 1.95, 1.85, 1.66
 N at IP 0, 30, 60 (MCP 0), T_ES 1.17, 1.10, 0.97 N; MCP 45 with IP 0 lowers both by 40 % (both tendons:
-36-38 %); worst overshoot under 15 N 0.58 deg (MCP under EDC).  The fit (2), planar, from k_SB 3e3, k_CT
-2e3, k_TR 5e3, n 4: 15 evaluations of 3 held postures, residuals (-0.19, 0.04, 0.005, 0.004).  Without the
+36-38 %); worst overshoot under 15 N 0.58 deg (MCP under EDC).  The fit (2), planar, from tis_SB.k 3e3,
+tis_CT.k 2e3, tis_TR.k 5e3, n_rec 4: 15 evaluations of 3 held postures, residuals (-0.19, 0.04, 0.005, 0.004).  Without the
 tissue (define tissue = false) the slip forces rose with IP flexion (T_TE 2.69 -> 3.84 N) and with MCP
 flexion (4.20 N at MCP 45).
 """
@@ -120,14 +120,18 @@ def experiment_params(posture, load: str, params: dict | None = None) -> dict:
 
 
 # The guess of a held steady state: the loads ramped on over 50 ms with the joints made stiff springs about
-# the posture (k 100 N m/rad, near-critical damping for the bones' ~1e-5 kg m^2), simulated to 0.6 s (at
-# rest by then: the slip forces agree with those at 1.2 s to 1e-3): the strings taut and the end of each
-# loaded tendon moved, the conserved quantities exact (a simulation keeps them), the joints within
-# ~0.5 mrad of the posture.  (From the unloaded initial state every string is slack and Newton has no
+# the posture (k 1000 N m/rad, near-critical damping 2 sqrt(k J) for the bones' ~1e-5 kg m^2), simulated to
+# 0.6 s: the strings taut and the end of each loaded tendon moved, the conserved quantities exact (a
+# simulation keeps them), the joints within ~0.05 mrad of the posture.  (With k 100 the joints were
+# ~0.5 mrad off and some slow mode was still settling at 0.6 s: at (0, 30, 30) under EDC the Jacobian
+# there had singular values spread over 1e-8.5 .. 1e-13 of its largest, so the count of conserved
+# quantities (analysis.conserved_directions, a threshold at 1e-10) was 24 instead of the 28 found at the
+# solution, and the held solve left the branch once the tissue's force sums were added in another order.
+# With k 1000, or the same springs run to 1.2 s, the count is 28 and the held state is main's to 1e-7.)  (From the unloaded initial state every string is slack and Newton has no
 # tension to work with.)  The held network has more than one equilibrium (a band taut or slack, a node
 # on either side of a crest): the one wanted is the one the loading reaches, so a held steady state is
 # accepted only near the guess run's slip forces (within ACCEPT), else solved again in more steps.
-GUESS_JOINT = {"k": 100.0, "b": 0.06}
+GUESS_JOINT = {"k": 1000.0, "b": 0.2}
 GUESS_RUN = {"t_ramp": 0.05, "t_end": 0.6}
 HOLD_STEPS = (1, 4, 16)
 ACCEPT = 0.05  # relative change of T_TE and T_ES from the guess run's (measured: < 1e-3 on the branch)
@@ -181,14 +185,15 @@ def split_table(model, params: dict | None = None, postures=POSTURES, loads=tupl
     return [{k: r.get(k, "" if k == "error" else math.nan) for k in names} for r in rows]
 
 
-def fit_data(model, postures=FIT_POSTURES) -> list[dict]:
-    """The fit's experiments: TE_per_ES = 1.7 in each posture under each load."""
+def fit_data(model, postures=FIT_POSTURES, start: dict | None = None) -> list[dict]:
+    """The fit's experiments: TE_per_ES = 1.7 in each posture under each load; each guess run made at the
+    fit's `start` values (the held state there, not at the file's values)."""
     data = []
     for posture in postures:
         for load in LOADS:
             params = experiment_params(posture, load)
             data.append({"TE_per_ES": RATIO, "params": params, "fixed": hold(model, posture),
-                         "guess": guess_run(model, params, posture)})
+                         "guess": guess_run(model, params | (start or {}), posture)})
     return data
 
 
@@ -200,18 +205,19 @@ def calibrate(model, fitted=FITTED, postures=FIT_POSTURES, neutral: bool = False
     quarter of the CPU time: bench/results/fit_finger.md)."""
     EA = model.defaults["EA"]
     bounds = {name: (0.1 * EA, 10 * EA, EA if neutral else model.defaults[name]) for name in fitted}
-    return fb.fit(model, fit_data(model, postures), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
+    start = {name: spec[2] for name, spec in bounds.items()}
+    return fb.fit(model, fit_data(model, postures, start), bounds, kind="steady_state", weights=1 / RATIO_SIGMA,
                   t=GUESS_RUN["t_end"], jacobian=jacobian, **options)
 
 
-# The tissue (finger.bg, table tissues): Lee's (L2) and (L3) compare postures, which fit()'s data (one output
+# The tissue (finger.bg, table joints): Lee's (L2) and (L3) compare postures, which fit()'s data (one output
 # per experiment) cannot say, so its stiffnesses are fitted by scipy.optimize.least_squares to four numbers
 # of those statements, under EDC 4 N: T_TE/T_ES = 1.7 at IP 0 and at IP 60 deg (MCP 0; L1), T_TE at IP 60 =
 # TISSUE_IP_FALL x T_TE at IP 0 (L2: "falls"; a 15 % fall, chosen to stand clear of the solver's 1e-3), and
 # T_TE at MCP 45 = TISSUE_MCP_FALL x T_TE at MCP 0 (IP 0; L3: "more than 30 %"; 40 % chosen).  The recruitment
 # exponent is one for CT and TR; SB's is fixed (its one statement fixes one number).
-TISSUE_FITTED = ("k_SB", "k_CT", "k_TR", "n_CT")  # n_TR = n_CT
-TISSUE_BOUNDS = {"k_SB": (2e2, 2e4), "k_CT": (1e3, 1e5), "k_TR": (1e3, 1e5), "n_CT": (1.0, 8.0)}
+TISSUE_FITTED = ("tis_SB.k", "tis_CT.k", "tis_TR.k", "tis_CT.n_rec")  # tis_TR.n_rec = tis_CT.n_rec
+TISSUE_BOUNDS = {"tis_SB.k": (2e2, 2e4), "tis_CT.k": (1e3, 1e5), "tis_TR.k": (1e3, 1e5), "tis_CT.n_rec": (1.0, 8.0)}
 TISSUE_IP_FALL = 0.85
 TISSUE_MCP_FALL = 0.60
 TISSUE_POSTURES = {"ext": (0, 0, 0), "ip60": (0, 60, 60), "mcp45": (45, 0, 0)}
@@ -219,7 +225,7 @@ TISSUE_POSTURES = {"ext": (0, 0, 0), "ip60": (0, 60, 60), "mcp45": (45, 0, 0)}
 
 def tissue_params(x) -> dict:
     values = dict(zip(TISSUE_FITTED, x))
-    return values | {"n_TR": values["n_CT"]}
+    return values | {"tis_TR.n_rec": values["tis_CT.n_rec"]}
 
 
 def tissue_residuals(model, x, log=print) -> np.ndarray:
@@ -242,10 +248,10 @@ def calibrate_tissue(model, max_nfev: int = 60):
     from scipy.optimize import least_squares
 
     def unpack(z):
-        return [math.exp(v) if name.startswith("k_") else v for name, v in zip(TISSUE_FITTED, z)]
+        return [math.exp(v) if name.endswith(".k") else v for name, v in zip(TISSUE_FITTED, z)]
 
     def pack(values):
-        return [math.log(v) if name.startswith("k_") else v for name, v in zip(TISSUE_FITTED, values)]
+        return [math.log(v) if name.endswith(".k") else v for name, v in zip(TISSUE_FITTED, values)]
 
     lo = pack([TISSUE_BOUNDS[n][0] for n in TISSUE_FITTED])
     hi = pack([TISSUE_BOUNDS[n][1] for n in TISSUE_FITTED])
