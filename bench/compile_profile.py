@@ -53,7 +53,7 @@ def instrument() -> None:
         setattr(model, name, timed(label, getattr(model, name)))
     equations.derive_jacobian = timed("  analytic Jacobian (all)", equations.derive_jacobian)
     jacobian.forward_gradients = timed("    forward differentiation", jacobian.forward_gradients)
-    sequence.tree_cse = timed("  tree_cse (share_subexpressions)", sequence.tree_cse)
+    sequence.shared_subtrees = timed("  CSE (share_subexpressions)", sequence.shared_subtrees)
     codegen.surface_timescales = timed("  surface_timescales", codegen.surface_timescales)
     codegen._Printer.doprint = timed("  sympy C printing", codegen._Printer.doprint)
     simulation.Simulator.__init__ = timed("Model(): parameter defaults", simulation.Simulator.__init__)
@@ -81,7 +81,7 @@ def main() -> None:
     total = cpu() - start
     print(f"compile({name}): {total:.2f} s CPU (gcc included)")
     order = ["parse", "flatten", "bond graph", "causality", "state equations (all)", "  analytic Jacobian (all)",
-             "    forward differentiation", "  tree_cse (share_subexpressions)", "C generation (all)",
+             "    forward differentiation", "  CSE (share_subexpressions)", "C generation (all)",
              "  sympy C printing", "  surface_timescales", "build_library: cffi + gcc", "  C compiler (cffi, gcc)", "Model(): parameter defaults"]
     for label in order:
         print(f"  {label:40s} {spent[label]:7.2f} s  {100 * spent[label] / total:5.1f} %  ({calls[label]} calls)")

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import sympy as sp
-from sympy.simplify.cse_main import tree_cse
 
 
 @dataclass(frozen=True)
@@ -107,11 +106,7 @@ def share_subexpressions(assignments: list[Step], results: list[sp.Expr], prefix
     shared = [a for a in assignments if not isinstance(a, NewtonSolve)]
     exprs = [e for a in shared for e in a.exprs] + list(results)
     # '$' keeps these names apart from every model name (a parameter may well be called w0)
-    symbols = sp.numbered_symbols(prefix + "$", real=True)
-    # Repeated subtrees only (sympy's tree_cse, without the opt_cse pass that also factors
-    # common parts out of sums and products): on the finger models that pass costs two thirds of
-    # the CSE time for ~10 % fewer operations, and compile time is the scarcer resource.
-    replacements, reduced = tree_cse(exprs, symbols, opt_subs={}, order="none")
+    replacements, reduced = shared_subtrees(exprs, prefix + "$")
     out: list[Step] = [Assignment(s, e, "shared subexpression") for s, e in replacements]
     at = 0
     for a in assignments:
@@ -121,6 +116,67 @@ def share_subexpressions(assignments: list[Step], results: list[sp.Expr], prefix
         out.append(a.with_exprs(reduced[at: at + len(a.exprs)]))
         at += len(a.exprs)
     return topological(out), reduced[at:]
+
+
+def _repeated_subtrees(exprs) -> tuple[set, set]:
+    """The compound subtrees met more than once, and the names of the symbols met.  A repeated
+    subtree's own subtrees are not walked again: they are inside one name (sympy's tree_cse rule)."""
+    seen, repeated, names = set(), set(), set()
+    stack = list(exprs)
+    while stack:
+        e = stack.pop()
+        if e.is_Atom:
+            if e.is_Symbol:
+                names.add(e.name)
+        elif e in seen and not isinstance(e, sp.Tuple):  # (a tuple is no value to name)
+            repeated.add(e)
+        else:
+            seen.add(e)
+            stack.extend(e.args)
+    return repeated, names
+
+
+def shared_subtrees(exprs: list[sp.Expr], prefix: str):
+    """(replacements, reduced): every repeated subtree of `exprs` named once (`prefix` + number,
+    numbered in the order they complete, children first) and replaced by its name.
+
+    The repeated subtrees alone, as sympy's tree_cse(order="none") without opt_cse, but linear:
+    tree_cse rebuilds every sum and product above a replaced subtree through sympy's evaluating
+    constructors (flatten, sort, collect: most of the Jacobian's CSE time), which only re-sort the
+    arguments, since a fresh symbol combines with nothing.  Here they are rebuilt from their
+    arguments as they stand (the same order as before, so deterministic), and each subtree once."""
+    repeated, taken = _repeated_subtrees(exprs)
+    counter = 0
+    replacements: list[tuple[sp.Symbol, sp.Expr]] = []
+    done: dict = {}  # subtree -> its rebuilt form (a name where repeated)
+
+    def fresh() -> sp.Symbol:
+        nonlocal counter
+        while f"{prefix}{counter}" in taken:
+            counter += 1
+        counter += 1
+        return sp.Symbol(f"{prefix}{counter - 1}", real=True)
+
+    def rebuild(e):
+        if e.is_Atom:
+            return e
+        if e in done:
+            return done[e]
+        args = [rebuild(a) for a in e.args]
+        if all(a is b for a, b in zip(args, e.args)):
+            new = e
+        elif e.is_Add or e.is_Mul:
+            new = e.func._from_args(args)
+        else:
+            new = e.func(*args)
+        if e in repeated:
+            symbol = fresh()
+            replacements.append((symbol, new))
+            new = symbol
+        done[e] = new
+        return new
+
+    return replacements, [rebuild(e) for e in exprs]
 
 
 def topological(assignments: list[Assignment]) -> list[Assignment]:
