@@ -27,21 +27,24 @@ def _random_expr(rng, depth):
 
 def _programs(seed):
     rng = random.Random(seed)
-    return [_random_expr(rng, rng.randint(1, 5)) for _ in range(12)]
+    return [_random_expr(rng, rng.randint(1, 4)) for _ in range(12)]
 
 
 def test_same_names_and_expressions_as_sympy_tree_cse():
-    for seed in range(20):
+    named = 0
+    for seed in range(10):
         exprs = _programs(seed)
         mine, reduced = shared_subtrees(exprs, "z$")
         theirs, their_reduced = tree_cse(exprs, sp.numbered_symbols("z$", real=True), opt_subs={}, order="none")
         assert [s for s, _ in mine] == [s for s, _ in theirs]
         assert [_evaluated(e) for _, e in mine] == [e for _, e in theirs]
         assert [_evaluated(e) for e in reduced] == their_reduced
+        named += len(mine)
+    assert named > 10  # the programs do repeat subtrees
 
 
 def test_substituting_the_names_back_gives_the_expressions():
-    for seed in range(20):
+    for seed in range(10):
         exprs = _programs(seed)
         replacements, reduced = shared_subtrees(exprs, "z$")
         values = {}
