@@ -125,6 +125,7 @@ typedef struct fbg_run {
 
     struct fbg_sens_run *sens;  /* forward sensitivities (NULL: none), "Forward sensitivities" below */
     double *refine_modes;       /* the modes at the start of the output interval (refinement) */
+    double *refine_lo, *refine_hi; /* per invariant: the least and greatest value on the rows so far */
 } fbg_run;
 
 /* Forward sensitivities, defined below: where CVODE is, and the restart at a switch. */
@@ -2065,6 +2066,8 @@ static void free_run(fbg_run *run)
     free(run->timed_slot);
     free(run->timed_counts);
     free(run->refine_modes);
+    free(run->refine_lo);
+    free(run->refine_hi);
     fbg_inputs_free(&run->inputs);
 }
 
@@ -2073,16 +2076,25 @@ static void free_run(fbg_run *run)
 /* ------------------------------------------------------------------ */
 
 /* A conserved quantity is not part of CVODE's error test, so the local errors of many steps add up
- * in it: global error control on a declared invariant.  After output interval i (rows i-1 .. i) a
- * `constant` invariant with value v and tolerance tol overspends when both
- *   |v_i - v_0| > tol_i (t_i - t_0) / (t_last - t_0)        (over its budget, a line in time) and
- *   |v_i - v_{i-1}| > tol_i (t_i - t_{i-1}) / (t_last - t_0)  (and by its own drift, not the past's),
- * so a run that keeps every interval within both ends within tol_i; the second condition keeps an
- * interval from being refined for drift that earlier intervals left.  Then the interval is
- * integrated again from its start (the state of row i-1, the modes and input piece there) with
- * the tolerances times factor^k, k = 1 .. max_refinements, until it does not overspend or its drift
- * did not halve (no integration error); what the last attempt leaves stands, and the check on the
- * rows (fbg_check_invariants) reports it.  The next interval restarts CVODE at row i. */
+ * in it: global error control on a declared invariant.  A `constant` invariant with value v and
+ * tolerance tol has, at row i of a run over [t_0, t_N], the spread S_i = max - min of v over rows
+ * 0 .. i and the budget B_i = tol_i (a + (1 - a) (t_i - t_0) / (t_N - t_0)), a = FBG_REFINE_AT_ONCE:
+ * a fixed part of the tolerance from the start, the rest in a line in time.  Output interval i
+ * (rows i-1 .. i) overspends when
+ *   S_i > B_i                                                  (over its budget) and
+ *   S_i - S_{i-1} > share_i = tol_i (1 - a) (t_i - t_{i-1}) / (t_N - t_0)   (by its own drift),
+ * the second keeping an interval from being refined for spread that earlier ones left.  Where tol
+ * does not decrease, a run in which no interval overspends has S_i <= B_i at every row (induction:
+ * S_i <= max(B_i, S_{i-1} + share_i) and B_{i-1} + share_i <= B_i), so ptp(v) <= B_N = tol_N over
+ * the run and |v_i - v_0| <= tol_i at each row.  An overspent interval is integrated again from its
+ * start (the state of row i-1, the modes and input piece there) with the tolerances times factor^k,
+ * k = 1 .. max_refinements, until it does not overspend or its overspend did not halve (no
+ * integration error); what the last attempt leaves stands (counted in refine_unresolved), and the
+ * check on the rows (fbg_check_invariants) reports it.  The next interval restarts CVODE at row i.
+ * (a = 0, a line from zero, leaves the first intervals, where a run's start makes its switching
+ * cascade, a tiny budget: refining there cost the finger's scenario 1 3.2x the steps,
+ * bench/results/energy_balance.md.) */
+#define FBG_REFINE_AT_ONCE 0.5
 #define FBG_REFINE_FACTOR 0.1
 #define FBG_REFINE_RTOL_FLOOR 1e-14  /* below this CVODE's error test meets roundoff */
 
@@ -2114,28 +2126,42 @@ static int check_refinement(const fbg_model *m, const fbg_options *o, fbg_stats 
 }
 
 /* How far output interval i (i >= 1) overspends a constant invariant (the rule above): the largest
- * |v_i - v_{i-1}| / share of those overspent (+inf: not finite), 0 if none is. */
+ * (S_i - S_{i-1}) / max(B_i - S_{i-1}, share_i) of those overspent (+inf: not finite), 0 if none is.
+ * lo, hi: per invariant, the least and greatest value on rows 0 .. i-1. */
 static double interval_overspent(const fbg_options *o, int n_outputs, const double *t_out, int n_out,
-                                 const double *y_out, int i)
+                                 const double *y_out, int i, const double *lo, const double *hi)
 {
-    const double *first = y_out, *before = y_out + (size_t)(i - 1) * n_outputs;
     const double *row = y_out + (size_t)i * n_outputs;
-    double span = t_out[n_out - 1] - t_out[0], worst = 0.0;
+    double span = t_out[n_out - 1] - t_out[0], worst = 0.0, at_once = FBG_REFINE_AT_ONCE;
     for (int k = 0; k < o->n_invariants; k++) {
         const fbg_invariant *inv = &o->invariants[k];
-        double v, tol, share, own;
+        double v, tol, share, spread_before, spread, budget, room;
         if (inv->kind != 0)
             continue; /* (a comparison has no tolerance: checked, not refined) */
         v = row[inv->value];
         tol = row[inv->tol];
-        share = tol * (t_out[i] - t_out[i - 1]) / span;
-        own = fabs(v - before[inv->value]);
         if (!isfinite(v) || !isfinite(tol))
             return INFINITY;
-        if (fabs(v - first[inv->value]) > tol * (t_out[i] - t_out[0]) / span && own > share)
-            worst = fmax(worst, share > 0.0 ? own / share : INFINITY);
+        share = tol * (1.0 - at_once) * (t_out[i] - t_out[i - 1]) / span;
+        budget = tol * (at_once + (1.0 - at_once) * (t_out[i] - t_out[0]) / span);
+        spread_before = hi[k] - lo[k];
+        spread = fmax(hi[k], v) - fmin(lo[k], v);
+        room = fmax(budget - spread_before, share);
+        if (spread > budget && spread - spread_before > share)
+            worst = fmax(worst, room > 0.0 ? (spread - spread_before) / room : INFINITY);
     }
     return worst;
+}
+
+/* Row i's invariant values folded into their least and greatest so far (row 0: they start there). */
+static void note_spread(fbg_run *run, const fbg_options *o, const double *y_out, int i)
+{
+    int n_outputs = run->model->n_outputs;
+    for (int k = 0; k < o->n_invariants; k++) {
+        double v = y_out[(size_t)i * n_outputs + o->invariants[k].value];
+        run->refine_lo[k] = i == 0 ? v : fmin(run->refine_lo[k], v);
+        run->refine_hi[k] = i == 0 ? v : fmax(run->refine_hi[k], v);
+    }
 }
 
 /* The run's tolerances times `scale` (CVODE keeps its own copies). */
@@ -2227,7 +2253,7 @@ static int integrate_refined(fbg_run *run, fbg_stats *st, const fbg_options *o, 
         inputs_at(run, t_out[i]);
         if (write_outputs(m, run->params, t_out[i], N_VGetArrayPointer(sv->y), y_out, i, st) != FBG_OK)
             return 1;
-        over = interval_overspent(o, m->n_outputs, t_out, n_out, y_out, i);
+        over = interval_overspent(o, m->n_outputs, t_out, n_out, y_out, i, run->refine_lo, run->refine_hi);
         if (over == 0.0)
             break;
         /* A drift that tighter tolerances did not halve is no integration error (a loss the model
@@ -2257,16 +2283,23 @@ static int integrate_refined(fbg_run *run, fbg_stats *st, const fbg_options *o, 
     return scale != 1.0 && restart_scaled(run, st, o, sv, t_out[i], 1.0);
 }
 
-/* The refinement's buffer (the modes at an interval's start) and its statistics. */
+/* The refinement's buffers (the modes at an interval's start, the invariants' least and greatest
+ * values so far). */
 static int begin_refinement(fbg_run *run, fbg_stats *st, const fbg_options *o)
 {
     if (check_refinement(run->model, o, st) != FBG_OK)
         return 1;
-    if (o->max_refinements > 0 && run->model->n_modes > 0) {
+    if (o->max_refinements <= 0)
+        return 0;
+    if (run->model->n_modes > 0) {
         run->refine_modes = malloc((size_t)run->model->n_modes * sizeof(double));
         if (run->refine_modes == NULL)
             return fail_alloc(st, "out of memory (refinement)");
     }
+    run->refine_lo = malloc((size_t)o->n_invariants * sizeof(double));
+    run->refine_hi = malloc((size_t)o->n_invariants * sizeof(double));
+    if (run->refine_lo == NULL || run->refine_hi == NULL)
+        return fail_alloc(st, "out of memory (refinement)");
     return 0;
 }
 
@@ -2275,10 +2308,15 @@ static int integrate_output_interval(fbg_run *run, fbg_stats *st, const fbg_opti
                                      const double *t_out, int n_out, int i, double t0, const double *x_out,
                                      double *y_out, long max_interval_events)
 {
-    if (o->max_refinements > 0 && i > 0)
-        return integrate_refined(run, st, o, sv, t_out, n_out, i,
-                                 x_out + (size_t)(i - 1) * (size_t)run->model->n_states, y_out,
-                                 max_interval_events);
+    if (o->max_refinements > 0 && i > 0) {
+        if (i == 1)
+            note_spread(run, o, y_out, 0);
+        if (integrate_refined(run, st, o, sv, t_out, n_out, i, x_out + (size_t)(i - 1) * (size_t)run->model->n_states,
+                              y_out, max_interval_events))
+            return 1;
+        note_spread(run, o, y_out, i);
+        return 0;
+    }
     return integrate_interval(run, st, o, sv, i > 0 ? t_out[i - 1] : t0, t_out[i], max_interval_events);
 }
 

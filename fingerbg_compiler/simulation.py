@@ -875,10 +875,11 @@ class Simulator:
         `result.sensitivity(name, param)`; docs/analysis.md), `sensitivity_method` "staggered" or
         "simultaneous", and `sensitivity_error_control` whether they are in the local error test.
         `refine`: global error control on the model's `constant` invariants (docs/language.md,
-        "Invariants"): an output interval whose drift of one overspends its share of the declared
-        tolerance (the tolerance times the interval's fraction of the run, while the drift since the
-        first row is over the same fraction) is integrated again from its start at rtol and atol
-        10x tighter, up to `max_refinements` times; `result.stats` counts `refinements`,
+        "Refinement"): an output interval that widens one's spread (max - min over the rows so far)
+        beyond its budget (half the declared tolerance from the start, the other half in a line in
+        time) by more than its own share is integrated again from its start at rtol and atol 10x
+        tighter, up to `max_refinements` times, so that a run without an unresolved interval has
+        ptp(value) <= tolerance(end) where the tolerance does not fall; `result.stats` counts `refinements`,
         `refined_intervals`, `refine_unresolved` (still over after the last) and `refine_tightest`.
         None (default): on where it applies (the compiled model, a `constant` invariant, no
         sensitivities, no surface of time alone), True: on or an ArgumentError that says why not,

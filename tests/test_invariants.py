@@ -137,12 +137,17 @@ def soft_stop():
     return fb.compile(SOFT_STOP.read_text() + f"\ninvariant balance = constant(E_balance, {SOFT_STOP_TOL!r})\n")
 
 
-def closed_form_drift(model, result) -> np.ndarray:
-    """|H(t) - H(0)| from the states, by the closed form above (not the model's outputs)."""
+def closed_form_energy(model, result) -> np.ndarray:
+    """H(t) from the states, by the closed form above (not the model's outputs)."""
     x = dict(zip(model.state_names, result.states.T))
     m, k, F, A, B, x_lim = 0.01, 10.0, 1.0, 0.1, 500.0, 0.02  # bench/soft_stop.bg's values
     q, p = x["stop.q"], x["mass.p"]
-    h = p**2 / (2 * m) + k * q**2 / 2 + A / B * np.exp(B * (q - x_lim)) - F * q
+    return p**2 / (2 * m) + k * q**2 / 2 + A / B * np.exp(B * (q - x_lim)) - F * q
+
+
+def closed_form_drift(model, result) -> np.ndarray:
+    """|H(t) - H(0)|."""
+    h = closed_form_energy(model, result)
     return np.abs(h - h[0])
 
 
@@ -155,7 +160,9 @@ def test_refinement_brings_a_stiff_soft_stops_drift_under_its_declared_tolerance
         warnings.simplefilter("error", InvariantWarning)
         refined = soft_stop.simulate(**RUN)  # refine=None: on, the model declares a constant invariant
     assert refined.violations == []
-    assert closed_form_drift(soft_stop, refined).max() <= SOFT_STOP_TOL
+    # the rule's guarantee is on the spread over the run (docs/language.md, "Refinement"), stronger
+    # than the declaration's |H - H(0)| <= tol: the closed form's peak to peak within the tolerance
+    assert np.ptp(closed_form_energy(soft_stop, refined)) <= SOFT_STOP_TOL
     stats = refined.stats
     assert 0 < stats["refined_intervals"] <= stats["refinements"] <= 3 * stats["refined_intervals"]
     assert stats["refine_tightest"] == pytest.approx(1e-3) and stats["steps"] > plain.stats["steps"]
@@ -175,6 +182,22 @@ def test_refinement_off_and_unneeded_leave_the_run_bit_identical(soft_stop):
     kept = loose.simulate(**RUN, refine=True)
     assert kept.violations == [] and kept.stats["refinements"] == 0
     assert np.array_equal(kept.states, reference.states)
+
+
+def test_an_early_drift_within_the_budget_at_once_is_not_refined(soft_stop):
+    """Half the tolerance is the budget from the start (FBG_REFINE_AT_ONCE): a run whose spread stays
+    below it at every row is not refined, though its drift comes earlier than a line in time from
+    zero would allow (the rule before, which refined such runs' starts)."""
+    bare = fb.compile(SOFT_STOP)
+    plain = bare.simulate(**RUN)
+    h = closed_form_energy(bare, plain)
+    tol = float(2.5 * np.ptp(h))  # the spread is 0.4 of it at every row
+    spread = np.maximum.accumulate(h) - np.minimum.accumulate(h)
+    assert np.any(spread > tol * (plain.t - plain.t[0]) / (plain.t[-1] - plain.t[0]))  # early: over a line
+    model = fb.compile(SOFT_STOP.read_text() + f"\ninvariant balance = constant(E_balance, {tol!r})\n")
+    kept = model.simulate(**RUN, refine=True)
+    assert kept.violations == [] and kept.stats["refinements"] == 0
+    assert np.array_equal(kept.states, plain.states)
 
 
 def test_a_drift_that_is_no_integration_error_is_not_refined_away_and_is_reported():
