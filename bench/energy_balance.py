@@ -82,6 +82,7 @@ def row(label: str, result, kwargs: dict, plain=None) -> dict:
             "max_order": int(kwargs.get("max_order", 0)) or 5,
             "dt": float(result.t[1] - result.t[0]) if len(result.t) > 1 else float("nan"),
             "t_end": float(result.t[-1]), "W_in_end": w_in, "ptp_E_balance": spread,
+            "tol_end": float(result["energy_balance.tol"][-1]),  # the declared tolerance at the last row
             "ratio": spread / w_in if w_in else float("inf"), "steps": int(result.stats.get("steps", 0)),
             "events": int(result.stats.get("n_events", 0)), "cpu_s": result.cpu_s,
             "refinements": int(result.stats.get("refinements", 0)),
@@ -144,22 +145,38 @@ def issue_rows(model, rtol: float, solver: dict, compare: bool) -> list[dict]:
     return rows
 
 
+def summary(rows: list[dict]) -> str:
+    """How many runs are above the bound and above the declared tolerance, and, with the plain runs,
+    the steps and CPU time of all the refined runs over the plain ones'."""
+    text = (f"{len(rows)} runs, {sum(r['ratio'] > BOUND for r in rows)} above the bound, "
+            f"{sum(r['ptp_E_balance'] > r['tol_end'] for r in rows)} above the declared tolerance at the end")
+    if all(r.get("plain") for r in rows):
+        plain = [r["plain"] for r in rows]
+        text += (f"; plain: {sum(p['ratio'] > BOUND for p in plain)} above the bound, "
+                 f"{sum(p['ptp_E_balance'] > r['tol_end'] for p, r in zip(plain, rows))} above the tolerance; "
+                 f"refined / plain, summed over the runs: steps {sum(r['steps'] for r in rows) / sum(p['steps'] for p in plain):.2f}, "
+                 f"CPU {sum(r['cpu_s'] for r in rows) / sum(p['cpu_s'] for p in plain):.2f}")
+    return text
+
+
 def table(rows: list[dict]) -> list[str]:
     """The runs' rows; with the plain runs (refine=False) beside, their ptp / W_in, steps and the CPU time
     of the refined run over the plain one's."""
     compare = all(r.get("plain") for r in rows)
     head = ("| run | rtol | atol | dt | t_end | W_in(end) [J] | ptp(E_balance) [J] | ptp / W_in | "
-            f"<= {BOUND:g} | steps | events | refined intervals (attempts, unresolved) |")
-    lines = [head + (" plain: ptp / W_in | plain steps | CPU refined / plain |" if compare else ""),
-             "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|" + ("---:|---:|---:|" if compare else "")]
+            f"<= {BOUND:g} | <= tol(end) | steps | events | refined intervals (attempts, unresolved) |")
+    lines = [head + (" plain: ptp / W_in | plain: <= tol(end) | plain steps | CPU refined / plain |" if compare else ""),
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|---:|" + ("---:|---|---:|---:|" if compare else "")]
     for r in rows:
         line = (f"| {r['run']} | {r['rtol']:g} | {r['atol']:g} | {r['dt']:g} | {r['t_end']:g} | "
                 f"{r['W_in_end']:.4g} | {r['ptp_E_balance']:.3g} | {r['ratio']:.2e} | "
-                f"{'yes' if r['ratio'] <= BOUND else '**no**'} | {r['steps']} | {r['events']} | "
+                f"{'yes' if r['ratio'] <= BOUND else '**no**'} | {'yes' if r['ptp_E_balance'] <= r['tol_end'] else '**no**'} | "
+                f"{r['steps']} | {r['events']} | "
                 f"{r['refined_intervals']} ({r['refinements']}, {r['refine_unresolved']}) |")
         if compare:
             p = r["plain"]
-            line += (f" {p['ratio']:.2e}{'' if p['ratio'] <= BOUND else ' (over)'} | {p['steps']} | "
+            line += (f" {p['ratio']:.2e}{'' if p['ratio'] <= BOUND else ' (over)'} | "
+                     f"{'yes' if p['ptp_E_balance'] <= r['tol_end'] else 'no'} | {p['steps']} | "
                      f"{r['cpu_s'] / p['cpu_s']:.2f} |" if p["cpu_s"] > 0 else " |")
         lines.append(line)
     return lines
@@ -448,8 +465,7 @@ def main(argv=None) -> dict:
              "time.process_time, interleaved).",
              f"`bench/energy_balance.py {command}`", ""]
     for variant, rows in results.items():
-        failing = sum(r["ratio"] > BOUND for r in rows)
-        lines += [f"## {variant} ({len(rows)} runs, {failing} above the bound)", ""] + table(rows) + [""]
+        lines += [f"## {variant} ({summary(rows)})", ""] + table(rows) + [""]
     mechanism = {}
     if args.mechanism:
         mechanism = analyse()
