@@ -71,6 +71,9 @@ FINGER_OUTPUTS = ("theta_MCP", "theta_PIP", "theta_DIP")
 C_SOLVERS = [("C, auto", "auto"), ("C, dense, analytic J", "dense"), ("C, KLU, analytic J", "klu"),
              ("C, band, analytic J", "band"), ("C, dense, CVODE FD J", "dense-fd")]
 BASE = "C, auto"  # every ratio is against this row (same model variant, same span): simulate() as a user calls it
+# simulate() without invariant-driven refinement, on the models whose runs refine (the fingers): the row the
+# tools that do not refine (the Python reference, scipy, CasADi, JiTCODE) are compared with, like for like
+PLAIN = "C, auto, refine=False"
 # benches of their own, run after this one (each writes its own report): --only mujoco / --only bgt runs one alone
 EXTRAS = {"mujoco": "mujoco_finger", "bgt": "bgt_chain"}
 
@@ -278,16 +281,19 @@ class Runs:
 
     def ratios(self) -> None:
         for r in self.rows:
-            base = self.find(BASE, r["variant"], r["t_end"])
+            r["base"] = BASE  # (our C rows refine as simulate() does; the other tools do not)
+            if not r["simulator"].startswith("C, ") and self.find(PLAIN, r["variant"], r["t_end"]) is not None:
+                r["base"] = PLAIN
+            base = self.find(r["base"], r["variant"], r["t_end"])
             ok = base and base.get("seconds") and r.get("seconds") is not None
             r["ratio"] = r["seconds"] / base["seconds"] if ok else None
             r["cpu_ratio"] = r["cpu_seconds"] / base["cpu_seconds"] if ok and base["cpu_seconds"] > 0 else None
 
 
-def c_run(model, grid, params, solver):
+def c_run(model, grid, params, solver, refine=None):
     def run():
         r = model.simulate(t_eval=grid, params=params, rtol=RTOL, atol=ATOL, max_steps=MAX_STEPS,
-                           linear_solver=solver)
+                           linear_solver=solver, refine=refine)
         return r.states, r.stats
     return run
 
@@ -311,6 +317,7 @@ def bench_case(case: Case, settings: Settings, installed: dict, workdir: str) ->
     params = {k: v for k, v in case.params.items() if k in model.parameter_names}
     times = time_grid(case.t_end * s.span_scale, case.dt)
     runs = Runs(s)
+    refines = model.refinement_levels(None, 3, False) > 0  # (simulate's default on this model)
 
     def span(t_end):
         """The output times up to t_end (scaled as the whole run): a prefix of the grid, so the tight
@@ -321,12 +328,16 @@ def bench_case(case: Case, settings: Settings, installed: dict, workdir: str) ->
         """`C, auto` on this variant over this span, the row the others on it are compared with."""
         if runs.find(BASE, variant, float(grid[-1])) is None:
             runs.add(BASE, variant, float(grid[-1]), c_run(sim, grid, params, "auto"), tight[:len(grid)], s.repeats)
+        if refines and runs.find(PLAIN, variant, float(grid[-1])) is None:
+            runs.add(PLAIN, variant, float(grid[-1]), c_run(sim, grid, params, "auto", refine=False), tight[:len(grid)],
+                     s.repeats)
 
     tight = model.simulate(t_eval=times, params=params, **TIGHT, max_steps=MAX_STEPS)
     full = float(times[-1])
     for label, solver in C_SOLVERS:
         runs.add(label, "exact", full, c_run(model, times, params, solver), tight.states, s.repeats,
                  cold["wall"] if solver == "auto" else None)
+    with_base("exact", model, times, tight.states)  # (the refine=False row beside C, auto)
 
     for method, label in (("cvode", "Python ref (scikits.odes CVODE)"), ("scipy", "Python ref (scipy BDF)")):
         w = time.perf_counter()
@@ -368,6 +379,7 @@ def bench_case(case: Case, settings: Settings, installed: dict, workdir: str) ->
                                                for o in case.outputs if o in tight}}
                 runs.add(BASE, variant, full, c_run(target, times, params, "auto"), target_tight.states, s.repeats,
                          target_cold["wall"])
+                with_base(variant, target, times, target_tight.states)
                 reason = foreign.skip_reason(target.equations)
         p = target.parameter_vector(params)
         x0 = target.initial_state(p)
@@ -420,40 +432,45 @@ def targets(models: list[dict]) -> list[dict]:
     finger = next((m for m in models if m["model"] == "index_finger.bg"), None)
     out = []
 
-    def row(name, target, measured, met, how, unit="x"):
+    def row(name, target, measured, met, how, unit="x", on=BASE):
+        """One target; `on`: the row (or rows) it is measured on."""
         out.append({"target": name, "target_value": target, "measured": measured, "met": met, "how": how,
-                    "unit": unit})
+                    "unit": unit, "row": on})
 
     if finger is not None:
         by = {(r["simulator"], r["variant"], r["t_end"]): r for r in finger["runs"] if r.get("seconds")}
 
-        base = by.get((BASE, "exact", finger["t_end"]))
-        if base and base.get("steps"):
+        for label in (BASE, PLAIN):  # simulate() as a user calls it (refined), and without refinement
+            base = by.get((label, "exact", finger["t_end"]))
+            if not (base and base.get("steps")):
+                continue
             per_step = base["seconds"] / base["steps"] * 1e6
             row("time per step, scenario 1", "<= 20 us (stretch 10)", per_step, per_step <= 20,
-                f"wall time of C, auto over t = 0..{finger['t_end']:g} s / its {base['steps']} steps "
-                f"(CPU: {base['cpu_seconds'] / base['steps'] * 1e6:.3g} us)", unit=" us")
+                f"wall time of {label} over t = 0..{finger['t_end']:g} s / its {base['steps']} steps "
+                f"(CPU: {base['cpu_seconds'] / base['steps'] * 1e6:.3g} us)", unit=" us", on=label)
             per_second = base["seconds"] / finger["t_end"]
             row("time per simulated second, scenario 1", "<= 0.1 s", per_second, per_second <= 0.1,
-                f"wall time of C, auto / {finger['t_end']:g} s simulated", unit=" s")
+                f"wall time of {label} / {finger['t_end']:g} s simulated", unit=" s", on=label)
         for label, name, target in (("Python ref (scikits.odes CVODE)", "faster than the Python reference", 150),
                                     ("Python ref (scipy BDF)", "faster than scipy BDF", 500)):
             r = next((r for (lab, v, _), r in by.items() if lab == label and v == "exact" and r.get("ratio")), None)
             value = r["ratio"] if r else None
             row(name, f">= {target}x", value, value is not None and value >= target,
-                f"wall time of {label} / C, auto over t = 0..{r['t_end']:g} s (CPU time: "
-                f"{_f(r['cpu_ratio'], '.3g')}x)" if r else "not measured")
+                f"wall time of {label} / {r['base']} over t = 0..{r['t_end']:g} s (CPU time: "
+                f"{_f(r['cpu_ratio'], '.3g')}x; like for like: the reference does not refine)" if r else "not measured",
+                on=r["base"] if r else PLAIN)
         klu, fd = by.get(("C, KLU, analytic J", "exact", finger["t_end"])), by.get(
             ("C, dense, CVODE FD J", "exact", finger["t_end"]))
         value = fd["seconds"] / klu["seconds"] if klu and fd else None
         cpu = fd["cpu_seconds"] / klu["cpu_seconds"] if klu and fd and klu["cpu_seconds"] > 0 else None
         row("analytic sparse Jacobian vs CVODE's FD dense Jacobian", ">= 2x", value,
             value is not None and value >= 2, "wall time of C, dense, CVODE FD J / C, KLU, analytic J over "
-            f"t = 0..{finger['t_end']:g} s (CPU time: {_f(cpu, '.3g')}x)")
+            f"t = 0..{finger['t_end']:g} s (CPU time: {_f(cpu, '.3g')}x; both refined, as simulate() runs them)",
+            on="C, KLU, analytic J; C, dense, CVODE FD J")
         c = finger["compile"]
         row("cold compile of the 3-D finger", "<= 15 s", c["wall"], c["wall"] <= 15,
             f"model file to loaded library, empty cache, wall time, gcc included (CPU time: {c['cpu']:.1f} s)",
-            unit=" s")
+            unit=" s", on="compile")
     slower = []
     compared = 0
     for m in models:
@@ -461,11 +478,12 @@ def targets(models: list[dict]) -> list[dict]:
             if r["simulator"].startswith("CasADi") and r.get("ratio") is not None:
                 compared += 1
                 if r["ratio"] <= 1:
-                    slower.append(f"{m['model']} ({r['simulator']}: {r['ratio']:.2f}x)")
+                    slower.append(f"{m['model']} ({r['simulator']} / {r['base']}: {r['ratio']:.2f}x)")
     if compared:
         row("faster than CasADi's cvodes on every model", "every CasADi row > 1x",
             f"{compared - len(slower)} of {compared} rows", not slower,
-            "CasADi wall time / C, auto on the same (smoothed) model; C not faster on: " + (", ".join(slower) or "none"))
+            "CasADi wall time / C, auto on the same (smoothed) model (C, auto, refine=False where the model "
+            "refines: CasADi does not); C not faster on: " + (", ".join(slower) or "none"), on=f"{BASE} or {PLAIN}")
     return out
 
 
@@ -493,7 +511,8 @@ def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, 
              "* **time**: wall time (CPU time beside it), median of repeats (up to 21 for C and CasADi, 3 for Python and JiTCODE, "
              f"as many as fit {meta['budget_s']:g} s per row; the count is in the table). **× C**: against `C, auto` "
              "(simulate() as a user calls it; its linear solver in brackets) on the same model variant over the same "
-             "span. The slow simulators run a shorter span on the large models (column span); their ratio is "
+             "span; where that call refines on the model's invariants (the fingers, docs/language.md \"Refinement\"), "
+             f"the tools that do not refine (Python ref, CasADi, JiTCODE) against `{PLAIN}`, like for like. The slow simulators run a shorter span on the large models (column span); their ratio is "
              "against `C, auto` re-run on that span.",
              "* **error**: max over states and output times of |x - x_tight| / (rtol max|x_tight| + atol), in "
              f"units of the requested tolerance, against the C path at rtol {TIGHT['rtol']}, atol {TIGHT['atol']} "
@@ -529,12 +548,12 @@ def markdown(meta: dict, models: list[dict], goals: list[dict], overhead: dict, 
     if goals:
         lines += ["", "## Targets (issue 14, on the 3-D finger models/finger/index_finger.bg; MuJoCo's in "
                   "mujoco.md, the 642-state chain's in compile_scaling.md)", "",
-                  "| target | wanted | measured | met | how |", "|---|---|---|---|---|"]
+                  "| target | wanted | measured | met | measured on | how |", "|---|---|---|---|---|---|"]
         for g in goals:
             value = g["measured"]
             shown = f"{value:.3g}{g.get('unit', 'x')}" if isinstance(value, float) else str(value)
             met = "yes" if g["met"] else "**no**"
-            lines.append(f"| {g['target']} | {g['target_value']} | {shown} | {met} | {g['how']} |")
+            lines.append(f"| {g['target']} | {g['target_value']} | {shown} | {met} | {g.get('row', BASE)} | {g['how']} |")
     lines += ["", "## Compile", "",
               "| model | states | Jacobian nnz | surfaces | cold wall [s] | cold CPU [s] | of which gcc [s] | "
               "warm [s] | smoothed model: cold wall [s] |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
