@@ -171,3 +171,147 @@ def test_retinaculum_conserves_energy_while_the_bone_spins(retinaculum):
     damped = retinaculum.simulate(t_eval=t, params={"omega0": 20.0, "vx0": 0.05, "tau": 1e-3}, rtol=1e-11,
                                   atol=1e-15, max_steps=10**6)
     assert damped["E"][-1] < 0.999 * run["E"][-1]           # its damper (c = tau k) dissipates
+
+
+# The gliding Retinaculum (glide = true): its anchor slides along the bone's axis by a coordinate g whose
+# drag c_glide balances the tether's axial force (g' = F.e / c_glide), so the tether restrains the node
+# across the bone only.  Closed forms on a bone held at an angle th (the node, mass M, pushed by (Fa, Ft)
+# along and across the axis): the axial motion is linear, m v' = Fa - k q, q' = v - g', c g' = k q, so a
+# constant axial pull makes the node drift at Fa/c_glide with q = Fa/k; a node launched along the axis at
+# v0 comes to rest m v0/c_glide further on with the tether unloaded (m (v - v0) = -c g); a transverse
+# force is held at q = Ft/k_d as by the non-gliding tether.
+GLIDE_HELD = f"""fingerbg 1
+import "{PLANAR / 'body.bg'}"
+import "{PLANAR / 'point.bg'}"
+import "{LIB}"
+structural glide = true
+param th = 0.3 [rad]
+param Fa = 0 [N]
+param Ft = 0 [N]
+param vn0 = 0 [m/s]
+param cg = 0.5 [N*s/m]
+param tau = 0 [s]
+1[3] bone_j
+Sf[3] hold(f = 0)
+hold -> bone_j
+1[3] ground
+Sf[3] fix(f = 0)
+fix -> ground
+1[2] node_v
+I[2] node(mass = {M}, p0 = [{M}*vn0*cos(th), {M}*vn0*sin(th)])
+Se[2] push(e = [Fa*cos(th) - Ft*sin(th), Fa*sin(th) + Ft*cos(th)])
+push -> node_v
+node_v -> node
+Retinaculum tis(n = 2, fixed = true, distal = true, glide = glide, c_glide = cg, k = {K}, n_rec = 3, tau = tau,
+                half = 0.008, h = 0.004, La = 0.04, Lb = {BONE['L']}, x0 = 0.02*cos(th) - 0.006*sin(th),
+                y0 = 0.02*sin(th) + 0.006*cos(th), Bx = 0, By = 0, ct = cos(th), st = sin(th),
+                thb = th, ob = [{BONE['L'] / 2}*cos(th), {BONE['L'] / 2}*sin(th)])
+tis.pa -> ground
+tis.pb -> bone_j
+tis.ta -> bone_j
+tis.node -> node_v
+state s_node = 0 [m]
+der(s_node) = (node.p[1]*cos(th) + node.p[2]*sin(th))/{M}
+output v_axial = (node.p[1]*cos(th) + node.p[2]*sin(th))/{M} [m/s]
+output q_axial = tis.tether.spring.q[1]*cos(th) + tis.tether.spring.q[2]*sin(th) [m]
+output q_trans = -tis.tether.spring.q[1]*sin(th) + tis.tether.spring.q[2]*cos(th) [m]
+output d = tis.span.len [m]
+output E_tissue = tis.energy [J]
+"""
+
+
+def _held_span(th, half=0.008, h=0.004):
+    """The span's length on the bone held at th: from ground's (-half, h) to the bone's dorsal point."""
+    tip = np.array([half * np.cos(th) - h * np.sin(th), half * np.sin(th) + h * np.cos(th)])
+    return float(np.linalg.norm(tip - np.array([-half, h])))
+
+
+@pytest.fixture(scope="module")
+def glide_held(tmp_path_factory, fingerbg_cache):
+    path = tmp_path_factory.mktemp("glide") / "glide_held.bg"
+    path.write_text(GLIDE_HELD)
+    return fb.compile(path), fb.compile(path, define={"glide": False})
+
+
+def test_gliding_anchor_drifts_at_the_pull_over_its_drag(glide_held):
+    from scipy.linalg import expm
+    model, _ = glide_held
+    th, Fa, cg = 0.3, 0.4, 0.5
+    k_d = K * (_held_span(th) / 0.016) ** 3
+    t = np.linspace(0, 0.5, 51)    # (the slow mode's rate is about cg/M = 50/s)
+    run = model.simulate(t_eval=t, params={"Fa": Fa, "cg": cg}, rtol=1e-10, atol=1e-14, max_steps=10**6)
+    # the closed form of the linear axial system x = (v, q, g, s) from rest: x(t) = expm(t A) applied to the
+    # constant forcing (an augmented matrix), independent of the integrator
+    A = np.zeros((5, 5))
+    A[0, 1], A[0, 4] = -k_d / M, Fa / M
+    A[1, 0], A[1, 1] = 1.0, -k_d / cg
+    A[2, 1] = k_d / cg
+    A[3, 0] = 1.0
+    exact = np.array([expm(ti * A)[:, 4] for ti in t])
+    assert run["v_axial"] == pytest.approx(exact[:, 0], rel=1e-6, abs=1e-9)
+    assert run["tis.g"] == pytest.approx(exact[:, 2], rel=1e-6, abs=1e-12)
+    assert run["s_node"] == pytest.approx(exact[:, 3], rel=1e-6, abs=1e-12)
+    assert run["v_axial"][-1] == pytest.approx(Fa / cg, rel=1e-6)    # the steady drift
+    assert run["q_axial"][-1] == pytest.approx(Fa / k_d, rel=1e-6)
+    assert np.max(np.abs(run["q_trans"])) < 1e-7 * Fa / k_d    # (measured 6e-9 of it: the integrator's error)
+    assert run["d"] == pytest.approx(_held_span(th), rel=1e-12)    # (the bone is held: the span stays)
+
+
+def test_gliding_anchor_leaves_no_axial_restraint_at_rest(glide_held):
+    model, rigid = glide_held
+    v0, cg = 0.1, 0.5
+    t = np.linspace(0, 0.6, 61)
+    run = model.simulate(t_eval=t, params={"vn0": v0, "cg": cg}, rtol=1e-10, atol=1e-14, max_steps=10**6)
+    assert run["s_node"][-1] == pytest.approx(M * v0 / cg, rel=1e-6)    # the node stays where it stopped
+    assert abs(run["q_axial"][-1]) < 1e-6 * np.max(np.abs(run["q_axial"]))    # ... with the tether unloaded
+    assert run["tis.g"][-1] == pytest.approx(M * v0 / cg, rel=1e-6)
+    held = rigid.simulate(t_eval=t, params={"vn0": v0, "tau": 1e-3}, rtol=1e-10, atol=1e-14, max_steps=10**6)
+    assert abs(held["s_node"][-1]) < 1e-3 * M * v0 / cg    # (the non-gliding tether pulls it back)
+
+
+@pytest.mark.parametrize("th", [0.0, 0.3, -0.7])
+def test_gliding_anchor_keeps_the_transverse_stiffness(glide_held, th):
+    model, rigid = glide_held
+    Ft = 0.3
+    k_d = K * (_held_span(th) / 0.016) ** 3
+    params = {"th": th, "Ft": Ft, "tau": 1e-2}
+    for compiled in glide_held:    # (s_node and g are free coordinates: held, they carry no load at rest)
+        fixed = {"s_node": 0.0, "tis.g": 0.0} if compiled is model else {"s_node": 0.0}
+        # (the guess 10 % short across the bone: q_axial - s_node (+ g) is conserved, so it starts at 0)
+        guess = {"tis.tether.spring[1].q": -0.9 * Ft / k_d * np.sin(th), "tis.tether.spring[2].q": 0.9 * Ft / k_d * np.cos(th)}
+        ss = compiled.steady_state(params=params, fixed=fixed, guess=guess)
+        assert ss["q_trans"] == pytest.approx(Ft / k_d, rel=1e-8)
+        assert abs(ss["q_axial"]) < 1e-12
+        assert ss.holding == pytest.approx({name: 0.0 for name in fixed}, abs=1e-12)
+    run = model.simulate(t_eval=np.linspace(0, 0.2, 21), params=params, rtol=1e-10, atol=1e-14, max_steps=10**6)
+    assert run["q_trans"][-1] == pytest.approx(Ft / k_d, rel=1e-6)    # a transverse force makes no glide
+    assert np.max(np.abs(run["tis.g"])) < 1e-12
+
+
+# The gliding Retinaculum on the free spinning bone (RETINACULUM above, glide = true): with the tether's own
+# damper off, the energy of the bodies and the tether changes only by the glide drag's dissipation (the MTFs
+# of ratio e and the moving lever a = a0 + g are conservative).
+def test_gliding_retinaculum_balances_energy_while_the_bone_spins(tmp_path_factory, fingerbg_cache):
+    source = RETINACULUM.replace("tis(n = 2, fixed = true, distal = true,",
+                                 "tis(n = 2, fixed = true, distal = true, glide = true, c_glide = 5,")
+    source += ("state W_glide = 0 [J]\nder(W_glide) = tis.power_diss\n"
+               "state y_node = 0.006 [m]\nder(y_node) = node.p[2]/{M}\n"
+               # the tether's stretch q integrates v_node - v_anchor: it must equal the node's place minus the
+               # anchor's, the bone's centre plus the lever R(theta) (a0 + g, b0) (a wrong lever fails this)
+               "output gap_x = x_node - tis.tether.spring.q[1] - (bone.r_x + tis.anchor.lever_x) [m]\n"
+               "output gap_y = y_node - tis.tether.spring.q[2] - (bone.r_y + tis.anchor.lever_y) [m]\n").format(M=M)
+    path = tmp_path_factory.mktemp("glide_free") / "glide_free.bg"
+    path.write_text(source)
+    model = fb.compile(path)
+    t = np.linspace(0, 0.05, 201)
+    run = model.simulate(t_eval=t, params={"omega0": 20.0, "vx0": 0.05}, rtol=1e-11, atol=1e-15, max_steps=10**6)
+    stored = np.max(run["E_tissue"])
+    assert stored > 0.005 * run["E"][0]                 # the tether is loaded (measured 1.2 %) ...
+    assert np.ptp(run["tis.g"]) > 5e-5                  # ... and its anchor glides (88 um)
+    assert run["W_glide"][-1] > 0.01 * run["E"][0]      # ... taking energy out
+    balance = run["E"] + run["W_glide"] - run["E"][0]
+    print(f"balance {np.max(np.abs(balance)):.3g} J, {np.max(np.abs(balance)) / stored:.3g} of the tether's energy")
+    assert np.max(np.abs(balance)) < 1e-6 * stored
+    gap = np.hypot(run["gap_x"], run["gap_y"])
+    print(f"anchor gap {np.max(gap):.3g} m against a glide of {np.ptp(run['tis.g']):.3g} m")
+    assert np.max(gap) < 1e-6 * np.ptp(run["tis.g"])
