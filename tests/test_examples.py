@@ -182,6 +182,10 @@ T_END = {
 # to 1e-6 of the signal scale with a margin of several times.
 CROSS = dict(rtol=1e-10, atol=1e-12, max_steps=10**6)
 CROSS_REL = 1e-6
+# The sliding node's kinetic energy is small (4.9e-6 J at most) and its contact switches: at rtol 1e-10 the
+# C path and the reference are 4.8e-7 and 9.4e-7 of its largest value from a run at rtol 1e-13, of
+# opposite signs (1.15e-6 apart); at rtol 1e-11, 6.0e-8 apart.
+CROSS_BY_MODEL = {"sliding_on_surface": dict(CROSS, rtol=1e-11, atol=1e-13)}
 ROUNDOFF_SIGNAL = 1e-8  # far below every physical signal of the examples, far above round-off
 
 
@@ -208,8 +212,9 @@ def test_compiled_agrees_with_reference(compiled, path, method):
     model = compiled(path.stem)
     t_end = T_END.get(path.stem, 1.0)
     grid = dict(t_end=t_end, dt=t_end / 200)
-    c = model.simulate(**grid, **CROSS)
-    ref = model.reference(method).simulate(**grid, **CROSS)
+    tolerances = CROSS_BY_MODEL.get(path.stem, CROSS)
+    c = model.simulate(**grid, **tolerances)
+    ref = model.reference(method).simulate(**grid, **tolerances)
     np.testing.assert_array_equal(c.t, ref.t)
     assert c.names == ref.names
     for name in c.names:

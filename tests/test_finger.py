@@ -155,7 +155,9 @@ def test_energy_is_conserved_without_dissipators(finger):
     oscillate about taut strings instead of rattling through slack (which only costs events)."""
     params = dict(F_EDC=1.0, F_FDP=1.0, t_ramp=0.005, sw_damp=0, mu_hook=0, mu_bone=0,
                   F_tone=0.5, slack0=-2e-5, gap0=-5e-6)
-    r = run(finger, params, t_end=0.01, dt=2e-4, rtol=1e-8, atol=1e-10, max_steps=10**6)
+    # rtol 1e-9: at 1e-8 the drift sat at the bound (planar: 1.017e-6 of the swing once the Jacobian program
+    # changed only by rounding, under it before)
+    r = run(finger, params, t_end=0.01, dt=2e-4, rtol=1e-9, atol=1e-11, max_steps=10**6)
     scale = np.ptp(r["E_total"])
     assert scale > 1e-3 and r["W_in"][-1] > 5e-4  # the drives did work and it was stored
     drift = np.ptp(r["E_total"] - r["W_in"])

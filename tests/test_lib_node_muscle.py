@@ -30,7 +30,7 @@ MUSCLE_LIB = ROOT / "models" / "lib" / "muscle.bg"
 TIGHT = dict(rtol=1e-10, atol=1e-12, max_steps=10**6)
 
 
-def assert_c_matches_reference(model, t_end, dt, params=None, rel=1e-6, events_until=None):
+def assert_c_matches_reference(model, t_end, dt, params=None, rel=1e-6, events_until=None, tolerances=TIGHT):
     """One rhs evaluation and a whole run, C against the pure-Python reference (scikits CVODE)."""
     ref = model.reference()
     p = model.parameter_vector(params)
@@ -41,8 +41,8 @@ def assert_c_matches_reference(model, t_end, dt, params=None, rel=1e-6, events_u
         x = x0 + np.maximum(np.abs(x0), 1e-3) * 1e-2 * rng.normal(size=x0.size)
         a, b = model.rhs(0.3 * t_end, x, params), ref.rhs(0.3 * t_end, x, params)
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.max(np.abs(b)))
-    c = model.simulate(t_end=t_end, dt=dt, params=params, **TIGHT)
-    r = ref.simulate(t_end=t_end, dt=dt, params=params, **TIGHT)
+    c = model.simulate(t_end=t_end, dt=dt, params=params, **tolerances)
+    r = ref.simulate(t_end=t_end, dt=dt, params=params, **tolerances)
     until = t_end if events_until is None else events_until
     assert [round(e.t, 9) for e in c.events if e.t < until] == [round(e.t, 9) for e in r.events if e.t < until]
     for name in c.names:
@@ -121,7 +121,10 @@ def test_node_comes_to_rest_on_the_friction_cone(sliding):
 
 
 def test_sliding_example_c_matches_reference(sliding):
-    assert_c_matches_reference(sliding, t_end=1.0, dt=0.005)
+    # at rtol 1e-11: at 1e-10 the two integrators' errors in the node's small kinetic energy (4.9e-6 J at
+    # most) are 4.8e-7 (C) and 9.4e-7 (reference) of its largest value against a run at rtol 1e-13, of
+    # opposite signs, so they disagree by 1.15e-6; at 1e-11 by 6.0e-8
+    assert_c_matches_reference(sliding, t_end=1.0, dt=0.005, tolerances=dict(TIGHT, rtol=1e-11, atol=1e-13))
 
 
 # =======================================================================================

@@ -129,13 +129,14 @@ def test_rlc_finite_differences(rlc, name):
     assert_agrees(run, central_difference(rlc, name, times), name, 1e-6)
 
 
-@pytest.mark.parametrize("name, step", [("mu", 1e-3), ("R", 1e-3), ("t_turn", 1e-4), ("beta0", 1e-3), ("F0", 1e-3)])
+@pytest.mark.parametrize("name, step", [("mu", 1e-3), ("R", 1e-3), ("t_turn", 3e-4), ("beta0", 1e-3), ("F0", 1e-3)])
 def test_sliding_node_finite_differences(name, step):
     """Contact and friction switch (exact switching, 3 surfaces) and the initial state reads R, F0, k and
     beta0.  The model is stiff (contact stiffness 1e5 N/m, friction bristles) and the finite differences carry
     its solver noise divided by the step: their disagreement with the sensitivities falls as the step grows,
     from 4e-3 of the largest value at relative steps of 1e-6 to 6e-6 at 1e-3 (noise, not truncation, and not
-    the sensitivities), so the step is 1e-3 (1e-4 for t_turn, where 1e-3 starts to show truncation).  Turning
+    the sensitivities), so the step is 1e-3 (3e-4 for t_turn, where 1e-3 starts to show truncation; at 1e-4
+    the disagreement was 2.3e-5 and at 3e-4 1.4e-5, the same with the sensitivities at rtol 1e-10 or 1e-12).  Turning
     the whole problem (beta0) leaves N and psi unchanged: their sensitivities are round-off, not compared."""
     model = fb.compile(EXAMPLES / "sliding_on_surface.bg")
     times = np.linspace(0.0, 0.6, 31) + 0.001
