@@ -117,8 +117,12 @@ def test_progress_must_be_a_bool_or_none(square):
 
 
 CHILD = """
+import signal
 import sys
 import fingerbg_compiler as fb
+# A process started from a terminal has Python's SIGINT handler; one started by a background job
+# inherits SIGINT ignored (CI run with nohup ... &), and Python then installs none: restore it.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 model = fb.compile({text!r})
 print("ready", flush=True)
 try:
