@@ -234,54 +234,40 @@ static int fbg_cvode_rhs(sunrealtype t, N_Vector y, N_Vector ydot,
     return 0;
 }
 
-/* CVODE Jacobian callback of the dense and band solvers (and of fbg_profile_kernels for all):
- * the generated function writes the nonzeros in CSC order; for KLU they go straight into the
- * sparse matrix, for the dense and band solvers they are scattered into the matrix's columns.
- * In a simulation the sparse solvers get M = I - gamma J from fbg_cvode_linsys instead. */
+/* J's nonzeros at (t, y) into run->jx (timed with the profile); 1 (recoverable) if one of them
+ * is not finite, the model's code if it fails. */
+static int evaluate_jacobian_values(fbg_run *run, double t, N_Vector y)
+{
+    const fbg_model *m = run->model;
+    double start = run->profile ? now_seconds() : 0.0;
+    int k, rc;
+    inputs_at(run, t);
+    rc = m->jacobian(t, N_VGetArrayPointer(y), run->params, run->jx);
+    if (run->profile)
+        run->time_jac += now_seconds() - start;
+    if (rc != 0)
+        return rc;
+    for (k = 0; k < m->jac_nnz; k++)
+        if (!isfinite(run->jx[k]))
+            return 1; /* recoverable: CVODE retries with a smaller step */
+    return 0;
+}
+
+/* CVODE Jacobian callback of the dense and band solvers: the generated function writes the
+ * nonzeros in CSC order (run->jx), scattered here into the matrix's columns.  The sparse solvers
+ * get M = I - gamma J from fbg_cvode_linsys instead. */
 static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
                          void *user_data, N_Vector tmp1, N_Vector tmp2,
                          N_Vector tmp3)
 {
     fbg_run *run = (fbg_run *)user_data;
     const fbg_model *m = run->model;
-    const double *x = N_VGetArrayPointer(y);
-    int n = m->n_states, nnz = m->jac_nnz, j, k, rc;
-    double *values, start = run->profile ? now_seconds() : 0.0;
+    const double *values = run->jx;
+    int n = m->n_states, j, k, rc;
     (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
-    inputs_at(run, t);
-
-    if (run->linear_solver == FBG_LINSOL_KLU) {
-        sunindextype *colptr = SUNSparseMatrix_IndexPointers(J);
-        sunindextype *rowind = SUNSparseMatrix_IndexValues(J);
-        values = SUNSparseMatrix_Data(J);
-        for (j = 0; j <= n; j++)
-            colptr[j] = (sunindextype)m->jac_colptr[j];
-        for (k = 0; k < nnz; k++)
-            rowind[k] = (sunindextype)m->jac_rowind[k];
-        rc = m->jacobian(t, x, run->params, values);
-    } else if (run->linear_solver == FBG_LINSOL_LU) {
-        /* M's pattern (J's and the whole diagonal), so that CVODE's I - gamma J stays in place */
-        const fbg_sparse_lu *lu = &m->lu;
-        sunindextype *colptr = SUNSparseMatrix_IndexPointers(J);
-        sunindextype *rowind = SUNSparseMatrix_IndexValues(J);
-        double *data = SUNSparseMatrix_Data(J);
-        for (j = 0; j <= n; j++)
-            colptr[j] = (sunindextype)lu->m_colptr[j];
-        for (k = 0; k < lu->m_nnz; k++)
-            rowind[k] = (sunindextype)lu->m_rowind[k];
-        if (lu->jac_to_m == NULL) {
-            values = data;
-            rc = m->jacobian(t, x, run->params, values);
-        } else {
-            values = run->jx;
-            rc = m->jacobian(t, x, run->params, values);
-            memset(data, 0, (size_t)lu->m_nnz * sizeof(double));
-            for (k = 0; k < nnz; k++)
-                data[lu->jac_to_m[k]] = values[k];
-        }
-    } else if (run->linear_solver == FBG_LINSOL_BAND) {
-        values = run->jx;
-        rc = m->jacobian(t, x, run->params, values);
+    if ((rc = evaluate_jacobian_values(run, t, y)) != 0)
+        return rc;
+    if (run->linear_solver == FBG_LINSOL_BAND) {
         SUNMatZero(J);
         for (j = 0; j < n; j++) {
             double *column = SUNBandMatrix_Column(J, (sunindextype)j); /* column[i - j] = J(i, j) */
@@ -290,20 +276,11 @@ static int fbg_cvode_jac(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
         }
     } else {
         double *dense = SUNDenseMatrix_Data(J);
-        values = run->jx;
-        rc = m->jacobian(t, x, run->params, values);
         memset(dense, 0, (size_t)n * (size_t)n * sizeof(double));
         for (j = 0; j < n; j++)
             for (k = m->jac_colptr[j]; k < m->jac_colptr[j + 1]; k++)
                 dense[(size_t)j * (size_t)n + (size_t)m->jac_rowind[k]] = values[k];
     }
-    if (run->profile)
-        run->time_jac += now_seconds() - start;
-    if (rc != 0)
-        return rc;
-    for (k = 0; k < nnz; k++)
-        if (!isfinite(values[k]))
-            return 1; /* recoverable: CVODE retries with a smaller step */
     return 0;
 }
 
@@ -327,25 +304,6 @@ static void free_newton_layout(fbg_newton_layout *nl)
     free(nl->jac_to_m);
     free(nl->diag);
     free(nl);
-}
-
-/* J's nonzeros at (t, y) into run->jx (timed with the profile); 1 (recoverable) if one of them
- * is not finite, the model's code if it fails. */
-static int evaluate_jacobian_values(fbg_run *run, double t, N_Vector y)
-{
-    const fbg_model *m = run->model;
-    double start = run->profile ? now_seconds() : 0.0;
-    int k, rc;
-    inputs_at(run, t);
-    rc = m->jacobian(t, N_VGetArrayPointer(y), run->params, run->jx);
-    if (run->profile)
-        run->time_jac += now_seconds() - start;
-    if (rc != 0)
-        return rc;
-    for (k = 0; k < m->jac_nnz; k++)
-        if (!isfinite(run->jx[k]))
-            return 1; /* recoverable: CVODE retries with a smaller step */
-    return 0;
 }
 
 /* CVODE's linear-system callback for the sparse solvers: M = I - gamma J written straight into
@@ -2024,24 +1982,35 @@ static int reuse_solver(fbg_run *run, fbg_stats *st, const double *x0, double t0
     return 0;
 }
 
+/* The run's tolerances times `scale` (1: as given; refinement's tighter ones) set in CVODE, which
+ * keeps its own copies.  0, or st->flag with st set. */
+static int set_tolerances(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv, double scale)
+{
+    int n = run->model->n_states;
+    if (o->n_atol == n && n != 1) {
+        double *a;
+        if (sv->abstol == NULL && (sv->abstol = N_VNew_Serial((sunindextype)n, sv->ctx)) == NULL)
+            return fail_alloc(st, "N_VNew_Serial failed");
+        a = N_VGetArrayPointer(sv->abstol);
+        for (int j = 0; j < n; j++)
+            a[j] = o->atol[j] * scale;
+        FBG_SETUP("CVodeSVtolerances", CVodeSVtolerances(sv->mem, o->rtol * scale, sv->abstol));
+    } else {
+        FBG_SETUP("CVodeSStolerances", CVodeSStolerances(sv->mem, o->rtol * scale, o->atol[0] * scale));
+    }
+    return 0;
+}
+
 /* The settings of this run: every one is set, also to its default, so that a reused CVODE memory
  * keeps nothing of the run before. */
 static int set_run_options(fbg_run *run, fbg_stats *st, const fbg_options *options, fbg_solver *sv)
 {
-    int n = run->model->n_states;
     FBG_SETUP("CVodeSetUserData", CVodeSetUserData(sv->mem, run));
     /* (after the user data: CVODE hands the callback the user data it has when it is set) */
     if (run->newton != NULL)
         FBG_SETUP("CVodeSetLinSysFn", CVodeSetLinSysFn(sv->mem, fbg_cvode_linsys));
-    if (options->n_atol == n && n != 1) {
-        if (sv->abstol == NULL && (sv->abstol = N_VNew_Serial((sunindextype)n, sv->ctx)) == NULL)
-            return fail_alloc(st, "N_VNew_Serial failed");
-        memcpy(N_VGetArrayPointer(sv->abstol), options->atol, (size_t)n * sizeof(double));
-        /* (CVODE keeps its own copy) */
-        FBG_SETUP("CVodeSVtolerances", CVodeSVtolerances(sv->mem, options->rtol, sv->abstol));
-    } else {
-        FBG_SETUP("CVodeSStolerances", CVodeSStolerances(sv->mem, options->rtol, options->atol[0]));
-    }
+    if (set_tolerances(run, st, options, sv, 1.0) != 0)
+        return st->flag;
     /* A negative value would disable CVODE's work limit altogether; keep a
      * limit so a runaway model cannot hang the caller. */
     FBG_SETUP("CVodeSetMaxNumSteps",
@@ -2342,25 +2311,6 @@ static void note_spread(fbg_run *run, const fbg_options *o, const double *y_out,
     }
 }
 
-/* The run's tolerances times `scale` (CVODE keeps its own copies). */
-static int set_scaled_tolerances(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv, double scale)
-{
-    int n = run->model->n_states, flag;
-    if (o->n_atol == n && n != 1) {
-        double *a = N_VGetArrayPointer(sv->abstol);
-        for (int j = 0; j < n; j++)
-            a[j] = o->atol[j] * scale;
-        flag = CVodeSVtolerances(sv->mem, o->rtol * scale, sv->abstol);
-    } else {
-        flag = CVodeSStolerances(sv->mem, o->rtol * scale, o->atol[0] * scale);
-    }
-    if (flag < 0) {
-        report_setup_failure(st, run, "CVode*tolerances", flag);
-        return 1;
-    }
-    return 0;
-}
-
 /* CVODE restarted at (t, sv->y) with the run's tolerances times `scale`.  (Tolerances are changed
  * at a restart only: SUNDIALS 6 sets the error weights' data in the first step after (Re)Init, and
  * CVodeSStolerances between two steps leaves it unset.) */
@@ -2379,7 +2329,7 @@ static int restart_scaled(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg
         report_setup_failure(st, run, "CVodeReInit", flag);
         return 1;
     }
-    return set_scaled_tolerances(run, st, o, sv, scale);
+    return set_tolerances(run, st, o, sv, scale) != 0;
 }
 
 /* CVODE restarted at the start of the interval (t_start, x_start, the modes and input piece
@@ -2481,12 +2431,14 @@ static int begin_refinement(fbg_run *run, fbg_stats *st, const fbg_options *o)
     return 0;
 }
 
-/* One output interval, refined if asked (the first interval that has a row before it). */
+/* One output interval, refined if asked (the first interval that has a row before it); *written:
+ * whether row i's outputs are written already (the refinement judges the interval by them). */
 static int integrate_output_interval(fbg_run *run, fbg_stats *st, const fbg_options *o, fbg_solver *sv,
                                      const double *t_out, int n_out, int i, double t0, const double *x_out,
-                                     double *y_out, long max_interval_events)
+                                     double *y_out, long max_interval_events, int *written)
 {
-    if (o->max_refinements > 0 && i > 0) {
+    *written = o->max_refinements > 0 && i > 0;
+    if (*written) {
         if (i == 1)
             note_spread(run, o, y_out, 0);
         if (integrate_refined(run, st, o, sv, t_out, n_out, i, x_out + (size_t)(i - 1) * (size_t)run->model->n_states,
@@ -2620,17 +2572,18 @@ int fbg_simulate_in(fbg_workspace *workspace, const fbg_model *model, const doub
     for (i = 0; i < n_out; i++) {
         double *xrow = x_out + (size_t)i * (size_t)n;
         double ti = t_out[i];
+        int written = 0;
         if (!started && is_initial_time(ti, t0)) {
             memcpy(xrow, x0, (size_t)n * sizeof(double));
         } else {
             started = 1;
             if (integrate_output_interval(&run, st, options, sv, t_out, n_out, i, t0, x_out, y_out,
-                                          max_interval_events))
+                                          max_interval_events, &written))
                 goto cleanup;
             memcpy(xrow, N_VGetArrayPointer(sv->y), (size_t)n * sizeof(double));
         }
         inputs_at(&run, ti);
-        if (write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK
+        if ((!written && write_outputs(model, run.params, ti, xrow, y_out, i, st) != FBG_OK)
             || (run.sens != NULL && sens_write_row(&run, st, i, ti, xrow) != 0))
             goto cleanup;
         st->n_written = i + 1;
@@ -2708,8 +2661,12 @@ int fbg_profile_kernels(const fbg_model *model, const double *params, double t, 
     }
     if (model->jacobian != NULL) {
         start = now_seconds();
-        for (r = 0; r < repeats; r++)
-            fbg_cvode_jac(t, y, y, A, &run, y, y, y);
+        for (r = 0; r < repeats; r++) {
+            if (run.newton != NULL)
+                evaluate_jacobian_values(&run, t, y);
+            else
+                fbg_cvode_jac(t, y, y, A, &run, y, y, y);
+        }
         out[1] = (now_seconds() - start) / (double)repeats;
     } else {
         /* No analytic Jacobian: CVODE's difference quotients cost n right-hand sides. */
@@ -2719,9 +2676,14 @@ int fbg_profile_kernels(const fbg_model *model, const double *params, double t, 
     /* I - gamma J with a typical small gamma, factorized and solved. */
     start = now_seconds();
     for (r = 0; r < repeats; r++) {
-        if (model->jacobian != NULL)
-            fbg_cvode_jac(t, y, y, A, &run, y, y, y);
-        SUNMatScaleAddI(-1e-3, A);
+        if (run.newton != NULL) { /* (the sparse solvers: M formed as in a simulation) */
+            sunbooleantype jcur;
+            fbg_cvode_linsys(t, y, y, A, SUNFALSE, &jcur, 1e-3, &run, y, y, y);
+        } else {
+            if (model->jacobian != NULL)
+                fbg_cvode_jac(t, y, y, A, &run, y, y, y);
+            SUNMatScaleAddI(-1e-3, A);
+        }
         SUNLinSolSetup(LS, A);
     }
     out[2] = (now_seconds() - start) / (double)repeats - (model->jacobian != NULL ? out[1] : 0.0);
