@@ -127,8 +127,8 @@ def experiment_params(posture, load: str, params: dict | None = None) -> dict:
 # there had singular values spread over 1e-8.5 .. 1e-13 of its largest, so the count of conserved
 # quantities (analysis.conserved_directions, a threshold at 1e-10) was 24 instead of the 28 found at the
 # solution, and the held solve left the branch once the tissue's force sums were added in another order.
-# With k 1000, or the same springs run to 1.2 s, the count is 28 and the held state is main's to 1e-7.)  (From the unloaded initial state every string is slack and Newton has no
-# tension to work with.)  The held network has more than one equilibrium (a band taut or slack, a node
+# With k 1000, or the same springs run to 1.2 s, the count is 28 and the held state is main's to 1e-8.)
+# (From the unloaded initial state every string is slack and Newton has no tension to work with.)  The held network has more than one equilibrium (a band taut or slack, a node
 # on either side of a crest): the one wanted is the one the loading reaches, so a held steady state is
 # accepted only near the guess run's slip forces (within ACCEPT), else solved again in more steps.
 GUESS_JOINT = {"k": 1000.0, "b": 0.2}
